@@ -1,0 +1,112 @@
+"""Typed view of params.yaml: one schema, validated up front, errors that name the key.
+
+Every knob of the pipeline lives in params.yaml; each stage reads its own section. Unknown keys,
+wrong types and impossible values are refused before any work starts.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from tracklmm.errors import InputError
+
+
+class Section(BaseModel):
+    """Base of every params section: no unknown keys, no silent type coercion."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
+class SceneCounts(Section):
+    train: int = Field(..., ge=1)
+    val: int = Field(..., ge=1)
+    test: int = Field(..., ge=0)
+
+
+class ObjectCount(Section):
+    min: int = Field(..., ge=1)
+    max: int = Field(..., ge=1)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "ObjectCount":
+        if self.max < self.min:
+            raise ValueError(f"max ({self.max}) must be >= min ({self.min})")
+        return self
+
+
+class SyntheticWorld(Section):
+    """The embedded default: a simulated world written in the nuScenes v1.0 layout."""
+
+    version: str = Field(..., pattern=r"^v1\.0-[A-Za-z0-9_-]+$")
+    scenes: SceneCounts
+    samples_per_scene: int = Field(..., ge=6, description="key frames per scene at 2 Hz (>= 6: a 5-frame window + one)")
+    sweeps_per_sample: int = Field(..., ge=0, le=9, description="LIDAR_TOP sweeps between two key frames")
+    objects_per_scene: ObjectCount
+    image_width: int = Field(..., ge=64, le=4096)
+    image_height: int = Field(..., ge=36, le=4096)
+    jpeg_quality: int = Field(..., ge=30, le=100)
+    write_images: bool
+    write_lidar: bool
+    annotation_range_m: float = Field(..., gt=0)
+
+
+class RealNuScenes(Section):
+    """Real mode: the user's nuScenes dataroot and DriveLM-nuScenes files."""
+
+    version: str
+    dataroot: str
+    drivelm_train: str
+    drivelm_test: str | None
+    image_base: str | None = Field(..., description="directory DriveLM image_paths are relative to; default: the DriveLM file's directory"
+    )
+    val_scenes: list[str] = Field(..., description="DriveLM train scenes held out for validation")
+    check_images: bool
+
+
+class Prepare(Section):
+    source: Literal["synthetic", "nuscenes"]
+    out_dir: str
+    synthetic: SyntheticWorld
+    nuscenes: RealNuScenes
+
+
+class Params(Section):
+    seed: int = Field(..., ge=0)
+    prepare: Prepare
+
+
+def _key_path(loc: tuple) -> str:
+    return ".".join(str(part) for part in loc) or "(top level)"
+
+
+def parse_params(raw: object, *, source: str = "params") -> Params:
+    """Validate an already-loaded mapping; the first problem becomes one InputError."""
+    if not isinstance(raw, dict):
+        raise InputError("must be a mapping of sections", file=source)
+    try:
+        return Params.model_validate(raw)
+    except ValidationError as err:
+        problems = err.errors()
+        first = problems[0]
+        message = first["msg"].replace("Extra inputs are not permitted", "unknown key")
+        if first["type"] == "model_type" or first["type"].endswith("_type"):
+            message += f" (got {type(first.get('input')).__name__})"
+        more = f" (and {len(problems) - 1} more problem(s))" if len(problems) > 1 else ""
+        raise InputError(message + more, file=source, field=_key_path(first["loc"])) from None
+
+
+def load_params(path: str | Path = "params.yaml") -> Params:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("params file not found", file=path)
+    try:
+        raw = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" (line {mark.line + 1})" if mark is not None else ""
+        raise InputError(f"not valid YAML{where}", file=path) from None
+    return parse_params(raw or {}, source=str(path))

@@ -1,0 +1,1 @@
+"""Data access: nuScenes (through the devkit), the synthetic world, DriveLM files."""

@@ -1,0 +1,44 @@
+"""DriveLM c-tags: ``<cN,CAM_NAME,u,v>`` name an object by id, camera and pixel position."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from tracklmm.data.geometry import CAMERAS
+from tracklmm.errors import InputError
+
+# Loose on purpose: anything shaped like a tag is captured, then validated, so a typo in a camera
+# name is reported instead of silently skipped.
+TAG_PATTERN = re.compile(r"<c(\d+),([A-Za-z_]+),(-?\d+(?:\.\d+)?),(-?\d+(?:\.\d+)?)>")
+
+
+@dataclass(frozen=True)
+class CTag:
+    object_id: int
+    camera: str
+    u: float
+    v: float
+
+    def __str__(self) -> str:
+        return f"<c{self.object_id},{self.camera},{self.u:.1f},{self.v:.1f}>"
+
+
+def format_ctag(object_id: int, camera: str, u: float, v: float) -> str:
+    return str(CTag(object_id, camera, round(u, 1), round(v, 1)))
+
+
+def parse_ctags(text: str, *, file: str | None = None, field: str | None = None,
+                image_size: tuple[int, int] | None = None) -> list[CTag]:
+    """All c-tags in text, in order. Unknown cameras and (if image_size is given) coordinates
+    outside the image are errors naming the file and field."""
+    tags = []
+    for match in TAG_PATTERN.finditer(text):
+        object_id, camera, u, v = int(match.group(1)), match.group(2), float(match.group(3)), float(match.group(4))
+        if camera not in CAMERAS:
+            raise InputError(f"c-tag {match.group(0)} names unknown camera {camera!r}", file=file, field=field)
+        if image_size is not None and not (0 <= u <= image_size[0] and 0 <= v <= image_size[1]):
+            raise InputError(f"c-tag {match.group(0)} lies outside the {image_size[0]}x{image_size[1]} image",
+                             file=file, field=field)
+        tags.append(CTag(object_id, camera, u, v))
+    return tags

@@ -1,0 +1,182 @@
+"""Rigid transforms, the six-camera rig and pinhole projection, vectorised with numpy.
+
+Conventions are nuScenes': quaternions [w, x, y, z]; ego frame x forward, y left, z up; camera
+frame x right, y down, z forward. The devkit's Box / view_points are the reference these
+functions are tested against; they are re-done here only so the world generator can project
+thousands of boxes per frame without a Python object per box.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pyquaternion import Quaternion
+
+CAMERAS = (
+    "CAM_FRONT",
+    "CAM_FRONT_LEFT",
+    "CAM_FRONT_RIGHT",
+    "CAM_BACK",
+    "CAM_BACK_LEFT",
+    "CAM_BACK_RIGHT",
+)
+LIDAR = "LIDAR_TOP"
+
+# Camera axes expressed in the ego frame: camera z (forward) = ego x, camera x (right) = ego -y,
+# camera y (down) = ego -z. Rotating this by a yaw about ego z points the camera elsewhere.
+_CAMERA_AXES_IN_EGO = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """Mounting of one camera, after the nuScenes rig (yaw in degrees, focal length at 1600 px)."""
+
+    channel: str
+    yaw_deg: float
+    translation: tuple[float, float, float]
+    focal_1600: float
+
+
+# Values close to the real nuScenes calibration: the back camera is wider (shorter focal length).
+RIG = (
+    CameraSpec("CAM_FRONT", 0.0, (1.70, 0.02, 1.51), 1266.4),
+    CameraSpec("CAM_FRONT_LEFT", 55.0, (1.52, 0.49, 1.51), 1257.9),
+    CameraSpec("CAM_FRONT_RIGHT", -55.0, (1.50, -0.48, 1.52), 1260.7),
+    CameraSpec("CAM_BACK", 180.0, (0.03, 0.00, 1.57), 809.2),
+    CameraSpec("CAM_BACK_LEFT", 110.0, (1.04, 0.48, 1.56), 1256.7),
+    CameraSpec("CAM_BACK_RIGHT", -110.0, (1.04, -0.48, 1.56), 1259.5),
+)
+LIDAR_TRANSLATION = (0.94, 0.0, 1.84)
+LIDAR_ROTATION = Quaternion(axis=[0, 0, 1], angle=-np.pi / 2)  # real LIDAR_TOP: -90 deg about z
+
+
+def yaw_quaternion(yaw: float) -> Quaternion:
+    return Quaternion(axis=[0.0, 0.0, 1.0], angle=float(yaw))
+
+
+def camera_rotation(spec: CameraSpec) -> Quaternion:
+    """Camera-to-ego rotation: the level camera turned by its yaw (about [0.5,-0.5,0.5,-0.5] at 0)."""
+    yaw = np.deg2rad(spec.yaw_deg)
+    rz = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+    return Quaternion(matrix=rz @ _CAMERA_AXES_IN_EGO)
+
+
+def intrinsic(spec: CameraSpec, width: int, height: int) -> np.ndarray:
+    """Pinhole intrinsics for an image of width x height with the real camera's field of view."""
+    focal = spec.focal_1600 * width / 1600.0
+    return np.array([[focal, 0.0, width / 2.0], [0.0, focal, height / 2.0], [0.0, 0.0, 1.0]])
+
+
+def rotation_matrix_z(yaw: np.ndarray) -> np.ndarray:
+    """Stack of 2-D rotation matrices, shape (..., 2, 2)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+
+
+def box_corners(center: np.ndarray, size: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """Corners of yaw-only boxes, (N, 8, 3); size is nuScenes' [width, length, height]."""
+    w, l, h = size[:, 0], size[:, 1], size[:, 2]
+    sx = np.array([1, 1, 1, 1, -1, -1, -1, -1]) / 2.0
+    sy = np.array([1, -1, -1, 1, 1, -1, -1, 1]) / 2.0
+    sz = np.array([1, 1, -1, -1, 1, 1, -1, -1]) / 2.0
+    local = np.stack([l[:, None] * sx, w[:, None] * sy, h[:, None] * sz], -1)  # (N, 8, 3)
+    rot = rotation_matrix_z(yaw)  # (N, 2, 2)
+    xy = np.einsum("nij,nkj->nki", rot, local[..., :2])
+    return np.concatenate([xy, local[..., 2:]], -1) + center[:, None, :]
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A rigid transform child -> parent: p_parent = R p_child + t."""
+
+    rotation: np.ndarray  # (3, 3)
+    translation: np.ndarray  # (3,)
+    quaternion: Quaternion | None = None  # kept when known, so records need no matrix round trip
+
+    @classmethod
+    def from_quaternion(cls, q: Quaternion, t) -> "Pose":
+        return cls(q.rotation_matrix, np.asarray(t, dtype=float), q)
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        return points @ self.rotation.T + self.translation
+
+    def inverse_apply(self, points: np.ndarray) -> np.ndarray:
+        return (points - self.translation) @ self.rotation
+
+
+# Box edges as corner-index pairs, for clipping against the camera's near plane.
+BOX_EDGES = np.array(
+    [[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4], [0, 4], [1, 5], [2, 6], [3, 7]]
+)
+
+
+def project_box_silhouette(corners_cam: np.ndarray, K: np.ndarray, near: float = 0.1) -> np.ndarray | None:
+    """Image-plane points whose convex hull is the box's silhouette, clipped at the near plane.
+
+    The silhouette of a convex box cut by the plane z = near is the hull of the projected corners
+    in front of the plane plus the points where edges cross it. Returns (M, 2) or None if the box
+    lies wholly behind the camera.
+    """
+    z = corners_cam[:, 2]
+    front = z > near
+    if not front.any():
+        return None
+    points = [corners_cam[front]]
+    a, b = corners_cam[BOX_EDGES[:, 0]], corners_cam[BOX_EDGES[:, 1]]
+    crossing = (a[:, 2] > near) != (b[:, 2] > near)
+    if crossing.any():
+        a, b = a[crossing], b[crossing]
+        frac = (near - a[:, 2]) / (b[:, 2] - a[:, 2])
+        points.append(a + frac[:, None] * (b - a))
+    pts = np.concatenate(points)
+    uvw = pts @ K.T
+    return uvw[:, :2] / uvw[:, 2:3]
+
+
+def convex_hull(points: np.ndarray) -> np.ndarray:
+    """Andrew's monotone chain; (M, 2) -> hull vertices counter-clockwise (no repeats)."""
+    pts = np.unique(np.round(points, 6), axis=0)
+    if len(pts) < 3:
+        return pts
+
+    def half(seq):
+        chain: list[np.ndarray] = []
+        for p in seq:
+            while len(chain) >= 2:
+                o, a = chain[-2], chain[-1]
+                if (a[0] - o[0]) * (p[1] - o[1]) - (a[1] - o[1]) * (p[0] - o[0]) > 0:
+                    break
+                chain.pop()
+            chain.append(p)
+        return chain
+
+    lower, upper = half(pts), half(pts[::-1])
+    return np.array(lower[:-1] + upper[:-1])
+
+
+def clip_polygon_to_rect(poly: np.ndarray, width: float, height: float) -> np.ndarray:
+    """Sutherland-Hodgman clip of a convex polygon to [0, width] x [0, height]."""
+    out = poly
+    for axis, bound, keep_below in ((0, 0.0, False), (0, width, True), (1, 0.0, False), (1, height, True)):
+        if len(out) == 0:
+            break
+        inside = out[:, axis] <= bound if keep_below else out[:, axis] >= bound
+        result = []
+        for i in range(len(out)):
+            cur, nxt = out[i], out[(i + 1) % len(out)]
+            cin, nin = inside[i], inside[(i + 1) % len(out)]
+            if cin:
+                result.append(cur)
+            if cin != nin:
+                frac = (bound - cur[axis]) / (nxt[axis] - cur[axis])
+                result.append(cur + frac * (nxt - cur))
+        out = np.array(result) if result else np.zeros((0, 2))
+    return out
+
+
+def polygon_area(poly: np.ndarray) -> float:
+    if len(poly) < 3:
+        return 0.0
+    x, y = poly[:, 0], poly[:, 1]
+    return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))

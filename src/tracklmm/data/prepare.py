@@ -1,0 +1,163 @@
+"""The prepare stage: make (synthetic) or check (real) the data, then write one index.
+
+Both paths end in the same ``index.json``, so later stages never ask where the data came from:
+dataroot and version for the devkit, the DriveLM files, and the train / val / test scenes.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from tracklmm.config import Params
+from tracklmm.data.ctag import parse_ctags
+from tracklmm.data.drivelm import QA_CATEGORIES, load_drivelm, resolve_image_path
+from tracklmm.data.geometry import CAMERAS
+from tracklmm.data.nuscenes_db import open_nuscenes
+from tracklmm.errors import InputError
+from tracklmm.io import atomic_path, write_json
+
+INDEX_NAME = "index.json"
+
+
+def _relative_to(path: Path, base: Path) -> str:
+    """Paths inside the output directory are stored relative to it, so the output can move."""
+    path, base = Path(os.path.abspath(path)), Path(os.path.abspath(base))
+    return str(path.relative_to(base)) if path.is_relative_to(base) else str(path)
+
+
+def build_index(*, source: str, out_dir: Path, dataroot: Path, version: str, drivelm_train: Path,
+                drivelm_test: Path | None, image_base: Path | None, split_scenes: dict[str, list[str]] | None,
+                devkit_splits: dict[str, str] | None, val_scenes: list[str], check_images: bool) -> dict:
+    """Validate the dataroot and DriveLM files together and describe them for later stages.
+
+    Synthetic worlds give their splits by scene name (``split_scenes``); real data derives them
+    from the DriveLM files: train = DriveLM train scenes minus ``val_scenes``, test = the test file.
+    """
+    nusc = open_nuscenes(dataroot, version)
+    by_name = {scene["name"]: scene for scene in nusc.scene}
+    by_token = {scene["token"]: scene for scene in nusc.scene}
+    files = {"train": drivelm_train, "test": drivelm_test}
+    drivelm = {role: load_drivelm(path) for role, path in files.items() if path is not None}
+    for role, data in drivelm.items():
+        _check_drivelm_against_nuscenes(nusc, data, files[role], image_base or files[role].parent, dataroot, check_images)
+
+    if split_scenes is None:
+        held_out = set()
+        for name_or_token in val_scenes:
+            scene = by_name.get(name_or_token) or by_token.get(name_or_token)
+            if scene is None:
+                raise InputError(f"held-out scene {name_or_token!r} is not in the nuScenes dataroot",
+                                 field="prepare.nuscenes.val_scenes")
+            held_out.add(scene["name"])
+        train_names = [by_token[token]["name"] for token in drivelm["train"]]
+        split_scenes = {"train": [n for n in train_names if n not in held_out],
+                        "val": [n for n in train_names if n in held_out],
+                        "test": [by_token[token]["name"] for token in drivelm.get("test", {})]}
+    splits = {}
+    for split, names in split_scenes.items():
+        missing = [n for n in names if n not in by_name]
+        if missing:
+            raise InputError(f"split {split!r} names scenes not in the dataroot: {missing[:3]}", file=dataroot / version)
+        tokens = [by_name[n]["token"] for n in names]
+        splits[split] = {"scenes": names, "scene_tokens": tokens,
+                         "samples": sum(by_name[n]["nbr_samples"] for n in names),
+                         "devkit_split": (devkit_splits or {}).get(split)}
+    if not splits.get("train", {}).get("scenes"):
+        raise InputError("the train split is empty", field="splits.train")
+
+    if check_images:
+        _check_camera_files(nusc, dataroot, [t for s in splits.values() for t in s["scene_tokens"]])
+    return {
+        "source": source,
+        "synthetic": source == "synthetic",
+        "version": version,
+        "dataroot": _relative_to(dataroot, out_dir),
+        "drivelm": {role: _relative_to(path, out_dir) if path else None for role, path in files.items()},
+        "image_base": _relative_to(image_base, out_dir) if image_base else None,
+        "splits": splits,
+        "counts": {"scenes": len(nusc.scene), "samples": len(nusc.sample),
+                   "sample_annotations": len(nusc.sample_annotation),
+                   "drivelm_frames": {role: sum(len(s["key_frames"]) for s in d.values()) for role, d in drivelm.items()}},
+    }
+
+
+def _check_drivelm_against_nuscenes(nusc, data: dict, file: Path, base: Path, root: Path, check_images: bool) -> None:
+    sample_ids = {s["token"]: s for s in nusc.sample}
+    scene_ids = {s["token"] for s in nusc.scene}
+    for scene, entry in data.items():
+        if scene not in scene_ids:
+            raise InputError("scene token not in the nuScenes dataroot", file=file, field=scene)
+        for frame, content in entry["key_frames"].items():
+            where = f"{scene}.key_frames.{frame}"
+            sample = sample_ids.get(frame)
+            if sample is None or sample["scene_token"] != scene:
+                raise InputError("key-frame token is not a sample of this scene", file=file, field=where)
+            sizes = {}
+            for camera in CAMERAS:
+                sd = nusc.get("sample_data", sample["data"][camera])
+                sizes[camera] = (sd["width"], sd["height"])
+                path = resolve_image_path(content["image_paths"][camera], base, root, file=str(file),
+                                          field=f"{where}.image_paths.{camera}")
+                if check_images and not path.is_file():
+                    raise InputError(f"image {content['image_paths'][camera]} does not exist", file=file,
+                                     field=f"{where}.image_paths.{camera}")
+            texts = [(tag, f"{where}.key_object_infos") for tag in content.get("key_object_infos", {})]
+            for category in QA_CATEGORIES:
+                for n, item in enumerate(content["QA"].get(category, [])):
+                    texts += [(item["Q"], f"{where}.QA.{category}[{n}].Q"), (item["A"], f"{where}.QA.{category}[{n}].A")]
+            for text, field in texts:
+                for tag in parse_ctags(text, file=str(file), field=field):
+                    parse_ctags(str(tag), file=str(file), field=field, image_size=sizes[tag.camera])
+
+
+def _check_camera_files(nusc, dataroot: Path, scene_tokens: list[str]) -> None:
+    wanted = set(scene_tokens)
+    for sd in nusc.sample_data:
+        if sd["sensor_modality"] != "camera" or not sd["is_key_frame"]:
+            continue
+        if nusc.get("sample", sd["sample_token"])["scene_token"] in wanted and not (dataroot / sd["filename"]).is_file():
+            raise InputError(f"camera image {sd['filename']} does not exist", file=dataroot,
+                             field=f"sample_data {sd['token']}.filename")
+
+
+def run_prepare(params: Params, no_images: bool = False, progress: bool = True) -> dict:
+    """Write ``<out_dir>/index.json`` (and, for the synthetic source, the world itself) atomically."""
+    cfg = params.prepare
+    out_dir = Path(cfg.out_dir)
+    if cfg.source == "synthetic":
+        from tracklmm.data.synthetic.world import SPLIT_NAMES, generate_world
+
+        world = cfg.synthetic.model_copy(update={"write_images": False}) if no_images else cfg.synthetic
+        with atomic_path(out_dir) as staged:
+            generate_world(world, params.seed, staged, progress=progress)
+            names = _synthetic_split_names(staged / "nuscenes" / world.version / "splits.json", SPLIT_NAMES)
+            index = build_index(
+                source="synthetic", out_dir=staged, dataroot=staged / "nuscenes", version=world.version,
+                drivelm_train=staged / "drivelm" / "drivelm_nus.json", drivelm_test=None, image_base=None,
+                split_scenes=names, devkit_splits=SPLIT_NAMES, val_scenes=[], check_images=world.write_images)
+            index["truth"] = "truth.json"
+            write_json(staged / INDEX_NAME, index, indent=1)
+        return index
+
+    real = cfg.nuscenes
+    root = Path(real.dataroot)
+    if not root.is_dir():
+        raise InputError(f"dataroot {root} does not exist", file="params", field="prepare.nuscenes.dataroot")
+    index = build_index(
+        source="nuscenes", out_dir=out_dir, dataroot=root, version=real.version,
+        drivelm_train=Path(real.drivelm_train), drivelm_test=Path(real.drivelm_test) if real.drivelm_test else None,
+        image_base=Path(real.image_base) if real.image_base else None, split_scenes=None, devkit_splits=None,
+        val_scenes=real.val_scenes, check_images=real.check_images)
+    index["truth"] = None
+    with atomic_path(out_dir) as staged:
+        staged.mkdir()
+        write_json(staged / INDEX_NAME, index, indent=1)
+    return index
+
+
+def _synthetic_split_names(splits_file: Path, split_names: dict[str, str]) -> dict[str, list[str]]:
+    import json
+
+    on_disk = json.loads(splits_file.read_text(encoding="utf-8"))
+    return {split: on_disk[name] for split, name in split_names.items() if on_disk.get(name)}

@@ -1,0 +1,1 @@
+"""The embedded default world: a simulator whose ground truth is known, written as nuScenes."""

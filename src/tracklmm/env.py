@@ -1,0 +1,45 @@
+"""Process environment shared by every entry point: offline, no telemetry, caches in the repo.
+
+Called once by each stage (through ``tracklmm.cli``) and by the test suite; the Makefile exports
+the same variables so that tools started outside Python (dvc, ray, mlflow) see them too.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+OFFLINE_AND_QUIET = {
+    "HF_HUB_OFFLINE": "1",
+    "TRANSFORMERS_OFFLINE": "1",
+    "HF_DATASETS_OFFLINE": "1",
+    "HF_HUB_DISABLE_TELEMETRY": "1",
+    "DVC_NO_ANALYTICS": "1",
+    "RAY_USAGE_STATS_ENABLED": "0",
+    "MLFLOW_DISABLE_TELEMETRY": "true",
+    "DO_NOT_TRACK": "1",
+    "MPLBACKEND": "Agg",
+    "TOKENIZERS_PARALLELISM": "false",
+}
+
+
+def cache_dirs(root: Path = REPO_ROOT) -> dict[str, str]:
+    """Caches that libraries would otherwise put under ~ (never ~/ray_results, never ~/.cache)."""
+    cache = root / ".cache"
+    return {
+        "HF_HOME": str(cache / "huggingface"),
+        "TORCH_HOME": str(cache / "torch"),
+        "MPLCONFIGDIR": str(cache / "matplotlib"),
+        "RAY_TMPDIR": str(cache / "ray"),
+    }
+
+
+def configure(root: Path = REPO_ROOT) -> None:
+    """Set the variables unless the user already chose a value (a cluster may set its own)."""
+    for key, value in {**OFFLINE_AND_QUIET, **cache_dirs(root)}.items():
+        os.environ.setdefault(key, value)
+    # Ray and matplotlib fail on a missing cache dir rather than creating it.
+    for key in ("MPLCONFIGDIR", "RAY_TMPDIR"):
+        Path(os.environ[key]).mkdir(parents=True, exist_ok=True)

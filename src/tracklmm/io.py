@@ -1,0 +1,58 @@
+"""Atomic outputs: a stage either leaves a complete output or none at all."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from tracklmm.errors import InputError
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary sibling of ``path`` (file or directory); rename it into place on success.
+
+    The temporary lives in the same directory so the final ``os.replace`` is a rename on one file
+    system. On any exception the temporary is removed and ``path`` is left as it was.
+    """
+    final = Path(path)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent))
+    staged = tmp / final.name
+    try:
+        yield staged
+        if not staged.exists():
+            raise RuntimeError(f"atomic_path: nothing was written to {staged}")
+        if final.is_dir() and not final.is_symlink():
+            shutil.rmtree(final)
+        os.replace(staged, final)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def write_json(path: str | Path, obj: Any, *, indent: int | None = None) -> None:
+    """Write JSON atomically; ``allow_nan=False`` because NaN is not JSON and breaks readers."""
+    with atomic_path(path) as staged:
+        with open(staged, "w", encoding="utf-8") as handle:
+            json.dump(obj, handle, indent=indent, allow_nan=False)
+            handle.write("\n")
+
+
+def read_json(path: str | Path, *, what: str = "JSON file") -> Any:
+    """Read JSON, turning a missing or malformed file into one clear InputError."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{what} not found", file=path)
+    try:
+        with open(path, encoding="utf-8") as handle:
+            return json.load(handle)
+    except json.JSONDecodeError as err:
+        raise InputError(f"not valid JSON (line {err.lineno}, column {err.colno}: {err.msg})", file=path) from None
+    except UnicodeDecodeError:
+        raise InputError("not UTF-8 text", file=path) from None
