@@ -176,3 +176,17 @@ def test_detection_eval_on_gt_as_detections(micro_nusc, micro_index, tmp_path):
     assert len(present) >= 4 and min(aps.values()) > 0.9, aps
     assert np.mean(list(aps.values())) > 0.95
     assert all(summary["label_tp_errors"][name]["trans_err"] < 0.01 for name in present)
+
+
+def test_scenarios_cover_every_road_user_role(micro_nusc, micro_truth):
+    from tracklmm.data.synthetic.scenarios import ROLES
+
+    assert {i["role"] for i in micro_truth["instances"].values()} == set(ROLES)
+    assert len({i["colour"] for i in micro_truth["instances"].values()}) >= 6
+    appear = leave = 0
+    for instance in micro_nusc.instance:
+        first = micro_nusc.get("sample_annotation", instance["first_annotation_token"])
+        last = micro_nusc.get("sample_annotation", instance["last_annotation_token"])
+        appear += bool(micro_nusc.get("sample", first["sample_token"])["prev"])
+        leave += bool(micro_nusc.get("sample", last["sample_token"])["next"])
+    assert appear > 0 and leave > 0

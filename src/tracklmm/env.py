@@ -36,9 +36,16 @@ def cache_dirs(root: Path = REPO_ROOT) -> dict[str, str]:
     }
 
 
+def mlflow_tracking_uri(root: Path = REPO_ROOT) -> str:
+    """Absolute, so runs started by `dvc exp run --queue` (in a temporary copy) land in one store."""
+    return f"sqlite:///{(root / 'mlruns' / 'mlflow.db').resolve()}"
+
+
 def configure(root: Path = REPO_ROOT) -> None:
     """Set the variables unless the user already chose a value (a cluster may set its own)."""
-    for key, value in {**OFFLINE_AND_QUIET, **cache_dirs(root)}.items():
+    (root / "mlruns").mkdir(exist_ok=True)
+    defaults = {**OFFLINE_AND_QUIET, **cache_dirs(root), "MLFLOW_TRACKING_URI": mlflow_tracking_uri(root)}
+    for key, value in defaults.items():
         os.environ.setdefault(key, value)
     # Ray and matplotlib fail on a missing cache dir rather than creating it.
     for key in ("MPLCONFIGDIR", "RAY_TMPDIR"):

@@ -1,0 +1,33 @@
+"""Every entry point runs offline, without telemetry, with its caches inside the repository."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+from conftest import REPO
+
+
+def test_configure_sets_offline_quiet_and_local_caches():
+    code = ("import os; from tracklmm import env; env.configure(); "
+            "print('|'.join(os.environ[k] for k in ('HF_HUB_OFFLINE', 'DVC_NO_ANALYTICS', 'RAY_USAGE_STATS_ENABLED', "
+            "'MLFLOW_DISABLE_TELEMETRY', 'HF_HOME', 'RAY_TMPDIR', 'MLFLOW_TRACKING_URI', 'MPLBACKEND')))")
+    clean = {k: v for k, v in os.environ.items() if k not in ("HF_HUB_OFFLINE", "DVC_NO_ANALYTICS", "HF_HOME",
+                                                              "RAY_TMPDIR", "MLFLOW_TRACKING_URI", "MPLBACKEND")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=clean, check=True).stdout.strip()
+    offline, dvc, ray, mlflow, hf_home, ray_tmp, tracking, backend = out.split("|")
+    assert (offline, dvc, ray, mlflow, backend) == ("1", "1", "0", "true", "Agg")
+    assert hf_home.startswith(str(REPO)) and ray_tmp.startswith(str(REPO))
+    assert tracking == f"sqlite:///{REPO / 'mlruns' / 'mlflow.db'}"
+
+
+def test_user_choice_wins():
+    code = "import os; from tracklmm import env; env.configure(); print(os.environ['MLFLOW_TRACKING_URI'])"
+    env = {**os.environ, "MLFLOW_TRACKING_URI": "sqlite:////elsewhere/m.db"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout
+    assert out.strip() == "sqlite:////elsewhere/m.db"
+
+
+def test_dvc_analytics_off_in_repo_config():
+    assert "analytics = false" in (REPO / ".dvc" / "config").read_text()

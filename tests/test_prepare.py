@@ -1,0 +1,177 @@
+"""The prepare stage: determinism, real-mode validation of user data, atomic outputs, DVC."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from conftest import REPO, default_params_dict, deep_update, write_params
+from tracklmm.config import parse_params
+from tracklmm.data.prepare import run_prepare
+from tracklmm.errors import InputError
+
+SMALL = {"scenes": {"train": 1, "val": 1, "test": 1}, "samples_per_scene": 6, "image_width": 320,
+         "image_height": 180, "objects_per_scene": {"min": 4, "max": 6}}
+
+
+def _tree_digest(root: Path) -> str:
+    digest = hashlib.sha256()
+    for path in sorted(p for p in root.rglob("*") if p.is_file()):
+        digest.update(str(path.relative_to(root)).encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def _synthetic(out: Path, seed: int = 0, **world) -> dict:
+    params = parse_params(deep_update(default_params_dict(), {
+        "seed": seed, "prepare": {"out_dir": str(out), "synthetic": deep_update(SMALL, world)}}))
+    return run_prepare(params, progress=False)
+
+
+def test_same_seed_same_bytes_other_seed_other_world(tmp_path):
+    _synthetic(tmp_path / "a", seed=3)
+    _synthetic(tmp_path / "b", seed=3)
+    _synthetic(tmp_path / "c", seed=4)
+    assert _tree_digest(tmp_path / "a") == _tree_digest(tmp_path / "b")
+    assert _tree_digest(tmp_path / "a") != _tree_digest(tmp_path / "c")
+    assert len(list((tmp_path / "a").rglob("*.jpg"))) == 3 * 6 * 6
+
+
+def test_no_images_writes_metadata_only(tmp_path):
+    params = parse_params(deep_update(default_params_dict(), {"prepare": {"out_dir": str(tmp_path / "p"), "synthetic": SMALL}}))
+    index = run_prepare(params, no_images=True, progress=False)
+    assert not list((tmp_path / "p").rglob("*.jpg")) and index["counts"]["samples"] == 18
+
+
+def _real_params(world: Path, index: dict, out: Path, **changes) -> object:
+    real = {"version": index["version"], "dataroot": str(world / index["dataroot"]),
+            "drivelm_train": str(world / index["drivelm"]["train"]), "val_scenes": ["synth-0003"]}
+    return parse_params(deep_update(default_params_dict(), {
+        "prepare": {"source": "nuscenes", "out_dir": str(out), "nuscenes": deep_update(real, changes)}}))
+
+
+@pytest.fixture()
+def real_copy(micro_world, tmp_path):
+    """A copy of the micro world posing as a user's nuScenes + DriveLM data, to break at will."""
+    copy = tmp_path / "user_data"
+    shutil.copytree(micro_world, copy)
+    return copy, json.loads((copy / "index.json").read_text())
+
+
+def test_real_mode_writes_the_same_index_shape(real_copy, micro_index, tmp_path):
+    world, index = real_copy
+    out = tmp_path / "prepared"
+    written = run_prepare(_real_params(world, index, out))
+    on_disk = json.loads((out / "index.json").read_text())
+    assert on_disk == written and set(on_disk) == set(micro_index)
+    assert on_disk["source"] == "nuscenes" and not on_disk["synthetic"]
+    assert on_disk["splits"]["val"]["scenes"] == ["synth-0003"]
+    assert "synth-0003" not in on_disk["splits"]["train"]["scenes"] and len(on_disk["splits"]["train"]["scenes"]) == 5
+    assert on_disk["splits"]["test"]["scenes"] == []
+    assert Path(on_disk["dataroot"]).is_absolute()
+    assert list(out.iterdir()) == [out / "index.json"]
+
+
+def _break_table(world: Path, table: str, edit) -> Path:
+    path = world / "nuscenes" / "v1.0-synthetic" / f"{table}.json"
+    records = json.loads(path.read_text())
+    edit(records)
+    path.write_text(json.dumps(records))
+    return path
+
+
+@pytest.mark.parametrize("breakage, expect_file, expect_field", [
+    ("missing_table", "sample_annotation.json", None),
+    ("record_without_field", "ego_pose.json", "translation"),
+    ("truncated_table", "scene.json", None),
+    ("missing_image", "drivelm_nus.json", "image_paths.CAM_BACK"),
+    ("drivelm_wrong_nesting", "drivelm_nus.json", "key_frames"),
+    ("ctag_unknown_camera", "drivelm_nus.json", "QA.perception"),
+    ("ctag_outside_image", "drivelm_nus.json", "QA.perception"),
+    ("image_path_escapes", "drivelm_nus.json", "image_paths.CAM_FRONT"),
+    ("unknown_held_out_scene", None, "prepare.nuscenes.val_scenes"),
+])
+def test_real_mode_bad_input_names_file_and_field(real_copy, tmp_path, breakage, expect_file, expect_field):
+    world, index = real_copy
+    drivelm_path = world / index["drivelm"]["train"]
+    changes = {}
+    drivelm = json.loads(drivelm_path.read_text())
+    scene = next(iter(drivelm))
+    frame = next(iter(drivelm[scene]["key_frames"]))
+    content = drivelm[scene]["key_frames"][frame]
+    if breakage == "missing_table":
+        (world / "nuscenes" / "v1.0-synthetic" / "sample_annotation.json").unlink()
+    elif breakage == "record_without_field":
+        _break_table(world, "ego_pose", lambda records: records[3].pop("translation"))
+    elif breakage == "truncated_table":
+        path = world / "nuscenes" / "v1.0-synthetic" / "scene.json"
+        path.write_text(path.read_text()[:50])
+    elif breakage == "missing_image":
+        (drivelm_path.parent / content["image_paths"]["CAM_BACK"]).unlink()
+    elif breakage == "drivelm_wrong_nesting":
+        drivelm[scene] = {"frames": drivelm[scene]["key_frames"]}
+    elif breakage == "ctag_unknown_camera":
+        content["QA"]["perception"][0]["Q"] += " <c9,CAM_TOP,10.0,10.0>"
+    elif breakage == "ctag_outside_image":
+        content["QA"]["perception"][0]["Q"] += " <c9,CAM_FRONT,1700.0,10.0>"
+    elif breakage == "image_path_escapes":
+        content["image_paths"]["CAM_FRONT"] = "../../../../etc/passwd"
+    elif breakage == "unknown_held_out_scene":
+        changes = {"val_scenes": ["scene-9999"]}
+    drivelm_path.write_text(json.dumps(drivelm))
+    out = tmp_path / "prepared"
+    with pytest.raises(InputError) as err:
+        run_prepare(_real_params(world, index, out, **changes))
+    if expect_file:
+        assert err.value.file and err.value.file.endswith(expect_file), err.value.render()
+    if expect_field:
+        assert err.value.field and expect_field in err.value.field, err.value.render()
+    assert not out.exists()
+
+
+def test_failed_synthetic_run_leaves_previous_output_untouched(tmp_path, monkeypatch):
+    out = tmp_path / "prepared"
+    _synthetic(out)
+    before = _tree_digest(out)
+
+    def explode(*args, **kwargs):
+        raise InputError("simulated failure")
+
+    monkeypatch.setattr("tracklmm.data.prepare.build_index", explode)
+    with pytest.raises(InputError):
+        _synthetic(out, seed=9)
+    assert _tree_digest(out) == before
+    assert [p.name for p in tmp_path.iterdir()] == ["prepared"]  # no temporary left behind
+
+
+@pytest.mark.slow
+def test_dvc_repro_prepare_on_a_fresh_copy(tmp_path):
+    """`dvc repro prepare` in a clean copy of the repository, then a second repro does nothing."""
+    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO, capture_output=True, text=True,
+                           check=True).stdout.split()
+    clone = tmp_path / "clone"
+    for name in files:
+        if (REPO / name).is_file():
+            (clone / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(REPO / name, clone / name)
+    write_params(clone / "params.yaml", {"prepare": {"synthetic": SMALL}})
+    env_bin = str(Path(sys.executable).parent)
+    env = {"PATH": f"{env_bin}:/usr/bin:/bin", "HOME": str(tmp_path), "DVC_NO_ANALYTICS": "1",
+           "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@t"}
+    run = lambda *cmd: subprocess.run(cmd, cwd=clone, env=env, capture_output=True, text=True, timeout=600)
+    assert run("git", "init", "-q").returncode == 0
+    assert run("git", "add", "-A").returncode == 0 and run("git", "commit", "-qm", "x").returncode == 0
+    first = run("dvc", "repro", "prepare")
+    assert first.returncode == 0, first.stdout + first.stderr
+    index = json.loads((clone / "data" / "prepared" / "index.json").read_text())
+    assert index["counts"]["scenes"] == 3 and (clone / "dvc.lock").is_file()
+    second = run("dvc", "repro", "prepare")
+    assert second.returncode == 0 and "didn't change, skipping" in second.stdout, second.stdout
+    status = run("dvc", "status")
+    assert "up to date" in status.stdout.lower(), status.stdout
