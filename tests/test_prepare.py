@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -34,10 +35,19 @@ def _synthetic(out: Path, seed: int = 0, **world) -> dict:
     return run_prepare(params, progress=False)
 
 
+def _synthetic_in_subprocess(out: Path, seed: int, hash_seed: str) -> None:
+    """A fresh interpreter per world, with its own PYTHONHASHSEED: set iteration order must not leak in."""
+    params = write_params(out.parent / f"{out.name}.yaml", {
+        "seed": seed, "prepare": {"out_dir": str(out), "synthetic": deep_update(default_params_dict()["prepare"]["synthetic"], SMALL)}})
+    env = {**os.environ, "PYTHONHASHSEED": hash_seed}
+    subprocess.run([sys.executable, str(REPO / "stages" / "prepare.py"), "--params", str(params)], env=env, check=True,
+                   capture_output=True, timeout=300)
+
+
 def test_same_seed_same_bytes_other_seed_other_world(tmp_path):
-    _synthetic(tmp_path / "a", seed=3)
-    _synthetic(tmp_path / "b", seed=3)
-    _synthetic(tmp_path / "c", seed=4)
+    _synthetic_in_subprocess(tmp_path / "a", 3, "1")
+    _synthetic_in_subprocess(tmp_path / "b", 3, "2")
+    _synthetic_in_subprocess(tmp_path / "c", 4, "1")
     assert _tree_digest(tmp_path / "a") == _tree_digest(tmp_path / "b")
     assert _tree_digest(tmp_path / "a") != _tree_digest(tmp_path / "c")
     assert len(list((tmp_path / "a").rglob("*.jpg"))) == 3 * 6 * 6

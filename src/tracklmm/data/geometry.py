@@ -180,3 +180,22 @@ def polygon_area(poly: np.ndarray) -> float:
         return 0.0
     x, y = poly[:, 0], poly[:, 1]
     return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+
+
+SECTORS = ("front", "front left", "front right", "back", "back left", "back right")
+
+
+def ego_sector(x: float, y: float) -> str:
+    """DriveLM's six directions around the ego car, 60 degrees each, for an ego-frame position."""
+    bearing = np.degrees(np.arctan2(y, x))
+    if -30.0 <= bearing <= 30.0:
+        return "front"
+    if 30.0 < bearing <= 90.0:
+        return "front left"
+    if 90.0 < bearing <= 150.0:
+        return "back left"
+    if -90.0 <= bearing < -30.0:
+        return "front right"
+    if -150.0 <= bearing < -90.0:
+        return "back right"
+    return "back"

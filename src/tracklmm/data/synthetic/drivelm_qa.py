@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from tracklmm.data.ctag import format_ctag
-from tracklmm.data.geometry import CAMERAS
+from tracklmm.data.geometry import CAMERAS, SECTORS, ego_sector
 from tracklmm.data.synthetic.motion import MOVING_SPEED
 
 MIN_HISTORY = 4  # questions start at the 5th key frame, the first with a full 5-frame track window
@@ -27,7 +27,6 @@ CLOSING_SPEED = 0.5  # m/s: the ego is closing in on an object ahead
 HEADWAY_S = 2.0  # seconds: an object ahead nearer than this headway needs the ego to slow down
 ACCEL_TARGET = 0.4  # m/s^2 over the next 1.5 s: accelerate / decelerate as the target action
 
-DIRECTIONS = ("front", "front left", "front right", "back", "back left", "back right")
 NUMBER_WORDS = {1: "one", 2: "two", 3: "three", 4: "four", 5: "five"}
 ORDINALS = ("Firstly", "Secondly", "Thirdly")
 COLLISION_ACTIONS = {
@@ -35,22 +34,6 @@ COLLISION_ACTIONS = {
     "back": "Back up.", "back left": "Back up and turn left.", "back right": "Back up and turn right.",
 }
 AGENT_CATEGORIES = {"Vehicle", "Pedestrian"}
-
-
-def direction_of(x: float, y: float) -> str:
-    """Sector of an ego-frame position, 60 degrees per sector around the ego."""
-    bearing = np.degrees(np.arctan2(y, x))
-    if -30.0 <= bearing <= 30.0:
-        return "front"
-    if 30.0 < bearing <= 90.0:
-        return "front left"
-    if 90.0 < bearing <= 150.0:
-        return "back left"
-    if -90.0 <= bearing < -30.0:
-        return "front right"
-    if -150.0 <= bearing < -90.0:
-        return "back right"
-    return "back"
 
 
 def category_of(obj) -> str:
@@ -223,11 +206,11 @@ def frame_entry(frame, rng: np.random.Generator) -> dict:
                       "2d_bbox": [round(v, 1) for v in proj.bbox]}
 
     perception, prediction, planning = [], [], []
-    by_direction: dict[str, list] = {d: [] for d in DIRECTIONS}
+    by_direction: dict[str, list] = {d: [] for d in SECTORS}
     for obj in seen:
-        by_direction[direction_of(*obj.center_ego[:2])].append(obj)
+        by_direction[ego_sector(*obj.center_ego[:2])].append(obj)
     groups = []  # (direction, class, status, count) of what is there, for the yes / no questions
-    for direction in DIRECTIONS:
+    for direction in SECTORS:
         objs = by_direction[direction]
         if not objs:
             continue
@@ -259,8 +242,8 @@ def frame_entry(frame, rng: np.random.Generator) -> dict:
         direction, cls, word = groups[int(rng.integers(len(groups)))]
         perception.append(_qa(f"Are there {word} {cls.plural} to the {direction} of the ego car?", "Yes."))
         present = {(d, c.word, w) for d, c, w in groups}
-        options = [(d, c, w) for d in DIRECTIONS for c, w in {(g[1], g[2]) for g in groups}
-                   if (d, c.word, w) not in present]
+        kinds = list(dict.fromkeys((c, w) for _, c, w in groups))  # ordered: a set would follow the hash seed
+        options = [(d, c, w) for d in SECTORS for c, w in kinds if (d, c.word, w) not in present]
         if options:
             direction, cls, word = options[int(rng.integers(len(options)))]
             perception.append(_qa(f"Are there {word} {cls.plural} to the {direction} of the ego car?", "No."))
@@ -270,7 +253,7 @@ def frame_entry(frame, rng: np.random.Generator) -> dict:
                           f"There are {moving} moving road users and {still} stationary objects around the ego car. "
                           + behaviour(frame).split(". ")[0] + "."))
     if key:
-        mentions = [f"a {obj.plan.colour} {obj.plan.cls.word} to the {direction_of(*obj.center_ego[:2])} of the ego vehicle"
+        mentions = [f"a {obj.plan.colour} {obj.plan.cls.word} to the {ego_sector(*obj.center_ego[:2])} of the ego vehicle"
                     for obj, _ in key]
         listing = mentions[0] if len(mentions) == 1 else ", ".join(mentions[:-1]) + ", and " + mentions[-1]
         ids = [tags[obj.index] for obj, _ in key]
@@ -318,7 +301,7 @@ def frame_entry(frame, rng: np.random.Generator) -> dict:
                             f"the probability?",
                             f"The action is to {action}. The reason is {reason}, which has a high probability."))
         planning.append(_qa(f"What actions taken by the ego vehicle can lead to a collision with {tag}?",
-                            COLLISION_ACTIONS[direction_of(*obj.center_ego[:2])]))
+                            COLLISION_ACTIONS[ego_sector(*obj.center_ego[:2])]))
     turning = abs(float(frame.ego_future_yaw[-1])) > FUTURE_TURN or abs(frame.ego_yaw_rate) > TURN_RATE
     if ego_stopped(frame):
         safe, danger = "Remain stationary, accelerate gently when the road ahead is clear.", "Accelerate suddenly."
