@@ -26,3 +26,21 @@ prepare:
     image_base: null         # DriveLM's "../nuscenes/samples/..." paths resolve against the file's dir
     val_scenes: []           # DriveLM train scenes to hold out for validation (names or tokens)
     check_images: true
+
+annotation:                  # pretraining QAs (paper Algorithm 1); rules: src/tracklmm/annotation/kinematics.py
+  index: data/prepared/index.json
+  out: data/annotation/pretrain_qa.json
+  stats: metrics/annotation_stats.json
+  splits: [train]
+  window: 5                  # current key frame + 4 previous (2 s at 2 Hz)
+  min_track_frames: 3        # fewer observed frames: no kinematics questions for that track
+  max_objects: 6             # key objects per sample, nearest to the ego first
+  max_range_m: 40.0
+  min_visibility: 2          # nuScenes visibility token (2 = at least 40 % visible)
+  accel_threshold: 0.3       # m/s^2: beyond +/- this, accelerating / decelerating
+  moving_speed: 0.3          # m/s: below this an object is not moving
+  straight_deg: 30.0         # mean velocity within this of the ego's axis: going straight
+  prediction: constant_acceleration   # or constant_velocity
+  horizon_s: 0.5             # "after the last observed point": one key-frame step ahead
+  colour: {decode_scale: 4, shrink: 0.8, min_pixels: 12}
+  workers: 2                 # processes; scenes are independent

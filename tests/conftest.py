@@ -43,15 +43,41 @@ def write_params(path: Path, changes: dict) -> Path:
 
 
 @pytest.fixture(scope="session")
-def micro_world(tmp_path_factory) -> Path:
-    """The prepare stage's output for a micro world; returns its directory (index.json inside)."""
+def micro_params(tmp_path_factory):
+    """Default params with the micro world, every output under one temporary directory."""
     from tracklmm.config import parse_params
+
+    root = tmp_path_factory.mktemp("micro")
+    return parse_params(deep_update(default_params_dict(), {
+        "prepare": {"out_dir": str(root / "prepared"), "synthetic": MICRO_WORLD},
+        "annotation": {"index": str(root / "prepared" / "index.json"), "out": str(root / "annotation" / "qa.json"),
+                       "stats": str(root / "metrics" / "annotation_stats.json"), "splits": ["train", "val", "test"]},
+    }))
+
+
+@pytest.fixture(scope="session")
+def micro_world(micro_params) -> Path:
+    """The prepare stage's output for a micro world; returns its directory (index.json inside)."""
     from tracklmm.data.prepare import run_prepare
 
-    out = tmp_path_factory.mktemp("micro") / "prepared"
-    params = parse_params(deep_update(default_params_dict(), {"prepare": {"out_dir": str(out), "synthetic": MICRO_WORLD}}))
-    run_prepare(params, progress=False)
-    return out
+    run_prepare(micro_params, progress=False)
+    return Path(micro_params.prepare.out_dir)
+
+
+@pytest.fixture(scope="session")
+def micro_simulations(micro_params, micro_world) -> dict:
+    """scene token -> SceneSimulation, rebuilt from the seed: the ground truth behind the files."""
+    import numpy as np
+
+    from tracklmm.data.synthetic.simulation import SceneSimulation
+    from tracklmm.data.synthetic.world import token
+
+    seed, world = micro_params.seed, micro_params.prepare.synthetic
+    sims = {}
+    for index in range(world.scenes.train + world.scenes.val + world.scenes.test):
+        rng = np.random.default_rng([seed, index])
+        sims[token(seed, "scene", index)] = SceneSimulation.run(index, world, seed, rng)
+    return sims
 
 
 @pytest.fixture(scope="session")

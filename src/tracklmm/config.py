@@ -61,8 +61,8 @@ class RealNuScenes(Section):
     dataroot: str
     drivelm_train: str
     drivelm_test: str | None
-    image_base: str | None = Field(..., description="directory DriveLM image_paths are relative to; default: the DriveLM file's directory"
-    )
+    image_base: str | None = Field(
+        ..., description="directory DriveLM image_paths are relative to; default: the DriveLM file's directory")
     val_scenes: list[str] = Field(..., description="DriveLM train scenes held out for validation")
     check_images: bool
 
@@ -74,9 +74,43 @@ class Prepare(Section):
     nuscenes: RealNuScenes
 
 
+class ColourSettings(Section):
+    decode_scale: int = Field(..., ge=1, le=8, description="decode camera JPEGs at 1/scale (libjpeg DCT scaling)")
+    shrink: float = Field(..., gt=0.0, le=1.0, description="shrink the box silhouette about its centre")
+    min_pixels: int = Field(..., ge=1)
+
+
+class Annotation(Section):
+    """Pretraining QAs (paper Algorithm 1); thresholds documented in tracklmm/annotation/kinematics.py."""
+
+    index: str
+    out: str
+    stats: str
+    splits: list[Literal["train", "val", "test"]] = Field(..., min_length=1)
+    window: int = Field(..., ge=2, le=20)
+    min_track_frames: int = Field(..., ge=2)
+    max_objects: int = Field(..., ge=0, le=50)
+    max_range_m: float = Field(..., gt=0)
+    min_visibility: int = Field(..., ge=1, le=4, description="nuScenes visibility token, 1 (0-40%) .. 4 (80-100%)")
+    accel_threshold: float = Field(..., gt=0)
+    moving_speed: float = Field(..., ge=0)
+    straight_deg: float = Field(..., gt=0, lt=90)
+    prediction: Literal["constant_acceleration", "constant_velocity"]
+    horizon_s: float = Field(..., gt=0)
+    colour: ColourSettings
+    workers: int = Field(..., ge=1)
+
+    @model_validator(mode="after")
+    def _frames(self) -> "Annotation":
+        if self.min_track_frames > self.window:
+            raise ValueError(f"min_track_frames ({self.min_track_frames}) must be <= window ({self.window})")
+        return self
+
+
 class Params(Section):
     seed: int = Field(..., ge=0)
     prepare: Prepare
+    annotation: Annotation
 
 
 def _key_path(loc: tuple) -> str:

@@ -1,0 +1,1 @@
+"""Pretraining QA generation from nuScenes (the paper's Algorithm 1)."""

@@ -1,0 +1,37 @@
+"""The annotation stage: pretraining QAs for the configured splits, plus a stats file."""
+
+from __future__ import annotations
+
+from tracklmm.annotation.generate import AnnotationSettings, annotate
+from tracklmm.annotation.kinematics import KinematicsRules
+from tracklmm.config import Params
+from tracklmm.data.index import load_index
+from tracklmm.io import write_json
+
+
+def settings_from(params: Params) -> AnnotationSettings:
+    cfg = params.annotation
+    return AnnotationSettings(
+        window=cfg.window, min_track_frames=cfg.min_track_frames, max_objects=cfg.max_objects,
+        max_range_m=cfg.max_range_m, min_visibility=cfg.min_visibility,
+        rules=KinematicsRules(cfg.accel_threshold, cfg.moving_speed, cfg.straight_deg, cfg.prediction, cfg.horizon_s),
+        decode_scale=cfg.colour.decode_scale, shrink=cfg.colour.shrink, min_pixels=cfg.colour.min_pixels)
+
+
+def run_annotation(params: Params, progress: bool = True) -> dict:
+    cfg = params.annotation
+    index = load_index(cfg.index)
+    nusc = index.open_nuscenes()
+    scenes = [token for split in cfg.splits for token in index.scene_tokens(split)]
+    records, counts = annotate(nusc, scenes, settings_from(params), cfg.workers, progress)
+    stats = {"synthetic_world": index.synthetic, "samples": counts.pop("samples", 0),
+             "qas": sum(len(r["qa"]) for r in records), "objects": sum(len(r["objects"]) for r in records)}
+    for key in sorted(counts):
+        group, _, name = key.partition(":")
+        if name:
+            stats.setdefault(group, {})[name] = counts[key]
+        else:
+            stats[key] = counts[key]
+    write_json(cfg.out, records)
+    write_json(cfg.stats, stats, indent=1)
+    return stats

@@ -1,0 +1,53 @@
+"""The prepare stage's index.json, read back with its paths resolved."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from tracklmm.errors import InputError
+from tracklmm.io import read_json
+
+
+@dataclass(frozen=True)
+class DataIndex:
+    path: Path
+    source: str
+    synthetic: bool
+    version: str
+    dataroot: Path
+    drivelm_train: Path
+    drivelm_test: Path | None
+    image_base: Path | None  # None: DriveLM image paths are relative to each DriveLM file's directory
+    splits: dict
+    truth: Path | None
+
+    def scene_tokens(self, split: str) -> list[str]:
+        if split not in self.splits:
+            raise InputError(f"unknown split {split!r}; the index has {sorted(self.splits)}", file=self.path)
+        return list(self.splits[split]["scene_tokens"])
+
+    def image_base_for(self, drivelm_file: Path) -> Path:
+        return self.image_base or drivelm_file.parent
+
+    def open_nuscenes(self):
+        from tracklmm.data.nuscenes_db import open_nuscenes
+
+        return open_nuscenes(self.dataroot, self.version)
+
+
+def load_index(path: str | Path) -> DataIndex:
+    path = Path(path)
+    raw = read_json(path, what="prepared-data index (run the prepare stage first)")
+    base = path.parent
+
+    def resolve(value):
+        return None if value is None else (base / value if not Path(value).is_absolute() else Path(value))
+
+    try:
+        return DataIndex(path=path, source=raw["source"], synthetic=raw["synthetic"], version=raw["version"],
+                         dataroot=resolve(raw["dataroot"]), drivelm_train=resolve(raw["drivelm"]["train"]),
+                         drivelm_test=resolve(raw["drivelm"]["test"]), image_base=resolve(raw["image_base"]),
+                         splits=raw["splits"], truth=resolve(raw.get("truth")))
+    except (KeyError, TypeError) as err:
+        raise InputError(f"index is missing {err}", file=path) from None

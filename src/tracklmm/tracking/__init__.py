@@ -1,0 +1,1 @@
+"""Detections in, 3-D multi-object tracks out, and track windows in the model's convention."""
