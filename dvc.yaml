@@ -3,8 +3,12 @@ stages:
     cmd: python stages/prepare.py --params params.yaml
     deps:
       - stages/prepare.py
-      - src/tracklmm/data
-      - src/tracklmm/config.py
+      - src/tracklmm/data/synthetic
+      - src/tracklmm/data/prepare.py
+      - src/tracklmm/data/drivelm.py
+      - src/tracklmm/data/nuscenes_db.py
+      - src/tracklmm/data/geometry.py
+      - src/tracklmm/data/ctag.py
     params:
       - seed
       - prepare
@@ -27,4 +31,22 @@ stages:
       - data/annotation/pretrain_qa.json
     metrics:
       - metrics/annotation_stats.json:
+          cache: false
+
+  drivelm:
+    cmd: python stages/drivelm.py --params params.yaml
+    deps:
+      - stages/drivelm.py
+      - src/tracklmm/data/qa_sets.py
+      - src/tracklmm/data/drivelm_format.py
+      - src/tracklmm/data/drivelm.py
+      - src/tracklmm/data/index.py
+      - data/prepared
+    params:
+      - seed
+      - drivelm
+    outs:
+      - data/drivelm
+    metrics:
+      - metrics/drivelm_stats.json:
           cache: false

@@ -43,5 +43,11 @@ annotation:                  # pretraining QAs (paper Algorithm 1); rules: src/t
   straight_deg: 30.0         # mean velocity within this of the ego's axis: going straight
   prediction: constant_acceleration   # or constant_velocity
   horizon_s: 0.5             # "after the last observed point": one key-frame step ahead
-  colour: {decode_scale: 4, shrink: 0.8, min_pixels: 12}
+  colour: {enabled: true, decode_scale: 4, shrink: 0.8, min_pixels: 12}
   workers: 2                 # processes; scenes are independent
+
+drivelm:                     # fine-tuning set (train) and test-format sets (val, test) from DriveLM files
+  index: data/prepared/index.json
+  out_dir: data/drivelm
+  stats: metrics/drivelm_stats.json
+  mode: fixed                # or reference: the challenge scripts' behaviour, defects included

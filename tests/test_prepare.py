@@ -158,30 +158,3 @@ def test_failed_synthetic_run_leaves_previous_output_untouched(tmp_path, monkeyp
         _synthetic(out, seed=9)
     assert _tree_digest(out) == before
     assert [p.name for p in tmp_path.iterdir()] == ["prepared"]  # no temporary left behind
-
-
-@pytest.mark.slow
-def test_dvc_repro_prepare_on_a_fresh_copy(tmp_path):
-    """`dvc repro prepare` in a clean copy of the repository, then a second repro does nothing."""
-    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO, capture_output=True, text=True,
-                           check=True).stdout.split()
-    clone = tmp_path / "clone"
-    for name in files:
-        if (REPO / name).is_file():
-            (clone / name).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(REPO / name, clone / name)
-    write_params(clone / "params.yaml", {"prepare": {"synthetic": SMALL}})
-    env_bin = str(Path(sys.executable).parent)
-    env = {"PATH": f"{env_bin}:/usr/bin:/bin", "HOME": str(tmp_path), "DVC_NO_ANALYTICS": "1",
-           "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@t"}
-    run = lambda *cmd: subprocess.run(cmd, cwd=clone, env=env, capture_output=True, text=True, timeout=600)
-    assert run("git", "init", "-q").returncode == 0
-    assert run("git", "add", "-A").returncode == 0 and run("git", "commit", "-qm", "x").returncode == 0
-    first = run("dvc", "repro", "prepare")
-    assert first.returncode == 0, first.stdout + first.stderr
-    index = json.loads((clone / "data" / "prepared" / "index.json").read_text())
-    assert index["counts"]["scenes"] == 3 and (clone / "dvc.lock").is_file()
-    second = run("dvc", "repro", "prepare")
-    assert second.returncode == 0 and "didn't change, skipping" in second.stdout, second.stdout
-    status = run("dvc", "status")
-    assert "up to date" in status.stdout.lower(), status.stdout

@@ -75,6 +75,7 @@ class Prepare(Section):
 
 
 class ColourSettings(Section):
+    enabled: bool = Field(..., description="false: no image is read, descriptions carry no colour (scale runs)")
     decode_scale: int = Field(..., ge=1, le=8, description="decode camera JPEGs at 1/scale (libjpeg DCT scaling)")
     shrink: float = Field(..., gt=0.0, le=1.0, description="shrink the box silhouette about its centre")
     min_pixels: int = Field(..., ge=1)
@@ -107,10 +108,20 @@ class Annotation(Section):
         return self
 
 
+class DriveLMSets(Section):
+    """DriveLM fine-tuning and test sets (reference extraction rules, see data/drivelm_format.py)."""
+
+    index: str
+    out_dir: str
+    stats: str
+    mode: Literal["fixed", "reference"]
+
+
 class Params(Section):
     seed: int = Field(..., ge=0)
     prepare: Prepare
     annotation: Annotation
+    drivelm: DriveLMSets
 
 
 def _key_path(loc: tuple) -> str:

@@ -61,6 +61,7 @@ class AnnotationSettings:
     max_range_m: float
     min_visibility: int
     rules: KinematicsRules
+    colour: bool
     decode_scale: int
     shrink: float
     min_pixels: int
@@ -164,7 +165,10 @@ def annotate_sample(nusc, sample_token: str, settings: AnnotationSettings, stats
         chosen.append((token, word))
         if len(chosen) == settings.max_objects:
             break
-    colours = _object_colours(nusc, sample, [t for t, _ in chosen], settings)
+    if settings.colour:
+        colours = _object_colours(nusc, sample, [t for t, _ in chosen], settings)
+    else:
+        colours = {token: (None, None, None) for token, _ in chosen}
 
     rules = settings.rules
     turns, qa = [], []

@@ -15,7 +15,7 @@ def settings_from(params: Params) -> AnnotationSettings:
         window=cfg.window, min_track_frames=cfg.min_track_frames, max_objects=cfg.max_objects,
         max_range_m=cfg.max_range_m, min_visibility=cfg.min_visibility,
         rules=KinematicsRules(cfg.accel_threshold, cfg.moving_speed, cfg.straight_deg, cfg.prediction, cfg.horizon_s),
-        decode_scale=cfg.colour.decode_scale, shrink=cfg.colour.shrink, min_pixels=cfg.colour.min_pixels)
+        colour=cfg.colour.enabled, decode_scale=cfg.colour.decode_scale, shrink=cfg.colour.shrink, min_pixels=cfg.colour.min_pixels)
 
 
 def run_annotation(params: Params, progress: bool = True) -> dict:

@@ -31,38 +31,46 @@ def load_drivelm(path: str | Path) -> dict:
     """Load a DriveLM QA file and check its nesting: scenes -> key_frames -> QA / image_paths."""
     path = Path(path)
     data = read_json(path, what="DriveLM QA file")
-    file = str(path)
     if not isinstance(data, dict) or not data:
-        raise InputError("expected a non-empty object of scene tokens", file=file, field="(top level)")
+        raise InputError("expected a non-empty object of scene tokens", file=path, field="(top level)")
     for scene, entry in data.items():
         if not isinstance(entry, dict) or not isinstance(entry.get("key_frames"), dict):
-            raise InputError("scene entry needs a 'key_frames' object", file=file, field=f"{scene}.key_frames")
+            raise InputError("scene entry needs a 'key_frames' object", file=path, field=f"{scene}.key_frames")
         for frame, content in entry["key_frames"].items():
-            where = f"{scene}.key_frames.{frame}"
-            if not isinstance(content, dict):
-                raise InputError("key frame must be an object", file=file, field=where)
-            infos = content.get("key_object_infos", {})
-            if not isinstance(infos, dict):
-                raise InputError("must be an object keyed by c-tag", file=file, field=f"{where}.key_object_infos")
-            for tag in infos:
-                if not parse_ctags(tag, file=file, field=f"{where}.key_object_infos"):
-                    raise InputError(f"key {tag!r} is not a c-tag", file=file, field=f"{where}.key_object_infos")
-            qa = content.get("QA")
-            if not isinstance(qa, dict):
-                raise InputError("missing 'QA' object", file=file, field=f"{where}.QA")
-            for category, items in qa.items():
-                if category not in QA_CATEGORIES:
-                    raise InputError(f"unknown QA category {category!r}", file=file, field=f"{where}.QA")
-                if not isinstance(items, list):
-                    raise InputError("must be a list of QAs", file=file, field=f"{where}.QA.{category}")
-                for n, item in enumerate(items):
-                    field = f"{where}.QA.{category}[{n}]"
-                    if not isinstance(item, dict) or not isinstance(item.get("Q"), str) or not isinstance(item.get("A"), str):
-                        raise InputError("a QA needs string 'Q' and 'A'", file=file, field=field)
-                    parse_ctags(item["Q"], file=file, field=f"{field}.Q")
-                    parse_ctags(item["A"], file=file, field=f"{field}.A")
-            images = content.get("image_paths")
-            if not isinstance(images, dict) or set(images) != set(CAMERAS):
-                raise InputError(f"image_paths must name exactly the six cameras {list(CAMERAS)}", file=file,
-                                 field=f"{where}.image_paths")
+            check_key_frame(content, file=str(path), where=f"{scene}.key_frames.{frame}")
     return data
+
+
+def check_key_frame(content, *, file: str, where: str, front_camera_only: bool = False) -> None:
+    """One key frame's key_object_infos, QA lists and image_paths. DriveLM-CARLA frames carry the
+    front camera alone (the other five are null): ``front_camera_only``."""
+    if not isinstance(content, dict):
+        raise InputError("key frame must be an object", file=file, field=where)
+    infos = content.get("key_object_infos", {})
+    if not isinstance(infos, dict):
+        raise InputError("must be an object keyed by c-tag", file=file, field=f"{where}.key_object_infos")
+    for tag in infos:
+        if not parse_ctags(tag, file=file, field=f"{where}.key_object_infos"):
+            raise InputError(f"key {tag!r} is not a c-tag", file=file, field=f"{where}.key_object_infos")
+    qa = content.get("QA")
+    if not isinstance(qa, dict):
+        raise InputError("missing 'QA' object", file=file, field=f"{where}.QA")
+    for category, items in qa.items():
+        if category not in QA_CATEGORIES:
+            raise InputError(f"unknown QA category {category!r}", file=file, field=f"{where}.QA")
+        if not isinstance(items, list):
+            raise InputError("must be a list of QAs", file=file, field=f"{where}.QA.{category}")
+        for n, item in enumerate(items):
+            field = f"{where}.QA.{category}[{n}]"
+            if not isinstance(item, dict) or not isinstance(item.get("Q"), str) or not isinstance(item.get("A"), str):
+                raise InputError("a QA needs string 'Q' and 'A'", file=file, field=field)
+            parse_ctags(item["Q"], file=file, field=f"{field}.Q")
+            parse_ctags(item["A"], file=file, field=f"{field}.A")
+    images = content.get("image_paths")
+    if not isinstance(images, dict) or set(images) != set(CAMERAS):
+        raise InputError(f"image_paths must name exactly the six cameras {list(CAMERAS)}", file=file,
+                         field=f"{where}.image_paths")
+    for camera, value in images.items():
+        allowed_null = front_camera_only and camera != "CAM_FRONT"
+        if not (isinstance(value, str) or (value is None and allowed_null)):
+            raise InputError("image path must be a string", file=file, field=f"{where}.image_paths.{camera}")

@@ -1,0 +1,165 @@
+"""DriveLM test-format extraction, multiple-choice conversion and the LLaMA format.
+
+Mirrors the reference challenge scripts (extract_data.py, convert_data.py, convert2llama.py):
+per key frame, which QAs are kept, with which tag (0 accuracy, 1 judge, 2 language, 3 match),
+and how the moving-status and behaviour questions become 4-option multiple choice. Two modes:
+
+- ``reference``: the reference's behaviour, its defects included: the yes/no test is a substring
+  test ("no" matches "None" and "notice"), a QA picked by two rules is one object whose tag the
+  second rule overwrites, and an answer missing from the option list is an error (the reference
+  crashes there).
+- ``fixed`` (default): a word test for yes/no, a QA is picked once, an answer missing from the
+  option list still gets 3 distractors (counted in the stats).
+
+The shuffling is seeded per question (the reference's is unseeded), so a rerun gives the same file.
+"""
+
+from __future__ import annotations
+
+import copy
+import random
+import re
+from collections import Counter
+
+from tracklmm.data.drivelm import QA_CATEGORIES, resolve_image_path
+from tracklmm.data.geometry import CAMERAS
+from tracklmm.errors import InputError
+
+MOVING_STATUS_OPTIONS = ("Going ahead.", "Turn right.", "Turn left.", "Stopped.", "Back up.", "Reverse parking.",
+                         "Drive backward.")
+_STEER = ("going straight", "slightly steering to the left", "steering to the left", "slightly steering to the right",
+          "steering to the right")
+_PACE = ("driving slowly", "driving with normal speed", "driving fast", "driving very fast")
+BEHAVIOUR_OPTIONS = tuple(f"The ego vehicle is {s}. The ego vehicle is {p}." for s in _STEER for p in _PACE) + (
+    "The ego vehicle is going straight. The ego vehicle is not moving.",)
+MCQ_SUFFIX = " Please select the correct answer from the following options:"
+LETTERS = "ABCD"
+MOVING_STATUS_QUESTION = "What is the moving status of object"
+PLANNING_KEYS = ("What actions could the ego vehicle take", "lead to a collision", "safe actions")
+
+
+def _has_yes_no(answer: str, mode: str) -> bool:
+    if mode == "reference":
+        lowered = answer.lower()
+        return "yes" in lowered or "no" in lowered
+    return re.search(r"\b(yes|no)\b", answer, flags=re.IGNORECASE) is not None
+
+
+def multiple_choice(question: str, answer: str, options: tuple[str, ...], rng: random.Random, mode: str,
+                    stats: Counter, where: str) -> tuple[str, str]:
+    """The reference conversion: 3 distractors + the answer, shuffled, lettered A-D."""
+    others = [option for option in options if option != answer]
+    if len(others) == len(options):
+        if mode == "reference":
+            raise InputError(f"answer {answer!r} is not one of the reference's options (the reference script crashes "
+                             f"here); use mode 'fixed'", field=where)
+        stats["mcq_answer_not_in_options"] += 1
+    choices = rng.sample(others, 3) + [answer]
+    rng.shuffle(choices)
+    listed = " ".join(f"{letter}. {choice}" for letter, choice in zip(LETTERS, choices))
+    return f"{question}{MCQ_SUFFIX} {listed}", LETTERS[choices.index(answer)]
+
+
+def _frame_selection(content: dict, mode: str) -> dict[str, list[dict]]:
+    """extract_data.py's rules for one key frame; returns the kept QAs per category, tagged."""
+    qa = copy.deepcopy(content["QA"])
+    classes = [info["Visual_description"].split(".")[0] for info in content.get("key_object_infos", {}).values()]
+    locations = list(content.get("key_object_infos", {}))
+    kept: dict[str, list[dict]] = {category: [] for category in QA_CATEGORIES}
+    picked: set[int] = set()
+
+    def keep(category: str, item: dict, tag: int) -> None:
+        if mode == "reference":
+            item["tag"] = [tag]  # the same object may be kept twice; its tag is the last rule's
+            kept[category].append(item)
+        elif id(item) not in picked:
+            picked.add(id(item))
+            kept[category].append({**item, "tag": [tag]})
+
+    perception, prediction = qa.get("perception", []), qa.get("prediction", [])
+    for item in perception:
+        if all(cls.lower() in item["A"].lower() for cls in classes):
+            keep("perception", item, 2)
+            break
+    for item in perception:
+        if MOVING_STATUS_QUESTION.lower() in item["Q"].lower():
+            keep("perception", item, 0)
+            break
+    for item in prediction:
+        if all(loc.lower() in item["A"].lower() for loc in locations):
+            keep("prediction", item, 3)
+            break
+    for item in prediction:
+        if _has_yes_no(item["A"], mode):
+            keep("prediction", item, 0)
+            break
+    found = set()
+    for item in qa.get("planning", []):
+        for key in PLANNING_KEYS:
+            if key not in found and key.lower() in item["Q"].lower():
+                keep("planning", item, 1)
+                found.add(key)
+        if len(found) == len(PLANNING_KEYS):
+            break
+    for item in qa.get("behavior", []):
+        keep("behavior", item, 0)
+    return kept
+
+
+def extract_test_format(data: dict, *, mode: str, seed: int, stats: Counter | None = None) -> dict:
+    """A DriveLM QA file (scenes -> key_frames) -> the test-format file with tags and MCQs."""
+    if mode not in ("reference", "fixed"):
+        raise ValueError(f"mode must be 'reference' or 'fixed', not {mode!r}")
+    stats = stats if stats is not None else Counter()
+    out: dict = {}
+    for scene, entry in data.items():
+        frames = {}
+        for frame, content in entry["key_frames"].items():
+            kept = _frame_selection(content, mode)
+            for category, items in kept.items():
+                for n, item in enumerate(items):
+                    where = f"{scene}.key_frames.{frame}.QA.{category}[{n}]"
+                    rng = random.Random(f"{seed}:{scene}:{frame}:{category}:{n}")
+                    if category == "perception" and MOVING_STATUS_QUESTION.lower() in item["Q"].lower():
+                        item["Q"], item["A"] = multiple_choice(item["Q"], item["A"], MOVING_STATUS_OPTIONS, rng, mode,
+                                                               stats, where)
+                    elif category == "behavior":
+                        item["Q"], item["A"] = multiple_choice(item["Q"], item["A"], BEHAVIOUR_OPTIONS, rng, mode,
+                                                               stats, where)
+                    stats[f"tag_{item['tag'][0]}"] += 1
+            frames[frame] = {"QA": kept, "image_paths": content["image_paths"]}
+            stats["frames"] += 1
+        out[scene] = {"key_frames": frames}
+    return out
+
+
+def frame_questions(content: dict) -> list[dict]:
+    """The QAs of a frame in the order every DriveLM tool numbers them."""
+    return [qa for category in QA_CATEGORIES for qa in content["QA"].get(category, [])]
+
+
+def to_llama(data: dict, *, image_base, dataroot, file: str | None = None) -> list[dict]:
+    """DriveLM (or test-format) file -> LLaMA-format records ``<scene>_<frame>_<i>``.
+
+    Image paths are checked to lie inside the dataroot and written relative to it (the reference
+    rewrites ".." to its own "data" folder instead). Missing cameras (DriveLM-CARLA) are skipped.
+    """
+    records = []
+    for scene, entry in data.items():
+        for frame, content in entry["key_frames"].items():
+            images = []
+            for camera in CAMERAS:
+                relative = content["image_paths"].get(camera)
+                if relative is None:
+                    continue
+                path = resolve_image_path(relative, image_base, dataroot, file=file,
+                                          field=f"{scene}.key_frames.{frame}.image_paths.{camera}")
+                images.append(str(path.relative_to(dataroot.resolve())))
+            for i, qa in enumerate(frame_questions(content)):
+                record = {"id": f"{scene}_{frame}_{i}", "scene_token": scene, "sample_token": frame, "image": images,
+                          "conversations": [{"from": "human", "value": "<image>\n" + qa["Q"]},
+                                            {"from": "gpt", "value": qa["A"]}]}
+                if "tag" in qa:
+                    record["tag"] = qa["tag"]
+                records.append(record)
+    return records

@@ -1,0 +1,66 @@
+"""The drivelm stage: DriveLM fine-tuning and test sets, split by the prepared index.
+
+Writes under ``out_dir``:
+- ``train_llama.json``: every QA of the train scenes, LLaMA format (fine-tuning);
+- ``{val,test}_questions.json``: test-format files (kept QAs, tags, MCQs) with the ground-truth
+  answers when the source has them, the evaluator's questions file;
+- ``{val,test}_llama.json``: the same questions in LLaMA format, for inference;
+and the ``stats`` file (dvc metrics): counts per split and tag.
+A real DriveLM test file (questions only, already in test format) is converted, not re-extracted.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+from tracklmm.config import Params
+from tracklmm.data.drivelm import load_drivelm
+from tracklmm.data.drivelm_format import extract_test_format, to_llama
+from tracklmm.data.index import load_index
+from tracklmm.errors import InputError
+from tracklmm.io import atomic_path, write_json
+
+
+def run_drivelm(params: Params) -> dict:
+    cfg = params.drivelm
+    index = load_index(cfg.index)
+    train_file = load_drivelm(index.drivelm_train)
+    base = index.image_base_for(index.drivelm_train)
+    outputs: dict[str, object] = {}
+    stats: dict = {"synthetic_world": index.synthetic, "mode": cfg.mode}
+
+    def scenes_of(split: str, data: dict) -> dict:
+        tokens = index.scene_tokens(split)
+        return {token: data[token] for token in tokens if token in data}
+
+    train = scenes_of("train", train_file)
+    if not train:
+        raise InputError("no DriveLM scene of the train split", file=index.drivelm_train)
+    outputs["train_llama.json"] = to_llama(train, image_base=base, dataroot=index.dataroot, file=str(index.drivelm_train))
+    stats["train"] = {"scenes": len(train), "qas": len(outputs["train_llama.json"])}
+
+    for split in ("val", "test"):
+        if split == "test" and index.drivelm_test is not None:
+            questions = load_drivelm(index.drivelm_test)
+            split_base, source = index.image_base_for(index.drivelm_test), index.drivelm_test
+            counts = Counter(f"tag_{qa['tag'][0]}" for s in questions.values() for f in s["key_frames"].values()
+                             for items in f["QA"].values() for qa in items if qa.get("tag"))
+        else:
+            subset = scenes_of(split, train_file)
+            if not subset:
+                continue
+            counts = Counter()
+            questions = extract_test_format(subset, mode=cfg.mode, seed=params.seed, stats=counts)
+            split_base, source = base, index.drivelm_train
+        outputs[f"{split}_questions.json"] = questions
+        outputs[f"{split}_llama.json"] = to_llama(questions, image_base=split_base, dataroot=index.dataroot,
+                                                  file=str(source))
+        stats[split] = {"scenes": len(questions), "qas": len(outputs[f"{split}_llama.json"]), **dict(sorted(counts.items()))}
+
+    with atomic_path(cfg.out_dir) as staged:
+        staged.mkdir()
+        for name, content in outputs.items():
+            write_json(Path(staged) / name, content)
+    write_json(cfg.stats, stats, indent=1)
+    return stats

@@ -1,0 +1,192 @@
+"""Test-format extraction and MCQ conversion against the reference rules, LLaMA format, the
+drivelm stage on the micro world, and the DriveLM-CARLA reader."""
+
+from __future__ import annotations
+
+import json
+import re
+from collections import Counter
+
+import pytest
+
+from tracklmm.data.carla import load_carla, split_by_town
+from tracklmm.data.drivelm_format import (
+    BEHAVIOUR_OPTIONS,
+    MOVING_STATUS_OPTIONS,
+    extract_test_format,
+    multiple_choice,
+    to_llama,
+)
+from tracklmm.data.qa_sets import run_drivelm
+from tracklmm.errors import InputError
+
+T1, T2 = "<c1,CAM_BACK,1088.3,497.5>", "<c2,CAM_FRONT,864.2,468.3>"
+MCQ = re.compile(r"^(?P<q>.*) Please select the correct answer from the following options: "
+                 r"A\. (?P<A>.*?) B\. (?P<B>.*?) C\. (?P<C>.*?) D\. (?P<D>.*)$")
+
+
+def qa(q, a):
+    return {"Q": q, "A": a, "C": None, "con_up": None, "con_down": None, "cluster": None, "layer": None}
+
+
+def hand_frame():
+    """One key frame built so that each rule has a decoy in front of its target."""
+    return {
+        "key_object_infos": {T1: {"Category": "Vehicle", "Status": "Moving", "Visual_description": "Brown SUV.",
+                                  "2d_bbox": [0, 0, 1, 1]},
+                             T2: {"Category": "Vehicle", "Status": "Moving", "Visual_description": "Black sedan.",
+                                  "2d_bbox": [0, 0, 1, 1]}},
+        "QA": {
+            "perception": [
+                qa("What are objects to the front of the ego car?", "There is one brown SUV to the front of the ego car."),
+                qa("What are the important objects in the current scene?",
+                   f"There is a brown SUV and a black sedan. The IDs of these objects are {T1} and {T2}."),
+                qa(f"What is the moving status of object {T1}?", "Turn left."),
+                qa(f"What is the moving status of object {T2}?", "Going ahead."),
+            ],
+            "prediction": [
+                qa(f"What object would consider {T1} to be most relevant to its decision?", "None."),
+                qa(f"Is {T1} a traffic sign or a road barrier?", "No."),
+                qa("What object should the ego vehicle notice first?", f"Firstly notice that {T1}."),
+                qa("What object should the ego vehicle notice first?", f"Firstly notice that {T1}. Then {T2}."),
+            ],
+            "planning": [
+                qa(f"Is {T1} an object that the ego vehicle should consider in the current scene?", "Yes."),
+                qa(f"What actions could the ego vehicle take based on {T1}? Why take this action?", "Keep going."),
+                qa("In this scenario, what are safe actions to take for the ego vehicle?", "Keep going."),
+                qa(f"What actions taken by the ego vehicle can lead to a collision with {T2}?", "Back up."),
+                qa("In this scenario, what are safe actions to take for the ego vehicle?", "A second one."),
+            ],
+            "behavior": [qa("Predict the behavior of the ego vehicle.",
+                            "The ego vehicle is going straight. The ego vehicle is driving fast.")],
+        },
+        "image_paths": {c: f"../nuscenes/samples/{c}/x.jpg" for c in
+                        ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")},
+    }
+
+
+def _extract(mode, seed=0):
+    return extract_test_format({"scene": {"key_frames": {"frame": hand_frame()}}}, mode=mode, seed=seed)["scene"][
+        "key_frames"]["frame"]["QA"]
+
+
+def _options(question):
+    match = MCQ.match(question)
+    assert match, question
+    return match, [match.group(letter) for letter in "ABCD"]
+
+
+@pytest.mark.parametrize("mode", ["fixed", "reference"])
+def test_selection_and_tags_follow_the_reference(mode):
+    kept = _extract(mode)
+    perception = kept["perception"]
+    assert [q["tag"] for q in perception] == [[2], [0]]
+    assert perception[0]["Q"] == "What are the important objects in the current scene?"  # first with every class
+    status, options = _options(perception[1]["Q"])
+    assert status.group("q") == f"What is the moving status of object {T1}?"  # the first moving-status QA only
+    assert options[LETTER_INDEX[perception[1]["A"]]] == "Turn left."
+    assert len(set(options)) == 4 and set(options) <= set(MOVING_STATUS_OPTIONS)
+
+    prediction = kept["prediction"]
+    assert prediction[0]["tag"] == [3] and prediction[0]["A"] == f"Firstly notice that {T1}. Then {T2}."
+    # The yes/no rule: the reference's substring test takes "None." ("no" in "none"), the word test "No.".
+    expected = "None." if mode == "reference" else "No."
+    assert prediction[1]["tag"] == [0] and prediction[1]["A"] == expected
+
+    planning = kept["planning"]
+    assert [q["A"] for q in planning] == ["Keep going.", "Keep going.", "Back up."]
+    assert all(q["tag"] == [1] for q in planning)
+
+    (behaviour,) = kept["behavior"]
+    match, options = _options(behaviour["Q"])
+    assert match.group("q") == "Predict the behavior of the ego vehicle." and behaviour["tag"] == [0]
+    assert options[LETTER_INDEX[behaviour["A"]]] == "The ego vehicle is going straight. The ego vehicle is driving fast."
+    assert set(options) <= set(BEHAVIOUR_OPTIONS)
+
+
+LETTER_INDEX = {letter: i for i, letter in enumerate("ABCD")}
+
+
+def test_shuffling_is_seeded():
+    assert _extract("fixed", seed=1) == _extract("fixed", seed=1)
+    letters = {_extract("fixed", seed=s)["behavior"][0]["A"] for s in range(12)}
+    assert len(letters) > 1  # the correct letter moves with the seed
+
+
+def test_reference_sets():
+    assert len(BEHAVIOUR_OPTIONS) == 21 and len(set(BEHAVIOUR_OPTIONS)) == 21
+    assert MOVING_STATUS_OPTIONS[-1] == "Drive backward." and len(MOVING_STATUS_OPTIONS) == 7
+
+
+def test_answer_outside_the_options():
+    import random
+
+    stats = Counter()
+    question, letter = multiple_choice("Q?", "Spin around.", MOVING_STATUS_OPTIONS, random.Random(0), "fixed", stats, "x")
+    _, options = _options(question)
+    assert options[LETTER_INDEX[letter]] == "Spin around." and stats["mcq_answer_not_in_options"] == 1
+    with pytest.raises(InputError, match="not one of the reference's options"):
+        multiple_choice("Q?", "Spin around.", MOVING_STATUS_OPTIONS, random.Random(0), "reference", Counter(), "x")
+
+
+def test_llama_format_ids_order_and_images(tmp_path):
+    root = tmp_path / "nuscenes"
+    for camera in hand_frame()["image_paths"]:
+        (root / "samples" / camera).mkdir(parents=True)
+    base = tmp_path / "drivelm"
+    base.mkdir()
+    frame = hand_frame()
+    records = to_llama({"scene": {"key_frames": {"frame": frame}}}, image_base=base, dataroot=root)
+    flat = frame["QA"]["perception"] + frame["QA"]["prediction"] + frame["QA"]["planning"] + frame["QA"]["behavior"]
+    assert [r["id"] for r in records] == [f"scene_frame_{i}" for i in range(len(flat))]
+    assert [r["conversations"][0]["value"] for r in records] == ["<image>\n" + q["Q"] for q in flat]
+    assert [r["conversations"][1]["value"] for r in records] == [q["A"] for q in flat]
+    assert records[0]["image"][0] == "samples/CAM_FRONT/x.jpg" and len(records[0]["image"]) == 6
+
+
+def test_drivelm_stage_on_the_micro_world(micro_params, micro_world, micro_index, tmp_path):
+    params = micro_params.model_copy(update={"drivelm": micro_params.drivelm.model_copy(update={
+        "index": str(micro_world / "index.json"), "out_dir": str(tmp_path / "drivelm"),
+        "stats": str(tmp_path / "drivelm_stats.json")})})
+    stats = run_drivelm(params)
+    assert json.loads((tmp_path / "drivelm_stats.json").read_text()) == stats
+    out = tmp_path / "drivelm"
+    train = json.loads((out / "train_llama.json").read_text())
+    train_scenes = set(micro_index["splits"]["train"]["scene_tokens"])
+    assert {r["scene_token"] for r in train} == train_scenes
+    for split in ("val", "test"):
+        questions = json.loads((out / f"{split}_questions.json").read_text())
+        assert set(questions) == set(micro_index["splits"][split]["scene_tokens"])
+        llama = json.loads((out / f"{split}_llama.json").read_text())
+        assert all(r["tag"][0] in (0, 1, 2, 3) for r in llama)
+        assert stats[split]["tag_2"] == stats[split]["frames"]  # every frame has its language QA
+        for frame in (f for s in questions.values() for f in s["key_frames"].values()):
+            assert len(frame["QA"]["behavior"]) == 1 and frame["QA"]["behavior"][0]["A"] in "ABCD"
+    again = tmp_path / "again"
+    run_drivelm(params.model_copy(update={"drivelm": params.drivelm.model_copy(update={"out_dir": str(again)})}))
+    assert (again / "val_questions.json").read_bytes() == (out / "val_questions.json").read_bytes()
+
+
+def _carla_frame(front="images/0042.jpg"):
+    frame = hand_frame()
+    frame["image_paths"] = {c: None for c in frame["image_paths"]}
+    frame["image_paths"]["CAM_FRONT"] = front
+    return frame
+
+
+def test_carla_reader(tmp_path):
+    for town, scenario, route, number in [("Town12", "Accident", "1044_0", "0042"), ("Town12", "Accident", "1044_0", "0043"),
+                                          ("Town13", "ParkingExit", "7_1", "0001")]:
+        path = tmp_path / town / scenario / route / f"{number}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(_carla_frame()))
+    data = load_carla(tmp_path)
+    assert set(data) == {"Town12/Accident/1044_0", "Town13/ParkingExit/7_1"}
+    assert list(data["Town12/Accident/1044_0"]["key_frames"]) == ["0042", "0043"]
+    assert set(split_by_town(data, ["Town13"])) == {"Town13/ParkingExit/7_1"}
+    kept = extract_test_format(split_by_town(data, ["Town12"]), mode="fixed", seed=0)
+    assert len(kept["Town12/Accident/1044_0"]["key_frames"]) == 2
+    (tmp_path / "Town13" / "ParkingExit" / "7_1" / "0002.json").write_text(json.dumps(_carla_frame(front=None)))
+    with pytest.raises(InputError, match="image path must be a string") as err:
+        load_carla(tmp_path)
+    assert err.value.file.endswith("0002.json") and err.value.field.endswith("CAM_FRONT")
