@@ -50,3 +50,22 @@ stages:
     metrics:
       - metrics/drivelm_stats.json:
           cache: false
+
+  tracking:
+    cmd: python stages/tracking.py --params params.yaml
+    deps:
+      - stages/tracking.py
+      - src/tracklmm/tracking
+      - src/tracklmm/runs/mlflow_runs.py
+      - data/prepared
+      - data/drivelm
+      - data/annotation/pretrain_qa.json
+    params:
+      - seed
+      - mlflow
+      - tracking
+    outs:
+      - data/tracking
+    metrics:
+      - metrics/tracking.json:
+          cache: false

@@ -3,6 +3,10 @@
 # Model sizes for the paper's configuration are added here as their stages land.
 seed: 0
 
+mlflow:                      # tracking URI: src/tracklmm/env.py (absolute sqlite under mlruns/)
+  experiment: tracklmm
+  enabled: true
+
 prepare:
   source: nuscenes
   out_dir: data/prepared
@@ -50,3 +54,37 @@ drivelm:                     # fine-tuning set (train) and test-format sets (val
   out_dir: data/drivelm
   stats: metrics/drivelm_stats.json
   mode: fixed                # or reference: the challenge scripts' behaviour, defects included
+
+tracking:                    # detections -> tracks -> AMOTA -> per-question key-object windows
+  index: data/prepared/index.json
+  drivelm_dir: data/drivelm
+  annotation: data/annotation/pretrain_qa.json
+  out_dir: data/tracking
+  metrics: metrics/tracking.json
+  detections: /data/detections/centerpoint_val.json        # or the path of any detector's nuScenes detection-results JSON
+  external_tracks: null      # a tracker's nuScenes tracking-results JSON (e.g. 3DMOTFormer): used instead of ours
+  eval_split: val
+  devkit_eval_split: val   # devkit split name for AMOTA; null = the index's (synthetic_val)
+  simulated_detector:        # error model, see src/tracklmm/tracking/detections.py
+    detect_prob: [0.55, 0.8, 0.92, 0.97]   # by nuScenes visibility token 1..4
+    no_points_factor: 0.2
+    position_sigma: 0.08     # m, plus position_sigma_per_m x range
+    position_sigma_per_m: 0.004
+    size_sigma: 0.05         # relative (log-normal)
+    yaw_sigma: 0.08          # rad
+    velocity_sigma: 0.15     # m/s, plus velocity_sigma_per_m x range
+    velocity_sigma_per_m: 0.01
+    class_confusion: 0.03    # car <-> truck
+    false_positives_per_sample: 1.5
+    score_noise: 0.05
+  tracker:
+    matching: greedy         # or hungarian
+    motion: centerpoint      # or kalman (constant velocity)
+    max_age: 3
+    gates: {car: 4.0, truck: 4.0, bus: 5.5, trailer: 3.0, pedestrian: 1.0, motorcycle: 13.0, bicycle: 3.0}
+  key_objects:
+    window: 5
+    max_objects: 6
+    min_score: 0.3           # the paper's confidence filter, applied after tracking
+    nms_iou: 0.1             # class-agnostic bird's-eye-view NMS
+    max_range_m: 60.0

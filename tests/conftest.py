@@ -9,8 +9,13 @@ from pathlib import Path
 import pytest
 import yaml
 
+import os
+import tempfile
+
 from tracklmm import env
 
+# Test runs never write into the repository's MLflow store.
+os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{tempfile.mkdtemp(prefix='tracklmm-mlflow-')}/mlflow.db"
 env.configure()
 
 REPO = Path(__file__).resolve().parents[1]
@@ -52,6 +57,11 @@ def micro_params(tmp_path_factory):
         "prepare": {"out_dir": str(root / "prepared"), "synthetic": MICRO_WORLD},
         "annotation": {"index": str(root / "prepared" / "index.json"), "out": str(root / "annotation" / "qa.json"),
                        "stats": str(root / "metrics" / "annotation_stats.json"), "splits": ["train", "val", "test"]},
+        "drivelm": {"index": str(root / "prepared" / "index.json"), "out_dir": str(root / "drivelm"),
+                    "stats": str(root / "metrics" / "drivelm_stats.json")},
+        "tracking": {"index": str(root / "prepared" / "index.json"), "drivelm_dir": str(root / "drivelm"),
+                     "annotation": str(root / "annotation" / "qa.json"), "out_dir": str(root / "tracking"),
+                     "metrics": str(root / "metrics" / "tracking.json")},
     }))
 
 

@@ -45,21 +45,24 @@ def _ran(output: str) -> set[str]:
 
 @pytest.mark.slow
 def test_repro_runs_reruns_only_what_changed(clone):
+    """A knob of annotation reruns annotation and what reads it (tracking), not prepare or drivelm."""
     root, run = clone
-    first = run("dvc", "repro", "annotation")
+    first = run("dvc", "repro", "tracking")
     assert first.returncode == 0, first.stdout + first.stderr
-    assert _ran(first.stdout) == {"prepare", "annotation"}
+    assert _ran(first.stdout) == {"prepare", "annotation", "drivelm", "tracking"}
+    assert json.loads((root / "metrics" / "tracking.json").read_text())["amota"] > 0.5
+    assert (root / "data" / "drivelm" / "val_questions.json").is_file()
     index = json.loads((root / "data" / "prepared" / "index.json").read_text())
     assert index["counts"]["scenes"] == 4
     assert json.loads((root / "metrics" / "annotation_stats.json").read_text())["samples"] > 0
 
-    second = run("dvc", "repro", "annotation")
+    second = run("dvc", "repro", "tracking")
     assert second.returncode == 0 and _ran(second.stdout) == set(), second.stdout
 
     params = yaml.safe_load((root / "params.yaml").read_text())
     params["annotation"]["horizon_s"] = 1.0
     (root / "params.yaml").write_text(yaml.safe_dump(params))
-    third = run("dvc", "repro", "annotation")
-    assert third.returncode == 0 and _ran(third.stdout) == {"annotation"}, third.stdout
-    status = run("dvc", "status", "prepare", "annotation")
+    third = run("dvc", "repro", "tracking")
+    assert third.returncode == 0 and _ran(third.stdout) == {"annotation", "tracking"}, third.stdout
+    status = run("dvc", "status", "tracking")
     assert "up to date" in status.stdout.lower(), status.stdout

@@ -117,11 +117,64 @@ class DriveLMSets(Section):
     mode: Literal["fixed", "reference"]
 
 
+class SimulatedDetector(Section):
+    """Error model of the simulated detector (tracking/detections.py)."""
+
+    detect_prob: list[float] = Field(..., min_length=4, max_length=4, description="by visibility token 1..4")
+    no_points_factor: float = Field(..., ge=0, le=1)
+    position_sigma: float = Field(..., ge=0)
+    position_sigma_per_m: float = Field(..., ge=0)
+    size_sigma: float = Field(..., ge=0)
+    yaw_sigma: float = Field(..., ge=0)
+    velocity_sigma: float = Field(..., ge=0)
+    velocity_sigma_per_m: float = Field(..., ge=0)
+    class_confusion: float = Field(..., ge=0, le=1)
+    false_positives_per_sample: float = Field(..., ge=0)
+    score_noise: float = Field(..., ge=0)
+
+
+class TrackerSettings(Section):
+    matching: Literal["greedy", "hungarian"]
+    motion: Literal["centerpoint", "kalman"]
+    max_age: int = Field(..., ge=0)
+    gates: dict[Literal["bicycle", "bus", "car", "motorcycle", "pedestrian", "trailer", "truck"], float]
+
+
+class KeyObjects(Section):
+    window: int = Field(..., ge=1, le=20)
+    max_objects: int = Field(..., ge=1, le=50)
+    min_score: float = Field(..., ge=0, le=1)
+    nms_iou: float = Field(..., gt=0, le=1)
+    max_range_m: float = Field(..., gt=0)
+
+
+class Tracking(Section):
+    index: str
+    drivelm_dir: str
+    annotation: str
+    out_dir: str
+    metrics: str
+    detections: str = Field(..., description="'simulated' or the path of a nuScenes detection-results JSON")
+    external_tracks: str | None = Field(..., description="a tracker's nuScenes tracking-results JSON; skips ours")
+    eval_split: Literal["train", "val", "test"]
+    devkit_eval_split: str | None = Field(..., description="devkit split name; null: the index's (synthetic worlds)")
+    simulated_detector: SimulatedDetector
+    tracker: TrackerSettings
+    key_objects: KeyObjects
+
+
+class MLflowSettings(Section):
+    experiment: str = Field(..., min_length=1)
+    enabled: bool
+
+
 class Params(Section):
     seed: int = Field(..., ge=0)
+    mlflow: MLflowSettings
     prepare: Prepare
     annotation: Annotation
     drivelm: DriveLMSets
+    tracking: Tracking
 
 
 def _key_path(loc: tuple) -> str:

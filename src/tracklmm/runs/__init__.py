@@ -1,0 +1,1 @@
+"""MLflow run logging (params, metrics, tags, artifacts) and the model registry."""

@@ -1,0 +1,149 @@
+"""Detections in: any detector's nuScenes detection-results file, or the simulated detector.
+
+Result files are checked record by record (schema, class names, finite numbers, at most 500
+boxes, every sample of the split present) and any problem names the sample token and field.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from nuscenes.eval.detection.utils import category_to_detection_name
+from pyquaternion import Quaternion
+
+from tracklmm.errors import InputError
+from tracklmm.io import read_json
+from tracklmm.tracking.boxes import DETECTION_CLASSES, MAX_BOXES_PER_SAMPLE, TRACKING_CLASSES, FrameBoxes
+
+_VECTOR_FIELDS = {"translation": 3, "size": 3, "rotation": 4, "velocity": 2}
+
+
+def _check_box(box, *, file: str, where: str, name_key: str, names: tuple[str, ...], score_key: str,
+               id_key: str | None) -> None:
+    if not isinstance(box, dict):
+        raise InputError("a box must be an object", file=file, field=where)
+    for key, length in _VECTOR_FIELDS.items():
+        value = box.get(key)
+        if not isinstance(value, list) or len(value) < (2 if key == "velocity" else length):
+            raise InputError(f"needs a list of {length} numbers", file=file, field=f"{where}.{key}")
+        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in value[:length]):
+            raise InputError(f"not finite: {value}", file=file, field=f"{where}.{key}")
+    if box.get(name_key) not in names:
+        raise InputError(f"unknown class {box.get(name_key)!r} (expected one of {list(names)})", file=file,
+                         field=f"{where}.{name_key}")
+    score = box.get(score_key)
+    if not isinstance(score, (int, float)) or not math.isfinite(score):
+        raise InputError("score must be a finite number", file=file, field=f"{where}.{score_key}")
+    if id_key is not None and not isinstance(box.get(id_key), (str, int)):
+        raise InputError("tracking id must be a string", file=file, field=f"{where}.{id_key}")
+
+
+def load_results(path: str | Path, sample_tokens: list[str], *, tracking: bool) -> dict[str, FrameBoxes]:
+    """A nuScenes detection- (or tracking-) results file, checked, as FrameBoxes per sample."""
+    path = Path(path)
+    file = str(path)
+    raw = read_json(path, what="tracking results" if tracking else "detection results")
+    if not isinstance(raw, dict) or not isinstance(raw.get("results"), dict) or not isinstance(raw.get("meta"), dict):
+        raise InputError("expected {'meta': {...}, 'results': {sample_token: [boxes]}}", file=file, field="(top level)")
+    results = raw["results"]
+    name_key, score_key, id_key, names = (("tracking_name", "tracking_score", "tracking_id", TRACKING_CLASSES) if tracking
+                                          else ("detection_name", "detection_score", None, DETECTION_CLASSES))
+    out = {}
+    for token in sample_tokens:
+        if token not in results:
+            raise InputError("sample of the split missing from the results (an empty list is allowed)", file=file,
+                             field=f"results.{token}")
+        boxes = results[token]
+        if not isinstance(boxes, list):
+            raise InputError("must be a list of boxes", file=file, field=f"results.{token}")
+        if len(boxes) > MAX_BOXES_PER_SAMPLE:
+            raise InputError(f"{len(boxes)} boxes; nuScenes allows at most {MAX_BOXES_PER_SAMPLE} per sample", file=file,
+                             field=f"results.{token}")
+        for i, box in enumerate(boxes):
+            _check_box(box, file=file, where=f"results.{token}[{i}]", name_key=name_key, names=names,
+                       score_key=score_key, id_key=id_key)
+            if box.get("sample_token", token) != token:
+                raise InputError("box filed under another sample's token", file=file, field=f"results.{token}[{i}].sample_token")
+        out[token] = FrameBoxes.from_records(boxes, name_key, score_key, id_key)
+    return out
+
+
+def results_file(per_sample: dict[str, FrameBoxes], *, tracking: bool, meta: dict | None = None) -> dict:
+    meta = meta or {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False, "use_external": False}
+    return {"meta": meta, "results": {token: boxes.records(token, tracking) for token, boxes in per_sample.items()}}
+
+
+@dataclass(frozen=True)
+class DetectorNoise:
+    """The simulated detector's error model (all from params; see README for the defaults)."""
+
+    detect_prob: tuple[float, float, float, float]  # by nuScenes visibility token 1..4
+    no_points_factor: float  # detection probability multiplier for boxes without lidar points
+    position_sigma: float  # m
+    position_sigma_per_m: float  # m per m of range
+    size_sigma: float  # relative
+    yaw_sigma: float  # rad
+    velocity_sigma: float  # m/s
+    velocity_sigma_per_m: float
+    class_confusion: float  # probability of swapping car <-> truck
+    false_positives_per_sample: float
+    score_noise: float
+
+
+_CONFUSION = {"car": "truck", "truck": "car"}
+
+
+def simulate_detections(nusc, sample_tokens: list[str], noise: DetectorNoise, seed: int) -> dict[str, FrameBoxes]:
+    """GT boxes turned into imperfect detections; each sample's noise comes from its own stream.
+
+    Misses by visibility, position / size / yaw / velocity noise growing with range, a small
+    class confusion, false positives with low scores, and scores that fall with the error of
+    the box, so that score-ranked association and AMOTA's threshold sweep see realistic data.
+    """
+    out = {}
+    for number, token in enumerate(sample_tokens):
+        rng = np.random.default_rng([seed, 7, number])
+        sample = nusc.get("sample", token)
+        pose = nusc.get("ego_pose", nusc.get("sample_data", sample["data"]["LIDAR_TOP"])["ego_pose_token"])
+        ego_xy = np.array(pose["translation"][:2])
+        records = []
+        for ann_token in sample["anns"]:
+            ann = nusc.get("sample_annotation", ann_token)
+            name = category_to_detection_name(ann["category_name"])
+            if name is None:
+                continue
+            p_detect = noise.detect_prob[int(ann["visibility_token"]) - 1]
+            if ann["num_lidar_pts"] + ann["num_radar_pts"] == 0:
+                p_detect *= noise.no_points_factor
+            draws = rng.random(8)
+            if draws[0] > p_detect:
+                continue
+            distance = float(np.hypot(*(np.array(ann["translation"][:2]) - ego_xy)))
+            sigma = noise.position_sigma + noise.position_sigma_per_m * distance
+            offset = rng.normal(0.0, sigma, 2)
+            velocity = np.nan_to_num(nusc.box_velocity(ann_token)[:2])
+            velocity = velocity + rng.normal(0.0, noise.velocity_sigma + noise.velocity_sigma_per_m * distance, 2)
+            yaw = Quaternion(ann["rotation"]).yaw_pitch_roll[0] + rng.normal(0.0, noise.yaw_sigma)
+            size = np.array(ann["size"]) * np.exp(rng.normal(0.0, noise.size_sigma, 3))
+            if name in _CONFUSION and draws[1] < noise.class_confusion:
+                name = _CONFUSION[name]
+            quality = math.exp(-float(np.linalg.norm(offset)) / 0.5) * (0.6 + 0.1 * int(ann["visibility_token"]))
+            score = float(np.clip(0.25 + 0.7 * quality + rng.normal(0.0, noise.score_noise), 0.01, 0.99))
+            records.append({"translation": [ann["translation"][0] + offset[0], ann["translation"][1] + offset[1],
+                                            ann["translation"][2] + rng.normal(0.0, 0.05)],
+                            "size": size.tolist(), "rotation": list(Quaternion(axis=[0, 0, 1], angle=yaw).elements),
+                            "velocity": velocity.tolist(), "detection_name": name, "detection_score": score})
+        for _ in range(rng.poisson(noise.false_positives_per_sample)):
+            name = DETECTION_CLASSES[int(rng.integers(len(DETECTION_CLASSES)))]
+            radius, angle = rng.uniform(3.0, 50.0), rng.uniform(-np.pi, np.pi)
+            records.append({"translation": [ego_xy[0] + radius * np.cos(angle), ego_xy[1] + radius * np.sin(angle), 0.8],
+                            "size": [1.8, 4.2, 1.6] if name not in ("pedestrian", "traffic_cone") else [0.6, 0.6, 1.7],
+                            "rotation": list(Quaternion(axis=[0, 0, 1], angle=rng.uniform(-np.pi, np.pi)).elements),
+                            "velocity": rng.normal(0.0, 1.0, 2).tolist(), "detection_name": name,
+                            "detection_score": float(rng.uniform(0.02, 0.35))})
+        records.sort(key=lambda r: -r["detection_score"])
+        out[token] = FrameBoxes.from_records(records[:MAX_BOXES_PER_SAMPLE], "detection_name", "detection_score")
+    return out

@@ -1,0 +1,188 @@
+"""Per-question key-object trajectories, from GT annotations and from tracker tracks.
+
+For a question at key frame s: the candidate pool of a source is every object of s within range
+(tracker tracks: score >= ``min_score``, then class-agnostic bird's-eye-view NMS at ``nms_iou``)
+with its window of ``window`` frames ending at s. A question keeps up to ``max_objects`` of them:
+those its c-tags name (a tag's camera and pixel are matched to the pool object whose 3-D centre
+projects nearest to it in that camera) and, to fill up, the nearest to the ego; nearest first.
+
+The file stores each frame's pools once and, per QA id, the chosen pool indices for GT and for
+the tracker, so training can mix the two per sample without rerunning this stage.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from pyquaternion import Quaternion
+
+from tracklmm.data.ctag import CTag
+from tracklmm.errors import InputError
+from tracklmm.tracking.boxes import FrameBoxes, nms_bev
+from tracklmm.tracking.windows import FEATURES, EgoFrame, annotation_window, ego_window, instance_history, sample_history
+
+
+@dataclass(frozen=True)
+class KeyObjectConfig:
+    window: int
+    max_objects: int
+    min_score: float
+    nms_iou: float
+    max_range_m: float
+
+
+@dataclass
+class Pool:
+    ids: list[str]  # instance tokens (GT) or tracking ids (tracker)
+    tracks: np.ndarray  # (N, window, 5), current ego frame
+    mask: np.ndarray  # (N, window)
+    centers: np.ndarray  # (N, 3) global, at the question's frame
+
+    @property
+    def distance(self) -> np.ndarray:
+        return np.hypot(self.tracks[:, -1, 0], self.tracks[:, -1, 1])
+
+    def as_json(self) -> dict:
+        return {"ids": self.ids, "tracks": np.round(self.tracks, 3).tolist(), "mask": self.mask.tolist(),
+                "centers": np.round(self.centers, 3).tolist()}
+
+
+def _empty_pool(window: int) -> Pool:
+    return Pool([], np.zeros((0, window, FEATURES)), np.zeros((0, window), dtype=bool), np.zeros((0, 3)))
+
+
+def gt_pool(nusc, sample_token: str, history: list, frame: EgoFrame, cfg: KeyObjectConfig) -> Pool:
+    from nuscenes.eval.detection.utils import category_to_detection_name
+
+    pool = _empty_pool(cfg.window)
+    items = []
+    for ann_token in nusc.get("sample", sample_token)["anns"]:
+        ann = nusc.get("sample_annotation", ann_token)
+        if category_to_detection_name(ann["category_name"]) is None:
+            continue
+        if np.hypot(*frame.points(np.array([ann["translation"]]))[0, :2]) > cfg.max_range_m:
+            continue
+        track, mask = annotation_window(nusc, instance_history(nusc, ann_token, cfg.window), history, frame)
+        items.append((ann["instance_token"], track, mask, ann["translation"]))
+    if items:
+        pool = Pool([i[0] for i in items], np.stack([i[1] for i in items]), np.stack([i[2] for i in items]),
+                    np.array([i[3] for i in items], dtype=float))
+    return pool
+
+
+def tracker_pool(tracks_by_sample: dict[str, FrameBoxes], sample_token: str, history: list, frame: EgoFrame,
+                 cfg: KeyObjectConfig) -> Pool:
+    current = tracks_by_sample[sample_token]
+    current = current.subset(current.score >= cfg.min_score)
+    current = current.subset(nms_bev(current, cfg.nms_iou))
+    near = np.hypot(*frame.points(current.translation)[:, :2].T) <= cfg.max_range_m if len(current) else np.zeros(0, bool)
+    current = current.subset(near)
+    if len(current) == 0:
+        return _empty_pool(cfg.window)
+    tracks = np.zeros((len(current), cfg.window, FEATURES))
+    mask = np.zeros((len(current), cfg.window), dtype=bool)
+    row_of = {str(tid): n for n, tid in enumerate(current.track_id)}
+    for slot, token in enumerate(history):
+        if token is None:
+            continue
+        boxes = tracks_by_sample.get(token)
+        if boxes is None or len(boxes) == 0:
+            continue
+        for index, tid in enumerate(boxes.track_id):
+            n = row_of.get(str(tid))
+            if n is None:
+                continue
+            tracks[n, slot, :3] = frame.points(boxes.translation[index][None])[0]
+            tracks[n, slot, 3:5] = frame.vectors(boxes.velocity[index][None])[0]
+            mask[n, slot] = True
+    return Pool([str(t) for t in current.track_id], tracks, mask, current.translation.copy())
+
+
+def project_to_camera(nusc, sample_token: str, camera: str, centers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates (N, 2) of global points in a camera of the sample, and whether each lies in front."""
+    sd = nusc.get("sample_data", nusc.get("sample", sample_token)["data"][camera])
+    pose = nusc.get("ego_pose", sd["ego_pose_token"])
+    calib = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+    ego = (centers - np.array(pose["translation"])) @ Quaternion(pose["rotation"]).rotation_matrix
+    cam = (ego - np.array(calib["translation"])) @ Quaternion(calib["rotation"]).rotation_matrix
+    K = np.array(calib["camera_intrinsic"])
+    depth = cam[:, 2]
+    uv = (cam @ K.T)[:, :2] / np.maximum(depth, 1e-6)[:, None]
+    return uv, depth > 0.1
+
+
+def match_ctags(nusc, sample_token: str, pool: Pool, tags: list[CTag]) -> list[int | None]:
+    """For each tag, the pool object whose centre projects nearest to the tag's pixel (None if
+    nothing of the pool lies in front of that camera)."""
+    matches: list[int | None] = []
+    for tag in tags:
+        if len(pool.ids) == 0:
+            matches.append(None)
+            continue
+        uv, in_front = project_to_camera(nusc, sample_token, tag.camera, pool.centers)
+        distance = np.where(in_front, np.hypot(uv[:, 0] - tag.u, uv[:, 1] - tag.v), np.inf)
+        best = int(distance.argmin())
+        matches.append(best if np.isfinite(distance[best]) else None)
+    return matches
+
+
+def select(pool: Pool, forced: list[int | None], max_objects: int) -> list[int]:
+    """Forced objects first (c-tags, a question's target), filled up with the nearest; then sorted
+    nearest first. More forced objects than room: the nearest of them are kept."""
+    chosen = list(dict.fromkeys(i for i in forced if i is not None))
+    distance = pool.distance
+    chosen = sorted(chosen, key=lambda i: distance[i])[:max_objects]
+    for i in np.argsort(distance, kind="stable"):
+        if len(chosen) >= max_objects:
+            break
+        if int(i) not in chosen:
+            chosen.append(int(i))
+    return sorted(chosen, key=lambda i: distance[i])
+
+
+class TrackWindows:
+    """Read side of the windows file: padded model inputs per QA id and source."""
+
+    def __init__(self, content: dict, path: str = "track windows"):
+        self.content, self.path = content, path
+        self.max_objects = content["max_objects"]
+        self.window = content["window"]
+
+    @classmethod
+    def load(cls, path: str | Path) -> "TrackWindows":
+        from tracklmm.io import read_json
+
+        return cls(read_json(path, what="track windows"), str(path))
+
+    def __contains__(self, qa_id: str) -> bool:
+        return qa_id in self.content["questions"]
+
+    def example(self, qa_id: str, source: str) -> dict[str, np.ndarray]:
+        """ego (window, 5), ego_mask (window,), objects (max_objects, window, 5), object_mask (max_objects, window)."""
+        if qa_id not in self.content["questions"]:
+            raise InputError(f"no track windows for QA {qa_id!r}", file=self.path)
+        question = self.content["questions"][qa_id]
+        frame = self.content["frames"][question["sample_token"]]
+        pool = frame[source]
+        objects = np.zeros((self.max_objects, self.window, FEATURES), dtype=np.float32)
+        mask = np.zeros((self.max_objects, self.window), dtype=bool)
+        for slot, index in enumerate(question[source]):
+            objects[slot] = pool["tracks"][index]
+            mask[slot] = pool["mask"][index]
+        return {"ego": np.array(frame["ego"], dtype=np.float32), "ego_mask": np.array(frame["ego_mask"], dtype=bool),
+                "objects": objects, "object_mask": mask}
+
+
+def build_frame(nusc, sample_token: str, tracks_by_sample: dict[str, FrameBoxes] | None, cfg: KeyObjectConfig
+                ) -> tuple[dict, dict[str, Pool]]:
+    history = sample_history(nusc, sample_token, cfg.window)
+    frame = EgoFrame(nusc, sample_token)
+    ego, ego_mask = ego_window(nusc, history, frame)
+    pools = {"gt": gt_pool(nusc, sample_token, history, frame, cfg)}
+    if tracks_by_sample is not None:
+        pools["tracker"] = tracker_pool(tracks_by_sample, sample_token, history, frame, cfg)
+    entry = {"ego": np.round(ego, 3).tolist(), "ego_mask": ego_mask.tolist(),
+             **{source: pool.as_json() for source, pool in pools.items()}}
+    return entry, pools

@@ -1,0 +1,168 @@
+"""A 3-D multi-object tracker: CenterPoint-style association, optional constant-velocity Kalman.
+
+Per frame: detections are moved back by velocity x dt (where the object was at the previous
+frame) and matched to the tracks' last positions on 2-D centre distance; a pair is allowed only
+for the same class and within that class's gate. Matching is greedy by detection score (each
+detection takes its nearest free track) or optimal (scipy's Hungarian). Matched tracks take the
+detection; unmatched detections start tracks; unmatched tracks coast along their velocity and
+die after ``max_age`` frames unseen. Only tracks matched or born in a frame are reported for it.
+
+With ``motion: kalman`` each track carries a constant-velocity Kalman filter over (x, y, vx, vy):
+the prediction replaces the back-moved detection, the update blends the detection in.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from tracklmm.tracking.boxes import FrameBoxes
+
+INVALID = 1e9
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    gates: dict[str, float]  # metres, per class
+    max_age: int
+    matching: str  # greedy | hungarian
+    motion: str  # centerpoint | kalman
+    process_noise: float = 1.0  # kalman: acceleration noise (m/s^2)
+    position_noise: float = 0.3  # kalman: detection position noise (m)
+    velocity_noise: float = 0.8  # kalman: detection velocity noise (m/s)
+
+
+def greedy_match(cost: np.ndarray, order: np.ndarray) -> list[tuple[int, int]]:
+    """Detections in `order` each take their cheapest still-free track (CenterPoint's greedy).
+
+    Only detections with some track inside their gate take part; a detection whose best track
+    nobody earlier in the order wants is settled without a scan (most are, at nuScenes density).
+    """
+    if cost.shape[1] == 0:
+        return []
+    pairs = []
+    free = np.ones(cost.shape[1], dtype=bool)
+    candidates = order[(cost[order] < INVALID).any(1)]
+    for det in candidates:
+        row = cost[det]
+        track = int(row.argmin())
+        if not free[track]:
+            row = np.where(free, row, INVALID)
+            track = int(row.argmin())
+        if row[track] < INVALID:
+            pairs.append((int(det), track))
+            free[track] = False
+    return pairs
+
+
+def hungarian_match(cost: np.ndarray) -> list[tuple[int, int]]:
+    rows, cols = linear_sum_assignment(cost)
+    return [(int(r), int(c)) for r, c in zip(rows, cols) if cost[r, c] < INVALID]
+
+
+class Tracker:
+    """Tracks one scene; call ``step`` once per sample in time order."""
+
+    def __init__(self, config: TrackerConfig):
+        self.cfg = config
+        # Classes as integer codes: comparing object arrays of strings dominated the frame time.
+        self.codes = {name: code for code, name in enumerate(sorted(config.gates))}
+        self.gate_of_code = np.array([config.gates[name] for name in sorted(config.gates)] + [0.0])
+        self.next_id = 0
+        self.xy = np.zeros((0, 2))
+        self.velocity = np.zeros((0, 2))
+        self.name = np.zeros(0, dtype=int)
+        self.age = np.zeros(0, dtype=int)
+        self.ids = np.array([], dtype=object)
+        self.cov = np.zeros((0, 4, 4))
+
+    def _predict(self, dt: float) -> np.ndarray:
+        """Kalman: propagate state and covariance; returns predicted positions."""
+        F = np.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=float)
+        q = self.cfg.process_noise**2
+        Q = q * np.array([[dt**4 / 4, 0, dt**3 / 2, 0], [0, dt**4 / 4, 0, dt**3 / 2],
+                          [dt**3 / 2, 0, dt**2, 0], [0, dt**3 / 2, 0, dt**2]])
+        state = np.concatenate([self.xy, self.velocity], 1) @ F.T
+        self.xy, self.velocity = state[:, :2], state[:, 2:]
+        self.cov = F @ self.cov @ F.T + Q
+        return self.xy
+
+    def _kalman_update(self, tracks: np.ndarray, detections: FrameBoxes, dets: np.ndarray) -> None:
+        R = np.diag([self.cfg.position_noise**2] * 2 + [self.cfg.velocity_noise**2] * 2)
+        z = np.concatenate([detections.translation[dets, :2], detections.velocity[dets]], 1)
+        x = np.concatenate([self.xy[tracks], self.velocity[tracks]], 1)
+        P = self.cov[tracks]
+        gain = P @ np.linalg.inv(P + R)
+        x = x + np.einsum("nij,nj->ni", gain, z - x)
+        self.cov[tracks] = (np.eye(4) - gain) @ P
+        self.xy[tracks], self.velocity[tracks] = x[:, :2], x[:, 2:]
+
+    def step(self, detections: FrameBoxes, dt: float) -> FrameBoxes:
+        """Associate one frame's detections; returns them as tracks (ids set) for this frame."""
+        kalman = self.cfg.motion == "kalman"
+        if kalman and len(self.ids):
+            anchor = self._predict(dt)
+            probe = detections.translation[:, :2]
+        else:
+            anchor = self.xy
+            probe = detections.translation[:, :2] - detections.velocity * dt
+        cost = np.hypot(probe[:, None, 0] - anchor[None, :, 0], probe[:, None, 1] - anchor[None, :, 1])
+        det_codes = np.array([self.codes.get(str(n), -1) for n in detections.name], dtype=int)
+        if cost.size:
+            invalid = (det_codes[:, None] != self.name[None, :]) | (cost > self.gate_of_code[det_codes][:, None])
+            cost = np.where(invalid, INVALID, cost)
+            pairs = (greedy_match(cost, np.argsort(-detections.score, kind="stable")) if self.cfg.matching == "greedy"
+                     else hungarian_match(cost))
+        else:
+            pairs = []
+        dets = np.array([d for d, _ in pairs], dtype=int)
+        tracks = np.array([t for _, t in pairs], dtype=int)
+        track_id = np.empty(len(detections), dtype=object)
+        if len(pairs):
+            if kalman:
+                self._kalman_update(tracks, detections, dets)
+            else:
+                self.xy[tracks] = detections.translation[dets, :2]
+                self.velocity[tracks] = detections.velocity[dets]
+            self.age[tracks] = 0
+            track_id[dets] = self.ids[tracks]
+
+        unmatched_tracks = np.setdiff1d(np.arange(len(self.ids)), tracks)
+        self.age[unmatched_tracks] += 1
+        if not kalman:  # coast: where the object should be now
+            self.xy[unmatched_tracks] += self.velocity[unmatched_tracks] * dt
+        alive = self.age <= self.cfg.max_age
+        self._keep(alive)
+
+        born = np.setdiff1d(np.arange(len(detections)), dets)
+        if len(born):
+            new_ids = np.array([str(self.next_id + i) for i in range(len(born))], dtype=object)
+            self.next_id += len(born)
+            track_id[born] = new_ids
+            self.xy = np.concatenate([self.xy, detections.translation[born, :2]])
+            self.velocity = np.concatenate([self.velocity, detections.velocity[born]])
+            self.name = np.concatenate([self.name, det_codes[born]])
+            self.age = np.concatenate([self.age, np.zeros(len(born), dtype=int)])
+            self.ids = np.concatenate([self.ids, new_ids])
+            init = np.diag([self.cfg.position_noise**2] * 2 + [self.cfg.velocity_noise**2] * 2)
+            self.cov = np.concatenate([self.cov, np.repeat(init[None], len(born), 0)])
+        out = detections.subset(np.arange(len(detections)))
+        out.track_id = track_id
+        return out
+
+    def _keep(self, keep: np.ndarray) -> None:
+        self.xy, self.velocity, self.name = self.xy[keep], self.velocity[keep], self.name[keep]
+        self.age, self.ids, self.cov = self.age[keep], self.ids[keep], self.cov[keep]
+
+
+def track_scene(frames: list[tuple[float, FrameBoxes]], config: TrackerConfig) -> list[FrameBoxes]:
+    """frames: (timestamp in seconds, detections of the tracking classes) in time order."""
+    tracker = Tracker(config)
+    out, previous = [], None
+    for timestamp, detections in frames:
+        dt = 0.0 if previous is None else timestamp - previous
+        out.append(tracker.step(detections, dt))
+        previous = timestamp
+    return out

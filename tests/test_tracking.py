@@ -1,0 +1,254 @@
+"""The tracking stage: hand-built tracker geometry, AMOTA on the micro world, key-object windows."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from tracklmm.data.ctag import CTag
+from tracklmm.data.qa_sets import run_drivelm
+from tracklmm.annotation.run import run_annotation
+from tracklmm.errors import InputError
+from tracklmm.tracking.boxes import FrameBoxes, bev_iou, nms_bev
+from tracklmm.tracking.detections import load_results
+from tracklmm.tracking.keyobjects import Pool, TrackWindows, match_ctags, project_to_camera, select
+from tracklmm.tracking.run import run_tracking
+from tracklmm.tracking.tracker import Tracker, TrackerConfig
+
+GATES = {"car": 4.0, "truck": 4.0, "bus": 5.5, "trailer": 3.0, "pedestrian": 1.0, "motorcycle": 13.0, "bicycle": 3.0}
+
+
+def boxes(*items) -> FrameBoxes:
+    """items: (x, y, vx, vy, name, score)."""
+    if not items:
+        return FrameBoxes.empty()
+    return FrameBoxes(np.array([[x, y, 1.0] for x, y, *_ in items]), np.tile([1.9, 4.5, 1.6], (len(items), 1)),
+                      np.zeros(len(items)), np.array([[vx, vy] for _, _, vx, vy, *_ in items], dtype=float),
+                      np.array([it[4] for it in items], dtype=object), np.array([it[5] for it in items], dtype=float))
+
+
+def tracker(matching="greedy", motion="centerpoint", max_age=3) -> Tracker:
+    return Tracker(TrackerConfig(GATES, max_age, matching, motion))
+
+
+def test_velocity_compensation_keeps_a_fast_car():
+    moving = tracker()
+    first = moving.step(boxes((0.0, 0.0, 10.0, 0.0, "car", 0.9)), 0.0)
+    second = moving.step(boxes((5.0, 0.0, 10.0, 0.0, "car", 0.9)), 0.5)  # 5 m on: beyond the 4 m gate
+    assert second.track_id[0] == first.track_id[0]
+    naive = tracker()
+    start = naive.step(boxes((0.0, 0.0, 0.0, 0.0, "car", 0.9)), 0.0)
+    later = naive.step(boxes((5.0, 0.0, 0.0, 0.0, "car", 0.9)), 0.5)
+    assert later.track_id[0] != start.track_id[0]  # no velocity to move it back: beyond the gate, a new track
+
+
+def test_class_gating():
+    t = tracker()
+    first = t.step(boxes((0.0, 0.0, 0.0, 0.0, "car", 0.9)), 0.0)
+    second = t.step(boxes((0.5, 0.0, 0.0, 0.0, "truck", 0.9)), 0.5)
+    assert second.track_id[0] != first.track_id[0]
+
+
+def test_coasting_and_death_after_max_age():
+    t = tracker(max_age=3)
+    first = t.step(boxes((0.0, 0.0, 4.0, 0.0, "car", 0.9)), 0.0)
+    for _ in range(3):  # unseen for 3 frames: coasts along its velocity
+        assert len(t.step(boxes(), 0.5)) == 0
+    back = t.step(boxes((8.0, 0.0, 4.0, 0.0, "car", 0.9)), 0.5)  # 4 frames x 0.5 s x 4 m/s = 8 m
+    assert back.track_id[0] == first.track_id[0]
+    gone = tracker(max_age=3)
+    gone.step(boxes((0.0, 0.0, 4.0, 0.0, "car", 0.9)), 0.0)
+    for _ in range(4):
+        gone.step(boxes(), 0.5)
+    assert len(gone.ids) == 0  # dead after 4 unseen frames
+    assert gone.step(boxes((10.0, 0.0, 4.0, 0.0, "car", 0.9)), 0.5).track_id[0] == "1"
+
+
+def test_greedy_and_hungarian_differ_where_they_should():
+    def run(matching):
+        t = tracker(matching)
+        start = t.step(boxes((0.0, 0.0, 0.0, 0.0, "car", 0.9), (2.5, 0.0, 0.0, 0.0, "car", 0.8)), 0.0)
+        now = t.step(boxes((1.4, 0.0, 0.0, 0.0, "car", 0.9), (3.9, 0.0, 0.0, 0.0, "car", 0.5)), 0.5)
+        return dict(zip(start.track_id, "AB")), list(now.track_id)
+
+    names, ids = run("greedy")
+    assert [names[i] for i in ids] == ["B", "A"]  # the high-score detection grabs its nearest track
+    names, ids = run("hungarian")
+    assert [names[i] for i in ids] == ["A", "B"]  # the assignment with the least total distance
+
+
+def test_kalman_tracks_through_a_miss():
+    t = tracker(motion="kalman")
+    first = t.step(boxes((0.0, 0.0, 6.0, 0.0, "car", 0.9)), 0.0)
+    t.step(boxes((3.0, 0.0, 6.0, 0.0, "car", 0.9)), 0.5)
+    t.step(boxes(), 0.5)
+    assert t.step(boxes((9.1, 0.1, 6.0, 0.0, "car", 0.9)), 0.5).track_id[0] == first.track_id[0]
+
+
+def test_bev_nms_is_class_agnostic():
+    frame = boxes((0.0, 0.0, 0, 0, "car", 0.6), (0.3, 0.0, 0, 0, "truck", 0.9), (10.0, 0.0, 0, 0, "car", 0.5))
+    iou = bev_iou(frame)
+    assert iou[0, 1] > 0.8 and iou[0, 2] == 0.0 and np.allclose(np.diag(iou), 1.0)
+    assert nms_bev(frame, 0.1).tolist() == [1, 2]
+
+
+def _pool(positions) -> Pool:
+    tracks = np.zeros((len(positions), 5, 5))
+    tracks[:, -1, :2] = positions
+    return Pool([str(i) for i in range(len(positions))], tracks, np.ones((len(positions), 5), bool),
+                np.column_stack([positions, np.zeros(len(positions))]))
+
+
+def test_nearest_six_with_forced_objects():
+    positions = np.array([[d, 0.0] for d in (30, 3, 12, 50, 7, 20, 9, 15)], dtype=float)
+    pool = _pool(positions)
+    assert select(pool, [], 6) == [1, 4, 6, 2, 7, 5]  # nearest first
+    chosen = select(pool, [3, None], 6)  # a c-tag names the farthest object
+    assert 3 in chosen and len(chosen) == 6 and chosen[-1] == 3
+    assert select(pool, [0, 3, 5], 2) == [5, 0]  # more forced than room: the nearest forced ones
+
+
+def test_ctag_matching_prefers_the_image_over_3d(micro_nusc):
+    sample = micro_nusc.sample[0]["token"]
+    ego = micro_nusc.get("ego_pose", micro_nusc.get("sample_data", micro_nusc.sample[0]["data"]["CAM_FRONT"])["ego_pose_token"])
+    from pyquaternion import Quaternion
+
+    rot = Quaternion(ego["rotation"]).rotation_matrix
+    # Two objects 1.2 m apart: one 20 m ahead, one 21 m ahead and 1 m to the left, and a third
+    # object much nearer the ego but off to the side: it is nearest in 3-D to neither tag.
+    local = np.array([[20.0, 0.0, 1.0], [21.0, 1.0, 1.0], [6.0, -4.0, 1.0]])
+    centers = local @ rot.T + np.array(ego["translation"])
+    pool = Pool(["a", "b", "c"], np.zeros((3, 5, 5)), np.ones((3, 5), bool), centers)
+    uv, front = project_to_camera(micro_nusc, sample, "CAM_FRONT", centers)
+    assert front[:2].all() and np.hypot(*(uv[0] - uv[1])) > 30  # apart in the image
+    tags = [CTag(1, "CAM_FRONT", float(uv[1, 0]) + 2.0, float(uv[1, 1]) - 1.0), CTag(2, "CAM_FRONT", *map(float, uv[0]))]
+    assert match_ctags(micro_nusc, sample, pool, tags) == [1, 0]
+
+
+@pytest.fixture(scope="module")
+def tracked(micro_params, micro_world):
+    run_annotation(micro_params, progress=False)
+    run_drivelm(micro_params)
+    summary = run_tracking(micro_params, progress=False)
+    return summary
+
+
+def test_amota_on_simulated_detections(tracked, micro_params):
+    on_disk = json.loads(open(micro_params.tracking.metrics).read())
+    assert on_disk["amota"] == tracked["amota"] > 0.8
+    assert on_disk["synthetic_world"] is True and on_disk["eval_split"] == "synthetic_val"
+    assert tracked["motar"] > 0.9 and tracked["ids"] < 10
+
+
+def test_hungarian_matching_works_too(tracked, micro_params, tmp_path):
+    cfg = micro_params.tracking
+    params = micro_params.model_copy(update={"mlflow": micro_params.mlflow.model_copy(update={"enabled": False}),
+                                             "tracking": cfg.model_copy(update={
+        "out_dir": str(tmp_path / "tracking"), "metrics": str(tmp_path / "m.json"),
+        "tracker": cfg.tracker.model_copy(update={"matching": "hungarian"})})})
+    assert run_tracking(params, progress=False)["amota"] > 0.8
+
+
+def test_tracking_run_logged_to_mlflow(tracked):
+    import mlflow
+
+    runs = mlflow.search_runs(experiment_names=["tracklmm"], filter_string="tags.stage = 'tracking'")
+    assert len(runs) >= 1 and math.isclose(runs.iloc[0]["metrics.amota"], tracked["amota"])
+    assert runs.iloc[0]["tags.data_source"] == "synthetic"
+
+
+def test_windows_cover_every_question_and_force_ctag_objects(tracked, micro_params, micro_nusc):
+    out = micro_params.tracking.out_dir
+    windows = TrackWindows.load(f"{out}/windows.json")
+    content = windows.content
+    drivelm = json.loads(open(f"{micro_params.drivelm.out_dir}/train_llama.json").read())
+    annotation = json.loads(open(micro_params.annotation.out).read())
+    ids = [r["id"] for r in drivelm] + [qa["id"] for r in annotation for qa in r["qa"]]
+    assert set(ids) <= set(content["questions"])
+    from tracklmm.data.ctag import parse_ctags
+
+    checked = 0
+    for record in drivelm[::7]:
+        tags = parse_ctags(record["conversations"][0]["value"])
+        question = content["questions"][record["id"]]
+        pool = content["frames"][question["sample_token"]]["gt"]
+        assert len(question["gt"]) <= 6 and len(question["tracker"]) <= 6
+        for tag in tags:
+            uv, _ = project_to_camera(micro_nusc, question["sample_token"], tag.camera,
+                                      np.array([pool["centers"][i] for i in question["gt"]]))
+            # The synthetic tags are the projected GT centres: one chosen object sits on the tag.
+            assert np.hypot(uv[:, 0] - tag.u, uv[:, 1] - tag.v).min() < 1.0
+            checked += 1
+    assert checked > 20
+    example = windows.example(drivelm[0]["id"], "tracker")
+    assert example["objects"].shape == (6, 5, 5) and example["object_mask"].shape == (6, 5)
+    assert example["ego"].shape == (5, 5) and example["ego_mask"][-1]
+    n = len(content["questions"][drivelm[0]["id"]]["tracker"])
+    assert not example["objects"][n:].any() and not example["object_mask"][n:].any()
+
+
+def test_external_tracks_are_accepted(tracked, micro_params, tmp_path):
+    cfg = micro_params.tracking
+    params = micro_params.model_copy(update={"mlflow": micro_params.mlflow.model_copy(update={"enabled": False}),
+                                             "tracking": cfg.model_copy(update={
+        "out_dir": str(tmp_path / "tracking"), "metrics": str(tmp_path / "m.json"),
+        "external_tracks": f"{cfg.out_dir}/tracks.json"})})
+    summary = run_tracking(params, progress=False)
+    assert summary["amota"] == pytest.approx(tracked["amota"]) and summary["source"].startswith("external:")
+    ours = json.loads(open(f"{cfg.out_dir}/windows.json").read())
+    theirs = json.loads((tmp_path / "tracking" / "windows.json").read_text())
+    assert ours["questions"] == theirs["questions"]
+
+
+def _detections_file(tmp_path, micro_params, edit):
+    source = json.loads(open(f"{micro_params.tracking.out_dir}/detections.json").read())
+    edit(source["results"])
+    path = tmp_path / "dets.json"
+    path.write_text(json.dumps(source))
+    return path
+
+
+@pytest.mark.parametrize("breakage, field", [
+    ("missing_sample", "results.{token}"),
+    ("unknown_class", "results.{token}[0].detection_name"),
+    ("nan_translation", "results.{token}[0].translation"),
+    ("too_many_boxes", "results.{token}"),
+    ("wrong_schema", "results.{token}[0].size"),
+])
+def test_bad_detection_files(tracked, micro_params, tmp_path, breakage, field):
+    token = next(t for t, boxes in json.loads(open(f"{micro_params.tracking.out_dir}/detections.json").read())["results"].items()
+                 if boxes)
+
+    def edit(results):
+        if breakage == "missing_sample":
+            del results[token]
+        elif breakage == "unknown_class":
+            results[token][0]["detection_name"] = "tram"
+        elif breakage == "nan_translation":
+            results[token][0]["translation"][1] = float("nan")
+        elif breakage == "too_many_boxes":
+            results[token] = results[token] * 501
+        elif breakage == "wrong_schema":
+            results[token][0]["size"] = "big"
+
+    path = _detections_file(tmp_path, micro_params, edit)
+    cfg = micro_params.tracking
+    params = micro_params.model_copy(update={"tracking": cfg.model_copy(update={
+        "out_dir": str(tmp_path / "out"), "metrics": str(tmp_path / "m.json"), "detections": str(path)})})
+    with pytest.raises(InputError) as err:
+        run_tracking(params, progress=False)
+    assert err.value.file == str(path) and err.value.field == field.format(token=token)
+    assert not (tmp_path / "out").exists() and not (tmp_path / "m.json").exists()
+
+
+def test_load_results_reads_what_we_write(tracked, micro_params):
+    path = f"{micro_params.tracking.out_dir}/tracks.json"
+    data = json.loads(open(path).read())
+    loaded = load_results(path, list(data["results"]), tracking=True)
+    token = next(t for t, b in data["results"].items() if b)
+    assert len(loaded[token]) == len(data["results"][token])
+    assert loaded[token].track_id[0] == data["results"][token][0]["tracking_id"]
+    assert loaded[token].score[0] == pytest.approx(data["results"][token][0]["tracking_score"])
