@@ -1,0 +1,46 @@
+"""The paper's prompt template and the tokenisation that puts the loss on answer tokens only."""
+
+from __future__ import annotations
+
+import torch
+
+PROMPT = ("Below is an instruction that describes a task. Write a response that appropriately completes the "
+          "request.\n\n### Instruction:\n{question}\n\n### Response:")
+IGNORE = -100
+
+
+def format_prompt(question: str) -> str:
+    return PROMPT.format(question=question.removeprefix("<image>\n"))
+
+
+def encode_for_training(tokenizer, question: str, answer: str, max_length: int) -> tuple[list[int], list[int]]:
+    """(input ids, labels): BOS + prompt + answer + EOS, labels IGNORE over the prompt. Too long:
+    the prompt is cut from the left, so the answer is never lost."""
+    prompt = tokenizer.encode(format_prompt(question), add_special_tokens=False)
+    answer_ids = tokenizer.encode(" " + answer, add_special_tokens=False) + [tokenizer.eos_token_id]
+    room = max_length - 1 - len(answer_ids)
+    if room < 1:
+        answer_ids = answer_ids[: max_length - 2]
+        room = 1
+    prompt = prompt[-room:]
+    ids = [tokenizer.bos_token_id] + prompt + answer_ids
+    labels = [IGNORE] * (1 + len(prompt)) + answer_ids
+    return ids, labels
+
+
+def pad_batch(sequences: list[list[int]], pad: int, *, left: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pad to one length; left padding for generation (the new tokens follow the prompt)."""
+    length = max(len(s) for s in sequences)
+    ids = torch.full((len(sequences), length), pad, dtype=torch.long)
+    mask = torch.zeros((len(sequences), length), dtype=torch.long)
+    for row, seq in enumerate(sequences):
+        span = slice(length - len(seq), length) if left else slice(0, len(seq))
+        ids[row, span] = torch.tensor(seq, dtype=torch.long)
+        mask[row, span] = 1
+    return ids, mask
+
+
+def encode_prompts(tokenizer, questions: list[str], max_length: int) -> tuple[torch.Tensor, torch.Tensor]:
+    sequences = [[tokenizer.bos_token_id] + tokenizer.encode(format_prompt(q), add_special_tokens=False)[-(max_length - 1):]
+                 for q in questions]
+    return pad_batch(sequences, tokenizer.pad_token_id, left=True)

@@ -1,0 +1,78 @@
+"""Trajectory encoder: a small pre-LN transformer over one token per track.
+
+token_i = Linear(window*5 -> d, no bias)(flattened track i) -> LayerNorm; a learnable class token
+is prepended, learnable positional embeddings added, pre-LN blocks with drop-path, and the head
+(LayerNorm -> class token -> dropout -> Linear(d -> out)) gives one L2-normalised vector.
+Unlike the released code, every object slot is used and padded slots are masked out of the
+attention, so they cannot change the output.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from tracklmm.model.config import TrajectoryEncoderConfig
+
+
+class DropPath(nn.Module):
+    """Stochastic depth: drop a residual branch per sample while training."""
+
+    def __init__(self, rate: float):
+        super().__init__()
+        self.rate = rate
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training or self.rate == 0.0:
+            return x
+        keep = torch.rand(x.shape[0], *([1] * (x.dim() - 1)), device=x.device, dtype=x.dtype) >= self.rate
+        return x * keep / (1.0 - self.rate)
+
+
+class MaskedBlock(nn.Module):
+    """Pre-LN transformer block whose attention ignores padded tokens."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float, drop_path: float):
+        super().__init__()
+        self.heads = heads
+        self.norm1 = nn.LayerNorm(dim)
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+        self.norm2 = nn.LayerNorm(dim)
+        hidden = int(dim * mlp_ratio)
+        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
+        self.drop_path = DropPath(drop_path)
+
+    def forward(self, x: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+        b, n, d = x.shape
+        q, k, v = self.qkv(self.norm1(x)).view(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        attn = F.scaled_dot_product_attention(q, k, v, attn_mask=keep[:, None, None, :])
+        x = x + self.drop_path(self.proj(attn.transpose(1, 2).reshape(b, n, d)))
+        return x + self.drop_path(self.mlp(self.norm2(x)))
+
+
+class TrajectoryEncoder(nn.Module):
+    def __init__(self, cfg: TrajectoryEncoderConfig, window: int, max_tokens: int):
+        super().__init__()
+        self.embed = nn.Linear(window * 5, cfg.dim, bias=False)
+        self.embed_norm = nn.LayerNorm(cfg.dim)
+        self.cls_token = nn.Parameter(torch.zeros(1, 1, cfg.dim))
+        self.pos_embed = nn.Parameter(torch.zeros(1, max_tokens + 1, cfg.dim))
+        rates = [cfg.drop_path * i / max(cfg.depth - 1, 1) for i in range(cfg.depth)]  # linear from 0
+        self.blocks = nn.ModuleList(MaskedBlock(cfg.dim, cfg.heads, cfg.mlp_ratio, r) for r in rates)
+        self.norm = nn.LayerNorm(cfg.dim)
+        self.head_dropout = nn.Dropout(cfg.head_dropout)
+        self.head = nn.Linear(cfg.dim, cfg.out_dim)
+        nn.init.trunc_normal_(self.pos_embed, std=0.02)
+        nn.init.trunc_normal_(self.cls_token, std=0.02)
+
+    def forward(self, tracks: torch.Tensor, frame_mask: torch.Tensor) -> torch.Tensor:
+        """tracks (B, N, window, 5) already normalised, frame_mask (B, N, window) -> (B, out_dim)."""
+        b, n = tracks.shape[:2]
+        tokens = self.embed_norm(self.embed((tracks * frame_mask[..., None]).flatten(2)))
+        x = torch.cat([self.cls_token.expand(b, -1, -1), tokens], 1) + self.pos_embed[:, : n + 1]
+        keep = torch.cat([torch.ones(b, 1, dtype=torch.bool, device=x.device), frame_mask.any(-1)], 1)
+        for block in self.blocks:
+            x = block(x, keep)
+        return F.normalize(self.head(self.head_dropout(self.norm(x)[:, 0])), dim=-1)

@@ -1,0 +1,301 @@
+"""The model at the tiny preset (CPU), the paper preset on the meta device, checkpoints, converters."""
+
+from __future__ import annotations
+
+import pickle
+
+import pytest
+import torch
+
+from tracklmm.errors import InputError
+from tracklmm.model.adapter import llama_config, set_prompts
+from tracklmm.model.checkpoint import load_checkpoint, save_checkpoint
+from tracklmm.model.config import load_preset
+from tracklmm.model.convert import load_hf_llama, load_llama_adapter, permute_rotary
+from tracklmm.model.lmm import TrackLMM, parameter_counts
+
+TINY = load_preset("tiny")
+
+
+def make(variant="tracks", seed=0, **changes) -> TrackLMM:
+    torch.manual_seed(seed)
+    return TrackLMM(TINY.with_changes(variant=variant, **changes)).eval()
+
+
+def batch_for(model: TrackLMM, b=2, length=12, seed=1) -> dict:
+    cfg = model.cfg
+    g = torch.Generator().manual_seed(seed)
+    views = cfg.views * (cfg.video_frames if cfg.variant == "video" else 1)
+    ids = torch.randint(4, cfg.llm.vocab_size, (b, length), generator=g)
+    mask = torch.ones(b, cfg.max_objects, cfg.window, dtype=torch.bool)
+    mask[:, 4:] = False  # two padded object slots
+    return {"images": torch.randn(b, views, 3, cfg.clip.image_size, cfg.clip.image_size, generator=g),
+            "objects": torch.randn(b, cfg.max_objects, cfg.window, 5, generator=g) * 10 * mask[..., None],
+            "object_mask": mask, "ego": torch.randn(b, cfg.window, 5, generator=g),
+            "ego_mask": torch.ones(b, cfg.window, dtype=torch.bool), "input_ids": ids,
+            "attention_mask": torch.ones_like(ids), "labels": ids.clone()}
+
+
+@pytest.mark.parametrize("variant", ["image", "video", "tracks"])
+def test_forward_backward_generate(variant):
+    model = make(variant)
+    model.set_phase("all")
+    model.train()
+    out = model(batch_for(model))
+    out["loss"].backward()
+    grads = [p.grad for n, p in model.named_parameters() if p.requires_grad]
+    assert torch.isfinite(out["loss"]) and all(g is not None for g in grads)
+    assert all(p.grad is None for n, p in model.named_parameters() if n.startswith("visual."))
+    model.eval()
+    new = model.generate(batch_for(model), max_new_tokens=5, eos_token_id=None, pad_token_id=0)
+    assert new.shape == (2, 5)
+
+
+def test_padded_objects_do_not_change_the_output():
+    model = make("tracks")
+    batch = batch_for(model)
+    with torch.no_grad():
+        reference = model.visual_queries(batch)
+        batch["objects"][:, 4:] = torch.randn_like(batch["objects"][:, 4:]) * 100  # garbage in the padded slots
+        assert torch.allclose(model.visual_queries(batch), reference, atol=1e-6)
+        batch["objects"][:, 0] += 5.0  # a real object moved: the output must change
+        assert not torch.allclose(model.visual_queries(batch), reference, atol=1e-4)
+
+
+def test_ego_and_object_encoders_are_distinct():
+    model = make("tracks")
+    ego, obj = set(map(id, model.ego_encoder.parameters())), set(map(id, model.object_encoder.parameters()))
+    assert ego and obj and not ego & obj
+    shared = make("tracks", share_encoders=True)
+    assert shared.ego_encoder is None and parameter_counts(shared)["ego_encoder"] == 0
+    with torch.no_grad():
+        assert shared.visual_queries(batch_for(shared)).shape == (2, TINY.query_former.n_query, TINY.llm.hidden_size)
+
+
+def test_fusion_tokens_mode_runs_and_differs():
+    add, tokens = make("tracks"), make("tracks", **{"query_former.fusion": "tokens"})
+    batch = batch_for(add)
+    with torch.no_grad():
+        assert not torch.allclose(add.visual_queries(batch), tokens.visual_queries(batch))
+
+
+def test_zero_gates_and_biases_reproduce_plain_llama():
+    from transformers import LlamaForCausalLM
+
+    model = make("tracks")
+    plain = LlamaForCausalLM(llama_config(TINY.llm)).eval()
+    plain.load_state_dict({k: v for k, v in model.llm.state_dict().items() if k in plain.state_dict()})
+    ids = batch_for(model)["input_ids"]
+    set_prompts(model.llm, torch.randn(2, TINY.llm.adapter_len, TINY.llm.hidden_size), TINY.llm)
+    with torch.no_grad():
+        assert torch.equal(model.llm(ids).logits, plain(ids).logits)
+        model.llm.model.layers[-1].self_attn.gate.fill_(0.3)
+        assert not torch.allclose(model.llm(ids).logits, plain(ids).logits)
+    set_prompts(model.llm, None, TINY.llm)
+
+
+def test_trainable_sets_per_phase():
+    model = make("tracks")
+    pre = model.set_phase("pretraining")
+    assert pre and all(n.startswith(("object_encoder.", "ego_encoder.", "query_former.traj_proj",
+                                     "query_former.ego_proj")) for n in pre)
+    fine = set(model.set_phase("finetuning"))
+    assert set(pre) < fine and "llm.model.norm.weight" in fine and "llm.model.layers.0.self_attn.q_proj.bias" in fine
+    assert not any(n.endswith("self_attn.gate") or "adapter_query" in n or n.startswith("query_former.blocks.") for n in fine)
+    base = set(model.set_phase("base"))
+    assert "llm.adapter_query.weight" in base and "llm.model.layers.3.self_attn.gate" in base
+    assert not any(n.startswith(("object_encoder", "visual.")) for n in base)
+    everything = model.set_phase("all")
+    assert not any(n.startswith("visual.") for n in everything)
+    assert not any(p.requires_grad for n, p in model.named_parameters() if n.startswith("visual."))
+
+
+def test_paper_preset_counts_and_flops():
+    from tracklmm.model.flops import build_on_meta, prompt_flops
+
+    paper = load_preset("paper")
+    counts = parameter_counts(build_on_meta(paper))
+    assert 6.6e9 < counts["llm"] < 6.8e9
+    assert 18e6 < counts["object_encoder"] < 21e6 and 18e6 < counts["ego_encoder"] < 21e6
+    assert 3.0e8 < counts["clip"] < 3.1e8  # ViT-L/14's vision tower
+    model = build_on_meta(paper)
+    trainable = {phase: sum(p.numel() for n, p in model.named_parameters() if n in set(model.phase_parameter_names(phase)))
+                 for phase in ("pretraining", "finetuning", "base")}
+    assert trainable["pretraining"] < trainable["finetuning"] < 1e8
+    flops = {v: prompt_flops(paper.with_changes(variant=v), prompt_tokens=128)["total"] for v in ("image", "video", "tracks")}
+    assert 1.0 < flops["tracks"] / flops["image"] < 1.01
+    assert flops["video"] / flops["image"] > 2.0
+
+
+def test_checkpoint_round_trip(tmp_path):
+    model = make("tracks")
+    names = model.set_phase("finetuning")
+    with torch.no_grad():
+        for name, param in model.named_parameters():
+            if name in names:
+                param.add_(torch.randn_like(param) * 0.01)
+    save_checkpoint(model, tmp_path / "ckpt", phase="finetuning")
+    other = make("tracks", seed=0)
+    batch = batch_for(model)
+    with torch.no_grad():
+        assert not torch.allclose(other(batch)["logits"], model(batch)["logits"])
+        meta = load_checkpoint(other, tmp_path / "ckpt")
+        assert torch.equal(other(batch)["logits"], model(batch)["logits"])
+    assert meta["phase"] == "finetuning" and sorted(meta["tensors"]) == sorted(names)
+
+
+def test_bad_checkpoints_are_refused(tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    model = make("tracks")
+    model.set_phase("pretraining")
+    good = save_checkpoint(model, tmp_path / "good", phase="pretraining")
+    tensors = load_file(str(good / "model.safetensors"))
+    name = sorted(tensors)[0]
+
+    def variant(dirname, edit):
+        target = tmp_path / dirname
+        target.mkdir()
+        (target / "config.json").write_text((good / "config.json").read_text())
+        changed = dict(tensors)
+        edit(changed)
+        save_file(changed, str(target / "model.safetensors"))
+        return target
+
+    missing = variant("missing", lambda t: t.pop(name))
+    with pytest.raises(InputError, match=f"missing: {name}"):
+        load_checkpoint(make("tracks"), missing)
+    shaped = variant("shape", lambda t: t.__setitem__(name, torch.zeros(3, 3)))
+    with pytest.raises(InputError, match="wrong shape"):
+        load_checkpoint(make("tracks"), shaped)
+    extra = variant("extra", lambda t: t.__setitem__("llm.not_a_param", torch.zeros(1)))
+    with pytest.raises(InputError, match="unexpected: llm.not_a_param"):
+        load_checkpoint(make("tracks"), extra)
+    pickled = tmp_path / "pickled"
+    pickled.mkdir()
+    (pickled / "config.json").write_text((good / "config.json").read_text())
+    torch.save({"x": torch.zeros(2)}, pickled / "model.safetensors")  # a torch pickle under the safetensors name
+    with pytest.raises(InputError, match="pickles are refused"):
+        load_checkpoint(make("tracks"), pickled)
+
+
+def test_hf_llama_directory_converter(tmp_path):
+    from transformers import LlamaForCausalLM
+
+    torch.manual_seed(5)
+    source = LlamaForCausalLM(llama_config(TINY.llm)).eval()
+    source.save_pretrained(tmp_path / "llama")
+    model = make("tracks")
+    untouched = load_hf_llama(model, tmp_path / "llama")
+    assert all("bias" in n or "gate" in n or "adapter_query" in n for n in untouched)
+    ids = batch_for(model)["input_ids"]
+    with torch.no_grad():
+        assert torch.equal(model.llm(ids).logits, source(ids).logits)
+    with pytest.raises(InputError, match="not a loadable"):
+        load_hf_llama(model, tmp_path)
+
+
+def test_openclip_checkpoint_file(tmp_path):
+    import open_clip
+
+    from tracklmm.model.clip_encoder import build_visual
+
+    open_clip.add_model_config(__import__("tracklmm.model.config", fromlist=["PRESET_DIR"]).PRESET_DIR / "openclip-tiny-vit.json")
+    torch.manual_seed(9)
+    source = open_clip.create_model("openclip-tiny-vit")
+    torch.save(source.state_dict(), tmp_path / "clip.pt")
+    visual = build_visual(TINY.clip.__class__(**{**TINY.clip.__dict__, "checkpoint": str(tmp_path / "clip.pt")}))
+    assert torch.equal(visual.conv1.weight, source.visual.conv1.weight)
+
+
+class _Payload:
+    def __reduce__(self):
+        return (print, ("this must never run",))
+
+
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol")
+def test_llama_adapter_checkpoint_converter(tmp_path):
+    model = make("tracks")
+    cfg = TINY.llm
+    hidden, heads = cfg.hidden_size, cfg.num_attention_heads
+    state = {"clip_proj.weight": torch.randn(64, 64), "clip_proj.bias": torch.randn(64),
+             "clip_proj_norm.weight": torch.randn(64), "clip_proj_norm.bias": torch.randn(64),
+             "visual_query.weight": torch.randn(TINY.query_former.n_query, 64),
+             "visual_proj.weight": torch.randn(hidden, 64), "visual_proj.bias": torch.randn(hidden),
+             "visual_proj_norm.weight": torch.randn(hidden), "visual_proj_norm.bias": torch.randn(hidden),
+             "adapter_query.weight": torch.randn(cfg.adapter_len * cfg.adapter_layers, hidden),
+             "llama.norm.weight": torch.randn(hidden), "visual_blocks.0.attn.qkv.weight": torch.randn(192, 64)}
+    for layer in range(cfg.num_hidden_layers):
+        prefix = f"llama.layers.{layer}."
+        state[prefix + "attention.gate"] = torch.randn(1, heads, 1, 1)
+        state[prefix + "attention.wq.bias"] = torch.randn(hidden)
+        state[prefix + "attention.wo.bias"] = torch.randn(hidden)
+        for w in ("w1", "w3"):
+            state[prefix + f"feed_forward.{w}.bias"] = torch.randn(cfg.intermediate_size)
+        state[prefix + "feed_forward.w2.bias"] = torch.randn(hidden)
+        state[prefix + "attention_norm.weight"] = torch.randn(hidden)
+        state[prefix + "ffn_norm.weight"] = torch.randn(hidden)
+    torch.save({"config": {"w_bias": True, "w_lora": False, "lora_rank": 16}, "model": state}, tmp_path / "BIAS-tiny.pth")
+    report = load_llama_adapter(model, tmp_path / "BIAS-tiny.pth")
+    params = dict(model.named_parameters())
+    assert torch.equal(params["query_former.blocks.0.attn.qkv.weight"], state["visual_blocks.0.attn.qkv.weight"])
+    assert torch.equal(params["llm.adapter_query.weight"], state["adapter_query.weight"])
+    assert torch.equal(params["llm.model.layers.2.mlp.down_proj.bias"], state["llama.layers.2.feed_forward.w2.bias"])
+    assert torch.equal(params["llm.model.layers.1.self_attn.q_proj.bias"],
+                       permute_rotary(state["llama.layers.1.attention.wq.bias"], heads))
+    assert "llama.layers.0.attention.gate" in report["skipped"]  # layer 0 carries no adapter
+
+    # The permutation is HF's: permuting Meta's wq rows and its bias together keeps q = Wx + b consistent.
+    w, b, x = torch.randn(hidden, hidden), torch.randn(hidden), torch.randn(hidden)
+    assert torch.allclose(permute_rotary(w, heads) @ x + permute_rotary(b, heads), permute_rotary(w @ x + b, heads))
+
+    torch.save({"model": _Payload()}, tmp_path / "evil.pth")
+    with pytest.raises(InputError, match="refused"):
+        load_llama_adapter(model, tmp_path / "evil.pth")
+    (tmp_path / "raw.pkl").write_bytes(pickle.dumps(_Payload()))
+    with pytest.raises(InputError, match="refused"):
+        load_llama_adapter(model, tmp_path / "raw.pkl")
+
+
+def test_tokenizer_training_and_answer_only_labels(tmp_path):
+    from tracklmm.model.prompt import IGNORE, encode_for_training, encode_prompts, format_prompt
+    from tracklmm.model.tokenizer import load_tokenizer, train_bpe
+
+    corpus = [format_prompt("What is the moving status of object <c1,CAM_FRONT,800.0,450.0>?") + " Going ahead."] * 50
+    tokenizer = train_bpe(corpus, vocab_size=300, directory=tmp_path / "tok")
+    assert (tokenizer.pad_token_id, tokenizer.bos_token_id, tokenizer.eos_token_id) == (0, 1, 2)
+    ids, labels = encode_for_training(tokenizer, "<image>\nWhat is the moving status?", "Going ahead.", max_length=64)
+    answer = [i for i, l in zip(ids, labels) if l != IGNORE]
+    assert tokenizer.decode(answer[:-1]).strip() == "Going ahead." and answer[-1] == tokenizer.eos_token_id
+    assert ids[0] == tokenizer.bos_token_id and len(ids) == len(labels)
+    short_ids, short_labels = encode_for_training(tokenizer, "word " * 200, "Going ahead.", max_length=32)
+    assert len(short_ids) <= 32 and [l for l in short_labels if l != IGNORE] == answer  # the prompt is cut, not the answer
+    batch, mask = encode_prompts(tokenizer, ["Short?", "A much longer question than the first one?"], max_length=512)
+    assert mask[0, 0] == 0 and mask[0, -1] == 1 and batch[0, -1] != tokenizer.pad_token_id  # left padding
+
+    tokenizer.save_pretrained(tmp_path / "hf")  # a Hugging Face tokenizer directory, as Llama-2 ships
+    again = load_tokenizer(tmp_path / "hf")
+    assert again.encode("Going ahead.", add_special_tokens=False) == tokenizer.encode("Going ahead.", add_special_tokens=False)
+
+
+def test_feature_cache_hits_and_keys(tmp_path):
+    from PIL import Image
+
+    from tracklmm.model.clip_encoder import FeatureCache, cache_key
+
+    model = make("image")
+    paths = []
+    for n, colour in enumerate(((200, 30, 30), (30, 30, 200))):
+        path = tmp_path / f"{n}.jpg"
+        Image.new("RGB", (160, 90), colour).save(path)
+        paths.append(path)
+    cache = FeatureCache(tmp_path / "cache", model.visual, model.cfg.clip)
+    first = cache.tokens(paths)
+    second = cache.tokens(paths)
+    assert cache.misses == 2 and cache.hits == 2 and torch.equal(first, second)
+    assert first.shape == (2, (64 // 16) ** 2 + 1, 64) and not torch.allclose(first[0], first[1])
+    other = model.cfg.clip.__class__(**{**model.cfg.clip.__dict__, "image_size": 32})
+    assert cache_key(paths[0], other) != cache_key(paths[0], model.cfg.clip)
+    (tmp_path / "bad.jpg").write_text("not an image")
+    with pytest.raises(InputError, match="not a readable image"):
+        cache.tokens([tmp_path / "bad.jpg"])
