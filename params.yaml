@@ -89,3 +89,60 @@ tracking:                    # detections -> tracks -> AMOTA -> per-question key
     min_score: 0.3           # the paper's confidence filter, applied after tracking
     nms_iou: 0.1             # class-agnostic bird's-eye-view NMS
     max_range_m: 60.0
+
+training:                    # base -> pretraining -> finetuning, each inside Ray Train (src/tracklmm/training/)
+  model_preset: tiny            # src/tracklmm/model/presets/<name>.json
+  model_overrides: {}        # 'part.field': value, e.g. {query_former.fusion: tokens, share_encoders: true}
+  index: data/prepared/index.json
+  drivelm_dir: data/drivelm
+  annotation: data/annotation/pretrain_qa.json
+  windows: data/tracking/windows.json
+  feature_cache: .cache/clip_features   # frozen CLIP tokens per image, shared by every stage
+  runs_dir: runs/ray         # Ray Train storage (absolute at run time, inside the repo)
+  ray:
+    num_workers: 1
+    use_gpu: false
+    cpus_per_worker: 1
+    max_failures: 2          # worker restarts from the last checkpoint before the run fails
+    address: null            # null: local Ray; "auto" inside `ray job submit`
+  base:
+    source: train
+    out_dir: models/base
+    vocab_size: 2048
+    llm_path: null
+    adapter_checkpoint: null
+    phase: all
+    epochs: 6
+    warmup_epochs: 1
+    base_lr: 0.02
+    weight_decay: 0.02
+    batch_size: 16
+    grad_accum: 1
+    max_length: 256
+    mix_p: 0.0
+    checkpoint_every: 200
+  pretraining:               # trajectory encoders on the annotation QAs, base frozen
+    out_dir: models/pretrained
+    phase: pretraining
+    epochs: 3
+    warmup_epochs: 1
+    base_lr: 0.01
+    weight_decay: 0.05
+    batch_size: 16
+    grad_accum: 1
+    max_length: 256
+    mix_p: 0.25
+    checkpoint_every: 200
+  finetuning:                # DriveLM fine-tuning, one run per variant (a DVC matrix)
+    out_dir: models/finetuned
+    variants: [image, video, tracks, tracks_nopretrain]
+    phase: finetuning_qformer
+    epochs: 4
+    warmup_epochs: 1
+    base_lr: 0.02
+    weight_decay: 0.02
+    batch_size: 16
+    grad_accum: 1
+    max_length: 256
+    mix_p: 0.25              # the paper's best GT / tracker mix
+    checkpoint_every: 200

@@ -163,6 +163,56 @@ class Tracking(Section):
     key_objects: KeyObjects
 
 
+class RaySettings(Section):
+    num_workers: int = Field(..., ge=1)
+    use_gpu: bool
+    cpus_per_worker: float = Field(..., gt=0)
+    max_failures: int = Field(..., ge=-1)
+    address: str | None = Field(..., description="null: a local Ray on this machine; 'auto' or ray://...: a cluster")
+
+
+class TrainPhase(Section):
+    """One training stage's knobs (paper values in params/real-nuscenes.yaml)."""
+
+    out_dir: str
+    phase: Literal["pretraining", "finetuning", "base", "all", "finetuning_qformer"]
+    epochs: int = Field(..., ge=1)
+    warmup_epochs: float = Field(..., ge=0)
+    base_lr: float = Field(..., gt=0)
+    weight_decay: float = Field(..., ge=0)
+    batch_size: int = Field(..., ge=1)
+    grad_accum: int = Field(..., ge=1)
+    max_length: int = Field(..., ge=16)
+    mix_p: float = Field(..., ge=0, le=1, description="probability of tracker (not GT) tracks per sample")
+    checkpoint_every: int = Field(..., ge=1, description="optimiser steps between Ray Train checkpoints")
+
+
+class BaseStage(TrainPhase):
+    source: Literal["train", "convert"] = Field(..., description="train the tiny base, or convert real weights")
+    vocab_size: int = Field(..., ge=300)
+    llm_path: str | None
+    adapter_checkpoint: str | None
+
+
+class FinetuneStage(TrainPhase):
+    variants: list[Literal["image", "video", "tracks", "tracks_nopretrain"]] = Field(..., min_length=1)
+
+
+class Training(Section):
+    model_preset: str
+    model_overrides: dict[str, str | int | float | bool] = Field(..., description="'part.field': value on the preset")
+    index: str
+    drivelm_dir: str
+    annotation: str
+    windows: str
+    feature_cache: str
+    runs_dir: str
+    ray: RaySettings
+    base: BaseStage
+    pretraining: TrainPhase
+    finetuning: FinetuneStage
+
+
 class MLflowSettings(Section):
     experiment: str = Field(..., min_length=1)
     enabled: bool
@@ -175,6 +225,7 @@ class Params(Section):
     annotation: Annotation
     drivelm: DriveLMSets
     tracking: Tracking
+    training: Training
 
 
 def _key_path(loc: tuple) -> str:

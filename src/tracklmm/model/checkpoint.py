@@ -75,3 +75,41 @@ def load_checkpoint(model, directory: str | Path) -> dict:
 def checkpoint_config(directory: str | Path) -> ModelConfig:
     meta, _ = read_checkpoint(directory)
     return ModelConfig.from_dict(meta["model"], source=str(Path(directory) / CONFIG))
+
+
+def lineage(directory: str | Path) -> list[Path]:
+    """The checkpoint and the ones it was trained from, oldest first (config.json 'parents')."""
+    chain: list[Path] = []
+    todo = [Path(directory)]
+    while todo:
+        current = todo.pop()
+        chain.insert(0, current)
+        meta, _ = read_checkpoint(current)
+        todo.extend((current / p).resolve() for p in meta.get("parents", [])[::-1])  # relative to the checkpoint
+    return list(dict.fromkeys(chain))
+
+
+def load_model(directory: str | Path, *, with_clip: bool = False):
+    """A TrackLMM built from a checkpoint's config with its whole lineage loaded (base first)."""
+    from tracklmm.model.lmm import TrackLMM
+
+    model = TrackLMM(checkpoint_config(directory), with_clip=with_clip)
+    for step in lineage(directory):
+        load_partial(model, step)
+    return model.eval()
+
+
+def load_partial(model, directory: str | Path) -> dict:
+    """Like load_checkpoint, but a parent's tensors the model does not have are skipped (a base
+    checkpoint trained as `image` carries nothing the `tracks` model lacks, the reverse is fine)."""
+    meta, tensors = read_checkpoint(directory)
+    params = dict(model.named_parameters())
+    wrong = [n for n in tensors if n in params and tensors[n].shape != params[n].shape]
+    if wrong:
+        raise InputError(f"checkpoint does not fit the model (wrong shape: {', '.join(wrong[:8])})",
+                         file=Path(directory) / WEIGHTS)
+    with torch.no_grad():
+        for name, value in tensors.items():
+            if name in params:
+                params[name].copy_(value.to(params[name].dtype))
+    return meta

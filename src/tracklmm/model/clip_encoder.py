@@ -31,6 +31,17 @@ def build_visual(cfg: ClipConfig) -> nn.Module:
     if cfg.checkpoint and not Path(cfg.checkpoint).is_file():
         raise InputError("CLIP checkpoint not found", file=cfg.checkpoint, field="model.clip.checkpoint")
     device = torch.get_default_device()  # "meta" when counting FLOPs without weights
+    # Without a checkpoint (tiny) the frozen encoder is random: seed it so every stage and every
+    # process builds the very same one, and the feature cache stays valid.
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        model = _create(open_clip, cfg, device)
+    visual = model.visual
+    visual.requires_grad_(False)
+    return visual.eval()
+
+
+def _create(open_clip, cfg: ClipConfig, device):
     try:
         model = open_clip.create_model(cfg.model_name, pretrained=cfg.checkpoint or None, load_weights=bool(cfg.checkpoint),
                                        device=device)
@@ -39,9 +50,7 @@ def build_visual(cfg: ClipConfig) -> nn.Module:
             raise
         raise InputError(f"cannot load the CLIP checkpoint into {cfg.model_name} ({str(err)[:300]})",
                          file=cfg.checkpoint, field="model.clip.checkpoint") from None
-    visual = model.visual
-    visual.requires_grad_(False)
-    return visual.eval()
+    return model
 
 
 def encode_tokens(visual: nn.Module, images: torch.Tensor) -> torch.Tensor:
@@ -84,7 +93,13 @@ class FeatureCache:
         self.root.mkdir(parents=True, exist_ok=True)
         self.hits = self.misses = 0
 
-    def tokens(self, paths: list[str | Path]) -> torch.Tensor:
+    def tokens(self, paths: list[str | Path], batch_size: int = 64) -> torch.Tensor:
+        """Tokens of each image, computing (in batches) and caching the ones not seen yet."""
+        if len(paths) > batch_size:
+            return torch.cat([self.tokens(paths[i:i + batch_size], batch_size) for i in range(0, len(paths), batch_size)])
+        return self._tokens(paths)
+
+    def _tokens(self, paths: list[str | Path]) -> torch.Tensor:
         from safetensors.torch import load_file, save_file
 
         out: list[torch.Tensor | None] = []
@@ -98,6 +113,8 @@ class FeatureCache:
                 out.append(None)
                 todo.append((n, path, file))
         if todo:
+            if self.visual is None:
+                raise InputError(f"{len(todo)} image(s) missing from the CLIP feature cache", file=self.root)
             batch = torch.stack([preprocess(path, self.cfg.image_size) for _, path, _ in todo])
             with torch.no_grad():
                 tokens = encode_tokens(self.visual, batch)

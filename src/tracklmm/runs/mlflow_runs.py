@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import warnings
@@ -44,3 +45,20 @@ def log_stage_run(stage: str, *, experiment: str, params: dict, metrics: dict[st
         for path in artifacts:
             mlflow.log_artifact(str(path))
         return run.info.run_id
+
+
+@contextlib.contextmanager
+def start_stage_run(params, stage: str, stage_params: dict, tags: dict[str, str]):
+    """An active MLflow run for a training stage; fails fast if the store cannot be opened."""
+    import mlflow
+
+    mlflow.set_tracking_uri(os.environ["MLFLOW_TRACKING_URI"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        mlflow.set_experiment(params.mlflow.experiment)
+    name = f"{stage}-{tags.get('variant', '')}".rstrip("-")
+    with mlflow.start_run(run_name=name) as run:
+        mlflow.set_tags({"stage": stage, "git_commit": git_commit(), "seed": str(params.seed), **tags,
+                         **({"dvc_experiment": os.environ["DVC_EXP_NAME"]} if os.environ.get("DVC_EXP_NAME") else {})})
+        mlflow.log_params({k: str(v)[:500] for k, v in flatten(stage, stage_params).items()})
+        yield run

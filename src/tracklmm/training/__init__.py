@@ -1,0 +1,1 @@
+"""Datasets, collate, the shared train loop, and its Ray Train launcher."""

@@ -1,0 +1,59 @@
+"""Batches: tokens with answer-only labels, cached CLIP tokens, and GT or tracker tracks.
+
+GT / tracker mixing: each example uses the tracker's tracks with probability ``mix_p`` (the
+paper's best: 0.25), drawn from a stream seeded by (seed, epoch, QA id), so a resumed run draws
+exactly what an uninterrupted one would.
+"""
+
+from __future__ import annotations
+
+import random
+
+import numpy as np
+import torch
+
+from tracklmm.model.prompt import IGNORE, encode_for_training, encode_prompts, pad_batch
+from tracklmm.training.examples import Example
+
+
+def uses_tracker(seed: int, epoch: int, qa_id: str, mix_p: float) -> bool:
+    return mix_p > 0 and random.Random(f"{seed}:{epoch}:{qa_id}").random() < mix_p
+
+
+class Collator:
+    def __init__(self, tokenizer, features: dict[str, torch.Tensor], windows, *, max_length: int, mix_p: float,
+                 seed: int, with_tracks: bool):
+        self.tokenizer, self.features, self.windows = tokenizer, features, windows
+        self.max_length, self.mix_p, self.seed, self.with_tracks = max_length, mix_p, seed, with_tracks
+        self.epoch = 0
+
+    def _tracks(self, examples: list[Example]) -> dict[str, torch.Tensor]:
+        parts = {"ego": [], "ego_mask": [], "objects": [], "object_mask": []}
+        for example in examples:
+            source = "tracker" if uses_tracker(self.seed, self.epoch, example.qa_id, self.mix_p) else "gt"
+            arrays = self.windows.example(example.qa_id, source)
+            for key in parts:
+                parts[key].append(arrays[key])
+        return {key: torch.from_numpy(np.stack(values)) for key, values in parts.items()}
+
+    def clip_tokens(self, examples: list[Example]) -> torch.Tensor:
+        return torch.stack([torch.stack([self.features[path] for path in e.images]) for e in examples])
+
+    def __call__(self, examples: list[Example]) -> dict:
+        ids, labels = zip(*(encode_for_training(self.tokenizer, e.question, e.answer, self.max_length) for e in examples))
+        input_ids, attention_mask = pad_batch(list(ids), self.tokenizer.pad_token_id, left=False)
+        label_ids, _ = pad_batch(list(labels), IGNORE, left=False)
+        batch = {"input_ids": input_ids, "attention_mask": attention_mask, "labels": label_ids,
+                 "clip_tokens": self.clip_tokens(examples), "qa_ids": [e.qa_id for e in examples]}
+        if self.with_tracks:
+            batch.update(self._tracks(examples))
+        return batch
+
+    def prompts(self, examples: list[Example]) -> dict:
+        """For generation: left-padded prompts, no answers."""
+        input_ids, attention_mask = encode_prompts(self.tokenizer, [e.question for e in examples], self.max_length)
+        batch = {"input_ids": input_ids, "attention_mask": attention_mask, "clip_tokens": self.clip_tokens(examples),
+                 "qa_ids": [e.qa_id for e in examples]}
+        if self.with_tracks:
+            batch.update(self._tracks(examples))
+        return batch

@@ -1,0 +1,68 @@
+"""Run the train loop inside Ray Train's TorchTrainer: this laptop's CPU workers or a GPU cluster.
+
+The run directory is ``<runs_dir>/<name>`` with an absolute storage path inside the repository
+(never ~/ray_results). The name carries a digest of everything the run depends on, so rerunning
+the same stage after a crash (even kill -9 of this process) resumes from its latest checkpoint,
+while a changed knob starts afresh. A finished run's directory is removed: its result lives on
+as the stage's output checkpoint.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from pathlib import Path
+
+from tracklmm.env import REPO_ROOT
+
+
+def run_name(stage: str, config: dict) -> str:
+    stable = {k: v for k, v in config.items() if k not in ("mlflow_run_id", "crash_after_steps")}
+    digest = hashlib.sha256(json.dumps(stable, sort_keys=True, default=str).encode()).hexdigest()[:12]
+    return f"{stage}-{digest}"
+
+
+def init_ray(address: str | None, num_cpus: int | None) -> None:
+    import ray
+
+    if ray.is_initialized():
+        return
+    if address:
+        ray.init(address=address, log_to_driver=True)
+    else:
+        ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=True,
+                 _temp_dir=os.environ.get("RAY_TMPDIR"))
+
+
+def fit(stage: str, config: dict, *, num_workers: int, use_gpu: bool, cpus_per_worker: float, max_failures: int,
+        runs_dir: str, address: str | None = None) -> tuple[Path, dict, str]:
+    """Train; returns (directory of the final Ray checkpoint, its last metrics, the run path)."""
+    import ray.train
+    from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
+    from ray.train.torch import TorchTrainer
+
+    from tracklmm.training.loop import train_worker
+
+    storage = Path(runs_dir)
+    storage = storage if storage.is_absolute() else (REPO_ROOT / storage)
+    storage.mkdir(parents=True, exist_ok=True)
+    name = run_name(stage, config)
+    init_ray(address, None if address else max(2, int(num_workers * cpus_per_worker)))
+    resources = {"CPU": cpus_per_worker} | ({"GPU": 1} if use_gpu else {})
+    trainer = TorchTrainer(
+        train_worker, train_loop_config=config,
+        scaling_config=ScalingConfig(num_workers=num_workers, use_gpu=use_gpu, resources_per_worker=resources),
+        run_config=RunConfig(name=name, storage_path=str(storage.resolve()),
+                             failure_config=FailureConfig(max_failures=max_failures),
+                             checkpoint_config=CheckpointConfig(num_to_keep=2)))
+    result = trainer.fit()
+    if result.checkpoint is None:
+        raise RuntimeError(f"training run {name} finished without a checkpoint")
+    keep = storage / f"{name}-final"
+    shutil.rmtree(keep, ignore_errors=True)
+    with result.checkpoint.as_directory() as directory:
+        shutil.copytree(directory, keep)
+    shutil.rmtree(storage / name, ignore_errors=True)
+    return keep, dict(result.metrics or {}), str(storage / name)

@@ -1,0 +1,170 @@
+"""The shared train loop, run by every Ray Train worker (or alone, without Ray, for benchmarks).
+
+AdamW (betas 0.9 / 0.95, no weight decay on 1-D parameters), linear warm-up then half-cycle
+cosine per optimiser step (transformers' scheduler), effective lr = base_lr x global batch / 256
+as the reference does, gradient accumulation, bf16 autocast on GPU and fp32 on CPU, fixed seeds.
+Every ``checkpoint_every`` optimiser steps the trainable tensors, the optimiser, the scheduler
+and the RNG states are reported as a Ray Train checkpoint; a restarted worker resumes from the
+latest one and skips the batches already done, so a resumed run ends where an uninterrupted run
+ends.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+from torch.utils.data import DataLoader, DistributedSampler
+
+from tracklmm.model.checkpoint import load_partial
+from tracklmm.model.config import ModelConfig
+from tracklmm.model.lmm import TrackLMM
+from tracklmm.model.tokenizer import load_tokenizer
+from tracklmm.tracking.keyobjects import TrackWindows
+from tracklmm.training.collate import Collator
+from tracklmm.training.examples import Example
+
+
+def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
+    decay, no_decay = [], []
+    for param in model.parameters():
+        if param.requires_grad:
+            (decay if param.ndim >= 2 else no_decay).append(param)
+    return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+
+
+def effective_lr(base_lr: float, global_batch: int) -> float:
+    return base_lr * global_batch / 256
+
+
+def load_features(cache_dir: str, dataroot: str, clip_cfg, paths: set[str]) -> dict[str, torch.Tensor]:
+    """Cached CLIP tokens by dataroot-relative path (the driver filled the cache before the fit)."""
+    from tracklmm.model.clip_encoder import FeatureCache
+
+    ordered = sorted(paths)
+    tokens = FeatureCache(cache_dir, None, clip_cfg).tokens([Path(dataroot) / p for p in ordered])
+    return dict(zip(ordered, tokens))
+
+
+def _save_state(directory: Path, model, optimizer, scheduler, step: int, epoch: int, batch_in_epoch: int) -> None:
+    trainable = {n: p.detach().cpu().contiguous() for n, p in model.named_parameters() if p.requires_grad}
+    save_file(trainable, str(directory / "trainable.safetensors"))
+    torch.save({"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict()}, directory / "optimizer.pt")
+    save_file({"torch_rng": torch.get_rng_state()}, str(directory / "rng.safetensors"))
+    (directory / "state.json").write_text(json.dumps({"step": step, "epoch": epoch, "batch_in_epoch": batch_in_epoch}))
+
+
+def _load_state(directory: Path, model, optimizer, scheduler) -> dict:
+    params = dict(model.named_parameters())
+    with torch.no_grad():
+        for name, value in load_file(str(directory / "trainable.safetensors")).items():
+            params[name].copy_(value)
+    state = torch.load(directory / "optimizer.pt", map_location="cpu", weights_only=True)
+    optimizer.load_state_dict(state["optimizer"])
+    scheduler.load_state_dict(state["scheduler"])
+    torch.set_rng_state(load_file(str(directory / "rng.safetensors"))["torch_rng"])
+    return json.loads((directory / "state.json").read_text())
+
+
+def train_worker(config: dict) -> None:
+    """One worker's training; ``config`` is plain data so Ray can ship it."""
+    import ray.train
+    from transformers import get_cosine_schedule_with_warmup
+
+    from tracklmm import env
+
+    env.configure()
+    context = ray.train.get_context()
+    rank, world = context.get_world_rank(), context.get_world_size()
+    torch.manual_seed(config["seed"])
+    cfg = ModelConfig.from_dict(config["model"])
+    model = TrackLMM(cfg, with_clip=False)
+    for parent in config["parents"]:
+        load_partial(model, parent)
+    model.set_phase(config["phase"])
+    torch.manual_seed(config["seed"] + rank)
+
+    examples = [Example(*e) for e in config["examples"]]
+    tokenizer = load_tokenizer(config["tokenizer"])
+    features = load_features(config["feature_cache"], config["dataroot"], cfg.clip, {p for e in examples for p in e.images})
+    windows = TrackWindows.load(config["windows"]) if cfg.variant == "tracks" else None
+    collate = Collator(tokenizer, features, windows, max_length=config["max_length"], mix_p=config["mix_p"],
+                       seed=config["seed"], with_tracks=cfg.variant == "tracks")
+    sampler = DistributedSampler(examples, num_replicas=world, rank=rank, shuffle=True, seed=config["seed"])
+    loader = DataLoader(examples, batch_size=config["batch_size"], sampler=sampler, collate_fn=collate)
+
+    device = ray.train.torch.get_device()
+    model.to(device)
+    wrapped = model
+    if world > 1:
+        wrapped = ray.train.torch.prepare_model(model, move_to_device=False,
+                                                parallel_strategy_kwargs={"find_unused_parameters": True})
+    accumulation = config["grad_accum"]
+    global_batch = config["batch_size"] * world * accumulation
+    optimizer = torch.optim.AdamW(param_groups(model, config["weight_decay"]),
+                                  lr=effective_lr(config["base_lr"], global_batch), betas=(0.9, 0.95))
+    steps_per_epoch = max(1, math.ceil(len(loader) / accumulation))
+    total = steps_per_epoch * config["epochs"]
+    scheduler = get_cosine_schedule_with_warmup(optimizer, round(steps_per_epoch * config["warmup_epochs"]), total)
+
+    step, start_epoch, skip = 0, 0, 0
+    checkpoint = ray.train.get_checkpoint()
+    if checkpoint:
+        with checkpoint.as_directory() as directory:
+            state = _load_state(Path(directory), model, optimizer, scheduler)
+        step, start_epoch, skip = state["step"], state["epoch"], state["batch_in_epoch"]
+        if rank == 0:
+            print(f"resuming from the checkpoint at optimiser step {step} (epoch {start_epoch}, batch {skip})", flush=True)
+
+    autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else torch.autocast("cpu", enabled=False)
+    log = config.get("log_every", 10)
+    seen, started = 0, time.perf_counter()
+    for epoch in range(start_epoch, config["epochs"]):
+        sampler.set_epoch(epoch)
+        collate.epoch = epoch
+        wrapped.train()
+        for batch_index, batch in enumerate(loader):
+            if epoch == start_epoch and batch_index < skip:
+                continue
+            batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+            with autocast:
+                loss = wrapped(batch)["loss"] / accumulation
+            loss.backward()
+            seen += len(batch["qa_ids"])
+            if (batch_index + 1) % accumulation and batch_index + 1 != len(loader):
+                continue
+            optimizer.step()
+            scheduler.step()
+            optimizer.zero_grad(set_to_none=True)
+            step += 1
+            metrics = {"loss": float(loss) * accumulation, "lr": scheduler.get_last_lr()[0], "epoch": epoch, "step": step,
+                       "samples_per_s": seen * world / max(time.perf_counter() - started, 1e-9)}
+            final = epoch == config["epochs"] - 1 and batch_index + 1 == len(loader)
+            if step % config["checkpoint_every"] == 0 or final:
+                with tempfile.TemporaryDirectory() as directory:
+                    saved = None
+                    if rank == 0:
+                        next_epoch, next_batch = (epoch, batch_index + 1) if batch_index + 1 < len(loader) else (epoch + 1, 0)
+                        _save_state(Path(directory), model, optimizer, scheduler, step, next_epoch, next_batch)
+                        saved = ray.train.Checkpoint.from_directory(directory)
+                    ray.train.report(metrics, checkpoint=saved)
+            if rank == 0 and config.get("mlflow_run_id") and (step % log == 0 or final):
+                _log_step(config, metrics, step)
+            if config.get("crash_after_steps") and checkpoint is None and step >= config["crash_after_steps"]:
+                os._exit(1)  # fault tests: a worker dies once, after a checkpoint; Ray Train restarts it
+
+
+def _log_step(config: dict, metrics: dict, step: int) -> None:
+    from mlflow.entities import Metric
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=config["mlflow_uri"])
+    timestamp = int(time.time() * 1000)
+    client.log_batch(config["mlflow_run_id"], metrics=[Metric(k, float(v), timestamp, step) for k, v in metrics.items()
+                                                        if k in ("loss", "lr", "samples_per_s")])

@@ -1,0 +1,171 @@
+"""The base, pretraining and finetuning stages: examples, features, Ray Train, outputs, MLflow.
+
+Outputs per stage (``out_dir``): ``checkpoint/`` (trainable tensors as safetensors + config,
+with its parents: base <- pretrained <- finetuned) and ``tokenizer/`` (base only; later stages
+read the base's), ``metrics.json`` (dvc metrics) and ``loss.csv`` (dvc plots). Every run is an
+MLflow run (params, tags, per-step loss and lr, the checkpoint as artifact) and its model is
+registered as a new version with the alias ``candidate``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file
+
+from tracklmm.config import Params, TrainPhase
+from tracklmm.data.index import load_index
+from tracklmm.errors import InputError
+from tracklmm.io import atomic_path, write_json
+from tracklmm.model.checkpoint import save_checkpoint
+from tracklmm.model.config import load_preset
+from tracklmm.model.lmm import TrackLMM
+from tracklmm.model.tokenizer import load_tokenizer, train_bpe
+from tracklmm.training import examples as ex
+from tracklmm.training.launcher import fit
+
+BASE_TOKENIZER = "tokenizer"
+CHECKPOINT = "checkpoint"
+
+
+def model_config(params: Params, variant: str):
+    cfg = load_preset(params.training.model_preset)
+    overrides = dict(params.training.model_overrides)
+    return cfg.with_changes(variant=variant, **overrides)
+
+
+def fill_feature_cache(params: Params, cfg, dataroot: Path, examples: list[ex.Example]) -> None:
+    """Frozen CLIP runs once per image for all stages: compute what the cache lacks."""
+    from tracklmm.model.clip_encoder import FeatureCache, build_visual
+
+    paths = sorted({p for e in examples for p in e.images})
+    cache = FeatureCache(params.training.feature_cache, build_visual(cfg.clip), cfg.clip)
+    cache.tokens([dataroot / p for p in paths])
+
+
+def _run(params: Params, stage: str, settings: TrainPhase, cfg, examples: list[ex.Example], parents: list[Path],
+         tokenizer_dir: Path, dataroot: Path, *, tags: dict, crash_after_steps: int | None = None) -> dict:
+    import mlflow
+
+    from tracklmm.runs.mlflow_runs import start_stage_run
+
+    train = params.training
+    fill_feature_cache(params, cfg, dataroot, examples)
+    config = {"seed": params.seed, "model": cfg.to_dict(), "parents": [str(p) for p in parents], "phase": settings.phase,
+              "examples": [list(e.__dict__.values()) for e in examples], "tokenizer": str(tokenizer_dir),
+              "feature_cache": str(Path(train.feature_cache).resolve()), "dataroot": str(dataroot.resolve()),
+              "windows": str(Path(train.windows).resolve()), "max_length": settings.max_length, "mix_p": settings.mix_p,
+              "batch_size": settings.batch_size, "grad_accum": settings.grad_accum, "epochs": settings.epochs,
+              "warmup_epochs": settings.warmup_epochs, "base_lr": settings.base_lr, "weight_decay": settings.weight_decay,
+              "checkpoint_every": settings.checkpoint_every, "log_every": 10, "crash_after_steps": crash_after_steps}
+    out = Path(settings.out_dir) / (tags["variant"] if stage == "finetuning" else "")
+    with start_stage_run(params, stage, settings.model_dump() | {"model": cfg.to_dict()}, tags) as run:
+        config.update(mlflow_run_id=run.info.run_id, mlflow_uri=os.environ["MLFLOW_TRACKING_URI"])
+        final_dir, metrics, _ = fit(f"{stage}-{tags['variant']}", config, num_workers=train.ray.num_workers,
+                                    use_gpu=train.ray.use_gpu, cpus_per_worker=train.ray.cpus_per_worker,
+                                    max_failures=train.ray.max_failures, runs_dir=train.runs_dir,
+                                    address=train.ray.address)
+        model = TrackLMM(cfg, with_clip=False)
+        trained = load_file(str(final_dir / "trainable.safetensors"))
+        params_by_name = dict(model.named_parameters())
+        with torch.no_grad():
+            for name, value in trained.items():
+                params_by_name[name].copy_(value)
+        history = _history(run.info.run_id)
+        summary = {"synthetic_world": tags["data_source"] == "synthetic", "stage": stage, "variant": tags["variant"],
+                   "final_loss": metrics.get("loss"), "steps": metrics.get("step"),
+                   "samples_per_s": metrics.get("samples_per_s"), "examples": len(examples)}
+        final_checkpoint = (out / CHECKPOINT).resolve()
+        with atomic_path(out) as staged:
+            staged.mkdir()
+            if stage == "base":
+                shutil.copytree(tokenizer_dir, staged / BASE_TOKENIZER)
+                tokenizer_dir = final_checkpoint.parent / BASE_TOKENIZER
+            # Parents and tokenizer relative to the checkpoint: the models folder can move.
+            save_checkpoint(model, staged / CHECKPOINT, phase=settings.phase, names=sorted(trained),
+                            extra={"parents": [os.path.relpath(p, final_checkpoint) for p in parents],
+                                   "tokenizer": os.path.relpath(tokenizer_dir, final_checkpoint),
+                                   "mlflow_run_id": run.info.run_id})
+            write_json(staged / "metrics.json", summary, indent=1)
+            with open(staged / "loss.csv", "w", newline="") as handle:
+                writer = csv.writer(handle)
+                writer.writerow(["step", "loss", "lr"])
+                writer.writerows(history)
+        shutil.rmtree(final_dir, ignore_errors=True)
+        mlflow.log_metrics({k: float(v) for k, v in summary.items() if isinstance(v, (int, float)) and not isinstance(v, bool)})
+        mlflow.log_artifacts(str(out / CHECKPOINT), artifact_path=CHECKPOINT)
+    return summary
+
+
+def _history(run_id: str) -> list[tuple[int, float, float]]:
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient()
+    loss = {m.step: m.value for m in client.get_metric_history(run_id, "loss")}
+    lr = {m.step: m.value for m in client.get_metric_history(run_id, "lr")}
+    return [(step, loss[step], lr.get(step, float("nan"))) for step in sorted(loss)]
+
+
+def _data(params: Params):
+    index = load_index(params.training.index)
+    return index, "synthetic" if index.synthetic else "nuscenes"
+
+
+def run_base(params: Params, crash_after_steps: int | None = None) -> dict:
+    train = params.training
+    settings = train.base
+    index, source = _data(params)
+    drivelm = ex.drivelm_examples(Path(train.drivelm_dir) / "train_llama.json")
+    cfg = model_config(params, "image")
+    if settings.source == "convert":
+        raise InputError("converting real LLaMA-2 + LLaMA-Adapter weights into a base checkpoint is not wired into "
+                         "the stage yet; use tracklmm.model.convert (tested) directly", field="training.base.source")
+    corpus = [e.question + " " + e.answer for e in drivelm]
+    corpus += [e.question + " " + e.answer for e in ex.annotation_examples(train.annotation)]
+    tokenizer_dir = Path(train.runs_dir) / "base-tokenizer"
+    tokenizer = train_bpe(corpus, settings.vocab_size, tokenizer_dir)
+    cfg = cfg.with_changes(**{"llm.vocab_size": len(tokenizer)})
+    return _run(params, "base", settings, cfg, drivelm, [], tokenizer_dir.resolve(), index.dataroot,
+                tags={"variant": "image", "data_source": source}, crash_after_steps=crash_after_steps)
+
+
+def _base_checkpoint(params: Params) -> tuple[Path, Path, int]:
+    base = Path(params.training.base.out_dir)
+    meta_path = base / CHECKPOINT / "config.json"
+    if not meta_path.is_file():
+        raise InputError("no base checkpoint (run the base stage first)", file=meta_path)
+    vocab = json.loads(meta_path.read_text())["model"]["llm"]["vocab_size"]
+    return (base / CHECKPOINT).resolve(), (base / BASE_TOKENIZER).resolve(), vocab
+
+
+def run_pretraining(params: Params) -> dict:
+    train = params.training
+    index, source = _data(params)
+    base, tokenizer, vocab = _base_checkpoint(params)
+    cfg = model_config(params, "tracks").with_changes(**{"llm.vocab_size": vocab})
+    examples = ex.annotation_examples(train.annotation)
+    return _run(params, "pretraining", train.pretraining, cfg, examples, [base], tokenizer, index.dataroot,
+                tags={"variant": "tracks", "data_source": source})
+
+
+def run_finetuning(params: Params, variant: str) -> dict:
+    train = params.training
+    if variant not in train.finetuning.variants:
+        raise InputError(f"variant {variant!r} is not in training.finetuning.variants", field="training.finetuning.variants")
+    index, source = _data(params)
+    base, tokenizer, vocab = _base_checkpoint(params)
+    model_variant = "tracks" if variant.startswith("tracks") else variant
+    cfg = model_config(params, model_variant).with_changes(**{"llm.vocab_size": vocab})
+    parents = [base]
+    if variant == "tracks":
+        parents.append((Path(train.pretraining.out_dir) / CHECKPOINT).resolve())
+    examples = ex.drivelm_examples(Path(train.drivelm_dir) / "train_llama.json")
+    if model_variant == "video":
+        examples = ex.with_video_frames(examples, index.open_nuscenes(), cfg.video_frames)
+    return _run(params, "finetuning", train.finetuning, cfg, examples, parents, tokenizer, index.dataroot,
+                tags={"variant": variant, "data_source": source, "pretrained": str(variant == "tracks").lower()})

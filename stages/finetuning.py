@@ -1,0 +1,13 @@
+"""DVC stage `finetuning@<variant>`: DriveLM fine-tuning of one variant (image, video, tracks, ...)."""
+
+from tracklmm.cli import stage_main
+from tracklmm.training.stages import run_finetuning
+
+
+def _arguments(parser):
+    parser.add_argument("--variant", required=True, help="image | video | tracks | tracks_nopretrain")
+
+
+if __name__ == "__main__":
+    raise SystemExit(stage_main("finetuning", lambda params, args: run_finetuning(params, args.variant),
+                                add_arguments=_arguments))
