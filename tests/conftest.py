@@ -62,7 +62,30 @@ def micro_params(tmp_path_factory):
         "tracking": {"index": str(root / "prepared" / "index.json"), "drivelm_dir": str(root / "drivelm"),
                      "annotation": str(root / "annotation" / "qa.json"), "out_dir": str(root / "tracking"),
                      "metrics": str(root / "metrics" / "tracking.json")},
+        "training": {"index": str(root / "prepared" / "index.json"), "drivelm_dir": str(root / "drivelm"),
+                     "annotation": str(root / "annotation" / "qa.json"), "windows": str(root / "tracking" / "windows.json"),
+                     "feature_cache": str(root / "clip_cache"), "runs_dir": str(root / "ray"), "max_examples": 96,
+                     "ray": {"num_workers": 2},
+                     "base": {"out_dir": str(root / "models" / "base"), "epochs": 1, "batch_size": 8,
+                              "checkpoint_every": 2, "vocab_size": 600, "max_length": 160},
+                     "pretraining": {"out_dir": str(root / "models" / "pretrained"), "epochs": 1, "batch_size": 8,
+                                     "checkpoint_every": 2, "max_length": 160},
+                     "finetuning": {"out_dir": str(root / "models" / "finetuned"), "epochs": 1, "batch_size": 8,
+                                    "checkpoint_every": 2, "max_length": 160}},
     }))
+
+
+@pytest.fixture(scope="session")
+def micro_pipeline(micro_params, micro_world):
+    """annotation, drivelm and tracking stages run on the micro world (their outputs in tmp)."""
+    from tracklmm.annotation.run import run_annotation
+    from tracklmm.data.qa_sets import run_drivelm
+    from tracklmm.tracking.run import run_tracking
+
+    annotation = run_annotation(micro_params, progress=False)
+    drivelm = run_drivelm(micro_params)
+    tracking = run_tracking(micro_params, progress=False)
+    return {"annotation": annotation, "drivelm": drivelm, "tracking": tracking}
 
 
 @pytest.fixture(scope="session")

@@ -9,8 +9,6 @@ import numpy as np
 import pytest
 
 from tracklmm.data.ctag import CTag
-from tracklmm.data.qa_sets import run_drivelm
-from tracklmm.annotation.run import run_annotation
 from tracklmm.errors import InputError
 from tracklmm.tracking.boxes import FrameBoxes, bev_iou, nms_bev
 from tracklmm.tracking.detections import load_results
@@ -129,11 +127,8 @@ def test_ctag_matching_prefers_the_image_over_3d(micro_nusc):
 
 
 @pytest.fixture(scope="module")
-def tracked(micro_params, micro_world):
-    run_annotation(micro_params, progress=False)
-    run_drivelm(micro_params)
-    summary = run_tracking(micro_params, progress=False)
-    return summary
+def tracked(micro_pipeline):
+    return micro_pipeline["tracking"]
 
 
 def test_amota_on_simulated_detections(tracked, micro_params):

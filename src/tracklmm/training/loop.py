@@ -3,8 +3,8 @@
 AdamW (betas 0.9 / 0.95, no weight decay on 1-D parameters), linear warm-up then half-cycle
 cosine per optimiser step (transformers' scheduler), effective lr = base_lr x global batch / 256
 as the reference does, gradient accumulation, bf16 autocast on GPU and fp32 on CPU, fixed seeds.
-Every ``checkpoint_every`` optimiser steps the trainable tensors, the optimiser, the scheduler
-and the RNG states are reported as a Ray Train checkpoint; a restarted worker resumes from the
+Every ``checkpoint_every`` optimiser steps the trainable tensors, the optimiser and the scheduler
+are reported as a Ray Train checkpoint (dropout is seeded per step, so no RNG state is needed); a restarted worker resumes from the
 latest one and skips the batches already done, so a resumed run ends where an uninterrupted run
 ends.
 """
@@ -56,7 +56,6 @@ def _save_state(directory: Path, model, optimizer, scheduler, step: int, epoch: 
     trainable = {n: p.detach().cpu().contiguous() for n, p in model.named_parameters() if p.requires_grad}
     save_file(trainable, str(directory / "trainable.safetensors"))
     torch.save({"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict()}, directory / "optimizer.pt")
-    save_file({"torch_rng": torch.get_rng_state()}, str(directory / "rng.safetensors"))
     (directory / "state.json").write_text(json.dumps({"step": step, "epoch": epoch, "batch_in_epoch": batch_in_epoch}))
 
 
@@ -68,7 +67,6 @@ def _load_state(directory: Path, model, optimizer, scheduler) -> dict:
     state = torch.load(directory / "optimizer.pt", map_location="cpu", weights_only=True)
     optimizer.load_state_dict(state["optimizer"])
     scheduler.load_state_dict(state["scheduler"])
-    torch.set_rng_state(load_file(str(directory / "rng.safetensors"))["torch_rng"])
     return json.loads((directory / "state.json").read_text())
 
 
@@ -132,6 +130,8 @@ def train_worker(config: dict) -> None:
         for batch_index, batch in enumerate(loader):
             if epoch == start_epoch and batch_index < skip:
                 continue
+            # Dropout draws from a stream fixed by (seed, rank, step): nothing to restore on resume.
+            torch.manual_seed(config["seed"] * 1_000_003 + rank * 10_007 + step)
             batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
             with autocast:
                 loss = wrapped(batch)["loss"] / accumulation

@@ -55,6 +55,7 @@ def _run(params: Params, stage: str, settings: TrainPhase, cfg, examples: list[e
     from tracklmm.runs.mlflow_runs import start_stage_run
 
     train = params.training
+    examples = examples[: train.max_examples] if train.max_examples else examples
     fill_feature_cache(params, cfg, dataroot, examples)
     config = {"seed": params.seed, "model": cfg.to_dict(), "parents": [str(p) for p in parents], "phase": settings.phase,
               "examples": [list(e.__dict__.values()) for e in examples], "tokenizer": str(tokenizer_dir),
@@ -62,7 +63,7 @@ def _run(params: Params, stage: str, settings: TrainPhase, cfg, examples: list[e
               "windows": str(Path(train.windows).resolve()), "max_length": settings.max_length, "mix_p": settings.mix_p,
               "batch_size": settings.batch_size, "grad_accum": settings.grad_accum, "epochs": settings.epochs,
               "warmup_epochs": settings.warmup_epochs, "base_lr": settings.base_lr, "weight_decay": settings.weight_decay,
-              "checkpoint_every": settings.checkpoint_every, "log_every": 10, "crash_after_steps": crash_after_steps}
+              "checkpoint_every": settings.checkpoint_every, "log_every": 1, "crash_after_steps": crash_after_steps}
     out = Path(settings.out_dir) / (tags["variant"] if stage == "finetuning" else "")
     with start_stage_run(params, stage, settings.model_dump() | {"model": cfg.to_dict()}, tags) as run:
         config.update(mlflow_run_id=run.info.run_id, mlflow_uri=os.environ["MLFLOW_TRACKING_URI"])
@@ -98,8 +99,40 @@ def _run(params: Params, stage: str, settings: TrainPhase, cfg, examples: list[e
                 writer.writerows(history)
         shutil.rmtree(final_dir, ignore_errors=True)
         mlflow.log_metrics({k: float(v) for k, v in summary.items() if isinstance(v, (int, float)) and not isinstance(v, bool)})
-        mlflow.log_artifacts(str(out / CHECKPOINT), artifact_path=CHECKPOINT)
+        version = register_bundle(params, out / CHECKPOINT, registered_name(stage, tags["variant"]))
+        summary["registered"] = {"name": registered_name(stage, tags["variant"]), "version": version}
+        write_json(out / "metrics.json", summary, indent=1)
     return summary
+
+
+def registered_name(stage: str, variant: str) -> str:
+    return {"base": "tracklmm-base", "pretraining": "tracklmm-pretrained"}.get(stage, f"tracklmm-{variant}")
+
+
+def register_bundle(params: Params, checkpoint: Path, name: str) -> str:
+    """Log a self-contained copy of the checkpoint (its lineage merged, the tokenizer beside it)
+    as the run's ``model`` artifact, register it as a new version of ``name``, alias it
+    ``candidate``. Returns the version."""
+    import tempfile
+
+    import mlflow
+    from mlflow.tracking import MlflowClient
+
+    from tracklmm.runs.registry import export_bundle
+
+    with tempfile.TemporaryDirectory() as tmp:
+        bundle = export_bundle(checkpoint, Path(tmp) / "model")
+        mlflow.log_artifacts(str(bundle), artifact_path="model")
+    run = mlflow.active_run()
+    client = MlflowClient()
+    try:
+        client.get_registered_model(name)
+    except mlflow.exceptions.MlflowException:
+        client.create_registered_model(name, description="tracklmm model bundles (safetensors + config + tokenizer)")
+    # The bundle is plain artifacts (no pickled flavour): the version points at them directly.
+    version = client.create_model_version(name, source=f"{run.info.artifact_uri}/model", run_id=run.info.run_id).version
+    client.set_registered_model_alias(name, "candidate", version)
+    return str(version)
 
 
 def _history(run_id: str) -> list[tuple[int, float, float]]:

@@ -1,0 +1,46 @@
+"""Model registry: self-contained model bundles, registered with aliases, loaded back by URI.
+
+A stage's checkpoint holds only the tensors its phase trained and points at its parents; a
+bundle merges the lineage into one safetensors file with the tokenizer beside it, so
+``models:/<name>@<alias>`` is enough to rebuild the model anywhere.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from tracklmm.model.checkpoint import load_model, read_checkpoint, save_checkpoint
+
+
+def export_bundle(checkpoint: str | Path, out: str | Path) -> Path:
+    checkpoint, out = Path(checkpoint), Path(out)
+    model = load_model(checkpoint)
+    from tracklmm.model.checkpoint import lineage
+
+    names = sorted({name for step in lineage(checkpoint) for name in read_checkpoint(step)[1]})
+    meta, _ = read_checkpoint(checkpoint)
+    save_checkpoint(model, out / "checkpoint", phase=meta.get("phase", ""), names=names,
+                    extra={"parents": [], "tokenizer": "../tokenizer", "lineage": [str(p) for p in lineage(checkpoint)]})
+    shutil.copytree((checkpoint / meta["tokenizer"]).resolve(), out / "tokenizer")
+    return out
+
+
+def download(uri: str) -> Path:
+    """A registered bundle (``models:/name@alias`` or ``models:/name/version``) on local disk."""
+    import mlflow
+
+    return Path(mlflow.artifacts.download_artifacts(uri))
+
+
+def load_registered(uri: str, *, with_clip: bool = False):
+    """(model, tokenizer) from a registered bundle."""
+    from tracklmm.model.tokenizer import load_tokenizer
+
+    root = download(uri)
+    return load_model(root / "checkpoint", with_clip=with_clip), load_tokenizer(root / "tokenizer")
+
+
+def bundle_config(root: Path) -> dict:
+    return json.loads((root / "checkpoint" / "config.json").read_text())

@@ -1,0 +1,107 @@
+"""Training on Ray Train (tiny preset, CPU, 2 workers): checkpoints, resume, phases, MLflow, registry."""
+
+from __future__ import annotations
+
+import json
+import random
+
+import mlflow
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from tracklmm.model.checkpoint import lineage, load_model, read_checkpoint
+from tracklmm.training.collate import uses_tracker
+from tracklmm.training.stages import run_base, run_finetuning, run_pretraining
+
+
+@pytest.fixture(scope="module")
+def ray_session():
+    import ray
+
+    yield
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def base_run(micro_params, micro_pipeline, ray_session):
+    return run_base(micro_params, crash_after_steps=4)
+
+
+def test_base_survives_a_worker_crash_and_reports(base_run, micro_params, capfd):
+    out = micro_params.training.base.out_dir
+    metrics = json.loads(open(f"{out}/metrics.json").read())
+    assert metrics["steps"] == 96 // (8 * 2) and metrics["synthetic_world"] is True
+    meta, tensors = read_checkpoint(f"{out}/checkpoint")
+    assert meta["phase"] == "all" and not any(n.startswith("visual.") for n in tensors)
+    rows = open(f"{out}/loss.csv").read().splitlines()
+    assert rows[0] == "step,loss,lr" and len(rows) > 3
+
+
+def test_resumed_run_ends_like_an_uninterrupted_one(base_run, micro_params, tmp_path):
+    """The fixture's run lost a worker after step 4 and resumed; this one runs straight through."""
+    straight = micro_params.model_copy(update={"training": micro_params.training.model_copy(update={
+        "base": micro_params.training.base.model_copy(update={"out_dir": str(tmp_path / "base")})})})
+    run_base(straight)
+    crashed = load_file(f"{micro_params.training.base.out_dir}/checkpoint/model.safetensors")
+    clean = load_file(f"{tmp_path}/base/checkpoint/model.safetensors")
+    assert crashed.keys() == clean.keys()
+    assert all(torch.equal(crashed[k], clean[k]) for k in clean)
+
+
+@pytest.fixture(scope="module")
+def pretrain_run(base_run, micro_params):
+    return run_pretraining(micro_params)
+
+
+def test_pretraining_trains_only_its_set(pretrain_run, micro_params):
+    pretrained = f"{micro_params.training.pretraining.out_dir}/checkpoint"
+    meta, tensors = read_checkpoint(pretrained)
+    assert meta["phase"] == "pretraining"
+    assert tensors and all(n.startswith(("object_encoder.", "ego_encoder.", "query_former.traj_proj",
+                                         "query_former.ego_proj")) for n in tensors)
+    assert [p.name for p in lineage(pretrained)] == ["checkpoint", "checkpoint"]
+    base = load_file(f"{micro_params.training.base.out_dir}/checkpoint/model.safetensors")
+    model = load_model(pretrained)
+    params = dict(model.named_parameters())
+    for name, value in base.items():  # everything the base trained is there, bit for bit
+        if name in params:
+            assert torch.equal(params[name], value), name
+
+
+def test_finetuning_and_registry(pretrain_run, micro_params):
+    summary = run_finetuning(micro_params, "tracks")
+    assert summary["registered"]["name"] == "tracklmm-tracks"
+    from tracklmm.runs.registry import load_registered
+
+    registered, tokenizer = load_registered("models:/tracklmm-tracks@candidate")
+    local = load_model(f"{micro_params.training.finetuning.out_dir}/tracks/checkpoint")
+    g = torch.Generator().manual_seed(0)
+    batch = {"clip_tokens": torch.randn(1, 6, 17, 64, generator=g), "objects": torch.randn(1, 6, 5, 5, generator=g),
+             "object_mask": torch.ones(1, 6, 5, dtype=torch.bool), "ego": torch.randn(1, 5, 5, generator=g),
+             "ego_mask": torch.ones(1, 5, dtype=torch.bool),
+             "input_ids": torch.tensor([tokenizer.encode("What is the moving status?")]),
+             "attention_mask": torch.ones(1, len(tokenizer.encode("What is the moving status?")), dtype=torch.long)}
+    with torch.no_grad():
+        assert torch.equal(registered(batch)["logits"], local(batch)["logits"])
+
+    runs = mlflow.search_runs(experiment_names=["tracklmm"], filter_string="tags.stage = 'finetuning'")
+    run = runs.iloc[0]
+    assert run["tags.variant"] == "tracks" and run["tags.data_source"] == "synthetic"
+    assert run["params.finetuning.mix_p"] == "0.25" and "metrics.final_loss" in run
+    client = mlflow.tracking.MlflowClient()
+    history = client.get_metric_history(run["run_id"], "loss")
+    assert len(history) >= 2
+    artifacts = {a.path for a in client.list_artifacts(run["run_id"], "model")}
+    assert {"model/checkpoint", "model/tokenizer"} <= artifacts
+
+
+def test_mixing_rate_matches_p():
+    ids = [f"qa{i}" for i in range(20000)]
+    for p in (0.0, 0.25, 0.5):
+        rate = sum(uses_tracker(0, 1, qa, p) for qa in ids) / len(ids)
+        assert abs(rate - p) < 0.015
+    assert [uses_tracker(3, 2, "x", 0.5) for _ in range(3)] == [uses_tracker(3, 2, "x", 0.5)] * 3
+    state = random.getstate()
+    uses_tracker(0, 0, "y", 0.5)
+    assert random.getstate() == state  # the draw leaves the global stream alone
