@@ -69,3 +69,96 @@ stages:
     metrics:
       - metrics/tracking.json:
           cache: false
+
+  base:
+    cmd: python stages/base.py --params params.yaml
+    deps:
+      - stages/base.py
+      - src/tracklmm/model
+      - src/tracklmm/training
+      - src/tracklmm/runs
+      - data/prepared
+      - data/drivelm
+      - data/annotation/pretrain_qa.json
+    params:
+      - seed
+      - mlflow
+      - training.model_preset
+      - training.model_overrides
+      - training.max_examples
+      - training.metrics_dir
+      - training.ray
+      - training.base
+    outs:
+      - models/base
+    metrics:
+      - metrics/training/base.json:
+          cache: false
+    plots:
+      - metrics/training/base_loss.csv:
+          x: step
+          y: loss
+          cache: false
+
+  pretraining:
+    cmd: python stages/pretraining.py --params params.yaml
+    deps:
+      - stages/pretraining.py
+      - src/tracklmm/model
+      - src/tracklmm/training
+      - src/tracklmm/runs
+      - models/base
+      - data/annotation/pretrain_qa.json
+      - data/tracking
+    params:
+      - seed
+      - mlflow
+      - training.model_preset
+      - training.model_overrides
+      - training.max_examples
+      - training.metrics_dir
+      - training.ray
+      - training.pretraining
+    outs:
+      - models/pretrained
+    metrics:
+      - metrics/training/pretraining.json:
+          cache: false
+    plots:
+      - metrics/training/pretraining_loss.csv:
+          x: step
+          y: loss
+          cache: false
+
+  finetuning:
+    matrix:
+      variant: [image, video, tracks, tracks_nopretrain]
+    cmd: python stages/finetuning.py --params params.yaml --variant ${item.variant}
+    deps:
+      - stages/finetuning.py
+      - src/tracklmm/model
+      - src/tracklmm/training
+      - src/tracklmm/runs
+      - models/base
+      - models/pretrained
+      - data/drivelm
+      - data/tracking
+    params:
+      - seed
+      - mlflow
+      - training.model_preset
+      - training.model_overrides
+      - training.max_examples
+      - training.metrics_dir
+      - training.ray
+      - training.finetuning
+    outs:
+      - models/finetuned/${item.variant}
+    metrics:
+      - metrics/training/finetuning-${item.variant}.json:
+          cache: false
+    plots:
+      - metrics/training/finetuning-${item.variant}_loss.csv:
+          x: step
+          y: loss
+          cache: false

@@ -99,9 +99,10 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
   windows: data/tracking/windows.json
   feature_cache: .cache/clip_features   # frozen CLIP tokens per image, shared by every stage
   runs_dir: runs/ray         # Ray Train storage (absolute at run time, inside the repo)
+  metrics_dir: metrics/training   # <run>.json (dvc metrics) and <run>_loss.csv (dvc plots)
   max_examples: null         # use only the first N examples of each stage (smoke runs)
   ray:
-    num_workers: 1
+    num_workers: 2
     use_gpu: false
     cpus_per_worker: 1
     max_failures: 2          # worker restarts from the last checkpoint before the run fails
@@ -109,11 +110,11 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
   base:
     source: train
     out_dir: models/base
-    vocab_size: 2048
+    vocab_size: 4096
     llm_path: null
     adapter_checkpoint: null
     phase: all
-    epochs: 6
+    epochs: 3
     warmup_epochs: 1
     base_lr: 0.02
     weight_decay: 0.02
@@ -125,7 +126,7 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
   pretraining:               # trajectory encoders on the annotation QAs, base frozen
     out_dir: models/pretrained
     phase: pretraining
-    epochs: 3
+    epochs: 2
     warmup_epochs: 1
     base_lr: 0.01
     weight_decay: 0.05
@@ -138,7 +139,7 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
     out_dir: models/finetuned
     variants: [image, video, tracks, tracks_nopretrain]
     phase: finetuning_qformer
-    epochs: 4
+    epochs: 2
     warmup_epochs: 1
     base_lr: 0.02
     weight_decay: 0.02

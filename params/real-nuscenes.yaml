@@ -98,6 +98,7 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
   windows: data/tracking/windows.json
   feature_cache: .cache/clip_features   # frozen CLIP tokens per image, shared by every stage
   runs_dir: runs/ray         # Ray Train storage (absolute at run time, inside the repo)
+  metrics_dir: metrics/training   # <run>.json (dvc metrics) and <run>_loss.csv (dvc plots)
   max_examples: null         # use only the first N examples of each stage (smoke runs)
   ray:
     num_workers: 2

@@ -65,6 +65,7 @@ def micro_params(tmp_path_factory):
         "training": {"index": str(root / "prepared" / "index.json"), "drivelm_dir": str(root / "drivelm"),
                      "annotation": str(root / "annotation" / "qa.json"), "windows": str(root / "tracking" / "windows.json"),
                      "feature_cache": str(root / "clip_cache"), "runs_dir": str(root / "ray"), "max_examples": 96,
+                     "metrics_dir": str(root / "metrics" / "training"),
                      "ray": {"num_workers": 2},
                      "base": {"out_dir": str(root / "models" / "base"), "epochs": 1, "batch_size": 8,
                               "checkpoint_every": 2, "vocab_size": 600, "max_length": 160},

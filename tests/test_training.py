@@ -30,11 +30,11 @@ def base_run(micro_params, micro_pipeline, ray_session):
 
 def test_base_survives_a_worker_crash_and_reports(base_run, micro_params, capfd):
     out = micro_params.training.base.out_dir
-    metrics = json.loads(open(f"{out}/metrics.json").read())
+    metrics = json.loads(open(f"{micro_params.training.metrics_dir}/base.json").read())
     assert metrics["steps"] == 96 // (8 * 2) and metrics["synthetic_world"] is True
     meta, tensors = read_checkpoint(f"{out}/checkpoint")
     assert meta["phase"] == "all" and not any(n.startswith("visual.") for n in tensors)
-    rows = open(f"{out}/loss.csv").read().splitlines()
+    rows = open(f"{micro_params.training.metrics_dir}/base_loss.csv").read().splitlines()
     assert rows[0] == "step,loss,lr" and len(rows) > 3
 
 

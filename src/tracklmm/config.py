@@ -207,6 +207,7 @@ class Training(Section):
     windows: str
     feature_cache: str
     runs_dir: str
+    metrics_dir: str = Field(..., description="per-run metrics JSON and loss CSV (dvc metrics / plots)")
     max_examples: int | None = Field(..., ge=1, description="use only the first N examples (smoke runs, tests)")
     ray: RaySettings
     base: BaseStage

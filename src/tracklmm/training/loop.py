@@ -31,6 +31,34 @@ from tracklmm.training.collate import Collator
 from tracklmm.training.examples import Example
 
 
+class LengthGroupedBatches:
+    """Batches of similar length (less padding), in a seeded order: within windows of
+    ``batch_size * group`` shard indices, sort by text length, cut into batches, shuffle them."""
+
+    def __init__(self, sampler: DistributedSampler, lengths: list[int], batch_size: int, seed: int, group: int = 50):
+        self.sampler, self.lengths, self.batch_size, self.seed, self.group = sampler, lengths, batch_size, seed, group
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+        self.sampler.set_epoch(epoch)
+
+    def __iter__(self):
+        import random
+
+        indices = list(self.sampler)
+        window = self.batch_size * self.group
+        batches = []
+        for start in range(0, len(indices), window):
+            chunk = sorted(indices[start:start + window], key=lambda i: self.lengths[i])
+            batches.extend(chunk[i:i + self.batch_size] for i in range(0, len(chunk), self.batch_size))
+        random.Random(f"{self.seed}:{self.epoch}").shuffle(batches)
+        return iter(batches)
+
+    def __len__(self) -> int:
+        return math.ceil(len(self.sampler) / self.batch_size)
+
+
 def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
     decay, no_decay = [], []
     for param in model.parameters():
@@ -95,7 +123,9 @@ def train_worker(config: dict) -> None:
     collate = Collator(tokenizer, features, windows, max_length=config["max_length"], mix_p=config["mix_p"],
                        seed=config["seed"], with_tracks=cfg.variant == "tracks")
     sampler = DistributedSampler(examples, num_replicas=world, rank=rank, shuffle=True, seed=config["seed"])
-    loader = DataLoader(examples, batch_size=config["batch_size"], sampler=sampler, collate_fn=collate)
+    batches = LengthGroupedBatches(sampler, [len(e.question) + len(e.answer) for e in examples], config["batch_size"],
+                                   config["seed"])
+    loader = DataLoader(examples, batch_sampler=batches, collate_fn=collate)
 
     device = ray.train.torch.get_device()
     model.to(device)
@@ -124,7 +154,7 @@ def train_worker(config: dict) -> None:
     log = config.get("log_every", 10)
     seen, started = 0, time.perf_counter()
     for epoch in range(start_epoch, config["epochs"]):
-        sampler.set_epoch(epoch)
+        batches.set_epoch(epoch)
         collate.epoch = epoch
         wrapped.train()
         for batch_index, batch in enumerate(loader):

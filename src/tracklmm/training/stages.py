@@ -2,7 +2,8 @@
 
 Outputs per stage (``out_dir``): ``checkpoint/`` (trainable tensors as safetensors + config,
 with its parents: base <- pretrained <- finetuned) and ``tokenizer/`` (base only; later stages
-read the base's), ``metrics.json`` (dvc metrics) and ``loss.csv`` (dvc plots). Every run is an
+read the base's); under ``metrics_dir``: ``<run>.json`` (dvc metrics) and ``<run>_loss.csv``
+(dvc plots). Every run is an
 MLflow run (params, tags, per-step loss and lr, the checkpoint as artifact) and its model is
 registered as a new version with the alias ``candidate``.
 """
@@ -92,16 +93,18 @@ def _run(params: Params, stage: str, settings: TrainPhase, cfg, examples: list[e
                             extra={"parents": [os.path.relpath(p, final_checkpoint) for p in parents],
                                    "tokenizer": os.path.relpath(tokenizer_dir, final_checkpoint),
                                    "mlflow_run_id": run.info.run_id})
-            write_json(staged / "metrics.json", summary, indent=1)
-            with open(staged / "loss.csv", "w", newline="") as handle:
-                writer = csv.writer(handle)
-                writer.writerow(["step", "loss", "lr"])
-                writer.writerows(history)
         shutil.rmtree(final_dir, ignore_errors=True)
         mlflow.log_metrics({k: float(v) for k, v in summary.items() if isinstance(v, (int, float)) and not isinstance(v, bool)})
         version = register_bundle(params, out / CHECKPOINT, registered_name(stage, tags["variant"]))
         summary["registered"] = {"name": registered_name(stage, tags["variant"]), "version": version}
-        write_json(out / "metrics.json", summary, indent=1)
+        run_label = stage if stage != "finetuning" else f"finetuning-{tags['variant']}"
+        metrics_dir = Path(train.metrics_dir)
+        write_json(metrics_dir / f"{run_label}.json", summary, indent=1)
+        with atomic_path(metrics_dir / f"{run_label}_loss.csv") as staged_csv:
+            with open(staged_csv, "w", newline="") as handle:
+                writer = csv.writer(handle)
+                writer.writerow(["step", "loss", "lr"])
+                writer.writerows(history)
     return summary
 
 
