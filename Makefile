@@ -19,7 +19,7 @@ export HF_HOME := $(CURDIR)/.cache/huggingface
 export TORCH_HOME := $(CURDIR)/.cache/torch
 export PATH := $(BIN):$(PATH)
 
-.PHONY: install repro test clean-venv
+.PHONY: install repro test mlflow-ui mlflow-ui-stop clean-venv
 
 $(STAMP): requirements.lock pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -34,6 +34,17 @@ repro: install
 
 test: install
 	$(BIN)/python -m pytest -rs
+
+# The MLflow UI on 127.0.0.1 only, in its own process group (stop it with `make mlflow-ui-stop`).
+mlflow-ui: install
+	mkdir -p mlruns
+	setsid $(BIN)/mlflow ui --host 127.0.0.1 --port $${MLFLOW_PORT:-5000} \
+		--backend-store-uri sqlite:///$(CURDIR)/mlruns/mlflow.db \
+		--default-artifact-root $(CURDIR)/mlruns/artifacts > mlruns/ui.log 2>&1 & echo $$! > mlruns/ui.pid
+	@echo "MLflow UI: http://127.0.0.1:$${MLFLOW_PORT:-5000} (log: mlruns/ui.log)"
+
+mlflow-ui-stop:
+	-kill -- -$$(cat mlruns/ui.pid) && rm -f mlruns/ui.pid
 
 clean-venv:
 	rm -rf $(VENV)

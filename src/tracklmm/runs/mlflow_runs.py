@@ -29,17 +29,42 @@ def git_commit() -> str:
         return "unknown"
 
 
+def artifact_root(tracking_uri: str) -> str | None:
+    """Artifacts beside a sqlite store, absolute: MLflow's default ("./mlruns" under the current
+    directory) would scatter them into the temporary copies `dvc exp run --queue` works in."""
+    if tracking_uri.startswith("sqlite:///"):
+        return (Path(tracking_uri.removeprefix("sqlite:///")).parent / "artifacts").resolve().as_uri()
+    return None
+
+
+def use_experiment(name: str) -> None:
+    """Point MLflow at the configured store and experiment, creating it with our artifact root."""
+    import mlflow
+
+    uri = os.environ["MLFLOW_TRACKING_URI"]
+    mlflow.set_tracking_uri(uri)
+    with warnings.catch_warnings():  # MLflow's own store setup trips a SQLAlchemy deprecation notice
+        warnings.simplefilter("ignore", DeprecationWarning)
+        if mlflow.get_experiment_by_name(name) is None:
+            mlflow.create_experiment(name, artifact_location=artifact_root(uri))
+        mlflow.set_experiment(name)
+
+
+def params_hash(stage_params: dict) -> str:
+    import hashlib
+    import json
+
+    return hashlib.sha256(json.dumps(stage_params, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
 def log_stage_run(stage: str, *, experiment: str, params: dict, metrics: dict[str, float], tags: dict[str, str],
                   artifacts: list[Path] = ()) -> str:
     """Log a finished stage as one run; returns its run id."""
     import mlflow
 
-    mlflow.set_tracking_uri(os.environ["MLFLOW_TRACKING_URI"])
-    with warnings.catch_warnings():  # MLflow's own store setup trips a SQLAlchemy deprecation notice
-        warnings.simplefilter("ignore", DeprecationWarning)
-        mlflow.set_experiment(experiment)
+    use_experiment(experiment)
     with mlflow.start_run(run_name=stage) as run:
-        mlflow.set_tags({"stage": stage, "git_commit": git_commit(), **tags})
+        mlflow.set_tags({"stage": stage, "git_commit": git_commit(), "params_hash": params_hash(params), **tags})
         mlflow.log_params({k: str(v)[:500] for k, v in flatten(stage, params).items()})
         mlflow.log_metrics({k: float(v) for k, v in metrics.items()})
         for path in artifacts:
@@ -52,13 +77,11 @@ def start_stage_run(params, stage: str, stage_params: dict, tags: dict[str, str]
     """An active MLflow run for a training stage; fails fast if the store cannot be opened."""
     import mlflow
 
-    mlflow.set_tracking_uri(os.environ["MLFLOW_TRACKING_URI"])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        mlflow.set_experiment(params.mlflow.experiment)
+    use_experiment(params.mlflow.experiment)
     name = f"{stage}-{tags.get('variant', '')}".rstrip("-")
     with mlflow.start_run(run_name=name) as run:
-        mlflow.set_tags({"stage": stage, "git_commit": git_commit(), "seed": str(params.seed), **tags,
+        mlflow.set_tags({"stage": stage, "git_commit": git_commit(), "seed": str(params.seed),
+                         "params_hash": params_hash(stage_params), **tags,
                          **({"dvc_experiment": os.environ["DVC_EXP_NAME"]} if os.environ.get("DVC_EXP_NAME") else {})})
         mlflow.log_params({k: str(v)[:500] for k, v in flatten(stage, stage_params).items()})
         yield run

@@ -173,7 +173,7 @@ def train_worker(config: dict) -> None:
             scheduler.step()
             optimizer.zero_grad(set_to_none=True)
             step += 1
-            metrics = {"loss": float(loss) * accumulation, "lr": scheduler.get_last_lr()[0], "epoch": epoch, "step": step,
+            metrics = {"loss": float(loss.detach()) * accumulation, "lr": scheduler.get_last_lr()[0], "epoch": epoch, "step": step,
                        "samples_per_s": seen * world / max(time.perf_counter() - started, 1e-9)}
             final = epoch == config["epochs"] - 1 and batch_index + 1 == len(loader)
             if step % config["checkpoint_every"] == 0 or final:

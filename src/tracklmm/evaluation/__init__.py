@@ -1,0 +1,1 @@
+"""The DriveLM challenge metric (reference-exact, plus a labelled fixed mode) and its judges."""

@@ -1,0 +1,50 @@
+"""python -m tracklmm.evaluation --predictions P.json --questions Q.json --out M.json [...]"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from tracklmm import env
+from tracklmm.errors import InputError
+from tracklmm.evaluation.files import load_predictions, load_questions
+from tracklmm.evaluation.judges import EmbeddingJudge, NoJudge, OpenAIJudge
+from tracklmm.evaluation.metric import evaluate
+from tracklmm.io import write_json
+
+
+def main(argv=None) -> int:
+    env.configure()
+    parser = argparse.ArgumentParser(prog="python -m tracklmm.evaluation", description="DriveLM challenge metric")
+    parser.add_argument("--predictions", required=True)
+    parser.add_argument("--questions", required=True)
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--judge", choices=["none", "embedding", "openai"], default="none")
+    parser.add_argument("--preset", choices=["nuscenes", "carla"], default="nuscenes")
+    parser.add_argument("--mode", choices=["reference", "fixed"], default="reference")
+    parser.add_argument("--judge-url", default="https://api.openai.com/v1")
+    parser.add_argument("--judge-model", default="gpt-3.5-turbo")
+    parser.add_argument("--judge-key-env", default="OPENAI_API_KEY")
+    parser.add_argument("--judge-cache", default=".cache/judge.sqlite")
+    parser.add_argument("--debug", action="store_true")
+    args = parser.parse_args(argv)
+    try:
+        questions = load_questions(args.questions)
+        predictions = load_predictions(args.predictions, questions)
+        judge = {"none": NoJudge, "embedding": EmbeddingJudge}.get(args.judge)
+        judge = judge() if judge else OpenAIJudge(base_url=args.judge_url, model=args.judge_model,
+                                                  api_key_env=args.judge_key_env, cache=args.judge_cache)
+        result = evaluate(questions, predictions, judge=judge, mode=args.mode, preset=args.preset)
+        write_json(args.out, result, indent=1)
+    except InputError as err:
+        if args.debug:
+            raise
+        print(f"evaluation: error: {err.render()}", file=sys.stderr)
+        return 2
+    print(f"final {result['final']['score']:.4f} ({result['final']['preset']}, judge {result['judge']['backend']}"
+          f"{', partial' if result['final']['partial'] else ''})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

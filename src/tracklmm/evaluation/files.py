@@ -1,0 +1,45 @@
+"""Prediction and question files, checked: every id answered once, answers strings, tags present."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from tracklmm.data.drivelm import load_drivelm
+from tracklmm.data.drivelm_format import frame_questions
+from tracklmm.errors import InputError
+from tracklmm.io import read_json
+
+
+def load_questions(path: str | Path) -> dict:
+    data = load_drivelm(path)
+    for scene, entry in data.items():
+        for frame, content in entry["key_frames"].items():
+            for i, qa in enumerate(frame_questions(content)):
+                if not isinstance(qa.get("tag"), list) or not qa["tag"]:
+                    raise InputError("question without 'tag': not a test-format file (run the drivelm stage)",
+                                     file=path, field=f"{scene}_{frame}_{i}.tag")
+    return data
+
+
+def load_predictions(path: str | Path, questions: dict) -> dict[str, str]:
+    raw = read_json(path, what="predictions file")
+    if isinstance(raw, dict) and isinstance(raw.get("results"), list):
+        raw = raw["results"]  # a submission file wraps the list
+    if not isinstance(raw, list):
+        raise InputError("expected a list of {id, question, answer}", file=path, field="(top level)")
+    answers: dict[str, str] = {}
+    for n, item in enumerate(raw):
+        if not isinstance(item, dict) or "id" not in item:
+            raise InputError("entry without 'id'", file=path, field=f"[{n}]")
+        qa_id = item["id"]
+        if qa_id in answers:
+            raise InputError("duplicate id", file=path, field=f"{qa_id}")
+        if not isinstance(item.get("answer"), str):
+            raise InputError("answer must be a string", file=path, field=f"{qa_id}.answer")
+        answers[qa_id] = item["answer"]
+    for scene, entry in questions.items():
+        for frame, content in entry["key_frames"].items():
+            for i, _ in enumerate(frame_questions(content)):
+                if f"{scene}_{frame}_{i}" not in answers:
+                    raise InputError("no prediction for this question", file=path, field=f"{scene}_{frame}_{i}")
+    return answers
