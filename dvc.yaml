@@ -162,3 +162,26 @@ stages:
           x: step
           y: loss
           cache: false
+
+  evaluation:
+    matrix:
+      variant: [image, video, tracks, tracks_nopretrain]
+    cmd: python stages/evaluation.py --params params.yaml --variant ${item.variant}
+    deps:
+      - stages/evaluation.py
+      - src/tracklmm/evaluation
+      - models/finetuned/${item.variant}
+      - data/drivelm
+      - data/tracking
+    params:
+      - seed
+      - mlflow
+      - evaluation
+      - training.feature_cache
+      - training.windows
+      - training.finetuning.max_length
+    outs:
+      - data/evaluation/${item.variant}
+    metrics:
+      - metrics/evaluation/${item.variant}.json:
+          cache: false

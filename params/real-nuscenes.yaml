@@ -147,3 +147,21 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
     max_length: 256
     mix_p: 0.25              # the paper's best GT / tracker mix
     checkpoint_every: 200
+
+evaluation:                  # generate answers for the test-format questions, score with the DriveLM metric
+  questions_dir: data/drivelm
+  split: val
+  models_dir: models/finetuned
+  out_dir: data/evaluation   # <variant>/predictions.json, submission.json
+  metrics_dir: metrics/evaluation
+  judge: openai
+  judge_url: https://api.openai.com/v1   # any OpenAI-compatible endpoint
+  judge_model: gpt-3.5-turbo
+  judge_key_env: OPENAI_API_KEY          # the key is read from this environment variable only
+  judge_temperature: 0.0     # the reference used 0.6; 0 for reproducible scores
+  judge_cache: .cache/judge.sqlite
+  mode: reference
+  preset: nuscenes
+  batch_size: 8
+  max_new_tokens: 128
+  track_source: tracker      # the paper evaluates with tracker tracks

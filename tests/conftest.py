@@ -129,3 +129,17 @@ def micro_nusc(micro_world, micro_index):
     from tracklmm.data.nuscenes_db import open_nuscenes
 
     return open_nuscenes(micro_world / micro_index["dataroot"], micro_index["version"])
+
+
+@pytest.fixture(scope="session")
+def micro_trained(micro_params, micro_pipeline):
+    """base (with one worker crash on the way), pretraining and the tracks fine-tuning on Ray Train."""
+    import ray
+
+    from tracklmm.training.stages import run_base, run_finetuning, run_pretraining
+
+    base = run_base(micro_params, crash_after_steps=4)
+    pretrained = run_pretraining(micro_params)
+    tracks = run_finetuning(micro_params, "tracks")
+    yield {"base": base, "pretraining": pretrained, "tracks": tracks}
+    ray.shutdown()

@@ -12,20 +12,12 @@ from safetensors.torch import load_file
 
 from tracklmm.model.checkpoint import lineage, load_model, read_checkpoint
 from tracklmm.training.collate import uses_tracker
-from tracklmm.training.stages import run_base, run_finetuning, run_pretraining
+from tracklmm.training.stages import run_base
 
 
 @pytest.fixture(scope="module")
-def ray_session():
-    import ray
-
-    yield
-    ray.shutdown()
-
-
-@pytest.fixture(scope="module")
-def base_run(micro_params, micro_pipeline, ray_session):
-    return run_base(micro_params, crash_after_steps=4)
+def base_run(micro_trained):
+    return micro_trained["base"]
 
 
 def test_base_survives_a_worker_crash_and_reports(base_run, micro_params, capfd):
@@ -50,8 +42,8 @@ def test_resumed_run_ends_like_an_uninterrupted_one(base_run, micro_params, tmp_
 
 
 @pytest.fixture(scope="module")
-def pretrain_run(base_run, micro_params):
-    return run_pretraining(micro_params)
+def pretrain_run(micro_trained):
+    return micro_trained["pretraining"]
 
 
 def test_pretraining_trains_only_its_set(pretrain_run, micro_params):
@@ -69,8 +61,8 @@ def test_pretraining_trains_only_its_set(pretrain_run, micro_params):
             assert torch.equal(params[name], value), name
 
 
-def test_finetuning_and_registry(pretrain_run, micro_params):
-    summary = run_finetuning(micro_params, "tracks")
+def test_finetuning_and_registry(micro_trained, micro_params):
+    summary = micro_trained["tracks"]
     assert summary["registered"]["name"] == "tracklmm-tracks"
     from tracklmm.runs.registry import load_registered
 

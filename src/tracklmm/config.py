@@ -215,6 +215,25 @@ class Training(Section):
     finetuning: FinetuneStage
 
 
+class Evaluation(Section):
+    questions_dir: str = Field(..., description="the drivelm stage's output: <split>_questions.json / _llama.json")
+    split: Literal["val", "test"]
+    models_dir: str = Field(..., description="fine-tuned variants: <models_dir>/<variant>/checkpoint")
+    out_dir: str
+    metrics_dir: str
+    judge: Literal["none", "embedding", "openai"]
+    judge_url: str
+    judge_model: str
+    judge_key_env: str = Field(..., description="name of the environment variable holding the key (never the key)")
+    judge_temperature: float = Field(..., ge=0, le=2)
+    judge_cache: str
+    mode: Literal["reference", "fixed"]
+    preset: Literal["nuscenes", "carla"]
+    batch_size: int = Field(..., ge=1)
+    max_new_tokens: int = Field(..., ge=1)
+    track_source: Literal["tracker", "gt"]
+
+
 class MLflowSettings(Section):
     experiment: str = Field(..., min_length=1)
     enabled: bool
@@ -228,6 +247,7 @@ class Params(Section):
     drivelm: DriveLMSets
     tracking: Tracking
     training: Training
+    evaluation: Evaluation
 
 
 def _key_path(loc: tuple) -> str:

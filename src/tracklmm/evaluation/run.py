@@ -1,0 +1,110 @@
+"""The evaluation stage: answers for one fine-tuned variant, the DriveLM metric, MLflow, champion.
+
+Writes ``<out_dir>/<variant>/predictions.json`` (DriveLM prediction format) and
+``<metrics_dir>/<variant>.json`` (dvc metrics; labelled synthetic / stand-in judge where so), logs
+the scores to the variant's fine-tuning MLflow run, and moves the registered model's ``champion``
+alias to this version when its final score beats the current champion's.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from tracklmm.config import Params
+from tracklmm.data.index import load_index
+from tracklmm.errors import InputError
+from tracklmm.evaluation.files import load_questions
+from tracklmm.evaluation.inference import cached_features, generate_answers, load_bundle_tokenizer
+from tracklmm.evaluation.judges import EmbeddingJudge, NoJudge, OpenAIJudge
+from tracklmm.evaluation.metric import evaluate
+from tracklmm.io import write_json
+from tracklmm.model.checkpoint import load_model
+from tracklmm.training import examples as ex
+
+MOTION_STEMS = ("moving status", "behavior of the ego", "observed status", "future state", "moving direction",
+                "target action")
+
+
+def question_kind(question: str) -> str:
+    lowered = question.lower()
+    return "motion" if any(stem in lowered for stem in MOTION_STEMS) else "other"
+
+
+def make_judge(cfg):
+    if cfg.judge == "none":
+        return NoJudge()
+    if cfg.judge == "embedding":
+        return EmbeddingJudge()
+    return OpenAIJudge(base_url=cfg.judge_url, model=cfg.judge_model, api_key_env=cfg.judge_key_env,
+                       cache=cfg.judge_cache, temperature=cfg.judge_temperature)
+
+
+def run_evaluation(params: Params, variant: str) -> dict:
+    cfg = params.evaluation
+    index = load_index(params.training.index)
+    checkpoint = Path(cfg.models_dir) / variant / "checkpoint"
+    if not (checkpoint / "config.json").is_file():
+        raise InputError("no fine-tuned checkpoint for this variant (run finetuning first)", file=checkpoint)
+    questions = load_questions(Path(cfg.questions_dir) / f"{cfg.split}_questions.json")
+    examples = ex.drivelm_examples(Path(cfg.questions_dir) / f"{cfg.split}_llama.json")
+    model = load_model(checkpoint)
+    tokenizer = load_bundle_tokenizer(checkpoint)
+    if model.cfg.variant == "video":
+        examples = ex.with_video_frames(examples, index.open_nuscenes(), model.cfg.video_frames)
+    from tracklmm.model.clip_encoder import build_visual
+    from tracklmm.tracking.keyobjects import TrackWindows
+
+    features = cached_features(params.training.feature_cache, index.dataroot, model.cfg.clip, examples,
+                               visual=build_visual(model.cfg.clip))
+    windows = TrackWindows.load(params.training.windows) if model.cfg.variant == "tracks" else None
+    answers, timing = generate_answers(model, tokenizer, examples, features=features, windows=windows,
+                                       batch_size=cfg.batch_size, max_new_tokens=cfg.max_new_tokens,
+                                       max_length=params.training.finetuning.max_length, track_source=cfg.track_source)
+    predictions = [{"id": e.qa_id, "question": e.question.removeprefix("<image>\n"), "answer": a}
+                   for e, a in zip(examples, answers)]
+    judge = make_judge(cfg)
+    result = evaluate(questions, {p["id"]: p["answer"] for p in predictions}, judge=judge, mode=cfg.mode,
+                      preset=cfg.preset, kind_of=question_kind)
+    result.update(variant=variant, split=cfg.split, synthetic_world=index.synthetic, runtime=timing,
+                  label=f"{'synthetic world' if index.synthetic else 'nuScenes'}, {judge.backend} judge"
+                        f"{' (stand-in)' if judge.stand_in else ''}")
+    write_json(Path(cfg.out_dir) / variant / "predictions.json", predictions, indent=1)
+    write_json(Path(cfg.metrics_dir) / f"{variant}.json", result, indent=1)
+    if params.mlflow.enabled:
+        _log(params, checkpoint, variant, result)
+    return result
+
+
+def _log(params: Params, checkpoint: Path, variant: str, result: dict) -> None:
+    import mlflow
+    from mlflow.tracking import MlflowClient
+
+    from tracklmm.runs.mlflow_runs import use_experiment
+    from tracklmm.training.stages import registered_name
+
+    use_experiment(params.mlflow.experiment)
+    meta = json.loads((checkpoint / "config.json").read_text())
+    run_id = meta.get("mlflow_run_id")
+    client = MlflowClient()
+    final = result["final"]["score"]
+    metrics = {"eval_final": final, "eval_accuracy": result["accuracy"], "eval_judge": result["judge"]["score"],
+               "eval_match": result["match"]["score"], "eval_motion_accuracy": result.get("accuracy_by_kind", {}).get("motion")}
+    if run_id:
+        for key, value in metrics.items():
+            if value is not None:
+                client.log_metric(run_id, key, float(value))
+        client.set_tag(run_id, "eval_judge", result["judge"]["backend"] + (" (stand-in)" if result["judge"]["stand_in"] else ""))
+    name = registered_name("finetuning", variant)
+    versions = [v for v in client.search_model_versions(f"name='{name}'") if v.run_id == run_id]
+    if not versions:
+        return
+    version = max(versions, key=lambda v: int(v.version))
+    client.set_model_version_tag(name, version.version, "final_score", str(final))
+    try:
+        champion = client.get_model_version_by_alias(name, "champion")
+        best = float(champion.tags.get("final_score", "-inf"))
+    except mlflow.exceptions.MlflowException:
+        best = float("-inf")
+    if final > best:
+        client.set_registered_model_alias(name, "champion", version.version)
