@@ -36,8 +36,13 @@ def scene_samples(nusc, scene_token: str) -> list[str]:
     return tokens
 
 
-def run_tracker(nusc, scenes: list[str], detections: dict[str, FrameBoxes], config: TrackerConfig) -> dict[str, FrameBoxes]:
+def run_tracker(nusc, scenes: list[str], detections: dict[str, FrameBoxes], config: TrackerConfig,
+                timing: dict | None = None) -> dict[str, FrameBoxes]:
+    """Track every scene; ``timing`` (if given) receives the tracker's own seconds and frames."""
+    import time
+
     tracks = {}
+    spent, frames_done = 0.0, 0
     for scene in scenes:
         samples = scene_samples(nusc, scene)
         frames = []
@@ -45,9 +50,15 @@ def run_tracker(nusc, scenes: list[str], detections: dict[str, FrameBoxes], conf
             boxes = detections[token]
             boxes = boxes.subset(np.isin(boxes.name.astype(str), TRACKING_CLASSES))
             frames.append((nusc.get("sample", token)["timestamp"] / 1e6, boxes))
-        for token, result in zip(samples, track_scene(frames, config)):
+        start = time.perf_counter()
+        results = track_scene(frames, config)
+        spent += time.perf_counter() - start
+        frames_done += len(frames)
+        for token, result in zip(samples, results):
             result.track_id = np.array([f"{scene[:8]}-{tid}" for tid in result.track_id], dtype=object)
             tracks[token] = result
+    if timing is not None:
+        timing.update(tracker_s=spent, frames=frames_done)
     return tracks
 
 
@@ -146,8 +157,9 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
         else:
             detections = load_results(cfg.detections, samples, tracking=False)
         tracker = cfg.tracker
+        timing: dict = {}
         tracks = run_tracker(nusc, scenes, detections,
-                             TrackerConfig(dict(tracker.gates), tracker.max_age, tracker.matching, tracker.motion))
+                             TrackerConfig(dict(tracker.gates), tracker.max_age, tracker.matching, tracker.motion), timing)
         source = f"{cfg.detections} detections, {tracker.matching} {tracker.motion} tracker"
     outputs["tracks.json"] = results_file(tracks, tracking=True)
 
@@ -167,6 +179,8 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
         metrics = evaluate_tracks(index, staged / "tracks.json", split_name, staged / "eval")
     summary = {"synthetic_world": index.synthetic, "source": source, "eval_split": split_name, **metrics,
                "key_objects": window_stats}
+    if not cfg.external_tracks:
+        summary["tracker_ms_per_frame"] = 1000 * timing["tracker_s"] / max(timing["frames"], 1)
     write_json(cfg.metrics, summary, indent=1)
     if params.mlflow.enabled:
         from tracklmm.runs.mlflow_runs import log_stage_run
