@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -176,7 +177,8 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
         staged.mkdir()
         for name, content in outputs.items():
             write_json(staged / name, content)
-        metrics = evaluate_tracks(index, staged / "tracks.json", split_name, staged / "eval")
+        with tempfile.TemporaryDirectory() as scratch:  # the devkit's own output carries timestamps: not an out
+            metrics = evaluate_tracks(index, staged / "tracks.json", split_name, Path(scratch))
     summary = {"synthetic_world": index.synthetic, "source": source, "eval_split": split_name, **metrics,
                "key_objects": window_stats}
     if not cfg.external_tracks:
