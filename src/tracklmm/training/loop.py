@@ -98,15 +98,53 @@ def _load_state(directory: Path, model, optimizer, scheduler) -> dict:
     return json.loads((directory / "state.json").read_text())
 
 
-def train_worker(config: dict) -> None:
-    """One worker's training; ``config`` is plain data so Ray can ship it."""
-    import ray.train
+class PlainSession:
+    """Stands in for ray.train outside Ray (benchmarks of the bare loop): one worker, no checkpoints."""
+
+    class _Context:
+        @staticmethod
+        def get_world_rank() -> int:
+            return 0
+
+        @staticmethod
+        def get_world_size() -> int:
+            return 1
+
+    class torch:  # noqa: N801  (mirrors ray.train.torch)
+        @staticmethod
+        def get_device():
+            return __import__("torch").device("cpu")
+
+    class Checkpoint:
+        @staticmethod
+        def from_directory(directory):
+            return None
+
+    def __init__(self):
+        self.reports: list[dict] = []
+
+    def get_context(self):
+        return self._Context()
+
+    def get_checkpoint(self):
+        return None
+
+    def report(self, metrics, checkpoint=None):
+        self.reports.append(dict(metrics))
+
+
+def train_worker(config: dict, session=None) -> None:
+    """One worker's training; ``config`` is plain data so Ray can ship it. ``session`` replaces
+    ray.train (PlainSession for the bare loop)."""
     from transformers import get_cosine_schedule_with_warmup
 
     from tracklmm import env
 
     env.configure()
-    context = ray.train.get_context()
+    if session is None:
+        import ray.train as session
+    ray_train = session
+    context = ray_train.get_context()
     rank, world = context.get_world_rank(), context.get_world_size()
     torch.manual_seed(config["seed"])
     cfg = ModelConfig.from_dict(config["model"])
@@ -127,11 +165,11 @@ def train_worker(config: dict) -> None:
                                    config["seed"])
     loader = DataLoader(examples, batch_sampler=batches, collate_fn=collate)
 
-    device = ray.train.torch.get_device()
+    device = ray_train.torch.get_device()
     model.to(device)
     wrapped = model
     if world > 1:
-        wrapped = ray.train.torch.prepare_model(model, move_to_device=False,
+        wrapped = ray_train.torch.prepare_model(model, move_to_device=False,
                                                 parallel_strategy_kwargs={"find_unused_parameters": True})
     accumulation = config["grad_accum"]
     global_batch = config["batch_size"] * world * accumulation
@@ -142,7 +180,7 @@ def train_worker(config: dict) -> None:
     scheduler = get_cosine_schedule_with_warmup(optimizer, round(steps_per_epoch * config["warmup_epochs"]), total)
 
     step, start_epoch, skip = 0, 0, 0
-    checkpoint = ray.train.get_checkpoint()
+    checkpoint = ray_train.get_checkpoint()
     if checkpoint:
         with checkpoint.as_directory() as directory:
             state = _load_state(Path(directory), model, optimizer, scheduler)
@@ -182,8 +220,8 @@ def train_worker(config: dict) -> None:
                     if rank == 0:
                         next_epoch, next_batch = (epoch, batch_index + 1) if batch_index + 1 < len(loader) else (epoch + 1, 0)
                         _save_state(Path(directory), model, optimizer, scheduler, step, next_epoch, next_batch)
-                        saved = ray.train.Checkpoint.from_directory(directory)
-                    ray.train.report(metrics, checkpoint=saved)
+                        saved = ray_train.Checkpoint.from_directory(directory)
+                    ray_train.report(metrics, checkpoint=saved)
             if rank == 0 and config.get("mlflow_run_id") and (step % log == 0 or final):
                 _log_step(config, metrics, step)
             if config.get("crash_after_steps") and checkpoint is None and step >= config["crash_after_steps"]:

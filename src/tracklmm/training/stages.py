@@ -49,6 +49,19 @@ def fill_feature_cache(params: Params, cfg, dataroot: Path, examples: list[ex.Ex
     cache.tokens([dataroot / p for p in paths])
 
 
+def train_config(params: Params, settings: TrainPhase, cfg, examples: list[ex.Example], parents: list[Path],
+                 tokenizer_dir: Path, dataroot: Path) -> dict:
+    """Everything a worker needs, as plain data (Ray ships it; its digest names the run)."""
+    train = params.training
+    return {"seed": params.seed, "model": cfg.to_dict(), "parents": [str(p) for p in parents], "phase": settings.phase,
+            "examples": [list(e.__dict__.values()) for e in examples], "tokenizer": str(tokenizer_dir),
+            "feature_cache": str(Path(train.feature_cache).resolve()), "dataroot": str(Path(dataroot).resolve()),
+            "windows": str(Path(train.windows).resolve()), "max_length": settings.max_length, "mix_p": settings.mix_p,
+            "batch_size": settings.batch_size, "grad_accum": settings.grad_accum, "epochs": settings.epochs,
+            "warmup_epochs": settings.warmup_epochs, "base_lr": settings.base_lr, "weight_decay": settings.weight_decay,
+            "checkpoint_every": settings.checkpoint_every, "log_every": 1}
+
+
 def _run(params: Params, stage: str, settings: TrainPhase, cfg, examples: list[ex.Example], parents: list[Path],
          tokenizer_dir: Path, dataroot: Path, *, tags: dict, crash_after_steps: int | None = None) -> dict:
     import mlflow
@@ -58,13 +71,8 @@ def _run(params: Params, stage: str, settings: TrainPhase, cfg, examples: list[e
     train = params.training
     examples = examples[: train.max_examples] if train.max_examples else examples
     fill_feature_cache(params, cfg, dataroot, examples)
-    config = {"seed": params.seed, "model": cfg.to_dict(), "parents": [str(p) for p in parents], "phase": settings.phase,
-              "examples": [list(e.__dict__.values()) for e in examples], "tokenizer": str(tokenizer_dir),
-              "feature_cache": str(Path(train.feature_cache).resolve()), "dataroot": str(dataroot.resolve()),
-              "windows": str(Path(train.windows).resolve()), "max_length": settings.max_length, "mix_p": settings.mix_p,
-              "batch_size": settings.batch_size, "grad_accum": settings.grad_accum, "epochs": settings.epochs,
-              "warmup_epochs": settings.warmup_epochs, "base_lr": settings.base_lr, "weight_decay": settings.weight_decay,
-              "checkpoint_every": settings.checkpoint_every, "log_every": 1, "crash_after_steps": crash_after_steps}
+    config = train_config(params, settings, cfg, examples, parents, tokenizer_dir, dataroot)
+    config["crash_after_steps"] = crash_after_steps
     out = Path(settings.out_dir) / (tags["variant"] if stage == "finetuning" else "")
     with start_stage_run(params, stage, settings.model_dump() | {"model": cfg.to_dict()}, tags) as run:
         config.update(mlflow_run_id=run.info.run_id, mlflow_uri=os.environ["MLFLOW_TRACKING_URI"])
