@@ -185,3 +185,20 @@ stages:
     metrics:
       - metrics/evaluation/${item.variant}.json:
           cache: false
+
+  report:
+    cmd: python stages/report.py --params params.yaml
+    deps:
+      - stages/report.py
+      - src/tracklmm/report
+      - metrics/evaluation
+    params:
+      - report
+    outs:
+      - reports/results.md:
+          cache: false
+      - reports/results.png:
+          cache: false
+    metrics:
+      - metrics/report.json:
+          cache: false

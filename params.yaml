@@ -166,3 +166,10 @@ evaluation:                  # generate answers for the test-format questions, s
   batch_size: 32
   max_new_tokens: 48
   track_source: tracker      # the paper evaluates with tracker tracks
+
+report:                      # one table across variants (the paper's Table 1 on our data)
+  metrics_dir: metrics/evaluation
+  variants: [image, video, tracks, tracks_nopretrain]
+  markdown: reports/results.md
+  plot: reports/results.png
+  summary: metrics/report.json

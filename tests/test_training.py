@@ -97,3 +97,23 @@ def test_mixing_rate_matches_p():
     state = random.getstate()
     uses_tracker(0, 0, "y", 0.5)
     assert random.getstate() == state  # the draw leaves the global stream alone
+
+
+def test_bare_loop_without_ray(micro_trained, micro_params):
+    """The same loop runs outside Ray (benchmarks compare the two)."""
+    from pathlib import Path
+
+    from tracklmm.data.index import load_index
+    from tracklmm.training import examples as ex
+    from tracklmm.training.loop import PlainSession, train_worker
+    from tracklmm.training.stages import _base_checkpoint, model_config, train_config
+
+    base, tokenizer, vocab = _base_checkpoint(micro_params)
+    cfg = model_config(micro_params, "image").with_changes(**{"llm.vocab_size": vocab})
+    examples = ex.drivelm_examples(Path(micro_params.training.drivelm_dir) / "train_llama.json")[:32]
+    index = load_index(micro_params.training.index)
+    config = train_config(micro_params, micro_params.training.finetuning, cfg, examples, [base], tokenizer, index.dataroot)
+    session = PlainSession()
+    train_worker(config, session)
+    assert session.reports and session.reports[-1]["step"] == 32 // 8
+    assert all(0 < r["loss"] < 20 for r in session.reports)

@@ -234,6 +234,14 @@ class Evaluation(Section):
     track_source: Literal["tracker", "gt"]
 
 
+class Report(Section):
+    metrics_dir: str
+    variants: list[Literal["image", "video", "tracks", "tracks_nopretrain"]] = Field(..., min_length=1)
+    markdown: str
+    plot: str
+    summary: str
+
+
 class MLflowSettings(Section):
     experiment: str = Field(..., min_length=1)
     enabled: bool
@@ -248,6 +256,7 @@ class Params(Section):
     tracking: Tracking
     training: Training
     evaluation: Evaluation
+    report: Report
 
 
 def _key_path(loc: tuple) -> str:

@@ -1,0 +1,1 @@
+"""The comparison table across variants: our version of the paper's Table 1."""

@@ -1,0 +1,30 @@
+"""The comparison table: rows per variant, labels carried through, stand-in judge said."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from tracklmm.errors import InputError
+from tracklmm.report.table import write_report
+
+
+def _metrics(final, motion, stand_in=True):
+    language = {"Bleu_1": 0.5, "Bleu_2": 0.4, "Bleu_3": 0.3, "Bleu_4": 0.2, "ROUGE_L": 0.5, "CIDEr": 0.1}
+    return {"accuracy": 0.5, "accuracy_by_kind": {"motion": motion}, "judge": {"score": 60.0, "stand_in": stand_in},
+            "language": language, "match": {"score": 30.0}, "final": {"score": final, "partial": False},
+            "label": "synthetic world, embedding judge (stand-in)", "split": "test"}
+
+
+def test_report_table_and_plot(tmp_path):
+    (tmp_path / "m").mkdir()
+    (tmp_path / "m" / "image.json").write_text(json.dumps(_metrics(0.41, 0.30)))
+    (tmp_path / "m" / "tracks.json").write_text(json.dumps(_metrics(0.52, 0.70)))
+    summary = write_report(tmp_path / "m", ["image", "tracks"], tmp_path / "r.md", tmp_path / "r.png", tmp_path / "s.json")
+    text = (tmp_path / "r.md").read_text()
+    assert text.startswith("# Results (synthetic world, embedding judge (stand-in); test split)")
+    assert "| DriveLM (image) |" in text and "| Ours (tracks) |" in text and "not ChatGPT" in text
+    assert summary["tracks"]["Motion acc."] == 0.70 and (tmp_path / "r.png").read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(InputError, match="no evaluation metrics"):
+        write_report(tmp_path / "m", ["video"], tmp_path / "x.md", tmp_path / "x.png", tmp_path / "x.json")
