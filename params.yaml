@@ -166,6 +166,13 @@ evaluation:                  # generate answers for the test-format questions, s
   batch_size: 32
   max_new_tokens: 48
   track_source: tracker      # the paper evaluates with tracker tracks
+  submission:                # the challenge's wrapper of predictions.json -> <out_dir>/<variant>/submission.json
+    method: tracklmm
+    team: ""
+    authors: []
+    email: ""
+    institution: ""
+    country: ""
 
 report:                      # one table across variants (the paper's Table 1 on our data)
   metrics_dir: metrics/evaluation

@@ -165,6 +165,13 @@ evaluation:                  # generate answers for the test-format questions, s
   batch_size: 8
   max_new_tokens: 128
   track_source: tracker      # the paper evaluates with tracker tracks
+  submission:                # the challenge's wrapper of predictions.json -> <out_dir>/<variant>/submission.json
+    method: tracklmm
+    team: ""
+    authors: []
+    email: ""
+    institution: ""
+    country: ""
 
 report:                      # one table across variants (the paper's Table 1 on our data)
   metrics_dir: metrics/evaluation

@@ -19,6 +19,9 @@ def test_evaluation_stage(micro_trained, micro_params, tmp_path):
     llama = json.loads(open(f"{micro_params.drivelm.out_dir}/test_llama.json").read())
     assert [p["id"] for p in predictions] == [r["id"] for r in llama]
     assert all(isinstance(p["answer"], str) for p in predictions)
+    submission = json.loads((tmp_path / "eval" / "tracks" / "submission.json").read_text())
+    assert submission["results"] == predictions and submission["method"] == "tracklmm-tracks"
+    assert set(submission) == {"method", "team", "authors", "email", "institution", "country", "results"}
     on_disk = json.loads((tmp_path / "metrics" / "tracks.json").read_text())
     assert on_disk["final"]["score"] == result["final"]["score"] and 0.0 <= result["final"]["score"] <= 1.0
     assert on_disk["label"] == "synthetic world, embedding judge (stand-in)" and on_disk["synthetic_world"] is True

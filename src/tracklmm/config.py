@@ -215,6 +215,17 @@ class Training(Section):
     finetuning: FinetuneStage
 
 
+class Submission(Section):
+    """The challenge's wrapper fields (challenge/prepare_submission.py)."""
+
+    method: str
+    team: str
+    authors: list[str]
+    email: str
+    institution: str
+    country: str
+
+
 class Evaluation(Section):
     questions_dir: str = Field(..., description="the drivelm stage's output: <split>_questions.json / _llama.json")
     split: Literal["val", "test"]
@@ -232,6 +243,7 @@ class Evaluation(Section):
     batch_size: int = Field(..., ge=1)
     max_new_tokens: int = Field(..., ge=1)
     track_source: Literal["tracker", "gt"]
+    submission: Submission
 
 
 class Report(Section):

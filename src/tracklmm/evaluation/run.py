@@ -1,6 +1,7 @@
 """The evaluation stage: answers for one fine-tuned variant, the DriveLM metric, MLflow, champion.
 
-Writes ``<out_dir>/<variant>/predictions.json`` (DriveLM prediction format) and
+Writes ``<out_dir>/<variant>/predictions.json`` (DriveLM prediction format), ``submission.json``
+(the challenge's wrapper around it) and
 ``<metrics_dir>/<variant>.json`` (dvc metrics; labelled synthetic / stand-in judge where so), logs
 the scores to the variant's fine-tuning MLflow run, and moves the registered model's ``champion``
 alias to this version when its final score beats the current champion's.
@@ -70,6 +71,9 @@ def run_evaluation(params: Params, variant: str) -> dict:
                   label=f"{'synthetic world' if index.synthetic else 'nuScenes'}, {judge.backend} judge"
                         f"{' (stand-in)' if judge.stand_in else ''}")
     write_json(Path(cfg.out_dir) / variant / "predictions.json", predictions, indent=1)
+    wrapper = cfg.submission.model_dump()
+    write_json(Path(cfg.out_dir) / variant / "submission.json",
+               {**wrapper, "method": f"{wrapper['method']}-{variant}", "results": predictions}, indent=1)
     write_json(Path(cfg.metrics_dir) / f"{variant}.json", result, indent=1)
     if params.mlflow.enabled:
         _log(params, checkpoint, variant, result)
