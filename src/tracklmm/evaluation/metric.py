@@ -33,8 +33,8 @@ def _pairs(text: str, *, trim: bool, where: str) -> np.ndarray:
     numbers = [float(x) for x in NUMBER.findall(text)]
     if len(numbers) % 2:
         if not trim:
-            raise InputError(f"odd count of coordinates in the ground truth (the reference crashes here); "
-                             f"use mode 'fixed'", field=where)
+            raise InputError("odd count of coordinates in the ground truth (the reference crashes here); "
+                             "use mode 'fixed'", field=where)
         numbers = numbers[:-1]
     return np.array(numbers, dtype=float).reshape(-1, 2)
 
@@ -92,8 +92,7 @@ def route(questions: dict, predictions: dict[str, str], *, mode: str, kind_of=No
         for frame, content in entry["key_frames"].items():
             graph = None
             for i, qa in enumerate(frame_questions(content)):
-                qa_id = f"{scene}_{frame}_{i}"
-                where = f"{qa_id}"
+                qa_id = where = f"{scene}_{frame}_{i}"
                 if "tag" not in qa:
                     raise InputError("a test-format question needs its 'tag'", field=f"{scene}.key_frames.{frame}.QA[{i}]")
                 answer, gt, tag = predictions[qa_id], qa["A"], qa["tag"]

@@ -39,7 +39,6 @@ def init_ray(address: str | None, num_cpus: int | None) -> None:
 def fit(stage: str, config: dict, *, num_workers: int, use_gpu: bool, cpus_per_worker: float, max_failures: int,
         runs_dir: str, address: str | None = None) -> tuple[Path, dict, str]:
     """Train; returns (directory of the final Ray checkpoint, its last metrics, the run path)."""
-    import ray.train
     from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
     from ray.train.torch import TorchTrainer
 

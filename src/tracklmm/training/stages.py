@@ -26,7 +26,7 @@ from tracklmm.io import atomic_path, write_json
 from tracklmm.model.checkpoint import save_checkpoint
 from tracklmm.model.config import load_preset
 from tracklmm.model.lmm import TrackLMM
-from tracklmm.model.tokenizer import load_tokenizer, train_bpe
+from tracklmm.model.tokenizer import train_bpe
 from tracklmm.training import examples as ex
 from tracklmm.training.launcher import fit
 
