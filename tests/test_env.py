@@ -18,7 +18,8 @@ def test_configure_sets_offline_quiet_and_local_caches():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=clean, check=True).stdout.strip()
     offline, dvc, ray, mlflow, hf_home, ray_tmp, tracking, backend = out.split("|")
     assert (offline, dvc, ray, mlflow, backend) == ("1", "1", "0", "true", "Agg")
-    assert hf_home.startswith(str(REPO)) and ray_tmp.startswith(str(REPO))
+    assert hf_home.startswith(str(REPO))
+    assert len(ray_tmp) < 48 and "tracklmm-ray-" in ray_tmp  # unix socket paths under it stay < 107 bytes
     assert tracking == f"sqlite:///{REPO / 'mlruns' / 'mlflow.db'}"
 
 

@@ -26,13 +26,20 @@ OFFLINE_AND_QUIET = {
 
 
 def cache_dirs(root: Path = REPO_ROOT) -> dict[str, str]:
-    """Caches that libraries would otherwise put under ~ (never ~/ray_results, never ~/.cache)."""
+    """Caches that libraries would otherwise put under ~ (never ~/.cache); Ray's results go to
+    the repo's runs/ (training.runs_dir), never ~/ray_results."""
+    import hashlib
+    import tempfile
+
     cache = root / ".cache"
+    # Ray's session dir holds unix sockets, whose paths may not exceed 107 bytes: keep it short,
+    # one per checkout.
+    ray_tmp = Path(tempfile.gettempdir()) / f"tracklmm-ray-{hashlib.sha1(str(root).encode()).hexdigest()[:8]}"
     return {
         "HF_HOME": str(cache / "huggingface"),
         "TORCH_HOME": str(cache / "torch"),
         "MPLCONFIGDIR": str(cache / "matplotlib"),
-        "RAY_TMPDIR": str(cache / "ray"),
+        "RAY_TMPDIR": str(ray_tmp),
     }
 
 
