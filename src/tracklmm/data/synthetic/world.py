@@ -235,10 +235,10 @@ class WorldWriter:
             for j in range(1, cfg.sweeps_per_sample + 1):
                 t_sweep = float(sim.key_times[k - 1]) + j * KEYFRAME_DT / (cfg.sweeps_per_sample + 1)
                 self._lidar(scene, k, j, t_sweep, key_frame=False)
-        counts = self._lidar(scene, k, 0, t, key_frame=True)
         present = sim.present(k)
         pose = sim.ego_pose(t)
         centers, sizes, yaws, states = sim.boxes(present, t)
+        counts = self._lidar(scene, k, 0, t, key_frame=True, boxes=(centers, sizes, yaws))
         projections, images = self.renderer.render(pose, centers, sizes, yaws,
                                                    [COLOURS[sim.plans[i].colour] for i in present], cfg.write_images)
         image_files = {}
@@ -306,14 +306,15 @@ class WorldWriter:
             "height": self.cfg.image_height if is_camera else 0, "width": self.cfg.image_width if is_camera else 0,
             "filename": filename, "prev": "", "next": ""})
 
-    def _lidar(self, scene: _Scene, k: int, sweep: int, t: float, key_frame: bool) -> np.ndarray:
+    def _lidar(self, scene: _Scene, k: int, sweep: int, t: float, key_frame: bool, boxes=None) -> np.ndarray:
         """One LIDAR_TOP record (key frame or sweep of sample k) and its points; returns the
-        points per object present at key frame k, the key frame's num_lidar_pts."""
+        points per object present at key frame k, the key frame's num_lidar_pts. ``boxes``: the
+        key frame's (centres, sizes, yaws) when the caller has them already."""
         ts = scene.timestamp(t)
         filename = f"{'samples' if key_frame else 'sweeps'}/{LIDAR}/{scene.logfile}__{LIDAR}__{ts}.pcd.bin"
         pose = scene.sim.ego_pose(t)
         self._sample_data(scene, k, LIDAR, sweep, ts, pose, filename, key_frame)
-        centers, sizes, yaws, _ = scene.sim.boxes(scene.sim.present(k), t)
+        centers, sizes, yaws = boxes if boxes is not None else scene.sim.boxes(scene.sim.present(k), t)[:3]
         sensor = Pose(pose.rotation @ LIDAR_ROTATION.rotation_matrix, pose.apply(np.array(LIDAR_TRANSLATION)[None])[0])
         points, counts = lidar_points(sensor, centers, sizes, yaws, scene.rng)
         if self.cfg.write_lidar:
