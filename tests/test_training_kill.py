@@ -35,7 +35,17 @@ def test_kill_9_then_rerun_resumes(micro_params, micro_pipeline, tmp_path):
     first = subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                              start_new_session=True)
     deadline = time.time() + 240
-    while time.time() < deadline and not list(runs.glob("base-image-*/checkpoint_*")):
+    def registered_checkpoint() -> bool:
+        """Ray Train resumes from what its manager snapshot lists, not from any checkpoint dir on disk."""
+        for snapshot in runs.glob("base-image-*/checkpoint_manager_snapshot.json"):
+            try:
+                if "checkpoint_" in snapshot.read_text():
+                    return True
+            except OSError:
+                pass
+        return False
+
+    while time.time() < deadline and not registered_checkpoint():
         assert first.poll() is None, "the stage ended before it wrote a checkpoint"
         time.sleep(0.05)
     os.killpg(first.pid, signal.SIGKILL)
