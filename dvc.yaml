@@ -62,7 +62,8 @@ stages:
       - data/annotation/pretrain_qa.json
     params:
       - seed
-      - mlflow
+      - mlflow.experiment
+      - mlflow.enabled
       - tracking
     outs:
       - data/tracking
@@ -77,12 +78,17 @@ stages:
       - src/tracklmm/model
       - src/tracklmm/training
       - src/tracklmm/runs
+      - src/tracklmm/tracking/keyobjects.py
+      - src/tracklmm/ask.py
+      - src/tracklmm/serving
       - data/prepared
       - data/drivelm
       - data/annotation/pretrain_qa.json
+      - data/tracking
     params:
       - seed
-      - mlflow
+      - mlflow.experiment
+      - mlflow.enabled
       - training.model_preset
       - training.model_overrides
       - training.max_examples
@@ -107,14 +113,19 @@ stages:
       - src/tracklmm/model
       - src/tracklmm/training
       - src/tracklmm/runs
+      - src/tracklmm/tracking/keyobjects.py
+      - src/tracklmm/ask.py
+      - src/tracklmm/serving
       - models/base
       - data/annotation/pretrain_qa.json
       - data/tracking
     params:
       - seed
-      - mlflow
+      - mlflow.experiment
+      - mlflow.enabled
       - training.model_preset
       - training.model_overrides
+      - training.track_overrides
       - training.max_examples
       - training.metrics_dir
       - training.ray
@@ -139,6 +150,9 @@ stages:
       - src/tracklmm/model
       - src/tracklmm/training
       - src/tracklmm/runs
+      - src/tracklmm/tracking/keyobjects.py
+      - src/tracklmm/ask.py
+      - src/tracklmm/serving
       - models/base
       - models/pretrained
       - data/drivelm
@@ -148,6 +162,7 @@ stages:
       - mlflow
       - training.model_preset
       - training.model_overrides
+      - training.track_overrides
       - training.max_examples
       - training.metrics_dir
       - training.ray
@@ -170,6 +185,11 @@ stages:
     deps:
       - stages/evaluation.py
       - src/tracklmm/evaluation
+      - src/tracklmm/model
+      - src/tracklmm/training/collate.py
+      - src/tracklmm/training/examples.py
+      - src/tracklmm/tracking/keyobjects.py
+      - src/tracklmm/runs
       - models/finetuned/${item.variant}
       - data/drivelm
       - data/tracking

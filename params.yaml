@@ -7,13 +7,14 @@ seed: 0
 mlflow:                      # tracking URI: src/tracklmm/env.py (absolute sqlite under mlruns/)
   experiment: tracklmm
   enabled: true
+  ablation: default          # tag on every training run; set per experiment: dvc exp run -S mlflow.ablation=...
 
 prepare:
   source: synthetic          # synthetic | nuscenes
   out_dir: data/prepared     # index.json (+ the synthetic world) goes here
   synthetic:
     version: v1.0-synthetic
-    scenes: {train: 10, val: 3, test: 3}
+    scenes: {train: 10, val: 3, test: 3, base: 8}   # base: scenes only the tiny base LMM sees
     samples_per_scene: 20    # key frames at 2 Hz (10 s scenes)
     sweeps_per_sample: 1     # LIDAR_TOP sweeps between key frames
     objects_per_scene: {min: 8, max: 14}
@@ -36,7 +37,7 @@ annotation:                  # pretraining QAs (paper Algorithm 1); rules: src/t
   index: data/prepared/index.json
   out: data/annotation/pretrain_qa.json
   stats: metrics/annotation_stats.json
-  splits: [train]
+  splits: [train, base]      # base: the base LMM learns the pretraining QAs' language there
   window: 5                  # current key frame + 4 previous (2 s at 2 Hz)
   min_track_frames: 3        # fewer observed frames: no kinematics questions for that track
   max_objects: 6             # key objects per sample, nearest to the ego first
@@ -55,6 +56,8 @@ drivelm:                     # fine-tuning set (train) and test-format sets (val
   out_dir: data/drivelm
   stats: metrics/drivelm_stats.json
   mode: fixed                # or reference: the challenge scripts' behaviour, defects included
+  train_set: test_format     # fine-tuning QAs: test_format (what the test asks, MCQs as MCQs) or all
+  train_mcq_copies: 8        # MCQ copies (letter answers) of each train moving-status / behaviour QA
 
 tracking:                    # detections -> tracks -> AMOTA -> per-question key-object windows
   index: data/prepared/index.json
@@ -92,7 +95,8 @@ tracking:                    # detections -> tracks -> AMOTA -> per-question key
 
 training:                    # base -> pretraining -> finetuning, each inside Ray Train (src/tracklmm/training/)
   model_preset: tiny            # src/tracklmm/model/presets/<name>.json
-  model_overrides: {}        # 'part.field': value, e.g. {query_former.fusion: tokens, share_encoders: true}
+  model_overrides: {}        # 'part.field': value on the preset, every model, e.g. {llm.adapter_len: 8}
+  track_overrides: {}        # the same for the tracks model only, e.g. {query_former.fusion: tokens, share_encoders: true}
   index: data/prepared/index.json
   drivelm_dir: data/drivelm
   annotation: data/annotation/pretrain_qa.json
@@ -108,8 +112,9 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
     max_failures: 2          # worker restarts from the last checkpoint before the run fails
     address: null            # null: local Ray; "auto" inside `ray job submit`
   base:
-    source: train
+    source: base               # base: the base split's QAs (held out from fine-tuning); train; convert
     out_dir: models/base
+    inputs: tracks             # what the base learns to read: tracks (a throwaway encoder; images here carry little) or image
     vocab_size: 4096
     llm_path: null
     adapter_checkpoint: null

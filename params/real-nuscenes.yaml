@@ -6,13 +6,14 @@ seed: 0
 mlflow:                      # tracking URI: src/tracklmm/env.py (absolute sqlite under mlruns/)
   experiment: tracklmm
   enabled: true
+  ablation: default          # tag on every training run; set per experiment: dvc exp run -S mlflow.ablation=...
 
 prepare:
   source: nuscenes
   out_dir: data/prepared
   synthetic:                 # unused with source: nuscenes; kept so one schema fits both
     version: v1.0-synthetic
-    scenes: {train: 10, val: 3, test: 3}
+    scenes: {train: 10, val: 3, test: 3, base: 8}   # base: scenes only the tiny base LMM sees
     samples_per_scene: 20
     sweeps_per_sample: 1
     objects_per_scene: {min: 8, max: 14}
@@ -54,6 +55,8 @@ drivelm:                     # fine-tuning set (train) and test-format sets (val
   out_dir: data/drivelm
   stats: metrics/drivelm_stats.json
   mode: fixed                # or reference: the challenge scripts' behaviour, defects included
+  train_set: all            # fine-tuning QAs: all (every train QA) or test_format
+  train_mcq_copies: 0        # the challenge training set as it is (a 7B LLaMA reads MCQs untrained)
 
 tracking:                    # detections -> tracks -> AMOTA -> per-question key-object windows
   index: data/prepared/index.json
@@ -91,7 +94,8 @@ tracking:                    # detections -> tracks -> AMOTA -> per-question key
 
 training:                    # base -> pretraining -> finetuning, each inside Ray Train (src/tracklmm/training/)
   model_preset: paper            # src/tracklmm/model/presets/<name>.json
-  model_overrides: {}        # 'part.field': value, e.g. {query_former.fusion: tokens, share_encoders: true}
+  model_overrides: {}        # 'part.field': value on the preset, every model, e.g. {llm.adapter_len: 8}
+  track_overrides: {}        # the same for the tracks model only, e.g. {query_former.fusion: tokens, share_encoders: true}
   index: data/prepared/index.json
   drivelm_dir: data/drivelm
   annotation: data/annotation/pretrain_qa.json
@@ -109,6 +113,7 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
   base:
     source: convert
     out_dir: models/base
+    inputs: image              # unused with source: convert
     vocab_size: 2048
     llm_path: /data/llama-2-7b-hf
     adapter_checkpoint: /data/llama_adapter/BIAS-7B.pth

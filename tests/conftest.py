@@ -22,7 +22,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 MICRO_WORLD = {
     # Six scenes, one of each ego scenario (seed 0 cycles them in order), short but with a full window.
-    "scenes": {"train": 3, "val": 2, "test": 1},
+    "scenes": {"train": 3, "val": 2, "test": 1, "base": 1},
     "samples_per_scene": 12,
     "objects_per_scene": {"min": 8, "max": 12},
 }
@@ -108,7 +108,7 @@ def micro_simulations(micro_params, micro_world) -> dict:
 
     seed, world = micro_params.seed, micro_params.prepare.synthetic
     sims = {}
-    for index in range(world.scenes.train + world.scenes.val + world.scenes.test):
+    for index in range(world.scenes.train + world.scenes.val + world.scenes.test + world.scenes.base):
         rng = np.random.default_rng([seed, index])
         sims[token(seed, "scene", index)] = SceneSimulation.run(index, world, seed, rng)
     return sims

@@ -13,7 +13,7 @@ import yaml
 
 from conftest import REPO, write_params
 
-SMALL = {"scenes": {"train": 2, "val": 1, "test": 1}, "samples_per_scene": 7, "image_width": 480,
+SMALL = {"scenes": {"train": 2, "val": 1, "test": 1, "base": 1}, "samples_per_scene": 7, "image_width": 480,
          "image_height": 270, "objects_per_scene": {"min": 4, "max": 6}}
 
 
@@ -29,6 +29,7 @@ def clone(tmp_path_factory):
             shutil.copy2(REPO / name, root / name)
     write_params(root / "params.yaml", {"prepare": {"synthetic": SMALL}})
     env = {"PATH": f"{Path(sys.executable).parent}:/usr/bin:/bin", "HOME": str(tmp), "DVC_NO_ANALYTICS": "1",
+           "MLFLOW_TRACKING_URI": f"sqlite:///{root}/mlruns/mlflow.db",
            "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@t"}
 
     def run(*cmd):
@@ -53,7 +54,7 @@ def test_repro_runs_reruns_only_what_changed(clone):
     assert json.loads((root / "metrics" / "tracking.json").read_text())["amota"] > 0.5
     assert (root / "data" / "drivelm" / "val_questions.json").is_file()
     index = json.loads((root / "data" / "prepared" / "index.json").read_text())
-    assert index["counts"]["scenes"] == 4
+    assert index["counts"]["scenes"] == 5
     assert json.loads((root / "metrics" / "annotation_stats.json").read_text())["samples"] > 0
 
     second = run("dvc", "repro", "tracking")
@@ -66,3 +67,65 @@ def test_repro_runs_reruns_only_what_changed(clone):
     assert third.returncode == 0 and _ran(third.stdout) == {"annotation", "tracking"}, third.stdout
     status = run("dvc", "status", "tracking")
     assert "up to date" in status.stdout.lower(), status.stdout
+
+
+TINY_TRAINING = {"epochs": 1, "batch_size": 8, "checkpoint_every": 100, "max_length": 160}
+VARIANTS = ("image", "video", "tracks", "tracks_nopretrain")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_whole_pipeline_end_to_end(clone):
+    """`dvc repro` of every stage on the small world: report, outputs, MLflow runs and champions,
+    then a clean `dvc status`, and an evaluation knob reruns only the evaluations and the report."""
+    root, run = clone
+    params = yaml.safe_load((root / "params.yaml").read_text())
+    training = params["training"]
+    training.update(max_examples=24, runs_dir=str(root / "runs" / "ray"))
+    training["ray"]["num_workers"] = 1
+    training["base"].update(TINY_TRAINING, vocab_size=500)
+    training["pretraining"].update(TINY_TRAINING)
+    training["finetuning"].update(TINY_TRAINING)
+    params["evaluation"]["max_new_tokens"] = 8
+    (root / "params.yaml").write_text(yaml.safe_dump(params))
+
+    result = run("dvc", "repro")
+    assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
+    expected = {"base", "pretraining", "report"} | {f"{s}@{v}" for s in ("finetuning", "evaluation") for v in VARIANTS}
+    assert expected <= _ran(result.stdout)
+    report = (root / "reports" / "results.md").read_text()
+    assert "synthetic world" in report and "stand-in" in report
+    assert all(f"| {name} |" in report for name in ("DriveLM (image)", "DriveLM + video", "Ours (tracks)"))
+    assert (root / "reports" / "results.png").stat().st_size > 1000
+    for variant in VARIANTS:
+        assert (root / "models" / "finetuned" / variant / "checkpoint" / "trainable.safetensors").is_file()
+        assert (root / "data" / "evaluation" / variant / "predictions.json").is_file()
+        scores = json.loads((root / "metrics" / "evaluation" / f"{variant}.json").read_text())
+        assert scores["synthetic_world"] and 0.0 <= scores["final"]["score"] <= 1.0
+    for path in ("models/base/checkpoint", "models/base/tokenizer", "models/pretrained/checkpoint",
+                 "metrics/training/base_loss.csv", "metrics/report.json"):
+        assert (root / path).exists(), path
+
+    status = run("dvc", "status")
+    assert status.returncode == 0 and "up to date" in status.stdout.lower(), status.stdout
+    metrics = run("dvc", "metrics", "show", "--json")
+    assert metrics.returncode == 0 and "report.json" in metrics.stdout
+
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=f"sqlite:///{root}/mlruns/mlflow.db")
+    experiment = client.get_experiment_by_name(params["mlflow"]["experiment"])
+    runs = client.search_runs([experiment.experiment_id], max_results=100)
+    stages = {(r.data.tags.get("stage"), r.data.tags.get("variant")) for r in runs}
+    assert {("base", "image"), ("pretraining", "tracks"), ("tracking", None)} <= stages
+    assert {("finetuning", v) for v in VARIANTS} <= stages
+    for variant in VARIANTS:
+        champion = client.get_model_version_by_alias(f"tracklmm-{variant}", "champion")
+        assert float(champion.tags["final_score"]) >= 0.0
+
+    params["evaluation"]["max_new_tokens"] = 6
+    (root / "params.yaml").write_text(yaml.safe_dump(params))
+    again = run("dvc", "repro")
+    assert again.returncode == 0, again.stdout[-3000:]
+    evaluations = {f"evaluation@{v}" for v in VARIANTS}
+    assert evaluations <= _ran(again.stdout) <= evaluations | {"report"}, again.stdout  # report: if scores moved

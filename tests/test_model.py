@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import pickle
 
 import pytest
@@ -51,8 +52,43 @@ def test_forward_backward_generate(variant):
     assert new.shape == (2, 5)
 
 
-def test_padded_objects_do_not_change_the_output():
+def test_zero_initialised_tracks_start_as_a_no_op():
+    """With zero track projections (tiny preset) a fresh tracks model ignores its tracks until trained."""
+    assert TINY.query_former.zero_init_tracks
     model = make("tracks")
+    batch = batch_for(model)
+    with torch.no_grad():
+        reference = model.visual_queries(batch)
+        batch["objects"] = batch["objects"] + 5.0
+        batch["ego"] = batch["ego"] * 3
+        assert torch.equal(model.visual_queries(batch), reference)
+    model.set_phase("pretraining")
+    model.train()
+    model(batch_for(model))["loss"].backward()
+    assert model.query_former.traj_proj.weight.grad.abs().sum() > 0  # the projections still learn
+
+
+def test_track_embedding_sees_speed_only_with_the_embed_bias():
+    """Linear without bias -> LayerNorm (the released code) cannot tell a straight track at v from
+    one at 2 v; with the bias (our default) it can."""
+    from tracklmm.model.trajectory_encoder import TrajectoryEncoder
+
+    track = torch.zeros(1, 1, 5, 5)
+    for k in range(5):
+        track[0, 0, k] = torch.tensor([-(4 - k) * 0.1, 0.0, 0.0, 0.5, 0.0])  # straight ahead at constant speed
+    mask = torch.ones(1, 1, 5, dtype=torch.bool)
+    gaps = {}
+    for bias in (False, True):
+        torch.manual_seed(0)
+        cfg = dataclasses.replace(TINY.trajectory, embed_bias=bias)
+        encoder = TrajectoryEncoder(cfg, 5, 1).eval()
+        with torch.no_grad():
+            gaps[bias] = (encoder(track, mask) - encoder(2 * track, mask)).abs().max().item()
+    assert gaps[False] < 1e-4 and gaps[True] > 1e-3
+
+
+def test_padded_objects_do_not_change_the_output():
+    model = make("tracks", **{"query_former.zero_init_tracks": False})
     batch = batch_for(model)
     with torch.no_grad():
         reference = model.visual_queries(batch)
@@ -73,7 +109,8 @@ def test_ego_and_object_encoders_are_distinct():
 
 
 def test_fusion_tokens_mode_runs_and_differs():
-    add, tokens = make("tracks"), make("tracks", **{"query_former.fusion": "tokens"})
+    add = make("tracks", **{"query_former.zero_init_tracks": False})
+    tokens = make("tracks", **{"query_former.fusion": "tokens", "query_former.zero_init_tracks": False})
     batch = batch_for(add)
     with torch.no_grad():
         assert not torch.allclose(add.visual_queries(batch), tokens.visual_queries(batch))
@@ -82,7 +119,7 @@ def test_fusion_tokens_mode_runs_and_differs():
 def test_zero_gates_and_biases_reproduce_plain_llama():
     from transformers import LlamaForCausalLM
 
-    model = make("tracks")
+    model = make("tracks", **{"llm.gate_init": 0.0})
     plain = LlamaForCausalLM(llama_config(TINY.llm)).eval()
     plain.load_state_dict({k: v for k, v in model.llm.state_dict().items() if k in plain.state_dict()})
     ids = batch_for(model)["input_ids"]

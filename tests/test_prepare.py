@@ -17,7 +17,7 @@ from tracklmm.config import parse_params
 from tracklmm.data.prepare import run_prepare
 from tracklmm.errors import InputError
 
-SMALL = {"scenes": {"train": 1, "val": 1, "test": 1}, "samples_per_scene": 6, "image_width": 320,
+SMALL = {"scenes": {"train": 1, "val": 1, "test": 1, "base": 0}, "samples_per_scene": 6, "image_width": 320,
          "image_height": 180, "objects_per_scene": {"min": 4, "max": 6}}
 
 

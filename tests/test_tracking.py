@@ -100,13 +100,14 @@ def _pool(positions) -> Pool:
                 np.column_stack([positions, np.zeros(len(positions))]))
 
 
-def test_nearest_six_with_forced_objects():
+def test_named_objects_first_then_the_nearest():
     positions = np.array([[d, 0.0] for d in (30, 3, 12, 50, 7, 20, 9, 15)], dtype=float)
     pool = _pool(positions)
     assert select(pool, [], 6) == [1, 4, 6, 2, 7, 5]  # nearest first
-    chosen = select(pool, [3, None], 6)  # a c-tag names the farthest object
-    assert 3 in chosen and len(chosen) == 6 and chosen[-1] == 3
-    assert select(pool, [0, 3, 5], 2) == [5, 0]  # more forced than room: the nearest forced ones
+    # a c-tag names the farthest object: it takes the first slot, the nearest others fill up
+    assert select(pool, [3, None], 6) == [3, 1, 4, 6, 2, 7]
+    assert select(pool, [5, 0, 5], 6) == [5, 0, 1, 4, 6, 2]  # named order kept, duplicates once
+    assert select(pool, [0, 3, 5], 2) == [0, 3]  # more named than room: the first named
 
 
 def test_ctag_matching_prefers_the_image_over_3d(micro_nusc):

@@ -15,6 +15,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from tracklmm.errors import InputError
 
 
+Scalar = str | int | float | bool
+
+
 class Section(BaseModel):
     """Base of every params section: no unknown keys, no silent type coercion."""
 
@@ -25,6 +28,7 @@ class SceneCounts(Section):
     train: int = Field(..., ge=1)
     val: int = Field(..., ge=1)
     test: int = Field(..., ge=0)
+    base: int = Field(..., ge=0, description="scenes only the tiny base LMM is trained on (written after the others)")
 
 
 class ObjectCount(Section):
@@ -87,7 +91,7 @@ class Annotation(Section):
     index: str
     out: str
     stats: str
-    splits: list[Literal["train", "val", "test"]] = Field(..., min_length=1)
+    splits: list[Literal["train", "val", "test", "base"]] = Field(..., min_length=1)
     window: int = Field(..., ge=2, le=20)
     min_track_frames: int = Field(..., ge=2)
     max_objects: int = Field(..., ge=0, le=50)
@@ -115,6 +119,9 @@ class DriveLMSets(Section):
     out_dir: str
     stats: str
     mode: Literal["fixed", "reference"]
+    train_set: Literal["all", "test_format"] = Field(
+        ..., description="fine-tuning QAs: every QA of the train scenes, or their test-format extraction (tags, MCQs)")
+    train_mcq_copies: int = Field(ge=0)  # multiple-choice copies of each train moving-status / behaviour QA
 
 
 class SimulatedDetector(Section):
@@ -175,7 +182,7 @@ class TrainPhase(Section):
     """One training stage's knobs (paper values in params/real-nuscenes.yaml)."""
 
     out_dir: str
-    phase: Literal["pretraining", "finetuning", "base", "all", "finetuning_qformer"]
+    phase: Literal["pretraining", "pretraining_objects", "finetuning", "base", "all", "finetuning_qformer"]
     epochs: int = Field(..., ge=1)
     warmup_epochs: float = Field(..., ge=0)
     base_lr: float = Field(..., gt=0)
@@ -188,7 +195,12 @@ class TrainPhase(Section):
 
 
 class BaseStage(TrainPhase):
-    source: Literal["train", "convert"] = Field(..., description="train the tiny base, or convert real weights")
+    source: Literal["base", "train", "convert"] = Field(
+        ..., description="train the tiny base on the base split's QAs (scenes fine-tuning never sees) or on the "
+                         "fine-tuning set itself, or convert real weights")
+    inputs: Literal["image", "tracks"] = Field(
+        ..., description="what the tiny base learns to read through its visual queries; 'tracks' trains a "
+                         "throwaway trajectory encoder that the base checkpoint leaves out")
     vocab_size: int = Field(..., ge=300)
     llm_path: str | None
     adapter_checkpoint: str | None
@@ -200,7 +212,11 @@ class FinetuneStage(TrainPhase):
 
 class Training(Section):
     model_preset: str
-    model_overrides: dict[str, str | int | float | bool] = Field(..., description="'part.field': value on the preset")
+    model_overrides: dict[str, Scalar | dict[str, Scalar]] = Field(
+        ..., description="'part.field': value (or part: {field: value}) on the preset")
+    track_overrides: dict[str, Scalar | dict[str, Scalar]] = Field(
+        ..., description="the same, for the tracks model only (pretraining, tracks fine-tuning): ablations that "
+                         "leave the base and the baselines as they are")
     index: str
     drivelm_dir: str
     annotation: str
@@ -257,6 +273,7 @@ class Report(Section):
 class MLflowSettings(Section):
     experiment: str = Field(..., min_length=1)
     enabled: bool
+    ablation: str = Field(..., min_length=1)  # tag of the training runs: which ablation (dvc exp) they belong to
 
 
 class Params(Section):

@@ -133,6 +133,36 @@ def extract_test_format(data: dict, *, mode: str, seed: int, stats: Counter | No
     return out
 
 
+def training_mcq_records(data: dict, *, copies: int, seed: int, image_records: dict[str, list[str]]) -> list[dict]:
+    """Multiple-choice copies of every moving-status and behaviour QA of a (train) file, as
+    LLaMA-format records ``<scene>_<frame>_<i>_mcq<k>``, each with its own seeded shuffle.
+
+    The test format asks these as 4-option questions answered by a letter, which free-text training
+    QAs never show; a 7B LLaMA copes, a model trained from scratch does not (issue 8).
+    ``image_records`` maps ``<scene>_<frame>`` to the frame's dataroot-relative image paths.
+    """
+    stats: Counter = Counter()
+    records = []
+    for scene, entry in data.items():
+        for frame, content in entry["key_frames"].items():
+            for i, qa in enumerate(frame_questions(content)):
+                if MOVING_STATUS_QUESTION.lower() in qa["Q"].lower():
+                    options = MOVING_STATUS_OPTIONS
+                elif qa in content["QA"].get("behavior", []):
+                    options = BEHAVIOUR_OPTIONS
+                else:
+                    continue
+                for k in range(copies):
+                    where = f"{scene}.key_frames.{frame}.QA[{i}]"
+                    rng = random.Random(f"{seed}:train-mcq:{scene}:{frame}:{i}:{k}")
+                    question, letter = multiple_choice(qa["Q"], qa["A"], options, rng, "fixed", stats, where)
+                    records.append({"id": f"{scene}_{frame}_{i}_mcq{k}", "scene_token": scene, "sample_token": frame,
+                                    "image": image_records[f"{scene}_{frame}"],
+                                    "conversations": [{"from": "human", "value": "<image>\n" + question},
+                                                      {"from": "gpt", "value": letter}]})
+    return records
+
+
 def frame_questions(content: dict) -> list[dict]:
     """The QAs of a frame in the order every DriveLM tool numbers them."""
     return [qa for category in QA_CATEGORIES for qa in content["QA"].get(category, [])]

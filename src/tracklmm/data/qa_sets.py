@@ -1,7 +1,13 @@
 """The drivelm stage: DriveLM fine-tuning and test sets, split by the prepared index.
 
 Writes under ``out_dir``:
-- ``train_llama.json``: every QA of the train scenes, LLaMA format (fine-tuning);
+- ``train_llama.json``: the fine-tuning set, LLaMA format: every QA of the train scenes
+  (``train_set: all``) or their test-format extraction (``test_format``: the questions the test
+  asks, MCQs with letter answers, as the challenge's baseline trains), followed by
+  ``train_mcq_copies`` multiple-choice copies of each moving-status and behaviour QA (letter answers,
+  the test format's; 0 = the plain challenge training set);
+- ``base_llama.json`` (synthetic world with a ``base`` split): the same for the base scenes, the
+  tiny base LMM's corpus: scenes fine-tuning never sees, as a real pretrained LMM never saw DriveLM;
 - ``{val,test}_questions.json``: test-format files (kept QAs, tags, MCQs) with the ground-truth
   answers when the source has them, the evaluator's questions file;
 - ``{val,test}_llama.json``: the same questions in LLaMA format, for inference;
@@ -16,7 +22,7 @@ from pathlib import Path
 
 from tracklmm.config import Params
 from tracklmm.data.drivelm import load_drivelm
-from tracklmm.data.drivelm_format import extract_test_format, to_llama
+from tracklmm.data.drivelm_format import extract_test_format, to_llama, training_mcq_records
 from tracklmm.data.index import load_index
 from tracklmm.errors import InputError
 from tracklmm.io import atomic_path, write_json
@@ -37,8 +43,16 @@ def run_drivelm(params: Params) -> dict:
     train = scenes_of("train", train_file)
     if not train:
         raise InputError("no DriveLM scene of the train split", file=index.drivelm_train)
-    outputs["train_llama.json"] = to_llama(train, image_base=base, dataroot=index.dataroot, file=str(index.drivelm_train))
-    stats["train"] = {"scenes": len(train), "qas": len(outputs["train_llama.json"])}
+    for split in ("train", "base") if "base" in index.splits else ("train",):
+        scenes = train if split == "train" else scenes_of("base", train_file)
+        records = to_llama(scenes, image_base=base, dataroot=index.dataroot, file=str(index.drivelm_train))
+        images = {f"{r['scene_token']}_{r['sample_token']}": r["image"] for r in records}
+        if split == "train" and cfg.train_set == "test_format":
+            extracted = extract_test_format(scenes, mode=cfg.mode, seed=params.seed)
+            records = to_llama(extracted, image_base=base, dataroot=index.dataroot, file=str(index.drivelm_train))
+        mcq = training_mcq_records(scenes, copies=cfg.train_mcq_copies, seed=params.seed, image_records=images)
+        outputs[f"{split}_llama.json"] = records + mcq
+        stats[split] = {"scenes": len(scenes), "qas": len(records), "mcq_copies": len(mcq)}
 
     for split in ("val", "test"):
         if split == "test" and index.drivelm_test is not None:

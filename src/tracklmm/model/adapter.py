@@ -71,8 +71,8 @@ def add_adapter(model: LlamaForCausalLM, cfg: LLMConfig) -> LlamaForCausalLM:
     for layer in layers[len(layers) - cfg.adapter_layers:]:
         attention = layer.self_attn
         attention.__class__ = AdapterAttention
-        attention.gate = nn.Parameter(torch.zeros(1, attention.config.num_attention_heads, 1, 1,
-                                                  device=attention.q_proj.weight.device))
+        attention.gate = nn.Parameter(torch.full((1, attention.config.num_attention_heads, 1, 1), cfg.gate_init,
+                                                 device=attention.q_proj.weight.device))
         attention.q_proj.register_forward_hook(attention._keep_queries)
     model.adapter_query = nn.Embedding(cfg.adapter_len * cfg.adapter_layers, cfg.hidden_size,
                                        device=model.model.embed_tokens.weight.device)

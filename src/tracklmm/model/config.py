@@ -28,6 +28,10 @@ class ClipConfig:
 
 @dataclass
 class TrajectoryEncoderConfig:
+    # The released code embeds tracks with Linear(bias=False) then LayerNorm, and LN(W(c x)) =
+    # LN(W x) for every c > 0: a straight track at 5 m/s and at 10 m/s give the same token, so
+    # the ego's speed is lost. A bias breaks that; False reproduces the released code.
+    embed_bias: bool = True
     dim: int = 512
     depth: int = 6
     heads: int = 8
@@ -48,6 +52,9 @@ class QueryFormerConfig:
     w_traj: float = 1.0
     w_ego: float = 1.0
     w_clip: float = 1.0
+    # Start the track projections at zero, so adding tracks to a trained LMM begins as a no-op
+    # (LLaMA-Adapter's zero-init idea). The released code initialises them like any Linear.
+    zero_init_tracks: bool = False
 
 
 @dataclass
@@ -63,6 +70,9 @@ class LLMConfig:
     rope_theta: float = 10000.0
     adapter_layers: int = 31  # the last L layers get adapter prompts
     adapter_len: int = 10  # prompt tokens per adapter layer (= the number of visual queries)
+    # LLaMA-Adapter zero-initialises the gates to leave a pretrained LLaMA untouched at the start;
+    # a base trained from scratch can open them from the start instead.
+    gate_init: float = 0.0
 
 
 @dataclass

@@ -25,6 +25,8 @@ _TRACKS = (r"object_encoder\..*", r"ego_encoder\..*", r"query_former\.(traj|ego)
 PHASES: dict[str, tuple[str, ...]] = {
     # trajectory encoders and their projections, everything else frozen (paper: pretraining)
     "pretraining": _TRACKS,
+    # the object (trajectory) encoder alone: the paper's "trajectory encoder pretrained" ablation
+    "pretraining_objects": (r"object_encoder\..*", r"query_former\.traj_proj\..*"),
     # the released fine-tuning set: trajectory encoders + LLM norms and biases
     "finetuning": _TRACKS + _LLM_NORMS_AND_BIASES,
     # LLaMA-Adapter V2's own trainable set (visual instruction tuning of the base LMM)

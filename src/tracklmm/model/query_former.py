@@ -28,6 +28,10 @@ class QueryFormer(nn.Module):
         self.blocks = nn.ModuleList(Block(cfg.dim, cfg.heads, cfg.mlp_ratio, qkv_bias=True) for _ in range(cfg.depth))
         self.visual_proj = nn.Linear(cfg.dim, llm_dim)
         self.visual_proj_norm = nn.LayerNorm(llm_dim)
+        if cfg.zero_init_tracks and traj_dim:
+            for proj in (self.traj_proj, self.ego_proj):
+                nn.init.zeros_(proj.weight)
+                nn.init.zeros_(proj.bias)
 
     def forward(self, clip_tokens: torch.Tensor, traj: torch.Tensor | None = None,
                 ego: torch.Tensor | None = None) -> torch.Tensor:

@@ -1,6 +1,7 @@
 """Trajectory encoder: a small pre-LN transformer over one token per track.
 
-token_i = Linear(window*5 -> d, no bias)(flattened track i) -> LayerNorm; a learnable class token
+token_i = Linear(window*5 -> d)(flattened track i) -> LayerNorm (the released code's Linear has no
+bias, which makes the token blind to a track's scale: see TrajectoryEncoderConfig); a learnable class token
 is prepended, learnable positional embeddings added, pre-LN blocks with drop-path, and the head
 (LayerNorm -> class token -> dropout -> Linear(d -> out)) gives one L2-normalised vector.
 Unlike the released code, every object slot is used and padded slots are masked out of the
@@ -55,7 +56,7 @@ class MaskedBlock(nn.Module):
 class TrajectoryEncoder(nn.Module):
     def __init__(self, cfg: TrajectoryEncoderConfig, window: int, max_tokens: int):
         super().__init__()
-        self.embed = nn.Linear(window * 5, cfg.dim, bias=False)
+        self.embed = nn.Linear(window * 5, cfg.dim, bias=cfg.embed_bias)
         self.embed_norm = nn.LayerNorm(cfg.dim)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, cfg.dim))
         self.pos_embed = nn.Parameter(torch.zeros(1, max_tokens + 1, cfg.dim))

@@ -81,6 +81,7 @@ def start_stage_run(params, stage: str, stage_params: dict, tags: dict[str, str]
     name = f"{stage}-{tags.get('variant', '')}".rstrip("-")
     with mlflow.start_run(run_name=name) as run:
         mlflow.set_tags({"stage": stage, "git_commit": git_commit(), "seed": str(params.seed),
+                         "ablation": params.mlflow.ablation,
                          "params_hash": params_hash(stage_params), **tags,
                          **({"dvc_experiment": os.environ["DVC_EXP_NAME"]} if os.environ.get("DVC_EXP_NAME") else {})})
         mlflow.log_params({k: str(v)[:500] for k, v in flatten(stage, stage_params).items()})

@@ -3,8 +3,8 @@
 For a question at key frame s: the candidate pool of a source is every object of s within range
 (tracker tracks: score >= ``min_score``, then class-agnostic bird's-eye-view NMS at ``nms_iou``)
 with its window of ``window`` frames ending at s. A question keeps up to ``max_objects`` of them:
-those its c-tags name (a tag's camera and pixel are matched to the pool object whose 3-D centre
-projects nearest to it in that camera) and, to fill up, the nearest to the ego; nearest first.
+those its c-tags name, first and in the order named (a tag's camera and pixel are matched to the pool
+object whose 3-D centre projects nearest to it in that camera), then, to fill up, the nearest to the ego.
 
 The file stores each frame's pools once and, per QA id, the chosen pool indices for GT and for
 the tracker, so training can mix the two per sample without rerunning this stage.
@@ -129,17 +129,17 @@ def match_ctags(nusc, sample_token: str, pool: Pool, tags: list[CTag]) -> list[i
 
 
 def select(pool: Pool, forced: list[int | None], max_objects: int) -> list[int]:
-    """Forced objects first (c-tags, a question's target), filled up with the nearest; then sorted
-    nearest first. More forced objects than room: the nearest of them are kept."""
-    chosen = list(dict.fromkeys(i for i in forced if i is not None))
-    distance = pool.distance
-    chosen = sorted(chosen, key=lambda i: distance[i])[:max_objects]
-    for i in np.argsort(distance, kind="stable"):
+    """Forced objects first, in the order named (c-tags, a question's target), then the nearest
+    others, nearest first. The first slot is then the object the question asks about, which a
+    pooled trajectory embedding can single out by position. More forced objects than room: the
+    first named are kept."""
+    chosen = list(dict.fromkeys(i for i in forced if i is not None))[:max_objects]
+    for i in np.argsort(pool.distance, kind="stable"):
         if len(chosen) >= max_objects:
             break
         if int(i) not in chosen:
             chosen.append(int(i))
-    return sorted(chosen, key=lambda i: distance[i])
+    return chosen
 
 
 class TrackWindows:

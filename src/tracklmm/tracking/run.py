@@ -84,7 +84,7 @@ def evaluate_tracks(index: DataIndex, tracks_path: Path, split_name: str, out_di
 
 def _questions(drivelm_dir: Path, annotation_path: Path) -> tuple[list[dict], list[dict]]:
     drivelm = []
-    for name in ("train_llama.json", "val_llama.json", "test_llama.json"):
+    for name in ("train_llama.json", "val_llama.json", "test_llama.json", "base_llama.json"):
         path = drivelm_dir / name
         if path.is_file():
             drivelm.extend(read_json(path, what="DriveLM LLaMA-format set"))
@@ -141,7 +141,8 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
     cfg = params.tracking
     index = load_index(cfg.index)
     nusc = index.open_nuscenes()
-    scenes = [token for split in ("train", "val", "test") if split in index.splits for token in index.scene_tokens(split)]
+    scenes = [token for split in ("train", "val", "test", "base") if split in index.splits
+              for token in index.scene_tokens(split)]
     samples = [token for scene in scenes for token in scene_samples(nusc, scene)]
     out_dir = Path(cfg.out_dir)
     outputs: dict[str, dict] = {}

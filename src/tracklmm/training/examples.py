@@ -29,9 +29,12 @@ def drivelm_examples(path: str | Path) -> list[Example]:
                     tuple(r["image"])) for r in read_json(path, what="DriveLM LLaMA-format set")]
 
 
-def annotation_examples(path: str | Path) -> list[Example]:
+def annotation_examples(path: str | Path, scenes: set[str] | None = None) -> list[Example]:
+    """One example per QA turn; ``scenes``: only those scene tokens' samples."""
     out = []
     for record in read_json(path, what="annotation QAs"):
+        if scenes is not None and record["scene_token"] not in scenes:
+            continue
         turns = record["conversations"]
         for n, qa in enumerate(record["qa"]):
             out.append(Example(qa["id"], record["sample_token"], turns[2 * n]["value"], turns[2 * n + 1]["value"],

@@ -34,9 +34,23 @@ BASE_TOKENIZER = "tokenizer"
 CHECKPOINT = "checkpoint"
 
 
+def _dotted(overrides: dict) -> dict:
+    """{part: {field: v}} and {"part.field": v} alike -> {"part.field": v} (`dvc exp run -S
+    +training.track_overrides.query_former.fusion=tokens` writes the nested form)."""
+    out = {}
+    for key, value in overrides.items():
+        if isinstance(value, dict):
+            out.update({f"{key}.{field}": item for field, item in value.items()})
+        else:
+            out[key] = value
+    return out
+
+
 def model_config(params: Params, variant: str):
     cfg = load_preset(params.training.model_preset)
-    overrides = dict(params.training.model_overrides)
+    overrides = _dotted(params.training.model_overrides)
+    if variant == "tracks":
+        overrides.update(_dotted(params.training.track_overrides))
     return cfg.with_changes(variant=variant, **overrides)
 
 
@@ -80,9 +94,12 @@ def _run(params: Params, stage: str, settings: TrainPhase, cfg, examples: list[e
                                     use_gpu=train.ray.use_gpu, cpus_per_worker=train.ray.cpus_per_worker,
                                     max_failures=train.ray.max_failures, runs_dir=train.runs_dir,
                                     address=train.ray.address)
-        model = TrackLMM(cfg, with_clip=False)
-        trained = load_file(str(final_dir / "trainable.safetensors"))
+        # The base keeps no trajectory encoder (it only taught the LMM to read its visual
+        # queries): its checkpoint is an image model, and later stages start their encoders anew.
+        model = TrackLMM(cfg if stage != "base" else cfg.with_changes(variant="image"), with_clip=False)
         params_by_name = dict(model.named_parameters())
+        trained = {name: value for name, value in load_file(str(final_dir / "trainable.safetensors")).items()
+                   if name in params_by_name}
         with torch.no_grad():
             for name, value in trained.items():
                 params_by_name[name].copy_(value)
@@ -122,26 +139,28 @@ def registered_name(stage: str, variant: str) -> str:
 
 def register_bundle(params: Params, checkpoint: Path, name: str) -> str:
     """Log a self-contained copy of the checkpoint (its lineage merged, the tokenizer beside it)
-    as the run's ``model`` artifact, register it as a new version of ``name``, alias it
+    as the run's pyfunc model ``model``, register it as a new version of ``name``, alias it
     ``candidate``. Returns the version."""
     import tempfile
 
     import mlflow
     from mlflow.tracking import MlflowClient
 
-    from tracklmm.runs.registry import export_bundle
+    from tracklmm.ask import asker_settings
+    from tracklmm.runs.registry import export_bundle, log_bundle_model
 
     with tempfile.TemporaryDirectory() as tmp:
-        bundle = export_bundle(checkpoint, Path(tmp) / "model")
-        mlflow.log_artifacts(str(bundle), artifact_path="model")
+        bundle = export_bundle(checkpoint, Path(tmp) / "bundle")
+        info = log_bundle_model(bundle, asker_settings(params))
     run = mlflow.active_run()
     client = MlflowClient()
     try:
         client.get_registered_model(name)
     except mlflow.exceptions.MlflowException:
-        client.create_registered_model(name, description="tracklmm model bundles (safetensors + config + tokenizer)")
-    # The bundle is plain artifacts (no pickled flavour): the version points at them directly.
-    version = client.create_model_version(name, source=f"{run.info.artifact_uri}/model", run_id=run.info.run_id).version
+        client.create_registered_model(name, description="tracklmm models: pyfunc over a bundle (safetensors + "
+                                                         "config + tokenizer)")
+    version = client.create_model_version(name, source=info.model_uri, run_id=run.info.run_id,
+                                          model_id=info.model_id).version
     client.set_registered_model_alias(name, "candidate", version)
     return str(version)
 
@@ -164,18 +183,29 @@ def run_base(params: Params, crash_after_steps: int | None = None) -> dict:
     train = params.training
     settings = train.base
     index, source = _data(params)
-    drivelm = ex.drivelm_examples(Path(train.drivelm_dir) / "train_llama.json")
-    cfg = model_config(params, "image")
+    cfg = model_config(params, "image").with_changes(variant=settings.inputs)  # no track ablation reaches the base
     if settings.source == "convert":
         raise InputError("converting real LLaMA-2 + LLaMA-Adapter weights into a base checkpoint is not wired into "
                          "the stage yet; use tracklmm.model.convert (tested) directly", field="training.base.source")
+    finetuning_set = Path(train.drivelm_dir) / "train_llama.json"
+    base_set = Path(train.drivelm_dir) / "base_llama.json" if settings.source == "base" else finetuning_set
+    if not base_set.is_file():
+        raise InputError("no base-split QAs: the world needs prepare.synthetic.scenes.base > 0 for base.source 'base'",
+                         file=base_set, field="training.base.source")
+    drivelm = ex.drivelm_examples(base_set)
+    if settings.source == "base":  # and the Algorithm-1 QAs of the base scenes: the language of pretraining
+        drivelm += ex.annotation_examples(train.annotation, scenes=set(index.scene_tokens("base")))
+    # The tokenizer is fitted on all the text the model will meet (a real LLaMA's covers it all too).
     corpus = [e.question + " " + e.answer for e in drivelm]
+    if base_set != finetuning_set:
+        corpus += [e.question + " " + e.answer for e in ex.drivelm_examples(finetuning_set)]
     corpus += [e.question + " " + e.answer for e in ex.annotation_examples(train.annotation)]
     tokenizer_dir = Path(train.runs_dir) / "base-tokenizer"
     tokenizer = train_bpe(corpus, settings.vocab_size, tokenizer_dir)
     cfg = cfg.with_changes(**{"llm.vocab_size": len(tokenizer)})
     return _run(params, "base", settings, cfg, drivelm, [], tokenizer_dir.resolve(), index.dataroot,
-                tags={"variant": "image", "data_source": source}, crash_after_steps=crash_after_steps)
+                tags={"variant": "image", "base_inputs": settings.inputs, "data_source": source},
+                crash_after_steps=crash_after_steps)
 
 
 def _base_checkpoint(params: Params) -> tuple[Path, Path, int]:

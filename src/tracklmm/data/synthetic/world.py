@@ -30,7 +30,7 @@ from tracklmm.data.synthetic.simulation import FUTURE_STEPS, KEYFRAME_DT, SceneS
 
 BASE_TIMESTAMP_US = 1_533_151_603_547_590  # mid-2018, like nuScenes
 LOCATIONS = ("singapore-onenorth", "boston-seaport", "singapore-queenstown", "singapore-hollandvillage")
-SPLIT_NAMES = {"train": "synthetic_train", "val": "synthetic_val", "test": "synthetic_test"}
+SPLIT_NAMES = {"train": "synthetic_train", "val": "synthetic_val", "test": "synthetic_test", "base": "synthetic_base"}
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log", "scene",
           "sample", "sample_data", "sample_annotation", "map")
 
@@ -134,7 +134,8 @@ class WorldWriter:
     def write(self, progress: bool = True) -> dict:
         self._static_tables()
         counts = self.cfg.scenes
-        split_of = ["train"] * counts.train + ["val"] * counts.val + ["test"] * counts.test
+        # base scenes last: adding them leaves the train / val / test scenes as they were
+        split_of = ["train"] * counts.train + ["val"] * counts.val + ["test"] * counts.test + ["base"] * counts.base
         for index in tqdm(range(len(split_of)), desc="synthetic scenes", disable=not progress):
             self._scene(index, split_of[index])
         self._write_files()

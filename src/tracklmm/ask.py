@@ -1,0 +1,170 @@
+"""Ask a trained model one question about one key frame: ``python -m tracklmm.ask``.
+
+The model comes from a checkpoint folder or the registry (``models:/tracklmm-tracks@champion``);
+images, tracker tracks and the CLIP feature cache come from the pipeline's outputs named in the
+params file. A question's key objects are chosen as the tracking stage chooses them (c-tags
+first, then the nearest), from the tracker's tracks by default, as at test time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from tracklmm.config import Params
+from tracklmm.data.ctag import parse_ctags
+from tracklmm.data.geometry import CAMERAS
+from tracklmm.errors import InputError
+from tracklmm.training.examples import Example, with_video_frames
+
+ASK_ID = "ask"
+
+
+def load_for_asking(checkpoint: str):
+    """(model, tokenizer) from a checkpoint folder or a ``models:/`` URI."""
+    from tracklmm.evaluation.inference import load_bundle_tokenizer
+    from tracklmm.model.checkpoint import load_model
+    from tracklmm.runs.registry import load_registered
+
+    if checkpoint.startswith("models:/"):
+        return load_registered(checkpoint)
+    path = Path(checkpoint)
+    if not (path / "config.json").is_file():
+        raise InputError("not a checkpoint folder (no config.json) or a models:/ URI", file=path)
+    return load_model(path), load_bundle_tokenizer(path)
+
+
+def asker_settings(params: Params) -> dict:
+    """What answering needs besides the model, as plain data with absolute paths (the pyfunc
+    model stores it as its model_config)."""
+    return {"index": str(Path(params.training.index).resolve()),
+            "feature_cache": str(Path(params.training.feature_cache).resolve()),
+            "tracks": str((Path(params.tracking.out_dir) / "tracks.json").resolve()),
+            "key_objects": params.tracking.key_objects.model_dump(), "max_length": params.training.finetuning.max_length}
+
+
+class Asker:
+    """A loaded model plus the scene data it needs; ``answer`` takes one frame and question."""
+
+    def __init__(self, model, tokenizer, settings: dict):
+        from tracklmm.data.index import load_index
+        from tracklmm.model.clip_encoder import FeatureCache, build_visual
+        from tracklmm.tracking.keyobjects import KeyObjectConfig
+
+        self.model, self.tokenizer, self.settings = model.eval(), tokenizer, settings
+        self.index = load_index(settings["index"])
+        self.nusc = self.index.open_nuscenes()
+        self.cache = FeatureCache(settings["feature_cache"], build_visual(model.cfg.clip), model.cfg.clip)
+        self.key_cfg = KeyObjectConfig(**settings["key_objects"])
+        self._tracks = None
+
+    def sample_token(self, scene: str, frame: str) -> str:
+        """A scene (name or token) and a frame (0-based key-frame number or sample token)."""
+        match = [s for s in self.nusc.scene if scene in (s["name"], s["token"])]
+        if not match:
+            raise InputError(f"no scene named {scene!r}", file=self.index.dataroot / self.index.version / "scene.json",
+                             field="name")
+        tokens, token = [], match[0]["first_sample_token"]
+        while token:
+            tokens.append(token)
+            token = self.nusc.get("sample", token)["next"]
+        if frame in tokens:
+            return frame
+        if frame.isdigit() and int(frame) < len(tokens):
+            return tokens[int(frame)]
+        raise InputError(f"frame {frame!r} is neither a sample token of the scene nor a key-frame number "
+                         f"0..{len(tokens) - 1}", field="--frame")
+
+    def tracker_tracks(self):
+        if self._tracks is None:
+            from tracklmm.tracking.detections import load_results
+
+            tracks_path = Path(self.settings["tracks"])
+            if not tracks_path.is_file():
+                raise InputError("no tracker tracks (run the tracking stage first)", file=tracks_path)
+            samples = [s["token"] for s in self.nusc.sample]
+            self._tracks = load_results(tracks_path, samples, tracking=True)
+        return self._tracks
+
+    def key_objects(self, sample_token: str, question: str, source: str) -> tuple[dict, list[str]]:
+        """The model's track inputs for this question and the ids of the objects they hold."""
+        from tracklmm.tracking.keyobjects import TrackWindows, build_frame, match_ctags, select
+
+        entry, pools = build_frame(self.nusc, sample_token, self.tracker_tracks() if source == "tracker" else None,
+                                   self.key_cfg)
+        pool = pools[source]
+        chosen = select(pool, match_ctags(self.nusc, sample_token, pool, parse_ctags(question, field="--question")),
+                        self.key_cfg.max_objects)
+        windows = TrackWindows({"window": self.key_cfg.window, "max_objects": self.key_cfg.max_objects,
+                                "frames": {sample_token: entry}, "questions": {ASK_ID: {"sample_token": sample_token,
+                                                                                         source: chosen}}})
+        return windows.example(ASK_ID, source), [pool.ids[i] for i in chosen]
+
+    def answer(self, sample_token: str, question: str, *, track_source: str = "tracker", max_new_tokens: int = 48) -> dict:
+        sample = self.nusc.get("sample", sample_token)
+        images = tuple(self.nusc.get("sample_data", sample["data"][camera])["filename"] for camera in CAMERAS)
+        example = Example(ASK_ID, sample_token, "<image>\n" + question, "", images)
+        cfg = self.model.cfg
+        if cfg.variant == "video":
+            example = with_video_frames([example], self.nusc, cfg.video_frames)[0]
+        tokens = self.cache.tokens([self.index.dataroot / p for p in example.images])
+        from tracklmm.model.prompt import encode_prompts
+
+        input_ids, attention_mask = encode_prompts(self.tokenizer, [example.question], self.settings["max_length"])
+        batch = {"input_ids": input_ids, "attention_mask": attention_mask, "clip_tokens": tokens[None]}
+        used: list[dict] = []
+        if cfg.variant == "tracks":
+            arrays, ids = self.key_objects(sample_token, question, track_source)
+            batch.update({key: torch.from_numpy(value[None]) for key, value in arrays.items()})
+            for slot, object_id in enumerate(ids):
+                last = arrays["objects"][slot][arrays["object_mask"][slot]][-1]
+                used.append({"id": object_id, "x": round(float(last[0]), 2), "y": round(float(last[1]), 2),
+                             "speed": round(float(np.hypot(last[3], last[4])), 2)})
+        new = self.model.generate(batch, max_new_tokens=max_new_tokens, eos_token_id=self.tokenizer.eos_token_id,
+                                  pad_token_id=self.tokenizer.pad_token_id)[0]
+        text = self.tokenizer.decode([t for t in new.tolist() if t != self.tokenizer.pad_token_id],
+                                     skip_special_tokens=True).strip()
+        return {"answer": text, "variant": cfg.variant, "sample_token": sample_token,
+                "track_source": track_source if cfg.variant == "tracks" else None, "tracks": used}
+
+
+def _print(result: dict) -> None:
+    print(result["answer"])
+    if result["tracks"]:
+        print(f"tracks used ({result['track_source']}, ego frame: x forward, y left, metres; speed m/s):")
+        for slot, track in enumerate(result["tracks"]):
+            print(f"  {slot}: {track['id']}  x={track['x']:.2f}  y={track['y']:.2f}  speed={track['speed']:.2f}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    from tracklmm import env
+    from tracklmm.config import load_params
+
+    env.configure()
+    parser = argparse.ArgumentParser(prog="python -m tracklmm.ask", description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", required=True, help="checkpoint folder or models:/<name>@<alias>")
+    parser.add_argument("--scene", required=True, help="scene name (scene-0003) or token")
+    parser.add_argument("--frame", required=True, help="0-based key-frame number in the scene, or a sample token")
+    parser.add_argument("--question", required=True)
+    parser.add_argument("--tracks", choices=("tracker", "gt"), default="tracker", help="track source (default tracker)")
+    parser.add_argument("--params", default="params.yaml")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
+    args = parser.parse_args(argv)
+    try:
+        params = load_params(args.params)
+        asker = Asker(*load_for_asking(args.checkpoint), asker_settings(params))
+        _print(asker.answer(asker.sample_token(args.scene, args.frame), args.question, track_source=args.tracks))
+    except InputError as err:
+        if args.debug:
+            raise
+        print(f"ask: error: {err.render()}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,116 @@
+"""Asking a trained model: `python -m tracklmm.ask` and the pyfunc model behind `mlflow models serve`."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from tracklmm.ask import Asker, asker_settings, load_for_asking, main
+from tracklmm.data.ctag import format_ctag
+from tracklmm.tracking.keyobjects import project_to_camera
+
+
+@pytest.fixture(scope="module")
+def params_file(micro_params, tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("ask") / "params.yaml"
+    path.write_text(yaml.safe_dump(micro_params.model_dump(mode="json")))
+    return path
+
+
+@pytest.fixture(scope="module")
+def tagged_question(micro_nusc, micro_params):
+    """A question whose c-tag names a real object: (scene name, frame number, question, instance token)."""
+    scene = micro_nusc.get("scene", micro_nusc.sample[0]["scene_token"])
+    token, frame = scene["first_sample_token"], 0
+    for _ in range(6):  # a frame with history
+        token, frame = micro_nusc.get("sample", token)["next"], frame + 1
+    sample = micro_nusc.get("sample", token)
+    for ann_token in sample["anns"]:
+        ann = micro_nusc.get("sample_annotation", ann_token)
+        if not ann["category_name"].startswith("vehicle."):
+            continue
+        uv, in_front = project_to_camera(micro_nusc, token, "CAM_FRONT", np.array([ann["translation"]]))
+        if in_front[0] and 0 < uv[0, 0] < 1600 and 0 < uv[0, 1] < 900:
+            tag = format_ctag(1, "CAM_FRONT", float(uv[0, 0]), float(uv[0, 1]))
+            return scene["name"], frame, f"What is the moving status of object {tag}?", ann["instance_token"]
+    pytest.fail("the micro world has no vehicle in front of the ego at frame 6 of its first scene")
+
+
+def test_ask_puts_the_named_object_first(micro_trained, micro_params, params_file, tagged_question, capsys):
+    scene, frame, question, instance = tagged_question
+    checkpoint = Path(micro_params.training.finetuning.out_dir) / "tracks" / "checkpoint"
+    code = main(["--checkpoint", str(checkpoint), "--scene", scene, "--frame", str(frame), "--question", question,
+                 "--tracks", "gt", "--params", str(params_file)])
+    out = capsys.readouterr().out.splitlines()
+    assert code == 0
+    assert out[0].strip(), "no answer printed"
+    assert out[1].startswith("tracks used (gt")
+    assert out[2].split()[1] == instance  # slot 0: the object the c-tag names
+    assert 2 <= len(out) - 2 <= micro_params.tracking.key_objects.max_objects
+
+
+def test_ask_from_the_registry_matches_the_folder(micro_trained, micro_params, tagged_question):
+    scene, frame, question, _ = tagged_question
+    folder = Asker(*load_for_asking(str(Path(micro_params.training.finetuning.out_dir) / "tracks" / "checkpoint")),
+                   asker_settings(micro_params))
+    registry = Asker(*load_for_asking("models:/tracklmm-tracks@candidate"), asker_settings(micro_params))
+    sample = folder.sample_token(scene, str(frame))
+    assert folder.answer(sample, question) == registry.answer(sample, question)
+
+
+def test_ask_bad_scene_is_one_line(micro_trained, micro_params, params_file, capsys):
+    checkpoint = Path(micro_params.training.finetuning.out_dir) / "tracks" / "checkpoint"
+    code = main(["--checkpoint", str(checkpoint), "--scene", "no-such-scene", "--frame", "0", "--question", "Hi?",
+                 "--params", str(params_file)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1
+    assert err[0].startswith("ask: error: ") and "scene.json" in err[0] and "no-such-scene" in err[0]
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.mark.timeout(240)
+def test_mlflow_models_serve_answers_like_ask(micro_trained, micro_params, tagged_question):
+    scene, frame, question, _ = tagged_question
+    port = _free_port()
+    server = subprocess.Popen([str(Path(sys.executable).parent / "mlflow"), "models", "serve", "-m",
+                               "models:/tracklmm-tracks@candidate", "--env-manager", "local", "-h", "127.0.0.1",
+                               "-p", str(port)], env=dict(os.environ), stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        deadline = time.time() + 180
+        while True:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/ping", timeout=2) as reply:
+                    if reply.status == 200:
+                        break
+            except OSError:
+                if server.poll() is not None or time.time() > deadline:
+                    pytest.fail(f"mlflow models serve did not come up: {server.stderr.read().decode()[-2000:]}")
+                time.sleep(1)
+        body = json.dumps({"dataframe_records": [{"scene": scene, "frame": str(frame), "question": question}]})
+        request = urllib.request.Request(f"http://127.0.0.1:{port}/invocations", data=body.encode(),
+                                         headers={"Content-Type": "application/json"})
+        with urllib.request.urlopen(request, timeout=60) as reply:
+            served = json.loads(reply.read())["predictions"][0]
+    finally:
+        os.killpg(server.pid, 15)
+        server.wait(timeout=30)
+    asker = Asker(*load_for_asking("models:/tracklmm-tracks@candidate"), asker_settings(micro_params))
+    expected = asker.answer(asker.sample_token(scene, str(frame)), question)
+    assert served["answer"] == expected["answer"]
+    assert json.loads(served["tracks"]) == expected["tracks"]
