@@ -19,7 +19,7 @@ export HF_HOME := $(CURDIR)/.cache/huggingface
 export TORCH_HOME := $(CURDIR)/.cache/torch
 export PATH := $(BIN):$(PATH)
 
-.PHONY: install repro test mlflow-ui mlflow-ui-stop clean-venv
+.PHONY: install repro test notebooks mlflow-ui mlflow-ui-stop clean-venv
 
 $(STAMP): requirements.lock pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -31,9 +31,14 @@ install: $(STAMP)
 
 repro: install
 	$(BIN)/dvc repro
+	@cat reports/results.md
 
 test: install
 	$(BIN)/python -m pytest -rs
+
+# Execute both notebooks in place on this checkout's results (after `make repro`).
+notebooks: install
+	$(BIN)/jupyter execute --inplace notebooks/compare_ablations.ipynb notebooks/inspect_tracks.ipynb
 
 # The MLflow UI on 127.0.0.1 only, in its own process group (stop it with `make mlflow-ui-stop`).
 mlflow-ui: install

@@ -14,7 +14,7 @@ prepare:
   out_dir: data/prepared     # index.json (+ the synthetic world) goes here
   synthetic:
     version: v1.0-synthetic
-    scenes: {train: 10, val: 3, test: 3, base: 8}   # base: scenes only the tiny base LMM sees
+    scenes: {train: 10, val: 3, test: 3, base: 4}   # base: scenes only the tiny base LMM sees
     samples_per_scene: 20    # key frames at 2 Hz (10 s scenes)
     sweeps_per_sample: 1     # LIDAR_TOP sweeps between key frames
     objects_per_scene: {min: 8, max: 14}
@@ -57,7 +57,7 @@ drivelm:                     # fine-tuning set (train) and test-format sets (val
   stats: metrics/drivelm_stats.json
   mode: fixed                # or reference: the challenge scripts' behaviour, defects included
   train_set: test_format     # fine-tuning QAs: test_format (what the test asks, MCQs as MCQs) or all
-  train_mcq_copies: 8        # MCQ copies (letter answers) of each train moving-status / behaviour QA
+  train_mcq_copies: 4        # MCQ copies (letter answers) of each train moving-status / behaviour QA
 
 tracking:                    # detections -> tracks -> AMOTA -> per-question key-object windows
   index: data/prepared/index.json
@@ -131,8 +131,8 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
   pretraining:               # trajectory encoders on the annotation QAs, base frozen
     out_dir: models/pretrained
     phase: pretraining
-    epochs: 2
-    warmup_epochs: 1
+    epochs: 1
+    warmup_epochs: 0.2
     base_lr: 0.01
     weight_decay: 0.05
     batch_size: 16
@@ -143,9 +143,9 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
   finetuning:                # DriveLM fine-tuning, one run per variant (a DVC matrix)
     out_dir: models/finetuned
     variants: [image, video, tracks, tracks_nopretrain]
-    phase: finetuning_qformer
-    epochs: 2
-    warmup_epochs: 1
+    phase: all                 # the tiny LLM must still learn what LLaMA-7B brings (MCQs): everything but CLIP
+    epochs: 1
+    warmup_epochs: 0.3
     base_lr: 0.02
     weight_decay: 0.02
     batch_size: 16

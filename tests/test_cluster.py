@@ -9,7 +9,6 @@ import socket
 import subprocess
 import sys
 import tempfile
-
 from pathlib import Path
 
 import pytest
@@ -86,4 +85,3 @@ def test_job_submit_runs_a_training_stage_on_the_head(head, micro_trained, micro
     experiment = client.get_experiment_by_name(micro_params.mlflow.experiment)
     runs = client.search_runs([experiment.experiment_id], "tags.ablation = 'cluster-test'")
     assert [r.data.tags["variant"] for r in runs] == ["image"]
-

@@ -154,6 +154,17 @@ def test_drivelm_stage_on_the_micro_world(micro_params, micro_world, micro_index
     train = json.loads((out / "train_llama.json").read_text())
     train_scenes = set(micro_index["splits"]["train"]["scene_tokens"])
     assert {r["scene_token"] for r in train} == train_scenes
+    # test_format (the default): the train scenes' test-format QAs, then the MCQ copies with letter answers
+    assert params.drivelm.train_set == "test_format"
+    mcq = [r for r in train if "_mcq" in r["id"]]
+    assert len(train) - len(mcq) == stats["train"]["qas"] and len(mcq) == stats["train"]["mcq_copies"] > 0
+    assert all(r["conversations"][1]["value"] in ("A", "B", "C", "D") for r in mcq)
+    copies = params.drivelm.train_mcq_copies
+    first = [r for r in mcq if r["id"].rsplit("_mcq", 1)[0] == mcq[0]["id"].rsplit("_mcq", 1)[0]]
+    assert len(first) == copies and len({r["conversations"][0]["value"] for r in first}) > 1  # own shuffles
+    assert len({r["id"] for r in train}) == len(train)
+    base = json.loads((out / "base_llama.json").read_text())
+    assert {r["scene_token"] for r in base} == set(micro_index["splits"]["base"]["scene_tokens"])
     for split in ("val", "test"):
         questions = json.loads((out / f"{split}_questions.json").read_text())
         assert set(questions) == set(micro_index["splits"][split]["scene_tokens"])

@@ -40,7 +40,7 @@ def test_structure_follows_reference_format(drivelm, micro_nusc):
                 for qa in items:
                     assert set(qa) == QA_KEYS and qa["Q"] and qa["A"]
             assert len(content["QA"]["behavior"]) == 1
-    assert frames == 6 * (12 - 4)  # every key frame with a full 5-frame history
+    assert frames == 7 * (12 - 4)  # every key frame (7 scenes) with a full 5-frame history
 
 
 def test_every_category_and_the_motion_questions_occur(drivelm):

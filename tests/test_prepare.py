@@ -82,7 +82,7 @@ def test_real_mode_writes_the_same_index_shape(real_copy, micro_index, tmp_path)
     assert on_disk == written and set(on_disk) == set(micro_index)
     assert on_disk["source"] == "nuscenes" and not on_disk["synthetic"]
     assert on_disk["splits"]["val"]["scenes"] == ["synth-0003"]
-    assert "synth-0003" not in on_disk["splits"]["train"]["scenes"] and len(on_disk["splits"]["train"]["scenes"]) == 5
+    assert "synth-0003" not in on_disk["splits"]["train"]["scenes"] and len(on_disk["splits"]["train"]["scenes"]) == 6  # 7 DriveLM scenes (base included) - 1
     assert on_disk["splits"]["test"]["scenes"] == []
     assert Path(on_disk["dataroot"]).is_absolute()
     assert list(out.iterdir()) == [out / "index.json"]

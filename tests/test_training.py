@@ -26,6 +26,9 @@ def test_base_survives_a_worker_crash_and_reports(base_run, micro_params, capfd)
     assert metrics["steps"] == 96 // (8 * 2) and metrics["synthetic_world"] is True
     meta, tensors = read_checkpoint(f"{out}/checkpoint")
     assert meta["phase"] == "all" and not any(n.startswith("visual.") for n in tensors)
+    # trained reading tracks (inputs: tracks), kept as an image model: its trajectory encoder is left out
+    assert micro_params.training.base.inputs == "tracks" and meta["model"]["variant"] == "image"
+    assert not any(n.startswith(("object_encoder.", "ego_encoder.", "query_former.traj_proj")) for n in tensors)
     rows = open(f"{micro_params.training.metrics_dir}/base_loss.csv").read().splitlines()
     assert rows[0] == "step,loss,lr" and len(rows) > 3
 

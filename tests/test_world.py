@@ -15,7 +15,7 @@ from tracklmm.data.synthetic.scenarios import EGO_SCENARIOS
 
 def test_devkit_indexes_all_tables(micro_nusc, micro_index):
     nusc = micro_nusc
-    assert len(nusc.scene) == 6 and len(nusc.sample) == 6 * 12
+    assert len(nusc.scene) == 7 and len(nusc.sample) == 7 * 12  # train 3, val 2, test 1, base 1
     assert micro_index["counts"]["sample_annotations"] == len(nusc.sample_annotation) > 200
     for sample in nusc.sample:
         assert set(sample["data"]) == {*CAMERAS, "LIDAR_TOP"}
