@@ -98,7 +98,7 @@ def test_whole_pipeline_end_to_end(clone):
     assert all(f"| {name} |" in report for name in ("DriveLM (image)", "DriveLM + video", "Ours (tracks)"))
     assert (root / "reports" / "results.png").stat().st_size > 1000
     for variant in VARIANTS:
-        assert (root / "models" / "finetuned" / variant / "checkpoint" / "trainable.safetensors").is_file()
+        assert (root / "models" / "finetuned" / variant / "checkpoint" / "model.safetensors").is_file()
         assert (root / "data" / "evaluation" / variant / "predictions.json").is_file()
         scores = json.loads((root / "metrics" / "evaluation" / f"{variant}.json").read_text())
         assert scores["synthetic_world"] and 0.0 <= scores["final"]["score"] <= 1.0

@@ -18,12 +18,11 @@ def evaluated(micro_trained, micro_params, tmp_path_factory):
     from tracklmm.evaluation.run import run_evaluation
 
     root = tmp_path_factory.mktemp("nb")
-    params = micro_params.model_copy(deep=True)
-    params.evaluation.out_dir = str(root / "evaluation")
-    params.evaluation.metrics_dir = str(root / "metrics")
-    params.evaluation.split = "val"
-    params.evaluation.max_new_tokens = 12
-    params.evaluation.judge = "none"
+    evaluation = micro_params.evaluation.model_copy(update={
+        "models_dir": micro_params.training.finetuning.out_dir, "questions_dir": micro_params.drivelm.out_dir,
+        "out_dir": str(root / "evaluation"), "metrics_dir": str(root / "metrics"), "split": "val",
+        "max_new_tokens": 12, "judge": "none"})
+    params = micro_params.model_copy(update={"evaluation": evaluation})
     result = run_evaluation(params, "tracks")
     path = root / "params.yaml"
     path.write_text(yaml.safe_dump(params.model_dump(mode="json")))

@@ -87,8 +87,8 @@ def test_finetuning_and_registry(micro_trained, micro_params):
     client = mlflow.tracking.MlflowClient()
     history = client.get_metric_history(run["run_id"], "loss")
     assert len(history) >= 2
-    artifacts = {a.path for a in client.list_artifacts(run["run_id"], "model")}
-    assert {"model/checkpoint", "model/tokenizer"} <= artifacts
+    artifacts = {a.path for a in client.list_artifacts(run["run_id"], "model/artifacts/bundle")}
+    assert {"model/artifacts/bundle/checkpoint", "model/artifacts/bundle/tokenizer"} <= artifacts  # the pyfunc's bundle
 
 
 def test_mixing_rate_matches_p():

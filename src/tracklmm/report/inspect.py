@@ -84,7 +84,7 @@ def bev_figure(windows, qa_id: str):
                 ax.annotate(str(slot), (-points[-1, 1], points[-1, 0]))
         ax.set_title(f"{source} tracks", fontsize=10)
         ax.set_xlabel("-y (m, right)")
-        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_aspect("equal", adjustable="box")
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("x (m, forward)")
     axes[1].legend(fontsize=7, loc="best")
