@@ -77,7 +77,7 @@ VARIANTS = ("image", "video", "tracks", "tracks_nopretrain")
 @pytest.mark.timeout(900)
 def test_whole_pipeline_end_to_end(clone):
     """`dvc repro` of every stage on the small world: report, outputs, MLflow runs and champions,
-    then a clean `dvc status`, and an evaluation knob reruns only the evaluations and the report."""
+    then a clean `dvc status` (rerun-only-what-changed: test_repro_runs_reruns_only_what_changed)."""
     root, run = clone
     params = yaml.safe_load((root / "params.yaml").read_text())
     training = params["training"]
@@ -122,10 +122,3 @@ def test_whole_pipeline_end_to_end(clone):
     for variant in VARIANTS:
         champion = client.get_model_version_by_alias(f"tracklmm-{variant}", "champion")
         assert float(champion.tags["final_score"]) >= 0.0
-
-    params["evaluation"]["max_new_tokens"] = 6
-    (root / "params.yaml").write_text(yaml.safe_dump(params))
-    again = run("dvc", "repro")
-    assert again.returncode == 0, again.stdout[-3000:]
-    evaluations = {f"evaluation@{v}" for v in VARIANTS}
-    assert evaluations <= _ran(again.stdout) <= evaluations | {"report"}, again.stdout  # report: if scores moved

@@ -80,7 +80,8 @@ def test_finetuning_and_registry(micro_trained, micro_params):
     with torch.no_grad():
         assert torch.equal(registered(batch)["logits"], local(batch)["logits"])
 
-    runs = mlflow.search_runs(experiment_names=["tracklmm"], filter_string="tags.stage = 'finetuning'")
+    runs = mlflow.search_runs(experiment_names=["tracklmm"],  # other tests fine-tune other variants in this store
+                              filter_string="tags.stage = 'finetuning' and tags.variant = 'tracks'")
     run = runs.iloc[0]
     assert run["tags.variant"] == "tracks" and run["tags.data_source"] == "synthetic"
     assert run["params.finetuning.mix_p"] == "0.25" and "metrics.final_loss" in run
