@@ -119,8 +119,8 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
     llm_path: null
     adapter_checkpoint: null
     phase: all
-    epochs: 3
-    warmup_epochs: 1
+    epochs: 2
+    warmup_epochs: 0.5
     base_lr: 0.02
     weight_decay: 0.02
     batch_size: 16
@@ -144,7 +144,7 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
     out_dir: models/finetuned
     variants: [image, video, tracks, tracks_nopretrain]
     phase: all                 # the tiny LLM must still learn what LLaMA-7B brings (MCQs): everything but CLIP
-    epochs: 1
+    epochs: 3                  # 1 epoch: too few MCQ steps for any variant to leave the answer prior (issue 8)
     warmup_epochs: 0.3
     base_lr: 0.02
     weight_decay: 0.02

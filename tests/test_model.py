@@ -52,6 +52,25 @@ def test_forward_backward_generate(variant):
     assert new.shape == (2, 5)
 
 
+def test_answer_only_head_gives_the_causal_lm_loss():
+    """forward() runs the LM head only where labels are set: the loss must equal transformers' own
+    LlamaForCausalLM loss over the full logits."""
+    model = make("tracks")
+    with torch.no_grad():
+        model.llm.model.layers[-1].self_attn.gate.fill_(0.5)  # the adapter path must be on in both
+    batch = batch_for(model, length=16)
+    batch["labels"][:, :9] = -100  # a prompt without loss
+    batch["labels"][1, 14:] = -100  # and right padding in one row
+    with torch.no_grad():
+        set_prompts(model.llm, model.visual_queries(batch), model.cfg.llm)
+        reference = model.llm(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"],
+                              labels=batch["labels"]).loss
+        set_prompts(model.llm, None, model.cfg.llm)
+        out = model(batch)
+    assert torch.allclose(out["loss"], reference, atol=1e-5)
+    assert out["logits"].shape == (7 + 5, model.cfg.llm.vocab_size)  # labels 9..15 and 9..13 are predicted
+
+
 def test_zero_initialised_tracks_start_as_a_no_op():
     """With zero track projections (tiny preset) a fresh tracks model ignores its tracks until trained."""
     assert TINY.query_former.zero_init_tracks

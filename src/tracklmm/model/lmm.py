@@ -10,11 +10,13 @@ from __future__ import annotations
 import re
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from tracklmm.model.adapter import build_llm, set_prompts
 from tracklmm.model.clip_encoder import build_visual, encode_tokens
 from tracklmm.model.config import ModelConfig
+from tracklmm.model.prompt import IGNORE
 from tracklmm.model.query_former import QueryFormer
 from tracklmm.model.trajectory_encoder import TrajectoryEncoder
 
@@ -86,13 +88,25 @@ class TrackLMM(nn.Module):
 
     # ------------------------------------------------------------------------------ use
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
-        """Teacher-forced loss over the answer tokens (labels -100 elsewhere)."""
+        """Teacher-forced loss over the answer tokens (labels -100 elsewhere).
+
+        With labels, the LM head runs only where a token is predicted (the answer): the same loss
+        as LlamaForCausalLM's, without a vocabulary-wide projection of every prompt token (the
+        head is ~40 % of the tiny model's FLOPs per token and MCQ answers are one letter). The
+        returned logits are then those positions' only, (n_answer_tokens, vocab)."""
         set_prompts(self.llm, self.visual_queries(batch), self.cfg.llm)
         try:
-            out = self.llm(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"], labels=batch.get("labels"))
+            labels = batch.get("labels")
+            if labels is None:
+                out = self.llm(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"])
+                return {"loss": None, "logits": out.logits}
+            hidden = self.llm.model(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"]).last_hidden_state
         finally:
             set_prompts(self.llm, None, self.cfg.llm)
-        return {"loss": out.loss, "logits": out.logits}
+        targets = labels[:, 1:]
+        predicted = targets != IGNORE
+        logits = self.llm.lm_head(hidden[:, :-1][predicted])
+        return {"loss": F.cross_entropy(logits.float(), targets[predicted]), "logits": logits}
 
     @torch.no_grad()
     def generate(self, batch: dict, *, max_new_tokens: int, do_sample: bool = False, top_p: float = 0.9,
