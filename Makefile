@@ -19,7 +19,7 @@ export HF_HOME := $(CURDIR)/.cache/huggingface
 export TORCH_HOME := $(CURDIR)/.cache/torch
 export PATH := $(BIN):$(PATH)
 
-.PHONY: install repro test notebooks mlflow-ui mlflow-ui-stop clean-venv
+.PHONY: install repro test bench notebooks mlflow-ui mlflow-ui-stop clean-venv
 
 $(STAMP): requirements.lock pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -35,6 +35,11 @@ repro: install
 
 test: install
 	$(BIN)/python -m pytest -rs
+
+# Every benchmark figure (bench/README.md) -> bench/results.json + bench/results.md; never a test.
+bench: install
+	$(BIN)/dvc repro tracking
+	$(BIN)/python bench/run_all.py
 
 # Execute both notebooks in place on this checkout's results (after `make repro`).
 notebooks: install

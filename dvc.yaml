@@ -143,7 +143,7 @@ stages:
 
   finetuning:
     matrix:
-      variant: [image, video, tracks, tracks_nopretrain]
+      variant: ${training.finetuning.variants}
     cmd: python stages/finetuning.py --params params.yaml --variant ${item.variant}
     deps:
       - stages/finetuning.py
@@ -166,7 +166,17 @@ stages:
       - training.max_examples
       - training.metrics_dir
       - training.ray
-      - training.finetuning
+      - training.finetuning.out_dir
+      - training.finetuning.phase
+      - training.finetuning.epochs
+      - training.finetuning.warmup_epochs
+      - training.finetuning.base_lr
+      - training.finetuning.weight_decay
+      - training.finetuning.batch_size
+      - training.finetuning.grad_accum
+      - training.finetuning.max_length
+      - training.finetuning.mix_p
+      - training.finetuning.checkpoint_every
     outs:
       - models/finetuned/${item.variant}
     metrics:
@@ -180,7 +190,7 @@ stages:
 
   evaluation:
     matrix:
-      variant: [image, video, tracks, tracks_nopretrain]
+      variant: ${training.finetuning.variants}
     cmd: python stages/evaluation.py --params params.yaml --variant ${item.variant}
     deps:
       - stages/evaluation.py

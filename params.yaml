@@ -142,13 +142,13 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
     checkpoint_every: 200
   finetuning:                # DriveLM fine-tuning, one run per variant (a DVC matrix)
     out_dir: models/finetuned
-    variants: [image, video, tracks, tracks_nopretrain]
+    variants: [image, video, tracks]   # + tracks_nopretrain: the no-pretraining ablation (README, Ablations)
     phase: all                 # the tiny LLM must still learn what LLaMA-7B brings (MCQs): everything but CLIP
     epochs: 3                  # 1 epoch: too few MCQ steps for any variant to leave the answer prior (issue 8)
     warmup_epochs: 0.3
     base_lr: 0.02
     weight_decay: 0.02
-    batch_size: 16
+    batch_size: 8              # per worker: global 16, 672 steps; at 32 (336 steps) the tracks never took hold (issue 8)
     grad_accum: 1
     max_length: 256
     mix_p: 0.25              # the paper's best GT / tracker mix
@@ -181,7 +181,7 @@ evaluation:                  # generate answers for the test-format questions, s
 
 report:                      # one table across variants (the paper's Table 1 on our data)
   metrics_dir: metrics/evaluation
-  variants: [image, video, tracks, tracks_nopretrain]
+  variants: [image, video, tracks]
   markdown: reports/results.md
   plot: reports/results.png
   summary: metrics/report.json

@@ -1,9 +1,10 @@
 """Benchmark (not a test): training samples / s, bare loop vs Ray Train with 1 and 2 CPU workers,
 and what the CLIP feature cache saves.
 
-    python bench/training_rate.py --examples 640    (after `dvc repro base`: needs its tokenizer)
+    python bench/training_rate.py --examples 640    (after `dvc repro tracking`: the data stages)
 
-Fine-tunes the `tracks` variant for one epoch on the first N DriveLM train examples of the
+Fine-tunes a from-scratch `tracks` model (random weights, a tokenizer fitted on the examples:
+the rate does not depend on either) for one epoch on the first N DriveLM train examples of the
 embedded world. The cache figure compares the measured step time with the measured cost of
 running the frozen CLIP on a sample's 6 images (what every step would pay without the cache).
 """
@@ -13,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -29,7 +31,8 @@ from tracklmm.data.index import load_index  # noqa: E402
 from tracklmm.training import examples as ex  # noqa: E402
 from tracklmm.training.launcher import fit  # noqa: E402
 from tracklmm.training.loop import PlainSession, train_worker  # noqa: E402
-from tracklmm.training.stages import _base_checkpoint, fill_feature_cache, model_config, train_config  # noqa: E402
+from tracklmm.model.tokenizer import train_bpe  # noqa: E402
+from tracklmm.training.stages import fill_feature_cache, model_config, train_config  # noqa: E402
 
 
 def main() -> None:
@@ -38,12 +41,13 @@ def main() -> None:
     args = parser.parse_args()
     params = load_params("params.yaml")
     index = load_index(params.training.index)
-    base, tokenizer, vocab = _base_checkpoint(params)
-    cfg = model_config(params, "tracks").with_changes(**{"llm.vocab_size": vocab})
     examples = ex.drivelm_examples(Path(params.training.drivelm_dir) / "train_llama.json")[: args.examples]
+    tokenizer = Path(tempfile.mkdtemp(prefix="bench_tokenizer_"))
+    vocab = len(train_bpe([e.question + " " + e.answer for e in examples], params.training.base.vocab_size, tokenizer))
+    cfg = model_config(params, "tracks").with_changes(**{"llm.vocab_size": vocab})
     fill_feature_cache(params, cfg, index.dataroot, examples)
     settings = params.training.finetuning.model_copy(update={"epochs": 1, "checkpoint_every": 10**6})
-    config = train_config(params, settings, cfg, examples, [base], tokenizer, index.dataroot)
+    config = train_config(params, settings, cfg, examples, [], tokenizer, index.dataroot)
     result = {"examples": len(examples), "batch_size": settings.batch_size}
 
     session = PlainSession()

@@ -11,6 +11,7 @@ import yaml
 
 import os
 import tempfile
+import time
 
 from tracklmm import env
 
@@ -19,6 +20,7 @@ os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{tempfile.mkdtemp(prefix='trackl
 env.configure()
 
 REPO = Path(__file__).resolve().parents[1]
+_STARTED = pytest.StashKey[float]()
 
 MICRO_WORLD = {
     # Six scenes, one of each ego scenario (seed 0 cycles them in order), short but with a full window.
@@ -143,3 +145,19 @@ def micro_trained(micro_params, micro_pipeline):
     tracks = run_finetuning(micro_params, "tracks")
     yield {"base": base, "pretraining": pretrained, "tracks": tracks}
     ray.shutdown()
+
+
+def pytest_sessionstart(session):
+    session.config.stash[_STARTED] = time.perf_counter()
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """The suite's wall time for bench/ (figure 6): .cache/test_runtime.json, full runs only."""
+    if session.config.args not in ([], [str(REPO)], ["tests"], [str(REPO / "tests")]) or not session.testscollected:
+        return
+    from tracklmm.io import write_json
+
+    write_json(REPO / ".cache" / "test_runtime.json",
+               {"wall_s": round(time.perf_counter() - session.config.stash[_STARTED], 1), "tests": session.testscollected,
+                "failed": session.testsfailed, "exit_status": int(exitstatus), "finished": time.strftime("%Y-%m-%dT%H:%M:%S")},
+               indent=1)

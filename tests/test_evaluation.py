@@ -146,6 +146,7 @@ class FakeChat(BaseHTTPRequestHandler):
     """A chat-completions endpoint that misbehaves on purpose, keyed by the answer text."""
 
     calls: dict[str, int] = {}
+    limited: set[str] = set()  # answers whose first request gets 429 Too Many Requests
 
     def log_message(self, *args):
         pass
@@ -156,8 +157,8 @@ class FakeChat(BaseHTTPRequestHandler):
         answer = prompt.rsplit("This is my answer: ", 1)[1]
         FakeChat.calls[answer] = FakeChat.calls.get(answer, 0) + 1
         n = FakeChat.calls[answer]
-        if answer == "flaky" and n == 1:
-            self.send_response(500)
+        if (answer == "flaky" or answer in FakeChat.limited) and n == 1:
+            self.send_response(429 if answer in FakeChat.limited else 500)
             self.end_headers()
             return
         if answer == "slow" and n == 1:

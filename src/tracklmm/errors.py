@@ -17,3 +17,11 @@ class InputError(Exception):
     def render(self) -> str:
         where = ": ".join(part for part in (self.file, self.field) if part)
         return f"{where}: {self.message}" if where else self.message
+
+
+class StageFailure(Exception):
+    """A stage that could not finish for a reason outside the input (training out of restarts, a
+    full disk): one sentence that says what happened and what was kept."""
+
+    def render(self) -> str:
+        return str(self)

@@ -239,7 +239,7 @@ def annotate(nusc, scene_tokens: list[str], settings: AnnotationSettings, worker
              ) -> tuple[list[dict], Counter]:
     """All scenes, in order. workers > 1 forks a process pool that shares the devkit's tables."""
     results = []
-    bar = tqdm(total=len(scene_tokens), desc="annotation scenes", disable=not progress)
+    bar = tqdm(total=len(scene_tokens), desc="annotation scenes", disable=None if progress else True)  # None: bars only on a terminal
     if workers <= 1:
         for token in scene_tokens:
             results.append(annotate_scene(nusc, token, settings))

@@ -99,9 +99,8 @@ def _check_drivelm_against_nuscenes(nusc, data: dict, file: Path, base: Path, ro
                 sizes[camera] = (sd["width"], sd["height"])
                 path = resolve_image_path(content["image_paths"][camera], base, root, file=str(file),
                                           field=f"{where}.image_paths.{camera}")
-                if check_images and not path.is_file():
-                    raise InputError(f"image {content['image_paths'][camera]} does not exist", file=file,
-                                     field=f"{where}.image_paths.{camera}")
+                if check_images:
+                    _check_image(path, sizes[camera], file=file, field=f"{where}.image_paths.{camera}")
             texts = [(tag, f"{where}.key_object_infos") for tag in content.get("key_object_infos", {})]
             for category in QA_CATEGORIES:
                 for n, item in enumerate(content["QA"].get(category, [])):
@@ -109,6 +108,22 @@ def _check_drivelm_against_nuscenes(nusc, data: dict, file: Path, base: Path, ro
             for text, field in texts:
                 for tag in parse_ctags(text, file=str(file), field=field):
                     parse_ctags(str(tag), file=str(file), field=field, image_size=sizes[tag.camera])
+
+
+def _check_image(path: Path, size: tuple[int, int], *, file: Path, field: str) -> None:
+    """The file exists, decodes as an image (header only) and has the size its sample_data states."""
+    from PIL import Image, UnidentifiedImageError
+
+    if not path.is_file():
+        raise InputError(f"image {path} does not exist", file=file, field=field)
+    try:
+        with Image.open(path) as image:
+            found = image.size
+    except (UnidentifiedImageError, OSError) as err:
+        raise InputError(f"{path} is not a readable image ({type(err).__name__})", file=file, field=field) from None
+    if found != tuple(size):
+        raise InputError(f"{path} has image size {found[0]}x{found[1]}, its sample_data says {size[0]}x{size[1]}",
+                         file=file, field=field)
 
 
 def _check_camera_files(nusc, dataroot: Path, scene_tokens: list[str]) -> None:

@@ -58,5 +58,11 @@ def load_bundle_tokenizer(checkpoint_dir):
     import json
     from pathlib import Path
 
-    meta = json.loads((Path(checkpoint_dir) / "config.json").read_text())
+    from tracklmm.errors import InputError
+
+    config = Path(checkpoint_dir) / "config.json"
+    meta = json.loads(config.read_text())
+    if "tokenizer" not in meta:
+        raise InputError("the checkpoint names no tokenizer (a fine-tuned checkpoint records its base's)", file=config,
+                         field="tokenizer")
     return load_tokenizer((Path(checkpoint_dir) / meta["tokenizer"]).resolve())

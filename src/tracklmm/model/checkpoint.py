@@ -104,6 +104,10 @@ def load_partial(model, directory: str | Path) -> dict:
     checkpoint trained as `image` carries nothing the `tracks` model lacks, the reverse is fine)."""
     meta, tensors = read_checkpoint(directory)
     params = dict(model.named_parameters())
+    missing = sorted(set(meta.get("tensors", tensors)) - set(tensors))
+    if missing:  # declared in config.json but not in the file: never load random weights silently
+        raise InputError(f"checkpoint does not fit the model (missing: {', '.join(missing[:8])})",
+                         file=Path(directory) / WEIGHTS)
     wrong = [n for n in tensors if n in params and tensors[n].shape != params[n].shape]
     if wrong:
         raise InputError(f"checkpoint does not fit the model (wrong shape: {', '.join(wrong[:8])})",

@@ -41,13 +41,20 @@ def use_experiment(name: str) -> None:
     """Point MLflow at the configured store and experiment, creating it with our artifact root."""
     import mlflow
 
+    from tracklmm.errors import InputError
+
     uri = os.environ["MLFLOW_TRACKING_URI"]
     mlflow.set_tracking_uri(uri)
-    with warnings.catch_warnings():  # MLflow's own store setup trips a SQLAlchemy deprecation notice
-        warnings.simplefilter("ignore", DeprecationWarning)
-        if mlflow.get_experiment_by_name(name) is None:
-            mlflow.create_experiment(name, artifact_location=artifact_root(uri))
-        mlflow.set_experiment(name)
+    try:
+        with warnings.catch_warnings():  # MLflow's own store setup trips a SQLAlchemy deprecation notice
+            warnings.simplefilter("ignore", DeprecationWarning)
+            if mlflow.get_experiment_by_name(name) is None:
+                mlflow.create_experiment(name, artifact_location=artifact_root(uri))
+            mlflow.set_experiment(name)
+    except Exception as err:  # MlflowException, sqlalchemy's OperationalError, OSError: unreachable or locked
+        first = (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
+        raise InputError(f"the MLflow store cannot be opened (unreachable or locked): {first}", file=uri,
+                         field="MLFLOW_TRACKING_URI") from None
 
 
 def params_hash(stage_params: dict) -> str:

@@ -16,6 +16,7 @@ import shutil
 from pathlib import Path
 
 from tracklmm.env import REPO_ROOT
+from tracklmm.errors import StageFailure
 
 
 def run_name(stage: str, config: dict) -> str:
@@ -56,7 +57,13 @@ def fit(stage: str, config: dict, *, num_workers: int, use_gpu: bool, cpus_per_w
         run_config=RunConfig(name=name, storage_path=str(storage.resolve()),
                              failure_config=FailureConfig(max_failures=max_failures),
                              checkpoint_config=CheckpointConfig(num_to_keep=2)))
-    result = trainer.fit()
+    try:
+        result = trainer.fit()
+    except Exception as err:  # Ray's TrainingFailedError and its V2 counterpart: out of restarts
+        checkpoints = sorted((storage / name).glob("checkpoint_*"), key=lambda p: p.stat().st_mtime)
+        kept = f"last checkpoint kept at {checkpoints[-1]}; rerunning the stage resumes there" if checkpoints else "no checkpoint yet"
+        cause = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise StageFailure(f"training run {name} failed beyond max_failures={max_failures} ({cause}); {kept}") from err
     if result.checkpoint is None:
         raise RuntimeError(f"training run {name} finished without a checkpoint")
     keep = storage / f"{name}-final"

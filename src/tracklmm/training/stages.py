@@ -84,11 +84,12 @@ def _run(params: Params, stage: str, settings: TrainPhase, cfg, examples: list[e
 
     train = params.training
     examples = examples[: train.max_examples] if train.max_examples else examples
-    fill_feature_cache(params, cfg, dataroot, examples)
-    config = train_config(params, settings, cfg, examples, parents, tokenizer_dir, dataroot)
-    config["crash_after_steps"] = crash_after_steps
     out = Path(settings.out_dir) / (tags["variant"] if stage == "finetuning" else "")
+    # The MLflow run opens first: an unreachable store fails the stage before any work is done.
     with start_stage_run(params, stage, settings.model_dump() | {"model": cfg.to_dict()}, tags) as run:
+        fill_feature_cache(params, cfg, dataroot, examples)
+        config = train_config(params, settings, cfg, examples, parents, tokenizer_dir, dataroot)
+        config["crash_after_steps"] = crash_after_steps
         config.update(mlflow_run_id=run.info.run_id, mlflow_uri=os.environ["MLFLOW_TRACKING_URI"])
         final_dir, metrics, _ = fit(f"{stage}-{tags['variant']}", config, num_workers=train.ray.num_workers,
                                     use_gpu=train.ray.use_gpu, cpus_per_worker=train.ray.cpus_per_worker,

@@ -136,7 +136,8 @@ class WorldWriter:
         counts = self.cfg.scenes
         # base scenes last: adding them leaves the train / val / test scenes as they were
         split_of = ["train"] * counts.train + ["val"] * counts.val + ["test"] * counts.test + ["base"] * counts.base
-        for index in tqdm(range(len(split_of)), desc="synthetic scenes", disable=not progress):
+        for index in tqdm(range(len(split_of)), desc="synthetic scenes",
+                          disable=None if progress else True):  # None: bars only on a terminal
             self._scene(index, split_of[index])
         self._write_files()
         return {"scenes": len(split_of), "samples": len(self.tables["sample"]),
@@ -321,7 +322,7 @@ class WorldWriter:
         if self.cfg.write_lidar:
             path = self.root / filename
             path.parent.mkdir(parents=True, exist_ok=True)
-            points.tofile(path)
+            path.write_bytes(points.tobytes())  # not ndarray.tofile: its short write carries no errno
         return counts
 
     # ------------------------------------------------------------------------------ output

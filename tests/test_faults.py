@@ -1,0 +1,143 @@
+"""Faults survived and nothing let in (issue 10): full disk, an unreachable MLflow store, training
+out of restarts, a rate-limited judge, a malicious pickle, servers on 127.0.0.1, API keys kept out
+of the run store. (kill -9 resume: test_training_kill.py; a worker crash within max_failures:
+test_training.py; judge timeouts / 500s / garbage and its cache: test_evaluation.py.)"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import resource
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from conftest import REPO, default_params_dict, deep_update
+from test_evaluation import FakeChat, fake_endpoint  # noqa: F401  (the fixture)
+from tracklmm.cli import stage_main
+
+
+def _limit_file_size():
+    """A disk that fills at 8 KB: writes beyond it fail with EFBIG (SIGXFSZ ignored, as a full disk gives ENOSPC)."""
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (8192, 8192))
+
+
+def test_full_disk_is_one_line_and_leaves_nothing(tmp_path):
+    out = tmp_path / "prepared"
+    params = tmp_path / "params.yaml"
+    params.write_text(yaml.safe_dump(deep_update(default_params_dict(), {"prepare": {"out_dir": str(out), "synthetic": {
+        "scenes": {"train": 1, "val": 1, "test": 1, "base": 0}, "samples_per_scene": 6, "image_width": 320, "image_height": 180}}})))
+    done = subprocess.run([sys.executable, str(REPO / "stages" / "prepare.py"), "--params", str(params)], capture_output=True,
+                          text=True, cwd=tmp_path, timeout=300, preexec_fn=_limit_file_size)
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 1 and len(lines) == 1 and "Traceback" not in done.stderr, done.stderr
+    assert lines[0].startswith("prepare: failed: cannot write") and "File too large" in lines[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["params.yaml"]  # no output, no staged temp dir
+
+
+def _params_file(tmp_path: Path, micro_params, **changes) -> Path:
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(deep_update(json.loads(micro_params.model_dump_json()), changes)))
+    return path
+
+
+def test_unreachable_mlflow_store_fails_before_training(micro_params, micro_pipeline, tmp_path, monkeypatch, capsys):
+    from tracklmm.training.stages import run_base
+
+    (tmp_path / "a_file").write_text("not a directory")
+    store = f"sqlite:///{tmp_path}/a_file/mlflow.db"  # no database can live there
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", store)
+    base_out = tmp_path / "base"
+    params = _params_file(tmp_path, micro_params, training={"base": {"out_dir": str(base_out)},
+                                                            "feature_cache": str(tmp_path / "cache")})
+    code = stage_main("base", lambda p, a: run_base(p), argv=["--params", str(params)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and store in err[0] and "MLflow" in err[0], err
+    assert not base_out.exists() and not (tmp_path / "cache").exists()  # failed before any CLIP or training work
+
+
+def test_training_out_of_restarts_fails_clearly_and_keeps_the_checkpoint(micro_params, micro_pipeline, tmp_path, capsys):
+    from tracklmm.training.stages import run_base
+
+    runs = tmp_path / "ray"
+    params = _params_file(tmp_path, micro_params, training={"runs_dir": str(runs), "ray": {"max_failures": 0},
+                                                            "base": {"out_dir": str(tmp_path / "base")}})
+    code = stage_main("base", lambda p, a: run_base(p, crash_after_steps=4), argv=["--params", str(params)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and len(err) == 1 and "max_failures" in err[0], err
+    kept = re.search(r"last checkpoint kept at (\S+?)[;)]", err[0])
+    assert kept and (Path(kept.group(1)) / "trainable.safetensors").is_file()
+    assert not (tmp_path / "base").exists()
+
+
+def test_judge_retries_a_rate_limit(fake_endpoint, tmp_path, monkeypatch):  # noqa: F811
+    from tracklmm.evaluation.judges import OpenAIJudge
+
+    monkeypatch.setenv("FAKE_KEY", "sk-test")
+    FakeChat.limited = {"busy"}
+    judge = OpenAIJudge(base_url=fake_endpoint, model="m", api_key_env="FAKE_KEY", cache=tmp_path / "c.sqlite", timeout_s=2,
+                        retries=2, backoff_s=0.01, concurrency=1)
+    assert judge.score_many([("busy", "truth")]) == [88.0]
+    assert FakeChat.calls["busy"] == 2  # one 429, then the answer
+
+
+class _Planted:
+    def __reduce__(self):
+        return (os.system, (f"touch {os.environ['PLANTED_MARK']}",))
+
+
+def test_malicious_pickle_is_refused(tmp_path, monkeypatch):
+    import pickle
+
+    import torch
+
+    from tracklmm.errors import InputError
+    from tracklmm.model.config import load_preset
+    from tracklmm.model.convert import load_llama_adapter
+    from tracklmm.model.lmm import TrackLMM
+
+    mark = tmp_path / "pwned"
+    monkeypatch.setenv("PLANTED_MARK", str(mark))
+    path = tmp_path / "BIAS-7B.pth"
+    torch.save({"config": {}, "model": {"x": torch.zeros(1)}, "payload": _Planted()}, path, pickle_module=pickle)
+    with pytest.raises(InputError, match="pickled code is never loaded"):
+        load_llama_adapter(TrackLMM(load_preset("tiny"), with_clip=False), path)
+    assert not mark.exists()
+
+
+def test_servers_bind_localhost_only():
+    """Every server we start or document: MLflow UI / serve, Ray head and dashboard, test servers."""
+    texts = {p: p.read_text() for p in [REPO / "Makefile", REPO / "README.md", *REPO.glob("src/tracklmm/**/*.py"),
+                                        *REPO.glob("tests/*.py"), *REPO.glob("notebooks/*.ipynb")]}
+    offenders = [str(p) for p, text in texts.items() if "0.0.0.0" in text and p.name != "test_faults.py"]
+    assert not offenders
+    for path, text in texts.items():
+        for match in re.finditer(r"(?:mlflow (?:ui|server|models serve)|ray start) [^\n]*?--?[a-z][^\n]*", text):
+            assert "127.0.0.1" in match.group(0), f"{path}: {match.group(0)}"
+    launcher = (REPO / "src" / "tracklmm" / "training" / "launcher.py").read_text()
+    assert "include_dashboard=False" in launcher  # the local Ray starts no dashboard at all
+
+
+def test_api_key_never_reaches_the_run_store(micro_trained, micro_params, fake_endpoint, tmp_path, monkeypatch):  # noqa: F811
+    import mlflow
+
+    from tracklmm.evaluation.run import run_evaluation
+
+    secret = "sk-fake-4f1c9e0d-never-store-me"
+    monkeypatch.setenv("TRACKLMM_TEST_KEY", secret)
+    params = micro_params.model_copy(update={"evaluation": micro_params.evaluation.model_copy(update={
+        "questions_dir": micro_params.drivelm.out_dir, "models_dir": micro_params.training.finetuning.out_dir,
+        "out_dir": str(tmp_path / "eval"), "metrics_dir": str(tmp_path / "metrics"), "judge": "openai",
+        "judge_url": fake_endpoint, "judge_key_env": "TRACKLMM_TEST_KEY", "max_new_tokens": 8,
+        "judge_cache": str(tmp_path / "judge.sqlite")})})
+    result = run_evaluation(params, "tracks")
+    assert result["judge"]["backend"] == "openai" and FakeChat.calls  # the endpoint was really asked
+    store = Path(mlflow.get_tracking_uri().removeprefix("sqlite:///")).parent
+    places = [p for p in [*store.rglob("*"), *(tmp_path).rglob("*")] if p.is_file()]
+    assert places and not [str(p) for p in places if secret.encode() in p.read_bytes()]
