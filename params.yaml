@@ -106,9 +106,9 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
   metrics_dir: metrics/training   # <run>.json (dvc metrics) and <run>_loss.csv (dvc plots)
   max_examples: null         # use only the first N examples of each stage (smoke runs)
   ray:
-    num_workers: 2
+    num_workers: 1          # one 2-thread worker: on 2 cores, DDP over 2 processes halved samples/s at batch 8 (bench/)
     use_gpu: false
-    cpus_per_worker: 1
+    cpus_per_worker: 2
     max_failures: 2          # worker restarts from the last checkpoint before the run fails
     address: null            # null: local Ray; "auto" inside `ray job submit`
   base:
@@ -123,7 +123,7 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
     warmup_epochs: 0.5
     base_lr: 0.02
     weight_decay: 0.02
-    batch_size: 16
+    batch_size: 32           # per worker (global = batch_size x num_workers x grad_accum)
     grad_accum: 1
     max_length: 256
     mix_p: 0.0
@@ -135,7 +135,7 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
     warmup_epochs: 0.2
     base_lr: 0.01
     weight_decay: 0.05
-    batch_size: 16
+    batch_size: 32
     grad_accum: 1
     max_length: 256
     mix_p: 0.25
@@ -148,7 +148,7 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
     warmup_epochs: 0.3
     base_lr: 0.02
     weight_decay: 0.02
-    batch_size: 8              # per worker: global 16, 672 steps; at 32 (336 steps) the tracks never took hold (issue 8)
+    batch_size: 16             # global 16: 672 steps; at 32 (336 steps) the tracks never took hold (issue 8)
     grad_accum: 1
     max_length: 256
     mix_p: 0.25              # the paper's best GT / tracker mix

@@ -65,8 +65,9 @@ def figures(quick: bool) -> dict:
     # 1. tracker: raw rate at exact detection counts, and devkit AMOTA on worlds of that density
     out["tracker_rate"] = {n: run("tracker_rate.py", "--detections", n, "--frames", 60 if quick else 200)
                            for n in (50, 200, 500)}
-    out["tracker_amota"] = {n: run("tracker_amota.py", "--objects", objects, "--scenes", 1 if quick else 2)
-                            for n, objects in ((50, 95), (200, 380), (500, 950))}
+    # ~500 detections per frame is left out of the AMOTA figure: world + devkit evaluation take minutes there
+    out["tracker_amota"] = {n: run("tracker_amota.py", "--objects", objects, "--scenes", 1)
+                            for n, objects in ((50, 100), (200, 500))}
     slowest = out["tracker_rate"][500].get("greedy_centerpoint_frames_per_s", 0)
     if slowest < 2 * 1000 / CENTERPOINT_MS_PER_FRAME:
         out["tracker_profile_500"] = profile("tracker_rate.py", "--detections", 500, "--frames", 40)
@@ -122,6 +123,8 @@ def markdown(result: dict) -> str:
                      f"{_fmt(1000 / greedy if greedy else None, 3)} | {_fmt(amota.get('greedy_amota'), 3)} / "
                      f"{_fmt(amota.get('hungarian_amota'), 3)} ({_fmt(amota.get('detections_per_frame'))}) | "
                      f"{_goal(greedy >= 2000 if greedy else None)} |")
+    lines += ["", "AMOTA at ~500 detections per frame is not measured by `make bench` (the world and the devkit's "
+              "evaluation take minutes there); the rate at 500 is."]
     if f.get("tracker_profile_500"):
         lines += ["", "Profile at 500 detections per frame (cProfile, cumulative):", "", "```",
                   *f["tracker_profile_500"], "```"]

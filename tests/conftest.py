@@ -68,7 +68,7 @@ def micro_params(tmp_path_factory):
                      "annotation": str(root / "annotation" / "qa.json"), "windows": str(root / "tracking" / "windows.json"),
                      "feature_cache": str(root / "clip_cache"), "runs_dir": str(root / "ray"), "max_examples": 96,
                      "metrics_dir": str(root / "metrics" / "training"),
-                     "ray": {"num_workers": 2},
+                     "ray": {"num_workers": 2, "cpus_per_worker": 1},  # two workers: DDP and worker restarts are tested
                      "base": {"out_dir": str(root / "models" / "base"), "epochs": 1, "batch_size": 8,
                               "checkpoint_every": 2, "vocab_size": 600, "max_length": 160},
                      "pretraining": {"out_dir": str(root / "models" / "pretrained"), "epochs": 1, "batch_size": 8,

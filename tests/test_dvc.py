@@ -70,7 +70,7 @@ def test_repro_runs_reruns_only_what_changed(clone):
 
 
 TINY_TRAINING = {"epochs": 1, "batch_size": 8, "checkpoint_every": 100, "max_length": 160}
-VARIANTS = ("image", "video", "tracks", "tracks_nopretrain")
+VARIANTS = ("image", "tracks")  # the matrix comes from params: two variants cover every stage, at half the time
 
 
 @pytest.mark.slow
@@ -87,6 +87,7 @@ def test_whole_pipeline_end_to_end(clone):
     training["pretraining"].update(TINY_TRAINING)
     training["finetuning"].update(TINY_TRAINING)
     params["evaluation"]["max_new_tokens"] = 8
+    training["finetuning"]["variants"] = params["report"]["variants"] = list(VARIANTS)
     (root / "params.yaml").write_text(yaml.safe_dump(params))
 
     result = run("dvc", "repro")
@@ -95,7 +96,7 @@ def test_whole_pipeline_end_to_end(clone):
     assert expected <= _ran(result.stdout)
     report = (root / "reports" / "results.md").read_text()
     assert "synthetic world" in report and "stand-in" in report
-    assert all(f"| {name} |" in report for name in ("DriveLM (image)", "DriveLM + video", "Ours (tracks)"))
+    assert all(f"| {name} |" in report for name in ("DriveLM (image)", "Ours (tracks)")) and "video" not in report
     assert (root / "reports" / "results.png").stat().st_size > 1000
     for variant in VARIANTS:
         assert (root / "models" / "finetuned" / variant / "checkpoint" / "model.safetensors").is_file()
