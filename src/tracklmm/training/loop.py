@@ -144,6 +144,8 @@ def train_worker(config: dict, session=None) -> None:
     if session is None:
         import ray.train as session
     ray_train = session
+    # Ray gives each worker OMP_NUM_THREADS=1 whatever its CPU share: use the CPUs it was granted.
+    torch.set_num_threads(max(1, int(config.get("cpus_per_worker", 1))))
     context = ray_train.get_context()
     rank, world = context.get_world_rank(), context.get_world_size()
     torch.manual_seed(config["seed"])
