@@ -34,7 +34,7 @@ repro: install
 	@cat reports/results.md
 
 test: install
-	$(BIN)/python -m pytest -rs
+	$(BIN)/python -m pytest -rs --durations=15
 
 # Every benchmark figure (bench/README.md) -> bench/results.json + bench/results.md; never a test.
 bench: install

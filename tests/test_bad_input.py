@@ -284,10 +284,9 @@ def test_evaluation_stage_bad_checkpoint(row, micro_params, micro_pipeline, tmp_
         edit(tensors, sorted(tensors)[0])
         save_file(tensors, str(weights))
     out = tmp_path / "evaluation"
-    cfg = micro_params.evaluation
     case = Case(tmp_path, tmp_path, {
         "training": {"index": micro_params.training.index, "feature_cache": str(tmp_path / "cache"), "windows": micro_params.training.windows},
-        "evaluation": {"questions_dir": cfg.questions_dir, "models_dir": str(tmp_path / "models"), "out_dir": str(out),
+        "evaluation": {"questions_dir": micro_params.drivelm.out_dir, "models_dir": str(tmp_path / "models"), "out_dir": str(out),
                        "metrics_dir": str(tmp_path / "metrics"), "judge": "none"}, "mlflow": {"enabled": False}}, out)
     code, err = _run("evaluation", lambda params, args: run_evaluation(params, "image"), case, capsys)
     _assert_one_clear_line(code, err, "model.safetensors", None, out)

@@ -70,8 +70,9 @@ def test_training_out_of_restarts_fails_clearly_and_keeps_the_checkpoint(micro_p
                                                             "base": {"out_dir": str(tmp_path / "base")}})
     code = stage_main("base", lambda p, a: run_base(p, crash_after_steps=4), argv=["--params", str(params)])
     err = capsys.readouterr().err.strip().splitlines()
-    assert code == 1 and len(err) == 1 and "max_failures" in err[0], err
-    kept = re.search(r"last checkpoint kept at (\S+?)[;)]", err[0])
+    ours = [line for line in err if line.startswith("base: ")]  # the rest is Ray's forwarded worker log
+    assert code == 1 and len(ours) == 1 and err[-1] == ours[0] and "max_failures" in ours[0], err[-5:]
+    kept = re.search(r"last checkpoint kept at (\S+?)[;)]", ours[0])
     assert kept and (Path(kept.group(1)) / "trainable.safetensors").is_file()
     assert not (tmp_path / "base").exists()
 
