@@ -63,19 +63,19 @@ def machine() -> dict:
 def figures(quick: bool) -> dict:
     out: dict = {}
     # 1. tracker: raw rate at exact detection counts, and devkit AMOTA on worlds of that density
-    out["tracker_rate"] = {n: run("tracker_rate.py", "--detections", n, "--frames", 60 if quick else 200)
+    out["tracker_rate"] = {str(n): run("tracker_rate.py", "--detections", n, "--frames", 60 if quick else 200)
                            for n in (50, 200, 500)}
     # ~500 detections per frame is left out of the AMOTA figure: world + devkit evaluation take minutes there
-    out["tracker_amota"] = {n: run("tracker_amota.py", "--objects", objects, "--scenes", 1)
+    out["tracker_amota"] = {str(n): run("tracker_amota.py", "--objects", objects, "--scenes", 1)
                             for n, objects in ((50, 100), (200, 500))}
-    slowest = out["tracker_rate"][500].get("greedy_centerpoint_frames_per_s", 0)
+    slowest = out["tracker_rate"]["500"].get("greedy_centerpoint_frames_per_s", 0)
     if slowest < 2 * 1000 / CENTERPOINT_MS_PER_FRAME:
         out["tracker_profile_500"] = profile("tracker_rate.py", "--detections", 500, "--frames", 40)
     # 2. model overhead: exact FLOPs at the paper preset, CPU wall at the tiny preset
     out["model_flops"] = run("model_flops.py", "--preset", "paper")
     out["model_wall"] = run("model_wall.py", "--repeats", 3 if quick else 7)
     # 3. evaluator
-    out["evaluator"] = {n: run("evaluator_rate.py", "--qas", n) for n in ((1000, 10000) if quick else (1000, 10000, 50000))}
+    out["evaluator"] = {str(n): run("evaluator_rate.py", "--qas", n) for n in ((1000, 10000) if quick else (1000, 10000, 50000))}
     # 4. annotation at trainval scale (metadata only), the colour step on the embedded world
     with tempfile.TemporaryDirectory(prefix="bench_world_") as world:
         scenes = 85 if quick else 850
@@ -109,6 +109,16 @@ def _goal(ok: bool | None) -> str:
     return "n/a" if ok is None else ("met" if ok else "**missed**")
 
 
+def _paper_cache_speedup(flops: dict) -> float | None:
+    """What the cache saves at the paper preset: a training step costs ~3 forwards (forward +
+    backward) of everything but the frozen CLIP, plus one CLIP forward over the 6 views if uncached."""
+    parts = flops.get("flops", {}).get("tracks")
+    if not parts:
+        return None
+    rest = 3 * (parts["total"] - parts["clip"])
+    return (rest + parts["clip"]) / rest
+
+
 def markdown(result: dict) -> str:
     f, m = result["figures"], result["machine"]
     lines = [f"# Benchmarks ({m['date']}, {m['cpu']}, {m['cores']} cores, {m['memory_gb']} GB, torch {m['torch']})", "",
@@ -117,7 +127,7 @@ def markdown(result: dict) -> str:
               "| detections / frame | greedy frames/s | Hungarian frames/s | greedy ms/frame | AMOTA greedy / Hungarian "
               "(measured det./frame) | goal: >= 2x CenterPoint (~1 ms/frame) |", "|---|---|---|---|---|---|"]
     for n in (50, 200, 500):
-        rate, amota = f["tracker_rate"].get(n, {}), f["tracker_amota"].get(n, {})
+        rate, amota = f["tracker_rate"].get(str(n), {}), f["tracker_amota"].get(str(n), {})
         greedy = rate.get("greedy_centerpoint_frames_per_s")
         lines.append(f"| {n} | {_fmt(greedy)} | {_fmt(rate.get('hungarian_centerpoint_frames_per_s'))} | "
                      f"{_fmt(1000 / greedy if greedy else None, 3)} | {_fmt(amota.get('greedy_amota'), 3)} / "
@@ -154,7 +164,7 @@ def markdown(result: dict) -> str:
               f"{_fmt(col.get('workers_2_key_samples_per_s'))} | {_fmt(col.get('workers_2_trainval_estimate_s'))} s | context |",
               "", f"Writing the trainval-scale metadata: {_fmt(ws.get('generate_s'))} s; devkit load {_fmt(ws.get('devkit_load_s'))} s; "
               f"peak RSS {_fmt(ws.get('peak_rss_gb'), 2)} GB."]
-    tr = f["training"]
+    tr, flops = f["training"], f["model_flops"]
     if "plain_samples_per_s" in tr:
         overhead = 1 - tr["ray_1_workers_samples_per_s_in_loop"] / tr["plain_samples_per_s"]
         lines += ["", "## 5. Training (tiny preset, tracks, CPU)", "", "| loop | samples/s | goal |", "|---|---|---|",
@@ -162,7 +172,10 @@ def markdown(result: dict) -> str:
                   f"| Ray Train, 1 worker | {_fmt(tr['ray_1_workers_samples_per_s_in_loop'])} | overhead {overhead:.1%}: "
                   f"{_goal(overhead <= 0.10)} (<= 10 %) |",
                   f"| Ray Train, 2 workers | {_fmt(tr['ray_2_workers_samples_per_s_in_loop'])} | context (2 cores) |",
-                  f"| CLIP feature cache | {_fmt(tr['cache_speedup_estimate'], 2)}x | {_goal(tr['cache_speedup_estimate'] >= 3)} (>= 3x) |",
+                  f"| CLIP feature cache, `tiny` (measured CLIP cost per sample) | {_fmt(tr['cache_speedup_estimate'], 2)}x | "
+                  f"{_goal(tr['cache_speedup_estimate'] >= 3)} (>= 3x) |",
+                  f"| CLIP feature cache, `paper` (FLOPs: step = 3 x forward without CLIP) | {_fmt(_paper_cache_speedup(flops), 2)}x | "
+                  f"{_goal(_paper_cache_speedup(flops) >= 3) if _paper_cache_speedup(flops) else 'n/a'} (>= 3x) |",
                   "", f"Ray fit wall time incl. start-up: {_fmt(tr['ray_1_workers_wall_s'])} s (1 worker), "
                   f"{_fmt(tr['ray_2_workers_wall_s'])} s (2 workers)."]
     else:

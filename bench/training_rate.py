@@ -54,10 +54,11 @@ def main() -> None:
     start = time.perf_counter()
     train_worker(config, session)
     result["plain_samples_per_s"] = round(len(examples) / (time.perf_counter() - start), 1)
-    for workers in (1, 2):
+    for workers in (1, 2):  # the two cores split between the workers: 1 x 2 threads, 2 x 1 thread (DDP)
+        cpus = 2 // workers
         start = time.perf_counter()
-        _, metrics, _ = fit(f"bench-{workers}", dict(config, bench=workers), num_workers=workers, use_gpu=False,
-                            cpus_per_worker=1, max_failures=0, runs_dir="runs/bench")
+        _, metrics, _ = fit(f"bench-{workers}", dict(config, bench=workers, cpus_per_worker=cpus), num_workers=workers,
+                            use_gpu=False, cpus_per_worker=cpus, max_failures=0, runs_dir="runs/bench")
         result[f"ray_{workers}_workers_samples_per_s_in_loop"] = round(metrics["samples_per_s"], 1)
         result[f"ray_{workers}_workers_wall_s"] = round(time.perf_counter() - start, 1)
 

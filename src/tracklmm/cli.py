@@ -8,8 +8,8 @@ import os
 import resource
 import sys
 import time
-from pathlib import Path
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 from tracklmm import env
 from tracklmm.config import Params, load_params
@@ -26,7 +26,8 @@ def stage_main(
     add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
     argv: Sequence[str] | None = None,
 ) -> int:
-    """Run one stage; bad input exits 2 with ``<stage>: error: <file>: <field>: <message>``."""
+    """Run one stage; bad input exits 2 with ``<stage>: error: <file>: <field>: <message>``, a failure
+    outside the input (out of training restarts, a full disk) exits 1 with ``<stage>: failed: ...``."""
     env.configure()
     parser = argparse.ArgumentParser(prog=f"stages/{name}.py", description=f"tracklmm {name} stage")
     parser.add_argument("--params", default="params.yaml", help="params file (default: params.yaml)")
