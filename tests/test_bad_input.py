@@ -248,18 +248,18 @@ def test_evaluation_command_bad_input(row, tmp_path, capsys):
 
 
 # ------------------------------------------------------------------------ checkpoints (evaluation stage)
-def _checkpoint_rows():
-    def missing_key(tensors, name):
-        tensors.pop(name)
-
-    def wrong_shape(tensors, name):
-        tensors[name] = __import__("torch").zeros(3, 3)
-
-    return {"checkpoint_missing_key": (missing_key, "missing"), "checkpoint_wrong_shape": (wrong_shape, "wrong shape"),
-            "checkpoint_pickle_payload": (None, "pickle")}
+def _drop_tensor(tensors, name):
+    tensors.pop(name)
 
 
-CHECKPOINT_ROWS = _checkpoint_rows()
+def _reshape_tensor(tensors, name):
+    import torch
+
+    tensors[name] = torch.zeros(3, 3)
+
+
+CHECKPOINT_ROWS = {"checkpoint_missing_key": (_drop_tensor, "missing"), "checkpoint_wrong_shape": (_reshape_tensor, "wrong shape"),
+                   "checkpoint_pickle_payload": (None, "pickle")}
 
 
 @pytest.mark.parametrize("row", sorted(CHECKPOINT_ROWS))
