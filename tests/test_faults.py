@@ -116,7 +116,8 @@ def test_servers_bind_localhost_only():
     """Every server we start or document: MLflow UI / serve, Ray head and dashboard, test servers."""
     texts = {p: p.read_text() for p in [REPO / "Makefile", REPO / "README.md", *REPO.glob("src/tracklmm/**/*.py"),
                                         *REPO.glob("tests/*.py"), *REPO.glob("notebooks/*.ipynb")]}
-    offenders = [str(p) for p, text in texts.items() if "0.0.0.0" in text and p.name != "test_faults.py"]
+    everywhere = ".".join("0" * 4)  # spelled out so that this file does not match itself
+    offenders = [str(p) for p, text in texts.items() if everywhere in text]
     assert not offenders
     for path, text in texts.items():
         for match in re.finditer(r"(?:mlflow (?:ui|server|models serve)|ray start) [^\n]*?--?[a-z][^\n]*", text):
