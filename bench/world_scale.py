@@ -38,7 +38,8 @@ def main() -> None:
     train = max(1, round(args.scenes * 0.82))
     val = max(1, round(args.scenes * 0.18))
     world = params.prepare.synthetic.model_copy(update={
-        "scenes": params.prepare.synthetic.scenes.model_copy(update={"train": train, "val": val, "test": args.scenes - train - val}),
+        "scenes": params.prepare.synthetic.scenes.model_copy(update={"train": train, "val": val, "test": args.scenes - train - val,
+                                                                   "base": 0}),
         "samples_per_scene": args.samples, "write_images": False, "write_lidar": args.lidar})
     out = Path(args.out or tempfile.mkdtemp(prefix="world_scale_"))
     start = time.perf_counter()
