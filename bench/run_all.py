@@ -164,7 +164,7 @@ def markdown(result: dict) -> str:
               f"{_fmt(col.get('workers_2_key_samples_per_s'))} | {_fmt(col.get('workers_2_trainval_estimate_s'))} s | context |",
               "", f"Writing the trainval-scale metadata: {_fmt(ws.get('generate_s'))} s; devkit load {_fmt(ws.get('devkit_load_s'))} s; "
               f"peak RSS {_fmt(ws.get('peak_rss_gb'), 2)} GB."]
-    tr, flops = f["training"], f["model_flops"]
+    tr, paper_cache = f["training"], _paper_cache_speedup(f["model_flops"])
     if "plain_samples_per_s" in tr:
         overhead = 1 - tr["ray_1_workers_samples_per_s_in_loop"] / tr["plain_samples_per_s"]
         lines += ["", "## 5. Training (tiny preset, tracks, CPU)", "", "| loop | samples/s | goal |", "|---|---|---|",
@@ -174,8 +174,8 @@ def markdown(result: dict) -> str:
                   f"| Ray Train, 2 workers | {_fmt(tr['ray_2_workers_samples_per_s_in_loop'])} | context (2 cores) |",
                   f"| CLIP feature cache, `tiny` (measured CLIP cost per sample) | {_fmt(tr['cache_speedup_estimate'], 2)}x | "
                   f"{_goal(tr['cache_speedup_estimate'] >= 3)} (>= 3x) |",
-                  f"| CLIP feature cache, `paper` (FLOPs: step = 3 x forward without CLIP) | {_fmt(_paper_cache_speedup(flops), 2)}x | "
-                  f"{_goal(_paper_cache_speedup(flops) >= 3) if _paper_cache_speedup(flops) else 'n/a'} (>= 3x) |",
+                  f"| CLIP feature cache, `paper` (FLOPs: step = 3 x forward without CLIP) | {_fmt(paper_cache, 2)}x | "
+                  f"{_goal(paper_cache >= 3) if paper_cache else 'n/a'} (>= 3x) |",
                   "", f"Ray fit wall time incl. start-up: {_fmt(tr['ray_1_workers_wall_s'])} s (1 worker), "
                   f"{_fmt(tr['ray_2_workers_wall_s'])} s (2 workers)."]
     else:

@@ -53,12 +53,16 @@ def read_checkpoint(directory: str | Path) -> tuple[dict, dict[str, torch.Tensor
     return meta, tensors
 
 
+def _declared_but_absent(meta: dict, tensors: dict[str, torch.Tensor]) -> list[str]:
+    """Tensors config.json lists that the weights file lacks."""
+    return sorted(set(meta.get("tensors", tensors)) - set(tensors))
+
+
 def load_checkpoint(model, directory: str | Path) -> dict:
     """Load a checkpoint into model in place, strictly; returns its metadata."""
     meta, tensors = read_checkpoint(directory)
     params = dict(model.named_parameters())
-    declared = set(meta.get("tensors", tensors))
-    missing = sorted(declared - set(tensors))
+    missing = _declared_but_absent(meta, tensors)
     unexpected = sorted(set(tensors) - set(params))
     wrong = sorted(f"{n} {tuple(tensors[n].shape)} != {tuple(params[n].shape)}" for n in set(tensors) & set(params)
                    if tensors[n].shape != params[n].shape)
@@ -104,8 +108,8 @@ def load_partial(model, directory: str | Path) -> dict:
     checkpoint trained as `image` carries nothing the `tracks` model lacks, the reverse is fine)."""
     meta, tensors = read_checkpoint(directory)
     params = dict(model.named_parameters())
-    missing = sorted(set(meta.get("tensors", tensors)) - set(tensors))
-    if missing:  # declared in config.json but not in the file: never load random weights silently
+    missing = _declared_but_absent(meta, tensors)
+    if missing:  # never load random weights silently
         raise InputError(f"checkpoint does not fit the model (missing: {', '.join(missing[:8])})",
                          file=Path(directory) / WEIGHTS)
     wrong = [n for n in tensors if n in params and tensors[n].shape != params[n].shape]
