@@ -165,19 +165,23 @@ def markdown(result: dict) -> str:
               "", f"Writing the trainval-scale metadata: {_fmt(ws.get('generate_s'))} s; devkit load {_fmt(ws.get('devkit_load_s'))} s; "
               f"peak RSS {_fmt(ws.get('peak_rss_gb'), 2)} GB."]
     tr, paper_cache = f["training"], _paper_cache_speedup(f["model_flops"])
-    if "plain_samples_per_s" in tr:
-        overhead = 1 - tr["ray_1_workers_samples_per_s_in_loop"] / tr["plain_samples_per_s"]
-        lines += ["", "## 5. Training (tiny preset, tracks, CPU)", "", "| loop | samples/s | goal |", "|---|---|---|",
-                  f"| plain (no Ray) | {_fmt(tr['plain_samples_per_s'])} | |",
-                  f"| Ray Train, 1 worker | {_fmt(tr['ray_1_workers_samples_per_s_in_loop'])} | overhead {overhead:.1%}: "
-                  f"{_goal(overhead <= 0.10)} (<= 10 %) |",
-                  f"| Ray Train, 2 workers | {_fmt(tr['ray_2_workers_samples_per_s_in_loop'])} | context (2 cores) |",
-                  f"| CLIP feature cache, `tiny` (measured CLIP cost per sample) | {_fmt(tr['cache_speedup_estimate'], 2)}x | "
-                  f"{_goal(tr['cache_speedup_estimate'] >= 3)} (>= 3x) |",
-                  f"| CLIP feature cache, `paper` (FLOPs: step = 3 x forward without CLIP) | {_fmt(paper_cache, 2)}x | "
-                  f"{_goal(paper_cache >= 3) if paper_cache else 'n/a'} (>= 3x) |",
-                  "", f"Ray fit wall time incl. start-up: {_fmt(tr['ray_1_workers_wall_s'])} s (1 worker), "
-                  f"{_fmt(tr['ray_2_workers_wall_s'])} s (2 workers)."]
+    if "plain_samples_per_s_in_loop" in tr:
+        overhead = tr["ray_1_overhead_in_loop"]
+        lines += ["", f"## 5. Training (tiny preset, tracks, CPU; median of {tr['repeats']} interleaved runs)", "",
+                  "| loop | samples/s in the loop | fixed cost per fit s (wall - loop) | goal |", "|---|---|---|---|",
+                  f"| plain (no Ray) | {_fmt(tr['plain_samples_per_s_in_loop'])} | {_fmt(tr['plain_fixed_s'])} | |",
+                  f"| Ray Train, 1 worker x 2 threads | {_fmt(tr['ray_1_samples_per_s_in_loop'])} | {_fmt(tr['ray_1_fixed_s'])} | "
+                  f"overhead in the loop {overhead:.1%}: {_goal(overhead <= 0.10)} (<= 10 %) |",
+                  f"| Ray Train, 2 workers x 1 thread (DDP) | {_fmt(tr['ray_2_samples_per_s_in_loop'])} | {_fmt(tr['ray_2_fixed_s'])} | "
+                  "context (2 cores; global batch doubles) |",
+                  f"| CLIP feature cache, `tiny` (measured: JPEG decode + resize + CLIP per sample vs the step) | "
+                  f"{_fmt(tr['cache_speedup'], 2)}x | | {_goal(tr['cache_speedup'] >= 3)} (>= 3x) |",
+                  f"| the same, CLIP forward only (images already decoded) | {_fmt(tr['cache_speedup_clip_only'], 2)}x | | context |",
+                  f"| CLIP feature cache, `paper` (FLOPs: step = 3 x forward without CLIP; decode not counted) | "
+                  f"{_fmt(paper_cache, 2)}x | | {_goal(paper_cache >= 3) if paper_cache else 'n/a'} (>= 3x) |",
+                  "", f"Per sample without the cache: decode + resize {_fmt(tr['decode_s_per_sample_uncached'] * 1000, 1)} ms, "
+                  f"CLIP {_fmt(tr['clip_s_per_sample_uncached'] * 1000, 1)} ms; the cached step "
+                  f"{_fmt(tr['step_s_per_sample'] * 1000, 1)} ms. The fixed cost of a Ray fit is paid once per training stage."]
     else:
         lines += ["", "## 5. Training", "", f"not measured: {tr.get('error')}"]
     rp, ts = f["repro"], f["test_suite"]

@@ -5,14 +5,16 @@ and what the CLIP feature cache saves.
 
 Fine-tunes a from-scratch `tracks` model (random weights, a tokenizer fitted on the examples:
 the rate does not depend on either) for one epoch on the first N DriveLM train examples of the
-embedded world. The cache figure compares the measured step time with the measured cost of
-running the frozen CLIP on a sample's 6 images (what every step would pay without the cache).
+embedded world. Plain and Ray runs alternate ``--repeats`` times; medians. The cache figure
+compares the measured step with what a sample costs without the cache: decoding and resizing its
+6 camera JPEGs (the world's real files) and the frozen CLIP's forward over them.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 import tempfile
 import time
@@ -38,6 +40,7 @@ from tracklmm.training.stages import fill_feature_cache, model_config, train_con
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--examples", type=int, default=640)
+    parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     params = load_params("params.yaml")
     index = load_index(params.training.index)
@@ -50,29 +53,54 @@ def main() -> None:
     config = train_config(params, settings, cfg, examples, [], tokenizer, index.dataroot)
     result = {"examples": len(examples), "batch_size": settings.batch_size}
 
-    session = PlainSession()
-    start = time.perf_counter()
-    train_worker(config, session)
-    result["plain_samples_per_s"] = round(len(examples) / (time.perf_counter() - start), 1)
-    for workers in (1, 2):  # the two cores split between the workers: 1 x 2 threads, 2 x 1 thread (DDP)
-        cpus = 2 // workers
+    def plain() -> tuple[float, float]:
+        session = PlainSession()
         start = time.perf_counter()
-        _, metrics, _ = fit(f"bench-{workers}", dict(config, bench=workers, cpus_per_worker=cpus), num_workers=workers,
-                            use_gpu=False, cpus_per_worker=cpus, max_failures=0, runs_dir="runs/bench")
-        result[f"ray_{workers}_workers_samples_per_s_in_loop"] = round(metrics["samples_per_s"], 1)
-        result[f"ray_{workers}_workers_wall_s"] = round(time.perf_counter() - start, 1)
+        train_worker(config, session)
+        return session.reports[-1]["samples_per_s"], time.perf_counter() - start
 
-    from tracklmm.model.clip_encoder import build_visual, encode_tokens
+    def ray_fit(workers: int, repeat: int) -> tuple[float, float]:
+        cpus = 2 // workers  # the two cores split between the workers: 1 x 2 threads, 2 x 1 thread (DDP)
+        start = time.perf_counter()
+        _, metrics, _ = fit(f"bench-{workers}-{repeat}", dict(config, bench=(workers, repeat), cpus_per_worker=cpus),
+                            num_workers=workers, use_gpu=False, cpus_per_worker=cpus, max_failures=0, runs_dir="runs/bench")
+        return metrics["samples_per_s"], time.perf_counter() - start
+
+    # Interleaved repeats: a noisy neighbour slows every kind of run alike; the overhead is a
+    # ratio of medians. In-loop rates (the same counter in both) exclude start-up, reported apart.
+    runs = {"plain": [], "ray_1": [], "ray_2": []}
+    for repeat in range(args.repeats):
+        runs["plain"].append(plain())
+        runs["ray_1"].append(ray_fit(1, repeat))
+        runs["ray_2"].append(ray_fit(2, repeat))
+    for kind, measured in runs.items():
+        rates, walls = [r for r, _ in measured], [w for _, w in measured]
+        result[f"{kind}_samples_per_s_in_loop"] = round(statistics.median(rates), 1)
+        result[f"{kind}_wall_s"] = round(statistics.median(walls), 1)
+        # wall minus the loop: process-free fixed cost of a fit (Ray start, worker imports, teardown)
+        result[f"{kind}_fixed_s"] = round(statistics.median(w - len(examples) / r for r, w in measured), 1)
+    result["ray_1_overhead_in_loop"] = round(1 - result["ray_1_samples_per_s_in_loop"]
+                                             / result["plain_samples_per_s_in_loop"], 3)
+    result["repeats"] = args.repeats
+
+    # Without the cache every sample pays, per epoch: decode + resize of its 6 camera JPEGs and a
+    # frozen-CLIP forward. Measured on the world's real files, against the measured step.
+    from tracklmm.model.clip_encoder import build_visual, encode_tokens, preprocess
 
     visual = build_visual(cfg.clip)
-    images = torch.randn(6 * settings.batch_size, 3, cfg.clip.image_size, cfg.clip.image_size)
+    sample_images = [[index.dataroot / p for p in e.images] for e in examples[: settings.batch_size]]
+    start = time.perf_counter()
+    batch = torch.stack([preprocess(path, cfg.clip.image_size) for paths in sample_images for path in paths])
+    decode_per_sample = (time.perf_counter() - start) / len(sample_images)
     start = time.perf_counter()
     with torch.no_grad():
-        encode_tokens(visual, images)
-    clip_per_sample = (time.perf_counter() - start) / settings.batch_size
-    result["clip_s_per_sample_uncached"] = round(clip_per_sample, 5)
-    step_per_sample = 1 / result["plain_samples_per_s"]
-    result["cache_speedup_estimate"] = round((step_per_sample + clip_per_sample) / step_per_sample, 2)
+        encode_tokens(visual, batch)
+    clip_per_sample = (time.perf_counter() - start) / len(sample_images)
+    step_per_sample = 1 / result["plain_samples_per_s_in_loop"]
+    result.update(decode_s_per_sample_uncached=round(decode_per_sample, 5), clip_s_per_sample_uncached=round(clip_per_sample, 5),
+                  step_s_per_sample=round(step_per_sample, 5),
+                  cache_speedup=round((step_per_sample + decode_per_sample + clip_per_sample) / step_per_sample, 2),
+                  cache_speedup_clip_only=round((step_per_sample + clip_per_sample) / step_per_sample, 2))
     print(json.dumps(result))
 
 

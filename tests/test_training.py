@@ -30,7 +30,8 @@ def test_base_survives_a_worker_crash_and_reports(base_run, micro_params, capfd)
     assert micro_params.training.base.inputs == "tracks" and meta["model"]["variant"] == "image"
     assert not any(n.startswith(("object_encoder.", "ego_encoder.", "query_former.traj_proj")) for n in tensors)
     rows = open(f"{micro_params.training.metrics_dir}/base_loss.csv").read().splitlines()
-    assert rows[0] == "step,loss,lr" and len(rows) > 3
+    # every optimiser step, the crashed-and-resumed ones included (metrics are written in batches)
+    assert rows[0] == "step,loss,lr" and [int(r.split(",")[0]) for r in rows[1:]] == list(range(1, metrics["steps"] + 1))
 
 
 def test_resumed_run_ends_like_an_uninterrupted_one(base_run, micro_params, tmp_path):

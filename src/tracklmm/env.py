@@ -24,6 +24,10 @@ OFFLINE_AND_QUIET = {
     "TOKENIZERS_PARALLELISM": "false",
 }
 
+# Ray Train's controller polls its workers every 2 s by default: each fit waits ~3.5 s of that at
+# start and end (measured, bench/README.md). A local run polls often; a cluster may set its own.
+RAY_TRAIN_TUNING = {"RAY_TRAIN_HEALTH_CHECK_INTERVAL_S": "0.25"}
+
 
 def cache_dirs(root: Path = REPO_ROOT) -> dict[str, str]:
     """Caches that libraries would otherwise put under ~ (never ~/.cache); Ray's results go to
@@ -51,7 +55,7 @@ def mlflow_tracking_uri(root: Path = REPO_ROOT) -> str:
 def configure(root: Path = REPO_ROOT) -> None:
     """Set the variables unless the user already chose a value (a cluster may set its own)."""
     (root / "mlruns").mkdir(exist_ok=True)
-    defaults = {**OFFLINE_AND_QUIET, **cache_dirs(root), "MLFLOW_TRACKING_URI": mlflow_tracking_uri(root)}
+    defaults = {**OFFLINE_AND_QUIET, **RAY_TRAIN_TUNING, **cache_dirs(root), "MLFLOW_TRACKING_URI": mlflow_tracking_uri(root)}
     for key, value in defaults.items():
         os.environ.setdefault(key, value)
     # Ray and matplotlib fail on a missing cache dir rather than creating it.

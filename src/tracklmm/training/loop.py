@@ -191,7 +191,7 @@ def train_worker(config: dict, session=None) -> None:
             print(f"resuming from the checkpoint at optimiser step {step} (epoch {start_epoch}, batch {skip})", flush=True)
 
     autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else torch.autocast("cpu", enabled=False)
-    log = config.get("log_every", 10)
+    metric_log = _MetricLog(config) if rank == 0 and config.get("mlflow_run_id") else None
     seen, started = 0, time.perf_counter()
     for epoch in range(start_epoch, config["epochs"]):
         batches.set_epoch(epoch)
@@ -216,7 +216,10 @@ def train_worker(config: dict, session=None) -> None:
             metrics = {"loss": float(loss.detach()) * accumulation, "lr": scheduler.get_last_lr()[0], "epoch": epoch, "step": step,
                        "samples_per_s": seen * world / max(time.perf_counter() - started, 1e-9)}
             final = epoch == config["epochs"] - 1 and batch_index + 1 == len(loader)
-            if step % config["checkpoint_every"] == 0 or final:
+            checkpointing = step % config["checkpoint_every"] == 0 or final
+            if metric_log:
+                metric_log.add(metrics, step, flush=checkpointing)
+            if checkpointing:
                 with tempfile.TemporaryDirectory() as directory:
                     saved = None
                     if rank == 0:
@@ -224,17 +227,25 @@ def train_worker(config: dict, session=None) -> None:
                         _save_state(Path(directory), model, optimizer, scheduler, step, next_epoch, next_batch)
                         saved = ray_train.Checkpoint.from_directory(directory)
                     ray_train.report(metrics, checkpoint=saved)
-            if rank == 0 and config.get("mlflow_run_id") and (step % log == 0 or final):
-                _log_step(config, metrics, step)
             if config.get("crash_after_steps") and checkpoint is None and step >= config["crash_after_steps"]:
                 os._exit(1)  # fault tests: a worker dies once, after a checkpoint; Ray Train restarts it
 
 
-def _log_step(config: dict, metrics: dict, step: int) -> None:
-    from mlflow.entities import Metric
-    from mlflow.tracking import MlflowClient
+class _MetricLog:
+    """Every step's loss, lr and rate, written to MLflow in batches: one store write per
+    ``log_every`` steps and at each checkpoint (a resumed run then has no gap in its history)."""
 
-    client = MlflowClient(tracking_uri=config["mlflow_uri"])
-    timestamp = int(time.time() * 1000)
-    client.log_batch(config["mlflow_run_id"], metrics=[Metric(k, float(v), timestamp, step) for k, v in metrics.items()
-                                                        if k in ("loss", "lr", "samples_per_s")])
+    def __init__(self, config: dict):
+        from mlflow.tracking import MlflowClient
+
+        self.client, self.run_id = MlflowClient(tracking_uri=config["mlflow_uri"]), config["mlflow_run_id"]
+        self.every, self.pending = config.get("log_every", 20), []
+
+    def add(self, metrics: dict, step: int, *, flush: bool) -> None:
+        from mlflow.entities import Metric
+
+        timestamp = int(time.time() * 1000)
+        self.pending += [Metric(k, float(metrics[k]), timestamp, step) for k in ("loss", "lr", "samples_per_s")]
+        if flush or step % self.every == 0:
+            self.client.log_batch(self.run_id, metrics=self.pending)
+            self.pending = []

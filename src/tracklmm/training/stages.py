@@ -73,7 +73,7 @@ def train_config(params: Params, settings: TrainPhase, cfg, examples: list[ex.Ex
             "windows": str(Path(train.windows).resolve()), "max_length": settings.max_length, "mix_p": settings.mix_p,
             "batch_size": settings.batch_size, "grad_accum": settings.grad_accum, "epochs": settings.epochs,
             "warmup_epochs": settings.warmup_epochs, "base_lr": settings.base_lr, "weight_decay": settings.weight_decay,
-            "checkpoint_every": settings.checkpoint_every, "log_every": 1, "cpus_per_worker": train.ray.cpus_per_worker}
+            "checkpoint_every": settings.checkpoint_every, "log_every": 20, "cpus_per_worker": train.ray.cpus_per_worker}
 
 
 def _run(params: Params, stage: str, settings: TrainPhase, cfg, examples: list[ex.Example], parents: list[Path],
