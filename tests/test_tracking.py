@@ -14,7 +14,7 @@ from tracklmm.tracking.boxes import FrameBoxes, bev_iou, nms_bev
 from tracklmm.tracking.detections import load_results
 from tracklmm.tracking.keyobjects import Pool, TrackWindows, match_ctags, project_to_camera, select
 from tracklmm.tracking.run import run_tracking
-from tracklmm.tracking.tracker import Tracker, TrackerConfig
+from tracklmm.tracking.tracker import NEIGHBOURS, Tracker, TrackerConfig, greedy_match
 
 GATES = {"car": 4.0, "truck": 4.0, "bus": 5.5, "trailer": 3.0, "pedestrian": 1.0, "motorcycle": 13.0, "bicycle": 3.0}
 
@@ -76,6 +76,49 @@ def test_greedy_and_hungarian_differ_where_they_should():
     assert [names[i] for i in ids] == ["B", "A"]  # the high-score detection grabs its nearest track
     names, ids = run("hungarian")
     assert [names[i] for i in ids] == ["A", "B"]  # the assignment with the least total distance
+
+
+def dense_greedy(probe, det_codes, anchor, track_codes, gate_of_code, order):
+    """The specification, on the full distance matrix: in score order, each detection takes the
+    nearest free track of its class inside the gate (ties: the lower track index)."""
+    cost = np.hypot(probe[:, None, 0] - anchor[None, :, 0], probe[:, None, 1] - anchor[None, :, 1])
+    cost[(det_codes[:, None] != track_codes[None, :]) | (cost > gate_of_code[det_codes][:, None])] = np.inf
+    free, pairs = np.ones(len(anchor), dtype=bool), []
+    for det in order:
+        row = np.where(free, cost[det], np.inf)
+        if np.isfinite(row.min()):
+            pairs.append((int(det), int(row.argmin())))
+            free[row.argmin()] = False
+    return pairs
+
+
+@pytest.mark.parametrize("n", [1, 30, 500])
+def test_sparse_greedy_equals_the_dense_specification(n):
+    """Random scenes at three densities, plus a crowd where every detection has more than
+    NEIGHBOURS same-class tracks in its gate (the exact fallback scan)."""
+    rng = np.random.default_rng(n)
+    gate_of_code = np.array([GATES[name] for name in sorted(GATES)] + [0.0])
+    deep = False
+    for trial in range(5):
+        tracks = n + rng.integers(0, n + 1)
+        anchor = rng.uniform(-60, 60, (tracks, 2))
+        track_codes = rng.integers(0, len(GATES), tracks)
+        crowd = min(3 * NEIGHBOURS, tracks)
+        anchor[:crowd] = rng.normal(0, 0.3, (crowd, 2))
+        track_codes[:crowd] = sorted(GATES).index("car")
+        dets = max(1, n + rng.integers(-n // 4 - 1, n // 4 + 1))
+        pick = rng.integers(0, tracks, dets)
+        crowded = min(2 * crowd, dets)
+        pick[:crowded] = np.arange(crowded) % crowd  # the crowd: more car detections than car tracks
+        probe = anchor[pick] + rng.normal(0, 1.0, (dets, 2))
+        det_codes = np.where(rng.random(dets) < 0.9, track_codes[pick], rng.integers(0, len(GATES), dets))
+        order = np.argsort(-rng.random(dets), kind="stable")
+        expected = dense_greedy(probe, det_codes, anchor, track_codes, gate_of_code, order)
+        assert greedy_match(probe, det_codes, anchor, track_codes, gate_of_code, order) == expected, trial
+        ranks = [int((np.hypot(*(anchor[track_codes == track_codes[t]] - probe[d]).T)
+                      < np.hypot(*(anchor[t] - probe[d]))).sum()) for d, t in expected]
+        deep = deep or max(ranks, default=0) >= NEIGHBOURS
+    assert deep or n == 1  # some detection took a track beyond its k-d tree candidates
 
 
 def test_kalman_tracks_through_a_miss():

@@ -3,7 +3,8 @@
 Per frame: detections are moved back by velocity x dt (where the object was at the previous
 frame) and matched to the tracks' last positions on 2-D centre distance; a pair is allowed only
 for the same class and within that class's gate. Matching is greedy by detection score (each
-detection takes its nearest free track) or optimal (scipy's Hungarian). Matched tracks take the
+detection takes its nearest free track; candidates from a k-d tree, so the cost grows with the
+detections, not detections x tracks) or optimal (scipy's Hungarian, on the full matrix). Matched tracks take the
 detection; unmatched detections start tracks; unmatched tracks coast along their velocity and
 die after ``max_age`` frames unseen. Only tracks matched or born in a frame are reported for it.
 
@@ -17,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
 
 from tracklmm.tracking.boxes import FrameBoxes
 
@@ -34,27 +36,59 @@ class TrackerConfig:
     velocity_noise: float = 0.8  # kalman: detection velocity noise (m/s)
 
 
-def greedy_match(cost: np.ndarray, order: np.ndarray) -> list[tuple[int, int]]:
-    """Detections in `order` each take their cheapest still-free track (CenterPoint's greedy).
+NEIGHBOURS = 4  # candidate tracks per detection from the k-d tree; a detection that needs more scans its class
+CLASS_SEPARATION = 1e4  # metres between classes in the k-d tree's third coordinate (>> any gate)
 
-    Only detections with some track inside their gate take part; a detection whose best track
-    nobody earlier in the order wants is settled without a scan (most are, at nuScenes density).
-    """
-    if cost.shape[1] == 0:
-        return []
-    pairs = []
-    free = np.ones(cost.shape[1], dtype=bool)
-    candidates = order[(cost[order] < INVALID).any(1)]
-    for det in candidates:
-        row = cost[det]
-        track = int(row.argmin())
-        if not free[track]:
-            row = np.where(free, row, INVALID)
-            track = int(row.argmin())
-        if row[track] < INVALID:
-            pairs.append((int(det), track))
-            free[track] = False
-    return pairs
+
+def gated_neighbours(probe: np.ndarray, det_codes: np.ndarray, anchor: np.ndarray, track_codes: np.ndarray,
+                     gate_of_code: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The nearest same-class tracks inside the class gate of each detection, nearest first:
+    (distance, track) arrays of shape (detections, NEIGHBOURS), inf / -1 where there is none.
+
+    One scipy k-d tree over (x, y, class x CLASS_SEPARATION): classes lie too far apart to be
+    neighbours, so the work grows with the pairs near each other, not detections x tracks."""
+    k = min(NEIGHBOURS, len(anchor))
+    tree = cKDTree(np.column_stack([anchor, track_codes * CLASS_SEPARATION]))
+    found, where = tree.query(np.column_stack([probe, det_codes * CLASS_SEPARATION]), k=k,
+                              distance_upper_bound=np.nextafter(gate_of_code.max(), np.inf))
+    found, where = found.reshape(len(probe), k), where.reshape(len(probe), k)
+    inside = found <= gate_of_code[det_codes][:, None]
+    distance = np.full((len(probe), NEIGHBOURS), np.inf)
+    track = np.full((len(probe), NEIGHBOURS), -1)
+    distance[:, :k] = np.where(inside, found, np.inf)
+    track[:, :k] = np.where(inside, np.minimum(where, len(anchor) - 1), -1)
+    return distance, track
+
+
+def greedy_match(probe: np.ndarray, det_codes: np.ndarray, anchor: np.ndarray, track_codes: np.ndarray,
+                 gate_of_code: np.ndarray, order: np.ndarray) -> list[tuple[int, int]]:
+    """Detections in ``order`` each take their nearest still-free track of their class inside its
+    gate (CenterPoint's greedy), from the candidates of :func:`gated_neighbours`.
+
+    Exact, with two shortcuts: a detection whose nearest candidate is nobody else's candidate
+    takes it without waiting its turn (no one else can), unless a detection of its class may scan
+    beyond its candidates; that scan (all candidates taken while more tracks may lie inside the
+    gate) looks at every track of the class, in turn."""
+    distance, track = gated_neighbours(probe, det_codes, anchor, track_codes, gate_of_code)
+    full = np.isfinite(distance[:, -1])  # all NEIGHBOURS candidates valid: a farther one may be needed
+    wanted = np.bincount(track[track >= 0], minlength=len(anchor))
+    scanning_class = np.zeros(len(gate_of_code), dtype=bool)
+    scanning_class[det_codes[full]] = True
+    first = track[:, 0]
+    alone = (first >= 0) & (wanted[np.maximum(first, 0)] == 1) & ~scanning_class[det_codes]
+    free = np.ones(len(anchor), dtype=bool)
+    free[first[alone]] = False
+    pairs = dict(zip(np.flatnonzero(alone).tolist(), first[alone].tolist()))
+    for det in order[(first[order] >= 0) & ~alone[order]].tolist():
+        chosen = next((t for t in track[det].tolist() if t >= 0 and free[t]), -1)
+        if chosen < 0 and full[det]:
+            gap = np.hypot(*(anchor - probe[det]).T)
+            gap[~free | (track_codes != det_codes[det]) | (gap > gate_of_code[det_codes[det]])] = np.inf
+            chosen = int(gap.argmin()) if np.isfinite(gap.min()) else -1
+        if chosen >= 0:
+            pairs[det] = chosen
+            free[chosen] = False
+    return [(det, pairs[det]) for det in order.tolist() if det in pairs]
 
 
 def hungarian_match(cost: np.ndarray) -> list[tuple[int, int]]:
@@ -108,15 +142,16 @@ class Tracker:
         else:
             anchor = self.xy
             probe = detections.translation[:, :2] - detections.velocity * dt
-        cost = np.hypot(probe[:, None, 0] - anchor[None, :, 0], probe[:, None, 1] - anchor[None, :, 1])
         det_codes = np.array([self.codes.get(str(n), -1) for n in detections.name], dtype=int)
-        if cost.size:
-            invalid = (det_codes[:, None] != self.name[None, :]) | (cost > self.gate_of_code[det_codes][:, None])
-            cost = np.where(invalid, INVALID, cost)
-            pairs = (greedy_match(cost, np.argsort(-detections.score, kind="stable")) if self.cfg.matching == "greedy"
-                     else hungarian_match(cost))
-        else:
+        if not len(detections) or not len(self.ids):
             pairs = []
+        elif self.cfg.matching == "greedy":
+            pairs = greedy_match(probe, det_codes, anchor, self.name, self.gate_of_code,
+                                 np.argsort(-detections.score, kind="stable"))
+        else:
+            cost = np.hypot(probe[:, None, 0] - anchor[None, :, 0], probe[:, None, 1] - anchor[None, :, 1])
+            invalid = (det_codes[:, None] != self.name[None, :]) | (cost > self.gate_of_code[det_codes][:, None])
+            pairs = hungarian_match(np.where(invalid, INVALID, cost))
         dets = np.array([d for d, _ in pairs], dtype=int)
         tracks = np.array([t for _, t in pairs], dtype=int)
         track_id = np.empty(len(detections), dtype=object)
@@ -129,14 +164,17 @@ class Tracker:
             self.age[tracks] = 0
             track_id[dets] = self.ids[tracks]
 
-        unmatched_tracks = np.setdiff1d(np.arange(len(self.ids)), tracks)
+        unmatched_tracks = np.ones(len(self.ids), dtype=bool)
+        unmatched_tracks[tracks] = False
         self.age[unmatched_tracks] += 1
         if not kalman:  # coast: where the object should be now
             self.xy[unmatched_tracks] += self.velocity[unmatched_tracks] * dt
         alive = self.age <= self.cfg.max_age
         self._keep(alive)
 
-        born = np.setdiff1d(np.arange(len(detections)), dets)
+        unmatched_dets = np.ones(len(detections), dtype=bool)
+        unmatched_dets[dets] = False
+        born = np.flatnonzero(unmatched_dets)
         if len(born):
             new_ids = np.array([str(self.next_id + i) for i in range(len(born))], dtype=object)
             self.next_id += len(born)
