@@ -86,7 +86,10 @@ def figures(quick: bool) -> dict:
     out["training"] = run("training_rate.py", "--examples", 320 if quick else 640, timeout=1200)
     # 6. the embedded pipeline and the suite, as recorded
     stages = sorted((ROOT / ".cache" / "stage_runtime").glob("*.json"))
-    records = [json.loads(p.read_text()) for p in stages]
+    listed = subprocess.run([str(Path(sys.executable).parent / "dvc"), "stage", "list", "--name-only"], cwd=ROOT,
+                            capture_output=True, text=True)
+    current = set(listed.stdout.split())  # the pipeline's stages now, not an ablation's leftovers
+    records = [r for r in (json.loads(p.read_text()) for p in stages) if r["stage"] in current]
     out["repro"] = {"stages": records, "total_wall_s": round(sum(r["wall_s"] for r in records), 1),
                     "peak_rss_gb": max((r["peak_rss_gb"] for r in records), default=None)} if records else {
         "error": "no stage has recorded a runtime yet: run `make repro`"}
@@ -196,6 +199,8 @@ def markdown(result: dict) -> str:
     lines += ["", f"`make test` suite: {_fmt(ts.get('wall_s'))} s for {_fmt(ts.get('tests'))} tests "
                   f"({_goal(ts['wall_s'] <= 300) if 'wall_s' in ts else 'n/a'}: <= 5 min; install not included)"
               if "wall_s" in ts else f"`make test`: {ts.get('error')}"]
+    if ts.get("slowest"):
+        lines += ["", "Its slowest phases (the profile of the suite's time):", "", "```", *ts["slowest"], "```"]
     mem = f["memory"]
     if "phases" in mem:
         lines += ["", f"## 7. Training memory at the `paper` preset (estimate; bf16 autocast, batch {mem['batch_size_per_gpu']} per GPU, "

@@ -21,6 +21,7 @@ env.configure()
 
 REPO = Path(__file__).resolve().parents[1]
 _STARTED = pytest.StashKey[float]()
+WHOLE_PIPELINE = pytest.StashKey[object]()  # test_dvc.WholePipeline, when its test is selected
 
 MICRO_WORLD = {
     # Six scenes, one of each ego scenario (seed 0 cycles them in order), short but with a full window.
@@ -151,13 +152,33 @@ def pytest_sessionstart(session):
     session.config.stash[_STARTED] = time.perf_counter()
 
 
+@pytest.hookimpl(trylast=True)  # after -k / -m deselection
+def pytest_collection_modifyitems(session, config, items):
+    """The whole-pipeline test's `dvc repro` starts now, in the background, and its test moves
+    last: the pipeline mostly waits on process starts, so it overlaps the rest of the suite."""
+    whole = [item for item in items if item.originalname == "test_whole_pipeline_end_to_end"]
+    if not whole or config.option.collectonly:
+        return
+    items[:] = [item for item in items if item not in whole] + whole
+    from test_dvc import WholePipeline
+
+    config.stash[WHOLE_PIPELINE] = WholePipeline()
+
+
 def pytest_sessionfinish(session, exitstatus):
-    """The suite's wall time for bench/ (figure 6): .cache/test_runtime.json, full runs only."""
+    """Stop the background pipeline if its test did not wait for it; record the suite's wall time
+    for bench/ (figure 6): .cache/test_runtime.json, full runs only."""
+    if WHOLE_PIPELINE in session.config.stash:
+        session.config.stash[WHOLE_PIPELINE].stop()
     if session.config.args not in ([], [str(REPO)], ["tests"], [str(REPO / "tests")]) or not session.testscollected:
         return
     from tracklmm.io import write_json
 
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    phases = [r for reports in (reporter.stats.values() if reporter else []) for r in reports if hasattr(r, "duration")]
+    slowest = sorted(phases, key=lambda r: -r.duration)[:8]
     write_json(REPO / ".cache" / "test_runtime.json",
                {"wall_s": round(time.perf_counter() - session.config.stash[_STARTED], 1), "tests": session.testscollected,
-                "failed": session.testsfailed, "exit_status": int(exitstatus), "finished": time.strftime("%Y-%m-%dT%H:%M:%S")},
+                "failed": session.testsfailed, "exit_status": int(exitstatus), "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                "slowest": [f"{r.duration:.1f} s {r.when} {r.nodeid}" for r in slowest]},
                indent=1)

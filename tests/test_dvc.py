@@ -3,23 +3,26 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import signal
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
 import yaml
 
-from conftest import REPO, write_params
+from conftest import REPO, WHOLE_PIPELINE, write_params
 
 SMALL = {"scenes": {"train": 2, "val": 1, "test": 1, "base": 1}, "samples_per_scene": 7, "image_width": 480,
          "image_height": 270, "objects_per_scene": {"min": 4, "max": 6}}
 
 
-@pytest.fixture(scope="module")
-def clone(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("dvc")
+def make_clone(tmp: Path):
+    """A git repository holding this checkout's files (a fresh clone's view), with the SMALL world;
+    returns (root, run) where run(*cmd) runs a command there with a clean environment."""
     files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO, capture_output=True, text=True,
                            check=True).stdout.split()
     root = tmp / "clone"
@@ -32,12 +35,19 @@ def clone(tmp_path_factory):
            "MLFLOW_TRACKING_URI": f"sqlite:///{root}/mlruns/mlflow.db",
            "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@t"}
 
-    def run(*cmd):
+    def run(*cmd, **popen):
+        if popen:  # background: returns the process (its own session, so it can be stopped whole)
+            return subprocess.Popen(cmd, cwd=root, env=env, start_new_session=True, **popen)
         return subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True, timeout=600)
 
     assert run("git", "init", "-q").returncode == 0
     assert run("git", "add", "-A").returncode == 0 and run("git", "commit", "-qm", "x").returncode == 0
     return root, run
+
+
+@pytest.fixture(scope="module")
+def clone(tmp_path_factory):
+    return make_clone(tmp_path_factory.mktemp("dvc"))
 
 
 def _ran(output: str) -> set[str]:
@@ -73,27 +83,51 @@ TINY_TRAINING = {"epochs": 1, "batch_size": 8, "checkpoint_every": 100, "max_len
 VARIANTS = ("image", "tracks")  # the matrix comes from params: two variants cover every stage, at half the time
 
 
+class WholePipeline:
+    """`dvc repro` of every stage in its own clone, started in the background when the session
+    begins (conftest): it spends most of its time starting processes, so it overlaps the rest of
+    the suite; its test runs last and checks what it made."""
+
+    def __init__(self):
+        self.tmp = Path(tempfile.mkdtemp(prefix="tracklmm-pipeline-"))
+        self.root, self.run = make_clone(self.tmp)
+        params = yaml.safe_load((self.root / "params.yaml").read_text())
+        training = params["training"]
+        training.update(max_examples=24, runs_dir=str(self.root / "runs" / "ray"))
+        training["ray"]["num_workers"] = 1
+        training["base"].update(TINY_TRAINING, vocab_size=500)
+        training["pretraining"].update(TINY_TRAINING)
+        training["finetuning"].update(TINY_TRAINING)
+        params["evaluation"]["max_new_tokens"] = 8
+        training["finetuning"]["variants"] = params["report"]["variants"] = list(VARIANTS)
+        (self.root / "params.yaml").write_text(yaml.safe_dump(params))
+        self.params = params
+        self.log = self.tmp / "repro.log"
+        with open(self.log, "w") as handle:
+            self.process = self.run("dvc", "repro", stdout=handle, stderr=subprocess.STDOUT)
+
+    def wait(self, timeout: float) -> tuple[int, str]:
+        returncode = self.process.wait(timeout=timeout)
+        return returncode, self.log.read_text()
+
+    def stop(self) -> None:
+        if self.process.poll() is None:
+            os.killpg(self.process.pid, signal.SIGKILL)
+            self.process.wait()
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(900)
-def test_whole_pipeline_end_to_end(clone):
+def test_whole_pipeline_end_to_end(request):
     """`dvc repro` of every stage on the small world: report, outputs, MLflow runs and champions,
     then a clean `dvc status` (rerun-only-what-changed: test_repro_runs_reruns_only_what_changed)."""
-    root, run = clone
-    params = yaml.safe_load((root / "params.yaml").read_text())
-    training = params["training"]
-    training.update(max_examples=24, runs_dir=str(root / "runs" / "ray"))
-    training["ray"]["num_workers"] = 1
-    training["base"].update(TINY_TRAINING, vocab_size=500)
-    training["pretraining"].update(TINY_TRAINING)
-    training["finetuning"].update(TINY_TRAINING)
-    params["evaluation"]["max_new_tokens"] = 8
-    training["finetuning"]["variants"] = params["report"]["variants"] = list(VARIANTS)
-    (root / "params.yaml").write_text(yaml.safe_dump(params))
-
-    result = run("dvc", "repro")
-    assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
+    pipeline = request.config.stash[WHOLE_PIPELINE]
+    root, run, params = pipeline.root, pipeline.run, pipeline.params
+    returncode, output = pipeline.wait(timeout=850)
+    assert returncode == 0, output[-6000:]
     expected = {"base", "pretraining", "report"} | {f"{s}@{v}" for s in ("finetuning", "evaluation") for v in VARIANTS}
-    assert expected <= _ran(result.stdout)
+    assert expected <= _ran(output)
     report = (root / "reports" / "results.md").read_text()
     assert "synthetic world" in report and "stand-in" in report
     assert all(f"| {name} |" in report for name in ("DriveLM (image)", "Ours (tracks)")) and "video" not in report
