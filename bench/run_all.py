@@ -84,6 +84,7 @@ def figures(quick: bool) -> dict:
     out["annotation_colour"] = run("annotation_rate.py", "--world", "data/prepared", "--colour", "--workers", 1, 2)
     # 5. training
     out["training"] = run("training_rate.py", "--examples", 320 if quick else 640, timeout=1200)
+    out["ray_processes"] = run("ray_processes.py", "--examples", 640 if quick else 1280)
     # 6. the embedded pipeline and the suite, as recorded
     stages = sorted((ROOT / ".cache" / "stage_runtime").glob("*.json"))
     listed = subprocess.run([str(Path(sys.executable).parent / "dvc"), "stage", "list", "--name-only"], cwd=ROOT,
@@ -185,6 +186,11 @@ def markdown(result: dict) -> str:
                   "", f"Per sample without the cache: decode + resize {_fmt(tr['decode_s_per_sample_uncached'] * 1000, 1)} ms, "
                   f"CLIP {_fmt(tr['clip_s_per_sample_uncached'] * 1000, 1)} ms; the cached step "
                   f"{_fmt(tr['step_s_per_sample'] * 1000, 1)} ms. The fixed cost of a Ray fit is paid once per training stage."]
+        procs = f.get("ray_processes", {})
+        if procs.get("cpu_s_by_process"):
+            lines += ["", f"Where a Ray fit's CPU goes (bench/ray_processes.py: {procs['examples']} examples, fit "
+                          f"{_fmt(procs['fit_wall_s'])} s wall, loop {_fmt(procs['loop_s'])} s; CPU seconds per process):", "",
+                      "```", *[f"{cpu:7.2f}  {name}" for cpu, name in procs["cpu_s_by_process"]], "```"]
     else:
         lines += ["", "## 5. Training", "", f"not measured: {tr.get('error')}"]
     rp, ts = f["repro"], f["test_suite"]
@@ -192,7 +198,7 @@ def markdown(result: dict) -> str:
     if "stages" in rp:
         lines += ["| stage | wall s | peak RSS GB |", "|---|---|---|"]
         lines += [f"| {r['stage']} | {_fmt(r['wall_s'])} | {_fmt(r['peak_rss_gb'], 2)} |" for r in rp["stages"]]
-        lines += [f"| **total** | {_fmt(rp['total_wall_s'])} ({_goal(rp['total_wall_s'] <= 900)}: <= 15 min) | "
+        lines += [f"| **sum of stages** (dvc's own time on top) | {_fmt(rp['total_wall_s'])} ({_goal(rp['total_wall_s'] <= 900)}: <= 15 min) | "
                   f"{_fmt(rp['peak_rss_gb'], 2)} ({_goal(rp['peak_rss_gb'] <= 6)}: <= 6 GB) |"]
     else:
         lines.append(rp["error"])

@@ -1,0 +1,85 @@
+"""Benchmark (not a test): CPU seconds of every process during one Ray Train fit, to show where
+Ray Train's cost goes on 2 cores (the worker vs Ray's own actors and daemons).
+
+    python bench/ray_processes.py --examples 1280    (after `dvc repro tracking`)
+
+The same from-scratch `tracks` fine-tuning as training_rate.py, one epoch, one 2-thread worker;
+/proc is sampled every 0.5 s while the fit runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+
+from tracklmm import env  # noqa: E402
+
+env.configure()
+
+from tracklmm.config import load_params  # noqa: E402
+from tracklmm.data.index import load_index  # noqa: E402
+from tracklmm.model.tokenizer import train_bpe  # noqa: E402
+from tracklmm.training import examples as ex  # noqa: E402
+from tracklmm.training.launcher import fit, init_ray  # noqa: E402
+from tracklmm.training.stages import model_config, train_config  # noqa: E402
+
+
+def cpu_seconds() -> dict[int, tuple[str, float]]:
+    """pid -> (command line, user + system CPU seconds so far)."""
+    out = {}
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            fields = (proc / "stat").read_text().rsplit(")", 1)[1].split()
+            name = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+        except OSError:
+            continue
+        out[int(proc.name)] = (name[:70], (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK"))
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--examples", type=int, default=1280)
+    args = parser.parse_args()
+    params = load_params("params.yaml")
+    index = load_index(params.training.index)
+    examples = ex.drivelm_examples(Path(params.training.drivelm_dir) / "train_llama.json")[: args.examples]
+    tokenizer = Path(tempfile.mkdtemp(prefix="bench_tokenizer_"))
+    vocab = len(train_bpe([e.question + " " + e.answer for e in examples], params.training.base.vocab_size, tokenizer))
+    cfg = model_config(params, "tracks").with_changes(**{"llm.vocab_size": vocab})
+    settings = params.training.finetuning.model_copy(update={"epochs": 1, "checkpoint_every": 10**6})
+    config = train_config(params, settings, cfg, examples, [], tokenizer, index.dataroot)
+    init_ray(None, 2)
+    before, last, done = cpu_seconds(), {}, threading.Event()
+
+    def sample() -> None:  # a process that exits mid-fit keeps its last reading
+        while not done.is_set():
+            last.update(cpu_seconds())
+            time.sleep(0.5)
+
+    sampler = threading.Thread(target=sample)
+    sampler.start()
+    start = time.perf_counter()
+    _, metrics, _ = fit("ray-processes", dict(config, probe=time.time(), cpus_per_worker=2), num_workers=1,
+                        use_gpu=False, cpus_per_worker=2, max_failures=0, runs_dir="runs/bench")
+    wall = time.perf_counter() - start
+    done.set()
+    sampler.join()
+    used = sorted(((cpu - before.get(pid, (name, 0.0))[1], name) for pid, (name, cpu) in last.items()), reverse=True)
+    print(json.dumps({"examples": len(examples), "fit_wall_s": round(wall, 1),
+                      "loop_s": round(len(examples) / metrics["samples_per_s"], 1),
+                      "cpu_s_by_process": [[round(cpu, 2), name] for cpu, name in used[:12] if cpu > 0.05]}))
+
+
+if __name__ == "__main__":
+    main()
