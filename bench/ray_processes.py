@@ -3,7 +3,7 @@ Ray Train's cost goes on 2 cores (the worker vs Ray's own actors and daemons).
 
     python bench/ray_processes.py --examples 1280    (after `dvc repro tracking`)
 
-The same from-scratch `tracks` fine-tuning as training_rate.py, one epoch, one 2-thread worker;
+The fine-tuning training_rate.py times (`bench_run`), one 2-thread worker;
 /proc is sampled every 0.5 s while the fit runs.
 """
 
@@ -13,7 +13,6 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -24,12 +23,8 @@ from tracklmm import env  # noqa: E402
 
 env.configure()
 
-from tracklmm.config import load_params  # noqa: E402
-from tracklmm.data.index import load_index  # noqa: E402
-from tracklmm.model.tokenizer import train_bpe  # noqa: E402
-from tracklmm.training import examples as ex  # noqa: E402
 from tracklmm.training.launcher import fit, init_ray  # noqa: E402
-from tracklmm.training.stages import model_config, train_config  # noqa: E402
+from training_rate import bench_run  # noqa: E402
 
 
 def cpu_seconds() -> dict[int, tuple[str, float]]:
@@ -51,14 +46,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--examples", type=int, default=1280)
     args = parser.parse_args()
-    params = load_params("params.yaml")
-    index = load_index(params.training.index)
-    examples = ex.drivelm_examples(Path(params.training.drivelm_dir) / "train_llama.json")[: args.examples]
-    tokenizer = Path(tempfile.mkdtemp(prefix="bench_tokenizer_"))
-    vocab = len(train_bpe([e.question + " " + e.answer for e in examples], params.training.base.vocab_size, tokenizer))
-    cfg = model_config(params, "tracks").with_changes(**{"llm.vocab_size": vocab})
-    settings = params.training.finetuning.model_copy(update={"epochs": 1, "checkpoint_every": 10**6})
-    config = train_config(params, settings, cfg, examples, [], tokenizer, index.dataroot)
+    config, examples, *_ = bench_run(args.examples)
     init_ray(None, 2)
     before, last, done = cpu_seconds(), {}, threading.Event()
 

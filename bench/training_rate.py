@@ -37,20 +37,26 @@ from tracklmm.model.tokenizer import train_bpe  # noqa: E402
 from tracklmm.training.stages import fill_feature_cache, model_config, train_config  # noqa: E402
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--examples", type=int, default=640)
-    parser.add_argument("--repeats", type=int, default=3)
-    args = parser.parse_args()
+def bench_run(n_examples: int):
+    """The benchmarked fine-tuning: a from-scratch `tracks` model, one epoch, no checkpoints, on
+    the first N train examples; returns (worker config, examples, model config, settings, index)."""
     params = load_params("params.yaml")
     index = load_index(params.training.index)
-    examples = ex.drivelm_examples(Path(params.training.drivelm_dir) / "train_llama.json")[: args.examples]
+    examples = ex.drivelm_examples(Path(params.training.drivelm_dir) / "train_llama.json")[:n_examples]
     tokenizer = Path(tempfile.mkdtemp(prefix="bench_tokenizer_"))
     vocab = len(train_bpe([e.question + " " + e.answer for e in examples], params.training.base.vocab_size, tokenizer))
     cfg = model_config(params, "tracks").with_changes(**{"llm.vocab_size": vocab})
     fill_feature_cache(params, cfg, index.dataroot, examples)
     settings = params.training.finetuning.model_copy(update={"epochs": 1, "checkpoint_every": 10**6})
-    config = train_config(params, settings, cfg, examples, [], tokenizer, index.dataroot)
+    return train_config(params, settings, cfg, examples, [], tokenizer, index.dataroot), examples, cfg, settings, index
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--examples", type=int, default=640)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    config, examples, cfg, settings, index = bench_run(args.examples)
     result = {"examples": len(examples), "batch_size": settings.batch_size}
 
     def plain() -> tuple[float, float]:
