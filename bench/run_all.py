@@ -86,11 +86,11 @@ def figures(quick: bool) -> dict:
     out["training"] = run("training_rate.py", "--examples", 320 if quick else 640, timeout=1200)
     out["ray_processes"] = run("ray_processes.py", "--examples", 640 if quick else 1280)
     # 6. the embedded pipeline and the suite, as recorded
-    stages = sorted((ROOT / ".cache" / "stage_runtime").glob("*.json"))
     listed = subprocess.run([str(Path(sys.executable).parent / "dvc"), "stage", "list", "--name-only"], cwd=ROOT,
                             capture_output=True, text=True)
-    current = set(listed.stdout.split())  # the pipeline's stages now, not an ablation's leftovers
-    records = [r for r in (json.loads(p.read_text()) for p in stages) if r["stage"] in current]
+    # the pipeline's stages now, in its order (not an ablation's leftovers); cli.stage_main's file names
+    runtimes = [ROOT / ".cache" / "stage_runtime" / f"{name.replace('@', '-')}.json" for name in listed.stdout.split()]
+    records = [json.loads(path.read_text()) for path in runtimes if path.is_file()]
     out["repro"] = {"stages": records, "total_wall_s": round(sum(r["wall_s"] for r in records), 1),
                     "peak_rss_gb": max((r["peak_rss_gb"] for r in records), default=None)} if records else {
         "error": "no stage has recorded a runtime yet: run `make repro`"}

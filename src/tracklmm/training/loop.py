@@ -239,7 +239,7 @@ class _MetricLog:
         from mlflow.tracking import MlflowClient
 
         self.client, self.run_id = MlflowClient(tracking_uri=config["mlflow_uri"]), config["mlflow_run_id"]
-        self.every, self.pending = config.get("log_every", 20), []
+        self.every, self.pending = config["log_every"], []
 
     def add(self, metrics: dict, step: int, *, flush: bool) -> None:
         from mlflow.entities import Metric
