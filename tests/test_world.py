@@ -190,3 +190,24 @@ def test_scenarios_cover_every_road_user_role(micro_nusc, micro_truth):
         appear += bool(micro_nusc.get("sample", first["sample_token"])["prev"])
         leave += bool(micro_nusc.get("sample", last["sample_token"])["next"])
     assert appear > 0 and leave > 0
+
+
+def test_background_jpeg_writer_writes_what_pil_writes_and_surfaces_errors(tmp_path):
+    """The world's JPEGs are encoded on a thread: the bytes are PIL's own, and a failed write
+    is raised to the generator (here: a missing directory), not lost in the thread."""
+    import pytest
+
+    from tracklmm.data.synthetic.world import _JpegWriter
+
+    image = Image.fromarray((np.arange(48 * 64 * 3) % 251).astype(np.uint8).reshape(48, 64, 3))
+    writer = _JpegWriter(quality=90, backlog=1)
+    for i in range(3):
+        writer.save(image, tmp_path / f"{i}.jpg")
+    writer.close()
+    image.save(tmp_path / "direct.jpg", quality=90)
+    assert all((tmp_path / f"{i}.jpg").read_bytes() == (tmp_path / "direct.jpg").read_bytes() for i in range(3))
+
+    writer = _JpegWriter(quality=90)
+    writer.save(image, tmp_path / "missing" / "x.jpg")
+    with pytest.raises(FileNotFoundError):
+        writer.close()

@@ -25,6 +25,16 @@ def run_name(stage: str, config: dict) -> str:
     return f"{stage}-{digest}"
 
 
+def quiet_local_workers() -> None:
+    """Ray worker set-up hook for the local Ray. Train's placement-group cleaner asks the state
+    API (served by the dashboard, which a local run does without: ~1 GB of RSS) whether the
+    controller still lives, fails, and logs a warning every second of every fit (~140 lines a
+    stage). A local Ray ends with its driver, so the cleaner has nothing to clean: mute it."""
+    import logging
+
+    logging.getLogger("ray.train.v2._internal.execution.controller.placement_group_cleaner").setLevel(logging.ERROR)
+
+
 def init_ray(address: str | None, num_cpus: int | None) -> None:
     import ray
 
@@ -34,7 +44,8 @@ def init_ray(address: str | None, num_cpus: int | None) -> None:
         ray.init(address=address, log_to_driver=True)
     else:
         ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=True,
-                 _temp_dir=os.environ.get("RAY_TMPDIR"))
+                 _temp_dir=os.environ.get("RAY_TMPDIR"),
+                 runtime_env={"worker_process_setup_hook": f"{__name__}.quiet_local_workers"})
 
 
 def fit(stage: str, config: dict, *, num_workers: int, use_gpu: bool, cpus_per_worker: float, max_failures: int,

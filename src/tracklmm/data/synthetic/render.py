@@ -81,7 +81,7 @@ class FrameRenderer:
     def __init__(self, width: int, height: int):
         self.cameras = camera_rig(width, height)
         self.width, self.height = width, height
-        self.background = _background(width, height)
+        self.background = Image.fromarray(_background(width, height))  # copied per image: a memcpy
         self.buffer_scale = VISIBILITY_BUFFER_WIDTH / width
         self.buffer_size = (VISIBILITY_BUFFER_WIDTH, max(1, round(height * self.buffer_scale)))
 
@@ -132,7 +132,7 @@ class FrameRenderer:
             seen[i].visible_px = float(min(visible, seen[i].area_px))
 
     def _paint(self, seen: dict[int, Projection], order: list[int], colours) -> Image.Image:
-        image = Image.fromarray(self.background.copy())
+        image = self.background.copy()
         draw = ImageDraw.Draw(image)
         for i in order:
             rgb = colours[i]

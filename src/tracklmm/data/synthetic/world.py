@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -118,6 +120,29 @@ class _Scene:
         return self.start_us + int(round(t * 1e6))
 
 
+class _JpegWriter:
+    """Encodes the camera images on one background thread (PIL lets go of the GIL while it
+    encodes), so painting the next frame overlaps writing this one; at most ``backlog`` painted
+    images wait in memory. An encoding error surfaces at the next save or at close."""
+
+    def __init__(self, quality: int, backlog: int = 12):
+        self.quality, self.backlog = quality, backlog
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="jpeg")
+        self.pending: deque = deque()
+
+    def save(self, image: Image.Image, path: Path) -> None:
+        self.pending.append(self.pool.submit(image.save, path, quality=self.quality))
+        while len(self.pending) > self.backlog:
+            self.pending.popleft().result()
+
+    def close(self) -> None:
+        try:
+            while self.pending:
+                self.pending.popleft().result()
+        finally:
+            self.pool.shutdown(cancel_futures=True)
+
+
 class WorldWriter:
     def __init__(self, cfg: SyntheticWorld, seed: int, out_dir: Path):
         self.cfg, self.seed, self.out = cfg, seed, Path(out_dir)
@@ -136,9 +161,13 @@ class WorldWriter:
         counts = self.cfg.scenes
         # base scenes last: adding them leaves the train / val / test scenes as they were
         split_of = ["train"] * counts.train + ["val"] * counts.val + ["test"] * counts.test + ["base"] * counts.base
-        for index in tqdm(range(len(split_of)), desc="synthetic scenes",
-                          disable=None if progress else True):  # None: bars only on a terminal
-            self._scene(index, split_of[index])
+        self.jpeg = _JpegWriter(self.cfg.jpeg_quality)
+        try:
+            for index in tqdm(range(len(split_of)), desc="synthetic scenes",
+                              disable=None if progress else True):  # None: bars only on a terminal
+                self._scene(index, split_of[index])
+        finally:
+            self.jpeg.close()
         self._write_files()
         return {"scenes": len(split_of), "samples": len(self.tables["sample"]),
                 "annotations": len(self.tables["sample_annotation"]),
@@ -250,7 +279,7 @@ class WorldWriter:
             if image is not None:
                 path = self.root / image_files[channel]
                 path.parent.mkdir(parents=True, exist_ok=True)
-                image.save(path, quality=cfg.jpeg_quality)
+                self.jpeg.save(image, path)
 
         ego_xy, to_ego = sim.ego_frame(t)
         ego_now, ego_future = sim.ego.state([t]), sim.ego.state(t + FUTURE_STEPS)
