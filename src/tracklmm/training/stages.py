@@ -196,7 +196,9 @@ def run_base(params: Params, crash_after_steps: int | None = None) -> dict:
     drivelm = ex.drivelm_examples(base_set)
     if settings.source == "base":  # and the Algorithm-1 QAs of the base scenes: the language of pretraining
         drivelm += ex.annotation_examples(train.annotation, scenes=set(index.scene_tokens("base")))
-    # The tokenizer is fitted on all the text the model will meet (a real LLaMA's covers it all too).
+    # The tokenizer is fitted on all the QA text the model will meet (a real LLaMA's covers it all too).
+    # Not on the prompt template, which it then spells in ~72 tokens instead of ~29: fitted on it, a
+    # sequence is a quarter shorter, but the recipe's val effect went (issue 8's notes).
     corpus = [e.question + " " + e.answer for e in drivelm]
     if base_set != finetuning_set:
         corpus += [e.question + " " + e.answer for e in ex.drivelm_examples(finetuning_set)]
