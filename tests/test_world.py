@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 from nuscenes.utils.geometry_utils import BoxVisibility, view_points
 from PIL import Image
 from pyquaternion import Quaternion
@@ -195,8 +196,6 @@ def test_scenarios_cover_every_road_user_role(micro_nusc, micro_truth):
 def test_background_jpeg_writer_writes_what_pil_writes_and_surfaces_errors(tmp_path):
     """The world's JPEGs are encoded on a thread: the bytes are PIL's own, and a failed write
     is raised to the generator (here: a missing directory), not lost in the thread."""
-    import pytest
-
     from tracklmm.data.synthetic.world import _JpegWriter
 
     image = Image.fromarray((np.arange(48 * 64 * 3) % 251).astype(np.uint8).reshape(48, 64, 3))
