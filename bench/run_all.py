@@ -21,6 +21,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from tracklmm.outputs import Output, StageOutputs, json_object_with, markdown_titled
+
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "bench"
 CENTERPOINT_MS_PER_FRAME = 1.0  # CenterPoint's published tracker (reference/NUSCENES.md)
@@ -228,10 +230,13 @@ def main() -> None:
     result = {"machine": machine(), "quick": args.quick, "figures": figures(args.quick)}
     result["bench_wall_s"] = round(time.perf_counter() - start, 1)
     name = "results_quick" if args.quick else "results"
-    for suffix, text in ((".json", json.dumps(result, indent=1, default=str) + "\n"), (".md", markdown(result))):
-        staged = BENCH / f".{name}{suffix}.tmp"
-        staged.write_text(text)
-        staged.replace(BENCH / f"{name}{suffix}")
+    # Owned outputs like a stage's: replaced only if they are bench results, both or neither.
+    outputs = [Output("bench results", BENCH / f"{name}.json", json_object_with("machine", "figures")),
+               Output("bench results", BENCH / f"{name}.md", markdown_titled("# Benchmarks ("))]
+    with StageOutputs("bench", outputs) as outs:
+        json_path, markdown_path = outs.paths()
+        json_path.write_text(json.dumps(result, indent=1, default=str) + "\n")
+        markdown_path.write_text(markdown(result))
     print(markdown(result))
     print(f"bench: {result['bench_wall_s']:.0f} s; wrote bench/{name}.json and bench/{name}.md")
 

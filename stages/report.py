@@ -5,9 +5,8 @@ from tracklmm.report.table import write_report
 
 
 def _run(params, args):
-    cfg = params.report
-    write_report(cfg.metrics_dir, cfg.variants, cfg.markdown, cfg.plot, cfg.summary)
-    print(open(cfg.markdown).read())
+    write_report(params)
+    print(open(params.report.markdown).read())
 
 
 if __name__ == "__main__":

@@ -16,14 +16,16 @@ from conftest import REPO, default_params_dict, deep_update, write_params
 from tracklmm.config import parse_params
 from tracklmm.data.prepare import run_prepare
 from tracklmm.errors import InputError
+from tracklmm.outputs import MARKER
 
 SMALL = {"scenes": {"train": 1, "val": 1, "test": 1, "base": 0}, "samples_per_scene": 6, "image_width": 320,
          "image_height": 180, "objects_per_scene": {"min": 4, "max": 6}}
 
 
 def _tree_digest(root: Path) -> str:
+    """The world's bytes (the ownership marker, which records when it was written, left out)."""
     digest = hashlib.sha256()
-    for path in sorted(p for p in root.rglob("*") if p.is_file()):
+    for path in sorted(p for p in root.rglob("*") if p.is_file() and p.name != MARKER):
         digest.update(str(path.relative_to(root)).encode())
         digest.update(path.read_bytes())
     return digest.hexdigest()
@@ -85,7 +87,7 @@ def test_real_mode_writes_the_same_index_shape(real_copy, micro_index, tmp_path)
     assert "synth-0003" not in on_disk["splits"]["train"]["scenes"] and len(on_disk["splits"]["train"]["scenes"]) == 6  # 7 DriveLM scenes (base included) - 1
     assert on_disk["splits"]["test"]["scenes"] == []
     assert Path(on_disk["dataroot"]).is_absolute()
-    assert list(out.iterdir()) == [out / "index.json"]
+    assert sorted(p.name for p in out.iterdir()) == [MARKER, "index.json"]  # the index and the stage's mark
 
 
 def _break_table(world: Path, table: str, edit) -> Path:

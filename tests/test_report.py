@@ -6,8 +6,17 @@ import json
 
 import pytest
 
+from conftest import default_params_dict, deep_update
+from tracklmm.config import parse_params
 from tracklmm.errors import InputError
+from tracklmm.outputs import REPORT_HEADER
 from tracklmm.report.table import write_report
+
+
+def _params(tmp_path, variants, name):
+    return parse_params(deep_update(default_params_dict(), {"report": {
+        "metrics_dir": str(tmp_path / "m"), "variants": variants, "markdown": str(tmp_path / f"{name}.md"),
+        "plot": str(tmp_path / f"{name}.png"), "summary": str(tmp_path / f"{name}.json")}}))
 
 
 def _metrics(final, motion, stand_in=True):
@@ -21,10 +30,13 @@ def test_report_table_and_plot(tmp_path):
     (tmp_path / "m").mkdir()
     (tmp_path / "m" / "image.json").write_text(json.dumps(_metrics(0.41, 0.30)))
     (tmp_path / "m" / "tracks.json").write_text(json.dumps(_metrics(0.52, 0.70)))
-    summary = write_report(tmp_path / "m", ["image", "tracks"], tmp_path / "r.md", tmp_path / "r.png", tmp_path / "s.json")
-    text = (tmp_path / "r.md").read_text()
+    summary = write_report(_params(tmp_path, ["image", "tracks"], "r"))
+    header, text = (tmp_path / "r.md").read_text().split("\n", 1)
+    assert header == REPORT_HEADER  # the mark that lets the next run replace it
     assert text.startswith("# Results (synthetic world, embedding judge (stand-in); test split)")
     assert "| DriveLM (image) |" in text and "| Ours (tracks) |" in text and "not ChatGPT" in text
-    assert summary["tracks"]["Motion acc."] == 0.70 and (tmp_path / "r.png").read_bytes()[:4] == b"\x89PNG"
+    assert summary["variants"]["tracks"]["Motion acc."] == 0.70 and (tmp_path / "r.png").read_bytes()[:4] == b"\x89PNG"
+    assert json.loads((tmp_path / "r.json").read_text())["synthetic_world"] is True
     with pytest.raises(InputError, match="no evaluation metrics"):
-        write_report(tmp_path / "m", ["video"], tmp_path / "x.md", tmp_path / "x.png", tmp_path / "x.json")
+        write_report(_params(tmp_path, ["video"], "x"))
+    assert not list(tmp_path.glob("x.*"))

@@ -142,7 +142,9 @@ def _print(result: dict) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     from tracklmm import env
+    from tracklmm.cli import guarded
     from tracklmm.config import load_params
+    from tracklmm.layout import check_layout
 
     env.configure()
     parser = argparse.ArgumentParser(prog="python -m tracklmm.ask", description=__doc__.splitlines()[0])
@@ -154,16 +156,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--params", default="params.yaml")
     parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
     args = parser.parse_args(argv)
-    try:
+
+    def body():
         params = load_params(args.params)
+        check_layout(params, source=args.params)  # ask adds to the feature cache: never in a forbidden place
         asker = Asker(*load_for_asking(args.checkpoint), asker_settings(params))
         _print(asker.answer(asker.sample_token(args.scene, args.frame), args.question, track_source=args.tracks))
-    except InputError as err:
-        if args.debug:
-            raise
-        print(f"ask: error: {err.render()}", file=sys.stderr)
-        return 2
-    return 0
+
+    return guarded("ask", body, debug=args.debug)
 
 
 if __name__ == "__main__":

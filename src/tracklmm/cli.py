@@ -6,7 +6,9 @@ import argparse
 import errno
 import os
 import resource
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -14,9 +16,58 @@ from pathlib import Path
 from tracklmm import env
 from tracklmm.config import Params, load_params
 from tracklmm.errors import InputError, StageFailure
+from tracklmm.layout import check_layout
+from tracklmm.outputs import Interrupted
 
 # Full disk, file too large, no permission, read-only file system, quota: the user's storage, not a bug.
 _WRITE_ERRORS = {errno.ENOSPC, errno.EFBIG, errno.EACCES, errno.EPERM, errno.EROFS, errno.EDQUOT}
+
+
+def guarded(name: str, body: Callable[[], object], *, debug: bool = False) -> int:
+    """Run one command's work; every way it can end is one line on stderr and an exit code.
+
+    Bad input exits 2 with ``<name>: error: <file>: <field>: <message>``; a failure outside the
+    input (out of training restarts, a full disk, a locked output) exits 1 with ``<name>: failed:
+    ...``; SIGINT / SIGTERM exit 130 / 143 with ``<name>: interrupted``. Outputs are staged beside
+    their final paths and swapped in only at the end (tracklmm.outputs), so none of these leaves
+    half an output. ``debug`` shows the traceback instead."""
+    previous = _raise_on_sigterm()
+    try:
+        body()
+    except InputError as err:
+        if debug:
+            raise
+        print(f"{name}: error: {err.render()}", file=sys.stderr)
+        return 2
+    except StageFailure as err:
+        if debug:
+            raise
+        print(f"{name}: failed: {err.render()}", file=sys.stderr)
+        return 1
+    except OSError as err:
+        if debug:
+            raise
+        what = "cannot write" if err.errno in _WRITE_ERRORS else "cannot use"
+        print(f"{name}: failed: {what} {err.filename or 'a file'}: {err.strerror or err}", file=sys.stderr)
+        return 1
+    except (KeyboardInterrupt, Interrupted) as err:
+        print(f"{name}: interrupted", file=sys.stderr)
+        return 128 + (err.signum if isinstance(err, Interrupted) else signal.SIGINT)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+    return 0
+
+
+def _raise_on_sigterm():
+    """SIGTERM raises like Ctrl-C does, so cleanup runs (only the main thread may set handlers)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def handler(signum, frame):
+        raise Interrupted(signum)
+
+    return signal.signal(signal.SIGTERM, handler)
 
 
 def stage_main(
@@ -26,8 +77,7 @@ def stage_main(
     add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
     argv: Sequence[str] | None = None,
 ) -> int:
-    """Run one stage; bad input exits 2 with ``<stage>: error: <file>: <field>: <message>``, a failure
-    outside the input (out of training restarts, a full disk) exits 1 with ``<stage>: failed: ...``."""
+    """Run one stage: parse ``--params``, check the params and where the stage would write, run."""
     env.configure()
     parser = argparse.ArgumentParser(prog=f"stages/{name}.py", description=f"tracklmm {name} stage")
     parser.add_argument("--params", default="params.yaml", help="params file (default: params.yaml)")
@@ -36,27 +86,16 @@ def stage_main(
         add_arguments(parser)
     args = parser.parse_args(argv)
     started = time.perf_counter()
-    try:
+
+    def body():
         params = load_params(args.params)
+        check_layout(params, source=args.params)
         run(params, args)
-    except InputError as err:
-        if args.debug:
-            raise
-        print(f"{name}: error: {err.render()}", file=sys.stderr)
-        return 2
-    except StageFailure as err:
-        if args.debug:
-            raise
-        print(f"{name}: failed: {err.render()}", file=sys.stderr)
-        return 1
-    except OSError as err:
-        if args.debug or err.errno not in _WRITE_ERRORS:
-            raise
-        # Outputs are staged in temporary files and renamed on success, so nothing half-written remains.
-        print(f"{name}: failed: cannot write {err.filename or 'an output'}: {err.strerror or err}", file=sys.stderr)
-        return 1
-    record_runtime(time.perf_counter() - started)
-    return 0
+
+    code = guarded(name, body, debug=args.debug)
+    if code == 0:
+        record_runtime(time.perf_counter() - started)
+    return code
 
 
 def record_runtime(wall_s: float) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import shutil
@@ -19,18 +20,20 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary sibling of ``path`` (file or directory); rename it into place on success.
 
     The temporary lives in the same directory so the final ``os.replace`` is a rename on one file
-    system. On any exception the temporary is removed and ``path`` is left as it was.
+    system. On any exception the temporary is removed and ``path`` is left as it was. Nothing at
+    ``path`` is ever deleted: a file is replaced by the rename, a directory in the way makes it
+    fail. Stage outputs that replace a previous run's go through ``tracklmm.outputs``.
     """
     final = Path(path)
     final.parent.mkdir(parents=True, exist_ok=True)
+    if final.is_symlink() or (final.is_dir() and any(final.iterdir())):
+        raise FileExistsError(errno.EEXIST, "something is in the way (atomic_path never deletes it)", str(final))
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent))
     staged = tmp / final.name
     try:
         yield staged
         if not staged.exists():
             raise RuntimeError(f"atomic_path: nothing was written to {staged}")
-        if final.is_dir() and not final.is_symlink():
-            shutil.rmtree(final)
         os.replace(staged, final)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -7,6 +7,7 @@ from tracklmm.annotation.kinematics import KinematicsRules
 from tracklmm.config import Params
 from tracklmm.data.index import load_index
 from tracklmm.io import write_json
+from tracklmm.layout import open_outputs
 
 
 def settings_from(params: Params) -> AnnotationSettings:
@@ -23,15 +24,16 @@ def run_annotation(params: Params, progress: bool = True) -> dict:
     index = load_index(cfg.index)
     nusc = index.open_nuscenes()
     scenes = [token for split in cfg.splits for token in index.scene_tokens(split)]
-    records, counts = annotate(nusc, scenes, settings_from(params), cfg.workers, progress)
-    stats = {"synthetic_world": index.synthetic, "samples": counts.pop("samples", 0),
-             "qas": sum(len(r["qa"]) for r in records), "objects": sum(len(r["objects"]) for r in records)}
-    for key in sorted(counts):
-        group, _, name = key.partition(":")
-        if name:
-            stats.setdefault(group, {})[name] = counts[key]
-        else:
-            stats[key] = counts[key]
-    write_json(cfg.out, records)
-    write_json(cfg.stats, stats, indent=1)
+    with open_outputs(params, "annotation") as outs:
+        records, counts = annotate(nusc, scenes, settings_from(params), cfg.workers, progress)
+        stats = {"synthetic_world": index.synthetic, "samples": counts.pop("samples", 0),
+                 "qas": sum(len(r["qa"]) for r in records), "objects": sum(len(r["objects"]) for r in records)}
+        for key in sorted(counts):
+            group, _, name = key.partition(":")
+            if name:
+                stats.setdefault(group, {})[name] = counts[key]
+            else:
+                stats[key] = counts[key]
+        write_json(outs["annotation.out"], records)
+        write_json(outs["annotation.stats"], stats, indent=1)
     return stats

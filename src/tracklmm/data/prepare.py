@@ -15,7 +15,8 @@ from tracklmm.data.drivelm import QA_CATEGORIES, load_drivelm, resolve_image_pat
 from tracklmm.data.geometry import CAMERAS
 from tracklmm.data.nuscenes_db import open_nuscenes
 from tracklmm.errors import InputError
-from tracklmm.io import atomic_path, write_json
+from tracklmm.io import write_json
+from tracklmm.layout import open_outputs
 
 INDEX_NAME = "index.json"
 
@@ -137,14 +138,15 @@ def _check_camera_files(nusc, dataroot: Path, scene_tokens: list[str]) -> None:
 
 
 def run_prepare(params: Params, no_images: bool = False, progress: bool = True) -> dict:
-    """Write ``<out_dir>/index.json`` (and, for the synthetic source, the world itself) atomically."""
+    """Write ``<out_dir>/index.json`` (and, for the synthetic source, the world itself) as the
+    stage's owned output: the previous one is replaced only if this stage wrote it."""
     cfg = params.prepare
-    out_dir = Path(cfg.out_dir)
     if cfg.source == "synthetic":
         from tracklmm.data.synthetic.world import SPLIT_NAMES, generate_world
 
         world = cfg.synthetic.model_copy(update={"write_images": False}) if no_images else cfg.synthetic
-        with atomic_path(out_dir) as staged:
+        with open_outputs(params, "prepare") as outs:
+            staged = outs["prepare.out_dir"]
             generate_world(world, params.seed, staged, progress=progress)
             names = _synthetic_split_names(staged / "nuscenes" / world.version / "splits.json", SPLIT_NAMES)
             index = build_index(
@@ -160,14 +162,13 @@ def run_prepare(params: Params, no_images: bool = False, progress: bool = True) 
     if not root.is_dir():
         raise InputError(f"dataroot {root} does not exist", file="params", field="prepare.nuscenes.dataroot")
     index = build_index(
-        source="nuscenes", out_dir=out_dir, dataroot=root, version=real.version,
+        source="nuscenes", out_dir=Path(cfg.out_dir), dataroot=root, version=real.version,
         drivelm_train=Path(real.drivelm_train), drivelm_test=Path(real.drivelm_test) if real.drivelm_test else None,
         image_base=Path(real.image_base) if real.image_base else None, split_scenes=None, devkit_splits=None,
         val_scenes=real.val_scenes, check_images=real.check_images)
     index["truth"] = None
-    with atomic_path(out_dir) as staged:
-        staged.mkdir()
-        write_json(staged / INDEX_NAME, index, indent=1)
+    with open_outputs(params, "prepare") as outs:
+        write_json(outs["prepare.out_dir"] / INDEX_NAME, index, indent=1)
     return index
 
 

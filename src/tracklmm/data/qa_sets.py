@@ -18,14 +18,14 @@ A real DriveLM test file (questions only, already in test format) is converted, 
 from __future__ import annotations
 
 from collections import Counter
-from pathlib import Path
 
 from tracklmm.config import Params
 from tracklmm.data.drivelm import load_drivelm
 from tracklmm.data.drivelm_format import extract_test_format, to_llama, training_mcq_records
 from tracklmm.data.index import load_index
 from tracklmm.errors import InputError
-from tracklmm.io import atomic_path, write_json
+from tracklmm.io import write_json
+from tracklmm.layout import open_outputs
 
 
 def run_drivelm(params: Params) -> dict:
@@ -72,9 +72,8 @@ def run_drivelm(params: Params) -> dict:
                                                   file=str(source))
         stats[split] = {"scenes": len(questions), "qas": len(outputs[f"{split}_llama.json"]), **dict(sorted(counts.items()))}
 
-    with atomic_path(cfg.out_dir) as staged:
-        staged.mkdir()
+    with open_outputs(params, "drivelm") as outs:
         for name, content in outputs.items():
-            write_json(Path(staged) / name, content)
-    write_json(cfg.stats, stats, indent=1)
+            write_json(outs["drivelm.out_dir"] / name, content)
+        write_json(outs["drivelm.stats"], stats, indent=1)
     return stats

@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import argparse
-import sys
+from pathlib import Path
 
 from tracklmm import env
-from tracklmm.errors import InputError
+from tracklmm.cli import guarded
 from tracklmm.evaluation.files import load_predictions, load_questions
 from tracklmm.evaluation.judges import EmbeddingJudge, NoJudge, OpenAIJudge
 from tracklmm.evaluation.metric import evaluate
 from tracklmm.io import write_json
+from tracklmm.outputs import Output, StageOutputs, json_object_with
 
 
 def main(argv=None) -> int:
@@ -28,22 +29,23 @@ def main(argv=None) -> int:
     parser.add_argument("--judge-cache", default=".cache/judge.sqlite")
     parser.add_argument("--debug", action="store_true")
     args = parser.parse_args(argv)
-    try:
+    result: dict = {}
+
+    def body():
         questions = load_questions(args.questions)
         predictions = load_predictions(args.predictions, questions)
         judge = {"none": NoJudge, "embedding": EmbeddingJudge}.get(args.judge)
         judge = judge() if judge else OpenAIJudge(base_url=args.judge_url, model=args.judge_model,
                                                   api_key_env=args.judge_key_env, cache=args.judge_cache)
-        result = evaluate(questions, predictions, judge=judge, mode=args.mode, preset=args.preset)
-        write_json(args.out, result, indent=1)
-    except InputError as err:
-        if args.debug:
-            raise
-        print(f"evaluation: error: {err.render()}", file=sys.stderr)
-        return 2
-    print(f"final {result['final']['score']:.4f} ({result['final']['preset']}, judge {result['judge']['backend']}"
-          f"{', partial' if result['final']['partial'] else ''})")
-    return 0
+        with StageOutputs("evaluation command", [Output("--out", Path(args.out), json_object_with("final", "accuracy"))]) as outs:
+            result.update(evaluate(questions, predictions, judge=judge, mode=args.mode, preset=args.preset))
+            write_json(outs["--out"], result, indent=1)
+
+    code = guarded("evaluation", body, debug=args.debug)
+    if code == 0:
+        print(f"final {result['final']['score']:.4f} ({result['final']['preset']}, judge {result['judge']['backend']}"
+              f"{', partial' if result['final']['partial'] else ''})")
+    return code
 
 
 if __name__ == "__main__":

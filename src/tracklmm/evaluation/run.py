@@ -20,6 +20,7 @@ from tracklmm.evaluation.inference import cached_features, generate_answers, loa
 from tracklmm.evaluation.judges import EmbeddingJudge, NoJudge, OpenAIJudge
 from tracklmm.evaluation.metric import evaluate
 from tracklmm.io import write_json
+from tracklmm.layout import open_outputs
 from tracklmm.model.checkpoint import load_model
 from tracklmm.training import examples as ex
 
@@ -43,6 +44,10 @@ def make_judge(cfg):
 
 def run_evaluation(params: Params, variant: str) -> dict:
     cfg = params.evaluation
+    if params.mlflow.enabled:  # an unreachable store fails the stage before any work or output
+        from tracklmm.runs.mlflow_runs import use_experiment
+
+        use_experiment(params.mlflow.experiment)
     index = load_index(params.training.index)
     checkpoint = Path(cfg.models_dir) / variant / "checkpoint"
     if not (checkpoint / "config.json").is_file():
@@ -56,25 +61,28 @@ def run_evaluation(params: Params, variant: str) -> dict:
     from tracklmm.model.clip_encoder import build_visual
     from tracklmm.tracking.keyobjects import TrackWindows
 
-    features = cached_features(params.training.feature_cache, index.dataroot, model.cfg.clip, examples,
-                               visual=build_visual(model.cfg.clip))
     windows = TrackWindows.load(params.training.windows) if model.cfg.variant == "tracks" else None
-    answers, timing = generate_answers(model, tokenizer, examples, features=features, windows=windows,
-                                       batch_size=cfg.batch_size, max_new_tokens=cfg.max_new_tokens,
-                                       max_length=params.training.finetuning.max_length, track_source=cfg.track_source)
-    predictions = [{"id": e.qa_id, "question": e.question.removeprefix("<image>\n"), "answer": a}
-                   for e, a in zip(examples, answers)]
-    judge = make_judge(cfg)
-    result = evaluate(questions, {p["id"]: p["answer"] for p in predictions}, judge=judge, mode=cfg.mode,
-                      preset=cfg.preset, kind_of=question_kind)
-    result.update(variant=variant, split=cfg.split, synthetic_world=index.synthetic, runtime=timing,
-                  label=f"{'synthetic world' if index.synthetic else 'nuScenes'}, {judge.backend} judge"
-                        f"{' (stand-in)' if judge.stand_in else ''}")
-    write_json(Path(cfg.out_dir) / variant / "predictions.json", predictions, indent=1)
-    wrapper = cfg.submission.model_dump()
-    write_json(Path(cfg.out_dir) / variant / "submission.json",
-               {**wrapper, "method": f"{wrapper['method']}-{variant}", "results": predictions}, indent=1)
-    write_json(Path(cfg.metrics_dir) / f"{variant}.json", result, indent=1)
+    with open_outputs(params, "evaluation", variant) as outs:
+        features = cached_features(params.training.feature_cache, index.dataroot, model.cfg.clip, examples,
+                                   visual=build_visual(model.cfg.clip))
+        answers, timing = generate_answers(model, tokenizer, examples, features=features, windows=windows,
+                                           batch_size=cfg.batch_size, max_new_tokens=cfg.max_new_tokens,
+                                           max_length=params.training.finetuning.max_length,
+                                           track_source=cfg.track_source)
+        predictions = [{"id": e.qa_id, "question": e.question.removeprefix("<image>\n"), "answer": a}
+                       for e, a in zip(examples, answers)]
+        judge = make_judge(cfg)
+        result = evaluate(questions, {p["id"]: p["answer"] for p in predictions}, judge=judge, mode=cfg.mode,
+                          preset=cfg.preset, kind_of=question_kind)
+        result.update(variant=variant, split=cfg.split, synthetic_world=index.synthetic, runtime=timing,
+                      label=f"{'synthetic world' if index.synthetic else 'nuScenes'}, {judge.backend} judge"
+                            f"{' (stand-in)' if judge.stand_in else ''}")
+        out_dir, metrics_path = outs.paths()
+        write_json(out_dir / "predictions.json", predictions, indent=1)
+        wrapper = cfg.submission.model_dump()
+        write_json(out_dir / "submission.json",
+                   {**wrapper, "method": f"{wrapper['method']}-{variant}", "results": predictions}, indent=1)
+        write_json(metrics_path, result, indent=1)
     if params.mlflow.enabled:
         _log(params, checkpoint, variant, result)
     return result

@@ -6,8 +6,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from tracklmm.config import Params
 from tracklmm.errors import InputError
-from tracklmm.io import atomic_path
+from tracklmm.io import write_json
+from tracklmm.layout import open_outputs
+from tracklmm.outputs import REPORT_HEADER
 
 COLUMNS = [("Accuracy", lambda m: m["accuracy"], "{:.3f}"), ("Motion acc.", lambda m: m.get("accuracy_by_kind", {}).get("motion"), "{:.3f}"),
            ("Judge", lambda m: m["judge"]["score"], "{:.2f}"), ("B1", lambda m: m["language"]["Bleu_1"], "{:.3f}"),
@@ -44,34 +47,36 @@ def build_report(metrics_dir: str | Path, variants: list[str]) -> tuple[str, dic
         lines.append(f"Partial finals (judge missing): {', '.join(partial)}.")
     if any(m["judge"]["stand_in"] for m in rows.values()):
         lines.append("The judge column comes from an offline stand-in judge, not ChatGPT: not comparable with the paper.")
-    summary = {v: {c: get(m) for c, get, _ in COLUMNS} for v, m in rows.items()}
+    summary = {"synthetic_world": any(m.get("synthetic_world", True) for m in rows.values()), "label": "; ".join(labels),
+               "variants": {v: {c: get(m) for c, get, _ in COLUMNS} for v, m in rows.items()}}
     return "\n".join(lines) + "\n", summary
 
 
-def write_report(metrics_dir, variants, markdown_path, plot_path, summary_path) -> dict:
-    text, summary = build_report(metrics_dir, variants)
-    from tracklmm.io import write_json
-
-    with atomic_path(markdown_path) as staged:
-        Path(staged).write_text(text)
-    write_json(summary_path, summary, indent=1)
+def write_report(params: Params) -> dict:
+    """The report stage: the table, its summary (dvc metrics) and the plot, as owned outputs."""
+    cfg = params.report
+    text, summary = build_report(cfg.metrics_dir, cfg.variants)
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    metrics = ["Accuracy", "Motion acc.", "Final"]
-    fig, ax = plt.subplots(figsize=(7, 3.5))
-    width = 0.8 / max(len(summary), 1)
-    for n, (variant, values) in enumerate(summary.items()):
-        ax.bar([i + n * width for i in range(len(metrics))], [values[m] or 0 for m in metrics], width,
-               label=NAMES.get(variant, variant))
-    ax.set_xticks([i + width * (len(summary) - 1) / 2 for i in range(len(metrics))], metrics)
-    ax.set_ylim(0, 1)
-    ax.set_title(text.splitlines()[0].removeprefix("# "), fontsize=8)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    with atomic_path(plot_path) as staged:
-        fig.savefig(staged, format="png", dpi=120)
-    plt.close(fig)
+    with open_outputs(params, "report") as outs:
+        markdown_path, plot_path, summary_path = outs.paths()
+        Path(markdown_path).write_text(REPORT_HEADER + "\n" + text)
+        write_json(summary_path, summary, indent=1)
+        metrics = ["Accuracy", "Motion acc.", "Final"]
+        rows = summary["variants"]
+        fig, ax = plt.subplots(figsize=(7, 3.5))
+        width = 0.8 / max(len(rows), 1)
+        for n, (variant, values) in enumerate(rows.items()):
+            ax.bar([i + n * width for i in range(len(metrics))], [values[m] or 0 for m in metrics], width,
+                   label=NAMES.get(variant, variant))
+        ax.set_xticks([i + width * (len(rows) - 1) / 2 for i in range(len(metrics))], metrics)
+        ax.set_ylim(0, 1)
+        ax.set_title(text.splitlines()[0].removeprefix("# "), fontsize=8)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(plot_path, format="png", dpi=120)
+        plt.close(fig)
     return summary

@@ -19,7 +19,8 @@ from tracklmm.config import Params
 from tracklmm.data.ctag import parse_ctags
 from tracklmm.data.index import DataIndex, load_index
 from tracklmm.errors import InputError
-from tracklmm.io import atomic_path, read_json, write_json
+from tracklmm.io import read_json, write_json
+from tracklmm.layout import open_outputs
 from tracklmm.tracking.boxes import TRACKING_CLASSES, FrameBoxes
 from tracklmm.tracking.detections import DetectorNoise, load_results, results_file, simulate_detections
 from tracklmm.tracking.keyobjects import KeyObjectConfig, build_frame, match_ctags, select
@@ -139,12 +140,19 @@ def build_windows(nusc, tracks: dict[str, FrameBoxes], drivelm: list[dict], anno
 
 def run_tracking(params: Params, progress: bool = True) -> dict:
     cfg = params.tracking
+    if params.mlflow.enabled:  # an unreachable store fails the stage before any work or output
+        from tracklmm.runs.mlflow_runs import use_experiment
+
+        use_experiment(params.mlflow.experiment)
     index = load_index(cfg.index)
+    split_name = cfg.devkit_eval_split or index.splits.get(cfg.eval_split, {}).get("devkit_split")
+    if split_name is None:
+        raise InputError("no devkit split name for the evaluation split; set tracking.devkit_eval_split",
+                         field="tracking.devkit_eval_split")
     nusc = index.open_nuscenes()
     scenes = [token for split in ("train", "val", "test", "base") if split in index.splits
               for token in index.scene_tokens(split)]
     samples = [token for scene in scenes for token in scene_samples(nusc, scene)]
-    out_dir = Path(cfg.out_dir)
     outputs: dict[str, dict] = {}
 
     if cfg.external_tracks:
@@ -157,34 +165,31 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
             outputs["detections.json"] = results_file(detections, tracking=False)
         else:
             detections = load_results(cfg.detections, samples, tracking=False)
-        tracker = cfg.tracker
-        timing: dict = {}
-        tracks = run_tracker(nusc, scenes, detections,
-                             TrackerConfig(dict(tracker.gates), tracker.max_age, tracker.matching, tracker.motion), timing)
-        source = f"{cfg.detections} detections, {tracker.matching} {tracker.motion} tracker"
-    outputs["tracks.json"] = results_file(tracks, tracking=True)
-
     key_cfg = KeyObjectConfig(**cfg.key_objects.model_dump())
     drivelm, annotation = _questions(Path(cfg.drivelm_dir), Path(cfg.annotation))
-    windows, window_stats = build_windows(nusc, tracks, drivelm, annotation, key_cfg)
-    outputs["windows.json"] = windows
 
-    split_name = cfg.devkit_eval_split or index.splits[cfg.eval_split]["devkit_split"]
-    if split_name is None:
-        raise InputError("no devkit split name for the evaluation split; set tracking.devkit_eval_split",
-                         field="tracking.devkit_eval_split")
-    with atomic_path(out_dir) as staged:
-        staged.mkdir()
+    with open_outputs(params, "tracking") as outs:
+        if not cfg.external_tracks:
+            tracker = cfg.tracker
+            timing: dict = {}
+            tracks = run_tracker(nusc, scenes, detections,
+                                 TrackerConfig(dict(tracker.gates), tracker.max_age, tracker.matching, tracker.motion),
+                                 timing)
+            source = f"{cfg.detections} detections, {tracker.matching} {tracker.motion} tracker"
+        outputs["tracks.json"] = results_file(tracks, tracking=True)
+        windows, window_stats = build_windows(nusc, tracks, drivelm, annotation, key_cfg)
+        outputs["windows.json"] = windows
+        staged = outs["tracking.out_dir"]
         for name, content in outputs.items():
             write_json(staged / name, content)
         with tempfile.TemporaryDirectory() as scratch:  # the devkit's own output carries timestamps: not an out
             metrics = evaluate_tracks(index, staged / "tracks.json", split_name, Path(scratch))
-    summary = {"synthetic_world": index.synthetic, "source": source, "eval_split": split_name, **metrics,
-               "key_objects": window_stats}
-    if not cfg.external_tracks:
-        summary["tracker_ms_per_frame"] = 1000 * timing["tracker_s"] / max(timing["frames"], 1)
-    write_json(cfg.metrics, summary, indent=1)
-    if params.mlflow.enabled:
+        summary = {"synthetic_world": index.synthetic, "source": source, "eval_split": split_name, **metrics,
+                   "key_objects": window_stats}
+        if not cfg.external_tracks:
+            summary["tracker_ms_per_frame"] = 1000 * timing["tracker_s"] / max(timing["frames"], 1)
+        write_json(outs["tracking.metrics"], summary, indent=1)
+    if params.mlflow.enabled:  # what was written, after the swap
         from tracklmm.runs.mlflow_runs import log_stage_run
 
         log_stage_run("tracking", experiment=params.mlflow.experiment, params=cfg.model_dump(),

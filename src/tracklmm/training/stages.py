@@ -22,7 +22,10 @@ from safetensors.torch import load_file
 from tracklmm.config import Params, TrainPhase
 from tracklmm.data.index import load_index
 from tracklmm.errors import InputError
-from tracklmm.io import atomic_path, write_json
+from tracklmm.io import write_json
+from tracklmm.layout import open_outputs, stage_outputs
+from tracklmm.outputs import StageOutputs
+from tracklmm.runs.mlflow_runs import use_experiment
 from tracklmm.model.checkpoint import save_checkpoint
 from tracklmm.model.config import load_preset
 from tracklmm.model.lmm import TrackLMM
@@ -77,15 +80,19 @@ def train_config(params: Params, settings: TrainPhase, cfg, examples: list[ex.Ex
 
 
 def _run(params: Params, stage: str, settings: TrainPhase, cfg, examples: list[ex.Example], parents: list[Path],
-         tokenizer_dir: Path, dataroot: Path, *, tags: dict, crash_after_steps: int | None = None) -> dict:
+         tokenizer_dir: Path, dataroot: Path, *, outs: StageOutputs, tags: dict,
+         crash_after_steps: int | None = None) -> dict:
+    """Train inside the stage's open outputs (``outs``, entered by the caller before any work),
+    swap them in, then register the model: MLflow logs only what was written."""
     import mlflow
 
     from tracklmm.runs.mlflow_runs import start_stage_run
 
     train = params.training
     examples = examples[: train.max_examples] if train.max_examples else examples
-    out = Path(settings.out_dir) / (tags["variant"] if stage == "finetuning" else "")
-    # The MLflow run opens first: an unreachable store fails the stage before any work is done.
+    variant = tags["variant"] if stage == "finetuning" else None
+    final_checkpoint = (stage_outputs(params, stage, variant)[0].path / CHECKPOINT).resolve()
+    # An unreachable MLflow store fails the stage before any CLIP or training work.
     with start_stage_run(params, stage, settings.model_dump() | {"model": cfg.to_dict()}, tags) as run:
         fill_feature_cache(params, cfg, dataroot, examples)
         config = train_config(params, settings, cfg, examples, parents, tokenizer_dir, dataroot)
@@ -104,33 +111,29 @@ def _run(params: Params, stage: str, settings: TrainPhase, cfg, examples: list[e
         with torch.no_grad():
             for name, value in trained.items():
                 params_by_name[name].copy_(value)
-        history = _history(run.info.run_id)
         summary = {"synthetic_world": tags["data_source"] == "synthetic", "stage": stage, "variant": tags["variant"],
                    "final_loss": metrics.get("loss"), "steps": metrics.get("step"),
                    "samples_per_s": metrics.get("samples_per_s"), "examples": len(examples)}
-        final_checkpoint = (out / CHECKPOINT).resolve()
-        with atomic_path(out) as staged:
-            staged.mkdir()
-            if stage == "base":
-                shutil.copytree(tokenizer_dir, staged / BASE_TOKENIZER)
-                tokenizer_dir = final_checkpoint.parent / BASE_TOKENIZER
-            # Parents and tokenizer relative to the checkpoint: the models folder can move.
-            save_checkpoint(model, staged / CHECKPOINT, phase=settings.phase, names=sorted(trained),
-                            extra={"parents": [os.path.relpath(p, final_checkpoint) for p in parents],
-                                   "tokenizer": os.path.relpath(tokenizer_dir, final_checkpoint),
-                                   "mlflow_run_id": run.info.run_id})
-        shutil.rmtree(final_dir, ignore_errors=True)
+        staged, metrics_path, loss_path = outs.paths()
+        if stage == "base":
+            shutil.copytree(tokenizer_dir, staged / BASE_TOKENIZER)
+            tokenizer_dir = final_checkpoint.parent / BASE_TOKENIZER
+        # Parents and tokenizer relative to the checkpoint (the staged sibling sits at the same
+        # depth): the models folder can move.
+        save_checkpoint(model, staged / CHECKPOINT, phase=settings.phase, names=sorted(trained),
+                        extra={"parents": [os.path.relpath(p, final_checkpoint) for p in parents],
+                               "tokenizer": os.path.relpath(tokenizer_dir, final_checkpoint),
+                               "mlflow_run_id": run.info.run_id})
+        write_json(metrics_path, summary, indent=1)
+        with open(loss_path, "w", newline="") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(["step", "loss", "lr"])
+            writer.writerows(_history(run.info.run_id))
+        outs.commit()
+        shutil.rmtree(final_dir, ignore_errors=True)  # Ray's copy of what is now the stage's checkpoint
         mlflow.log_metrics({k: float(v) for k, v in summary.items() if isinstance(v, (int, float)) and not isinstance(v, bool)})
-        version = register_bundle(params, out / CHECKPOINT, registered_name(stage, tags["variant"]))
+        version = register_bundle(params, final_checkpoint, registered_name(stage, tags["variant"]))
         summary["registered"] = {"name": registered_name(stage, tags["variant"]), "version": version}
-        run_label = stage if stage != "finetuning" else f"finetuning-{tags['variant']}"
-        metrics_dir = Path(train.metrics_dir)
-        write_json(metrics_dir / f"{run_label}.json", summary, indent=1)
-        with atomic_path(metrics_dir / f"{run_label}_loss.csv") as staged_csv:
-            with open(staged_csv, "w", newline="") as handle:
-                writer = csv.writer(handle)
-                writer.writerow(["step", "loss", "lr"])
-                writer.writerows(history)
     return summary
 
 
@@ -203,12 +206,14 @@ def run_base(params: Params, crash_after_steps: int | None = None) -> dict:
     if base_set != finetuning_set:
         corpus += [e.question + " " + e.answer for e in ex.drivelm_examples(finetuning_set)]
     corpus += [e.question + " " + e.answer for e in ex.annotation_examples(train.annotation)]
-    tokenizer_dir = Path(train.runs_dir) / "base-tokenizer"
-    tokenizer = train_bpe(corpus, settings.vocab_size, tokenizer_dir)
-    cfg = cfg.with_changes(**{"llm.vocab_size": len(tokenizer)})
-    return _run(params, "base", settings, cfg, drivelm, [], tokenizer_dir.resolve(), index.dataroot,
-                tags={"variant": "image", "base_inputs": settings.inputs, "data_source": source},
-                crash_after_steps=crash_after_steps)
+    with open_outputs(params, "base") as outs:
+        use_experiment(params.mlflow.experiment)  # an unreachable store fails before the tokenizer is fitted
+        tokenizer_dir = Path(train.runs_dir) / "base-tokenizer"
+        tokenizer = train_bpe(corpus, settings.vocab_size, tokenizer_dir)
+        cfg = cfg.with_changes(**{"llm.vocab_size": len(tokenizer)})
+        return _run(params, "base", settings, cfg, drivelm, [], tokenizer_dir.resolve(), index.dataroot, outs=outs,
+                    tags={"variant": "image", "base_inputs": settings.inputs, "data_source": source},
+                    crash_after_steps=crash_after_steps)
 
 
 def _base_checkpoint(params: Params) -> tuple[Path, Path, int]:
@@ -226,8 +231,9 @@ def run_pretraining(params: Params) -> dict:
     base, tokenizer, vocab = _base_checkpoint(params)
     cfg = model_config(params, "tracks").with_changes(**{"llm.vocab_size": vocab})
     examples = ex.annotation_examples(train.annotation)
-    return _run(params, "pretraining", train.pretraining, cfg, examples, [base], tokenizer, index.dataroot,
-                tags={"variant": "tracks", "data_source": source})
+    with open_outputs(params, "pretraining") as outs:
+        return _run(params, "pretraining", train.pretraining, cfg, examples, [base], tokenizer, index.dataroot,
+                    outs=outs, tags={"variant": "tracks", "data_source": source})
 
 
 def run_finetuning(params: Params, variant: str) -> dict:
@@ -244,5 +250,6 @@ def run_finetuning(params: Params, variant: str) -> dict:
     examples = ex.drivelm_examples(Path(train.drivelm_dir) / "train_llama.json")
     if model_variant == "video":
         examples = ex.with_video_frames(examples, index.open_nuscenes(), cfg.video_frames)
-    return _run(params, "finetuning", train.finetuning, cfg, examples, parents, tokenizer, index.dataroot,
-                tags={"variant": variant, "data_source": source, "pretrained": str(variant == "tracks").lower()})
+    with open_outputs(params, "finetuning", variant) as outs:
+        return _run(params, "finetuning", train.finetuning, cfg, examples, parents, tokenizer, index.dataroot,
+                    outs=outs, tags={"variant": variant, "data_source": source, "pretrained": str(variant == "tracks").lower()})

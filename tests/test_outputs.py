@@ -1,0 +1,408 @@
+"""Owned outputs (issue 17): a stage never deletes what it did not write, replaces its own outputs
+all together or not at all, keeps two runs apart, and survives kill -9, SIGINT and SIGTERM."""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from conftest import REPO, deep_update
+from tracklmm.cli import stage_main
+from tracklmm.config import parse_params
+from tracklmm.errors import InputError, StageFailure
+from tracklmm.layout import stage_outputs
+from tracklmm.outputs import DIRECTORY, MARKER, METRICS, TAG, Output, StageOutputs, recover
+
+SMALL = {"scenes": {"train": 1, "val": 1, "test": 1, "base": 0}, "samples_per_scene": 6, "image_width": 320,
+         "image_height": 180, "objects_per_scene": {"min": 4, "max": 6}}
+
+
+def digest(path: Path, *, skip_marker: bool = False) -> str:
+    """Every byte under path (names included); the marker (it records a time) optionally left out."""
+    h = hashlib.sha256()
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    for file in files:
+        if skip_marker and file.name == MARKER:
+            continue
+        h.update(str(file.relative_to(path.parent)).encode() + b"\0" + file.read_bytes())
+    return h.hexdigest()
+
+
+def leftovers(*directories: Path) -> list[str]:
+    return sorted(str(p) for d in directories if d.is_dir() for p in d.iterdir() if TAG in p.name[1:])
+
+
+def foreign_directory(path: Path) -> Path:
+    (path / "sub").mkdir(parents=True)
+    (path / "thesis.tex").write_text("years of work")
+    (path / "sub" / "photo.jpg").write_bytes(os.urandom(2048))
+    return path
+
+
+def one_line(code: int, err: str, expected_code: int = 2) -> str:
+    lines = err.strip().splitlines()
+    assert code == expected_code and len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+# ------------------------------------------------------------------------------ the mechanism
+def test_replaces_its_own_output_and_refuses_anything_else(tmp_path):
+    out = tmp_path / "out"
+    for n in range(2):  # the second run replaces the first's output: it carries the stage's marker
+        with StageOutputs("s", [Output("s.out_dir", out, DIRECTORY), Output("s.stats", tmp_path / "m.json", METRICS)]) as outs:
+            directory, stats = outs.paths()
+            (directory / "data.txt").write_text(f"run {n}")
+            stats.write_text(json.dumps({"synthetic_world": True, "run": n}))
+    assert (out / "data.txt").read_text() == "run 1" and json.loads((out / MARKER).read_text())["stage"] == "s"
+    assert leftovers(tmp_path) == []
+
+    cases = {  # what is in the way -> words of the refusal
+        "another stage's output": (lambda p: (p.mkdir(), (p / MARKER).write_text('{"stage": "t"}'), (p / "x").write_text("x")),
+                                   DIRECTORY, "output of stage 't'"),
+        "a foreign directory": (foreign_directory, DIRECTORY, "not written by tracklmm"),
+        "a file where a directory goes": (lambda p: p.write_text("notes"), DIRECTORY, "a file is in the way"),
+        "a directory where a file goes": (foreign_directory, METRICS, "a directory is in the way"),
+        "a foreign JSON file": (lambda p: p.write_text('{"name": "my package"}'), METRICS, "is not metrics JSON"),
+        "a symbolic link": (lambda p: p.symlink_to(foreign_directory(tmp_path / "elsewhere")), DIRECTORY, "symbolic link"),
+    }
+    for n, (case, (make, kind, words)) in enumerate(cases.items()):
+        target = tmp_path / f"case{n}"
+        make(target)
+        before = digest(tmp_path)
+        with pytest.raises(InputError) as err:
+            with StageOutputs("s", [Output("s.key", target, kind)]):
+                raise AssertionError("the work must never start")
+        assert words in str(err.value) and err.value.field == "s.key" and err.value.file == str(target), case
+        assert digest(tmp_path) == before and leftovers(tmp_path) == [], case
+
+
+def test_a_failure_in_the_work_leaves_the_old_output(tmp_path):
+    out = tmp_path / "out"
+    with StageOutputs("s", [Output("k", out, DIRECTORY)]) as outs:
+        (outs["k"] / "a").write_text("old")
+    before = digest(out)
+    with pytest.raises(ZeroDivisionError):
+        with StageOutputs("s", [Output("k", out, DIRECTORY)]) as outs:
+            (outs["k"] / "a").write_text("new")
+            1 / 0
+    assert digest(out) == before and leftovers(tmp_path) == []
+    with pytest.raises(RuntimeError, match="nothing was written for k"):
+        with StageOutputs("s", [Output("k", out, DIRECTORY)]):
+            pass
+    assert digest(out) == before and leftovers(tmp_path) == []
+
+
+def test_a_second_run_on_the_same_outputs_fails_at_once(tmp_path):
+    out = tmp_path / "out"
+    with StageOutputs("s", [Output("k", out, DIRECTORY)]) as first:
+        with pytest.raises(StageFailure, match=rf"k: {out} is being written by process {os.getpid()} \(s\)"):
+            StageOutputs("s", [Output("k", out, DIRECTORY)]).__enter__()
+        (first["k"] / "a").write_text("first")
+    assert (out / "a").read_text() == "first" and leftovers(tmp_path) == []
+
+
+# ------------------------------------------------------------------ every stage, at a forbidden path
+def _entry(target: str, *args, **kwargs):
+    """A stage's library entry point, ``module:function``, called with the params and ``args``."""
+    module, _, function = target.partition(":")
+    return lambda params: getattr(importlib.import_module(module), function)(params, *args, **kwargs)
+
+
+STAGE_OUTPUTS = {  # stage -> (run, variant, params changes giving every output of the stage a fresh path)
+    "prepare": (_entry("tracklmm.data.prepare:run_prepare", progress=False), None,
+                lambda o, m: {"prepare": {"out_dir": str(o / "prepared")}}),
+    "annotation": (_entry("tracklmm.annotation.run:run_annotation", progress=False), None,
+                   lambda o, m: {"annotation": {"out": str(o / "qa.json"), "stats": str(o / "stats.json")}}),
+    "drivelm": (_entry("tracklmm.data.qa_sets:run_drivelm"), None,
+                lambda o, m: {"drivelm": {"out_dir": str(o / "drivelm"), "stats": str(o / "stats.json")}}),
+    "tracking": (_entry("tracklmm.tracking.run:run_tracking", progress=False), None,
+                 lambda o, m: {"tracking": {"out_dir": str(o / "tracking"), "metrics": str(o / "t.json")}}),
+    "base": (_entry("tracklmm.training.stages:run_base"), None,
+             lambda o, m: {"training": {"base": {"out_dir": str(o / "base")}, "metrics_dir": str(o / "m")}}),
+    "pretraining": (_entry("tracklmm.training.stages:run_pretraining"), None,
+                    lambda o, m: {"training": {"pretraining": {"out_dir": str(o / "pre")}, "metrics_dir": str(o / "m")}}),
+    "finetuning": (_entry("tracklmm.training.stages:run_finetuning", "tracks"), "tracks",
+                   lambda o, m: {"training": {"finetuning": {"out_dir": str(o / "ft")}, "metrics_dir": str(o / "m")}}),
+    "evaluation": (_entry("tracklmm.evaluation.run:run_evaluation", "tracks"), "tracks",
+                   lambda o, m: {"evaluation": {"out_dir": str(o / "ev"), "metrics_dir": str(o / "m"), "judge": "none",
+                                                "questions_dir": m.drivelm.out_dir,
+                                                "models_dir": m.training.finetuning.out_dir}}),
+    "report": (_entry("tracklmm.report.table:write_report"), None,
+               lambda o, m: {"report": {"metrics_dir": str(o / "evaluated"), "variants": ["tracks"], "markdown": str(o / "r.md"),
+                                        "plot": str(o / "r.png"), "summary": str(o / "r.json")}}),
+}
+PREPARE = STAGE_OUTPUTS["prepare"][0]
+CASES = [(stage, n) for stage, (_, variant, _) in STAGE_OUTPUTS.items()
+         for n in range(len(stage_outputs(parse_params(yaml.safe_load((REPO / "params.yaml").read_text())), stage, variant)))]
+
+
+def _stage_params(micro_params, tmp_path: Path, stage: str, extra: dict | None = None) -> Path:
+    _, _, changes = STAGE_OUTPUTS[stage]
+    raw = deep_update(json.loads(micro_params.model_dump_json()), {"mlflow": {"enabled": False}})
+    raw = deep_update(deep_update(raw, changes(tmp_path / "o", micro_params)), extra or {})
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    if stage == "report":  # its input: one evaluation metrics file
+        (tmp_path / "o" / "evaluated").mkdir(parents=True)
+        (tmp_path / "o" / "evaluated" / "tracks.json").write_text(json.dumps({
+            "accuracy": 0.5, "judge": {"score": 60.0, "stand_in": True}, "match": {"score": 30.0}, "split": "test",
+            "language": dict.fromkeys(["Bleu_1", "Bleu_2", "Bleu_3", "Bleu_4", "ROUGE_L", "CIDEr"], 0.1),
+            "final": {"score": 0.5, "partial": False}, "label": "synthetic world", "synthetic_world": True}))
+    return path
+
+
+@pytest.mark.parametrize("stage, n", CASES, ids=[f"{s}-{n}" for s, n in CASES])
+def test_every_stage_refuses_a_foreign_directory_at_any_output(stage, n, micro_trained, micro_params, tmp_path, capsys):
+    run, variant, _ = STAGE_OUTPUTS[stage]
+    params_path = _stage_params(micro_params, tmp_path, stage)
+    outputs = stage_outputs(parse_params(yaml.safe_load(params_path.read_text())), stage, variant)
+    target = foreign_directory(outputs[n].path)
+    before = digest(tmp_path / "o")
+    code = stage_main(stage, lambda params, args: run(params), argv=["--params", str(params_path)])
+    line = one_line(code, capsys.readouterr().err)
+    assert line.startswith(f"{stage}: error: {target}: {outputs[n].key}: ") and ("refusing" in line or "replaces only" in line)
+    assert digest(tmp_path / "o") == before  # every byte still there, nothing else written
+    assert leftovers(*{o.path.parent for o in outputs}) == []
+
+
+def _first_output_key(stage: str) -> list[str]:
+    return {"prepare": ["prepare", "out_dir"], "annotation": ["annotation", "out"], "drivelm": ["drivelm", "out_dir"],
+            "tracking": ["tracking", "out_dir"], "base": ["training", "base", "out_dir"],
+            "pretraining": ["training", "pretraining", "out_dir"], "finetuning": ["training", "finetuning", "out_dir"],
+            "evaluation": ["evaluation", "out_dir"], "report": ["report", "markdown"]}[stage]
+
+
+def _nested(keys: list[str], value) -> dict:
+    return {keys[0]: _nested(keys[1:], value)} if len(keys) > 1 else {keys[0]: value}
+
+
+@pytest.mark.parametrize("stage", sorted(STAGE_OUTPUTS))
+def test_every_stage_refuses_the_dataroot_and_the_working_directory(stage, micro_params, micro_world, tmp_path,
+                                                                     capsys, monkeypatch):
+    run, _, _ = STAGE_OUTPUTS[stage]
+    keys = _first_output_key(stage)
+    dataroot = micro_world / "nuscenes"
+    work = foreign_directory(tmp_path / "work")
+    monkeypatch.chdir(work)
+    targets = {"the dataroot": str(dataroot)} | ({} if stage in ("finetuning", "evaluation") else {".": "."})
+    for what, target in targets.items():  # (finetuning / evaluation write <out_dir>/<variant>: "." is not refused)
+        before = digest(dataroot), digest(work)
+        params_path = _stage_params(micro_params, tmp_path, stage, _nested(keys, target))
+        code = stage_main(stage, lambda params, args: run(params), argv=["--params", str(params_path)])
+        line = one_line(code, capsys.readouterr().err)
+        assert ".".join(keys) in line and (what != "the dataroot" or "prepare.out_dir" in line), line
+        assert (digest(dataroot), digest(work)) == before and leftovers(dataroot.parent, work) == []
+        shutil.rmtree(tmp_path / "o", ignore_errors=True)
+
+
+def test_evaluation_command_refuses_to_replace_what_it_did_not_write(tmp_path, capsys):
+    from test_bad_input import _questions
+    from tracklmm.evaluation.__main__ import main
+
+    questions, predictions = tmp_path / "q.json", tmp_path / "p.json"
+    questions.write_text(json.dumps(_questions()))
+    predictions.write_text(json.dumps([{"id": "scene_f_0", "answer": "A"}, {"id": "scene_f_1", "answer": "A car."}]))
+    (tmp_path / "package.json").write_text('{"name": "mine"}')
+    for target in (foreign_directory(tmp_path / "results"), tmp_path / "package.json"):
+        before = digest(tmp_path)
+        code = main(["--predictions", str(predictions), "--questions", str(questions), "--out", str(target)])
+        line = one_line(code, capsys.readouterr().err)
+        assert line.startswith(f"evaluation: error: {target}: --out: ") and digest(tmp_path) == before
+    code = main(["--predictions", str(predictions), "--questions", str(questions), "--out", str(tmp_path / "m.json")])
+    assert code == 0 and main(["--predictions", str(predictions), "--questions", str(questions),
+                               "--out", str(tmp_path / "m.json")]) == 0  # its own output: replaced
+    assert leftovers(tmp_path) == []
+
+
+def test_real_mode_output_around_the_users_data_is_refused_before_any_work(tmp_path, capsys):
+    user = foreign_directory(tmp_path / "datasets")
+    (user / "nuscenes").mkdir()
+    (user / "drivelm").mkdir()
+    params = tmp_path / "p.yaml"
+    params.write_text(yaml.safe_dump(deep_update(yaml.safe_load((REPO / "params.yaml").read_text()), {"prepare": {
+        "source": "nuscenes", "out_dir": str(user),
+        "nuscenes": {"dataroot": str(user / "nuscenes"), "drivelm_train": str(user / "drivelm" / "train.json")}}})))
+    before = digest(user)
+    code = stage_main("prepare", lambda p, a: None, argv=["--params", str(params)])
+    line = one_line(code, capsys.readouterr().err)
+    assert "prepare.out_dir" in line and "prepare.nuscenes.dataroot" in line and digest(user) == before
+
+
+def test_overlapping_outputs_are_refused_naming_both_keys(tmp_path, capsys):
+    params = tmp_path / "p.yaml"
+    params.write_text(yaml.safe_dump(deep_update(yaml.safe_load((REPO / "params.yaml").read_text()), {
+        "tracking": {"metrics": "data/drivelm/tracking.json"}})))
+    code = stage_main("tracking", lambda p, a: None, argv=["--params", str(params)])
+    line = one_line(code, capsys.readouterr().err)
+    assert "tracking.metrics" in line and "drivelm.out_dir" in line
+    for key, value in (("out_dir", "src/tracklmm"), ("out_dir", str(Path.home()))):
+        params.write_text(yaml.safe_dump(deep_update(yaml.safe_load((REPO / "params.yaml").read_text()),
+                                                     {"drivelm": {key: value}})))
+        line = one_line(stage_main("drivelm", lambda p, a: None, argv=["--params", str(params)]), capsys.readouterr().err)
+        assert "drivelm.out_dir" in line
+
+
+# ------------------------------------------------------------------------- kill -9 in the swap
+KILLER = """
+import os, signal, sys
+from tracklmm import outputs
+point, n = sys.argv[1], int(sys.argv[2])
+renames = []
+if point == "rename":
+    real = outputs._rename
+    def rename(source, target):
+        if len(renames) == n:
+            os.kill(os.getpid(), signal.SIGKILL)
+        renames.append(target)
+        real(source, target)
+    outputs._rename = rename
+else:  # committed: the old outputs not deleted yet
+    outputs._finish = lambda record: os.kill(os.getpid(), signal.SIGKILL)
+from tracklmm.cli import stage_main
+from tracklmm.data.qa_sets import run_drivelm
+sys.exit(stage_main("drivelm", lambda p, a: run_drivelm(p), argv=sys.argv[3:]))
+"""
+
+
+def test_kill_9_anywhere_in_the_swap_leaves_old_or_new_never_a_mix(micro_params, micro_world, tmp_path):
+    from tracklmm.data.qa_sets import run_drivelm
+
+    def params_for(copies: int, out: Path) -> Path:
+        path = tmp_path / f"params-{copies}-{out.name}.yaml"
+        path.write_text(yaml.safe_dump(deep_update(json.loads(micro_params.model_dump_json()), {"drivelm": {
+            "out_dir": str(out / "drivelm"), "stats": str(out / "stats.json"), "train_mcq_copies": copies}})))
+        return path
+
+    def state(out: Path) -> tuple[str, str]:
+        return digest(out / "drivelm", skip_marker=True), digest(out / "stats.json")
+
+    from tracklmm.config import load_params
+
+    for copies in (1, 2):  # references: what the old and the new run write
+        run_drivelm(load_params(params_for(copies, tmp_path / f"ref{copies}")))
+    old, new = state(tmp_path / "ref1"), state(tmp_path / "ref2")
+    assert old[0] != new[0] and old[1] != new[1]
+    out = tmp_path / "out"
+    run_drivelm(load_params(params_for(1, out)))
+    assert state(out) == old
+    killer = tmp_path / "killer.py"
+    killer.write_text(KILLER)
+    # The swap renames: 0 dir aside, 1 new dir in, 2 stats aside, 3 new stats in; then the commit.
+    points = [("rename", 0, old), ("rename", 1, old), ("rename", 2, old), ("rename", 3, old), ("finish", 0, new)]
+    for point, n, expected in points:
+        done = subprocess.run([sys.executable, str(killer), point, str(n), "--params", str(params_for(2, out))],
+                              cwd=REPO, capture_output=True, text=True, timeout=300)
+        assert done.returncode == -signal.SIGKILL, done.stderr
+        assert leftovers(out), "the killed run left its siblings (so the recovery below has work to do)"
+        assert recover("drivelm", [out], set()) == 1
+        assert state(out) == expected, (point, n)  # all old or all new
+        assert leftovers(out) == []
+        if expected == new:  # back to the old state for the next point
+            run_drivelm(load_params(params_for(1, out)))
+    done = subprocess.run([sys.executable, str(killer), "rename", "1", "--params", str(params_for(2, out))],
+                          cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert done.returncode == -signal.SIGKILL and not (out / "drivelm").exists()  # between the two renames
+    run_drivelm(load_params(params_for(2, out)))  # the next run repairs, then writes
+    assert state(out) == new and leftovers(out) == []
+
+
+# ------------------------------------------------------------------------- signals and faults
+def _small_world_params(tmp_path: Path, out: Path, seed: int) -> Path:
+    path = tmp_path / f"params-{seed}.yaml"
+    path.write_text(yaml.safe_dump(deep_update(yaml.safe_load((REPO / "params.yaml").read_text()), {
+        "seed": seed, "prepare": {"out_dir": str(out), "synthetic": {**SMALL, "scenes": {"train": 3, "val": 1, "test": 1, "base": 0},
+                                                                     "samples_per_scene": 20, "image_width": 1600,
+                                                                     "image_height": 900}}})))
+    return path
+
+
+def _wait_for(condition, process, timeout=120) -> None:
+    deadline = time.time() + timeout
+    while not condition():
+        assert process.poll() is None and time.time() < deadline, process.communicate()
+        time.sleep(0.02)
+
+
+@pytest.mark.parametrize("signum, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_interrupted_stage_one_line_old_outputs_intact(signum, code, tmp_path):
+    out = tmp_path / "prepared"
+    assert stage_main("prepare", lambda p, a: PREPARE(p), argv=["--params", str(_small_world_params(tmp_path, out, 0))]) == 0
+    before = digest(out)
+    process = subprocess.Popen([sys.executable, str(REPO / "stages" / "prepare.py"), "--params",
+                                str(_small_world_params(tmp_path, out, 1))], cwd=tmp_path, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+    _wait_for(lambda: any((p / "nuscenes").exists() for p in tmp_path.glob(f".prepared{TAG}*.new")), process)
+    process.send_signal(signum)
+    _, err = process.communicate(timeout=120)
+    assert one_line(process.returncode, err, code) == "prepare: interrupted"
+    assert digest(out) == before and leftovers(tmp_path) == []
+
+
+def test_two_runs_at_once_the_second_fails_at_once(tmp_path, capsys):
+    out = tmp_path / "prepared"
+    params = _small_world_params(tmp_path, out, 0)
+    first = subprocess.Popen([sys.executable, str(REPO / "stages" / "prepare.py"), "--params", str(params)], cwd=tmp_path,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _wait_for(lambda: list(tmp_path.glob(f".prepared{TAG}*.new")), first)
+    started = time.perf_counter()
+    code = stage_main("prepare", lambda p, a: PREPARE(p), argv=["--params", str(params)])
+    line = one_line(code, capsys.readouterr().err, 1)
+    assert time.perf_counter() - started < 10 and f"is being written by process {first.pid} (prepare)" in line
+    assert first.wait(timeout=300) == 0, first.communicate()
+    index = json.loads((out / "index.json").read_text())
+    assert index["splits"]["train"]["samples"] == 3 * 20 and json.loads((out / MARKER).read_text())["stage"] == "prepare"
+    assert leftovers(tmp_path) == []
+
+
+def test_broken_mlflow_store_leaves_the_old_outputs(micro_params, micro_pipeline, tmp_path, monkeypatch, capsys):
+    from tracklmm.tracking.run import run_tracking
+
+    raw = deep_update(json.loads(micro_params.model_dump_json()), {"tracking": {
+        "out_dir": str(tmp_path / "tracking"), "metrics": str(tmp_path / "tracking.json")}})
+    params = tmp_path / "p.yaml"
+    params.write_text(yaml.safe_dump(raw))
+    assert stage_main("tracking", lambda p, a: run_tracking(p, progress=False), argv=["--params", str(params)]) == 0
+    capsys.readouterr()
+    before = digest(tmp_path / "tracking"), digest(tmp_path / "tracking.json")
+    (tmp_path / "a_file").write_text("not a directory")
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/a_file/mlflow.db")
+    params.write_text(yaml.safe_dump(deep_update(raw, {"tracking": {"tracker": {"max_age": 1}}})))
+    import mlflow
+
+    working = mlflow.get_tracking_uri()
+    try:
+        code = stage_main("tracking", lambda p, a: run_tracking(p, progress=False), argv=["--params", str(params)])
+    finally:
+        mlflow.set_tracking_uri(working)  # MLflow keeps the broken URI process-wide: later tests need the store
+    assert "MLflow" in one_line(code, capsys.readouterr().err)
+    assert (digest(tmp_path / "tracking"), digest(tmp_path / "tracking.json")) == before and leftovers(tmp_path) == []
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("chattr"), reason="chattr +i needs root and chattr")
+def test_an_immutable_old_output_stops_the_stage_before_any_work(tmp_path, capsys):
+    out = tmp_path / "prepared"
+
+    def run(params, args):
+        PREPARE(params)
+
+    assert stage_main("prepare", run, argv=["--params", str(_small_world_params(tmp_path, out, 0))]) == 0
+    before = digest(out)
+    subprocess.run(["chattr", "+i", str(out / "drivelm")], check=True)
+    try:
+        code = stage_main("prepare", run, argv=["--params", str(_small_world_params(tmp_path, out, 1))])
+        line = one_line(code, capsys.readouterr().err, 1)
+        assert line == f"prepare: failed: cannot write {out / 'drivelm'}: not writable, so the old output could not be replaced"
+    finally:
+        subprocess.run(["chattr", "-i", str(out / "drivelm")], check=True)
+    assert digest(out) == before and leftovers(tmp_path) == []
