@@ -118,6 +118,8 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
     vocab_size: 4096
     llm_path: null
     adapter_checkpoint: null
+    tokenizer_path: null       # convert: null = llm_path's tokenizer files
+    clip_checkpoint: null      # convert: an open_clip file; null = the adapter checkpoint's clip.visual.* tensors
     phase: all
     epochs: 2
     warmup_epochs: 0.5

@@ -34,7 +34,8 @@ from tracklmm.training import examples as ex  # noqa: E402
 from tracklmm.training.launcher import fit  # noqa: E402
 from tracklmm.training.loop import PlainSession, train_worker  # noqa: E402
 from tracklmm.model.tokenizer import train_bpe  # noqa: E402
-from tracklmm.training.stages import fill_feature_cache, model_config, train_config  # noqa: E402
+from tracklmm.model.checkpoint import EVERYTHING  # noqa: E402
+from tracklmm.training.stages import model_config, train_config  # noqa: E402
 
 
 def bench_run(n_examples: int):
@@ -46,9 +47,9 @@ def bench_run(n_examples: int):
     tokenizer = Path(tempfile.mkdtemp(prefix="bench_tokenizer_"))
     vocab = len(train_bpe([e.question + " " + e.answer for e in examples], params.training.base.vocab_size, tokenizer))
     cfg = model_config(params, "tracks").with_changes(**{"llm.vocab_size": vocab})
-    fill_feature_cache(params, cfg, index.dataroot, examples)
     settings = params.training.finetuning.model_copy(update={"epochs": 1, "checkpoint_every": 10**6})
-    return train_config(params, settings, cfg, examples, [], tokenizer, index.dataroot), examples, cfg, settings, index
+    config = train_config(params, settings, cfg, examples, [], tokenizer, index.dataroot, new=EVERYTHING)
+    return config, examples, cfg, settings, index
 
 
 def main() -> None:

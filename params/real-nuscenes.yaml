@@ -117,6 +117,8 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
     vocab_size: 2048
     llm_path: /data/llama-2-7b-hf
     adapter_checkpoint: /data/llama_adapter/BIAS-7B.pth
+    tokenizer_path: null       # null: the tokenizer files in llm_path
+    clip_checkpoint: /data/clip/ViT-L-14-openai.safetensors   # open_clip weights of OpenAI's ViT-L/14 (BIAS-7B ships no CLIP)
     phase: base
     epochs: 1
     warmup_epochs: 1

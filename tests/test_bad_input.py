@@ -258,7 +258,7 @@ def _reshape_tensor(tensors, name):
     tensors[name] = torch.zeros(3, 3)
 
 
-CHECKPOINT_ROWS = {"checkpoint_missing_key": (_drop_tensor, "missing"), "checkpoint_wrong_shape": (_reshape_tensor, "wrong shape"),
+CHECKPOINT_ROWS = {"checkpoint_missing_key": (_drop_tensor, "declared but absent"), "checkpoint_wrong_shape": (_reshape_tensor, "wrong shape"),
                    "checkpoint_pickle_payload": (None, "pickle")}
 
 
@@ -268,12 +268,13 @@ def test_evaluation_stage_bad_checkpoint(row, micro_params, micro_pipeline, tmp_
     from safetensors.torch import load_file, save_file
 
     from tracklmm.evaluation.run import run_evaluation
-    from tracklmm.model.checkpoint import save_checkpoint
+    from tracklmm.model.checkpoint import model_tensors, save_checkpoint
     from tracklmm.model.config import load_preset
     from tracklmm.model.lmm import TrackLMM
 
     model = TrackLMM(load_preset("tiny").with_changes(variant="image"), with_clip=False)
-    checkpoint = save_checkpoint(model, tmp_path / "models" / "image" / "checkpoint", phase="all")
+    checkpoint = save_checkpoint(tmp_path / "models" / "image" / "checkpoint", model.cfg,
+                                 model_tensors(model, [n for n, _ in model.named_parameters()]), phase="all")
     weights = checkpoint / "model.safetensors"
     edit, words = CHECKPOINT_ROWS[row]
     if edit is None:

@@ -99,16 +99,14 @@ def test_malicious_pickle_is_refused(tmp_path, monkeypatch):
     import torch
 
     from tracklmm.errors import InputError
-    from tracklmm.model.config import load_preset
-    from tracklmm.model.convert import load_llama_adapter
-    from tracklmm.model.lmm import TrackLMM
+    from tracklmm.model.sources import read_adapter
 
     mark = tmp_path / "pwned"
     monkeypatch.setenv("PLANTED_MARK", str(mark))
     path = tmp_path / "BIAS-7B.pth"
     torch.save({"config": {}, "model": {"x": torch.zeros(1)}, "payload": _Planted()}, path, pickle_module=pickle)
     with pytest.raises(InputError, match="pickled code is never loaded"):
-        load_llama_adapter(TrackLMM(load_preset("tiny"), with_clip=False), path)
+        read_adapter(path)
     assert not mark.exists()
 
 

@@ -10,10 +10,10 @@ import torch
 
 from tracklmm.errors import InputError
 from tracklmm.model.adapter import llama_config, set_prompts
-from tracklmm.model.checkpoint import load_checkpoint, save_checkpoint
+from tracklmm.model.checkpoint import load_model, model_tensors, save_checkpoint
 from tracklmm.model.config import load_preset
-from tracklmm.model.convert import load_hf_llama, load_llama_adapter, permute_rotary
 from tracklmm.model.lmm import TrackLMM, parameter_counts
+from tracklmm.model.sources import permute_rotary
 
 TINY = load_preset("tiny")
 
@@ -185,132 +185,76 @@ def test_paper_preset_counts_and_flops():
 
 def test_checkpoint_round_trip(tmp_path):
     model = make("tracks")
-    names = model.set_phase("finetuning")
+    names = [n for n, _ in model.named_parameters() if not n.startswith("visual.")]  # CLIP: random by declaration
     with torch.no_grad():
         for name, param in model.named_parameters():
             if name in names:
                 param.add_(torch.randn_like(param) * 0.01)
-    save_checkpoint(model, tmp_path / "ckpt", phase="finetuning")
-    other = make("tracks", seed=0)
+    save_checkpoint(tmp_path / "ckpt", model.cfg, model_tensors(model, names), phase="finetuning")
+    other = load_model(tmp_path / "ckpt", with_clip=True)
     batch = batch_for(model)
     with torch.no_grad():
-        assert not torch.allclose(other(batch)["logits"], model(batch)["logits"])
-        meta = load_checkpoint(other, tmp_path / "ckpt")
         assert torch.equal(other(batch)["logits"], model(batch)["logits"])
-    assert meta["phase"] == "finetuning" and sorted(meta["tensors"]) == sorted(names)
 
 
 def test_bad_checkpoints_are_refused(tmp_path):
+    import json
+
     from safetensors.torch import load_file, save_file
 
     model = make("tracks")
-    model.set_phase("pretraining")
-    good = save_checkpoint(model, tmp_path / "good", phase="pretraining")
+    good = save_checkpoint(tmp_path / "good", model.cfg, model_tensors(model, [n for n, _ in model.named_parameters()
+                                                                                if not n.startswith("visual.")]), phase="all")
     tensors = load_file(str(good / "model.safetensors"))
     name = sorted(tensors)[0]
 
-    def variant(dirname, edit):
+    def variant(dirname, edit, declared=None):
         target = tmp_path / dirname
         target.mkdir()
-        (target / "config.json").write_text((good / "config.json").read_text())
+        meta = json.loads((good / "config.json").read_text())
+        if declared is not None:
+            meta["tensors"] = declared
+        (target / "config.json").write_text(json.dumps(meta))
         changed = dict(tensors)
         edit(changed)
         save_file(changed, str(target / "model.safetensors"))
         return target
 
     missing = variant("missing", lambda t: t.pop(name))
-    with pytest.raises(InputError, match=f"missing: {name}"):
-        load_checkpoint(make("tracks"), missing)
+    with pytest.raises(InputError, match=f"declared but absent: {name}"):
+        load_model(missing)
+    undeclared = variant("undeclared", lambda t: t.pop(name), declared=sorted(set(tensors) - {name}))
+    with pytest.raises(InputError, match=f"would stay random: {name}"):
+        load_model(undeclared)
     shaped = variant("shape", lambda t: t.__setitem__(name, torch.zeros(3, 3)))
     with pytest.raises(InputError, match="wrong shape"):
-        load_checkpoint(make("tracks"), shaped)
+        load_model(shaped)
     extra = variant("extra", lambda t: t.__setitem__("llm.not_a_param", torch.zeros(1)))
     with pytest.raises(InputError, match="unexpected: llm.not_a_param"):
-        load_checkpoint(make("tracks"), extra)
+        load_model(extra)
     pickled = tmp_path / "pickled"
     pickled.mkdir()
     (pickled / "config.json").write_text((good / "config.json").read_text())
     torch.save({"x": torch.zeros(2)}, pickled / "model.safetensors")  # a torch pickle under the safetensors name
     with pytest.raises(InputError, match="pickles are refused"):
-        load_checkpoint(make("tracks"), pickled)
+        load_model(pickled)
 
 
-def test_hf_llama_directory_converter(tmp_path):
-    from transformers import LlamaForCausalLM
+def test_rotary_permutation_is_hfs_layout():
+    """Rotating Meta's interleaved pairs (2i, 2i+1) equals HF's rotate_half on the permuted rows."""
+    from transformers.models.llama.modeling_llama import apply_rotary_pos_emb
 
-    torch.manual_seed(5)
-    source = LlamaForCausalLM(llama_config(TINY.llm)).eval()
-    source.save_pretrained(tmp_path / "llama")
-    model = make("tracks")
-    untouched = load_hf_llama(model, tmp_path / "llama")
-    assert all("bias" in n or "gate" in n or "adapter_query" in n for n in untouched)
-    ids = batch_for(model)["input_ids"]
-    with torch.no_grad():
-        assert torch.equal(model.llm(ids).logits, source(ids).logits)
-    with pytest.raises(InputError, match="not a loadable"):
-        load_hf_llama(model, tmp_path)
-
-
-def test_openclip_checkpoint_file(tmp_path):
-    import open_clip
-
-    from tracklmm.model.clip_encoder import build_visual
-
-    open_clip.add_model_config(__import__("tracklmm.model.config", fromlist=["PRESET_DIR"]).PRESET_DIR / "openclip-tiny-vit.json")
-    torch.manual_seed(9)
-    source = open_clip.create_model("openclip-tiny-vit")
-    torch.save(source.state_dict(), tmp_path / "clip.pt")
-    visual = build_visual(TINY.clip.__class__(**{**TINY.clip.__dict__, "checkpoint": str(tmp_path / "clip.pt")}))
-    assert torch.equal(visual.conv1.weight, source.visual.conv1.weight)
-
-
-class _Payload:
-    def __reduce__(self):
-        return (print, ("this must never run",))
-
-
-@pytest.mark.filterwarnings("ignore:Detected pickle protocol")
-def test_llama_adapter_checkpoint_converter(tmp_path):
-    model = make("tracks")
-    cfg = TINY.llm
-    hidden, heads = cfg.hidden_size, cfg.num_attention_heads
-    state = {"clip_proj.weight": torch.randn(64, 64), "clip_proj.bias": torch.randn(64),
-             "clip_proj_norm.weight": torch.randn(64), "clip_proj_norm.bias": torch.randn(64),
-             "visual_query.weight": torch.randn(TINY.query_former.n_query, 64),
-             "visual_proj.weight": torch.randn(hidden, 64), "visual_proj.bias": torch.randn(hidden),
-             "visual_proj_norm.weight": torch.randn(hidden), "visual_proj_norm.bias": torch.randn(hidden),
-             "adapter_query.weight": torch.randn(cfg.adapter_len * cfg.adapter_layers, hidden),
-             "llama.norm.weight": torch.randn(hidden), "visual_blocks.0.attn.qkv.weight": torch.randn(192, 64)}
-    for layer in range(cfg.num_hidden_layers):
-        prefix = f"llama.layers.{layer}."
-        state[prefix + "attention.gate"] = torch.randn(1, heads, 1, 1)
-        state[prefix + "attention.wq.bias"] = torch.randn(hidden)
-        state[prefix + "attention.wo.bias"] = torch.randn(hidden)
-        for w in ("w1", "w3"):
-            state[prefix + f"feed_forward.{w}.bias"] = torch.randn(cfg.intermediate_size)
-        state[prefix + "feed_forward.w2.bias"] = torch.randn(hidden)
-        state[prefix + "attention_norm.weight"] = torch.randn(hidden)
-        state[prefix + "ffn_norm.weight"] = torch.randn(hidden)
-    torch.save({"config": {"w_bias": True, "w_lora": False, "lora_rank": 16}, "model": state}, tmp_path / "BIAS-tiny.pth")
-    report = load_llama_adapter(model, tmp_path / "BIAS-tiny.pth")
-    params = dict(model.named_parameters())
-    assert torch.equal(params["query_former.blocks.0.attn.qkv.weight"], state["visual_blocks.0.attn.qkv.weight"])
-    assert torch.equal(params["llm.adapter_query.weight"], state["adapter_query.weight"])
-    assert torch.equal(params["llm.model.layers.2.mlp.down_proj.bias"], state["llama.layers.2.feed_forward.w2.bias"])
-    assert torch.equal(params["llm.model.layers.1.self_attn.q_proj.bias"],
-                       permute_rotary(state["llama.layers.1.attention.wq.bias"], heads))
-    assert "llama.layers.0.attention.gate" in report["skipped"]  # layer 0 carries no adapter
-
-    # The permutation is HF's: permuting Meta's wq rows and its bias together keeps q = Wx + b consistent.
-    w, b, x = torch.randn(hidden, hidden), torch.randn(hidden), torch.randn(hidden)
-    assert torch.allclose(permute_rotary(w, heads) @ x + permute_rotary(b, heads), permute_rotary(w @ x + b, heads))
-
-    torch.save({"model": _Payload()}, tmp_path / "evil.pth")
-    with pytest.raises(InputError, match="refused"):
-        load_llama_adapter(model, tmp_path / "evil.pth")
-    (tmp_path / "raw.pkl").write_bytes(pickle.dumps(_Payload()))
-    with pytest.raises(InputError, match="refused"):
-        load_llama_adapter(model, tmp_path / "raw.pkl")
+    heads, head_dim, positions = 2, 8, 5
+    x = torch.randn(positions, heads * head_dim)
+    inv_freq = 1.0 / (10000 ** (torch.arange(0, head_dim, 2).float() / head_dim))
+    angles = torch.arange(positions).float()[:, None] * inv_freq[None]  # (positions, head_dim / 2)
+    meta = torch.view_as_real(torch.view_as_complex(x.view(positions, heads, head_dim // 2, 2).contiguous())
+                              * torch.polar(torch.ones_like(angles), angles)[:, None]).reshape(positions, -1)
+    cos = torch.cat([angles.cos(), angles.cos()], -1)[None]
+    sin = torch.cat([angles.sin(), angles.sin()], -1)[None]
+    hf_x = permute_rotary(x.T, heads).T.reshape(1, positions, heads, head_dim).transpose(1, 2)
+    hf, _ = apply_rotary_pos_emb(hf_x, hf_x, cos, sin)
+    assert torch.allclose(hf.transpose(1, 2).reshape(positions, -1), permute_rotary(meta.T, heads).T, atol=1e-5)
 
 
 def test_tokenizer_training_and_answer_only_labels(tmp_path):
@@ -345,7 +289,7 @@ def test_feature_cache_hits_and_keys(tmp_path):
         path = tmp_path / f"{n}.jpg"
         Image.new("RGB", (160, 90), colour).save(path)
         paths.append(path)
-    cache = FeatureCache(tmp_path / "cache", model.visual, model.cfg.clip)
+    cache = FeatureCache(tmp_path / "cache", model.cfg.clip, model.visual)
     first = cache.tokens(paths)
     second = cache.tokens(paths)
     assert cache.misses == 2 and cache.hits == 2 and torch.equal(first, second)

@@ -113,11 +113,12 @@ def test_bare_loop_without_ray(micro_trained, micro_params):
     from tracklmm.training.loop import PlainSession, train_worker
     from tracklmm.training.stages import _base_checkpoint, model_config, train_config
 
-    base, tokenizer, vocab = _base_checkpoint(micro_params)
-    cfg = model_config(micro_params, "image").with_changes(**{"llm.vocab_size": vocab})
+    base, tokenizer, base_cfg = _base_checkpoint(micro_params)
+    cfg = model_config(micro_params, "image", base_cfg)
     examples = ex.drivelm_examples(Path(micro_params.training.drivelm_dir) / "train_llama.json")[:32]
     index = load_index(micro_params.training.index)
-    config = train_config(micro_params, micro_params.training.finetuning, cfg, examples, [base], tokenizer, index.dataroot)
+    config = train_config(micro_params, micro_params.training.finetuning, cfg, examples, [base], tokenizer, index.dataroot,
+                          new=())
     session = PlainSession()
     train_worker(config, session)
     assert session.reports and session.reports[-1]["step"] == 32 // 8

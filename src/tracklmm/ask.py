@@ -27,15 +27,16 @@ ASK_ID = "ask"
 def load_for_asking(checkpoint: str):
     """(model, tokenizer) from a checkpoint folder or a ``models:/`` URI."""
     from tracklmm.evaluation.inference import load_bundle_tokenizer
-    from tracklmm.model.checkpoint import load_model
+    from tracklmm.model.checkpoint import inference_device, load_model
     from tracklmm.runs.registry import load_registered
 
+    device, dtype = inference_device()
     if checkpoint.startswith("models:/"):
-        return load_registered(checkpoint)
+        return load_registered(checkpoint, device=device, dtype=dtype)
     path = Path(checkpoint)
     if not (path / "config.json").is_file():
         raise InputError("not a checkpoint folder (no config.json) or a models:/ URI", file=path)
-    return load_model(path), load_bundle_tokenizer(path)
+    return load_model(path, device=device, dtype=dtype), load_bundle_tokenizer(path)
 
 
 def asker_settings(params: Params) -> dict:
@@ -52,13 +53,14 @@ class Asker:
 
     def __init__(self, model, tokenizer, settings: dict):
         from tracklmm.data.index import load_index
-        from tracklmm.model.clip_encoder import FeatureCache, build_visual
+        from tracklmm.model.clip_encoder import FeatureCache
         from tracklmm.tracking.keyobjects import KeyObjectConfig
 
         self.model, self.tokenizer, self.settings = model.eval(), tokenizer, settings
         self.index = load_index(settings["index"])
         self.nusc = self.index.open_nuscenes()
-        self.cache = FeatureCache(settings["feature_cache"], build_visual(model.cfg.clip), model.cfg.clip)
+        self.device = next(model.parameters()).device
+        self.cache = FeatureCache(settings["feature_cache"], model.cfg.clip, device=self.device)
         self.key_cfg = KeyObjectConfig(**settings["key_objects"])
         self._tracks = None
 
@@ -124,6 +126,9 @@ class Asker:
                 last = arrays["objects"][slot][arrays["object_mask"][slot]][-1]
                 used.append({"id": object_id, "x": round(float(last[0]), 2), "y": round(float(last[1]), 2),
                              "speed": round(float(np.hypot(last[3], last[4])), 2)})
+        from tracklmm.evaluation.inference import to_device
+
+        batch = to_device(batch, self.device)
         new = self.model.generate(batch, max_new_tokens=max_new_tokens, eos_token_id=self.tokenizer.eos_token_id,
                                   pad_token_id=self.tokenizer.pad_token_id)[0]
         text = self.tokenizer.decode([t for t in new.tolist() if t != self.tokenizer.pad_token_id],

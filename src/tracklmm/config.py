@@ -202,8 +202,19 @@ class BaseStage(TrainPhase):
         ..., description="what the tiny base learns to read through its visual queries; 'tracks' trains a "
                          "throwaway trajectory encoder that the base checkpoint leaves out")
     vocab_size: int = Field(..., ge=300)
-    llm_path: str | None
-    adapter_checkpoint: str | None
+    llm_path: str | None = Field(..., description="convert: a Hugging Face Llama directory (config.json, *.safetensors)")
+    adapter_checkpoint: str | None = Field(..., description="convert: the LLaMA-Adapter-V2 checkpoint (BIAS-7B.pth)")
+    tokenizer_path: str | None = Field(..., description="convert: the tokenizer directory; null: llm_path's")
+    clip_checkpoint: str | None = Field(..., description="convert: an open_clip weights file; null: the adapter "
+                                                          "checkpoint's clip.visual.* tensors")
+
+    @model_validator(mode="after")
+    def _convert_needs_weights(self) -> "BaseStage":
+        if self.source == "convert":
+            for key in ("llm_path", "adapter_checkpoint"):
+                if not getattr(self, key):
+                    raise ValueError(f"source 'convert' needs training.base.{key}")
+        return self
 
 
 class FinetuneStage(TrainPhase):

@@ -97,8 +97,11 @@ def inputs(params: Params) -> list[Read]:
     if track.external_tracks:
         reads.append(Read("tracking.external_tracks", Path(track.external_tracks), None))
     base = params.training.base
-    reads += [Read(f"training.base.{key}", Path(value), None)
-              for key, value in (("llm_path", base.llm_path), ("adapter_checkpoint", base.adapter_checkpoint)) if value]
+    if base.source == "convert":
+        reads += [Read(f"training.base.{key}", Path(value), None)
+                  for key, value in (("llm_path", base.llm_path), ("adapter_checkpoint", base.adapter_checkpoint),
+                                     ("tokenizer_path", base.tokenizer_path), ("clip_checkpoint", base.clip_checkpoint))
+                  if value]
     produced = {"prepare": ["annotation.index", "drivelm.index", "tracking.index", "training.index"],
                 "drivelm": ["tracking.drivelm_dir", "training.drivelm_dir", "evaluation.questions_dir"],
                 "annotation": ["tracking.annotation", "training.annotation"], "tracking": ["training.windows"],

@@ -1,4 +1,5 @@
-"""Answers for test-format questions: batched greedy generation with the KV cache.
+"""Answers for test-format questions: batched greedy generation with the KV cache, on the
+model's device (a GPU in bf16 when there is one: ``checkpoint.inference_device``).
 
 Tracks at test time come from the tracker (``track_source``), as in the paper; the batch size
 is a param (never a hard-coded 32). Timing per prompt is split into the encoders (trajectory
@@ -8,6 +9,7 @@ per-frame detection and tracking times.
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 import torch
@@ -16,6 +18,10 @@ from tracklmm.model.clip_encoder import FeatureCache
 from tracklmm.model.tokenizer import load_tokenizer
 from tracklmm.training.collate import Collator
 from tracklmm.training.examples import Example
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
 
 def generate_answers(model, tokenizer, examples: list[Example], *, features: dict, windows, batch_size: int,
@@ -27,10 +33,13 @@ def generate_answers(model, tokenizer, examples: list[Example], *, features: dic
     encoder_s = lmm_s = 0.0
     order = sorted(range(len(examples)), key=lambda i: len(examples[i].question))  # less padding
     by_index: dict[int, str] = {}
+    device = next(model.parameters()).device
+    # bf16 weights on a GPU: autocast runs each op in the precision it needs (norms in fp32)
+    autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else contextlib.nullcontext()
     for start in range(0, len(order), batch_size):
         chunk = [examples[i] for i in order[start:start + batch_size]]
-        batch = collate.prompts(chunk)
-        with torch.no_grad():
+        batch = to_device(collate.prompts(chunk), device)
+        with torch.no_grad(), autocast:
             t0 = time.perf_counter()
             model.visual_queries(batch)  # timed alone: what the tracks add beside the LMM
             t1 = time.perf_counter()
@@ -48,10 +57,12 @@ def generate_answers(model, tokenizer, examples: list[Example], *, features: dic
     return answers, {"prompts": len(examples), "encoders_s_per_prompt": encoder_s / n, "lmm_s_per_prompt": lmm_s / n}
 
 
-def cached_features(cache_dir: str, dataroot, clip_cfg, examples: list[Example], visual=None) -> dict:
+def cached_features(cache_dir: str, dataroot, clip_cfg, examples: list[Example], *, device="cpu"):
+    """The examples' CLIP tokens (computed on ``device`` where the cache lacks them), read lazily."""
     paths = sorted({p for e in examples for p in e.images})
-    tokens = FeatureCache(cache_dir, visual, clip_cfg).tokens([dataroot / p for p in paths])
-    return dict(zip(paths, tokens))
+    cache = FeatureCache(cache_dir, clip_cfg, device=device)
+    cache.fill([dataroot / p for p in paths])
+    return cache.features({p: dataroot / p for p in paths})
 
 
 def load_bundle_tokenizer(checkpoint_dir):

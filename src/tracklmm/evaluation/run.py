@@ -21,7 +21,7 @@ from tracklmm.evaluation.judges import EmbeddingJudge, NoJudge, OpenAIJudge
 from tracklmm.evaluation.metric import evaluate
 from tracklmm.io import write_json
 from tracklmm.layout import open_outputs
-from tracklmm.model.checkpoint import load_model
+from tracklmm.model.checkpoint import inference_device, load_model
 from tracklmm.training import examples as ex
 
 MOTION_STEMS = ("moving status", "behavior of the ego", "observed status", "future state", "moving direction",
@@ -54,17 +54,17 @@ def run_evaluation(params: Params, variant: str) -> dict:
         raise InputError("no fine-tuned checkpoint for this variant (run finetuning first)", file=checkpoint)
     questions = load_questions(Path(cfg.questions_dir) / f"{cfg.split}_questions.json")
     examples = ex.drivelm_examples(Path(cfg.questions_dir) / f"{cfg.split}_llama.json")
-    model = load_model(checkpoint)
+    device, dtype = inference_device()
+    model = load_model(checkpoint, device=device, dtype=dtype)
     tokenizer = load_bundle_tokenizer(checkpoint)
     if model.cfg.variant == "video":
         examples = ex.with_video_frames(examples, index.open_nuscenes(), model.cfg.video_frames)
-    from tracklmm.model.clip_encoder import build_visual
     from tracklmm.tracking.keyobjects import TrackWindows
 
     windows = TrackWindows.load(params.training.windows) if model.cfg.variant == "tracks" else None
     with open_outputs(params, "evaluation", variant) as outs:
         features = cached_features(params.training.feature_cache, index.dataroot, model.cfg.clip, examples,
-                                   visual=build_visual(model.cfg.clip))
+                                   device=device)
         answers, timing = generate_answers(model, tokenizer, examples, features=features, windows=windows,
                                            batch_size=cfg.batch_size, max_new_tokens=cfg.max_new_tokens,
                                            max_length=params.training.finetuning.max_length,

@@ -1,14 +1,21 @@
-"""Checkpoints: the trainable parameters as safetensors plus a JSON config; never a pickle.
+"""Checkpoints and the one way to load a model.
 
-``<dir>/model.safetensors`` holds the parameters a phase trained; ``<dir>/config.json`` the
-model config, the phase and the list of tensor names, so that loading can tell a missing tensor
-from one that was never meant to be there. Loading is strict: missing, unexpected and wrongly
-shaped tensors are listed in one error.
+A checkpoint directory holds ``model.safetensors`` (the tensors one stage trained or converted)
+and ``config.json`` (the model config, the phase, the list of tensor names, the parents it was
+trained from, the tokenizer; for a converted base also its ``sources``: the user's weight files
+by path and content hash). A model is the checkpoint's lineage (base -> pretrained ->
+fine-tuned) assembled by ``assemble``: the base's user files first, then each checkpoint's own
+tensors. Loading is strict both ways: every tensor of every file lands somewhere (or is ignored
+by a named rule, see model/sources.py), and every tensor of the model comes from a named place,
+or is declared new (``new``: the trajectory encoders a stage starts afresh). Nothing is random
+by accident. Never a pickle.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import re
 from pathlib import Path
 
 import torch
@@ -21,18 +28,25 @@ from tracklmm.model.config import ModelConfig
 
 WEIGHTS = "model.safetensors"
 CONFIG = "config.json"
+# What a stage may start afresh on top of its parents (they are trained in that stage).
+TRACK_PARTS = (r"object_encoder\..*", r"ego_encoder\..*", r"query_former\.(traj|ego)_proj\..*")
+EVERYTHING = (r".*",)
 
 
-def save_checkpoint(model, directory: str | Path, *, phase: str, names: list[str] | None = None,
-                    extra: dict | None = None) -> Path:
-    """Write the named parameters (default: those that require grad) atomically into directory."""
+def model_tensors(model, names: list[str] | None = None) -> dict[str, torch.Tensor]:
+    """The named parameters (default: those that require grad), on the CPU, for a checkpoint."""
     params = dict(model.named_parameters())
-    names = sorted(names if names is not None else [n for n, p in params.items() if p.requires_grad])
-    tensors = {name: params[name].detach().to("cpu").contiguous() for name in names}
+    names = names if names is not None else [n for n, p in params.items() if p.requires_grad]
+    return {name: params[name].detach().to("cpu").contiguous() for name in sorted(names)}
+
+
+def save_checkpoint(directory: str | Path, cfg: ModelConfig, tensors: dict[str, torch.Tensor], *, phase: str,
+                    extra: dict | None = None) -> Path:
+    """Write ``tensors`` and the config atomically into directory (never a pickle)."""
     with atomic_path(directory) as staged:
         staged.mkdir()
-        save_file(tensors, str(staged / WEIGHTS))
-        meta = {"model": model.cfg.to_dict(), "phase": phase, "tensors": names, **(extra or {})}
+        save_file({k: v.contiguous() for k, v in tensors.items()}, str(staged / WEIGHTS))
+        meta = {"model": cfg.to_dict(), "phase": phase, "tensors": sorted(tensors), **(extra or {})}
         (staged / CONFIG).write_text(json.dumps(meta, indent=1))
     return Path(directory)
 
@@ -50,74 +64,130 @@ def read_checkpoint(directory: str | Path) -> tuple[dict, dict[str, torch.Tensor
         tensors = load_file(str(weights_path))
     except (SafetensorError, OSError, ValueError) as err:
         raise InputError(f"not a safetensors file (pickles are refused): {err}", file=weights_path) from None
+    declared = meta.get("tensors", sorted(tensors))
+    absent = sorted(set(declared) - set(tensors))
+    if absent:  # config.json lists tensors the weights file lacks: never load random weights silently
+        raise InputError(f"checkpoint does not fit its config (declared but absent: {_listed(absent)})", file=weights_path)
     return meta, tensors
 
 
-def _declared_but_absent(meta: dict, tensors: dict[str, torch.Tensor]) -> list[str]:
-    """Tensors config.json lists that the weights file lacks."""
-    return sorted(set(meta.get("tensors", tensors)) - set(tensors))
-
-
-def load_checkpoint(model, directory: str | Path) -> dict:
-    """Load a checkpoint into model in place, strictly; returns its metadata."""
-    meta, tensors = read_checkpoint(directory)
-    params = dict(model.named_parameters())
-    missing = _declared_but_absent(meta, tensors)
-    unexpected = sorted(set(tensors) - set(params))
-    wrong = sorted(f"{n} {tuple(tensors[n].shape)} != {tuple(params[n].shape)}" for n in set(tensors) & set(params)
-                   if tensors[n].shape != params[n].shape)
-    if missing or unexpected or wrong:
-        parts = [f"{label}: {', '.join(items[:8])}{' ...' if len(items) > 8 else ''}"
-                 for label, items in (("missing", missing), ("unexpected", unexpected), ("wrong shape", wrong)) if items]
-        raise InputError("checkpoint does not fit the model (" + "; ".join(parts) + ")", file=Path(directory) / WEIGHTS)
-    with torch.no_grad():
-        for name, value in tensors.items():
-            params[name].copy_(value.to(params[name].dtype))
-    return meta
-
-
 def checkpoint_config(directory: str | Path) -> ModelConfig:
-    meta, _ = read_checkpoint(directory)
-    return ModelConfig.from_dict(meta["model"], source=str(Path(directory) / CONFIG))
+    path = Path(directory) / CONFIG
+    if not path.is_file():
+        raise InputError(f"not a checkpoint directory (no {CONFIG})", file=directory)
+    try:
+        meta = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise InputError(f"not valid JSON ({err.msg})", file=path) from None
+    return ModelConfig.from_dict(meta["model"], source=str(path))
 
 
-def lineage(directory: str | Path) -> list[Path]:
-    """The checkpoint and the ones it was trained from, oldest first (config.json 'parents')."""
+def lineage(*directories: str | Path) -> list[Path]:
+    """The checkpoints and the ones they were trained from, oldest first (config.json 'parents',
+    relative to each checkpoint), each once."""
     chain: list[Path] = []
-    todo = [Path(directory)]
-    while todo:
-        current = todo.pop()
-        chain.insert(0, current)
-        meta, _ = read_checkpoint(current)
-        todo.extend((current / p).resolve() for p in meta.get("parents", [])[::-1])  # relative to the checkpoint
+    for directory in directories:
+        todo = [Path(directory).resolve()]
+        steps: list[Path] = []
+        while todo:
+            current = todo.pop()
+            steps.insert(0, current)
+            config = current / CONFIG
+            if not config.is_file():
+                raise InputError(f"not a checkpoint directory (no {CONFIG})", file=current)
+            meta = json.loads(config.read_text())
+            todo.extend((current / p).resolve() for p in meta.get("parents", [])[::-1])
+        chain += steps
     return list(dict.fromkeys(chain))
 
 
-def load_model(directory: str | Path, *, with_clip: bool = False):
-    """A TrackLMM built from a checkpoint's config with its whole lineage loaded (base first)."""
+def _listed(names: list[str], limit: int = 8) -> str:
+    return ", ".join(names[:limit]) + (f" ... ({len(names)} in all)" if len(names) > limit else "")
+
+
+@contextlib.contextmanager
+def default_dtype(dtype: torch.dtype | None):
+    """Build parameters directly in ``dtype`` (a 7B model never exists in fp32 first)."""
+    if dtype is None:
+        yield
+        return
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(dtype)
+    try:
+        yield
+    finally:
+        torch.set_default_dtype(previous)
+
+
+def _load_user_files(model, sources: dict, step: Path, params: dict, provided: dict) -> None:
+    """A converted base's weights that live in the user's files (the Hugging Face Llama)."""
+    from tracklmm.model.sources import hf_llama_tensors, verify
+
+    for role, record in sources.items():
+        verify(record["files"], where=str(step / CONFIG))
+        if role != "llm":
+            continue  # the adapter's tensors were converted into the base; CLIP: model.clip.checkpoint
+        mapped = hf_llama_tensors(Path(record["path"]))
+        mapped.refuse_unknown()
+        extra = sorted(set(mapped.tensors) - set(params))
+        wrong = [f"{n} {mapped.shapes[n]} != {tuple(params[n].shape)}" for n in sorted(mapped.tensors)
+                 if n in params and mapped.shapes[n] != tuple(params[n].shape)]
+        if extra or wrong:
+            raise InputError(f"the Llama weights do not fit the model (unexpected: {_listed(extra)}; wrong shape: "
+                             f"{_listed(wrong)})", file=record["path"])
+        with torch.no_grad():
+            for name, load in mapped.tensors.items():
+                params[name].copy_(load().to(params[name].dtype))
+                provided[name] = f"{record['path']} (Hugging Face Llama)"
+
+
+def assemble(cfg: ModelConfig, chain: list[Path], *, with_clip: bool = False, device: str | torch.device | None = None,
+             dtype: torch.dtype | None = None, new: tuple[str, ...] = ()):
+    """The model ``cfg`` describes, filled from ``chain`` (oldest first); returns (model, where
+    each tensor came from). Tensors matching a ``new`` pattern may stay as initialised; any other
+    tensor no step provides is an error, as is a step's tensor the model does not have."""
     from tracklmm.model.lmm import TrackLMM
 
-    model = TrackLMM(checkpoint_config(directory), with_clip=with_clip)
-    for step in lineage(directory):
-        load_partial(model, step)
+    with default_dtype(dtype), torch.device(device or "cpu"):
+        model = TrackLMM(cfg, with_clip=with_clip)
+    params = dict(model.named_parameters())
+    provided: dict[str, str] = {}
+    if with_clip:
+        where = cfg.clip.checkpoint or "random by declaration (model.clip.random_init)"
+        provided.update({name: f"CLIP: {where}" for name in params if name.startswith("visual.")})
+    for step in chain:
+        meta, tensors = read_checkpoint(step)
+        if meta.get("sources"):
+            _load_user_files(model, meta["sources"], step, params, provided)
+        unexpected = sorted(set(tensors) - set(params))
+        wrong = sorted(f"{n} {tuple(tensors[n].shape)} != {tuple(params[n].shape)}" for n in set(tensors) & set(params)
+                       if tensors[n].shape != params[n].shape)
+        if unexpected or wrong:
+            parts = [f"{label}: {_listed(items)}" for label, items in (("unexpected", unexpected), ("wrong shape", wrong))
+                     if items]
+            raise InputError("checkpoint does not fit the model (" + "; ".join(parts) + ")", file=step / WEIGHTS)
+        with torch.no_grad():
+            for name, value in tensors.items():
+                params[name].copy_(value.to(params[name].dtype))
+                provided[name] = str(step)
+    patterns = [re.compile(p) for p in new]
+    unset = sorted(n for n in params if n not in provided and not any(p.fullmatch(n) for p in patterns))
+    if unset:
+        raise InputError(f"{len(unset)} tensor(s) of the model come from no checkpoint and would stay random: "
+                         f"{_listed(unset)}", file=chain[-1] / WEIGHTS if chain else None)
+    return model, provided
+
+
+def load_model(directory: str | Path, *, with_clip: bool = False, device: str | torch.device | None = None,
+               dtype: torch.dtype | None = None):
+    """The model a checkpoint describes, with its whole lineage, every tensor accounted for:
+    the loader of every stage, evaluation, ``ask`` and serving."""
+    model, _ = assemble(checkpoint_config(directory), lineage(directory), with_clip=with_clip, device=device, dtype=dtype)
     return model.eval()
 
 
-def load_partial(model, directory: str | Path) -> dict:
-    """Like load_checkpoint, but a parent's tensors the model does not have are skipped (a base
-    checkpoint trained as `image` carries nothing the `tracks` model lacks, the reverse is fine)."""
-    meta, tensors = read_checkpoint(directory)
-    params = dict(model.named_parameters())
-    missing = _declared_but_absent(meta, tensors)
-    if missing:  # never load random weights silently
-        raise InputError(f"checkpoint does not fit the model (missing: {', '.join(missing[:8])})",
-                         file=Path(directory) / WEIGHTS)
-    wrong = [n for n in tensors if n in params and tensors[n].shape != params[n].shape]
-    if wrong:
-        raise InputError(f"checkpoint does not fit the model (wrong shape: {', '.join(wrong[:8])})",
-                         file=Path(directory) / WEIGHTS)
-    with torch.no_grad():
-        for name, value in tensors.items():
-            if name in params:
-                params[name].copy_(value.to(params[name].dtype))
-    return meta
+def inference_device() -> tuple[torch.device, torch.dtype | None]:
+    """A GPU in bf16 when there is one, else the CPU in fp32."""
+    if torch.cuda.is_available():
+        return torch.device("cuda"), torch.bfloat16
+    return torch.device("cpu"), None

@@ -9,6 +9,8 @@ architecture is an open_clip config JSON in this repository); nothing is fetched
 from __future__ import annotations
 
 import hashlib
+import os
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -24,33 +26,77 @@ CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 
 
 def build_visual(cfg: ClipConfig) -> nn.Module:
+    """open_clip's vision tower for ``cfg``, frozen, with its weights: the checkpoint it names
+    (every visual tensor from the file, every file tensor used or ignored by rule, the activation
+    checked), or random by declaration (``random_init``: the tiny preset). On the meta device
+    (counting parameters and FLOPs) the architecture alone."""
     import open_clip
 
     if cfg.config_file:
         open_clip.add_model_config(PRESET_DIR / cfg.config_file)
-    if cfg.checkpoint and not Path(cfg.checkpoint).is_file():
-        raise InputError("CLIP checkpoint not found", file=cfg.checkpoint, field="model.clip.checkpoint")
     device = torch.get_default_device()  # "meta" when counting FLOPs without weights
     # Without a checkpoint (tiny) the frozen encoder is random: seed it so every stage and every
     # process builds the very same one, and the feature cache stays valid.
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
-        model = _create(open_clip, cfg, device)
+        model = open_clip.create_model(cfg.model_name, device=device)
     visual = model.visual
+    if device.type != "meta":
+        if cfg.checkpoint:
+            load_clip_weights(visual, cfg)
+        elif not cfg.random_init:
+            raise InputError(f"no CLIP weights for {cfg.model_name}: a random image encoder would be built. Give the "
+                             "weights (training.base.clip_checkpoint, or a LLaMA-Adapter checkpoint with clip.* "
+                             "tensors) or declare random_init in the preset", field="model.clip.checkpoint")
     visual.requires_grad_(False)
     return visual.eval()
 
 
-def _create(open_clip, cfg: ClipConfig, device):
-    try:
-        model = open_clip.create_model(cfg.model_name, pretrained=cfg.checkpoint or None, load_weights=bool(cfg.checkpoint),
-                                       device=device)
-    except RuntimeError as err:
-        if not cfg.checkpoint:
-            raise
-        raise InputError(f"cannot load the CLIP checkpoint into {cfg.model_name} ({str(err)[:300]})",
-                         file=cfg.checkpoint, field="model.clip.checkpoint") from None
-    return model
+def quick_gelu(cfg: ClipConfig) -> bool:
+    import open_clip
+
+    return bool((open_clip.get_model_config(cfg.model_name) or {}).get("quick_gelu", False))
+
+
+def load_clip_weights(visual: nn.Module, cfg: ClipConfig) -> None:
+    """Fill ``visual`` from ``cfg.checkpoint``, strictly: same tensors, same shapes, same activation."""
+    import open_clip
+
+    from tracklmm.model.sources import clip_tensors, open_clip_sidecar
+
+    where = {"file": cfg.checkpoint, "field": "model.clip.checkpoint"}
+    if cfg.checkpoint_format == "llama_adapter" and not quick_gelu(cfg):
+        raise InputError(f"the LLaMA-Adapter checkpoint's CLIP is OpenAI's ViT-L/14, trained with QuickGELU; "
+                         f"{cfg.model_name} uses GELU: set model.clip.model_name to its -quickgelu variant "
+                         "(ViT-L-14-quickgelu)", **where)
+    sidecar = open_clip_sidecar(cfg.checkpoint) if cfg.checkpoint_format == "open_clip" else None
+    if sidecar is not None:
+        ours = open_clip.get_model_config(cfg.model_name) or {}
+        for key in ("embed_dim", "quick_gelu"):
+            theirs, mine = sidecar.get(key), ours.get(key)
+            if key == "quick_gelu":
+                theirs, mine = bool(theirs), bool(mine)
+            if theirs != mine:
+                raise InputError(f"open_clip_config.json beside the weights says {key}={sidecar.get(key)!r}, "
+                                 f"{cfg.model_name} has {ours.get(key)!r}: the architecture must be the weights'", **where)
+        for key, value in (sidecar.get("vision_cfg") or {}).items():
+            if key in ("image_size", "layers", "width", "patch_size") and (ours.get("vision_cfg") or {}).get(key) != value:
+                raise InputError(f"open_clip_config.json beside the weights says vision_cfg.{key}={value!r}, "
+                                 f"{cfg.model_name} has {(ours.get('vision_cfg') or {}).get(key)!r}", **where)
+    state = visual.state_dict()
+    mapped = clip_tensors(cfg.checkpoint, "clip." if cfg.checkpoint_format == "llama_adapter" else "",
+                          {name: tuple(t.shape) for name, t in state.items()})
+    mapped.refuse_unknown()
+    missing = sorted(n for n in state if f"visual.{n}" not in mapped.tensors)
+    wrong = sorted(f"{n} {mapped.shapes[f'visual.{n}']} != {tuple(t.shape)}" for n, t in state.items()
+                   if f"visual.{n}" in mapped.shapes and mapped.shapes[f"visual.{n}"] != tuple(t.shape))
+    if missing or wrong:
+        parts = [f"{label}: {', '.join(items[:6])}{' ...' if len(items) > 6 else ''}"
+                 for label, items in (("missing", missing), ("wrong shape", wrong)) if items]
+        raise InputError(f"the CLIP weights do not fit {cfg.model_name} (" + "; ".join(parts) + ")", **where)
+    with torch.no_grad():
+        for name, tensor in state.items():
+            tensor.copy_(mapped.tensors[f"visual.{name}"]())
 
 
 def encode_tokens(visual: nn.Module, images: torch.Tensor) -> torch.Tensor:
@@ -81,47 +127,84 @@ def cache_key(path: str | Path, cfg: ClipConfig) -> str:
     """Features depend on the image bytes and the encoder: hash both."""
     digest = hashlib.sha256()
     digest.update(Path(path).read_bytes())
-    digest.update(repr((cfg.model_name, cfg.config_file, cfg.checkpoint, cfg.image_size)).encode())
+    digest.update(repr((cfg.model_name, cfg.config_file, cfg.checkpoint, cfg.checkpoint_sha256, cfg.image_size)).encode())
     return digest.hexdigest()
 
 
-class FeatureCache:
-    """Per-image CLIP tokens in one safetensors file per image, keyed by image hash + encoder config."""
+class CachedFeatures(Mapping):
+    """Cached CLIP tokens by key, read from disk on each access (safetensors, memory-mapped): a
+    worker holds the tokens of the batch it is building, whatever the size of the data set."""
 
-    def __init__(self, root: str | Path, visual: nn.Module, cfg: ClipConfig):
-        self.root, self.visual, self.cfg = Path(root), visual, cfg
+    def __init__(self, files: dict[str, Path]):
+        self.files = files
+
+    def __getitem__(self, key: str) -> torch.Tensor:
+        from safetensors.torch import load_file
+
+        return load_file(str(self.files[key]))["tokens"]
+
+    def __iter__(self):
+        return iter(self.files)
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+
+class FeatureCache:
+    """Per-image CLIP tokens in one safetensors file per image, keyed by image hash + encoder
+    config. The encoder is built only when an image is missing, on ``device``."""
+
+    def __init__(self, root: str | Path, cfg: ClipConfig, visual: nn.Module | None = None, *,
+                 device: str | torch.device = "cpu"):
+        self.root, self.cfg, self.visual, self.device = Path(root), cfg, visual, torch.device(device)
         self.root.mkdir(parents=True, exist_ok=True)
         self.hits = self.misses = 0
+        self._keys: dict[Path, str] = {}
 
-    def tokens(self, paths: list[str | Path], batch_size: int = 64) -> torch.Tensor:
-        """Tokens of each image, computing (in batches) and caching the ones not seen yet."""
-        if len(paths) > batch_size:
-            return torch.cat([self.tokens(paths[i:i + batch_size], batch_size) for i in range(0, len(paths), batch_size)])
-        return self._tokens(paths)
+    def file(self, path: str | Path) -> Path:
+        path = Path(path)
+        if path not in self._keys:
+            self._keys[path] = cache_key(path, self.cfg)
+        return self.root / f"{self._keys[path]}.safetensors"
 
-    def _tokens(self, paths: list[str | Path]) -> torch.Tensor:
-        from safetensors.torch import load_file, save_file
+    def fill(self, paths: list[str | Path], *, rank: int = 0, world: int = 1, batch_size: int = 64) -> int:
+        """Compute the tokens of the images the cache lacks (this worker's share: every
+        ``world``-th image from ``rank``); returns how many were computed."""
+        from safetensors.torch import save_file
 
-        out: list[torch.Tensor | None] = []
-        todo = []
-        for n, path in enumerate(paths):
-            file = self.root / f"{cache_key(path, self.cfg)}.safetensors"
-            if file.is_file():
-                out.append(load_file(file)["tokens"])
-                self.hits += 1
-            else:
-                out.append(None)
-                todo.append((n, path, file))
-        if todo:
-            if self.visual is None:
-                raise InputError(f"{len(todo)} image(s) missing from the CLIP feature cache", file=self.root)
-            batch = torch.stack([preprocess(path, self.cfg.image_size) for _, path, _ in todo])
+        share = [Path(p) for i, p in enumerate(paths) if i % world == rank]
+        todo = [p for p in share if not self.file(p).is_file()]
+        self.hits += len(share) - len(todo)
+        if not todo:
+            return 0
+        if self.visual is None:
+            self.visual = build_visual(self.cfg)
+        self.visual.to(self.device)
+        dtype = next(self.visual.parameters()).dtype
+        for start in range(0, len(todo), batch_size):
+            chunk = todo[start:start + batch_size]
+            batch = torch.stack([preprocess(path, self.cfg.image_size) for path in chunk]).to(self.device, dtype)
             with torch.no_grad():
-                tokens = encode_tokens(self.visual, batch)
-            for (n, _, file), value in zip(todo, tokens):
-                tmp = file.with_suffix(".tmp")
+                tokens = encode_tokens(self.visual, batch).float().cpu()
+            for path, value in zip(chunk, tokens):
+                file = self.file(path)
+                tmp = file.with_name(f".{file.name}.{os.getpid()}.tmp")
                 save_file({"tokens": value.contiguous()}, str(tmp))
                 tmp.replace(file)
-                out[n] = value
-            self.misses += len(todo)
-        return torch.stack(out)
+        self.misses += len(todo)
+        return len(todo)
+
+    def features(self, paths: dict[str, str | Path]) -> CachedFeatures:
+        """{key: image path} -> the lazy mapping over their cached tokens (all must be cached)."""
+        files = {key: self.file(path) for key, path in paths.items()}
+        missing = [key for key, file in files.items() if not file.is_file()]
+        if missing:
+            raise InputError(f"{len(missing)} image(s) missing from the CLIP feature cache (e.g. {missing[0]})",
+                             file=self.root)
+        return CachedFeatures(files)
+
+    def tokens(self, paths: list[str | Path]) -> torch.Tensor:
+        """Tokens of each image, computing and caching the ones not seen yet."""
+        self.fill(paths)
+        features = self.features({str(p): p for p in paths})
+        return torch.stack([features[str(p)] for p in paths])

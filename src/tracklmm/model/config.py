@@ -19,9 +19,12 @@ VARIANTS = ("image", "video", "tracks")
 
 @dataclass
 class ClipConfig:
-    model_name: str  # open_clip architecture, e.g. ViT-L-14, or a config registered from config_file
+    model_name: str  # open_clip architecture, e.g. ViT-L-14-quickgelu, or a config registered from config_file
     config_file: str | None = None  # an open_clip model-config JSON shipped in this repo (tiny)
-    checkpoint: str | None = None  # user-supplied weights (never a hub name)
+    checkpoint: str | None = None  # user-supplied weights (never a hub name); the base stage sets it
+    checkpoint_format: str | None = None  # open_clip (visual.* + text tower) | llama_adapter (clip.visual.* inside)
+    checkpoint_sha256: str | None = None  # the weights' content hash: part of the feature-cache key
+    random_init: bool = False  # a random frozen encoder on purpose (tiny); otherwise weights are required
     image_size: int = 224
     token_dim: int = 768  # width of the projected tokens (open_clip embed_dim)
 

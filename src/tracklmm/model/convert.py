@@ -1,116 +1,111 @@
-"""Converters from the public weight layouts onto TrackLMM.
+"""The base by conversion: a Hugging Face Llama-2 directory + the LLaMA-Adapter-V2 checkpoint +
+CLIP -> a base checkpoint that records the user's files by reference and holds only what the
+conversion produces (adapter prompts, gates, biases, norms, the query former).
 
-- a Hugging Face Llama-2 directory (``from_pretrained(local path)``, offline) -> ``model.llm``;
-- an open_clip ViT-L-14 checkpoint file -> ``model.visual`` (see clip_encoder.build_visual);
-- the public LLaMA-Adapter-V2 multimodal checkpoint (``*_BIAS-7B.pth``: {"config", "model"}) ->
-  query former, adapter prompts, gates, biases and norms. It is read with
-  ``torch.load(weights_only=True)``: a file that needs arbitrary unpickling is refused.
+Checked before anything is written: the LLM sizes of the model config agree with the Llama's
+``config.json``; every tensor of the assembled image model comes from the Llama, the adapter
+checkpoint or CLIP, with the right shape; every tensor of every file is used or ignored by a
+named rule (model/sources.py); the CLIP architecture is the one its weights were trained with.
 """
 
 from __future__ import annotations
 
-import re
+import dataclasses
+from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
 from tracklmm.errors import InputError
+from tracklmm.model.config import ModelConfig
+from tracklmm.model.sources import (LLM_ARCHITECTURE, Mapped, fingerprint, hf_llama_tensors, hf_weight_files,
+                                    map_adapter, read_adapter, read_hf_config)
 
 
-def permute_rotary(vector: torch.Tensor, n_heads: int) -> torch.Tensor:
-    """Meta's interleaved rotary layout -> Hugging Face's half-split layout, along dim 0 (the
-    permutation HF's conversion applies to wq / wk rows; wq's bias needs the same)."""
-    dim = vector.shape[0]
-    rest = vector.shape[1:]
-    return vector.reshape(n_heads, dim // n_heads // 2, 2, *rest).transpose(1, 2).reshape(dim, *rest)
+@dataclass
+class Converted:
+    cfg: ModelConfig  # the image model's config: the Llama's sizes, CLIP's weights named
+    tensors: dict[str, torch.Tensor]  # what the base checkpoint stores (the adapter's, converted)
+    sources: dict  # the user's files by path and content hash, and what each gives
+    report: dict  # per source: tensors used, ignored (by rule), for the metrics file
 
 
-def load_hf_llama(model, directory: str | Path) -> list[str]:
-    """Copy a local HF Llama checkpoint into model.llm; returns the model's tensors it did not set
-    (only the adapter's own: prompts, gates, the added biases)."""
-    from transformers import LlamaForCausalLM
-
-    directory = Path(directory)
-    if not directory.is_dir():
-        raise InputError("Llama checkpoint directory not found", file=directory, field="model.llm_path")
-    try:
-        source = LlamaForCausalLM.from_pretrained(str(directory), local_files_only=True, dtype=torch.float32)
-    except (OSError, ValueError) as err:
-        raise InputError(f"not a loadable Hugging Face Llama directory ({str(err)[:200]})", file=directory) from None
-    state = source.state_dict()
-    target = model.llm.state_dict()
-    wrong = [k for k in state if k in target and state[k].shape != target[k].shape]
-    unknown = [k for k in state if k not in target and "rotary_emb" not in k]
-    if wrong or unknown:
-        raise InputError(f"checkpoint does not fit the configured LLM (wrong shape: {wrong[:4]}, unknown: {unknown[:4]})",
-                         file=directory)
-    result = model.llm.load_state_dict(state, strict=False)
-    return sorted(result.missing_keys)
+def llm_config_from(cfg: ModelConfig, llm_path: Path) -> ModelConfig:
+    """The preset's LLM must be the checkpoint's: every disagreement listed, nothing replaced."""
+    found = read_hf_config(llm_path)
+    wrong = [f"llm.{key}: the model config says {getattr(cfg.llm, key)!r}, config.json says {found[key]!r}"
+             for key in LLM_ARCHITECTURE if getattr(cfg.llm, key) != found[key]]
+    if wrong:
+        raise InputError("the model preset's LLM is not this checkpoint's (" + "; ".join(wrong) + "): choose the "
+                         "preset that matches or set training.model_overrides", file=Path(llm_path) / "config.json")
+    return cfg
 
 
-def adapter_key_map(name: str, n_layers: int) -> str | None:
-    """A LLaMA-Adapter-V2 checkpoint key -> our parameter name (None: a tensor we do not use)."""
-    simple = {"clip_proj.weight": "query_former.clip_proj.weight", "clip_proj.bias": "query_former.clip_proj.bias",
-              "clip_proj_norm.weight": "query_former.clip_proj_norm.weight",
-              "clip_proj_norm.bias": "query_former.clip_proj_norm.bias",
-              "visual_proj.weight": "query_former.visual_proj.weight", "visual_proj.bias": "query_former.visual_proj.bias",
-              "visual_proj_norm.weight": "query_former.visual_proj_norm.weight",
-              "visual_proj_norm.bias": "query_former.visual_proj_norm.bias",
-              "visual_query.weight": "query_former.visual_query.weight",
-              "adapter_query.weight": "llm.adapter_query.weight", "llama.norm.weight": "llm.model.norm.weight"}
-    if name in simple:
-        return simple[name]
-    match = re.fullmatch(r"visual_blocks\.(\d+)\.(.+)", name)
-    if match:
-        return f"query_former.blocks.{match.group(1)}.{match.group(2)}"
-    match = re.fullmatch(r"llama\.layers\.(\d+)\.(.+)", name)
-    if match:
-        layer, rest = match.groups()
-        ours = {"attention.gate": "self_attn.gate", "attention.wq.bias": "self_attn.q_proj.bias",
-                "attention.wo.bias": "self_attn.o_proj.bias", "feed_forward.w1.bias": "mlp.gate_proj.bias",
-                "feed_forward.w2.bias": "mlp.down_proj.bias", "feed_forward.w3.bias": "mlp.up_proj.bias",
-                "attention_norm.weight": "input_layernorm.weight", "ffn_norm.weight": "post_attention_layernorm.weight"}
-        if rest in ours and int(layer) < n_layers:
-            return f"llm.model.layers.{layer}.{ours[rest]}"
-    return None
+def _check_against_model(expected: dict[str, tuple], mapped: list[Mapped]) -> dict[str, str]:
+    """Every model tensor from some source with its shape; every source tensor in the model."""
+    provided, wrong, extra = {}, [], []
+    for source in mapped:
+        for name, shape in source.shapes.items():
+            if name not in expected:
+                extra.append(f"{name} (from {Path(source.source).name})")
+            elif shape != expected[name]:
+                wrong.append(f"{name} {shape} != {expected[name]}")
+            else:
+                provided[name] = source.source
+    missing = sorted(set(expected) - set(provided))
+    if missing or wrong or extra:
+        parts = [f"{label} ({len(items)}): {', '.join(sorted(items)[:6])}{' ...' if len(items) > 6 else ''}"
+                 for label, items in (("no source provides", missing), ("wrong shape", wrong),
+                                      ("not in the model", extra)) if items]
+        raise InputError("the weights do not assemble into the configured model: " + "; ".join(parts),
+                         field="training.base")
+    return provided
 
 
-def read_torch_checkpoint(path: str | Path) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise InputError("checkpoint not found", file=path)
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # UnpicklingError for foreign objects, RuntimeError for corrupt archives
-        raise InputError(f"refused: not a tensors-only checkpoint ({type(err).__name__}); "
-                         "pickled code is never loaded", file=path) from None
+def convert_base(cfg: ModelConfig, *, llm_path: str | Path, adapter_path: str | Path,
+                 clip_path: str | Path | None = None) -> Converted:
+    """Check the three sources against ``cfg`` (an image model) and convert the adapter's tensors."""
+    from tracklmm.model.clip_encoder import build_visual
+    from tracklmm.model.lmm import TrackLMM
 
+    llm_path, adapter_path = Path(llm_path).resolve(), Path(adapter_path).resolve()
+    cfg = llm_config_from(cfg.with_changes(variant="image"), llm_path)
+    adapter_config, state = read_adapter(adapter_path)
+    in_adapter = any(name.startswith("clip.visual.") for name in state)
+    if clip_path is not None:
+        clip_file, clip_format = Path(clip_path).resolve(), "open_clip"
+    elif in_adapter:
+        clip_file, clip_format = adapter_path, "llama_adapter"
+    else:
+        raise InputError("no CLIP weights: this LLaMA-Adapter checkpoint has no clip.visual.* tensors (BIAS-7B ships "
+                         "none); set training.base.clip_checkpoint to an open_clip file of the CLIP it was trained with "
+                         "(OpenAI ViT-L/14)", file=adapter_path, field="training.base.clip_checkpoint")
+    clip_record = fingerprint([clip_file])
+    cfg = cfg.with_changes(clip=dataclasses.asdict(dataclasses.replace(
+        cfg.clip, checkpoint=str(clip_file), checkpoint_format=clip_format, random_init=False,
+        checkpoint_sha256=clip_record[str(clip_file)]["sha256"])))
+    build_visual(cfg.clip)  # loads and checks every CLIP tensor, the activation included
 
-def load_llama_adapter(model, path: str | Path) -> dict[str, list[str]]:
-    """Map a LLaMA-Adapter-V2 multimodal checkpoint onto model; returns what was loaded / skipped."""
-    raw = read_torch_checkpoint(path)
-    state = raw.get("model", raw) if isinstance(raw, dict) else None
-    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise InputError("expected {'config': ..., 'model': {name: tensor}}", file=path, field="model")
-    params = dict(model.named_parameters())
-    n_layers = model.cfg.llm.num_hidden_layers
-    n_heads = model.cfg.llm.num_attention_heads
-    loaded, skipped, problems = [], [], []
-    with torch.no_grad():
-        for name, tensor in state.items():
-            ours = adapter_key_map(name, n_layers)
-            if ours is None or ours not in params:
-                skipped.append(name)  # e.g. the gate of layer 0, which carries no adapter
-                continue
-            if name.endswith("attention.wq.bias"):
-                tensor = permute_rotary(tensor, n_heads)
-            if tensor.shape != params[ours].shape:
-                problems.append(f"{name} {tuple(tensor.shape)} -> {ours} {tuple(params[ours].shape)}")
-                continue
-            params[ours].copy_(tensor.to(params[ours].dtype))
-            loaded.append(ours)
-    if problems:
-        raise InputError("LLaMA-Adapter checkpoint does not fit the model (" + "; ".join(problems[:5]) + ")", file=path)
-    if not loaded:
-        raise InputError("no LLaMA-Adapter tensor names found", file=path, field="model")
-    return {"loaded": loaded, "skipped": skipped}
+    llm = cfg.llm
+    adapter = map_adapter(state, str(adapter_path), n_layers=llm.num_hidden_layers, adapter_layers=llm.adapter_layers,
+                          n_heads=llm.num_attention_heads, depth=cfg.query_former.depth,
+                          clip_from_adapter=clip_format == "llama_adapter")
+    adapter.refuse_unknown()
+    hf = hf_llama_tensors(llm_path)
+    hf.refuse_unknown()
+    with torch.device("meta"):
+        model = TrackLMM(cfg, with_clip=False)
+    expected = {name: tuple(p.shape) for name, p in model.named_parameters()}
+    provided = _check_against_model(expected, [hf, adapter])
+    tensors = {name: load().to(torch.float32).contiguous() for name, load in adapter.tensors.items()}
+    sources = {"llm": {"kind": "hf_llama", "path": str(llm_path),
+                       "files": fingerprint([llm_path / "config.json", *hf_weight_files(llm_path)])},
+               "adapter": {"kind": "llama_adapter", "path": str(adapter_path), "config": adapter_config,
+                           "files": fingerprint([adapter_path])},
+               "clip": {"kind": clip_format, "path": str(clip_file), "files": clip_record}}
+    report = {"tensors": len(expected), "from_llm": sum(1 for s in provided.values() if s == hf.source),
+              "from_adapter": len(adapter.tensors), "clip": clip_format,
+              "ignored": {source.source: dict(Counter(source.ignored.values())) for source in (hf, adapter)
+                          if source.ignored}}
+    return Converted(cfg, tensors, sources, report)

@@ -69,7 +69,7 @@ class TrackLMM(nn.Module):
     def _normalise(self, tracks: torch.Tensor) -> torch.Tensor:
         scale = torch.tensor([self.cfg.position_scale] * 3 + [self.cfg.velocity_scale] * 2, device=tracks.device,
                              dtype=tracks.dtype)
-        return tracks / scale
+        return (tracks / scale).to(self.object_encoder.embed.weight.dtype)
 
     def track_embeddings(self, batch: dict) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         if self.object_encoder is None:
@@ -82,7 +82,7 @@ class TrackLMM(nn.Module):
         return objects, ego
 
     def visual_queries(self, batch: dict) -> torch.Tensor:
-        tokens = self.clip_tokens(batch)
+        tokens = self.clip_tokens(batch).to(self.query_former.clip_proj.weight.dtype)  # the cache is fp32
         traj, ego = self.track_embeddings(batch)
         return self.query_former(tokens.flatten(1, 2), traj, ego)
 

@@ -1,7 +1,8 @@
-"""Model registry: self-contained model bundles, registered with aliases, loaded back by URI.
+"""Model registry: model bundles, registered with aliases, loaded back by URI.
 
 A stage's checkpoint holds only the tensors its phase trained and points at its parents; a
-bundle merges the lineage into one safetensors file with the tokenizer beside it. Each
+bundle copies that lineage (our own tensors) with the tokenizer beside it, and references the
+user's weight files a converted base is built from. Each
 registered version is an MLflow pyfunc model (serving/pyfunc_model.py) whose ``bundle``
 artifact is that folder: ``models:/<name>@<alias>`` rebuilds the model anywhere, and
 ``mlflow models serve`` answers questions with it.
@@ -10,22 +11,30 @@ artifact is that folder: ``models:/<name>@<alias>`` rebuilds the model anywhere,
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
-from tracklmm.model.checkpoint import load_model, read_checkpoint, save_checkpoint
+from tracklmm.model.checkpoint import CONFIG, lineage, load_model, read_checkpoint
 
 
 def export_bundle(checkpoint: str | Path, out: str | Path) -> Path:
+    """A registered model's files: copies of the lineage's own checkpoints (the tensors each stage
+    trained or converted; parents re-pointed inside the bundle) and the tokenizer. The user's
+    weight files a converted base names (its ``sources``: the Llama, the adapter, CLIP) stay
+    where they are, referenced by path and content hash: a version is its adapters, not a 7B copy."""
     checkpoint, out = Path(checkpoint), Path(out)
-    model = load_model(checkpoint)
-    from tracklmm.model.checkpoint import lineage
-
-    names = sorted({name for step in lineage(checkpoint) for name in read_checkpoint(step)[1]})
-    meta, _ = read_checkpoint(checkpoint)
-    save_checkpoint(model, out / "checkpoint", phase=meta.get("phase", ""), names=names,
-                    extra={"parents": [], "tokenizer": "../tokenizer", "lineage": [str(p) for p in lineage(checkpoint)]})
-    shutil.copytree((checkpoint / meta["tokenizer"]).resolve(), out / "tokenizer")
+    chain = lineage(checkpoint)
+    tokenizer = (checkpoint / read_checkpoint(checkpoint)[0]["tokenizer"]).resolve()
+    shutil.copytree(tokenizer, out / "tokenizer")
+    for n, step in enumerate(chain):
+        target = out / ("checkpoint" if n == len(chain) - 1 else f"lineage/{n}")
+        shutil.copytree(step, target)
+        meta = json.loads((target / CONFIG).read_text())
+        meta.update(parents=[os.path.relpath(out / f"lineage/{n - 1}", target)] if n else [],
+                    tokenizer=os.path.relpath(out / "tokenizer", target), exported_from=str(step))
+        (target / CONFIG).write_text(json.dumps(meta, indent=1))
+    load_model(out / "checkpoint")  # the bundle assembles (every tensor accounted for) before it is logged
     return out
 
 
@@ -52,13 +61,10 @@ def download(uri: str) -> Path:
     return root / "artifacts" / "bundle" if (root / "MLmodel").is_file() else root
 
 
-def load_registered(uri: str, *, with_clip: bool = False):
+def load_registered(uri: str, *, with_clip: bool = False, device=None, dtype=None):
     """(model, tokenizer) from a registered bundle."""
     from tracklmm.model.tokenizer import load_tokenizer
 
     root = download(uri)
-    return load_model(root / "checkpoint", with_clip=with_clip), load_tokenizer(root / "tokenizer")
-
-
-def bundle_config(root: Path) -> dict:
-    return json.loads((root / "checkpoint" / "config.json").read_text())
+    return (load_model(root / "checkpoint", with_clip=with_clip, device=device, dtype=dtype),
+            load_tokenizer(root / "tokenizer"))

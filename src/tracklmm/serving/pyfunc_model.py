@@ -1,7 +1,7 @@
 """The registered models as MLflow pyfunc (models from code): ``mlflow models serve`` answers
 DataFrame rows {scene, frame, question[, tracks]} with {answer, tracks}.
 
-The bundle (merged safetensors + tokenizer) is the model's ``bundle`` artifact; images, tracker
+The bundle (the lineage's checkpoints + tokenizer, see runs/registry.py) is the model's ``bundle`` artifact; images, tracker
 tracks and the CLIP feature cache are read from the checkout the model was logged from (absolute
 paths in ``model_config``, see tracklmm.ask.asker_settings): serve it where the pipeline ran.
 """
@@ -19,12 +19,14 @@ class TrackLMMModel(PythonModel):
     def load_context(self, context) -> None:
         from tracklmm import env
         from tracklmm.ask import Asker
-        from tracklmm.model.checkpoint import load_model
+        from tracklmm.model.checkpoint import inference_device, load_model
         from tracklmm.model.tokenizer import load_tokenizer
 
         env.configure()
         bundle = Path(context.artifacts["bundle"])
-        self.asker = Asker(load_model(bundle / "checkpoint"), load_tokenizer(bundle / "tokenizer"), context.model_config)
+        device, dtype = inference_device()
+        self.asker = Asker(load_model(bundle / "checkpoint", device=device, dtype=dtype),
+                           load_tokenizer(bundle / "tokenizer"), context.model_config)
 
     def predict(self, context, model_input, params=None):
         rows = model_input.to_dict("records") if hasattr(model_input, "to_dict") else list(model_input)

@@ -22,9 +22,8 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch.utils.data import DataLoader, DistributedSampler
 
-from tracklmm.model.checkpoint import load_partial
+from tracklmm.model.checkpoint import assemble, lineage
 from tracklmm.model.config import ModelConfig
-from tracklmm.model.lmm import TrackLMM
 from tracklmm.model.tokenizer import load_tokenizer
 from tracklmm.tracking.keyobjects import TrackWindows
 from tracklmm.training.collate import Collator
@@ -67,17 +66,28 @@ def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
     return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
 
 
+def keep_trainable_fp32(model: torch.nn.Module) -> None:
+    """Trainable parameters in fp32 (AdamW's updates are lost in bf16), frozen ones as loaded."""
+    for param in model.parameters():
+        if param.requires_grad and param.dtype != torch.float32:
+            param.data = param.data.float()
+
+
 def effective_lr(base_lr: float, global_batch: int) -> float:
     return base_lr * global_batch / 256
 
 
-def load_features(cache_dir: str, dataroot: str, clip_cfg, paths: set[str]) -> dict[str, torch.Tensor]:
-    """Cached CLIP tokens by dataroot-relative path (the driver filled the cache before the fit)."""
+def worker_features(config: dict, cfg, examples: list[Example], device, rank: int, world: int):
+    """The CLIP tokens of every image the examples use: this worker computes its share of those
+    the cache lacks (where the GPUs are), waits for the others, then reads them lazily."""
     from tracklmm.model.clip_encoder import FeatureCache
 
-    ordered = sorted(paths)
-    tokens = FeatureCache(cache_dir, None, clip_cfg).tokens([Path(dataroot) / p for p in ordered])
-    return dict(zip(ordered, tokens))
+    paths = sorted({p for e in examples for p in e.images})
+    cache = FeatureCache(config["feature_cache"], cfg.clip, device=device)
+    cache.fill([Path(config["dataroot"]) / p for p in paths], rank=rank, world=world)
+    if world > 1:
+        torch.distributed.barrier()
+    return cache.features({p: Path(config["dataroot"]) / p for p in paths})
 
 
 def _save_state(directory: Path, model, optimizer, scheduler, step: int, epoch: int, batch_in_epoch: int) -> None:
@@ -150,15 +160,18 @@ def train_worker(config: dict, session=None) -> None:
     rank, world = context.get_world_rank(), context.get_world_size()
     torch.manual_seed(config["seed"])
     cfg = ModelConfig.from_dict(config["model"])
-    model = TrackLMM(cfg, with_clip=False)
-    for parent in config["parents"]:
-        load_partial(model, parent)
+    device = ray_train.torch.get_device()
+    # On a GPU the frozen weights live in bf16 (half the memory of a 7B model), the trained ones
+    # in fp32 for AdamW; on the CPU everything is fp32.
+    frozen_dtype = torch.bfloat16 if device.type == "cuda" else None
+    model, _ = assemble(cfg, lineage(*config["parents"]), device=device, dtype=frozen_dtype, new=tuple(config["new"]))
     model.set_phase(config["phase"])
+    keep_trainable_fp32(model)
     torch.manual_seed(config["seed"] + rank)
 
     examples = [Example(*e) for e in config["examples"]]
     tokenizer = load_tokenizer(config["tokenizer"])
-    features = load_features(config["feature_cache"], config["dataroot"], cfg.clip, {p for e in examples for p in e.images})
+    features = worker_features(config, cfg, examples, device, rank, world)
     windows = TrackWindows.load(config["windows"]) if cfg.variant == "tracks" else None
     collate = Collator(tokenizer, features, windows, max_length=config["max_length"], mix_p=config["mix_p"],
                        seed=config["seed"], with_tracks=cfg.variant == "tracks")
@@ -167,7 +180,6 @@ def train_worker(config: dict, session=None) -> None:
                                    config["seed"])
     loader = DataLoader(examples, batch_sampler=batches, collate_fn=collate)
 
-    device = ray_train.torch.get_device()
     model.to(device)
     wrapped = model
     if world > 1:

@@ -11,7 +11,7 @@ registered as a new version with the alias ``candidate``.
 from __future__ import annotations
 
 import csv
-import json
+import dataclasses
 import os
 import shutil
 from pathlib import Path
@@ -26,8 +26,8 @@ from tracklmm.io import write_json
 from tracklmm.layout import open_outputs, stage_outputs
 from tracklmm.outputs import StageOutputs
 from tracklmm.runs.mlflow_runs import use_experiment
-from tracklmm.model.checkpoint import save_checkpoint
-from tracklmm.model.config import load_preset
+from tracklmm.model.checkpoint import EVERYTHING, TRACK_PARTS, checkpoint_config, save_checkpoint
+from tracklmm.model.config import ModelConfig, load_preset
 from tracklmm.model.lmm import TrackLMM
 from tracklmm.model.tokenizer import train_bpe
 from tracklmm.training import examples as ex
@@ -49,28 +49,47 @@ def _dotted(overrides: dict) -> dict:
     return out
 
 
-def model_config(params: Params, variant: str):
+def model_config(params: Params, variant: str, base: ModelConfig | None = None) -> ModelConfig:
+    """The preset with the params' overrides; after the base stage, aligned with the base."""
     cfg = load_preset(params.training.model_preset)
     overrides = _dotted(params.training.model_overrides)
+    explicit = {f"training.model_overrides.{key}": key for key in overrides}
     if variant == "tracks":
-        overrides.update(_dotted(params.training.track_overrides))
-    return cfg.with_changes(variant=variant, **overrides)
+        tracks = _dotted(params.training.track_overrides)
+        overrides.update(tracks)
+        explicit.update({f"training.track_overrides.{key}": key for key in tracks})
+    cfg = cfg.with_changes(variant=variant, **overrides)
+    return cfg if base is None else align_with_base(cfg, base, explicit)
 
 
-def fill_feature_cache(params: Params, cfg, dataroot: Path, examples: list[ex.Example]) -> None:
-    """Frozen CLIP runs once per image for all stages: compute what the cache lacks."""
-    from tracklmm.model.clip_encoder import FeatureCache, build_visual
+# What the base decides for every later model: its LLM, its CLIP, its query former's shape.
+BASE_DECIDES = {"llm": None, "clip": None, "query_former": ("dim", "depth", "heads", "mlp_ratio", "n_query")}
 
-    paths = sorted({p for e in examples for p in e.images})
-    cache = FeatureCache(params.training.feature_cache, build_visual(cfg.clip), cfg.clip)
-    cache.tokens([dataroot / p for p in paths])
+
+def align_with_base(cfg: ModelConfig, base: ModelConfig, explicit: dict[str, str]) -> ModelConfig:
+    """Take the base's sizes (the vocabulary its tokenizer has, a converted Llama's widths); an
+    override that contradicts them is refused, naming the key."""
+    changes = {}
+    for part, fields in BASE_DECIDES.items():
+        ours, theirs = getattr(cfg, part), getattr(base, part)
+        for name in fields or [f.name for f in dataclasses.fields(ours)]:
+            mine, wanted = getattr(ours, name), getattr(theirs, name)
+            if mine == wanted:
+                continue
+            for key, dotted in explicit.items():
+                if dotted == f"{part}.{name}":
+                    raise InputError(f"{mine!r} contradicts the base checkpoint, which has {wanted!r}", field=key)
+            changes[f"{part}.{name}"] = wanted
+    return cfg.with_changes(**changes)
 
 
 def train_config(params: Params, settings: TrainPhase, cfg, examples: list[ex.Example], parents: list[Path],
-                 tokenizer_dir: Path, dataroot: Path) -> dict:
-    """Everything a worker needs, as plain data (Ray ships it; its digest names the run)."""
+                 tokenizer_dir: Path, dataroot: Path, new: tuple[str, ...]) -> dict:
+    """Everything a worker needs, as plain data (Ray ships it; its digest names the run). ``new``:
+    the tensors this stage starts afresh (everything else must come from the parents)."""
     train = params.training
     return {"seed": params.seed, "model": cfg.to_dict(), "parents": [str(p) for p in parents], "phase": settings.phase,
+            "new": list(new),
             "examples": [list(e.__dict__.values()) for e in examples], "tokenizer": str(tokenizer_dir),
             "feature_cache": str(Path(train.feature_cache).resolve()), "dataroot": str(Path(dataroot).resolve()),
             "windows": str(Path(train.windows).resolve()), "max_length": settings.max_length, "mix_p": settings.mix_p,
@@ -80,7 +99,7 @@ def train_config(params: Params, settings: TrainPhase, cfg, examples: list[ex.Ex
 
 
 def _run(params: Params, stage: str, settings: TrainPhase, cfg, examples: list[ex.Example], parents: list[Path],
-         tokenizer_dir: Path, dataroot: Path, *, outs: StageOutputs, tags: dict,
+         tokenizer_dir: Path, dataroot: Path, *, outs: StageOutputs, tags: dict, new: tuple[str, ...],
          crash_after_steps: int | None = None) -> dict:
     """Train inside the stage's open outputs (``outs``, entered by the caller before any work),
     swap them in, then register the model: MLflow logs only what was written."""
@@ -94,8 +113,7 @@ def _run(params: Params, stage: str, settings: TrainPhase, cfg, examples: list[e
     final_checkpoint = (stage_outputs(params, stage, variant)[0].path / CHECKPOINT).resolve()
     # An unreachable MLflow store fails the stage before any CLIP or training work.
     with start_stage_run(params, stage, settings.model_dump() | {"model": cfg.to_dict()}, tags) as run:
-        fill_feature_cache(params, cfg, dataroot, examples)
-        config = train_config(params, settings, cfg, examples, parents, tokenizer_dir, dataroot)
+        config = train_config(params, settings, cfg, examples, parents, tokenizer_dir, dataroot, new)
         config["crash_after_steps"] = crash_after_steps
         config.update(mlflow_run_id=run.info.run_id, mlflow_uri=os.environ["MLFLOW_TRACKING_URI"])
         final_dir, metrics, _ = fit(f"{stage}-{tags['variant']}", config, num_workers=train.ray.num_workers,
@@ -104,13 +122,11 @@ def _run(params: Params, stage: str, settings: TrainPhase, cfg, examples: list[e
                                     address=train.ray.address)
         # The base keeps no trajectory encoder (it only taught the LMM to read its visual
         # queries): its checkpoint is an image model, and later stages start their encoders anew.
-        model = TrackLMM(cfg if stage != "base" else cfg.with_changes(variant="image"), with_clip=False)
-        params_by_name = dict(model.named_parameters())
-        trained = {name: value for name, value in load_file(str(final_dir / "trainable.safetensors")).items()
-                   if name in params_by_name}
-        with torch.no_grad():
-            for name, value in trained.items():
-                params_by_name[name].copy_(value)
+        saved_cfg = cfg if stage != "base" else cfg.with_changes(variant="image")
+        with torch.device("meta"):
+            names = {name for name, _ in TrackLMM(saved_cfg, with_clip=False).named_parameters()}
+        trained = {name: value.float() for name, value in load_file(str(final_dir / "trainable.safetensors")).items()
+                   if name in names}
         summary = {"synthetic_world": tags["data_source"] == "synthetic", "stage": stage, "variant": tags["variant"],
                    "final_loss": metrics.get("loss"), "steps": metrics.get("step"),
                    "samples_per_s": metrics.get("samples_per_s"), "examples": len(examples)}
@@ -120,7 +136,7 @@ def _run(params: Params, stage: str, settings: TrainPhase, cfg, examples: list[e
             tokenizer_dir = final_checkpoint.parent / BASE_TOKENIZER
         # Parents and tokenizer relative to the checkpoint (the staged sibling sits at the same
         # depth): the models folder can move.
-        save_checkpoint(model, staged / CHECKPOINT, phase=settings.phase, names=sorted(trained),
+        save_checkpoint(staged / CHECKPOINT, saved_cfg, trained, phase=settings.phase,
                         extra={"parents": [os.path.relpath(p, final_checkpoint) for p in parents],
                                "tokenizer": os.path.relpath(tokenizer_dir, final_checkpoint),
                                "mlflow_run_id": run.info.run_id})
@@ -142,7 +158,7 @@ def registered_name(stage: str, variant: str) -> str:
 
 
 def register_bundle(params: Params, checkpoint: Path, name: str) -> str:
-    """Log a self-contained copy of the checkpoint (its lineage merged, the tokenizer beside it)
+    """Log the checkpoint as a bundle (its lineage's own tensors, the tokenizer beside it)
     as the run's pyfunc model ``model``, register it as a new version of ``name``, alias it
     ``candidate``. Returns the version."""
     import tempfile
@@ -184,13 +200,14 @@ def _data(params: Params):
 
 
 def run_base(params: Params, crash_after_steps: int | None = None) -> dict:
+    """The base LMM: converted from the user's Llama + LLaMA-Adapter + CLIP (``source: convert``,
+    the paper route), or the tiny one trained here on scenes fine-tuning never sees."""
     train = params.training
     settings = train.base
     index, source = _data(params)
-    cfg = model_config(params, "image").with_changes(variant=settings.inputs)  # no track ablation reaches the base
     if settings.source == "convert":
-        raise InputError("converting real LLaMA-2 + LLaMA-Adapter weights into a base checkpoint is not wired into "
-                         "the stage yet; use tracklmm.model.convert (tested) directly", field="training.base.source")
+        return _convert_base(params, source)
+    cfg = model_config(params, "image").with_changes(variant=settings.inputs)  # no track ablation reaches the base
     finetuning_set = Path(train.drivelm_dir) / "train_llama.json"
     base_set = Path(train.drivelm_dir) / "base_llama.json" if settings.source == "base" else finetuning_set
     if not base_set.is_file():
@@ -212,28 +229,65 @@ def run_base(params: Params, crash_after_steps: int | None = None) -> dict:
         tokenizer = train_bpe(corpus, settings.vocab_size, tokenizer_dir)
         cfg = cfg.with_changes(**{"llm.vocab_size": len(tokenizer)})
         return _run(params, "base", settings, cfg, drivelm, [], tokenizer_dir.resolve(), index.dataroot, outs=outs,
-                    tags={"variant": "image", "base_inputs": settings.inputs, "data_source": source},
+                    tags={"variant": "image", "base_inputs": settings.inputs, "data_source": source}, new=EVERYTHING,
                     crash_after_steps=crash_after_steps)
 
 
-def _base_checkpoint(params: Params) -> tuple[Path, Path, int]:
-    base = Path(params.training.base.out_dir)
-    meta_path = base / CHECKPOINT / "config.json"
-    if not meta_path.is_file():
-        raise InputError("no base checkpoint (run the base stage first)", file=meta_path)
-    vocab = json.loads(meta_path.read_text())["model"]["llm"]["vocab_size"]
-    return (base / CHECKPOINT).resolve(), (base / BASE_TOKENIZER).resolve(), vocab
+def _convert_base(params: Params, source: str) -> dict:
+    """The paper route's base: nothing is trained; the checkpoint holds the adapter's converted
+    tensors and names the user's files (path + content hash), which every later load reads."""
+    import mlflow
+
+    from tracklmm.model.convert import convert_base
+    from tracklmm.model.tokenizer import load_tokenizer
+    from tracklmm.runs.mlflow_runs import start_stage_run
+
+    settings = params.training.base
+    cfg = model_config(params, "image")
+    tokenizer = load_tokenizer(settings.tokenizer_path or settings.llm_path)
+    final_checkpoint = (stage_outputs(params, "base")[0].path / CHECKPOINT).resolve()
+    with open_outputs(params, "base") as outs:
+        with start_stage_run(params, "base", settings.model_dump() | {"model": cfg.to_dict()},
+                             {"variant": "image", "base_inputs": "converted", "data_source": source}) as run:
+            converted = convert_base(cfg, llm_path=settings.llm_path, adapter_path=settings.adapter_checkpoint,
+                                     clip_path=settings.clip_checkpoint)
+            if len(tokenizer) > converted.cfg.llm.vocab_size:
+                raise InputError(f"the tokenizer has {len(tokenizer)} tokens, the Llama's vocabulary "
+                                 f"{converted.cfg.llm.vocab_size}", file=settings.tokenizer_path or settings.llm_path,
+                                 field="training.base.tokenizer_path")
+            staged, metrics_path, loss_path = outs.paths()
+            tokenizer.save_pretrained(str(staged / BASE_TOKENIZER))
+            save_checkpoint(staged / CHECKPOINT, converted.cfg, converted.tensors, phase="converted",
+                            extra={"parents": [], "tokenizer": os.path.relpath(final_checkpoint.parent / BASE_TOKENIZER,
+                                                                              final_checkpoint),
+                                   "sources": converted.sources, "mlflow_run_id": run.info.run_id})
+            summary = {"synthetic_world": source == "synthetic", "stage": "base", "variant": "image",
+                       "source": "convert", "steps": 0, **converted.report}
+            write_json(metrics_path, summary, indent=1)
+            loss_path.write_text("step,loss,lr\n")  # nothing was trained
+            outs.commit()
+            mlflow.log_metrics({"converted_tensors": float(len(converted.tensors))})
+            version = register_bundle(params, final_checkpoint, registered_name("base", "image"))
+            summary["registered"] = {"name": registered_name("base", "image"), "version": version}
+    return summary
+
+
+def _base_checkpoint(params: Params) -> tuple[Path, Path, ModelConfig]:
+    base = Path(params.training.base.out_dir) / CHECKPOINT
+    if not (base / "config.json").is_file():
+        raise InputError("no base checkpoint (run the base stage first)", file=base / "config.json")
+    return base.resolve(), (base.parent / BASE_TOKENIZER).resolve(), checkpoint_config(base)
 
 
 def run_pretraining(params: Params) -> dict:
     train = params.training
     index, source = _data(params)
-    base, tokenizer, vocab = _base_checkpoint(params)
-    cfg = model_config(params, "tracks").with_changes(**{"llm.vocab_size": vocab})
+    base, tokenizer, base_cfg = _base_checkpoint(params)
+    cfg = model_config(params, "tracks", base_cfg)
     examples = ex.annotation_examples(train.annotation)
     with open_outputs(params, "pretraining") as outs:
         return _run(params, "pretraining", train.pretraining, cfg, examples, [base], tokenizer, index.dataroot,
-                    outs=outs, tags={"variant": "tracks", "data_source": source})
+                    outs=outs, tags={"variant": "tracks", "data_source": source}, new=TRACK_PARTS)
 
 
 def run_finetuning(params: Params, variant: str) -> dict:
@@ -241,15 +295,20 @@ def run_finetuning(params: Params, variant: str) -> dict:
     if variant not in train.finetuning.variants:
         raise InputError(f"variant {variant!r} is not in training.finetuning.variants", field="training.finetuning.variants")
     index, source = _data(params)
-    base, tokenizer, vocab = _base_checkpoint(params)
+    base, tokenizer, base_cfg = _base_checkpoint(params)
     model_variant = "tracks" if variant.startswith("tracks") else variant
-    cfg = model_config(params, model_variant).with_changes(**{"llm.vocab_size": vocab})
-    parents = [base]
+    cfg = model_config(params, model_variant, base_cfg)
+    parents, new = [base], ()
     if variant == "tracks":
         parents.append((Path(train.pretraining.out_dir) / CHECKPOINT).resolve())
+        # a pretraining phase that left a part out (pretraining_objects: the ego's) starts it here
+        new = () if train.pretraining.phase == "pretraining" else TRACK_PARTS
+    elif model_variant == "tracks":
+        new = TRACK_PARTS  # no pretraining: the encoders start afresh
     examples = ex.drivelm_examples(Path(train.drivelm_dir) / "train_llama.json")
     if model_variant == "video":
         examples = ex.with_video_frames(examples, index.open_nuscenes(), cfg.video_frames)
     with open_outputs(params, "finetuning", variant) as outs:
         return _run(params, "finetuning", train.finetuning, cfg, examples, parents, tokenizer, index.dataroot,
-                    outs=outs, tags={"variant": variant, "data_source": source, "pretrained": str(variant == "tracks").lower()})
+                    outs=outs, new=new,
+                    tags={"variant": variant, "data_source": source, "pretrained": str(variant == "tracks").lower()})

@@ -1,0 +1,213 @@
+"""The base by conversion (issue 18): stand-ins of the user's files in their public layouts ->
+every tensor of the assembled model checked against the stand-ins by this file's own account of
+the layouts; each way a checkpoint can fail to fit is one error that lists the tensors."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from tracklmm.errors import InputError
+from tracklmm.model.checkpoint import assemble, load_model, model_tensors, save_checkpoint
+from tracklmm.model.config import PRESET_DIR, load_preset
+from tracklmm.model.convert import convert_base
+from tracklmm.rehearsal import weights
+
+PRESET = load_preset("rehearsal")
+LLM, QF = PRESET.llm, PRESET.query_former
+CLIP_CFG = PRESET_DIR / PRESET.clip.config_file
+
+
+def _adapter_state(**changes):
+    sizes = dict(hidden_size=LLM.hidden_size, intermediate_size=LLM.intermediate_size, layers=LLM.num_hidden_layers,
+                 heads=LLM.num_attention_heads, adapter_len=LLM.adapter_len, adapter_layers=LLM.adapter_layers,
+                 v_dim=QF.dim, v_depth=QF.depth, clip_dim=PRESET.clip.token_dim, n_query=QF.n_query, seed=3)
+    return weights.adapter_state(**{**sizes, **changes})
+
+
+@pytest.fixture(scope="module")
+def standins(tmp_path_factory):
+    root = tmp_path_factory.mktemp("standins")
+    llama = weights.write_hf_llama(root / "llama", vocab_size=LLM.vocab_size, hidden_size=LLM.hidden_size,
+                                   intermediate_size=LLM.intermediate_size, layers=LLM.num_hidden_layers,
+                                   heads=LLM.num_attention_heads, max_positions=LLM.max_position_embeddings,
+                                   tokenizer_corpus=["the car ahead is stopped", "going straight at 5.2 m/s"] * 40, seed=1)
+    clip = weights.clip_model_state(PRESET.clip.model_name, CLIP_CFG, seed=2)
+    state = _adapter_state()
+    import json
+
+    model_cfg = json.loads(CLIP_CFG.read_text())
+    return {"root": root, "llama": llama, "state": state, "clip": clip,
+            "adapter": weights.write_adapter_checkpoint(root / "BIAS-7B.pth", state),
+            "adapter_with_clip": weights.write_adapter_checkpoint(root / "with_clip" / "BIAS-7B.pth", state, clip_state=clip),
+            "open_clip": weights.write_open_clip(root / "clip" / "open_clip_model.safetensors", clip, model_cfg)}
+
+
+def _meta_to_hf_rows(head_dim: int) -> list[int]:
+    """HF's half-split rotary layout, row i of a head, holds Meta's interleaved row j: the first
+    half the even rows (the real parts), the second half the odd rows (the imaginary parts)."""
+    half = head_dim // 2
+    return [2 * i for i in range(half)] + [2 * i + 1 for i in range(half)]
+
+
+def _expected(standins) -> dict[str, torch.Tensor]:
+    """Every tensor of the assembled image model, from the stand-in files, by the public layouts."""
+    hf = load_file(str(standins["llama"] / "model.safetensors"))
+    out = {f"llm.{name}": tensor for name, tensor in hf.items()}
+    s = standins["state"]
+    head = LLM.hidden_size // LLM.num_attention_heads
+    rows = torch.tensor([h * head + r for h in range(LLM.num_attention_heads) for r in _meta_to_hf_rows(head)])
+    first_adapter = LLM.num_hidden_layers - LLM.adapter_layers
+    for layer in range(LLM.num_hidden_layers):
+        meta, ours = f"llama.layers.{layer}.", f"llm.model.layers.{layer}."
+        out[ours + "self_attn.q_proj.bias"] = s[meta + "attention.wq.bias"][rows]
+        out[ours + "self_attn.o_proj.bias"] = s[meta + "attention.wo.bias"]
+        out[ours + "mlp.gate_proj.bias"] = s[meta + "feed_forward.w1.bias"]  # w1: the gate (silu) branch
+        out[ours + "mlp.up_proj.bias"] = s[meta + "feed_forward.w3.bias"]  # w3: the linear branch
+        out[ours + "mlp.down_proj.bias"] = s[meta + "feed_forward.w2.bias"]
+        out[ours + "input_layernorm.weight"] = s[meta + "attention_norm.weight"]  # the adapter's trained norms win
+        out[ours + "post_attention_layernorm.weight"] = s[meta + "ffn_norm.weight"]
+        if layer >= first_adapter:
+            out[ours + "self_attn.gate"] = s[meta + "attention.gate"]
+    out["llm.model.norm.weight"] = s["llama.norm.weight"]
+    out["llm.adapter_query.weight"] = s["adapter_query.weight"]
+    for name in ("clip_proj.weight", "clip_proj.bias", "clip_proj_norm.weight", "clip_proj_norm.bias", "visual_query.weight",
+                 "visual_proj.weight", "visual_proj.bias", "visual_proj_norm.weight", "visual_proj_norm.bias"):
+        out[f"query_former.{name}"] = s[name]
+    for name, tensor in s.items():
+        if name.startswith("visual_blocks."):
+            out["query_former.blocks." + name.removeprefix("visual_blocks.")] = tensor
+    out.update({name: tensor for name, tensor in standins["clip"].items() if name.startswith("visual.")})
+    return out
+
+
+def _convert(standins, tmp_path, *, clip_from: str = "open_clip", cfg=PRESET):
+    converted = convert_base(cfg, llm_path=standins["llama"],
+                             adapter_path=standins["adapter_with_clip" if clip_from == "adapter" else "adapter"],
+                             clip_path=standins["open_clip"] if clip_from == "open_clip" else None)
+    return save_checkpoint(tmp_path / "base", converted.cfg, converted.tensors, phase="converted",
+                           extra={"parents": [], "sources": converted.sources}), converted
+
+
+@pytest.mark.parametrize("clip_from", ["open_clip", "adapter"])
+def test_every_converted_tensor_equals_the_standins(clip_from, standins, tmp_path):
+    base, converted = _convert(standins, tmp_path, clip_from=clip_from)
+    stored = load_file(str(base / "model.safetensors"))
+    assert not any(name.startswith(("llm.model.embed", "llm.lm_head", "visual.")) or name.endswith("proj.weight")
+                   and name.startswith("llm.") for name in stored)  # the base holds no copy of the Llama or of CLIP
+    model = load_model(base, with_clip=True)
+    expected = _expected(standins)
+    params = dict(model.named_parameters())
+    assert set(params) == set(expected)
+    different = [name for name, tensor in expected.items() if not torch.equal(params[name], tensor)]
+    assert different == []
+    assert converted.report["ignored"][str(standins["adapter"] if clip_from == "open_clip" else
+                                           standins["adapter_with_clip"])] == {
+        "gates of the first 1 layer(s), which have no adapter prompt": 1,
+        **({"CLIP text tower: never used": sum(1 for n in standins["clip"] if not n.startswith("visual."))}
+           if clip_from == "adapter" else {})}
+
+
+def test_a_converted_model_answers_like_hf_plus_adapter_math(standins, tmp_path):
+    """With the gates closed and the biases zero the converted LLM is the stand-in Llama itself."""
+    from transformers import LlamaForCausalLM
+
+    base, _ = _convert(standins, tmp_path)
+    model = load_model(base)
+    reference = LlamaForCausalLM.from_pretrained(str(standins["llama"]), local_files_only=True).eval()
+    with torch.no_grad():
+        for name, param in model.llm.named_parameters():
+            if name.endswith(".bias") or name.endswith(".gate"):
+                param.zero_()
+            if "norm" in name:
+                param.copy_(dict(reference.named_parameters())[name])
+        ids = torch.randint(3, LLM.vocab_size, (2, 9))
+        assert torch.allclose(model.llm(input_ids=ids).logits, reference(input_ids=ids).logits, atol=1e-5)
+
+
+def _write_state(path, state):
+    return weights.write_adapter_checkpoint(path, state)
+
+
+@pytest.mark.parametrize("case, words", [
+    ("lora", "lora_wq_l1"),
+    ("deeper_query_former", "visual_blocks.2."),
+    ("shallower_query_former", "no source provides"),
+    ("more_llm_layers", "llama.layers.4."),
+    ("missing_tensor", "llm.adapter_query.weight"),
+    ("wrong_width", "wrong shape"),
+])
+def test_a_checkpoint_that_does_not_fit_is_one_error_listing_the_tensors(case, words, standins, tmp_path):
+    state = dict(standins["state"])
+    if case == "lora":
+        path = weights.write_adapter_checkpoint(tmp_path / "LORA-BIAS.pth", state, lora_rank=4)
+    else:
+        if case == "deeper_query_former":
+            state = _adapter_state(v_depth=QF.depth + 1)
+        elif case == "shallower_query_former":
+            state = _adapter_state(v_depth=QF.depth - 1)
+        elif case == "more_llm_layers":
+            state = _adapter_state(layers=LLM.num_hidden_layers + 1)
+        elif case == "missing_tensor":
+            state.pop("adapter_query.weight")
+        elif case == "wrong_width":
+            state = _adapter_state(n_query=QF.n_query + 1)
+        path = _write_state(tmp_path / "BIAS.pth", state)
+    with pytest.raises(InputError) as err:
+        convert_base(PRESET, llm_path=standins["llama"], adapter_path=path, clip_path=standins["open_clip"])
+    assert words in str(err.value), str(err.value)
+
+
+@pytest.mark.parametrize("field, value", [("rope_theta", 500000.0), ("rms_norm_eps", 1e-6), ("hidden_size", 256)])
+def test_the_presets_llm_must_be_the_checkpoints(field, value, standins, tmp_path):
+    cfg = PRESET.with_changes(**{f"llm.{field}": value})
+    with pytest.raises(InputError, match=rf"llm\.{field}: the model config says {value!r}, config\.json says"):
+        convert_base(cfg, llm_path=standins["llama"], adapter_path=standins["adapter"], clip_path=standins["open_clip"])
+
+
+def test_clip_can_no_longer_be_random_or_the_wrong_activation(standins, tmp_path):
+    from tracklmm.model.clip_encoder import build_visual
+
+    with pytest.raises(InputError, match="no CLIP weights for ViT-L-14-quickgelu"):
+        build_visual(load_preset("paper").clip)  # the paper preset without weights
+    with pytest.raises(InputError, match="no CLIP weights: this LLaMA-Adapter checkpoint has no clip.visual"):
+        convert_base(PRESET, llm_path=standins["llama"], adapter_path=standins["adapter"], clip_path=None)
+    import open_clip
+
+    gelu = dataclasses.replace(PRESET.clip, model_name="openclip-tiny-vit", config_file="openclip-tiny-vit.json")
+    open_clip.add_model_config(PRESET_DIR / gelu.config_file)
+    with pytest.raises(InputError, match="trained with QuickGELU"):
+        convert_base(PRESET.with_changes(clip=dataclasses.asdict(gelu)), llm_path=standins["llama"],
+                     adapter_path=standins["adapter_with_clip"], clip_path=None)
+    with pytest.raises(InputError, match="quick_gelu=True"):  # the open_clip file's own config says QuickGELU
+        convert_base(PRESET.with_changes(clip=dataclasses.asdict(gelu)), llm_path=standins["llama"],
+                     adapter_path=standins["adapter"], clip_path=standins["open_clip"])
+
+
+def test_a_checkpoint_of_trainable_tensors_only_cannot_pass_for_a_whole_model(tmp_path):
+    model, _ = assemble(load_preset("tiny").with_changes(variant="image"), [], new=(".*",))
+    model.set_phase("finetuning")
+    partial = save_checkpoint(tmp_path / "hand-made", model.cfg, model_tensors(model), phase="finetuning")
+    with pytest.raises(InputError, match=r"tensor\(s\) of the model come from no checkpoint and would stay random"):
+        load_model(partial)
+
+
+def test_a_changed_user_file_is_noticed(standins, tmp_path):
+    import shutil
+
+    llama = tmp_path / "llama"
+    shutil.copytree(standins["llama"], llama)
+    converted = convert_base(PRESET, llm_path=llama, adapter_path=standins["adapter"], clip_path=standins["open_clip"])
+    base = save_checkpoint(tmp_path / "base", converted.cfg, converted.tensors, phase="converted",
+                           extra={"parents": [], "sources": converted.sources})
+    load_model(base)
+    tensors = load_file(str(llama / "model.safetensors"))
+    tensors["lm_head.weight"] = tensors["lm_head.weight"] + 1
+    from safetensors.torch import save_file
+
+    save_file(tensors, str(llama / "model.safetensors"), metadata={"format": "pt"})
+    with pytest.raises(InputError, match="changed since the model was converted"):
+        load_model(base)
