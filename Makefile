@@ -19,7 +19,7 @@ export HF_HOME := $(CURDIR)/.cache/huggingface
 export TORCH_HOME := $(CURDIR)/.cache/torch
 export PATH := $(BIN):$(PATH)
 
-.PHONY: install repro test bench notebooks mlflow-ui mlflow-ui-stop clean-venv
+.PHONY: install repro test rehearsal bench notebooks mlflow-ui mlflow-ui-stop clean-venv
 
 $(STAMP): requirements.lock pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -35,6 +35,11 @@ repro: install
 
 test: install
 	$(BIN)/python -m pytest -rs --durations=15
+
+# The paper route end to end on stand-ins in the real formats (tiny widths): dvc repro of the
+# real preset in a fresh copy of this checkout under .cache/rehearsal, then its checks.
+rehearsal: install
+	$(BIN)/python -m tracklmm.rehearsal --work .cache/rehearsal
 
 # Every benchmark figure (bench/README.md) -> bench/results.json + bench/results.md; never a test.
 bench: install

@@ -32,6 +32,7 @@ prepare:
     image_base: null         # DriveLM image_paths are relative to this dir (default: the file's dir)
     val_scenes: []
     check_images: true
+    ctags_outside_image: error   # or drop_qa: drop the QA (key-object entry) holding it, counted in the index and metrics
 
 annotation:                  # pretraining QAs (paper Algorithm 1); rules: src/tracklmm/annotation/kinematics.py
   index: data/prepared/index.json
@@ -68,7 +69,8 @@ tracking:                    # detections -> tracks -> AMOTA -> per-question key
   detections: simulated        # or the path of any detector's nuScenes detection-results JSON
   external_tracks: null      # a tracker's nuScenes tracking-results JSON (e.g. 3DMOTFormer): used instead of ours
   eval_split: val
-  devkit_eval_split: null   # devkit split name for AMOTA; null = the index's (synthetic_val)
+  devkit_eval_split: null   # devkit split for AMOTA; null = the official one of the version, or the index's (synthetic_val)
+  gt_only_splits: []   # splits without detections: GT tracks stand in for the tracker's there (logged)
   simulated_detector:        # error model, see src/tracklmm/tracking/detections.py
     detect_prob: [0.55, 0.8, 0.92, 0.97]   # by nuScenes visibility token 1..4
     no_points_factor: 0.2

@@ -31,6 +31,7 @@ prepare:
     image_base: null         # DriveLM's "../nuscenes/samples/..." paths resolve against the file's dir
     val_scenes: []           # DriveLM train scenes to hold out for validation (names or tokens)
     check_images: true
+    ctags_outside_image: error   # or drop_qa: drop the QA (key-object entry) holding it, counted in the index and metrics
 
 annotation:                  # pretraining QAs (paper Algorithm 1); rules: src/tracklmm/annotation/kinematics.py
   index: data/prepared/index.json
@@ -67,7 +68,8 @@ tracking:                    # detections -> tracks -> AMOTA -> per-question key
   detections: /data/detections/centerpoint_val.json        # or the path of any detector's nuScenes detection-results JSON
   external_tracks: null      # a tracker's nuScenes tracking-results JSON (e.g. 3DMOTFormer): used instead of ours
   eval_split: val
-  devkit_eval_split: val   # devkit split name for AMOTA; null = the index's (synthetic_val)
+  devkit_eval_split: null  # AMOTA on the official split of the version: val on v1.0-trainval, mini_val on v1.0-mini
+  gt_only_splits: [train, val]   # published detections cover nuScenes val / test only; with your own train detections empty this (the paper mixes tracker tracks into training)
   simulated_detector:        # error model, see src/tracklmm/tracking/detections.py
     detect_prob: [0.55, 0.8, 0.92, 0.97]   # by nuScenes visibility token 1..4
     no_points_factor: 0.2
@@ -157,7 +159,7 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
 
 evaluation:                  # generate answers for the test-format questions, score with the DriveLM metric
   questions_dir: data/drivelm
-  split: val
+  split: test                # the challenge test file (questions only): predictions + submission.json, no scores; for scores set val_scenes and split val
   models_dir: models/finetuned
   out_dir: data/evaluation   # <variant>/predictions.json, submission.json
   metrics_dir: metrics/evaluation

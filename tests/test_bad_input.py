@@ -70,8 +70,9 @@ def _prepare_case(user_world: Path, tmp: Path) -> Case:
     shutil.copytree(user_world, root)
     out = tmp / "prepared"
     real = {"version": "v1.0-synthetic", "dataroot": str(root / "nuscenes"), "drivelm_train": str(root / "drivelm" / "drivelm_nus.json"),
-            "val_scenes": []}
-    return Case(root, tmp, {"prepare": {"source": "nuscenes", "out_dir": str(out), "nuscenes": real}}, out)
+            "val_scenes": ["synth-0001"]}
+    return Case(root, tmp, {"prepare": {"source": "nuscenes", "out_dir": str(out), "nuscenes": real},
+                            "evaluation": {"split": "val"}}, out)
 
 
 def _lidar_sample_data(c: Case) -> str:

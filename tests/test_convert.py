@@ -46,42 +46,8 @@ def standins(tmp_path_factory):
             "open_clip": weights.write_open_clip(root / "clip" / "open_clip_model.safetensors", clip, model_cfg)}
 
 
-def _meta_to_hf_rows(head_dim: int) -> list[int]:
-    """HF's half-split rotary layout, row i of a head, holds Meta's interleaved row j: the first
-    half the even rows (the real parts), the second half the odd rows (the imaginary parts)."""
-    half = head_dim // 2
-    return [2 * i for i in range(half)] + [2 * i + 1 for i in range(half)]
-
-
 def _expected(standins) -> dict[str, torch.Tensor]:
-    """Every tensor of the assembled image model, from the stand-in files, by the public layouts."""
-    hf = load_file(str(standins["llama"] / "model.safetensors"))
-    out = {f"llm.{name}": tensor for name, tensor in hf.items()}
-    s = standins["state"]
-    head = LLM.hidden_size // LLM.num_attention_heads
-    rows = torch.tensor([h * head + r for h in range(LLM.num_attention_heads) for r in _meta_to_hf_rows(head)])
-    first_adapter = LLM.num_hidden_layers - LLM.adapter_layers
-    for layer in range(LLM.num_hidden_layers):
-        meta, ours = f"llama.layers.{layer}.", f"llm.model.layers.{layer}."
-        out[ours + "self_attn.q_proj.bias"] = s[meta + "attention.wq.bias"][rows]
-        out[ours + "self_attn.o_proj.bias"] = s[meta + "attention.wo.bias"]
-        out[ours + "mlp.gate_proj.bias"] = s[meta + "feed_forward.w1.bias"]  # w1: the gate (silu) branch
-        out[ours + "mlp.up_proj.bias"] = s[meta + "feed_forward.w3.bias"]  # w3: the linear branch
-        out[ours + "mlp.down_proj.bias"] = s[meta + "feed_forward.w2.bias"]
-        out[ours + "input_layernorm.weight"] = s[meta + "attention_norm.weight"]  # the adapter's trained norms win
-        out[ours + "post_attention_layernorm.weight"] = s[meta + "ffn_norm.weight"]
-        if layer >= first_adapter:
-            out[ours + "self_attn.gate"] = s[meta + "attention.gate"]
-    out["llm.model.norm.weight"] = s["llama.norm.weight"]
-    out["llm.adapter_query.weight"] = s["adapter_query.weight"]
-    for name in ("clip_proj.weight", "clip_proj.bias", "clip_proj_norm.weight", "clip_proj_norm.bias", "visual_query.weight",
-                 "visual_proj.weight", "visual_proj.bias", "visual_proj_norm.weight", "visual_proj_norm.bias"):
-        out[f"query_former.{name}"] = s[name]
-    for name, tensor in s.items():
-        if name.startswith("visual_blocks."):
-            out["query_former.blocks." + name.removeprefix("visual_blocks.")] = tensor
-    out.update({name: tensor for name, tensor in standins["clip"].items() if name.startswith("visual.")})
-    return out
+    return weights.expected_base_tensors(standins["llama"], standins["state"], standins["clip"], LLM)
 
 
 def _convert(standins, tmp_path, *, clip_from: str = "open_clip", cfg=PRESET):

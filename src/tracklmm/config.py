@@ -69,6 +69,8 @@ class RealNuScenes(Section):
         ..., description="directory DriveLM image_paths are relative to; default: the DriveLM file's directory")
     val_scenes: list[str] = Field(..., description="DriveLM train scenes held out for validation")
     check_images: bool
+    ctags_outside_image: Literal["error", "drop_qa"] = Field(
+        ..., description="a c-tag outside its image: an error, or its QA (key-object entry) dropped and counted")
 
 
 class Prepare(Section):
@@ -164,7 +166,10 @@ class Tracking(Section):
     detections: str = Field(..., description="'simulated' or the path of a nuScenes detection-results JSON")
     external_tracks: str | None = Field(..., description="a tracker's nuScenes tracking-results JSON; skips ours")
     eval_split: Literal["train", "val", "test"]
-    devkit_eval_split: str | None = Field(..., description="devkit split name; null: the index's (synthetic worlds)")
+    devkit_eval_split: str | None = Field(..., description="devkit split for AMOTA; null: the version's official one "
+                                                           "(val / mini_val) or a synthetic world's custom one")
+    gt_only_splits: list[Literal["train", "val", "test", "base"]] = Field(
+        ..., description="splits without detections: their 'tracker' tracks are their GT ones (logged)")
     simulated_detector: SimulatedDetector
     tracker: TrackerSettings
     key_objects: KeyObjects
@@ -319,6 +324,22 @@ def parse_params(raw: object, *, source: str = "params") -> Params:
         raise InputError(message + more, file=source, field=_key_path(first["loc"])) from None
 
 
+def check_consistency(params: Params, *, source: str = "params") -> None:
+    """Knobs that contradict each other, refused together: the message names both keys."""
+    def refuse(field: str, message: str) -> None:
+        raise InputError(message, file=source, field=field)
+
+    prep, split = params.prepare, params.evaluation.split
+    if prep.source == "nuscenes":
+        if split == "val" and not prep.nuscenes.val_scenes:
+            refuse("evaluation.split", "'val' needs held-out scenes, but prepare.nuscenes.val_scenes is empty")
+        if split == "test" and not prep.nuscenes.drivelm_test:
+            refuse("evaluation.split", "'test' needs a test file, but prepare.nuscenes.drivelm_test is null")
+    else:
+        if split == "test" and prep.synthetic.scenes.test == 0:
+            refuse("evaluation.split", "'test' needs test scenes, but prepare.synthetic.scenes.test is 0")
+
+
 def load_params(path: str | Path = "params.yaml") -> Params:
     path = Path(path)
     if not path.is_file():
@@ -329,4 +350,6 @@ def load_params(path: str | Path = "params.yaml") -> Params:
         mark = getattr(err, "problem_mark", None)
         where = f" (line {mark.line + 1})" if mark is not None else ""
         raise InputError(f"not valid YAML{where}", file=path) from None
-    return parse_params(raw or {}, source=str(path))
+    params = parse_params(raw or {}, source=str(path))
+    check_consistency(params, source=str(path))
+    return params

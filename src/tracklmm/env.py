@@ -9,7 +9,21 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
+PACKAGE_CHECKOUT = Path(__file__).resolve().parents[2]
+
+
+def repo_root() -> Path:
+    """The checkout a command works in: ``$TRACKLMM_ROOT``, else the nearest directory at or above
+    the working directory that holds ``dvc.yaml``, else the checkout this package came from. Not
+    the package's own location alone: two checkouts may share one environment."""
+    explicit = os.environ.get("TRACKLMM_ROOT")
+    if explicit:
+        return Path(explicit).resolve()
+    here = Path.cwd().resolve()
+    for directory in (here, *here.parents):
+        if (directory / "dvc.yaml").is_file():
+            return directory
+    return PACKAGE_CHECKOUT
 
 OFFLINE_AND_QUIET = {
     "HF_HUB_OFFLINE": "1",
@@ -29,7 +43,7 @@ OFFLINE_AND_QUIET = {
 RAY_TRAIN_TUNING = {"RAY_TRAIN_HEALTH_CHECK_INTERVAL_S": "0.25"}
 
 
-def cache_dirs(root: Path = REPO_ROOT) -> dict[str, str]:
+def cache_dirs(root: Path) -> dict[str, str]:
     """Caches that libraries would otherwise put under ~ (never ~/.cache); Ray's results go to
     the repo's runs/ (training.runs_dir), never ~/ray_results."""
     import hashlib
@@ -47,15 +61,18 @@ def cache_dirs(root: Path = REPO_ROOT) -> dict[str, str]:
     }
 
 
-def mlflow_tracking_uri(root: Path = REPO_ROOT) -> str:
+def mlflow_tracking_uri(root: Path) -> str:
     """Absolute, so runs started by `dvc exp run --queue` (in a temporary copy) land in one store."""
     return f"sqlite:///{(root / 'mlruns' / 'mlflow.db').resolve()}"
 
 
-def configure(root: Path = REPO_ROOT) -> None:
-    """Set the variables unless the user already chose a value (a cluster may set its own)."""
+def configure(root: Path | None = None) -> None:
+    """Set the variables unless the user already chose a value (a cluster may set its own); the
+    root is pinned in ``TRACKLMM_ROOT`` so that Ray workers and subprocesses agree on it."""
+    root = repo_root() if root is None else Path(root).resolve()
     (root / "mlruns").mkdir(exist_ok=True)
-    defaults = {**OFFLINE_AND_QUIET, **RAY_TRAIN_TUNING, **cache_dirs(root), "MLFLOW_TRACKING_URI": mlflow_tracking_uri(root)}
+    defaults = {**OFFLINE_AND_QUIET, **RAY_TRAIN_TUNING, **cache_dirs(root), "MLFLOW_TRACKING_URI": mlflow_tracking_uri(root),
+                "TRACKLMM_ROOT": str(root)}
     for key, value in defaults.items():
         os.environ.setdefault(key, value)
     # Ray and matplotlib fail on a missing cache dir rather than creating it.

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from tracklmm.config import Params
-from tracklmm.env import REPO_ROOT
+from tracklmm.env import repo_root
 from tracklmm.errors import InputError
 from tracklmm.outputs import DIRECTORY, MARKDOWN_REPORT, METRICS, PNG, RECORDS, Output, StageOutputs, csv_with_header
 
@@ -130,11 +130,12 @@ def _within(inner: Path, outer: Path) -> bool:
 def check_layout(params: Params, *, source: str = "params", cwd: Path | None = None) -> None:
     """Refuse, naming both keys, any output (or cache) that could replace what it must not."""
     cwd = Path.cwd() if cwd is None else cwd
+    root = repo_root()
     written = [(stage, output.key, _real(output.path)) for stage, output in all_outputs(params)]
     written += [("cache", key, _real(path)) for key, path in caches(params)]
-    protected = [("the working directory", _real(cwd)), ("the repository", _real(REPO_ROOT)),
+    protected = [("the working directory", _real(cwd)), ("the repository", _real(root)),
                  ("the home directory", _real(Path.home())), ("the params file", _real(Path(source)))]
-    project = [(f"the project's {name}/", _real(REPO_ROOT / name)) for name in PROJECT_DIRS]
+    project = [(f"the project's {name}/", _real(root / name)) for name in PROJECT_DIRS]
     reads = inputs(params)
 
     def refuse(key: str, message: str) -> None:

@@ -27,8 +27,10 @@ def resolve_image_path(relative: str, base: Path, root: Path, *, file: str | Non
     return resolved
 
 
-def load_drivelm(path: str | Path) -> dict:
-    """Load a DriveLM QA file and check its nesting: scenes -> key_frames -> QA / image_paths."""
+def load_drivelm(path: str | Path, *, questions_only: bool = False) -> dict:
+    """Load a DriveLM QA file and check its nesting: scenes -> key_frames -> QA / image_paths.
+    ``questions_only``: the challenge's test file, whose answers are empty or absent (an absent
+    answer reads as "")."""
     path = Path(path)
     data = read_json(path, what="DriveLM QA file")
     if not isinstance(data, dict) or not data:
@@ -37,11 +39,37 @@ def load_drivelm(path: str | Path) -> dict:
         if not isinstance(entry, dict) or not isinstance(entry.get("key_frames"), dict):
             raise InputError("scene entry needs a 'key_frames' object", file=path, field=f"{scene}.key_frames")
         for frame, content in entry["key_frames"].items():
-            check_key_frame(content, file=str(path), where=f"{scene}.key_frames.{frame}")
+            check_key_frame(content, file=str(path), where=f"{scene}.key_frames.{frame}", questions_only=questions_only)
     return data
 
 
-def check_key_frame(content, *, file: str, where: str, front_camera_only: bool = False) -> None:
+def has_answers(data: dict) -> bool:
+    """Whether a DriveLM file carries ground-truth answers (the challenge's test file does not)."""
+    return any(qa.get("A") for entry in data.values() for frame in entry["key_frames"].values()
+               for items in frame["QA"].values() for qa in items)
+
+
+def drop_items(data: dict, locations: list[str]) -> dict:
+    """Remove the QAs and key-object entries at ``<scene>/<frame>/<category>/<n>`` (numbered as in
+    the file) or ``<scene>/<frame>/key_object_infos/<tag>``, in place; returns data."""
+    by_frame: dict[tuple[str, str], list[tuple[str, str]]] = {}
+    for location in locations:
+        scene, frame, category, item = location.split("/", 3)
+        by_frame.setdefault((scene, frame), []).append((category, item))
+    for (scene, frame), items in by_frame.items():
+        content = data[scene]["key_frames"][frame]
+        for category, item in items:
+            if category == "key_object_infos":
+                content["key_object_infos"].pop(item, None)
+        for category in QA_CATEGORIES:
+            gone = {int(item) for c, item in items if c == category}
+            if gone:
+                content["QA"][category] = [qa for n, qa in enumerate(content["QA"][category]) if n not in gone]
+    return data
+
+
+def check_key_frame(content, *, file: str, where: str, front_camera_only: bool = False,
+                    questions_only: bool = False) -> None:
     """One key frame's key_object_infos, QA lists and image_paths. DriveLM-CARLA frames carry the
     front camera alone (the other five are null): ``front_camera_only``."""
     if not isinstance(content, dict):
@@ -62,8 +90,11 @@ def check_key_frame(content, *, file: str, where: str, front_camera_only: bool =
             raise InputError("must be a list of QAs", file=file, field=f"{where}.QA.{category}")
         for n, item in enumerate(items):
             field = f"{where}.QA.{category}[{n}]"
+            if questions_only and isinstance(item, dict) and item.get("A") is None:
+                item["A"] = ""
             if not isinstance(item, dict) or not isinstance(item.get("Q"), str) or not isinstance(item.get("A"), str):
-                raise InputError("a QA needs string 'Q' and 'A'", file=file, field=field)
+                wanted = "string 'Q' (and 'A' if any)" if questions_only else "string 'Q' and 'A'"
+                raise InputError(f"a QA needs {wanted}", file=file, field=field)
             parse_ctags(item["Q"], file=file, field=f"{field}.Q")
             parse_ctags(item["A"], file=file, field=f"{field}.A")
     images = content.get("image_paths")

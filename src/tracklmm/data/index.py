@@ -21,11 +21,20 @@ class DataIndex:
     image_base: Path | None  # None: DriveLM image paths are relative to each DriveLM file's directory
     splits: dict
     truth: Path | None
+    dropped: dict  # QAs / key-object entries a c-tag outside its image put out, per DriveLM file role
+    answers: dict  # per DriveLM file role: whether it has answers (the challenge test file has none)
 
     def scene_tokens(self, split: str) -> list[str]:
         if split not in self.splits:
             raise InputError(f"unknown split {split!r}; the index has {sorted(self.splits)}", file=self.path)
         return list(self.splits[split]["scene_tokens"])
+
+    def drivelm_file(self, role: str) -> dict:
+        """The DriveLM file of ``role`` (train / test), with the QAs prepare decided to drop dropped."""
+        from tracklmm.data.drivelm import drop_items, load_drivelm
+
+        path = self.drivelm_train if role == "train" else self.drivelm_test
+        return drop_items(load_drivelm(path, questions_only=role == "test"), self.dropped.get(role, []))
 
     def image_base_for(self, drivelm_file: Path) -> Path:
         return self.image_base or drivelm_file.parent
@@ -48,6 +57,7 @@ def load_index(path: str | Path) -> DataIndex:
         return DataIndex(path=path, source=raw["source"], synthetic=raw["synthetic"], version=raw["version"],
                          dataroot=resolve(raw["dataroot"]), drivelm_train=resolve(raw["drivelm"]["train"]),
                          drivelm_test=resolve(raw["drivelm"]["test"]), image_base=resolve(raw["image_base"]),
-                         splits=raw["splits"], truth=resolve(raw.get("truth")))
+                         splits=raw["splits"], truth=resolve(raw.get("truth")),
+                         dropped=raw.get("dropped", {}).get("items", {}), answers=raw.get("answers", {}))
     except (KeyError, TypeError) as err:
         raise InputError(f"index is missing {err}", file=path) from None

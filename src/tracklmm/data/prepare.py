@@ -11,7 +11,7 @@ from pathlib import Path
 
 from tracklmm.config import Params
 from tracklmm.data.ctag import parse_ctags
-from tracklmm.data.drivelm import QA_CATEGORIES, load_drivelm, resolve_image_path
+from tracklmm.data.drivelm import QA_CATEGORIES, has_answers, load_drivelm, resolve_image_path
 from tracklmm.data.geometry import CAMERAS
 from tracklmm.data.nuscenes_db import open_nuscenes
 from tracklmm.errors import InputError
@@ -29,7 +29,8 @@ def _relative_to(path: Path, base: Path) -> str:
 
 def build_index(*, source: str, out_dir: Path, dataroot: Path, version: str, drivelm_train: Path,
                 drivelm_test: Path | None, image_base: Path | None, split_scenes: dict[str, list[str]] | None,
-                devkit_splits: dict[str, str] | None, val_scenes: list[str], check_images: bool) -> dict:
+                devkit_splits: dict[str, str] | None, val_scenes: list[str], check_images: bool,
+                ctags_outside_image: str = "error") -> dict:
     """Validate the dataroot and DriveLM files together and describe them for later stages.
 
     Synthetic worlds give their splits by scene name (``split_scenes``); real data derives them
@@ -39,9 +40,18 @@ def build_index(*, source: str, out_dir: Path, dataroot: Path, version: str, dri
     by_name = {scene["name"]: scene for scene in nusc.scene}
     by_token = {scene["token"]: scene for scene in nusc.scene}
     files = {"train": drivelm_train, "test": drivelm_test}
-    drivelm = {role: load_drivelm(path) for role, path in files.items() if path is not None}
+    # The challenge's test file has questions only (answers empty or absent).
+    drivelm = {role: load_drivelm(path, questions_only=role == "test") for role, path in files.items() if path is not None}
+    dropped: dict[str, list[str]] = {}
     for role, data in drivelm.items():
-        _check_drivelm_against_nuscenes(nusc, data, files[role], image_base or files[role].parent, dataroot, check_images)
+        dropped[role] = _check_drivelm_against_nuscenes(nusc, data, files[role], image_base or files[role].parent, dataroot,
+                                                        check_images, ctags_outside_image)
+    if "test" in drivelm:
+        shared = sorted(set(drivelm["train"]) & set(drivelm["test"]))
+        if shared:
+            raise InputError(f"{len(shared)} scene(s) are in both the train and the test file (e.g. {shared[0]}): "
+                             "prepare.nuscenes.drivelm_train and drivelm_test must not share scenes",
+                             file=drivelm_test, field=shared[0])
 
     if split_scenes is None:
         held_out = set()
@@ -50,6 +60,9 @@ def build_index(*, source: str, out_dir: Path, dataroot: Path, version: str, dri
             if scene is None:
                 raise InputError(f"held-out scene {name_or_token!r} is not in the nuScenes dataroot",
                                  field="prepare.nuscenes.val_scenes")
+            if scene["token"] not in drivelm["train"]:
+                raise InputError(f"held-out scene {name_or_token!r} is not a scene of the DriveLM train file "
+                                 f"{drivelm_train}", field="prepare.nuscenes.val_scenes")
             held_out.add(scene["name"])
         train_names = [by_token[token]["name"] for token in drivelm["train"]]
         split_scenes = {"train": [n for n in train_names if n not in held_out],
@@ -80,12 +93,22 @@ def build_index(*, source: str, out_dir: Path, dataroot: Path, version: str, dri
         "counts": {"scenes": len(nusc.scene), "samples": len(nusc.sample),
                    "sample_annotations": len(nusc.sample_annotation),
                    "drivelm_frames": {role: sum(len(s["key_frames"]) for s in d.values()) for role, d in drivelm.items()}},
+        "answers": {role: has_answers(data) for role, data in drivelm.items()},
+        # QAs (and key-object entries) a c-tag outside its image put out, under ctags_outside_image: drop_qa
+        "dropped": {"ctags_outside_image": ctags_outside_image,
+                    "items": {role: items for role, items in dropped.items() if items},
+                    "count": sum(len(items) for items in dropped.values())},
     }
 
 
-def _check_drivelm_against_nuscenes(nusc, data: dict, file: Path, base: Path, root: Path, check_images: bool) -> None:
+def _check_drivelm_against_nuscenes(nusc, data: dict, file: Path, base: Path, root: Path, check_images: bool,
+                                    ctags_outside_image: str) -> list[str]:
+    """Every scene / key frame known to nuScenes, every image resolvable, every c-tag inside its
+    image; a c-tag outside is an error, or (``drop_qa``) its QA or key-object entry is dropped
+    downstream: returns their locations (``<scene>/<frame>/<category>/<n>`` or ``.../key_object_infos/<tag>``)."""
     sample_ids = {s["token"]: s for s in nusc.sample}
     scene_ids = {s["token"] for s in nusc.scene}
+    dropped = []
     for scene, entry in data.items():
         if scene not in scene_ids:
             raise InputError("scene token not in the nuScenes dataroot", file=file, field=scene)
@@ -102,13 +125,21 @@ def _check_drivelm_against_nuscenes(nusc, data: dict, file: Path, base: Path, ro
                                           field=f"{where}.image_paths.{camera}")
                 if check_images:
                     _check_image(path, sizes[camera], file=file, field=f"{where}.image_paths.{camera}")
-            texts = [(tag, f"{where}.key_object_infos") for tag in content.get("key_object_infos", {})]
+            texts = [(tag, f"{where}.key_object_infos", f"{scene}/{frame}/key_object_infos/{tag}")
+                     for tag in content.get("key_object_infos", {})]
             for category in QA_CATEGORIES:
                 for n, item in enumerate(content["QA"].get(category, [])):
-                    texts += [(item["Q"], f"{where}.QA.{category}[{n}].Q"), (item["A"], f"{where}.QA.{category}[{n}].A")]
-            for text, field in texts:
+                    texts += [(item["Q"] + " " + item["A"], f"{where}.QA.{category}[{n}]", f"{scene}/{frame}/{category}/{n}")]
+            for text, field, location in texts:
                 for tag in parse_ctags(text, file=str(file), field=field):
-                    parse_ctags(str(tag), file=str(file), field=field, image_size=sizes[tag.camera])
+                    try:
+                        parse_ctags(str(tag), file=str(file), field=field, image_size=sizes[tag.camera])
+                    except InputError:
+                        if ctags_outside_image != "drop_qa":
+                            raise
+                        dropped.append(location)
+                        break
+    return dropped
 
 
 def _check_image(path: Path, size: tuple[int, int], *, file: Path, field: str) -> None:
@@ -165,7 +196,7 @@ def run_prepare(params: Params, no_images: bool = False, progress: bool = True) 
         source="nuscenes", out_dir=Path(cfg.out_dir), dataroot=root, version=real.version,
         drivelm_train=Path(real.drivelm_train), drivelm_test=Path(real.drivelm_test) if real.drivelm_test else None,
         image_base=Path(real.image_base) if real.image_base else None, split_scenes=None, devkit_splits=None,
-        val_scenes=real.val_scenes, check_images=real.check_images)
+        val_scenes=real.val_scenes, check_images=real.check_images, ctags_outside_image=real.ctags_outside_image)
     index["truth"] = None
     with open_outputs(params, "prepare") as outs:
         write_json(outs["prepare.out_dir"] / INDEX_NAME, index, indent=1)

@@ -20,7 +20,7 @@ from __future__ import annotations
 from collections import Counter
 
 from tracklmm.config import Params
-from tracklmm.data.drivelm import load_drivelm
+from tracklmm.data.drivelm import has_answers
 from tracklmm.data.drivelm_format import extract_test_format, to_llama, training_mcq_records
 from tracklmm.data.index import load_index
 from tracklmm.errors import InputError
@@ -31,10 +31,11 @@ from tracklmm.layout import open_outputs
 def run_drivelm(params: Params) -> dict:
     cfg = params.drivelm
     index = load_index(cfg.index)
-    train_file = load_drivelm(index.drivelm_train)
+    train_file = index.drivelm_file("train")
     base = index.image_base_for(index.drivelm_train)
     outputs: dict[str, object] = {}
-    stats: dict = {"synthetic_world": index.synthetic, "mode": cfg.mode}
+    stats: dict = {"synthetic_world": index.synthetic, "mode": cfg.mode,
+                   "dropped_ctag_outside_image": {role: len(items) for role, items in index.dropped.items()}}
 
     def scenes_of(split: str, data: dict) -> dict:
         tokens = index.scene_tokens(split)
@@ -56,7 +57,7 @@ def run_drivelm(params: Params) -> dict:
 
     for split in ("val", "test"):
         if split == "test" and index.drivelm_test is not None:
-            questions = load_drivelm(index.drivelm_test)
+            questions = index.drivelm_file("test")  # the challenge's test file: maybe questions only
             split_base, source = index.image_base_for(index.drivelm_test), index.drivelm_test
             counts = Counter(f"tag_{qa['tag'][0]}" for s in questions.values() for f in s["key_frames"].values()
                              for items in f["QA"].values() for qa in items if qa.get("tag"))
@@ -70,7 +71,8 @@ def run_drivelm(params: Params) -> dict:
         outputs[f"{split}_questions.json"] = questions
         outputs[f"{split}_llama.json"] = to_llama(questions, image_base=split_base, dataroot=index.dataroot,
                                                   file=str(source))
-        stats[split] = {"scenes": len(questions), "qas": len(outputs[f"{split}_llama.json"]), **dict(sorted(counts.items()))}
+        stats[split] = {"scenes": len(questions), "qas": len(outputs[f"{split}_llama.json"]),
+                        "answers": has_answers(questions), **dict(sorted(counts.items()))}
 
     with open_outputs(params, "drivelm") as outs:
         for name, content in outputs.items():

@@ -7,7 +7,8 @@ from pathlib import Path
 
 from tracklmm import env
 from tracklmm.cli import guarded
-from tracklmm.evaluation.files import load_predictions, load_questions
+from tracklmm.errors import InputError
+from tracklmm.evaluation.files import has_answers, load_predictions, load_questions
 from tracklmm.evaluation.judges import EmbeddingJudge, NoJudge, OpenAIJudge
 from tracklmm.evaluation.metric import evaluate
 from tracklmm.io import write_json
@@ -33,6 +34,9 @@ def main(argv=None) -> int:
 
     def body():
         questions = load_questions(args.questions)
+        if not has_answers(questions, file=args.questions):
+            raise InputError("a questions-only file (no ground-truth answers) cannot be scored: the challenge server "
+                             "holds them", file=args.questions, field="A")
         predictions = load_predictions(args.predictions, questions)
         judge = {"none": NoJudge, "embedding": EmbeddingJudge}.get(args.judge)
         judge = judge() if judge else OpenAIJudge(base_url=args.judge_url, model=args.judge_model,

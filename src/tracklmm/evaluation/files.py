@@ -11,7 +11,8 @@ from tracklmm.io import read_json
 
 
 def load_questions(path: str | Path) -> dict:
-    data = load_drivelm(path)
+    """A test-format questions file (every QA tagged); answers may be absent (the test set)."""
+    data = load_drivelm(path, questions_only=True)
     for scene, entry in data.items():
         for frame, content in entry["key_frames"].items():
             for i, qa in enumerate(frame_questions(content)):
@@ -19,6 +20,33 @@ def load_questions(path: str | Path) -> dict:
                     raise InputError("question without 'tag': not a test-format file (run the drivelm stage)",
                                      file=path, field=f"{scene}_{frame}_{i}.tag")
     return data
+
+
+def has_answers(questions: dict, *, file: str | Path) -> bool:
+    """True if every question has its ground-truth answer, False for a questions-only file;
+    a file with some answers and not others is an error naming the first QA without one."""
+    empty, answered = [], 0
+    for scene, entry in questions.items():
+        for frame, content in entry["key_frames"].items():
+            for i, qa in enumerate(frame_questions(content)):
+                if qa.get("A"):
+                    answered += 1
+                else:
+                    empty.append(f"{scene}_{frame}_{i}")
+    if answered and empty:
+        raise InputError(f"{len(empty)} question(s) without an answer among {answered} with one: either every answer "
+                         "(scoring) or none (a questions-only file)", file=file, field=f"{empty[0]}.A")
+    return not empty
+
+
+def question_tags(questions: dict) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for entry in questions.values():
+        for content in entry["key_frames"].values():
+            for qa in frame_questions(content):
+                key = f"tag_{qa['tag'][0]}"
+                counts[key] = counts.get(key, 0) + 1
+    return dict(sorted(counts.items()))
 
 
 def load_predictions(path: str | Path, questions: dict) -> dict[str, str]:

@@ -15,7 +15,7 @@ from pathlib import Path
 from tracklmm.config import Params
 from tracklmm.data.index import load_index
 from tracklmm.errors import InputError
-from tracklmm.evaluation.files import load_questions
+from tracklmm.evaluation.files import has_answers, load_questions, question_tags
 from tracklmm.evaluation.inference import cached_features, generate_answers, load_bundle_tokenizer
 from tracklmm.evaluation.judges import EmbeddingJudge, NoJudge, OpenAIJudge
 from tracklmm.evaluation.metric import evaluate
@@ -53,6 +53,7 @@ def run_evaluation(params: Params, variant: str) -> dict:
     if not (checkpoint / "config.json").is_file():
         raise InputError("no fine-tuned checkpoint for this variant (run finetuning first)", file=checkpoint)
     questions = load_questions(Path(cfg.questions_dir) / f"{cfg.split}_questions.json")
+    scored = has_answers(questions, file=Path(cfg.questions_dir) / f"{cfg.split}_questions.json")
     examples = ex.drivelm_examples(Path(cfg.questions_dir) / f"{cfg.split}_llama.json")
     device, dtype = inference_device()
     model = load_model(checkpoint, device=device, dtype=dtype)
@@ -71,12 +72,20 @@ def run_evaluation(params: Params, variant: str) -> dict:
                                            track_source=cfg.track_source)
         predictions = [{"id": e.qa_id, "question": e.question.removeprefix("<image>\n"), "answer": a}
                        for e, a in zip(examples, answers)]
-        judge = make_judge(cfg)
-        result = evaluate(questions, {p["id"]: p["answer"] for p in predictions}, judge=judge, mode=cfg.mode,
-                          preset=cfg.preset, kind_of=question_kind)
+        data = "synthetic world" if index.synthetic else "nuScenes"
+        if scored:
+            judge = make_judge(cfg)
+            result = evaluate(questions, {p["id"]: p["answer"] for p in predictions}, judge=judge, mode=cfg.mode,
+                              preset=cfg.preset, kind_of=question_kind)
+            result["label"] = f"{data}, {judge.backend} judge{' (stand-in)' if judge.stand_in else ''}"
+        else:
+            result = {"scored": False, "label": f"{data}, not scored",
+                      "reason": "a questions-only file (the challenge's test set): its answers are held by the challenge "
+                                "server; submission.json is what to send",
+                      "counts": {"questions": len(predictions), "by_tag": question_tags(questions)}}
         result.update(variant=variant, split=cfg.split, synthetic_world=index.synthetic, runtime=timing,
-                      label=f"{'synthetic world' if index.synthetic else 'nuScenes'}, {judge.backend} judge"
-                            f"{' (stand-in)' if judge.stand_in else ''}")
+                      track_source=cfg.track_source, tracker_tracks_are_gt=cfg.track_source == "tracker"
+                      and bool(windows) and cfg.split in windows.content.get("gt_only_splits", []))
         out_dir, metrics_path = outs.paths()
         write_json(out_dir / "predictions.json", predictions, indent=1)
         wrapper = cfg.submission.model_dump()
@@ -99,6 +108,10 @@ def _log(params: Params, checkpoint: Path, variant: str, result: dict) -> None:
     meta = json.loads((checkpoint / "config.json").read_text())
     run_id = meta.get("mlflow_run_id")
     client = MlflowClient()
+    if not result.get("scored", True):
+        if run_id:
+            client.set_tag(run_id, f"eval_{result['split']}", "predictions only (questions-only file, not scored)")
+        return
     final = result["final"]["score"]
     metrics = {"eval_final": final, "eval_accuracy": result["accuracy"], "eval_judge": result["judge"]["score"],
                "eval_match": result["match"]["score"], "eval_motion_accuracy": result.get("accuracy_by_kind", {}).get("motion")}

@@ -119,3 +119,44 @@ def write_open_clip(path: Path, state: dict, model_cfg: dict) -> Path:
     save_file({k: v.contiguous() for k, v in state.items()}, str(path))
     (path.parent / "open_clip_config.json").write_text(json.dumps({"model_cfg": model_cfg}, indent=1))
     return path
+
+
+def meta_to_hf_rows(head_dim: int) -> list[int]:
+    """HF's half-split rotary layout: row i of a head holds Meta's interleaved row j, the first
+    half the even rows (the real parts), the second half the odd rows (the imaginary parts)."""
+    half = head_dim // 2
+    return [2 * i for i in range(half)] + [2 * i + 1 for i in range(half)]
+
+
+def expected_base_tensors(llama_dir: Path, adapter: dict, clip: dict, llm) -> dict[str, torch.Tensor]:
+    """Every tensor of the converted image model, worked out from the stand-in files by the public
+    layouts alone (not by the converter): the HF Llama as saved, the adapter's Meta names mapped
+    by hand (w1 the gate, w3 the up projection, the wq bias re-ordered for HF's rotary layout, the
+    adapter's trained norms over the Llama's), CLIP's visual tower."""
+    from safetensors.torch import load_file
+
+    out = {f"llm.{name}": tensor for name, tensor in load_file(str(Path(llama_dir) / "model.safetensors")).items()}
+    head = llm.hidden_size // llm.num_attention_heads
+    rows = torch.tensor([h * head + r for h in range(llm.num_attention_heads) for r in meta_to_hf_rows(head)])
+    first_adapter = llm.num_hidden_layers - llm.adapter_layers
+    for layer in range(llm.num_hidden_layers):
+        meta, ours = f"llama.layers.{layer}.", f"llm.model.layers.{layer}."
+        out[ours + "self_attn.q_proj.bias"] = adapter[meta + "attention.wq.bias"][rows]
+        out[ours + "self_attn.o_proj.bias"] = adapter[meta + "attention.wo.bias"]
+        out[ours + "mlp.gate_proj.bias"] = adapter[meta + "feed_forward.w1.bias"]
+        out[ours + "mlp.up_proj.bias"] = adapter[meta + "feed_forward.w3.bias"]
+        out[ours + "mlp.down_proj.bias"] = adapter[meta + "feed_forward.w2.bias"]
+        out[ours + "input_layernorm.weight"] = adapter[meta + "attention_norm.weight"]
+        out[ours + "post_attention_layernorm.weight"] = adapter[meta + "ffn_norm.weight"]
+        if layer >= first_adapter:
+            out[ours + "self_attn.gate"] = adapter[meta + "attention.gate"]
+    out["llm.model.norm.weight"] = adapter["llama.norm.weight"]
+    out["llm.adapter_query.weight"] = adapter["adapter_query.weight"]
+    for name in ("clip_proj.weight", "clip_proj.bias", "clip_proj_norm.weight", "clip_proj_norm.bias", "visual_query.weight",
+                 "visual_proj.weight", "visual_proj.bias", "visual_proj_norm.weight", "visual_proj_norm.bias"):
+        out[f"query_former.{name}"] = adapter[name]
+    for name, tensor in adapter.items():
+        if name.startswith("visual_blocks."):
+            out["query_former.blocks." + name.removeprefix("visual_blocks.")] = tensor
+    out.update({name: tensor for name, tensor in clip.items() if name.startswith("visual.")})
+    return out

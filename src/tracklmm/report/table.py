@@ -38,17 +38,22 @@ def build_report(metrics_dir: str | Path, variants: list[str]) -> tuple[str, dic
     lines = [f"# Results ({'; '.join(labels)}; {', '.join(split)} split)", "",
              "| Method | " + " | ".join(c for c, _, _ in COLUMNS) + " |",
              "|---" * (len(COLUMNS) + 1) + "|"]
+    unscored = [v for v, m in rows.items() if not m.get("scored", True)]
     for variant, m in rows.items():
-        lines.append(f"| {NAMES.get(variant, variant)} | " + " | ".join(_cell(get(m), fmt) for _, get, fmt in COLUMNS) + " |")
-    partial = [v for v, m in rows.items() if m["final"]["partial"]]
+        cells = [_cell(None if variant in unscored else get(m), fmt) for _, get, fmt in COLUMNS]
+        lines.append(f"| {NAMES.get(variant, variant)} | " + " | ".join(cells) + " |")
+    partial = [v for v, m in rows.items() if v not in unscored and m["final"]["partial"]]
     lines += ["", "Final = 0.4 judge/100 + 0.2 language + 0.2 match/100 + 0.2 accuracy (DriveLM challenge formula).",
               "Motion acc. = exact-match accuracy on the moving-status and ego-behaviour questions."]
     if partial:
         lines.append(f"Partial finals (judge missing): {', '.join(partial)}.")
-    if any(m["judge"]["stand_in"] for m in rows.values()):
+    if unscored:
+        lines.append(f"Not scored ({', '.join(unscored)}): a questions-only file (the challenge's test set); its "
+                     "submission.json goes to the challenge server.")
+    if any(m.get("judge", {}).get("stand_in") for m in rows.values()):
         lines.append("The judge column comes from an offline stand-in judge, not ChatGPT: not comparable with the paper.")
     summary = {"synthetic_world": any(m.get("synthetic_world", True) for m in rows.values()), "label": "; ".join(labels),
-               "variants": {v: {c: get(m) for c, get, _ in COLUMNS} for v, m in rows.items()}}
+               "variants": {v: {c: None if v in unscored else get(m) for c, get, _ in COLUMNS} for v, m in rows.items()}}
     return "\n".join(lines) + "\n", summary
 
 

@@ -8,7 +8,7 @@ import subprocess
 import warnings
 from pathlib import Path
 
-from tracklmm.env import REPO_ROOT
+from tracklmm.env import repo_root
 
 
 def flatten(prefix: str, value) -> dict[str, object]:
@@ -23,7 +23,7 @@ def flatten(prefix: str, value) -> dict[str, object]:
 
 def git_commit() -> str:
     try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True,
+        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo_root(), capture_output=True, text=True,
                               timeout=10).stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"

@@ -41,13 +41,20 @@ def _check_box(box, *, file: str, where: str, name_key: str, names: tuple[str, .
         raise InputError("tracking id must be a string", file=file, field=f"{where}.{id_key}")
 
 
-def load_results(path: str | Path, sample_tokens: list[str], *, tracking: bool) -> dict[str, FrameBoxes]:
+def read_results(path: str | Path, *, tracking: bool) -> dict:
+    """The raw results file, its top level checked."""
+    raw = read_json(path, what="tracking results" if tracking else "detection results")
+    if not isinstance(raw, dict) or not isinstance(raw.get("results"), dict) or not isinstance(raw.get("meta"), dict):
+        raise InputError("expected {'meta': {...}, 'results': {sample_token: [boxes]}}", file=path, field="(top level)")
+    return raw
+
+
+def load_results(path: str | Path, sample_tokens: list[str], *, tracking: bool, raw: dict | None = None
+                 ) -> dict[str, FrameBoxes]:
     """A nuScenes detection- (or tracking-) results file, checked, as FrameBoxes per sample."""
     path = Path(path)
     file = str(path)
-    raw = read_json(path, what="tracking results" if tracking else "detection results")
-    if not isinstance(raw, dict) or not isinstance(raw.get("results"), dict) or not isinstance(raw.get("meta"), dict):
-        raise InputError("expected {'meta': {...}, 'results': {sample_token: [boxes]}}", file=file, field="(top level)")
+    raw = raw if raw is not None else read_results(path, tracking=tracking)
     results = raw["results"]
     name_key, score_key, id_key, names = (("tracking_name", "tracking_score", "tracking_id", TRACKING_CLASSES) if tracking
                                           else ("detection_name", "detection_score", None, DETECTION_CLASSES))

@@ -166,6 +166,8 @@ class TrackWindows:
         question = self.content["questions"][qa_id]
         frame = self.content["frames"][question["sample_token"]]
         pool = frame[source]
+        if isinstance(pool, str):  # a GT-only split's "tracker" tracks are its GT (tracking.gt_only_splits)
+            pool = frame[pool]
         objects = np.zeros((self.max_objects, self.window, FEATURES), dtype=np.float32)
         mask = np.zeros((self.max_objects, self.window), dtype=bool)
         for slot, index in enumerate(question[source]):

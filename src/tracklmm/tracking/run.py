@@ -22,7 +22,7 @@ from tracklmm.errors import InputError
 from tracklmm.io import read_json, write_json
 from tracklmm.layout import open_outputs
 from tracklmm.tracking.boxes import TRACKING_CLASSES, FrameBoxes
-from tracklmm.tracking.detections import DetectorNoise, load_results, results_file, simulate_detections
+from tracklmm.tracking.detections import DetectorNoise, load_results, read_results, results_file, simulate_detections
 from tracklmm.tracking.keyobjects import KeyObjectConfig, build_frame, match_ctags, select
 from tracklmm.tracking.tracker import TrackerConfig, track_scene
 
@@ -94,14 +94,22 @@ def _questions(drivelm_dir: Path, annotation_path: Path) -> tuple[list[dict], li
 
 
 def build_windows(nusc, tracks: dict[str, FrameBoxes], drivelm: list[dict], annotation: list[dict],
-                  cfg: KeyObjectConfig) -> tuple[dict, dict]:
+                  cfg: KeyObjectConfig, gt_only: set[str] = frozenset()) -> tuple[dict, dict]:
+    """Key-object windows per question; the samples in ``gt_only`` (of tracking.gt_only_splits)
+    have no tracker tracks: their "tracker" windows are their GT ones, by name."""
     frames, pools, questions = {}, {}, {}
     stats = {"questions": 0, "ctags": 0, "ctags_unmatched_gt": 0, "ctags_unmatched_tracker": 0,
-             "targets_unmatched_tracker": 0}
+             "targets_unmatched_tracker": 0, "frames_gt_only": 0}
 
     def frame_of(sample_token: str):
         if sample_token not in frames:
-            frames[sample_token], pools[sample_token] = build_frame(nusc, sample_token, tracks, cfg)
+            if sample_token in gt_only:
+                entry, pool = build_frame(nusc, sample_token, None, cfg)
+                entry["tracker"], pool["tracker"] = "gt", pool["gt"]
+                stats["frames_gt_only"] += 1
+            else:
+                entry, pool = build_frame(nusc, sample_token, tracks, cfg)
+            frames[sample_token], pools[sample_token] = entry, pool
         return pools[sample_token]
 
     for record in drivelm:
@@ -138,6 +146,65 @@ def build_windows(nusc, tracks: dict[str, FrameBoxes], drivelm: list[dict], anno
     return {"window": cfg.window, "max_objects": cfg.max_objects, "frames": frames, "questions": questions}, stats
 
 
+def devkit_split(cfg, index: DataIndex) -> str:
+    """The devkit split AMOTA is computed on: ``tracking.devkit_eval_split``, or the official one
+    of the version (``val`` on trainval, ``mini_val`` on mini), or a synthetic world's custom one;
+    checked against the version as the devkit would (one line, not its assert)."""
+    field = "tracking.devkit_eval_split"
+    name = cfg.devkit_eval_split
+    if name is None:
+        if index.synthetic:
+            name = index.splits.get(cfg.eval_split, {}).get("devkit_split")
+            if name is None:
+                raise InputError(f"the index has no devkit split for tracking.eval_split {cfg.eval_split!r}", field=field)
+            return name
+        official = {"trainval": "val", "mini": "mini_val"}
+        suffix = index.version.rsplit("-", 1)[-1]
+        if suffix not in official:
+            raise InputError(f"{index.version} has no ground truth to compute AMOTA on", field=field)
+        return official[suffix]
+    needs = {"train": "trainval", "val": "trainval", "train_detect": "trainval", "train_track": "trainval",
+             "mini_train": "mini", "mini_val": "mini", "test": "test"}
+    if name in needs and not index.version.endswith(needs[name]):
+        hint = {"trainval": "val", "mini": "mini_val"}.get(index.version.rsplit("-", 1)[-1])
+        raise InputError(f"split {name!r} belongs to v1.0-{needs[name]}, not {index.version}"
+                         + (f" (use {hint!r}, or null for it)" if hint else ""), field=field)
+    if name == "test":
+        raise InputError("the test split has no ground truth to compute AMOTA on", field=field)
+    return name
+
+
+def _split_scenes(nusc, name: str) -> list[str]:
+    """Tokens of the devkit split's scenes that this dataroot holds (the devkit scores those)."""
+    from nuscenes.utils.splits import get_scenes_of_split
+
+    try:
+        names = set(get_scenes_of_split(name, nusc))
+    except (ValueError, FileNotFoundError, AssertionError) as err:
+        raise InputError(f"unknown devkit split {name!r} ({err})", field="tracking.devkit_eval_split") from None
+    tokens = [scene["token"] for scene in nusc.scene if scene["name"] in names]
+    if not tokens:
+        raise InputError(f"no scene of devkit split {name!r} is in this dataroot", field="tracking.devkit_eval_split")
+    return tokens
+
+
+def _check_coverage(raw: dict, file: str, splits: dict[str, list[str]], eval_name: str) -> None:
+    """Detections (or tracks) for every split that uses tracker tracks, or one line saying which
+    split has none and which knob gives it GT tracks instead."""
+    have = raw["results"]
+    for split, samples in splits.items():
+        absent = [token for token in samples if token not in have]
+        if not absent:
+            continue
+        where = {"file": file, "field": f"results.{absent[0]}"}
+        if split == eval_name:
+            raise InputError(f"sample missing: {len(absent)} of the {len(samples)} samples of the AMOTA split {split!r} "
+                             "have no entry (an empty list is allowed); AMOTA needs tracker tracks there", **where)
+        raise InputError(f"sample missing: {len(absent)} of the {len(samples)} samples of split {split!r} have no entry "
+                         f"(an empty list is allowed); give them, or list {split!r} in tracking.gt_only_splits to use "
+                         "its GT tracks instead (an explicit choice, logged)", **where)
+
+
 def run_tracking(params: Params, progress: bool = True) -> dict:
     cfg = params.tracking
     if params.mlflow.enabled:  # an unreachable store fails the stage before any work or output
@@ -145,18 +212,24 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
 
         use_experiment(params.mlflow.experiment)
     index = load_index(cfg.index)
-    split_name = cfg.devkit_eval_split or index.splits.get(cfg.eval_split, {}).get("devkit_split")
-    if split_name is None:
-        raise InputError("no devkit split name for the evaluation split; set tracking.devkit_eval_split",
-                         field="tracking.devkit_eval_split")
+    split_name = devkit_split(cfg, index)
     nusc = index.open_nuscenes()
-    scenes = [token for split in ("train", "val", "test", "base") if split in index.splits
-              for token in index.scene_tokens(split)]
-    samples = [token for scene in scenes for token in scene_samples(nusc, scene)]
+    by_split = {split: index.scene_tokens(split) for split in ("train", "val", "test", "base") if split in index.splits}
+    eval_scenes = _split_scenes(nusc, split_name)
+    gt_only_scenes = {t for split in cfg.gt_only_splits if split in by_split for t in by_split[split]} - set(eval_scenes)
+    scenes = list(dict.fromkeys([t for tokens in by_split.values() for t in tokens] + eval_scenes))
+    tracked = [scene for scene in scenes if scene not in gt_only_scenes]
+    samples_of = {scene: scene_samples(nusc, scene) for scene in scenes}
+    samples = [token for scene in tracked for token in samples_of[scene]]
+    gt_only = {token for scene in gt_only_scenes for token in samples_of[scene]}
+    needed = {split: [t for scene in tokens if scene not in gt_only_scenes for t in samples_of[scene]]
+              for split, tokens in by_split.items()} | {split_name: [t for s in eval_scenes for t in samples_of[s]]}
     outputs: dict[str, dict] = {}
 
     if cfg.external_tracks:
-        tracks = load_results(cfg.external_tracks, samples, tracking=True)
+        raw = read_results(cfg.external_tracks, tracking=True)
+        _check_coverage(raw, cfg.external_tracks, needed, split_name)
+        tracks = load_results(cfg.external_tracks, samples, tracking=True, raw=raw)
         source = f"external:{Path(cfg.external_tracks).name}"
     else:
         if cfg.detections == "simulated":
@@ -164,7 +237,9 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
             detections = simulate_detections(nusc, samples, noise, params.seed)
             outputs["detections.json"] = results_file(detections, tracking=False)
         else:
-            detections = load_results(cfg.detections, samples, tracking=False)
+            raw = read_results(cfg.detections, tracking=False)
+            _check_coverage(raw, cfg.detections, needed, split_name)
+            detections = load_results(cfg.detections, samples, tracking=False, raw=raw)
     key_cfg = KeyObjectConfig(**cfg.key_objects.model_dump())
     drivelm, annotation = _questions(Path(cfg.drivelm_dir), Path(cfg.annotation))
 
@@ -172,19 +247,25 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
         if not cfg.external_tracks:
             tracker = cfg.tracker
             timing: dict = {}
-            tracks = run_tracker(nusc, scenes, detections,
+            tracks = run_tracker(nusc, tracked, detections,
                                  TrackerConfig(dict(tracker.gates), tracker.max_age, tracker.matching, tracker.motion),
                                  timing)
             source = f"{cfg.detections} detections, {tracker.matching} {tracker.motion} tracker"
         outputs["tracks.json"] = results_file(tracks, tracking=True)
-        windows, window_stats = build_windows(nusc, tracks, drivelm, annotation, key_cfg)
+        windows, window_stats = build_windows(nusc, tracks, drivelm, annotation, key_cfg, gt_only)
+        windows["gt_only_splits"] = sorted(cfg.gt_only_splits)
         outputs["windows.json"] = windows
         staged = outs["tracking.out_dir"]
         for name, content in outputs.items():
             write_json(staged / name, content)
         with tempfile.TemporaryDirectory() as scratch:  # the devkit's own output carries timestamps: not an out
-            metrics = evaluate_tracks(index, staged / "tracks.json", split_name, Path(scratch))
-        summary = {"synthetic_world": index.synthetic, "source": source, "eval_split": split_name, **metrics,
+            # The devkit wants exactly its split's samples: the tracks of every split, filtered.
+            evaluated = Path(scratch) / "tracks_eval.json"
+            write_json(evaluated, results_file({t: tracks[t] for t in needed[split_name]}, tracking=True))
+            metrics = evaluate_tracks(index, evaluated, split_name, Path(scratch))
+        summary = {"synthetic_world": index.synthetic, "source": source, "eval_split": split_name,
+                   "eval_scenes": len(eval_scenes), "tracked_scenes": len(tracked),
+                   "gt_only_splits": sorted(cfg.gt_only_splits), "gt_only_samples": len(gt_only), **metrics,
                    "key_objects": window_stats}
         if not cfg.external_tracks:
             summary["tracker_ms_per_frame"] = 1000 * timing["tracker_s"] / max(timing["frames"], 1)
@@ -194,6 +275,7 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
 
         log_stage_run("tracking", experiment=params.mlflow.experiment, params=cfg.model_dump(),
                       metrics={k: v for k, v in metrics.items() if isinstance(v, float)},
-                      tags={"data_source": "synthetic" if index.synthetic else "nuscenes", "tracks": source},
+                      tags={"data_source": "synthetic" if index.synthetic else "nuscenes", "tracks": source,
+                            "gt_only_splits": ",".join(sorted(cfg.gt_only_splits)) or "none"},
                       artifacts=[Path(cfg.metrics)])
     return summary

@@ -15,8 +15,8 @@ import os
 import shutil
 from pathlib import Path
 
-from tracklmm.env import REPO_ROOT
-from tracklmm.errors import StageFailure
+from tracklmm.env import repo_root
+from tracklmm.errors import InputError, StageFailure
 
 
 def run_name(stage: str, config: dict) -> str:
@@ -48,6 +48,26 @@ def init_ray(address: str | None, num_cpus: int | None) -> None:
                  runtime_env={"worker_process_setup_hook": f"{__name__}.quiet_local_workers"})
 
 
+def check_gpus(*, use_gpu: bool, num_workers: int, address: str | None) -> None:
+    """``use_gpu: true`` where there is no GPU fails at once (Ray would wait for one forever)."""
+    if not use_gpu:
+        return
+    if address is None:
+        import torch
+
+        if torch.cuda.device_count() < num_workers:
+            raise InputError(f"{num_workers} GPU worker(s) asked for, this machine has {torch.cuda.device_count()} GPU(s); "
+                             "set training.ray.use_gpu false or submit to a GPU cluster", field="training.ray.use_gpu")
+        return
+    import ray
+
+    init_ray(address, None)
+    gpus = ray.cluster_resources().get("GPU", 0)
+    if gpus < num_workers:
+        raise InputError(f"{num_workers} GPU worker(s) asked for, the Ray cluster at {address} has {gpus:g} GPU(s)",
+                         field="training.ray.use_gpu")
+
+
 def fit(stage: str, config: dict, *, num_workers: int, use_gpu: bool, cpus_per_worker: float, max_failures: int,
         runs_dir: str, address: str | None = None) -> tuple[Path, dict, str]:
     """Train; returns (directory of the final Ray checkpoint, its last metrics, the run path)."""
@@ -57,7 +77,7 @@ def fit(stage: str, config: dict, *, num_workers: int, use_gpu: bool, cpus_per_w
     from tracklmm.training.loop import train_worker
 
     storage = Path(runs_dir)
-    storage = storage if storage.is_absolute() else (REPO_ROOT / storage)
+    storage = storage if storage.is_absolute() else (repo_root() / storage)
     storage.mkdir(parents=True, exist_ok=True)
     name = run_name(stage, config)
     init_ray(address, None if address else max(2, int(num_workers * cpus_per_worker)))

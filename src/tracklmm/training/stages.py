@@ -31,7 +31,7 @@ from tracklmm.model.config import ModelConfig, load_preset
 from tracklmm.model.lmm import TrackLMM
 from tracklmm.model.tokenizer import train_bpe
 from tracklmm.training import examples as ex
-from tracklmm.training.launcher import fit
+from tracklmm.training.launcher import check_gpus, fit
 
 BASE_TOKENIZER = "tokenizer"
 CHECKPOINT = "checkpoint"
@@ -108,6 +108,7 @@ def _run(params: Params, stage: str, settings: TrainPhase, cfg, examples: list[e
     from tracklmm.runs.mlflow_runs import start_stage_run
 
     train = params.training
+    check_gpus(use_gpu=train.ray.use_gpu, num_workers=train.ray.num_workers, address=train.ray.address)
     examples = examples[: train.max_examples] if train.max_examples else examples
     variant = tags["variant"] if stage == "finetuning" else None
     final_checkpoint = (stage_outputs(params, stage, variant)[0].path / CHECKPOINT).resolve()

@@ -144,8 +144,13 @@ class _JpegWriter:
 
 
 class WorldWriter:
-    def __init__(self, cfg: SyntheticWorld, seed: int, out_dir: Path):
+    """``scene_names`` (by index) replaces the synth-NNNN names, ``splits_file`` False leaves out
+    the custom splits.json: a world named and split like v1.0-trainval (the rehearsal's)."""
+
+    def __init__(self, cfg: SyntheticWorld, seed: int, out_dir: Path, *, scene_names: list[str] | None = None,
+                 splits_file: bool = True):
         self.cfg, self.seed, self.out = cfg, seed, Path(out_dir)
+        self.scene_names, self.splits_file = scene_names, splits_file
         self.root = self.out / "nuscenes"
         self.tables: dict[str, list[dict]] = {name: [] for name in TABLES}
         self.renderer = FrameRenderer(cfg.image_width, cfg.image_height)
@@ -219,7 +224,7 @@ class WorldWriter:
         self.tables["log"].append({"token": log_token, "logfile": logfile, "vehicle": vehicle, "date_captured": day,
                                    "location": location})
         next(m for m in self.tables["map"] if m["token"] == self.token("map", location))["log_tokens"].append(log_token)
-        name = f"synth-{index:04d}"
+        name = self.scene_names[index] if self.scene_names else f"synth-{index:04d}"
         self.splits[SPLIT_NAMES[split]].append(name)
         self.truth["scenes"][scene_token] = {"name": name, "split": split, "ego_scenario": sim.scenario}
         n_keys = len(sim.key_times)
@@ -360,7 +365,8 @@ class WorldWriter:
         table_dir.mkdir(parents=True, exist_ok=True)
         for name, records in self.tables.items():
             (table_dir / f"{name}.json").write_text(json.dumps(records, indent=0), encoding="utf-8")
-        (table_dir / "splits.json").write_text(json.dumps(self.splits, indent=1), encoding="utf-8")
+        if self.splits_file:
+            (table_dir / "splits.json").write_text(json.dumps(self.splits, indent=1), encoding="utf-8")
         for record in self.tables["map"]:
             (self.root / "maps").mkdir(parents=True, exist_ok=True)
             Image.new("L", (64, 64), 255).save(self.root / record["filename"])
@@ -369,6 +375,6 @@ class WorldWriter:
         (self.out / "truth.json").write_text(json.dumps(self.truth), encoding="utf-8")
 
 
-def generate_world(cfg: SyntheticWorld, seed: int, out_dir: Path, progress: bool = True) -> dict:
+def generate_world(cfg: SyntheticWorld, seed: int, out_dir: Path, progress: bool = True, **naming) -> dict:
     """Write the world under out_dir (which the caller makes atomic) and return its counts."""
-    return WorldWriter(cfg, seed, out_dir).write(progress)
+    return WorldWriter(cfg, seed, out_dir, **naming).write(progress)

@@ -1,0 +1,197 @@
+"""The paper route (issue 18), rehearsed small inside `make test` (`make rehearsal` runs it whole,
+under DVC): stand-ins in the real formats, the real preset's stages on them, and each failure
+the route used to have, reproduced and now answered."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from conftest import REPO, deep_update
+from tracklmm.cli import stage_main
+from tracklmm.config import parse_params
+from tracklmm.errors import InputError
+from tracklmm.rehearsal.standins import ALLOWED_CHANGES, changed_keys, write_standins
+
+REAL = REPO / "params" / "real-nuscenes.yaml"
+
+
+@pytest.fixture(scope="module")
+def route(tmp_path_factory):
+    """The stand-ins, and the real preset's route run on them with every output in one place."""
+    root = tmp_path_factory.mktemp("route")
+    made = write_standins(root / "standins", REAL, train=2, test=1, samples=6, max_examples=24)
+    out = root / "out"
+    raw = deep_update(made["params"], {
+        "mlflow": {"enabled": True},
+        "prepare": {"out_dir": str(out / "prepared")},
+        "annotation": {"index": str(out / "prepared/index.json"), "out": str(out / "qa.json"), "stats": str(out / "a.json")},
+        "drivelm": {"index": str(out / "prepared/index.json"), "out_dir": str(out / "drivelm"), "stats": str(out / "d.json")},
+        "tracking": {"index": str(out / "prepared/index.json"), "drivelm_dir": str(out / "drivelm"),
+                     "annotation": str(out / "qa.json"), "out_dir": str(out / "tracking"), "metrics": str(out / "t.json")},
+        "training": {"index": str(out / "prepared/index.json"), "drivelm_dir": str(out / "drivelm"),
+                     "annotation": str(out / "qa.json"), "windows": str(out / "tracking/windows.json"),
+                     "feature_cache": str(out / "cache"), "runs_dir": str(out / "ray"), "metrics_dir": str(out / "m"),
+                     "base": {"out_dir": str(out / "base")}, "pretraining": {"out_dir": str(out / "pre")},
+                     "finetuning": {"out_dir": str(out / "ft"), "variants": ["image"]}},
+        "evaluation": {"questions_dir": str(out / "drivelm"), "models_dir": str(out / "ft"), "out_dir": str(out / "ev"),
+                       "metrics_dir": str(out / "em")},
+        "report": {"metrics_dir": str(out / "em"), "variants": ["image"], "markdown": str(out / "r.md"),
+                   "plot": str(out / "r.png"), "summary": str(out / "r.json")}})
+    params_path = root / "params.yaml"
+    params_path.write_text(yaml.safe_dump(raw))
+    from tracklmm.annotation.run import run_annotation
+    from tracklmm.data.prepare import run_prepare
+    from tracklmm.data.qa_sets import run_drivelm
+    from tracklmm.evaluation.run import run_evaluation
+    from tracklmm.report.table import write_report
+    from tracklmm.tracking.run import run_tracking
+    from tracklmm.training.stages import run_base, run_finetuning
+
+    runs = [("prepare", lambda p: run_prepare(p, progress=False)), ("annotation", lambda p: run_annotation(p, progress=False)),
+            ("drivelm", run_drivelm), ("tracking", lambda p: run_tracking(p, progress=False)), ("base", run_base),
+            ("finetuning", lambda p: run_finetuning(p, "image")), ("evaluation", lambda p: run_evaluation(p, "image")),
+            ("report", write_report)]
+    for stage, run in runs:
+        assert stage_main(stage, lambda params, args, run=run: run(params), argv=["--params", str(params_path)]) == 0, stage
+    return {"root": root, "out": out, "params": parse_params(raw), "params_path": params_path, "made": made}
+
+
+def test_the_rehearsal_params_are_the_real_preset_but_for_paths_and_sizes():
+    made = yaml.safe_load(REAL.read_text())
+    from tracklmm.rehearsal.standins import rehearsal_params
+
+    files = {key: Path(f"/standins/{key}") for key in ("dataroot", "drivelm_train", "drivelm_test", "detections",
+                                                        "llm_path", "adapter_checkpoint", "clip_checkpoint")}
+    changed = changed_keys(made, rehearsal_params(made, files, max_examples=None))
+    assert changed and [key for key in changed if key not in ALLOWED_CHANGES] == []
+
+
+def test_the_real_route_runs_on_the_standins(route):
+    out, params = route["out"], route["params"]
+    index = json.loads((out / "prepared" / "index.json").read_text())
+    assert index["source"] == "nuscenes" and index["version"] == "v1.0-trainval" and index["answers"] == {"train": True,
+                                                                                                       "test": False}
+    tracking = json.loads((out / "t.json").read_text())
+    assert tracking["eval_split"] == "val" and tracking["amota"] > 0.5  # the devkit's official val split
+    assert tracking["gt_only_splits"] == ["train", "val"] and tracking["gt_only_samples"] == 2 * 6
+    windows = json.loads((out / "tracking" / "windows.json").read_text())
+    assert sum(frame["tracker"] == "gt" for frame in windows["frames"].values()) == tracking["key_objects"]["frames_gt_only"] > 0
+    questions = json.loads((out / "drivelm" / "test_llama.json").read_text())
+    submission = json.loads((out / "ev" / "image" / "submission.json").read_text())
+    assert [r["id"] for r in submission["results"]] == [q["id"] for q in questions] and questions
+    metrics = json.loads((out / "em" / "image.json").read_text())
+    assert metrics["scored"] is False and "accuracy" not in metrics and metrics["counts"]["questions"] == len(questions)
+    report = (out / "r.md").read_text()
+    assert "Not scored (image): a questions-only file" in report
+    base = json.loads((out / "base" / "checkpoint" / "config.json").read_text())
+    assert set(base["sources"]) == {"llm", "adapter", "clip"} and base["phase"] == "converted"
+    assert params.prepare.nuscenes.drivelm_test.endswith("v1_1_val_nus_q_only.json")
+
+
+def test_the_converted_base_is_the_standins_and_the_registry_does_not_copy_them(route):
+    from tracklmm.model.checkpoint import load_model
+    from tracklmm.model.sources import clip_state, read_adapter
+    from tracklmm.rehearsal.run import check
+    from tracklmm.runs.registry import export_bundle
+
+    files = route["made"]["files"]
+    model = load_model(route["out"] / "base" / "checkpoint", with_clip=True)
+    from tracklmm.rehearsal.weights import expected_base_tensors
+
+    expected = expected_base_tensors(files["llm_path"], read_adapter(files["adapter_checkpoint"])[1],
+                                     clip_state(files["clip_checkpoint"]), model.cfg.llm)
+    assert all(torch.equal(p, expected[n]) for n, p in model.named_parameters()) and len(expected) == len(list(model.parameters()))
+    bundle = export_bundle(route["out"] / "ft" / "image" / "checkpoint", route["root"] / "bundle")
+    from safetensors import safe_open
+
+    names = {n for f in bundle.rglob("model.safetensors") for n in safe_open(str(f), "pt").keys()}
+    assert names and not any(n.startswith(("llm.model.embed_tokens", "llm.lm_head", "visual.")) for n in names)
+    assert check.__doc__  # the same checks `make rehearsal` runs
+
+
+def test_without_train_detections_the_stage_names_the_split_and_the_knob(route, tmp_path, capsys):
+    from tracklmm.tracking.run import run_tracking
+
+    raw = yaml.safe_load(route["params_path"].read_text())
+    raw["tracking"].update(gt_only_splits=[], out_dir=str(tmp_path / "t"), metrics=str(tmp_path / "t.json"))
+    path = tmp_path / "p.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    code = stage_main("tracking", lambda p, a: run_tracking(p, progress=False), argv=["--params", str(path)])
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert code == 2 and "samples of split 'train'" in line and "tracking.gt_only_splits" in line, line
+    assert "centerpoint_val.json" in line and not (tmp_path / "t").exists()
+
+
+def test_devkit_splits_follow_the_version():
+    from types import SimpleNamespace
+
+    from tracklmm.tracking.run import devkit_split
+
+    def index(version):
+        return SimpleNamespace(synthetic=False, version=version, splits={})
+
+    cfg = SimpleNamespace(devkit_eval_split=None, eval_split="val")
+    assert devkit_split(cfg, index("v1.0-trainval")) == "val" and devkit_split(cfg, index("v1.0-mini")) == "mini_val"
+    with pytest.raises(InputError, match=r"'val' belongs to v1.0-trainval, not v1.0-mini \(use 'mini_val'"):
+        devkit_split(SimpleNamespace(devkit_eval_split="val", eval_split="val"), index("v1.0-mini"))
+    with pytest.raises(InputError, match="no ground truth"):
+        devkit_split(cfg, index("v1.0-test"))
+
+
+def test_params_that_cannot_evaluate_are_refused_naming_both_keys():
+    from tracklmm.config import check_consistency
+
+    raw = yaml.safe_load(REAL.read_text())
+    check_consistency(parse_params(raw))  # the real preset: the test file, predictions only
+    for changes, words in (({"evaluation": {"split": "val"}}, "prepare.nuscenes.val_scenes is empty"),
+                           ({"prepare": {"nuscenes": {"drivelm_test": None}}}, "prepare.nuscenes.drivelm_test is null")):
+        with pytest.raises(InputError, match=words) as err:
+            check_consistency(parse_params(deep_update(raw, changes)))
+        assert err.value.field == "evaluation.split"
+
+
+def test_a_test_scene_in_the_train_file_and_answerless_questions(route, tmp_path, capsys):
+    from tracklmm.data.drivelm import load_drivelm
+    from tracklmm.data.prepare import run_prepare
+
+    files = route["made"]["files"]
+    test = json.loads(Path(files["drivelm_test"]).read_text())
+    for entry in test.values():  # the answers absent altogether, not empty: read as ""
+        for frame in entry["key_frames"].values():
+            for items in frame["QA"].values():
+                for qa in items:
+                    qa.pop("A")
+    absent = tmp_path / "q_only.json"
+    absent.write_text(json.dumps(test))
+    assert all(qa["A"] == "" for e in load_drivelm(absent, questions_only=True).values()
+               for f in e["key_frames"].values() for items in f["QA"].values() for qa in items)
+    with pytest.raises(InputError, match="a QA needs string 'Q' and 'A'"):
+        load_drivelm(absent)  # a train file must have its answers
+    train = json.loads(Path(files["drivelm_train"]).read_text())
+    shared = Path(files["drivelm_test"]).parent / "shared_test.json"  # beside the others: same image paths
+    shared.write_text(json.dumps({**test, **dict(list(train.items())[:1])}))
+    raw = yaml.safe_load(route["params_path"].read_text())
+    raw["prepare"].update(out_dir=str(tmp_path / "prepared"))
+    raw["prepare"]["nuscenes"].update(drivelm_test=str(shared), check_images=False)
+    path = tmp_path / "p.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    code = stage_main("prepare", lambda p, a: run_prepare(p, progress=False), argv=["--params", str(path)])
+    shared.unlink()
+    line = capsys.readouterr().err.strip()
+    assert code == 2 and "in both the train and the test file" in line and "drivelm_train and drivelm_test" in line
+
+
+def test_use_gpu_without_gpus_fails_at_once():
+    from tracklmm.training.launcher import check_gpus
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a GPU")
+    with pytest.raises(InputError, match="this machine has 0 GPU") as err:
+        check_gpus(use_gpu=True, num_workers=1, address=None)
+    assert err.value.field == "training.ray.use_gpu"
+    check_gpus(use_gpu=False, num_workers=2, address=None)
