@@ -2,11 +2,11 @@
 
     python bench/model_memory.py --preset paper --batch-size 4 --seq 256 --gpus 2 --gpu-gb 48
 
-Per GPU under data parallelism (every GPU holds the whole model), bf16 autocast training:
-frozen weights in bf16 (2 B / parameter); trainable weights fp32 + fp32 gradients + AdamW's two
-fp32 moments (16 B / parameter); activations of the LLM from Korthikanti et al. (2022), no
-recomputation: per layer s*b*h*(34 + 5*a*s/h) bytes, plus the answer-position logits; the CLIP
-tower runs without gradients (its activations are freed). An estimate, stated as one.
+Per GPU under data parallelism (every GPU holds the whole model), as the train loop holds it on
+a GPU: frozen weights in bf16, trainable ones in fp32 with fp32 gradients and AdamW's two fp32
+moments; activations from tracklmm.model.memory, which follows our forward op by op under bf16
+autocast (tests/test_memory.py checks it against saved-tensor hooks at reduced width). CLIP runs
+on cached features, so it is not in the training model. An estimate, stated as one.
 """
 
 from __future__ import annotations
@@ -24,8 +24,7 @@ env.configure()
 
 from tracklmm.model.config import load_preset  # noqa: E402
 from tracklmm.model.flops import build_on_meta  # noqa: E402
-
-GB = 1e9
+from tracklmm.model.memory import GB, Batch, training_memory  # noqa: E402
 
 
 def main() -> None:
@@ -33,27 +32,21 @@ def main() -> None:
     parser.add_argument("--preset", default="paper")
     parser.add_argument("--batch-size", type=int, default=4, help="per GPU (params/real-nuscenes.yaml)")
     parser.add_argument("--seq", type=int, default=256, help="max_length")
+    parser.add_argument("--answer-tokens", type=int, default=32, help="answer positions per example (the LM head)")
     parser.add_argument("--gpus", type=int, default=2)
     parser.add_argument("--gpu-gb", type=float, default=48.0, help="the paper's RTX A6000")
     args = parser.parse_args()
-    cfg = load_preset(args.preset).with_changes(variant="tracks")
-    model = build_on_meta(cfg)
-    total = sum(p.numel() for p in model.parameters())
-    llm = cfg.llm
-    s, b, h, a = args.seq + llm.adapter_len, args.batch_size, llm.hidden_size, llm.num_attention_heads
-    activations = llm.num_hidden_layers * s * b * h * (34 + 5 * a * s / h)
-    logits = b * args.seq * llm.vocab_size * 4  # upper bound: every position an answer token, fp32
     phases = {}
-    for phase in ("pretraining", "finetuning", "base", "all"):
-        names = set(model.phase_parameter_names(phase))
-        trainable = sum(p.numel() for n, p in model.named_parameters() if n in names and not n.startswith("visual."))
-        weights = 2 * (total - trainable) + 4 * trainable
-        optimizer = 12 * trainable  # fp32 gradient + two AdamW moments
-        per_gpu = weights + optimizer + activations + logits
-        phases[phase] = {"trainable_params": trainable, "weights_gb": round(weights / GB, 2),
-                         "grads_and_adamw_gb": round(optimizer / GB, 2), "activations_gb": round((activations + logits) / GB, 2),
-                         "per_gpu_gb": round(per_gpu / GB, 2), "fits": per_gpu <= args.gpu_gb * GB}
-    print(json.dumps({"preset": args.preset, "parameters": total, "batch_size_per_gpu": args.batch_size, "seq": args.seq,
+    for phase, variant in (("pretraining", "tracks"), ("finetuning", "tracks"), ("finetuning", "image"),
+                           ("finetuning", "video")):
+        model = build_on_meta(load_preset(args.preset).with_changes(variant=variant))
+        memory = training_memory(model, phase, Batch(args.batch_size, args.seq, args.answer_tokens), device="cuda")
+        phases[f"{phase} ({variant})"] = {
+            "trainable_params": memory["trainable_params"], "weights_gb": round(memory["weights"] / GB, 2),
+            "grads_and_adamw_gb": round(memory["grads_and_adamw"] / GB, 2),
+            "activations_gb": round(memory["activations"] / GB, 2), "per_gpu_gb": round(memory["total"] / GB, 2),
+            "fits": memory["total"] <= args.gpu_gb * GB}
+    print(json.dumps({"preset": args.preset, "batch_size_per_gpu": args.batch_size, "seq": args.seq,
                       "gpus": args.gpus, "gpu_gb": args.gpu_gb, "phases": phases}))
 
 

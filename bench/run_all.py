@@ -153,7 +153,7 @@ def markdown(result: dict) -> str:
               f"{_fmt(wall.get('video_over_image'), 3)} | context: at `tiny` the encoders weigh as much as the 4-layer LLM |",
               f"| the paper: wall on an RTX A6000 | {PAPER_S_PER_PROMPT['tracks'] / PAPER_S_PER_PROMPT['image']:.3f} | "
               f"{PAPER_S_PER_PROMPT['video'] / PAPER_S_PER_PROMPT['image']:.2f} | anchor |",
-              "", "GPU: `bench/paper_runtime_gpu.py` times the `paper` preset in bf16 (not run by `make bench`: no GPU here)."]
+              "", "GPU: `bench/gpu_check.sh` times the `paper` preset in bf16 on one GPU (not run by `make bench`: no GPU here)."]
     lines += ["", "## 3. Evaluator (judge none)", "", "| QAs | routing + graph s | Match s | language s | total s | goal |",
               "|---|---|---|---|---|---|"]
     for n, e in f["evaluator"].items():

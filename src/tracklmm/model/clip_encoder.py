@@ -52,6 +52,16 @@ def build_visual(cfg: ClipConfig) -> nn.Module:
     return visual.eval()
 
 
+def tokens_per_image(cfg: ClipConfig) -> int:
+    """The class token and every patch: what encode_tokens returns per view."""
+    import open_clip
+
+    if cfg.config_file:
+        open_clip.add_model_config(PRESET_DIR / cfg.config_file)
+    vision = open_clip.get_model_config(cfg.model_name)["vision_cfg"]
+    return (cfg.image_size // vision["patch_size"]) ** 2 + 1
+
+
 def quick_gelu(cfg: ClipConfig) -> bool:
     import open_clip
 

@@ -37,7 +37,14 @@ class Collator:
         return {key: torch.from_numpy(np.stack(values)) for key, values in parts.items()}
 
     def clip_tokens(self, examples: list[Example]) -> torch.Tensor:
-        return torch.stack([torch.stack([self.features[path] for path in e.images]) for e in examples])
+        """(B, images, tokens, width), filled image by image: with a lazy cache (a worker's), RAM
+        holds the batch and one image more, never the data set."""
+        first = self.features[examples[0].images[0]]
+        out = torch.empty(len(examples), len(examples[0].images), *first.shape, dtype=first.dtype)
+        for row, example in enumerate(examples):
+            for column, path in enumerate(example.images):
+                out[row, column] = first if row == column == 0 else self.features[path]
+        return out
 
     def __call__(self, examples: list[Example]) -> dict:
         ids, labels = zip(*(encode_for_training(self.tokenizer, e.question, e.answer, self.max_length) for e in examples))
