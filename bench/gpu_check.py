@@ -90,7 +90,7 @@ def generation(args, device, dtype) -> dict:
                 from tracklmm.model.clip_encoder import encode_tokens
 
                 out["clip_s_per_image"] = round(_timed(lambda: encode_tokens(model.visual, images), device, args.repeats) / 8, 5)
-        del model
+        model = None  # freed before the next variant is built
         if device.type == "cuda":
             torch.cuda.empty_cache()
     out["paper_s_per_prompt_a6000"] = {"image": 3.72, "video": 7.44, "tracks": 3.80}
@@ -126,7 +126,7 @@ def finetuning_step(args, device, dtype) -> dict:
            "estimate_gb": round(estimate["total"] / GB, 2)}
     if device.type == "cuda":
         out["peak_memory_gb"] = round(torch.cuda.max_memory_allocated() / GB, 2)
-    del model, optimizer
+    model = optimizer = None  # freed before the cache fill
     return out
 
 
