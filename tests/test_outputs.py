@@ -232,7 +232,8 @@ def test_real_mode_output_around_the_users_data_is_refused_before_any_work(tmp_p
     params = tmp_path / "p.yaml"
     params.write_text(yaml.safe_dump(deep_update(yaml.safe_load((REPO / "params.yaml").read_text()), {"prepare": {
         "source": "nuscenes", "out_dir": str(user),
-        "nuscenes": {"dataroot": str(user / "nuscenes"), "drivelm_train": str(user / "drivelm" / "train.json")}}})))
+        "nuscenes": {"dataroot": str(user / "nuscenes"), "drivelm_train": str(user / "drivelm" / "train.json"),
+                     "drivelm_test": str(user / "drivelm" / "test.json")}}})))
     before = digest(user)
     code = stage_main("prepare", lambda p, a: None, argv=["--params", str(params)])
     line = one_line(code, capsys.readouterr().err)

@@ -27,7 +27,7 @@ def route(tmp_path_factory):
     made = write_standins(root / "standins", REAL, train=2, test=1, samples=6, max_examples=24)
     out = root / "out"
     raw = deep_update(made["params"], {
-        "mlflow": {"enabled": True},
+        "mlflow": {"enabled": True, "experiment": "tracklmm-rehearsal"},  # apart from the other tests' runs
         "prepare": {"out_dir": str(out / "prepared")},
         "annotation": {"index": str(out / "prepared/index.json"), "out": str(out / "qa.json"), "stats": str(out / "a.json")},
         "drivelm": {"index": str(out / "prepared/index.json"), "out_dir": str(out / "drivelm"), "stats": str(out / "d.json")},
