@@ -97,7 +97,7 @@ tracking:                    # detections -> tracks -> AMOTA -> per-question key
 
 training:                    # base -> pretraining -> finetuning, each inside Ray Train (src/tracklmm/training/)
   model_preset: tiny            # src/tracklmm/model/presets/<name>.json
-  model_overrides: {}        # 'part.field': value on the preset, every model, e.g. {llm.adapter_len: 8}
+  model_overrides: {}        # 'part.field': value on the preset, every model, e.g. {trajectory.depth: 4}
   track_overrides: {}        # the same for the tracks model only, e.g. {query_former.fusion: tokens, share_encoders: true}
   index: data/prepared/index.json
   drivelm_dir: data/drivelm

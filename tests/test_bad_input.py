@@ -72,7 +72,7 @@ def _prepare_case(user_world: Path, tmp: Path) -> Case:
     real = {"version": "v1.0-synthetic", "dataroot": str(root / "nuscenes"), "drivelm_train": str(root / "drivelm" / "drivelm_nus.json"),
             "val_scenes": ["synth-0001"]}
     return Case(root, tmp, {"prepare": {"source": "nuscenes", "out_dir": str(out), "nuscenes": real},
-                            "evaluation": {"split": "val"}}, out)
+                            "evaluation": {"split": "val"}, "annotation": {"splits": ["train"]}}, out)
 
 
 def _lidar_sample_data(c: Case) -> str:
@@ -81,6 +81,11 @@ def _lidar_sample_data(c: Case) -> str:
     calibrated = {r["token"]: sensors[r["sensor_token"]] for r in json.loads(c.table("calibrated_sensor").read_text())}
     records = json.loads(c.table("sample_data").read_text())
     victim = next(r for r in records if r["is_key_frame"] and calibrated[r["calibrated_sensor_token"]] == "LIDAR_TOP")
+    for record in records:  # the chain closes over the gap: only the key frame's lidar is missing
+        if record["token"] == victim["prev"]:
+            record["next"] = victim["next"]
+        if record["token"] == victim["next"]:
+            record["prev"] = victim["prev"]
     c.table("sample_data").write_text(json.dumps([r for r in records if r is not victim]))
     return victim["sample_token"]
 

@@ -64,7 +64,8 @@ def test_stage_bad_params_one_line_nonzero_nothing_written(tmp_path):
 
 def test_stage_missing_dataroot(tmp_path):
     out = tmp_path / "prepared"
-    params = write_params(tmp_path / "real.yaml", {"prepare": {"source": "nuscenes", "out_dir": str(out),
+    params = write_params(tmp_path / "real.yaml", {"annotation": {"splits": ["train"]},
+                                                   "prepare": {"source": "nuscenes", "out_dir": str(out),
                                                               "nuscenes": {"dataroot": str(tmp_path / "nowhere"),
                                                                            "drivelm_test": str(tmp_path / "test.json")}}})
     result = _run_stage(params)

@@ -31,7 +31,7 @@ def _limit_file_size():
 def test_full_disk_is_one_line_and_leaves_nothing(tmp_path):
     out = tmp_path / "prepared"
     params = tmp_path / "params.yaml"
-    params.write_text(yaml.safe_dump(deep_update(default_params_dict(), {"prepare": {"out_dir": str(out), "synthetic": {
+    params.write_text(yaml.safe_dump(deep_update(default_params_dict(), {"annotation": {"splits": ["train"]}, "prepare": {"out_dir": str(out), "synthetic": {
         "scenes": {"train": 1, "val": 1, "test": 1, "base": 0}, "samples_per_scene": 6, "image_width": 320, "image_height": 180}}})))
     done = subprocess.run([sys.executable, str(REPO / "stages" / "prepare.py"), "--params", str(params)], capture_output=True,
                           text=True, cwd=tmp_path, timeout=300, preexec_fn=_limit_file_size)

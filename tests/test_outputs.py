@@ -230,7 +230,8 @@ def test_real_mode_output_around_the_users_data_is_refused_before_any_work(tmp_p
     (user / "nuscenes").mkdir()
     (user / "drivelm").mkdir()
     params = tmp_path / "p.yaml"
-    params.write_text(yaml.safe_dump(deep_update(yaml.safe_load((REPO / "params.yaml").read_text()), {"prepare": {
+    params.write_text(yaml.safe_dump(deep_update(yaml.safe_load((REPO / "params.yaml").read_text()), {
+        "annotation": {"splits": ["train"]}, "prepare": {
         "source": "nuscenes", "out_dir": str(user),
         "nuscenes": {"dataroot": str(user / "nuscenes"), "drivelm_train": str(user / "drivelm" / "train.json"),
                      "drivelm_test": str(user / "drivelm" / "test.json")}}})))
@@ -322,7 +323,8 @@ def test_kill_9_anywhere_in_the_swap_leaves_old_or_new_never_a_mix(micro_params,
 def _small_world_params(tmp_path: Path, out: Path, seed: int) -> Path:
     path = tmp_path / f"params-{seed}.yaml"
     path.write_text(yaml.safe_dump(deep_update(yaml.safe_load((REPO / "params.yaml").read_text()), {
-        "seed": seed, "prepare": {"out_dir": str(out), "synthetic": {**SMALL, "scenes": {"train": 3, "val": 1, "test": 1, "base": 0},
+        "seed": seed, "annotation": {"splits": ["train"]},
+        "prepare": {"out_dir": str(out), "synthetic": {**SMALL, "scenes": {"train": 3, "val": 1, "test": 1, "base": 0},
                                                                      "samples_per_scene": 20, "image_width": 1600,
                                                                      "image_height": 900}}})))
     return path

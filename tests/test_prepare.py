@@ -40,7 +40,8 @@ def _synthetic(out: Path, seed: int = 0, **world) -> dict:
 def _synthetic_in_subprocess(out: Path, seed: int, hash_seed: str) -> None:
     """A fresh interpreter per world, with its own PYTHONHASHSEED: set iteration order must not leak in."""
     params = write_params(out.parent / f"{out.name}.yaml", {
-        "seed": seed, "prepare": {"out_dir": str(out), "synthetic": deep_update(default_params_dict()["prepare"]["synthetic"], SMALL)}})
+        "seed": seed, "annotation": {"splits": ["train"]},  # the SMALL world has no base scenes
+        "prepare": {"out_dir": str(out), "synthetic": deep_update(default_params_dict()["prepare"]["synthetic"], SMALL)}})
     env = {**os.environ, "PYTHONHASHSEED": hash_seed}
     subprocess.run([sys.executable, str(REPO / "stages" / "prepare.py"), "--params", str(params)], env=env, check=True,
                    capture_output=True, timeout=300)

@@ -7,33 +7,35 @@ wrong types and impossible values are refused before any work starts.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from tracklmm.errors import InputError
+from tracklmm.model.config import flatten_overrides, load_preset
 
 
 Scalar = str | int | float | bool
+TRACKING_CLASS_NAMES = ("bicycle", "bus", "car", "motorcycle", "pedestrian", "trailer", "truck")
 
 
 class Section(BaseModel):
-    """Base of every params section: no unknown keys, no silent type coercion."""
+    """Base of every params section: no unknown keys, no silent type coercion, no NaN or infinity."""
 
-    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
 
 
 class SceneCounts(Section):
-    train: int = Field(..., ge=1)
-    val: int = Field(..., ge=1)
-    test: int = Field(..., ge=0)
-    base: int = Field(..., ge=0, description="scenes only the tiny base LMM is trained on (written after the others)")
+    train: int = Field(..., ge=1, le=1000)
+    val: int = Field(..., ge=1, le=1000)
+    test: int = Field(..., ge=0, le=1000)
+    base: int = Field(..., ge=0, le=1000, description="scenes only the tiny base LMM is trained on (written after the others)")
 
 
 class ObjectCount(Section):
-    min: int = Field(..., ge=1)
-    max: int = Field(..., ge=1)
+    min: int = Field(..., ge=1, le=500)
+    max: int = Field(..., ge=1, le=500)
 
     @model_validator(mode="after")
     def _ordered(self) -> "ObjectCount":
@@ -47,7 +49,7 @@ class SyntheticWorld(Section):
 
     version: str = Field(..., pattern=r"^v1\.0-[A-Za-z0-9_-]+$")
     scenes: SceneCounts
-    samples_per_scene: int = Field(..., ge=6, description="key frames per scene at 2 Hz (>= 6: a 5-frame window + one)")
+    samples_per_scene: int = Field(..., ge=6, le=400, description="key frames per scene at 2 Hz (>= 6: a 5-frame window + one)")
     sweeps_per_sample: int = Field(..., ge=0, le=9, description="LIDAR_TOP sweeps between two key frames")
     objects_per_scene: ObjectCount
     image_width: int = Field(..., ge=64, le=4096)
@@ -55,7 +57,7 @@ class SyntheticWorld(Section):
     jpeg_quality: int = Field(..., ge=30, le=100)
     write_images: bool
     write_lidar: bool
-    annotation_range_m: float = Field(..., gt=0)
+    annotation_range_m: float = Field(..., gt=0, le=500)
 
 
 class RealNuScenes(Section):
@@ -84,7 +86,7 @@ class ColourSettings(Section):
     enabled: bool = Field(..., description="false: no image is read, descriptions carry no colour (scale runs)")
     decode_scale: int = Field(..., ge=1, le=8, description="decode camera JPEGs at 1/scale (libjpeg DCT scaling)")
     shrink: float = Field(..., gt=0.0, le=1.0, description="shrink the box silhouette about its centre")
-    min_pixels: int = Field(..., ge=1)
+    min_pixels: int = Field(..., ge=1, le=10**6)
 
 
 class Annotation(Section):
@@ -95,17 +97,17 @@ class Annotation(Section):
     stats: str
     splits: list[Literal["train", "val", "test", "base"]] = Field(..., min_length=1)
     window: int = Field(..., ge=2, le=20)
-    min_track_frames: int = Field(..., ge=2)
+    min_track_frames: int = Field(..., ge=2, le=20)
     max_objects: int = Field(..., ge=0, le=50)
-    max_range_m: float = Field(..., gt=0)
+    max_range_m: float = Field(..., gt=0, le=500)
     min_visibility: int = Field(..., ge=1, le=4, description="nuScenes visibility token, 1 (0-40%) .. 4 (80-100%)")
-    accel_threshold: float = Field(..., gt=0)
-    moving_speed: float = Field(..., ge=0)
+    accel_threshold: float = Field(..., gt=0, le=50)
+    moving_speed: float = Field(..., ge=0, le=50)
     straight_deg: float = Field(..., gt=0, lt=90)
     prediction: Literal["constant_acceleration", "constant_velocity"]
-    horizon_s: float = Field(..., gt=0)
+    horizon_s: float = Field(..., gt=0, le=10)
     colour: ColourSettings
-    workers: int = Field(..., ge=1)
+    workers: int = Field(..., ge=1, le=256)
 
     @model_validator(mode="after")
     def _frames(self) -> "Annotation":
@@ -123,30 +125,39 @@ class DriveLMSets(Section):
     mode: Literal["fixed", "reference"]
     train_set: Literal["all", "test_format"] = Field(
         ..., description="fine-tuning QAs: every QA of the train scenes, or their test-format extraction (tags, MCQs)")
-    train_mcq_copies: int = Field(ge=0)  # multiple-choice copies of each train moving-status / behaviour QA
+    train_mcq_copies: int = Field(..., ge=0, le=50)  # multiple-choice copies of each train moving-status / behaviour QA
 
 
 class SimulatedDetector(Section):
     """Error model of the simulated detector (tracking/detections.py)."""
 
-    detect_prob: list[float] = Field(..., min_length=4, max_length=4, description="by visibility token 1..4")
+    detect_prob: list[Annotated[float, Field(ge=0, le=1)]] = Field(..., min_length=4, max_length=4,
+                                                                 description="by visibility token 1..4")
     no_points_factor: float = Field(..., ge=0, le=1)
-    position_sigma: float = Field(..., ge=0)
-    position_sigma_per_m: float = Field(..., ge=0)
-    size_sigma: float = Field(..., ge=0)
-    yaw_sigma: float = Field(..., ge=0)
-    velocity_sigma: float = Field(..., ge=0)
-    velocity_sigma_per_m: float = Field(..., ge=0)
+    position_sigma: float = Field(..., ge=0, le=10)  # m
+    position_sigma_per_m: float = Field(..., ge=0, le=1)
+    size_sigma: float = Field(..., ge=0, le=2)  # relative
+    yaw_sigma: float = Field(..., ge=0, le=3.15)  # rad
+    velocity_sigma: float = Field(..., ge=0, le=10)  # m/s
+    velocity_sigma_per_m: float = Field(..., ge=0, le=1)
     class_confusion: float = Field(..., ge=0, le=1)
-    false_positives_per_sample: float = Field(..., ge=0)
-    score_noise: float = Field(..., ge=0)
+    false_positives_per_sample: float = Field(..., ge=0, le=100)
+    score_noise: float = Field(..., ge=0, le=1)
 
 
 class TrackerSettings(Section):
     matching: Literal["greedy", "hungarian"]
     motion: Literal["centerpoint", "kalman"]
-    max_age: int = Field(..., ge=0)
-    gates: dict[Literal["bicycle", "bus", "car", "motorcycle", "pedestrian", "trailer", "truck"], float]
+    max_age: int = Field(..., ge=0, le=100)
+    gates: dict[Literal["bicycle", "bus", "car", "motorcycle", "pedestrian", "trailer", "truck"],
+                Annotated[float, Field(gt=0, le=50)]] = Field(..., description="m, one per tracking class")
+
+    @model_validator(mode="after")
+    def _every_class(self) -> "TrackerSettings":
+        missing = sorted(set(TRACKING_CLASS_NAMES) - set(self.gates))
+        if missing:
+            raise ValueError(f"needs a gate for every tracking class; missing {missing}")
+        return self
 
 
 class KeyObjects(Section):
@@ -154,7 +165,7 @@ class KeyObjects(Section):
     max_objects: int = Field(..., ge=1, le=50)
     min_score: float = Field(..., ge=0, le=1)
     nms_iou: float = Field(..., gt=0, le=1)
-    max_range_m: float = Field(..., gt=0)
+    max_range_m: float = Field(..., gt=0, le=500)
 
 
 class Tracking(Section):
@@ -176,10 +187,10 @@ class Tracking(Section):
 
 
 class RaySettings(Section):
-    num_workers: int = Field(..., ge=1)
+    num_workers: int = Field(..., ge=1, le=4096)
     use_gpu: bool
-    cpus_per_worker: float = Field(..., gt=0)
-    max_failures: int = Field(..., ge=-1)
+    cpus_per_worker: float = Field(..., gt=0, le=1024)
+    max_failures: int = Field(..., ge=-1, le=1000)
     address: str | None = Field(..., description="null: a local Ray on this machine; 'auto' or ray://...: a cluster")
 
 
@@ -188,15 +199,21 @@ class TrainPhase(Section):
 
     out_dir: str
     phase: Literal["pretraining", "pretraining_objects", "finetuning", "base", "all", "finetuning_qformer"]
-    epochs: int = Field(..., ge=1)
-    warmup_epochs: float = Field(..., ge=0)
-    base_lr: float = Field(..., gt=0)
-    weight_decay: float = Field(..., ge=0)
-    batch_size: int = Field(..., ge=1)
-    grad_accum: int = Field(..., ge=1)
-    max_length: int = Field(..., ge=16)
+    epochs: int = Field(..., ge=1, le=10_000)
+    warmup_epochs: float = Field(..., ge=0, le=10_000)
+    base_lr: float = Field(..., gt=0, le=10)
+    weight_decay: float = Field(..., ge=0, le=10)
+    batch_size: int = Field(..., ge=1, le=65_536)
+    grad_accum: int = Field(..., ge=1, le=4096)
+    max_length: int = Field(..., ge=16, le=131_072)
     mix_p: float = Field(..., ge=0, le=1, description="probability of tracker (not GT) tracks per sample")
-    checkpoint_every: int = Field(..., ge=1, description="optimiser steps between Ray Train checkpoints")
+    checkpoint_every: int = Field(..., ge=1, le=10**8, description="optimiser steps between Ray Train checkpoints")
+
+    @model_validator(mode="after")
+    def _warmup_inside(self) -> "TrainPhase":
+        if self.warmup_epochs > self.epochs:
+            raise ValueError(f"warmup_epochs ({self.warmup_epochs}) must not exceed epochs ({self.epochs})")
+        return self
 
 
 class BaseStage(TrainPhase):
@@ -206,7 +223,7 @@ class BaseStage(TrainPhase):
     inputs: Literal["image", "tracks"] = Field(
         ..., description="what the tiny base learns to read through its visual queries; 'tracks' trains a "
                          "throwaway trajectory encoder that the base checkpoint leaves out")
-    vocab_size: int = Field(..., ge=300)
+    vocab_size: int = Field(..., ge=300, le=1_000_000)
     llm_path: str | None = Field(..., description="convert: a Hugging Face Llama directory (config.json, *.safetensors)")
     adapter_checkpoint: str | None = Field(..., description="convert: the LLaMA-Adapter-V2 checkpoint (BIAS-7B.pth)")
     tokenizer_path: str | None = Field(..., description="convert: the tokenizer directory; null: llm_path's")
@@ -240,7 +257,7 @@ class Training(Section):
     feature_cache: str
     runs_dir: str
     metrics_dir: str = Field(..., description="per-run metrics JSON and loss CSV (dvc metrics / plots)")
-    max_examples: int | None = Field(..., ge=1, description="use only the first N examples (smoke runs, tests)")
+    max_examples: int | None = Field(..., ge=1, le=10**9, description="use only the first N examples (smoke runs, tests)")
     ray: RaySettings
     base: BaseStage
     pretraining: TrainPhase
@@ -272,8 +289,8 @@ class Evaluation(Section):
     judge_cache: str
     mode: Literal["reference", "fixed"]
     preset: Literal["nuscenes", "carla"]
-    batch_size: int = Field(..., ge=1)
-    max_new_tokens: int = Field(..., ge=1)
+    batch_size: int = Field(..., ge=1, le=4096)
+    max_new_tokens: int = Field(..., ge=1, le=4096)
     track_source: Literal["tracker", "gt"]
     submission: Submission
 
@@ -293,7 +310,7 @@ class MLflowSettings(Section):
 
 
 class Params(Section):
-    seed: int = Field(..., ge=0)
+    seed: int = Field(..., ge=0, le=2**32 - 1, description="numpy and torch both take [0, 2^32)")
     mlflow: MLflowSettings
     prepare: Prepare
     annotation: Annotation
@@ -324,20 +341,79 @@ def parse_params(raw: object, *, source: str = "params") -> Params:
         raise InputError(message + more, file=source, field=_key_path(first["loc"])) from None
 
 
+def _empty_splits(params: Params) -> dict[str, str]:
+    """The splits these params leave without scenes, each with the knob that empties it."""
+    prep = params.prepare
+    if prep.source == "synthetic":
+        counts = prep.synthetic.scenes
+        return {split: f"prepare.synthetic.scenes.{split} is 0" for split in ("test", "base") if getattr(counts, split) == 0}
+    empty = {"base": "real data has no base split (it is the embedded world's)"}
+    if not prep.nuscenes.val_scenes:
+        empty["val"] = "prepare.nuscenes.val_scenes is empty"
+    if not prep.nuscenes.drivelm_test:
+        empty["test"] = "prepare.nuscenes.drivelm_test is null"
+    return empty
+
+
 def check_consistency(params: Params, *, source: str = "params") -> None:
     """Knobs that contradict each other, refused together: the message names both keys."""
     def refuse(field: str, message: str) -> None:
         raise InputError(message, file=source, field=field)
 
-    prep, split = params.prepare, params.evaluation.split
-    if prep.source == "nuscenes":
-        if split == "val" and not prep.nuscenes.val_scenes:
-            refuse("evaluation.split", "'val' needs held-out scenes, but prepare.nuscenes.val_scenes is empty")
-        if split == "test" and not prep.nuscenes.drivelm_test:
-            refuse("evaluation.split", "'test' needs a test file, but prepare.nuscenes.drivelm_test is null")
-    else:
-        if split == "test" and prep.synthetic.scenes.test == 0:
-            refuse("evaluation.split", "'test' needs test scenes, but prepare.synthetic.scenes.test is 0")
+    empty = _empty_splits(params)
+    if params.evaluation.split in empty:
+        refuse("evaluation.split", f"{params.evaluation.split!r} has no scenes: {empty[params.evaluation.split]}")
+    for split in params.annotation.splits:
+        if split in empty:
+            refuse("annotation.splits", f"names {split!r}, which has no scenes: {empty[split]}")
+    if params.prepare.source == "synthetic" and params.tracking.eval_split in empty:
+        refuse("tracking.eval_split", f"{params.tracking.eval_split!r} has no scenes: {empty[params.tracking.eval_split]}")
+    extra = [v for v in params.report.variants if v not in params.training.finetuning.variants]
+    if extra:
+        refuse("report.variants", f"{extra} are not fine-tuned: training.finetuning.variants is "
+                                  f"{params.training.finetuning.variants}")
+    _check_model_against_data(params, refuse)
+
+
+def _check_model_against_data(params: Params, refuse) -> None:
+    """The model preset with its overrides is a valid model, and its track windows and prompt
+    lengths fit what the data stages produce."""
+    training = params.training
+    cfg = load_preset(training.model_preset)  # a bad preset names its own file
+    for key in ("model_overrides", "track_overrides"):
+        try:
+            cfg = cfg.with_changes(**flatten_overrides(getattr(training, key)))
+        except InputError as err:
+            refuse(f"training.{key}" + (f".{err.field}" if err.field else ""), err.message)
+    keys = params.tracking.key_objects
+    for name, model_value, data_value, data_key in (
+            ("window", cfg.window, keys.window, "tracking.key_objects.window"),
+            ("window", cfg.window, params.annotation.window, "annotation.window"),
+            ("max_objects", cfg.max_objects, keys.max_objects, "tracking.key_objects.max_objects")):
+        if model_value != data_value:
+            refuse(data_key, f"{data_value}, but the model ({training.model_preset}) takes {name} {model_value}: "
+                             "the track windows would not fit it")
+    longest = max(training.base.max_length, training.pretraining.max_length, training.finetuning.max_length)
+    if longest + params.evaluation.max_new_tokens > cfg.llm.max_position_embeddings:
+        refuse("evaluation.max_new_tokens", f"max_length {longest} + {params.evaluation.max_new_tokens} new tokens "
+                                            f"exceed the LLM's max_position_embeddings {cfg.llm.max_position_embeddings}")
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """YAML that refuses a key given twice in one mapping (PyYAML keeps the last silently)."""
+
+
+def _unique_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
+    seen = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if key in seen:
+            raise yaml.constructor.ConstructorError(None, None, f"duplicate key {key!r}", key_node.start_mark)
+        seen.add(key)
+    return loader.construct_mapping(node, deep=deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_mapping)
 
 
 def load_params(path: str | Path = "params.yaml") -> Params:
@@ -345,11 +421,14 @@ def load_params(path: str | Path = "params.yaml") -> Params:
     if not path.is_file():
         raise InputError("params file not found", file=path)
     try:
-        raw = yaml.safe_load(path.read_text(encoding="utf-8"))
+        raw = yaml.load(path.read_text(encoding="utf-8"), Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader)
+    except UnicodeDecodeError as err:
+        raise InputError(f"not UTF-8 text (byte {err.start})", file=path) from None
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f" (line {mark.line + 1})" if mark is not None else ""
-        raise InputError(f"not valid YAML{where}", file=path) from None
+        problem = getattr(err, "problem", None)
+        raise InputError(f"not valid YAML{where}" + (f": {problem}" if problem else ""), file=path) from None
     params = parse_params(raw or {}, source=str(path))
     check_consistency(params, source=str(path))
     return params

@@ -54,8 +54,24 @@ def read_json(path: str | Path, *, what: str = "JSON file") -> Any:
         raise InputError(f"{what} not found", file=path)
     try:
         with open(path, encoding="utf-8") as handle:
-            return json.load(handle)
+            return json.load(handle, object_pairs_hook=_unique_keys)
     except json.JSONDecodeError as err:
         raise InputError(f"not valid JSON (line {err.lineno}, column {err.colno}: {err.msg})", file=path) from None
     except UnicodeDecodeError:
         raise InputError("not UTF-8 text", file=path) from None
+    except _DuplicateKey as err:
+        raise InputError("the same key twice in one object (JSON readers would keep only the last)", file=path,
+                         field=str(err)) from None
+
+
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict:
+    out: dict = {}
+    for key, value in pairs:
+        if key in out:
+            raise _DuplicateKey(key)
+        out[key] = value
+    return out

@@ -23,6 +23,7 @@ class DataIndex:
     truth: Path | None
     dropped: dict  # QAs / key-object entries a c-tag outside its image put out, per DriveLM file role
     answers: dict  # per DriveLM file role: whether it has answers (the challenge test file has none)
+    tables_checked: list | None  # the tables' fingerprint when prepare checked them
 
     def scene_tokens(self, split: str) -> list[str]:
         if split not in self.splits:
@@ -42,7 +43,7 @@ class DataIndex:
     def open_nuscenes(self):
         from tracklmm.data.nuscenes_db import open_nuscenes
 
-        return open_nuscenes(self.dataroot, self.version)
+        return open_nuscenes(self.dataroot, self.version, checked=self.tables_checked)
 
 
 def load_index(path: str | Path) -> DataIndex:
@@ -58,6 +59,7 @@ def load_index(path: str | Path) -> DataIndex:
                          dataroot=resolve(raw["dataroot"]), drivelm_train=resolve(raw["drivelm"]["train"]),
                          drivelm_test=resolve(raw["drivelm"]["test"]), image_base=resolve(raw["image_base"]),
                          splits=raw["splits"], truth=resolve(raw.get("truth")),
-                         dropped=raw.get("dropped", {}).get("items", {}), answers=raw.get("answers", {}))
+                         dropped=raw.get("dropped", {}).get("items", {}), answers=raw.get("answers", {}),
+                         tables_checked=raw.get("tables_checked"))
     except (KeyError, TypeError) as err:
         raise InputError(f"index is missing {err}", file=path) from None

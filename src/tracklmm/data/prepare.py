@@ -13,7 +13,7 @@ from tracklmm.config import Params
 from tracklmm.data.ctag import parse_ctags
 from tracklmm.data.drivelm import QA_CATEGORIES, has_answers, load_drivelm, resolve_image_path
 from tracklmm.data.geometry import CAMERAS
-from tracklmm.data.nuscenes_db import open_nuscenes
+from tracklmm.data.nuscenes_db import open_nuscenes, tables_fingerprint
 from tracklmm.errors import InputError
 from tracklmm.io import write_json
 from tracklmm.layout import open_outputs
@@ -94,6 +94,7 @@ def build_index(*, source: str, out_dir: Path, dataroot: Path, version: str, dri
                    "sample_annotations": len(nusc.sample_annotation),
                    "drivelm_frames": {role: sum(len(s["key_frames"]) for s in d.values()) for role, d in drivelm.items()}},
         "answers": {role: has_answers(data) for role, data in drivelm.items()},
+        "tables_checked": tables_fingerprint(dataroot, version),
         # QAs (and key-object entries) a c-tag outside its image put out, under ctags_outside_image: drop_qa
         "dropped": {"ctags_outside_image": ctags_outside_image,
                     "items": {role: items for role, items in dropped.items() if items},

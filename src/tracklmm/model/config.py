@@ -100,31 +100,111 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, raw: dict, *, source: str = "model config") -> "ModelConfig":
+        if not isinstance(raw, dict):
+            raise InputError("a model config is a JSON object", file=source)
         parts = {"clip": ClipConfig, "trajectory": TrajectoryEncoderConfig, "query_former": QueryFormerConfig,
                  "llm": LLMConfig}
+        known = {f.name for f in dataclasses.fields(cls)}
+        for key, value in raw.items():
+            if key not in known:
+                raise InputError("unknown key", file=source, field=key)
+            if key in parts:
+                if not isinstance(value, dict):
+                    raise InputError("must be an object", file=source, field=key)
+                fields = {f.name for f in dataclasses.fields(parts[key])}
+                for name in value:
+                    if name not in fields:
+                        raise InputError("unknown key", file=source, field=f"{key}.{name}")
         try:
             values = {key: parts[key](**value) if key in parts else value for key, value in raw.items()}
             config = cls(**values)
         except TypeError as err:
             raise InputError(f"bad model config ({err})", file=source) from None
-        if config.variant not in VARIANTS:
-            raise InputError(f"variant must be one of {VARIANTS}", file=source, field="variant")
-        if config.query_former.fusion not in ("add", "tokens"):
-            raise InputError("fusion must be 'add' or 'tokens'", file=source, field="query_former.fusion")
-        if config.llm.adapter_layers > config.llm.num_hidden_layers:
-            raise InputError("adapter_layers exceeds the LLM's layers", file=source, field="llm.adapter_layers")
+        _validate(config, source)
         return config
 
     def with_changes(self, **changes) -> "ModelConfig":
-        """A copy with top-level fields or 'part.field' keys replaced."""
+        """A copy with top-level fields or 'part.field' keys replaced (unknown keys refused)."""
         raw = self.to_dict()
         for key, value in changes.items():
             part, _, name = key.partition(".")
+            if part not in raw or (name and not isinstance(raw[part], dict)):
+                raise InputError("unknown key", field=key)
             if name:
+                if name not in raw[part]:
+                    raise InputError("unknown key", field=key)
                 raw[part][name] = value
             else:
                 raw[part] = value
         return ModelConfig.from_dict(raw)
+
+
+# (part, field): (kind, low, high): sizes are whole numbers >= low; rates and scales real, finite.
+_RANGES = {
+    ("", "views"): (int, 1, 64), ("", "video_frames"): (int, 1, 64), ("", "window"): (int, 1, 64),
+    ("", "max_objects"): (int, 1, 64), ("", "position_scale"): (float, 1e-6, 1e6), ("", "velocity_scale"): (float, 1e-6, 1e6),
+    ("clip", "image_size"): (int, 16, 4096), ("clip", "token_dim"): (int, 1, 65536),
+    ("trajectory", "dim"): (int, 1, 65536), ("trajectory", "depth"): (int, 1, 256), ("trajectory", "heads"): (int, 1, 1024),
+    ("trajectory", "mlp_ratio"): (float, 1e-3, 64), ("trajectory", "drop_path"): (float, 0, 0.999),
+    ("trajectory", "head_dropout"): (float, 0, 0.999), ("trajectory", "out_dim"): (int, 1, 65536),
+    ("query_former", "dim"): (int, 1, 65536), ("query_former", "depth"): (int, 1, 256),
+    ("query_former", "heads"): (int, 1, 1024), ("query_former", "mlp_ratio"): (float, 1e-3, 64),
+    ("query_former", "n_query"): (int, 1, 4096), ("query_former", "w_traj"): (float, -1e6, 1e6),
+    ("query_former", "w_ego"): (float, -1e6, 1e6), ("query_former", "w_clip"): (float, -1e6, 1e6),
+    ("llm", "vocab_size"): (int, 4, 10**7), ("llm", "hidden_size"): (int, 2, 10**6),
+    ("llm", "intermediate_size"): (int, 1, 10**7), ("llm", "num_hidden_layers"): (int, 1, 1024),
+    ("llm", "num_attention_heads"): (int, 1, 4096), ("llm", "num_key_value_heads"): (int, 1, 4096),
+    ("llm", "max_position_embeddings"): (int, 16, 10**7), ("llm", "rms_norm_eps"): (float, 1e-12, 1),
+    ("llm", "rope_theta"): (float, 1, 1e9), ("llm", "adapter_layers"): (int, 0, 1024), ("llm", "adapter_len"): (int, 1, 4096),
+    ("llm", "gate_init"): (float, -1e3, 1e3),
+}
+
+
+def _validate(config: "ModelConfig", source: str) -> None:
+    """Every size a positive whole number, every rate and scale a finite number in range, and the
+    parts consistent: the model is buildable, or one error naming the field."""
+    import math
+
+    def refuse(field: str, message: str) -> None:
+        raise InputError(message, file=source, field=field)
+
+    for (part, name), (kind, low, high) in _RANGES.items():
+        value = getattr(getattr(config, part) if part else config, name)
+        field = f"{part}.{name}" if part else name
+        numeric = isinstance(value, int) if kind is int else isinstance(value, (int, float))
+        if isinstance(value, bool) or not numeric or (kind is float and not math.isfinite(value)):
+            refuse(field, f"must be {'a whole number' if kind is int else 'a finite number'} (got {value!r})")
+        if not low <= value <= high:
+            refuse(field, f"{value!r} is outside [{low}, {high}]")
+    if config.variant not in VARIANTS:
+        refuse("variant", f"must be one of {VARIANTS}")
+    if config.query_former.fusion not in ("add", "tokens"):
+        refuse("query_former.fusion", "must be 'add' or 'tokens'")
+    llm, qf, traj = config.llm, config.query_former, config.trajectory
+    if llm.adapter_layers > llm.num_hidden_layers:
+        refuse("llm.adapter_layers", "exceeds the LLM's layers")
+    if llm.hidden_size % llm.num_attention_heads or (llm.hidden_size // llm.num_attention_heads) % 2:
+        refuse("llm.num_attention_heads", "must divide llm.hidden_size into heads of even width (rotary pairs)")
+    if llm.num_attention_heads % llm.num_key_value_heads:
+        refuse("llm.num_key_value_heads", "must divide llm.num_attention_heads")
+    if llm.adapter_len != qf.n_query:
+        refuse("llm.adapter_len", f"{llm.adapter_len} prompt tokens per layer, but query_former.n_query is {qf.n_query}: "
+                                  "the visual queries are added to the prompts one for one")
+    for part, cfg in (("query_former", qf), ("trajectory", traj)):
+        if cfg.dim % cfg.heads:
+            refuse(f"{part}.heads", f"must divide {part}.dim ({cfg.dim})")
+
+
+def flatten_overrides(overrides: dict) -> dict:
+    """{part: {field: v}} and {"part.field": v} alike -> {"part.field": v} (`dvc exp run -S
+    +training.track_overrides.query_former.fusion=tokens` writes the nested form)."""
+    out = {}
+    for key, value in overrides.items():
+        if isinstance(value, dict):
+            out.update({f"{key}.{field}": item for field, item in value.items()})
+        else:
+            out[key] = value
+    return out
 
 
 def load_preset(name: str) -> ModelConfig:

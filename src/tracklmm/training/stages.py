@@ -27,7 +27,7 @@ from tracklmm.layout import open_outputs, stage_outputs
 from tracklmm.outputs import StageOutputs
 from tracklmm.runs.mlflow_runs import use_experiment
 from tracklmm.model.checkpoint import EVERYTHING, TRACK_PARTS, checkpoint_config, save_checkpoint
-from tracklmm.model.config import ModelConfig, load_preset
+from tracklmm.model.config import ModelConfig, flatten_overrides, load_preset
 from tracklmm.model.lmm import TrackLMM
 from tracklmm.model.tokenizer import train_bpe
 from tracklmm.training import examples as ex
@@ -37,25 +37,13 @@ BASE_TOKENIZER = "tokenizer"
 CHECKPOINT = "checkpoint"
 
 
-def _dotted(overrides: dict) -> dict:
-    """{part: {field: v}} and {"part.field": v} alike -> {"part.field": v} (`dvc exp run -S
-    +training.track_overrides.query_former.fusion=tokens` writes the nested form)."""
-    out = {}
-    for key, value in overrides.items():
-        if isinstance(value, dict):
-            out.update({f"{key}.{field}": item for field, item in value.items()})
-        else:
-            out[key] = value
-    return out
-
-
 def model_config(params: Params, variant: str, base: ModelConfig | None = None) -> ModelConfig:
     """The preset with the params' overrides; after the base stage, aligned with the base."""
     cfg = load_preset(params.training.model_preset)
-    overrides = _dotted(params.training.model_overrides)
+    overrides = flatten_overrides(params.training.model_overrides)
     explicit = {f"training.model_overrides.{key}": key for key in overrides}
     if variant == "tracks":
-        tracks = _dotted(params.training.track_overrides)
+        tracks = flatten_overrides(params.training.track_overrides)
         overrides.update(tracks)
         explicit.update({f"training.track_overrides.{key}": key for key in tracks})
     cfg = cfg.with_changes(variant=variant, **overrides)
