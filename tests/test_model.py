@@ -231,6 +231,14 @@ def test_bad_checkpoints_are_refused(tmp_path):
     extra = variant("extra", lambda t: t.__setitem__("llm.not_a_param", torch.zeros(1)))
     with pytest.raises(InputError, match="unexpected: llm.not_a_param"):
         load_model(extra)
+    loop = variant("loop", lambda t: None)
+    meta = json.loads((loop / "config.json").read_text())
+    (loop / "config.json").write_text(json.dumps({**meta, "parents": ["."]}))  # its own parent
+    with pytest.raises(InputError, match="parents loop back"):
+        load_model(loop)
+    (loop / "config.json").write_text(json.dumps({"phase": "all"}))
+    with pytest.raises(InputError, match="needs a 'model' object"):
+        load_model(loop)
     pickled = tmp_path / "pickled"
     pickled.mkdir()
     (pickled / "config.json").write_text((good / "config.json").read_text())

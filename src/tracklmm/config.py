@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from tracklmm.errors import InputError
 from tracklmm.model.config import flatten_overrides, load_preset
@@ -63,7 +63,7 @@ class SyntheticWorld(Section):
 class RealNuScenes(Section):
     """Real mode: the user's nuScenes dataroot and DriveLM-nuScenes files."""
 
-    version: str
+    version: str = Field(..., pattern=r"^v1\.0-[A-Za-z0-9_-]+$", description="v1.0-trainval, v1.0-mini, ...")
     dataroot: str
     drivelm_train: str
     drivelm_test: str | None
@@ -152,12 +152,13 @@ class TrackerSettings(Section):
     gates: dict[Literal["bicycle", "bus", "car", "motorcycle", "pedestrian", "trailer", "truck"],
                 Annotated[float, Field(gt=0, le=50)]] = Field(..., description="m, one per tracking class")
 
-    @model_validator(mode="after")
-    def _every_class(self) -> "TrackerSettings":
-        missing = sorted(set(TRACKING_CLASS_NAMES) - set(self.gates))
+    @field_validator("gates")
+    @classmethod
+    def _every_class(cls, gates: dict) -> dict:
+        missing = sorted(set(TRACKING_CLASS_NAMES) - set(gates))
         if missing:
             raise ValueError(f"needs a gate for every tracking class; missing {missing}")
-        return self
+        return gates
 
 
 class KeyObjects(Section):
@@ -334,7 +335,7 @@ def parse_params(raw: object, *, source: str = "params") -> Params:
     except ValidationError as err:
         problems = err.errors()
         first = problems[0]
-        message = first["msg"].replace("Extra inputs are not permitted", "unknown key")
+        message = first["msg"].replace("Extra inputs are not permitted", "unknown key").removeprefix("Value error, ")
         if first["type"] == "model_type" or first["type"].endswith("_type"):
             message += f" (got {type(first.get('input')).__name__})"
         more = f" (and {len(problems) - 1} more problem(s))" if len(problems) > 1 else ""
@@ -355,10 +356,25 @@ def _empty_splits(params: Params) -> dict[str, str]:
     return empty
 
 
+def _strings(tree, prefix: str = ""):
+    if isinstance(tree, dict):
+        for key, value in tree.items():
+            yield from _strings(value, f"{prefix}.{key}" if prefix else str(key))
+    elif isinstance(tree, list):
+        for n, value in enumerate(tree):
+            yield from _strings(value, f"{prefix}.{n}")
+    elif isinstance(tree, str):
+        yield prefix, tree
+
+
 def check_consistency(params: Params, *, source: str = "params") -> None:
     """Knobs that contradict each other, refused together: the message names both keys."""
     def refuse(field: str, message: str) -> None:
         raise InputError(message, file=source, field=field)
+
+    for key, value in _strings(params.model_dump()):
+        if "\x00" in value:
+            refuse(key, "contains a NUL byte")
 
     empty = _empty_splits(params)
     if params.evaluation.split in empty:

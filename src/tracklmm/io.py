@@ -59,6 +59,8 @@ def read_json(path: str | Path, *, what: str = "JSON file") -> Any:
         raise InputError(f"not valid JSON (line {err.lineno}, column {err.colno}: {err.msg})", file=path) from None
     except UnicodeDecodeError:
         raise InputError("not UTF-8 text", file=path) from None
+    except RecursionError:
+        raise InputError("nested too deeply to be a data file", file=path) from None
     except _DuplicateKey as err:
         raise InputError("the same key twice in one object (JSON readers would keep only the last)", file=path,
                          field=str(err)) from None

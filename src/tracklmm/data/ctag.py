@@ -8,9 +8,10 @@ from dataclasses import dataclass
 from tracklmm.data.geometry import CAMERAS
 from tracklmm.errors import InputError
 
-# Loose on purpose: anything shaped like a tag is captured, then validated, so a typo in a camera
-# name is reported instead of silently skipped.
 TAG_PATTERN = re.compile(r"<c(\d+),([A-Za-z_]+),(-?\d+(?:\.\d+)?),(-?\d+(?:\.\d+)?)>")
+# Anything that looks like a tag, "<c" ... "," ... ">": it must parse exactly, or it is an error
+# (a typo in a tag never silently drops the object it names).
+CANDIDATE = re.compile(r"<c[^<>]{0,120}?,[^<>]{0,120}?>")
 
 
 @dataclass(frozen=True)
@@ -33,7 +34,11 @@ def parse_ctags(text: str, *, file: str | None = None, field: str | None = None,
     """All c-tags in text, in order. Unknown cameras and (if image_size is given) coordinates
     outside the image are errors naming the file and field."""
     tags = []
-    for match in TAG_PATTERN.finditer(text):
+    for candidate in CANDIDATE.finditer(text):
+        match = TAG_PATTERN.fullmatch(candidate.group(0))
+        if match is None:
+            raise InputError(f"{candidate.group(0)!r} looks like a c-tag but does not parse (expected <cN,CAM_NAME,u,v>)",
+                             file=file, field=field)
         object_id, camera, u, v = int(match.group(1)), match.group(2), float(match.group(3)), float(match.group(4))
         if camera not in CAMERAS:
             raise InputError(f"c-tag {match.group(0)} names unknown camera {camera!r}", file=file, field=field)

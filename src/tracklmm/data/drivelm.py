@@ -18,6 +18,8 @@ def resolve_image_path(relative: str, base: Path, root: Path, *, file: str | Non
     refuse any that lands outside root (absolute paths, '..' escapes, symlinks out)."""
     if not isinstance(relative, str) or not relative:
         raise InputError("image path must be a non-empty string", file=file, field=field)
+    if "\x00" in relative:
+        raise InputError("image path contains a NUL byte", file=file, field=field)
     if Path(relative).is_absolute():
         raise InputError(f"absolute image path {relative!r} refused: paths must be relative to the data root",
                          file=file, field=field)
@@ -40,6 +42,8 @@ def load_drivelm(path: str | Path, *, questions_only: bool = False) -> dict:
             raise InputError("scene entry needs a 'key_frames' object", file=path, field=f"{scene}.key_frames")
         for frame, content in entry["key_frames"].items():
             check_key_frame(content, file=str(path), where=f"{scene}.key_frames.{frame}", questions_only=questions_only)
+    if not any(items for entry in data.values() for frame in entry["key_frames"].values() for items in frame["QA"].values()):
+        raise InputError("the file holds no QA at all", file=path, field="(top level)")
     return data
 
 
@@ -68,6 +72,26 @@ def drop_items(data: dict, locations: list[str]) -> dict:
     return data
 
 
+def _check_object_info(info, *, file: str, where: str) -> None:
+    """The fields the stages read (Visual_description: the test-format extraction's class words)
+    and the types of the rest."""
+    import math
+
+    if not isinstance(info, dict):
+        raise InputError("a key-object info must be an object", file=file, field=where)
+    if not isinstance(info.get("Visual_description"), str):
+        raise InputError("needs a string 'Visual_description' (the test-format extraction reads it)", file=file,
+                         field=f"{where}.Visual_description")
+    for key, allowed in (("Category", (str,)), ("Status", (str, type(None)))):
+        if key in info and not isinstance(info[key], allowed):
+            raise InputError(f"must be {' or '.join('null' if t is type(None) else 'a string' for t in allowed)}",
+                             file=file, field=f"{where}.{key}")
+    box = info.get("2d_bbox")
+    if box is not None and not (isinstance(box, list) and len(box) == 4 and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in box)):
+        raise InputError("must be 4 finite numbers [x1, y1, x2, y2]", file=file, field=f"{where}.2d_bbox")
+
+
 def check_key_frame(content, *, file: str, where: str, front_camera_only: bool = False,
                     questions_only: bool = False) -> None:
     """One key frame's key_object_infos, QA lists and image_paths. DriveLM-CARLA frames carry the
@@ -77,9 +101,10 @@ def check_key_frame(content, *, file: str, where: str, front_camera_only: bool =
     infos = content.get("key_object_infos", {})
     if not isinstance(infos, dict):
         raise InputError("must be an object keyed by c-tag", file=file, field=f"{where}.key_object_infos")
-    for tag in infos:
-        if not parse_ctags(tag, file=file, field=f"{where}.key_object_infos"):
-            raise InputError(f"key {tag!r} is not a c-tag", file=file, field=f"{where}.key_object_infos")
+    for tag, info in infos.items():
+        if len(parse_ctags(tag, file=file, field=f"{where}.key_object_infos")) != 1 or not tag.startswith("<c"):
+            raise InputError(f"key {tag!r} is not one c-tag", file=file, field=f"{where}.key_object_infos")
+        _check_object_info(info, file=file, where=f"{where}.key_object_infos.{tag}")
     qa = content.get("QA")
     if not isinstance(qa, dict):
         raise InputError("missing 'QA' object", file=file, field=f"{where}.QA")

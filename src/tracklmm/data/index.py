@@ -54,6 +54,11 @@ def load_index(path: str | Path) -> DataIndex:
     def resolve(value):
         return None if value is None else (base / value if not Path(value).is_absolute() else Path(value))
 
+    splits = raw.get("splits") if isinstance(raw, dict) else None
+    if not isinstance(splits, dict) or not all(
+            isinstance(s, dict) and isinstance(s.get("scene_tokens"), list) for s in splits.values()):
+        raise InputError("not a prepared-data index (splits with scene_tokens): rerun the prepare stage", file=path,
+                         field="splits")
     try:
         return DataIndex(path=path, source=raw["source"], synthetic=raw["synthetic"], version=raw["version"],
                          dataroot=resolve(raw["dataroot"]), drivelm_train=resolve(raw["drivelm"]["train"]),

@@ -188,6 +188,9 @@ def _check_semantics(tables: dict[str, list[dict]], tokens: dict[str, dict[str, 
                                  field=_where(instance, n, key))
     if not tables["map"]:
         raise InputError("map.json is empty; the devkit needs every log listed in some map", file=path["map"])
+    for n, record in enumerate(tables["map"]):
+        if not (table_dir.parent / record["filename"]).is_file():
+            raise InputError(f"map file {record['filename']} does not exist", file=path["map"], field=_where(record, n, "filename"))
     mapped = {log for record in tables["map"] for log in record["log_tokens"]}
     for n, log in enumerate(tables["log"]):
         if log["token"] not in mapped:

@@ -52,6 +52,9 @@ def run_drivelm(params: Params) -> dict:
             extracted = extract_test_format(scenes, mode=cfg.mode, seed=params.seed)
             records = to_llama(extracted, image_base=base, dataroot=index.dataroot, file=str(index.drivelm_train))
         mcq = training_mcq_records(scenes, copies=cfg.train_mcq_copies, seed=params.seed, image_records=images)
+        if not records + mcq:
+            raise InputError(f"the {split} split's DriveLM scenes leave no QA to train on", file=index.drivelm_train,
+                             field=f"splits.{split}")
         outputs[f"{split}_llama.json"] = records + mcq
         stats[split] = {"scenes": len(scenes), "qas": len(records), "mcq_copies": len(mcq)}
 
@@ -68,6 +71,10 @@ def run_drivelm(params: Params) -> dict:
             counts = Counter()
             questions = extract_test_format(subset, mode=cfg.mode, seed=params.seed, stats=counts)
             split_base, source = base, index.drivelm_train
+        if not any(items for entry in questions.values() for frame in entry["key_frames"].values()
+                   for items in frame["QA"].values()):
+            raise InputError(f"the {split} split ends up with no question (its frames hold none the test format keeps)",
+                             file=source, field=f"splits.{split}")
         outputs[f"{split}_questions.json"] = questions
         outputs[f"{split}_llama.json"] = to_llama(questions, image_base=split_base, dataroot=index.dataroot,
                                                   file=str(source))

@@ -11,14 +11,21 @@ from tracklmm.io import read_json
 
 
 def load_questions(path: str | Path) -> dict:
-    """A test-format questions file (every QA tagged); answers may be absent (the test set)."""
+    """A test-format questions file (every QA tagged 0 accuracy / 1 judge / 2 language / 3 match);
+    answers may be absent (the test set)."""
+    path = Path(path)
+    if path.is_file() and path.stat().st_size > MAX_FILE_BYTES:
+        raise InputError(f"{path.stat().st_size} bytes: a questions file is at most {MAX_FILE_BYTES}", file=path)
     data = load_drivelm(path, questions_only=True)
     for scene, entry in data.items():
         for frame, content in entry["key_frames"].items():
             for i, qa in enumerate(frame_questions(content)):
-                if not isinstance(qa.get("tag"), list) or not qa["tag"]:
+                tag = qa.get("tag")
+                if not isinstance(tag, list) or not tag:
                     raise InputError("question without 'tag': not a test-format file (run the drivelm stage)",
                                      file=path, field=f"{scene}_{frame}_{i}.tag")
+                if any(isinstance(t, bool) or t not in (0, 1, 2, 3) for t in tag):
+                    raise InputError(f"tag {tag} is not a list of 0 / 1 / 2 / 3", file=path, field=f"{scene}_{frame}_{i}.tag")
     return data
 
 
@@ -49,25 +56,47 @@ def question_tags(questions: dict) -> dict[str, int]:
     return dict(sorted(counts.items()))
 
 
-def load_predictions(path: str | Path, questions: dict) -> dict[str, str]:
+MAX_ANSWER_CHARS = 2000  # DriveLM answers are a few sentences; longer ones are cut (and counted)
+MAX_FILE_BYTES = 512 * 2**20
+
+
+def load_predictions(path: str | Path, questions: dict, *, counts: dict | None = None) -> dict[str, str]:
+    """{id: answer} for every question, checked; answers beyond MAX_ANSWER_CHARS are cut to it and
+    counted in ``counts["truncated_answers"]`` (a runaway generation never costs minutes of
+    scoring); predictions for ids the questions do not have are refused (another split's file?)."""
+    path = Path(path)
+    if path.is_file() and path.stat().st_size > MAX_FILE_BYTES:
+        raise InputError(f"{path.stat().st_size} bytes: a predictions file is at most {MAX_FILE_BYTES}", file=path)
     raw = read_json(path, what="predictions file")
     if isinstance(raw, dict) and isinstance(raw.get("results"), list):
         raw = raw["results"]  # a submission file wraps the list
     if not isinstance(raw, list):
         raise InputError("expected a list of {id, question, answer}", file=path, field="(top level)")
     answers: dict[str, str] = {}
+    truncated = 0
     for n, item in enumerate(raw):
-        if not isinstance(item, dict) or "id" not in item:
-            raise InputError("entry without 'id'", file=path, field=f"[{n}]")
+        if not isinstance(item, dict) or not isinstance(item.get("id"), str):
+            raise InputError("entry without a string 'id'", file=path, field=f"[{n}]")
         qa_id = item["id"]
         if qa_id in answers:
             raise InputError("duplicate id", file=path, field=f"{qa_id}")
         if not isinstance(item.get("answer"), str):
             raise InputError("answer must be a string", file=path, field=f"{qa_id}.answer")
-        answers[qa_id] = item["answer"]
+        answer = item["answer"]
+        if len(answer) > MAX_ANSWER_CHARS:
+            answer, truncated = answer[:MAX_ANSWER_CHARS], truncated + 1
+        answers[qa_id] = answer
+    wanted = set()
     for scene, entry in questions.items():
         for frame, content in entry["key_frames"].items():
             for i, _ in enumerate(frame_questions(content)):
                 if f"{scene}_{frame}_{i}" not in answers:
                     raise InputError("no prediction for this question", file=path, field=f"{scene}_{frame}_{i}")
+                wanted.add(f"{scene}_{frame}_{i}")
+    extra = sorted(set(answers) - wanted)
+    if extra:
+        raise InputError(f"{len(extra)} prediction(s) for ids the questions file does not have (predictions of another "
+                         "split?)", file=path, field=extra[0])
+    if counts is not None:
+        counts["truncated_answers"] = truncated
     return answers

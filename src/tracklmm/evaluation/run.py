@@ -52,8 +52,9 @@ def run_evaluation(params: Params, variant: str) -> dict:
     checkpoint = Path(cfg.models_dir) / variant / "checkpoint"
     if not (checkpoint / "config.json").is_file():
         raise InputError("no fine-tuned checkpoint for this variant (run finetuning first)", file=checkpoint)
-    questions = load_questions(Path(cfg.questions_dir) / f"{cfg.split}_questions.json")
-    scored = has_answers(questions, file=Path(cfg.questions_dir) / f"{cfg.split}_questions.json")
+    questions_path = Path(cfg.questions_dir) / f"{cfg.split}_questions.json"
+    questions = load_questions(questions_path)
+    scored = has_answers(questions, file=questions_path)
     examples = ex.drivelm_examples(Path(cfg.questions_dir) / f"{cfg.split}_llama.json")
     device, dtype = inference_device()
     model = load_model(checkpoint, device=device, dtype=dtype)
@@ -75,8 +76,11 @@ def run_evaluation(params: Params, variant: str) -> dict:
         data = "synthetic world" if index.synthetic else "nuScenes"
         if scored:
             judge = make_judge(cfg)
-            result = evaluate(questions, {p["id"]: p["answer"] for p in predictions}, judge=judge, mode=cfg.mode,
-                              preset=cfg.preset, kind_of=question_kind)
+            try:
+                result = evaluate(questions, {p["id"]: p["answer"] for p in predictions}, judge=judge, mode=cfg.mode,
+                                  preset=cfg.preset, kind_of=question_kind)
+            except InputError as err:  # a ground-truth problem found while scoring: the questions file's
+                raise InputError(err.message, file=err.file or questions_path, field=err.field) from None
             result["label"] = f"{data}, {judge.backend} judge{' (stand-in)' if judge.stand_in else ''}"
         else:
             result = {"scored": False, "label": f"{data}, not scored",

@@ -56,10 +56,7 @@ def read_checkpoint(directory: str | Path) -> tuple[dict, dict[str, torch.Tensor
     config_path, weights_path = directory / CONFIG, directory / WEIGHTS
     if not config_path.is_file() or not weights_path.is_file():
         raise InputError(f"a checkpoint directory holds {CONFIG} and {WEIGHTS}", file=directory)
-    try:
-        meta = json.loads(config_path.read_text())
-    except json.JSONDecodeError as err:
-        raise InputError(f"not valid JSON ({err.msg})", file=config_path) from None
+    meta = _meta(config_path)
     try:
         tensors = load_file(str(weights_path))
     except (SafetensorError, OSError, ValueError) as err:
@@ -71,15 +68,32 @@ def read_checkpoint(directory: str | Path) -> tuple[dict, dict[str, torch.Tensor
     return meta, tensors
 
 
+def _meta(path: Path) -> dict:
+    """A checkpoint's config.json, its fields checked (model config, tensor names, parents, tokenizer)."""
+    from tracklmm.io import read_json
+
+    if not path.is_file():
+        raise InputError(f"not a checkpoint directory (no {CONFIG})", file=path.parent)
+    meta = read_json(path, what="checkpoint config")
+    if not isinstance(meta, dict) or not isinstance(meta.get("model"), dict):
+        raise InputError("needs a 'model' object (the model config)", file=path, field="model")
+    for key in ("tensors", "parents"):
+        if key in meta and not (isinstance(meta[key], list) and all(isinstance(v, str) for v in meta[key])):
+            raise InputError("must be a list of strings", file=path, field=key)
+    if "tokenizer" in meta and not isinstance(meta["tokenizer"], str):
+        raise InputError("must be a path (string)", file=path, field="tokenizer")
+    sources = meta.get("sources", {})
+    if not isinstance(sources, dict) or any(
+            not isinstance(r, dict) or not isinstance(r.get("path"), str) or not isinstance(r.get("files"), dict)
+            or any(not isinstance(f, dict) or not {"size", "mtime_ns", "sha256"} <= set(f) for f in r["files"].values())
+            for r in sources.values()):
+        raise InputError("each source needs 'path' and 'files' {path: {size, mtime_ns, sha256}}", file=path, field="sources")
+    return meta
+
+
 def checkpoint_config(directory: str | Path) -> ModelConfig:
     path = Path(directory) / CONFIG
-    if not path.is_file():
-        raise InputError(f"not a checkpoint directory (no {CONFIG})", file=directory)
-    try:
-        meta = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise InputError(f"not valid JSON ({err.msg})", file=path) from None
-    return ModelConfig.from_dict(meta["model"], source=str(path))
+    return ModelConfig.from_dict(_meta(path)["model"], source=str(path))
 
 
 def lineage(*directories: str | Path) -> list[Path]:
@@ -92,10 +106,9 @@ def lineage(*directories: str | Path) -> list[Path]:
         while todo:
             current = todo.pop()
             steps.insert(0, current)
-            config = current / CONFIG
-            if not config.is_file():
-                raise InputError(f"not a checkpoint directory (no {CONFIG})", file=current)
-            meta = json.loads(config.read_text())
+            if len(steps) > 64:  # a real lineage has three steps: base, pretrained, fine-tuned
+                raise InputError("more than 64 ancestors: the parents loop back", file=current / CONFIG, field="parents")
+            meta = _meta(current / CONFIG)
             todo.extend((current / p).resolve() for p in meta.get("parents", [])[::-1])
         chain += steps
     return list(dict.fromkeys(chain))

@@ -57,7 +57,12 @@ def download(uri: str) -> Path:
     """A registered bundle (``models:/name@alias`` or ``models:/name/version``) on local disk."""
     import mlflow
 
-    root = Path(mlflow.artifacts.download_artifacts(uri))
+    from tracklmm.errors import InputError
+
+    try:
+        root = Path(mlflow.artifacts.download_artifacts(uri))
+    except mlflow.exceptions.MlflowException as err:
+        raise InputError(f"no such registered model ({str(err).splitlines()[0][:200]})", field=uri) from None
     return root / "artifacts" / "bundle" if (root / "MLmodel").is_file() else root
 
 

@@ -19,26 +19,39 @@ from tracklmm.io import read_json
 from tracklmm.tracking.boxes import DETECTION_CLASSES, MAX_BOXES_PER_SAMPLE, TRACKING_CLASSES, FrameBoxes
 
 _VECTOR_FIELDS = {"translation": 3, "size": 3, "rotation": 4, "velocity": 2}
+QUATERNION_TOLERANCE = 1e-3
+
+
+def _real(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def _check_box(box, *, file: str, where: str, name_key: str, names: tuple[str, ...], score_key: str,
                id_key: str | None) -> None:
+    """One box of the nuScenes results format, every field as the format defines it."""
     if not isinstance(box, dict):
         raise InputError("a box must be an object", file=file, field=where)
     for key, length in _VECTOR_FIELDS.items():
         value = box.get(key)
-        if not isinstance(value, list) or len(value) < (2 if key == "velocity" else length):
+        if not isinstance(value, list) or len(value) != length:
             raise InputError(f"needs a list of {length} numbers", file=file, field=f"{where}.{key}")
-        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in value[:length]):
-            raise InputError(f"not finite: {value}", file=file, field=f"{where}.{key}")
+        if not all(_real(v) for v in value):
+            raise InputError(f"not all finite real numbers: {value}", file=file, field=f"{where}.{key}")
+    if min(box["size"]) <= 0:
+        raise InputError(f"sizes must be > 0: {box['size']}", file=file, field=f"{where}.size")
+    norm = math.sqrt(sum(v * v for v in box["rotation"]))
+    if abs(norm - 1) > QUATERNION_TOLERANCE:
+        raise InputError(f"not a unit quaternion (norm {norm:.6g})", file=file, field=f"{where}.rotation")
     if box.get(name_key) not in names:
         raise InputError(f"unknown class {box.get(name_key)!r} (expected one of {list(names)})", file=file,
                          field=f"{where}.{name_key}")
     score = box.get(score_key)
-    if not isinstance(score, (int, float)) or not math.isfinite(score):
-        raise InputError("score must be a finite number", file=file, field=f"{where}.{score_key}")
-    if id_key is not None and not isinstance(box.get(id_key), (str, int)):
-        raise InputError("tracking id must be a string", file=file, field=f"{where}.{id_key}")
+    if not _real(score) or not 0 <= score <= 1:
+        raise InputError(f"score must be a number in [0, 1] (got {score!r})", file=file, field=f"{where}.{score_key}")
+    if id_key is not None:
+        tid = box.get(id_key)
+        if isinstance(tid, bool) or not isinstance(tid, (str, int)) or tid == "":
+            raise InputError("tracking id must be a non-empty string", file=file, field=f"{where}.{id_key}")
 
 
 def read_results(path: str | Path, *, tracking: bool) -> dict:
@@ -49,15 +62,20 @@ def read_results(path: str | Path, *, tracking: bool) -> dict:
     return raw
 
 
-def load_results(path: str | Path, sample_tokens: list[str], *, tracking: bool, raw: dict | None = None
-                 ) -> dict[str, FrameBoxes]:
-    """A nuScenes detection- (or tracking-) results file, checked, as FrameBoxes per sample."""
+def load_results(path: str | Path, sample_tokens: list[str], *, tracking: bool, raw: dict | None = None,
+                 known: set[str] | None = None) -> dict[str, FrameBoxes]:
+    """A nuScenes detection- (or tracking-) results file, checked, as FrameBoxes per sample;
+    ``known``: every sample of the dataroot (a results file naming others is refused)."""
     path = Path(path)
     file = str(path)
     raw = raw if raw is not None else read_results(path, tracking=tracking)
     results = raw["results"]
     name_key, score_key, id_key, names = (("tracking_name", "tracking_score", "tracking_id", TRACKING_CLASSES) if tracking
                                           else ("detection_name", "detection_score", None, DETECTION_CLASSES))
+    foreign = [token for token in results if token not in known] if known is not None else []
+    if foreign:
+        raise InputError(f"{len(foreign)} of its {len(results)} samples are no samples of this dataroot (e.g. {foreign[0]}): "
+                         "a results file of another dataset or version?", file=file, field=f"results.{foreign[0]}")
     out = {}
     for token in sample_tokens:
         if token not in results:
@@ -69,11 +87,17 @@ def load_results(path: str | Path, sample_tokens: list[str], *, tracking: bool, 
         if len(boxes) > MAX_BOXES_PER_SAMPLE:
             raise InputError(f"{len(boxes)} boxes; nuScenes allows at most {MAX_BOXES_PER_SAMPLE} per sample", file=file,
                              field=f"results.{token}")
+        ids: set = set()
         for i, box in enumerate(boxes):
             _check_box(box, file=file, where=f"results.{token}[{i}]", name_key=name_key, names=names,
                        score_key=score_key, id_key=id_key)
             if box.get("sample_token", token) != token:
                 raise InputError("box filed under another sample's token", file=file, field=f"results.{token}[{i}].sample_token")
+            if id_key is not None:
+                if box[id_key] in ids:
+                    raise InputError(f"tracking id {box[id_key]!r} twice in one sample", file=file,
+                                     field=f"results.{token}[{i}].{id_key}")
+                ids.add(box[id_key])
         out[token] = FrameBoxes.from_records(boxes, name_key, score_key, id_key)
     return out
 

@@ -146,6 +146,11 @@ class TrackWindows:
     """Read side of the windows file: padded model inputs per QA id and source."""
 
     def __init__(self, content: dict, path: str = "track windows"):
+        if not (isinstance(content, dict) and isinstance(content.get("frames"), dict)
+                and isinstance(content.get("questions"), dict)
+                and all(isinstance(content.get(k), int) and content[k] > 0 for k in ("window", "max_objects"))):
+            raise InputError("not a track-windows file (window, max_objects, frames, questions): rerun the tracking stage",
+                             file=path)
         self.content, self.path = content, path
         self.max_objects = content["max_objects"]
         self.window = content["window"]
@@ -163,14 +168,21 @@ class TrackWindows:
         """ego (window, 5), ego_mask (window,), objects (max_objects, window, 5), object_mask (max_objects, window)."""
         if qa_id not in self.content["questions"]:
             raise InputError(f"no track windows for QA {qa_id!r}", file=self.path)
-        question = self.content["questions"][qa_id]
-        frame = self.content["frames"][question["sample_token"]]
-        pool = frame[source]
-        if isinstance(pool, str):  # a GT-only split's "tracker" tracks are its GT (tracking.gt_only_splits)
-            pool = frame[pool]
+        try:
+            question = self.content["questions"][qa_id]
+            frame = self.content["frames"][question["sample_token"]]
+            pool = frame[source]
+            if isinstance(pool, str):  # a GT-only split's "tracker" tracks are its GT (tracking.gt_only_splits)
+                pool = frame[pool]
+            return self._arrays(question[source], frame, pool)
+        except (KeyError, IndexError, TypeError, ValueError) as err:
+            raise InputError(f"broken track windows for this QA ({type(err).__name__}: {err}); rerun the tracking stage",
+                             file=self.path, field=qa_id) from None
+
+    def _arrays(self, chosen: list[int], frame: dict, pool: dict) -> dict[str, np.ndarray]:
         objects = np.zeros((self.max_objects, self.window, FEATURES), dtype=np.float32)
         mask = np.zeros((self.max_objects, self.window), dtype=bool)
-        for slot, index in enumerate(question[source]):
+        for slot, index in enumerate(chosen):
             objects[slot] = pool["tracks"][index]
             mask[slot] = pool["mask"][index]
         return {"ego": np.array(frame["ego"], dtype=np.float32), "ego_mask": np.array(frame["ego_mask"], dtype=bool),

@@ -225,11 +225,12 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
     needed = {split: [t for scene in tokens if scene not in gt_only_scenes for t in samples_of[scene]]
               for split, tokens in by_split.items()} | {split_name: [t for s in eval_scenes for t in samples_of[s]]}
     outputs: dict[str, dict] = {}
+    known = {s["token"] for s in nusc.sample}
 
     if cfg.external_tracks:
         raw = read_results(cfg.external_tracks, tracking=True)
         _check_coverage(raw, cfg.external_tracks, needed, split_name)
-        tracks = load_results(cfg.external_tracks, samples, tracking=True, raw=raw)
+        tracks = load_results(cfg.external_tracks, samples, tracking=True, raw=raw, known=known)
         source = f"external:{Path(cfg.external_tracks).name}"
     else:
         if cfg.detections == "simulated":
@@ -239,7 +240,7 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
         else:
             raw = read_results(cfg.detections, tracking=False)
             _check_coverage(raw, cfg.detections, needed, split_name)
-            detections = load_results(cfg.detections, samples, tracking=False, raw=raw)
+            detections = load_results(cfg.detections, samples, tracking=False, raw=raw, known=known)
     key_cfg = KeyObjectConfig(**cfg.key_objects.model_dump())
     drivelm, annotation = _questions(Path(cfg.drivelm_dir), Path(cfg.annotation))
 

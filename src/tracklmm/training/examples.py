@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from tracklmm.data.geometry import CAMERAS
+from tracklmm.errors import InputError
 from tracklmm.io import read_json
 
 
@@ -24,21 +25,50 @@ class Example:
     images: tuple[str, ...]  # dataroot-relative, CAMERAS order: the key frame, or 5 frames x 6 views (video)
 
 
+def _records(path: str | Path, what: str) -> list:
+    records = read_json(path, what=what)
+    if not isinstance(records, list) or not records:
+        raise InputError("expected a non-empty list of records (run the stage that writes it)", file=path,
+                         field="(top level)")
+    return records
+
+
+def _strings(record, *keys, file, where) -> None:
+    for key in keys:
+        if not isinstance(record.get(key), str):
+            raise InputError("missing or not a string", file=file, field=f"{where}.{key}")
+
+
 def drivelm_examples(path: str | Path) -> list[Example]:
-    return [Example(r["id"], r["sample_token"], r["conversations"][0]["value"], r["conversations"][1]["value"],
-                    tuple(r["image"])) for r in read_json(path, what="DriveLM LLaMA-format set")]
+    out = []
+    for n, r in enumerate(_records(path, "DriveLM LLaMA-format set")):
+        if not isinstance(r, dict):
+            raise InputError("a record must be an object", file=path, field=f"[{n}]")
+        _strings(r, "id", "sample_token", file=path, where=f"[{n}]")
+        turns, images = r.get("conversations"), r.get("image")
+        if not (isinstance(turns, list) and len(turns) >= 2 and all(isinstance(t, dict) and isinstance(t.get("value"), str)
+                                                                    for t in turns[:2])):
+            raise InputError("needs two conversation turns with string values", file=path, field=f"{r['id']}.conversations")
+        if not (isinstance(images, list) and images and all(isinstance(i, str) for i in images)):
+            raise InputError("needs a list of image paths", file=path, field=f"{r['id']}.image")
+        out.append(Example(r["id"], r["sample_token"], turns[0]["value"], turns[1]["value"], tuple(images)))
+    return out
 
 
 def annotation_examples(path: str | Path, scenes: set[str] | None = None) -> list[Example]:
     """One example per QA turn; ``scenes``: only those scene tokens' samples."""
     out = []
-    for record in read_json(path, what="annotation QAs"):
-        if scenes is not None and record["scene_token"] not in scenes:
-            continue
-        turns = record["conversations"]
-        for n, qa in enumerate(record["qa"]):
-            out.append(Example(qa["id"], record["sample_token"], turns[2 * n]["value"], turns[2 * n + 1]["value"],
-                               tuple(record["image"])))
+    for n, record in enumerate(_records(path, "annotation QAs")):
+        try:
+            if scenes is not None and record["scene_token"] not in scenes:
+                continue
+            turns = record["conversations"]
+            for k, qa in enumerate(record["qa"]):
+                out.append(Example(qa["id"], record["sample_token"], turns[2 * k]["value"], turns[2 * k + 1]["value"],
+                                   tuple(record["image"])))
+        except (KeyError, IndexError, TypeError) as err:
+            raise InputError(f"not an annotation record ({type(err).__name__}: {err}); rerun the annotation stage",
+                             file=path, field=f"[{n}]") from None
     return out
 
 
