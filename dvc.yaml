@@ -221,9 +221,15 @@ stages:
     deps:
       - stages/report.py
       - src/tracklmm/report
+      - src/tracklmm/evaluation/breakdown.py
       - metrics/evaluation
+      - data/evaluation
+      - data/drivelm
     params:
       - report
+      - evaluation.out_dir
+      - evaluation.questions_dir
+      - evaluation.split
     outs:
       - reports/results.md:
           cache: false

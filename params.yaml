@@ -14,7 +14,7 @@ prepare:
   out_dir: data/prepared     # index.json (+ the synthetic world) goes here
   synthetic:
     version: v1.0-synthetic
-    scenes: {train: 10, val: 3, test: 3, base: 4}   # base: scenes only the tiny base LMM sees
+    scenes: {train: 10, val: 3, test: 6, base: 4}   # base: scenes only the tiny base LMM sees
     samples_per_scene: 20    # key frames at 2 Hz (10 s scenes)
     sweeps_per_sample: 1     # LIDAR_TOP sweeps between key frames
     objects_per_scene: {min: 8, max: 14}

@@ -202,11 +202,12 @@ def _broken_copy(micro_params, micro_world, tmp_path):
 
 def test_missing_image_names_the_file(micro_params, micro_world, tmp_path):
     copy, params = _broken_copy(micro_params, micro_world, tmp_path)
-    victim = next((copy / "nuscenes" / "samples" / "CAM_FRONT").iterdir())
-    victim.unlink()
+    victims = sorted((copy / "nuscenes" / "samples" / "CAM_FRONT").iterdir())  # every front image: one is read
+    for victim in victims:
+        victim.unlink()
     with pytest.raises(InputError) as err:
         run_annotation(params, progress=False)
-    assert victim.name in err.value.render()
+    assert any(victim.name in err.value.render() for victim in victims)
     assert not (tmp_path / "out").exists()
 
 
@@ -218,7 +219,7 @@ def test_malformed_table_names_file_and_field(micro_params, micro_world, tmp_pat
     path.write_text(json.dumps(records))
     with pytest.raises(InputError) as err:
         run_annotation(params, progress=False)
-    assert err.value.file.endswith("sample_annotation.json") and err.value.field == "size"
+    assert err.value.file.endswith("sample_annotation.json") and err.value.field == f"{records[7]['token']}.size"
     assert not (tmp_path / "out").exists()
 
 

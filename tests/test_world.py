@@ -79,7 +79,10 @@ def test_box_velocity_matches_simulation(micro_nusc, micro_truth):
         velocity = nusc.box_velocity(ann["token"])[:2]
         errors.append(np.abs(velocity - micro_truth["annotations"][ann["token"]]["velocity"]).max())
     assert len(errors) > 100
-    assert np.percentile(errors, 99) < 0.15 and max(errors) < 0.4
+    # The devkit differences positions 0.5 s either side; where a weaving lane user reverses its
+    # steering, that chord leaves the instantaneous velocity by up to ~v * w * 0.5 s / 7 (0.16 m/s at
+    # 14 m/s and 0.16 rad/s).
+    assert np.median(errors) < 0.02 and np.percentile(errors, 99) < 0.2 and max(errors) < 0.4
 
 
 def _ego_track(nusc, scene):
@@ -180,9 +183,11 @@ def test_detection_eval_on_gt_as_detections(micro_nusc, micro_index, tmp_path):
 
 
 def test_scenarios_cover_every_road_user_role(micro_nusc, micro_truth):
-    from tracklmm.data.synthetic.scenarios import ROLES
+    from tracklmm.data.synthetic.scenarios import ROLE_WEIGHTS, ROLES
 
-    assert {i["role"] for i in micro_truth["instances"].values()} == set(ROLES)
+    seen = {i["role"] for i in micro_truth["instances"].values()}
+    common = {role for role, weight in zip(ROLES, ROLE_WEIGHTS) if weight >= 1.0}  # rarer ones may miss a micro world
+    assert common <= seen <= set(ROLES) and "lane" in seen
     assert len({i["colour"] for i in micro_truth["instances"].values()}) >= 6
     appear = leave = 0
     for instance in micro_nusc.instance:

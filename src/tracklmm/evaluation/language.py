@@ -43,11 +43,14 @@ def language_scores(answers: list[str], references: list[str]) -> dict:
     # An empty answer makes pycocoevalcap's BLEU divide by zero; one space keeps its length at 0.
     res = {i: [tokens[f"a{i}"][0] or " "] for i in ids}
     gts = {i: [tokens[f"r{i}"][0] or " "] for i in ids}
-    bleu, _ = Bleu(4).compute_score(gts, res, verbose=0)
-    rouge, _ = Rouge().compute_score(gts, res)
-    cider, _ = Cider().compute_score(gts, res)
+    bleu, bleu_items = Bleu(4).compute_score(gts, res, verbose=0)
+    rouge, rouge_items = Rouge().compute_score(gts, res)
+    cider, cider_items = Cider().compute_score(gts, res)
+    # Each item's share of the language term (sentence BLEU, ROUGE-L, CIDEr): for its interval only.
+    per_item = [float(sum(bleu_items[n][i] for n in range(4)) / 4 / 3 + rouge_items[i] / 3 + cider_items[i] / 10 / 3)
+                for i in range(len(ids))]
     return {"n": len(answers), "tokenizer": tokenizer, "Bleu_1": bleu[0], "Bleu_2": bleu[1], "Bleu_3": bleu[2],
-            "Bleu_4": bleu[3], "ROUGE_L": float(rouge), "CIDEr": float(cider)}
+            "Bleu_4": bleu[3], "ROUGE_L": float(rouge), "CIDEr": float(cider), "_per_item": per_item}
 
 
 def language_term(scores: dict) -> float:

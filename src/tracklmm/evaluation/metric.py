@@ -21,6 +21,7 @@ import numpy as np
 
 from tracklmm.data.drivelm_format import frame_questions
 from tracklmm.errors import InputError
+from tracklmm.evaluation.breakdown import accuracy_items, bootstrap_final, interval, per_kind
 from tracklmm.evaluation.language import NUMBER, PTB, language_scores, language_term
 
 MATCH_PIXELS = 16.0
@@ -82,10 +83,10 @@ class Routed:
     match: list[tuple[str, str]] = field(default_factory=list)
     dropped: int = 0
     scored: int = 0
-    per_kind: dict = field(default_factory=dict)
+    dropped_ids: set = field(default_factory=set)
 
 
-def route(questions: dict, predictions: dict[str, str], *, mode: str, kind_of=None) -> Routed:
+def route(questions: dict, predictions: dict[str, str], *, mode: str) -> Routed:
     routed = Routed()
     fixed = mode == "fixed"
     for scene, entry in questions.items():
@@ -100,12 +101,11 @@ def route(questions: dict, predictions: dict[str, str], *, mode: str, kind_of=No
                     graph, _ = match_result(answer, gt, trim_gt=fixed, where=where)
                 elif not question_in_graph(qa["Q"], graph, trim=fixed, where=where):
                     routed.dropped += 1
+                    routed.dropped_ids.add(qa_id)
                     continue
                 routed.scored += 1
                 if 0 in tag:
                     routed.accuracy.append((answer, gt))
-                    if kind_of is not None:
-                        routed.per_kind.setdefault(kind_of(qa["Q"]), []).append(answer == gt)
                 if 1 in tag:
                     routed.judge.append((answer, gt))
                 if 2 in tag:
@@ -125,13 +125,14 @@ def final_score(components: dict, preset: str) -> dict:
     return {"score": score, "preset": preset, "weights": weights, "partial": bool(missing), "missing": missing}
 
 
-def evaluate(questions: dict, predictions: dict[str, str], *, judge, mode: str = "reference", preset: str = "nuscenes",
-             kind_of=None) -> dict:
-    routed = route(questions, predictions, mode=mode, kind_of=kind_of)
+def evaluate(questions: dict, predictions: dict[str, str], *, judge, mode: str = "reference",
+             preset: str = "nuscenes") -> dict:
+    routed = route(questions, predictions, mode=mode)
     accuracy = float(np.mean([a == g for a, g in routed.accuracy])) if routed.accuracy else None
     judge_scores = judge.score_many(routed.judge) if routed.judge else []
     judge_mean = _mean_valid(judge_scores)
     language = language_scores([a for a, _ in routed.language], [g for _, g in routed.language])
+    language_items = language.pop("_per_item", [])
     f1 = [match_result(a, g, trim_gt=mode == "fixed")[1] * 100 for a, g in routed.match]
     match_judge = judge.score_many(routed.match) if routed.match else []
     match_judge_mean = _mean_valid(match_judge)
@@ -145,15 +146,26 @@ def evaluate(questions: dict, predictions: dict[str, str], *, judge, mode: str =
     components = {"judge": judge_mean if judge.available else None,
                   "language": language_term(language) if language["n"] else None,
                   "match": match_score, "accuracy": accuracy}
+    final = final_score(components, preset)
+    # Per-item values of each present component, scaled as the final scales them: its interval.
+    items = {"accuracy": [float(a == g) for a, g in routed.accuracy],
+             "judge": [s / 100 for s in judge_scores if s is not None] if components["judge"] is not None else [],
+             "language": language_items if components["language"] is not None else [],
+             "match": ([(f + (j or 0.0)) / 200 for f, j in zip(f1, match_judge)] if match_score is not None else [])}
+    final["ci95"] = bootstrap_final(items, {k: w for k, w in final["weights"].items() if k not in final["missing"]},
+                                    final["score"])
+    rows = accuracy_items(questions, predictions, routed.dropped_ids)
     result = {
         "accuracy": accuracy,
+        "accuracy_ci95": interval(items["accuracy"]),
         "judge": {"score": components["judge"], "backend": judge.backend, "model": judge.model, "n": len(routed.judge),
                   "failures": sum(s is None for s in judge_scores + match_judge), "stand_in": judge.stand_in},
         "language": language,
         "match": {"f1_mean": f1_mean, "judge": match_judge_mean, "score": match_score, "n": len(routed.match)},
-        "final": final_score(components, preset),
+        "final": final,
         "counts": {"scored": routed.scored, "dropped_by_graph": routed.dropped, "tag_0": len(routed.accuracy),
                    "tag_1": len(routed.judge), "tag_2": len(routed.language), "tag_3": len(routed.match)},
+        "by_kind": per_kind(rows, unfiltered=mode == "fixed"),
         "mode": mode,
         "comparable_to_leaderboard": judge.model == LEADERBOARD_JUDGE and not judge.stand_in
         and language["tokenizer"] in (PTB, None) and mode == "reference",
@@ -161,8 +173,8 @@ def evaluate(questions: dict, predictions: dict[str, str], *, judge, mode: str =
     if mode == "fixed":
         tolerant = [tolerant_letter(a) == g for a, g in routed.accuracy if g in "ABCD" and len(g) == 1]
         result["accuracy_mcq_tolerant"] = float(np.mean(tolerant)) if tolerant else None
-    if kind_of is not None:
-        result["accuracy_by_kind"] = {kind: float(np.mean(v)) for kind, v in sorted(routed.per_kind.items())}
+        result["unfiltered_note"] = ("by_kind.*.unfiltered: ours, every question of the kind scored whatever QA 0's "
+                                     "answer matched (the challenge drops those its graph filter drops)")
     return result
 
 

@@ -24,15 +24,6 @@ from tracklmm.layout import open_outputs
 from tracklmm.model.checkpoint import inference_device, load_model
 from tracklmm.training import examples as ex
 
-MOTION_STEMS = ("moving status", "behavior of the ego", "observed status", "future state", "moving direction",
-                "target action")
-
-
-def question_kind(question: str) -> str:
-    lowered = question.lower()
-    return "motion" if any(stem in lowered for stem in MOTION_STEMS) else "other"
-
-
 def make_judge(cfg):
     if cfg.judge == "none":
         return NoJudge()
@@ -78,7 +69,7 @@ def run_evaluation(params: Params, variant: str) -> dict:
             judge = make_judge(cfg)
             try:
                 result = evaluate(questions, {p["id"]: p["answer"] for p in predictions}, judge=judge, mode=cfg.mode,
-                                  preset=cfg.preset, kind_of=question_kind)
+                                  preset=cfg.preset)
             except InputError as err:  # a ground-truth problem found while scoring: the questions file's
                 raise InputError(err.message, file=err.file or questions_path, field=err.field) from None
             result["label"] = f"{data}, {judge.backend} judge{' (stand-in)' if judge.stand_in else ''}"
@@ -118,7 +109,9 @@ def _log(params: Params, checkpoint: Path, variant: str, result: dict) -> None:
         return
     final = result["final"]["score"]
     metrics = {"eval_final": final, "eval_accuracy": result["accuracy"], "eval_judge": result["judge"]["score"],
-               "eval_match": result["match"]["score"], "eval_motion_accuracy": result.get("accuracy_by_kind", {}).get("motion")}
+               "eval_match": result["match"]["score"],
+               **{f"eval_accuracy_{kind.replace(' ', '_').replace('/', '_')}": entry.get("unfiltered", entry)["accuracy"]
+                  for kind, entry in result["by_kind"].items()}}
     if run_id:
         for key, value in metrics.items():
             if value is not None:

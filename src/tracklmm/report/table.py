@@ -12,21 +12,78 @@ from tracklmm.io import write_json
 from tracklmm.layout import open_outputs
 from tracklmm.outputs import REPORT_HEADER
 
-COLUMNS = [("Accuracy", lambda m: m["accuracy"], "{:.3f}"), ("Motion acc.", lambda m: m.get("accuracy_by_kind", {}).get("motion"), "{:.3f}"),
-           ("Judge", lambda m: m["judge"]["score"], "{:.2f}"), ("B1", lambda m: m["language"]["Bleu_1"], "{:.3f}"),
-           ("B2", lambda m: m["language"]["Bleu_2"], "{:.3f}"), ("B3", lambda m: m["language"]["Bleu_3"], "{:.3f}"),
-           ("B4", lambda m: m["language"]["Bleu_4"], "{:.3f}"), ("ROUGE-L", lambda m: m["language"]["ROUGE_L"], "{:.3f}"),
-           ("CIDEr", lambda m: m["language"]["CIDEr"], "{:.3f}"), ("Match", lambda m: m["match"]["score"], "{:.2f}"),
-           ("Final", lambda m: m["final"]["score"], "{:.3f}")]
+def _ci(entry) -> str:
+    return f" [{entry[0]:.2f}, {entry[1]:.2f}]" if entry else ""
+
+
+def _kind(m: dict, kind: str) -> dict | None:
+    entry = (m.get("by_kind") or {}).get(kind)
+    return entry.get("unfiltered", entry) if entry else None
+
+
+def _kind_cell(m: dict, kind: str) -> str:
+    entry = _kind(m, kind)
+    if entry is None or entry.get("accuracy") is None:
+        return "-"
+    return f"{entry['accuracy']:.3f}{_ci(entry.get('accuracy_ci95'))} ({entry['correct']}/{entry.get('n', entry.get('scored'))})"
+
+
+COLUMNS = [("Accuracy", lambda m: m["accuracy"], lambda m: f"{m['accuracy']:.3f}{_ci(m.get('accuracy_ci95'))}"),
+           ("Moving status, all*", lambda m: (_kind(m, "moving status") or {}).get("accuracy"),
+            lambda m: _kind_cell(m, "moving status")),
+           ("Ego behaviour, all*", lambda m: (_kind(m, "ego behaviour") or {}).get("accuracy"),
+            lambda m: _kind_cell(m, "ego behaviour")),
+           ("Judge", lambda m: m["judge"]["score"], lambda m: f"{m['judge']['score']:.2f}"),
+           ("B1", lambda m: m["language"]["Bleu_1"], lambda m: f"{m['language']['Bleu_1']:.3f}"),
+           ("ROUGE-L", lambda m: m["language"]["ROUGE_L"], lambda m: f"{m['language']['ROUGE_L']:.3f}"),
+           ("CIDEr", lambda m: m["language"]["CIDEr"], lambda m: f"{m['language']['CIDEr']:.3f}"),
+           ("Match F1", lambda m: m["match"]["f1_mean"], lambda m: f"{m['match']['f1_mean']:.1f}"),
+           ("Match", lambda m: m["match"]["score"], lambda m: f"{m['match']['score']:.2f}"),
+           ("Final", lambda m: m["final"]["score"], lambda m: f"{m['final']['score']:.3f}{_ci(m['final'].get('ci95'))}")]
 NAMES = {"image": "DriveLM (image)", "video": "DriveLM + video", "tracks": "Ours (tracks)",
          "tracks_nopretrain": "Ours, no pretraining"}
 
 
-def _cell(value, fmt: str) -> str:
-    return "-" if value is None else fmt.format(value)
+def _cell(m: dict, value, render) -> str:
+    try:
+        return "-" if value(m) is None else render(m)
+    except (KeyError, TypeError):
+        return "-"
 
 
-def build_report(metrics_dir: str | Path, variants: list[str]) -> tuple[str, dict]:
+def paired_differences(correct: dict[str, dict[str, list[bool]]], pairs: list[tuple[str, str]]) -> dict:
+    """Accuracy of ``a`` minus ``b`` per kind, over the same questions, with a 95 % paired
+    bootstrap interval (questions resampled, both variants together)."""
+    import numpy as np
+
+    from tracklmm.evaluation.breakdown import RESAMPLES
+
+    out = {}
+    for a, b in pairs:
+        if a not in correct or b not in correct:
+            continue
+        for kind in sorted(set(correct[a]) & set(correct[b])):
+            diff = np.asarray(correct[a][kind], dtype=float) - np.asarray(correct[b][kind], dtype=float)
+            rng = np.random.default_rng(0)
+            means = diff[rng.integers(0, len(diff), size=(RESAMPLES, len(diff)))].mean(axis=1)
+            out[f"{a} - {b}: {kind}"] = {"difference": round(float(diff.mean()), 4), "n": len(diff),
+                                         "ci95": [round(float(np.percentile(means, 2.5)), 4),
+                                                  round(float(np.percentile(means, 97.5)), 4)]}
+    return out
+
+
+def _correct_by_kind(questions: dict, predictions_path: Path) -> dict[str, list[bool]]:
+    from tracklmm.evaluation.breakdown import accuracy_items
+
+    answers = {p["id"]: p["answer"] for p in json.loads(predictions_path.read_text())}
+    out: dict[str, list[bool]] = {}
+    for row in accuracy_items(questions, answers, set()):
+        out.setdefault(row["kind"], []).append(row["correct"])
+    return out
+
+
+def build_report(metrics_dir: str | Path, variants: list[str], *, predictions_dir: Path | None = None,
+                 questions_path: Path | None = None) -> tuple[str, dict]:
     rows = {}
     for variant in variants:
         path = Path(metrics_dir) / f"{variant}.json"
@@ -35,32 +92,71 @@ def build_report(metrics_dir: str | Path, variants: list[str]) -> tuple[str, dic
         rows[variant] = json.loads(path.read_text())
     labels = sorted({m["label"] for m in rows.values()})
     split = sorted({m["split"] for m in rows.values()})
-    lines = [f"# Results ({'; '.join(labels)}; {', '.join(split)} split)", "",
-             "| Method | " + " | ".join(c for c, _, _ in COLUMNS) + " |",
-             "|---" * (len(COLUMNS) + 1) + "|"]
     unscored = [v for v, m in rows.items() if not m.get("scored", True)]
+    lines = [f"# Results ({'; '.join(labels)}; {', '.join(split)} split)", "",
+             "| Method | " + " | ".join(c for c, _, _ in COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
     for variant, m in rows.items():
-        cells = [_cell(None if variant in unscored else get(m), fmt) for _, get, fmt in COLUMNS]
+        cells = ["-" if variant in unscored else _cell(m, value, render) for _, value, render in COLUMNS]
         lines.append(f"| {NAMES.get(variant, variant)} | " + " | ".join(cells) + " |")
-    partial = [v for v, m in rows.items() if v not in unscored and m["final"]["partial"]]
-    lines += ["", "Final = 0.4 judge/100 + 0.2 language + 0.2 match/100 + 0.2 accuracy (DriveLM challenge formula).",
-              "Motion acc. = exact-match accuracy on the moving-status and ego-behaviour questions."]
-    if partial:
-        lines.append(f"Partial finals (judge missing): {', '.join(partial)}.")
+    scored = {v: m for v, m in rows.items() if v not in unscored}
+    lines += ["", "Final = 0.4 judge/100 + 0.2 language + 0.2 match/100 + 0.2 accuracy (DriveLM challenge formula); "
+                  "[a, b]: 95 % bootstrap interval over questions.",
+              "\\* ours, not the challenge's: every question of the kind scored, whatever the challenge's graph filter "
+              "drops (fixed mode); correct / questions in brackets."]
+    if scored:
+        first = next(iter(scored.values()))
+        counts = first["counts"]
+        lines += ["", f"What the challenge's accuracy counts: {counts['tag_0']} accuracy questions scored, "
+                      f"{counts['dropped_by_graph']} questions dropped by its graph filter (QA 0's answer named no object "
+                      "within 16 px), per kind:", "",
+                  "| kind | in the file | scored by the challenge | dropped by its graph filter | majority-answer prior |",
+                  "|---|---|---|---|---|"]
+        for kind, entry in sorted(first.get("by_kind", {}).items()):
+            lines.append(f"| {kind} | {entry['in_file']} | {entry['scored']} | {entry['dropped_by_graph']} | "
+                         f"{entry['prior_accuracy']:.3f} |")
+    differences = {}
+    if predictions_dir is not None and questions_path is not None and questions_path.is_file() and len(scored) > 1:
+        from tracklmm.evaluation.files import load_questions
+
+        questions = load_questions(questions_path)
+        correct = {v: _correct_by_kind(questions, Path(predictions_dir) / v / "predictions.json") for v in scored
+                   if (Path(predictions_dir) / v / "predictions.json").is_file()}
+        pairs = [(a, b) for a in ("tracks", "tracks_nopretrain") for b in ("image", "video")] + [("video", "image")]
+        differences = paired_differences(correct, pairs)
+        if differences:
+            lines += ["", "Paired differences in accuracy (ours, every question of the kind; 95 % paired bootstrap):", "",
+                      "| difference | kind | questions | accuracy difference [95 %] |", "|---|---|---|---|"]
+            for name, entry in differences.items():
+                pair, kind = name.split(": ")
+                lines.append(f"| {pair} | {kind} | {entry['n']} | {entry['difference']:+.3f}{_ci(entry['ci95'])} |")
+    if any(m["final"]["partial"] for m in scored.values()):
+        lines.append(f"Partial finals (judge missing): {', '.join(v for v, m in scored.items() if m['final']['partial'])}.")
     if unscored:
         lines.append(f"Not scored ({', '.join(unscored)}): a questions-only file (the challenge's test set); its "
                      "submission.json goes to the challenge server.")
     if any(m.get("judge", {}).get("stand_in") for m in rows.values()):
         lines.append("The judge column comes from an offline stand-in judge, not ChatGPT: not comparable with the paper.")
     summary = {"synthetic_world": any(m.get("synthetic_world", True) for m in rows.values()), "label": "; ".join(labels),
-               "variants": {v: {c: None if v in unscored else get(m) for c, get, _ in COLUMNS} for v, m in rows.items()}}
+               "variants": {v: {c: None if v in unscored else _value(m, value) for c, value, _ in COLUMNS}
+                            for v, m in rows.items()},
+               "final_ci95": {v: m["final"].get("ci95") for v, m in scored.items()},
+               "by_kind": {v: m.get("by_kind") for v, m in scored.items()}, "paired_differences": differences}
     return "\n".join(lines) + "\n", summary
+
+
+def _value(m: dict, value):
+    try:
+        return value(m)
+    except (KeyError, TypeError):
+        return None
 
 
 def write_report(params: Params) -> dict:
     """The report stage: the table, its summary (dvc metrics) and the plot, as owned outputs."""
     cfg = params.report
-    text, summary = build_report(cfg.metrics_dir, cfg.variants)
+    evaluation = params.evaluation
+    text, summary = build_report(cfg.metrics_dir, cfg.variants, predictions_dir=Path(evaluation.out_dir),
+                                 questions_path=Path(evaluation.questions_dir) / f"{evaluation.split}_questions.json")
     import matplotlib
 
     matplotlib.use("Agg")
@@ -70,7 +166,7 @@ def write_report(params: Params) -> dict:
         markdown_path, plot_path, summary_path = outs.paths()
         Path(markdown_path).write_text(REPORT_HEADER + "\n" + text)
         write_json(summary_path, summary, indent=1)
-        metrics = ["Accuracy", "Motion acc.", "Final"]
+        metrics = ["Accuracy", "Moving status, all*", "Ego behaviour, all*", "Final"]
         rows = summary["variants"]
         fig, ax = plt.subplots(figsize=(7, 3.5))
         width = 0.8 / max(len(rows), 1)

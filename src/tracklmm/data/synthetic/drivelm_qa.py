@@ -194,7 +194,10 @@ def frame_entry(frame, rng: np.random.Generator) -> dict:
     in_path = {o.index: in_moving_direction(frame, o, path) for o in seen}
 
     tagged = [(o, t) for o in seen if (t := _tag_for(o, width, height)) is not None]
-    tagged.sort(key=lambda item: (not in_path[item[0].index], np.hypot(*item[0].center_ego[:2])))
+    # Key objects: the nearest look-alike lane users (the world's motion test), then what is in the
+    # ego's path, nearest first.
+    tagged.sort(key=lambda item: (item[0].plan.role != "lane", item[0].plan.role == "lane" or not in_path[item[0].index],
+                                  np.hypot(*item[0].center_ego[:2])))
     key = tagged[:MAX_KEY_OBJECTS]
     tags, infos = {}, {}
     for n, (obj, (camera, proj)) in enumerate(key, start=1):
@@ -262,7 +265,9 @@ def frame_entry(frame, rng: np.random.Generator) -> dict:
             "What are the important objects in the current scene? Those objects will be considered for the future "
             "reasoning and driving decision.",
             f"There is {listing}. The IDs of these objects are {id_list}."))
-    for obj, _ in key:
+    # The look-alike lane users first: the test format keeps a frame's first moving-status question,
+    # and theirs is the one a single image cannot answer.
+    for obj, _ in sorted(key, key=lambda item: item[0].plan.role != "lane"):
         tag = tags[obj.index]
         if (word := status_word(obj)) is not None:
             perception.append(_qa(f"What is the observed status of object {tag}?", f"{word.capitalize()}."))

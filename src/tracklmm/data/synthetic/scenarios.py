@@ -1,10 +1,11 @@
 """What happens in each synthetic scene: the ego's manoeuvre and the objects around it.
 
 Ego scenarios cycle through accelerating, decelerating, steady, stopped, turning left and turning
-right, so every split sees each. Objects are drawn from road-user roles (leading, following,
-oncoming, neighbouring lane, crossing, parked, stopping, turning, walking, standing, static
-barriers and cones) with seeded parameters. Motion is what tells several roles apart: a parked,
-a stopping and a slow leading car look alike in one image.
+right, so every split sees each. Objects are drawn from road-user roles (look-alike lane users,
+leading, following, oncoming, neighbouring lane, crossing, parked, stopping, turning, walking,
+standing, static barriers and cones) with seeded parameters. Lane users are the world's motion
+test: cars and trucks ahead in the ego's lane or the next, at an angle, each going, stopped in
+traffic, turning left or turning right with equal odds, so their moving status needs their track.
 """
 
 from __future__ import annotations
@@ -58,10 +59,11 @@ CLASSES: dict[str, ObjectClass] = {
     )
 }
 
-ROLES = ("leading", "following", "oncoming", "neighbour", "crossing", "parked", "stopping", "turning",
+ROLES = ("lane", "leading", "following", "oncoming", "neighbour", "crossing", "parked", "stopping", "turning",
          "walking", "standing", "static")
 # Roles a class can take, and how often each role is drawn.
 ROLE_CLASSES = {
+    "lane": ("car", "car", "car", "truck"),
     "leading": ("car", "car", "truck", "bus", "motorcycle"),
     "following": ("car", "car", "truck"),
     "oncoming": ("car", "car", "truck", "bus", "motorcycle"),
@@ -74,7 +76,11 @@ ROLE_CLASSES = {
     "standing": ("pedestrian",),
     "static": ("barrier", "barrier", "traffic cone"),
 }
-ROLE_WEIGHTS = np.array([1.2, 0.8, 1.2, 1.0, 0.8, 1.4, 0.9, 0.8, 1.0, 0.6, 1.0])
+ROLE_WEIGHTS = np.array([3.0, 0.4, 0.8, 1.2, 0.8, 0.8, 1.4, 0.3, 0.3, 1.0, 0.6, 1.0])
+LANE_USERS = 3  # every scene has at least this many look-alike lane users (the first objects drawn)
+# A lane user's motion, drawn uniformly: what its moving status will be, in look-alike shapes,
+# colours, places and headings, so that one image cannot tell it (issue 20).
+LANE_MOTIONS = ("going", "stopped", "turn_left", "turn_right")
 
 
 @dataclass(frozen=True)
@@ -113,6 +119,23 @@ def _sized(cls: ObjectClass, rng: np.random.Generator) -> tuple[float, float, fl
 def _object_motion(role: str, ego: MotionSpec, rng: np.random.Generator, duration: float) -> MotionSpec:
     side = rng.choice([-1.0, 1.0])
     heading_noise = rng.normal(0.0, 0.004)  # lane keeping: < 0.2 m drift over 40 m
+    if role == "lane":
+        # In the ego's lane or the one to its right, ahead; at an angle whatever it does, so that the
+        # heading in one frame says nothing of a turn: going, stopped in traffic, or turning.
+        motion = str(rng.choice(LANE_MOTIONS))
+        lane, yaw0 = rng.choice([0.0, -LANE_WIDTH]), rng.uniform(-0.45, 0.45)
+        if motion == "stopped":  # far enough ahead that the ego reaches it late in the scene
+            return MotionSpec(rng.uniform(12.0, 30.0) + ego.v0 * rng.uniform(0.0, 4.0), lane, yaw0, 0.0)
+        # Keeping the ego's pace, so it stays in view; beside a stopped ego it creeps (still moving).
+        speed = float(np.clip(ego.v0 + rng.uniform(-2.0, 2.0), 2.5, 14.0)) if ego.v0 >= 1.0 else rng.uniform(0.6, 1.5)
+        if motion == "going":
+            return MotionSpec(rng.uniform(8.0, 30.0), lane, yaw0, speed, accel=ego.accel)
+        # A turner weaves: it steers one way for 2.5 s, then the other (left first or right first),
+        # so its heading stays within the lane users' spread while its track shows the turning.
+        sign, rate, offset = (1.0 if motion == "turn_left" else -1.0), rng.uniform(0.1, 0.16), rng.uniform(0.0, 2.5)
+        phases = tuple(Phase(offset + 2.5 * k, offset + 2.5 * (k + 1), sign * rate * (-1) ** k)
+                       for k in range(int(duration / 2.5) + 1))
+        return MotionSpec(rng.uniform(8.0, 30.0), lane, yaw0, speed, accel=ego.accel, yaw_rate=phases)
     if role == "leading":
         v = max(ego.v0 + rng.uniform(-2.0, 2.0), 2.0)
         x0 = rng.uniform(12.0, 30.0)
@@ -160,8 +183,8 @@ def plan_objects(ego: MotionSpec, n_objects: int, rng: np.random.Generator, dura
     """Draw n_objects road users; about one in six appears or leaves during the scene."""
     plans = []
     weights = ROLE_WEIGHTS / ROLE_WEIGHTS.sum()
-    for _ in range(n_objects):
-        role = str(rng.choice(ROLES, p=weights))
+    for number in range(n_objects):
+        role = "lane" if number < LANE_USERS else str(rng.choice(ROLES, p=weights))
         cls = CLASSES[str(rng.choice(ROLE_CLASSES[role]))]
         colour = str(rng.choice(cls.colours))
         lifetime = (0.0, duration)
