@@ -177,6 +177,7 @@ stages:
       - training.finetuning.max_length
       - training.finetuning.mix_p
       - training.finetuning.checkpoint_every
+      - training.finetuning.seed
     outs:
       - models/finetuned/${item.variant}
     metrics:

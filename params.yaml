@@ -146,6 +146,7 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
     checkpoint_every: 200
   finetuning:                # DriveLM fine-tuning, one run per variant (a DVC matrix)
     out_dir: models/finetuned
+    seed: null                 # null: the top-level seed; a seeds sweep sets it (dvc exp run -S training.finetuning.seed=1)
     variants: [image, video, tracks]   # + tracks_nopretrain: the no-pretraining ablation (README, Ablations)
     phase: all                 # the tiny LLM must still learn what LLaMA-7B brings (MCQs): everything but CLIP
     epochs: 3                  # 1 epoch: too few MCQ steps for any variant to leave the answer prior (issue 8)

@@ -145,6 +145,7 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
     checkpoint_every: 200
   finetuning:                # DriveLM fine-tuning, one run per variant (a DVC matrix)
     out_dir: models/finetuned
+    seed: null                 # null: the top-level seed; a seeds sweep sets it (dvc exp run -S training.finetuning.seed=1)
     variants: [image, video, tracks, tracks_nopretrain]
     phase: finetuning
     epochs: 4

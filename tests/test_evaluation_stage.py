@@ -37,6 +37,10 @@ def test_evaluation_stage(micro_trained, micro_params, tmp_path):
     client = mlflow.tracking.MlflowClient()
     champion = client.get_model_version_by_alias("tracklmm-tracks", "champion")
     assert float(champion.tags["final_score"]) == result["final"]["score"]
+    again = params.model_copy(update={"evaluation": params.evaluation.model_copy(update={
+        "out_dir": str(tmp_path / "eval2"), "metrics_dir": str(tmp_path / "metrics2")})})
+    repeat = run_evaluation(again, "tracks")  # same machine, same model: the same numbers, intervals included
+    assert {k: v for k, v in repeat.items() if k != "runtime"} == {k: v for k, v in result.items() if k != "runtime"}
 
 
 def test_question_kinds_and_options():

@@ -123,3 +123,9 @@ def test_bare_loop_without_ray(micro_trained, micro_params):
     train_worker(config, session)
     assert session.reports and session.reports[-1]["step"] == 32 // 8
     assert all(0 < r["loss"] < 20 for r in session.reports)
+    again = PlainSession()  # same machine, same seed: the very same numbers
+    train_worker(config, again)
+    assert [r["loss"] for r in again.reports] == [r["loss"] for r in session.reports]
+    other = PlainSession()
+    train_worker({**config, "seed": config["seed"] + 1}, other)
+    assert [r["loss"] for r in other.reports] != [r["loss"] for r in session.reports]

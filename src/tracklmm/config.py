@@ -242,6 +242,8 @@ class BaseStage(TrainPhase):
 
 class FinetuneStage(TrainPhase):
     variants: list[Literal["image", "video", "tracks", "tracks_nopretrain"]] = Field(..., min_length=1)
+    seed: int | None = Field(..., ge=0, le=2**32 - 1, description="null: the top-level seed; set it to sweep the "
+                                                                   "fine-tuning seed alone (the world stays as it is)")
 
 
 class Training(Section):

@@ -109,9 +109,16 @@ def _log(params: Params, checkpoint: Path, variant: str, result: dict) -> None:
         return
     final = result["final"]["score"]
     metrics = {"eval_final": final, "eval_accuracy": result["accuracy"], "eval_judge": result["judge"]["score"],
-               "eval_match": result["match"]["score"],
-               **{f"eval_accuracy_{kind.replace(' ', '_').replace('/', '_')}": entry.get("unfiltered", entry)["accuracy"]
-                  for kind, entry in result["by_kind"].items()}}
+               "eval_match": result["match"]["score"], "eval_match_f1": result["match"]["f1_mean"]}
+    low_high = {"eval_final": result["final"].get("ci95"), "eval_accuracy": result.get("accuracy_ci95")}
+    for kind, entry in result["by_kind"].items():
+        name = f"eval_accuracy_{kind.replace(' ', '_').replace('/', '_')}"
+        chosen = entry.get("unfiltered", entry)  # fixed mode: every question of the kind (ours)
+        metrics[name] = chosen["accuracy"]
+        low_high[name] = chosen.get("accuracy_ci95")
+    for name, bounds in low_high.items():
+        if bounds:
+            metrics[f"{name}_ci_low"], metrics[f"{name}_ci_high"] = bounds
     if run_id:
         for key, value in metrics.items():
             if value is not None:

@@ -7,7 +7,9 @@ metrics; this is what notebooks/compare_ablations.ipynb tabulates and plots.
 
 from __future__ import annotations
 
-METRICS = ("eval_final", "eval_accuracy", "eval_motion_accuracy", "eval_judge", "eval_match")
+METRICS = ("eval_final", "eval_final_ci_low", "eval_final_ci_high", "eval_accuracy", "eval_accuracy_moving_status",
+           "eval_accuracy_moving_status_ci_low", "eval_accuracy_moving_status_ci_high", "eval_accuracy_ego_behaviour",
+           "eval_judge", "eval_match", "eval_match_f1")
 
 
 def evaluated_runs(experiment: str, tracking_uri: str | None = None) -> list[dict]:
@@ -43,10 +45,72 @@ def latest_per_ablation(rows: list[dict]) -> list[dict]:
     return sorted(out, key=lambda r: (r["ablation"], r["variant"]))
 
 
-def markdown_table(rows: list[dict]) -> str:
-    columns = ["ablation", "variant", "final", "accuracy", "motion_accuracy", "judge", "match", "data", "judge_backend"]
-    lines = ["| " + " | ".join(columns) + " |", "|---" * len(columns) + "|"]
+def _with_ci(row: dict, name: str) -> str:
+    value, low, high = row.get(name), row.get(f"{name}_ci_low"), row.get(f"{name}_ci_high")
+    if value is None:
+        return "-"
+    return f"{value:.3f} [{low:.2f}, {high:.2f}]" if low is not None and high is not None else f"{value:.3f}"
+
+
+def markdown_table(rows: list[dict], *, first: str = "ablation") -> str:
+    """One row per run: the moving-status accuracy over every such question (ours) and the final
+    score, each with its 95 % bootstrap interval."""
+    lines = [f"| {first} | variant | moving status, all* | ego behaviour, all* | accuracy | final | Match F1 |",
+             "|---|---|---|---|---|---|---|"]
     for row in rows:
-        cells = [f"{row[c]:.3f}" if isinstance(row[c], float) else str(row[c] or "-") for c in columns]
-        lines.append("| " + " | ".join(cells) + " |")
+        f1 = row.get("match_f1")
+        lines.append(f"| {row['ablation']} | {row['variant']} | {_with_ci(row, 'accuracy_moving_status')} | "
+                     f"{_with_ci(row, 'accuracy_ego_behaviour')} | {_with_ci(row, 'accuracy')} | {_with_ci(row, 'final')} | "
+                     f"{'-' if f1 is None else f'{f1:.1f}'} |")
     return "\n".join(lines) + "\n"
+
+
+SEED_PREFIX = "seed-"
+
+
+def seeds_table(rows: list[dict]) -> str:
+    """The default run and its fine-tuning seeds (ablations named seed-<n>), variant by variant,
+    with the spread over seeds of the moving-status accuracy."""
+    import statistics
+
+    runs = [r for r in rows if r["ablation"] == "default" or r["ablation"].startswith(SEED_PREFIX)]
+    lines = [markdown_table(sorted(runs, key=lambda r: (r["variant"], r["ablation"])), first="seed").rstrip("\n"), "",
+             "| variant | seeds | moving status, all*: mean | min - max |", "|---|---|---|---|"]
+    for variant in sorted({r["variant"] for r in runs}):
+        values = [r["accuracy_moving_status"] for r in runs if r["variant"] == variant and r["accuracy_moving_status"] is not None]
+        if values:
+            lines.append(f"| {variant} | {len(values)} | {statistics.mean(values):.3f} | {min(values):.3f} - {max(values):.3f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    """python -m tracklmm.report.ablations: reports/ablations.md and reports/seeds.md from MLflow."""
+    import argparse
+    from pathlib import Path
+
+    from tracklmm import env
+    from tracklmm.cli import guarded
+    from tracklmm.outputs import Output, StageOutputs, markdown_titled
+
+    env.configure()
+    parser = argparse.ArgumentParser(prog="python -m tracklmm.report.ablations", description=main.__doc__.splitlines()[0])
+    parser.add_argument("--experiment", default="tracklmm")
+    parser.add_argument("--ablations", default="reports/ablations.md")
+    parser.add_argument("--seeds", default="reports/seeds.md")
+    args = parser.parse_args(argv)
+
+    def body():
+        rows = latest_per_ablation(evaluated_runs(args.experiment))
+        ablations = [r for r in rows if not r["ablation"].startswith(SEED_PREFIX)]
+        outputs = [Output("--ablations", Path(args.ablations), markdown_titled("| ablation |")),
+                   Output("--seeds", Path(args.seeds), markdown_titled("| seed |"))]
+        with StageOutputs("report ablations", outputs) as outs:
+            ablation_path, seeds_path = outs.paths()
+            ablation_path.write_text(markdown_table(ablations))
+            seeds_path.write_text(seeds_table(rows))
+
+    return guarded("ablations", body)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

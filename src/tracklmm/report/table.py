@@ -82,23 +82,56 @@ def _correct_by_kind(questions: dict, predictions_path: Path) -> dict[str, list[
     return out
 
 
-def build_report(metrics_dir: str | Path, variants: list[str], *, predictions_dir: Path | None = None,
-                 questions_path: Path | None = None) -> tuple[str, dict]:
+def _slim(m: dict) -> dict:
+    """What the report shows of one variant's metrics (report.json keeps it: the README is
+    rendered from that file alone)."""
+    if not m.get("scored", True):
+        return {key: m[key] for key in ("scored", "label", "split", "reason", "counts") if key in m}
+    return {"scored": True, "label": m["label"], "split": m["split"], "accuracy": m["accuracy"],
+            "accuracy_ci95": m.get("accuracy_ci95"), "by_kind": m.get("by_kind", {}),
+            "judge": {"score": m["judge"]["score"], "stand_in": m["judge"]["stand_in"], "backend": m["judge"].get("backend")},
+            "language": {k: m["language"][k] for k in ("Bleu_1", "ROUGE_L", "CIDEr")},
+            "match": {"f1_mean": m["match"]["f1_mean"], "score": m["match"]["score"]},
+            "final": {"score": m["final"]["score"], "ci95": m["final"].get("ci95"), "partial": m["final"]["partial"]},
+            "counts": m["counts"]}
+
+
+def build_summary(metrics_dir: str | Path, variants: list[str], *, predictions_dir: Path | None = None,
+                  questions_path: Path | None = None) -> dict:
     rows = {}
     for variant in variants:
         path = Path(metrics_dir) / f"{variant}.json"
         if not path.is_file():
             raise InputError("no evaluation metrics for this variant (run the evaluation stage)", file=path)
         rows[variant] = json.loads(path.read_text())
-    labels = sorted({m["label"] for m in rows.values()})
-    split = sorted({m["split"] for m in rows.values()})
+    scored = [v for v, m in rows.items() if m.get("scored", True)]
+    differences = {}
+    if predictions_dir is not None and questions_path is not None and questions_path.is_file() and len(scored) > 1:
+        from tracklmm.evaluation.files import load_questions
+
+        questions = load_questions(questions_path)
+        correct = {v: _correct_by_kind(questions, Path(predictions_dir) / v / "predictions.json") for v in scored
+                   if (Path(predictions_dir) / v / "predictions.json").is_file()}
+        pairs = [(a, b) for a in ("tracks", "tracks_nopretrain") for b in ("image", "video")] + [("video", "image")]
+        differences = paired_differences(correct, pairs)
+    return {"synthetic_world": any(m.get("synthetic_world", True) for m in rows.values()),
+            "label": "; ".join(sorted({m["label"] for m in rows.values()})),
+            "split": ", ".join(sorted({m["split"] for m in rows.values()})),
+            "variants": {v: {c: _value(m, value) if v in scored else None for c, value, _ in COLUMNS}
+                         for v, m in rows.items()},
+            "rows": {v: _slim(m) for v, m in rows.items()}, "paired_differences": differences}
+
+
+def render(summary: dict) -> str:
+    """The report's Markdown, from the summary alone (what report.json holds)."""
+    rows = summary["rows"]
     unscored = [v for v, m in rows.items() if not m.get("scored", True)]
-    lines = [f"# Results ({'; '.join(labels)}; {', '.join(split)} split)", "",
+    scored = {v: m for v, m in rows.items() if v not in unscored}
+    lines = [f"# Results ({summary['label']}; {summary['split']} split)", "",
              "| Method | " + " | ".join(c for c, _, _ in COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
     for variant, m in rows.items():
-        cells = ["-" if variant in unscored else _cell(m, value, render) for _, value, render in COLUMNS]
+        cells = ["-" if variant in unscored else _cell(m, value, shown) for _, value, shown in COLUMNS]
         lines.append(f"| {NAMES.get(variant, variant)} | " + " | ".join(cells) + " |")
-    scored = {v: m for v, m in rows.items() if v not in unscored}
     lines += ["", "Final = 0.4 judge/100 + 0.2 language + 0.2 match/100 + 0.2 accuracy (DriveLM challenge formula); "
                   "[a, b]: 95 % bootstrap interval over questions.",
               "\\* ours, not the challenge's: every question of the kind scored, whatever the challenge's graph filter "
@@ -114,34 +147,20 @@ def build_report(metrics_dir: str | Path, variants: list[str], *, predictions_di
         for kind, entry in sorted(first.get("by_kind", {}).items()):
             lines.append(f"| {kind} | {entry['in_file']} | {entry['scored']} | {entry['dropped_by_graph']} | "
                          f"{entry['prior_accuracy']:.3f} |")
-    differences = {}
-    if predictions_dir is not None and questions_path is not None and questions_path.is_file() and len(scored) > 1:
-        from tracklmm.evaluation.files import load_questions
-
-        questions = load_questions(questions_path)
-        correct = {v: _correct_by_kind(questions, Path(predictions_dir) / v / "predictions.json") for v in scored
-                   if (Path(predictions_dir) / v / "predictions.json").is_file()}
-        pairs = [(a, b) for a in ("tracks", "tracks_nopretrain") for b in ("image", "video")] + [("video", "image")]
-        differences = paired_differences(correct, pairs)
-        if differences:
-            lines += ["", "Paired differences in accuracy (ours, every question of the kind; 95 % paired bootstrap):", "",
-                      "| difference | kind | questions | accuracy difference [95 %] |", "|---|---|---|---|"]
-            for name, entry in differences.items():
-                pair, kind = name.split(": ")
-                lines.append(f"| {pair} | {kind} | {entry['n']} | {entry['difference']:+.3f}{_ci(entry['ci95'])} |")
+    if summary["paired_differences"]:
+        lines += ["", "Paired differences in accuracy (ours, every question of the kind; 95 % paired bootstrap):", "",
+                  "| difference | kind | questions | accuracy difference [95 %] |", "|---|---|---|---|"]
+        for name, entry in summary["paired_differences"].items():
+            pair, kind = name.split(": ")
+            lines.append(f"| {pair} | {kind} | {entry['n']} | {entry['difference']:+.3f}{_ci(entry['ci95'])} |")
     if any(m["final"]["partial"] for m in scored.values()):
         lines.append(f"Partial finals (judge missing): {', '.join(v for v, m in scored.items() if m['final']['partial'])}.")
     if unscored:
         lines.append(f"Not scored ({', '.join(unscored)}): a questions-only file (the challenge's test set); its "
                      "submission.json goes to the challenge server.")
-    if any(m.get("judge", {}).get("stand_in") for m in rows.values()):
+    if any(m.get("judge", {}).get("stand_in") for m in scored.values()):
         lines.append("The judge column comes from an offline stand-in judge, not ChatGPT: not comparable with the paper.")
-    summary = {"synthetic_world": any(m.get("synthetic_world", True) for m in rows.values()), "label": "; ".join(labels),
-               "variants": {v: {c: None if v in unscored else _value(m, value) for c, value, _ in COLUMNS}
-                            for v, m in rows.items()},
-               "final_ci95": {v: m["final"].get("ci95") for v, m in scored.items()},
-               "by_kind": {v: m.get("by_kind") for v, m in scored.items()}, "paired_differences": differences}
-    return "\n".join(lines) + "\n", summary
+    return "\n".join(lines) + "\n"
 
 
 def _value(m: dict, value):
@@ -155,8 +174,9 @@ def write_report(params: Params) -> dict:
     """The report stage: the table, its summary (dvc metrics) and the plot, as owned outputs."""
     cfg = params.report
     evaluation = params.evaluation
-    text, summary = build_report(cfg.metrics_dir, cfg.variants, predictions_dir=Path(evaluation.out_dir),
-                                 questions_path=Path(evaluation.questions_dir) / f"{evaluation.split}_questions.json")
+    summary = build_summary(cfg.metrics_dir, cfg.variants, predictions_dir=Path(evaluation.out_dir),
+                            questions_path=Path(evaluation.questions_dir) / f"{evaluation.split}_questions.json")
+    text = render(summary)
     import matplotlib
 
     matplotlib.use("Agg")

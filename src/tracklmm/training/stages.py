@@ -76,7 +76,8 @@ def train_config(params: Params, settings: TrainPhase, cfg, examples: list[ex.Ex
     """Everything a worker needs, as plain data (Ray ships it; its digest names the run). ``new``:
     the tensors this stage starts afresh (everything else must come from the parents)."""
     train = params.training
-    return {"seed": params.seed, "model": cfg.to_dict(), "parents": [str(p) for p in parents], "phase": settings.phase,
+    seed = getattr(settings, "seed", None)
+    return {"seed": params.seed if seed is None else seed, "model": cfg.to_dict(), "parents": [str(p) for p in parents], "phase": settings.phase,
             "new": list(new),
             "examples": [list(e.__dict__.values()) for e in examples], "tokenizer": str(tokenizer_dir),
             "feature_cache": str(Path(train.feature_cache).resolve()), "dataroot": str(Path(dataroot).resolve()),
