@@ -156,7 +156,8 @@ def _stage_params(micro_params, tmp_path: Path, stage: str, extra: dict | None =
     if stage == "report":  # its input: one evaluation metrics file
         (tmp_path / "o" / "evaluated").mkdir(parents=True)
         (tmp_path / "o" / "evaluated" / "tracks.json").write_text(json.dumps({
-            "accuracy": 0.5, "judge": {"score": 60.0, "stand_in": True}, "match": {"score": 30.0}, "split": "test",
+            "accuracy": 0.5, "judge": {"score": 60.0, "stand_in": True}, "match": {"score": 30.0, "f1_mean": 0.0},
+            "split": "test", "counts": {"tag_0": 1, "dropped_by_graph": 0},
             "language": dict.fromkeys(["Bleu_1", "Bleu_2", "Bleu_3", "Bleu_4", "ROUGE_L", "CIDEr"], 0.1),
             "final": {"score": 0.5, "partial": False}, "label": "synthetic world", "synthetic_world": True}))
     return path

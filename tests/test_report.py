@@ -44,3 +44,16 @@ def test_report_table_and_plot(tmp_path):
     with pytest.raises(InputError, match="no evaluation metrics"):
         write_report(_params(tmp_path, ["video"], "x"))
     assert not list(tmp_path.glob("x.*"))
+
+
+@pytest.mark.parametrize("drop", ["match.f1_mean", "counts.dropped_by_graph", "final.score"])
+def test_report_refuses_a_metrics_file_that_lacks_a_field(tmp_path, drop):
+    (tmp_path / "m").mkdir()
+    metrics = _metrics(0.41, 0.30)
+    parent, _, key = drop.rpartition(".")
+    del (metrics[parent] if parent else metrics)[key]
+    (tmp_path / "m" / "image.json").write_text(json.dumps(metrics))
+    with pytest.raises(InputError) as err:
+        write_report(_params(tmp_path, ["image"], "r"))
+    assert err.value.field == drop and err.value.file.endswith("image.json")
+    assert not (tmp_path / "r.md").exists()

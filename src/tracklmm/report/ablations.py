@@ -54,14 +54,15 @@ def _with_ci(row: dict, name: str) -> str:
 
 def markdown_table(rows: list[dict], *, first: str = "ablation") -> str:
     """One row per run: the moving-status accuracy over every such question (ours) and the final
-    score, each with its 95 % bootstrap interval."""
-    lines = [f"| {first} | variant | moving status, all* | ego behaviour, all* | accuracy | final | Match F1 |",
-             "|---|---|---|---|---|---|---|"]
+    score, each with its 95 % bootstrap interval, and where the data and the judge came from
+    (a synthetic world and a stand-in judge say so in every row)."""
+    lines = [f"| {first} | variant | moving status, all* | ego behaviour, all* | accuracy | final | Match F1 | data | judge |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for row in rows:
         f1 = row.get("match_f1")
         lines.append(f"| {row['ablation']} | {row['variant']} | {_with_ci(row, 'accuracy_moving_status')} | "
                      f"{_with_ci(row, 'accuracy_ego_behaviour')} | {_with_ci(row, 'accuracy')} | {_with_ci(row, 'final')} | "
-                     f"{'-' if f1 is None else f'{f1:.1f}'} |")
+                     f"{'-' if f1 is None else f'{f1:.1f}'} | {row['data'] or '-'} | {row['judge_backend'] or '-'} |")
     return "\n".join(lines) + "\n"
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from tracklmm.config import Params
 from tracklmm.errors import InputError
-from tracklmm.io import write_json
+from tracklmm.io import read_json, write_json
 from tracklmm.layout import open_outputs
 from tracklmm.outputs import REPORT_HEADER
 
@@ -96,6 +96,25 @@ def _slim(m: dict) -> dict:
             "counts": m["counts"]}
 
 
+_SCORED_FIELDS = ("label", "split", "accuracy", "judge.score", "judge.stand_in", "language.Bleu_1", "language.ROUGE_L",
+                  "language.CIDEr", "match.f1_mean", "match.score", "final.score", "final.partial", "counts.tag_0",
+                  "counts.dropped_by_graph")
+
+
+def _checked_metrics(path: Path) -> dict:
+    """One evaluation metrics file, refused (file and field named) when it lacks what the report shows."""
+    metrics = read_json(path, what="evaluation metrics")
+    if not isinstance(metrics, dict):
+        raise InputError("an evaluation metrics file is one JSON object", file=path)
+    for dotted in _SCORED_FIELDS if metrics.get("scored", True) else ("label", "split"):
+        value = metrics
+        for key in dotted.split("."):
+            if not isinstance(value, dict) or key not in value:
+                raise InputError("missing (is this file from the evaluation stage?)", file=path, field=dotted)
+            value = value[key]
+    return metrics
+
+
 def build_summary(metrics_dir: str | Path, variants: list[str], *, predictions_dir: Path | None = None,
                   questions_path: Path | None = None) -> dict:
     rows = {}
@@ -103,7 +122,7 @@ def build_summary(metrics_dir: str | Path, variants: list[str], *, predictions_d
         path = Path(metrics_dir) / f"{variant}.json"
         if not path.is_file():
             raise InputError("no evaluation metrics for this variant (run the evaluation stage)", file=path)
-        rows[variant] = json.loads(path.read_text())
+        rows[variant] = _checked_metrics(path)
     scored = [v for v, m in rows.items() if m.get("scored", True)]
     differences = {}
     if predictions_dir is not None and questions_path is not None and questions_path.is_file() and len(scored) > 1:
