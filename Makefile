@@ -34,6 +34,8 @@ repro: install
 	@cat reports/results.md
 
 test: install
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest -rs --durations=15
 
 # The paper route end to end on stand-ins in the real formats (tiny widths): dvc repro of the

@@ -19,7 +19,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from tracklmm import env  # noqa: E402
+from tracklmm import env
 
 env.configure()
 
@@ -41,8 +41,13 @@ def main() -> None:
     version = params.prepare.synthetic.version
     start = time.perf_counter()
     nusc = open_nuscenes(Path(args.world) / "nuscenes", version)
-    result = {"world": args.world, "colour": args.colour, "scenes": len(nusc.scene), "key_samples": len(nusc.sample),
-              "devkit_load_s": round(time.perf_counter() - start, 1)}
+    result = {
+        "world": args.world,
+        "colour": args.colour,
+        "scenes": len(nusc.scene),
+        "key_samples": len(nusc.sample),
+        "devkit_load_s": round(time.perf_counter() - start, 1),
+    }
     settings = settings_from(params)
     settings = dataclasses.replace(settings, colour=args.colour)
     for workers in args.workers:

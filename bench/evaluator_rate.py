@@ -17,10 +17,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from tracklmm.data.drivelm_format import frame_questions  # noqa: E402
-from tracklmm.evaluation.judges import NoJudge  # noqa: E402
-from tracklmm.evaluation.language import language_scores  # noqa: E402
-from tracklmm.evaluation.metric import match_result, route  # noqa: E402
+from tracklmm.data.drivelm_format import frame_questions
+from tracklmm.evaluation.judges import NoJudge
+from tracklmm.evaluation.language import language_scores
+from tracklmm.evaluation.metric import match_result, route
 
 
 def main() -> None:
@@ -49,9 +49,19 @@ def main() -> None:
     start = time.perf_counter()
     language_scores([a for a, _ in routed.language], [g for _, g in routed.language])
     t_language = time.perf_counter() - start
-    print(json.dumps({"qas": total, "judge": NoJudge.backend, "route_and_graph_s": round(t_route, 3),
-                      "match_s": round(t_match, 3), "language_s": round(t_language, 3),
-                      "total_s": round(t_route + t_match + t_language, 3), "language_items": len(routed.language)}))
+    print(
+        json.dumps(
+            {
+                "qas": total,
+                "judge": NoJudge.backend,
+                "route_and_graph_s": round(t_route, 3),
+                "match_s": round(t_match, 3),
+                "language_s": round(t_language, 3),
+                "total_s": round(t_route + t_match + t_language, 3),
+                "language_items": len(routed.language),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -25,7 +25,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from tracklmm import env  # noqa: E402
+from tracklmm import env
 
 env.configure()
 
@@ -67,7 +67,9 @@ def _batch(cfg, size: int, prompt: int, device) -> dict:
     batch["input_ids"] = torch.randint(3, cfg.llm.vocab_size, (1, prompt), device=device)
     batch = {k: v.expand(size, *v.shape[1:]).contiguous() for k, v in batch.items()}
     images = batch.pop("images")
-    batch["clip_tokens"] = torch.randn(size, images.shape[1], tokens_per_image(cfg.clip), cfg.clip.token_dim, device=device)
+    batch["clip_tokens"] = torch.randn(
+        size, images.shape[1], tokens_per_image(cfg.clip), cfg.clip.token_dim, device=device
+    )
     batch["attention_mask"] = torch.ones_like(batch["input_ids"])
     return batch
 
@@ -81,15 +83,26 @@ def generation(args, device, dtype) -> dict:
         for size in (1, 8):
             batch = _batch(cfg, size, args.prompt_tokens, device)
             with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
-                seconds = _timed(lambda: model.generate(batch, max_new_tokens=args.new_tokens, eos_token_id=None,
-                                                         pad_token_id=0), device, args.repeats)
+                seconds = _timed(
+                    lambda model=model, batch=batch: model.generate(
+                        batch, max_new_tokens=args.new_tokens, eos_token_id=None, pad_token_id=0
+                    ),
+                    device,
+                    args.repeats,
+                )
             out[f"{variant}_batch{size}_s_per_prompt"] = round(seconds / size, 4)
         if variant == "image":
-            images = torch.randn(8, 3, cfg.clip.image_size, cfg.clip.image_size, device=device, dtype=dtype or torch.float32)
+            images = torch.randn(
+                8, 3, cfg.clip.image_size, cfg.clip.image_size, device=device, dtype=dtype or torch.float32
+            )
             with torch.no_grad():
                 from tracklmm.model.clip_encoder import encode_tokens
 
-                out["clip_s_per_image"] = round(_timed(lambda: encode_tokens(model.visual, images), device, args.repeats) / 8, 5)
+                out["clip_s_per_image"] = round(
+                    _timed(lambda model=model, images=images: encode_tokens(model.visual, images), device, args.repeats)
+                    / 8,
+                    5,
+                )
         model = None  # freed before the next variant is built
         if device.type == "cuda":
             torch.cuda.empty_cache()
@@ -120,10 +133,15 @@ def finetuning_step(args, device, dtype) -> dict:
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
     seconds = _timed(step, device, args.repeats)
-    estimate = training_memory(model, "finetuning", Batch(args.train_batch, args.train_seq, args.answer_tokens),
-                               device=device.type)
-    out = {"batch": args.train_batch, "seq": args.train_seq, "step_s": round(seconds, 3),
-           "estimate_gb": round(estimate["total"] / GB, 2)}
+    estimate = training_memory(
+        model, "finetuning", Batch(args.train_batch, args.train_seq, args.answer_tokens), device=device.type
+    )
+    out = {
+        "batch": args.train_batch,
+        "seq": args.train_seq,
+        "step_s": round(seconds, 3),
+        "estimate_gb": round(estimate["total"] / GB, 2),
+    }
     if device.type == "cuda":
         out["peak_memory_gb"] = round(torch.cuda.max_memory_allocated() / GB, 2)
     model = optimizer = None  # freed before the cache fill
@@ -166,9 +184,13 @@ def main() -> None:
         raise SystemExit("gpu_check: no CUDA GPU here")
     dtype = torch.bfloat16 if device.type == "cuda" else None
     started = time.perf_counter()
-    result = {"device": torch.cuda.get_device_name(0) if device.type == "cuda" else "cpu", "preset": args.preset,
-              "generation": generation(args, device, dtype), "finetuning_step": finetuning_step(args, device, dtype),
-              "clip_cache_fill": cache_fill(args, device)}
+    result = {
+        "device": torch.cuda.get_device_name(0) if device.type == "cuda" else "cpu",
+        "preset": args.preset,
+        "generation": generation(args, device, dtype),
+        "finetuning_step": finetuning_step(args, device, dtype),
+        "clip_cache_fill": cache_fill(args, device),
+    }
     result["wall_s"] = round(time.perf_counter() - started, 1)
     print(json.dumps(result))
 

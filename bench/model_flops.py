@@ -15,7 +15,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from tracklmm import env  # noqa: E402
+from tracklmm import env
 
 env.configure()
 
@@ -35,11 +35,23 @@ def main() -> None:
     for phase in ("pretraining", "finetuning", "base"):
         names = set(model.phase_parameter_names(phase))
         trainable[phase] = sum(p.numel() for n, p in model.named_parameters() if n in names)
-    flops = {variant: prompt_flops(cfg.with_changes(variant=variant), args.prompt_tokens) for variant in ("image", "video", "tracks")}
-    print(json.dumps({"preset": args.preset, "prompt_tokens": args.prompt_tokens, "parameters": parameter_counts(model),
-                      "trainable": trainable, "flops": flops,
-                      "tracks_over_image": flops["tracks"]["total"] / flops["image"]["total"],
-                      "video_over_image": flops["video"]["total"] / flops["image"]["total"]}))
+    flops = {
+        variant: prompt_flops(cfg.with_changes(variant=variant), args.prompt_tokens)
+        for variant in ("image", "video", "tracks")
+    }
+    print(
+        json.dumps(
+            {
+                "preset": args.preset,
+                "prompt_tokens": args.prompt_tokens,
+                "parameters": parameter_counts(model),
+                "trainable": trainable,
+                "flops": flops,
+                "tracks_over_image": flops["tracks"]["total"] / flops["image"]["total"],
+                "video_over_image": flops["video"]["total"] / flops["image"]["total"],
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from tracklmm import env  # noqa: E402
+from tracklmm import env
 
 env.configure()
 
@@ -37,17 +37,34 @@ def main() -> None:
     parser.add_argument("--gpu-gb", type=float, default=48.0, help="the paper's RTX A6000")
     args = parser.parse_args()
     phases = {}
-    for phase, variant in (("pretraining", "tracks"), ("finetuning", "tracks"), ("finetuning", "image"),
-                           ("finetuning", "video")):
+    for phase, variant in (
+        ("pretraining", "tracks"),
+        ("finetuning", "tracks"),
+        ("finetuning", "image"),
+        ("finetuning", "video"),
+    ):
         model = build_on_meta(load_preset(args.preset).with_changes(variant=variant))
         memory = training_memory(model, phase, Batch(args.batch_size, args.seq, args.answer_tokens), device="cuda")
         phases[f"{phase} ({variant})"] = {
-            "trainable_params": memory["trainable_params"], "weights_gb": round(memory["weights"] / GB, 2),
+            "trainable_params": memory["trainable_params"],
+            "weights_gb": round(memory["weights"] / GB, 2),
             "grads_and_adamw_gb": round(memory["grads_and_adamw"] / GB, 2),
-            "activations_gb": round(memory["activations"] / GB, 2), "per_gpu_gb": round(memory["total"] / GB, 2),
-            "fits": memory["total"] <= args.gpu_gb * GB}
-    print(json.dumps({"preset": args.preset, "batch_size_per_gpu": args.batch_size, "seq": args.seq,
-                      "gpus": args.gpus, "gpu_gb": args.gpu_gb, "phases": phases}))
+            "activations_gb": round(memory["activations"] / GB, 2),
+            "per_gpu_gb": round(memory["total"] / GB, 2),
+            "fits": memory["total"] <= args.gpu_gb * GB,
+        }
+    print(
+        json.dumps(
+            {
+                "preset": args.preset,
+                "batch_size_per_gpu": args.batch_size,
+                "seq": args.seq,
+                "gpus": args.gpus,
+                "gpu_gb": args.gpu_gb,
+                "phases": phases,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from tracklmm import env  # noqa: E402
+from tracklmm import env
 
 env.configure()
 
@@ -51,10 +51,18 @@ def main() -> None:
             model.generate(batch, max_new_tokens=args.new_tokens, eos_token_id=None, pad_token_id=0)
             runs.append((time.perf_counter() - start) / args.prompts)
         seconds[variant] = statistics.median(runs[1:])
-    print(json.dumps({"preset": args.preset, "prompts": args.prompts, "new_tokens": args.new_tokens,
-                      "s_per_prompt": {k: round(v, 5) for k, v in seconds.items()},
-                      "tracks_over_image": round(seconds["tracks"] / seconds["image"], 3),
-                      "video_over_image": round(seconds["video"] / seconds["image"], 3)}))
+    print(
+        json.dumps(
+            {
+                "preset": args.preset,
+                "prompts": args.prompts,
+                "new_tokens": args.new_tokens,
+                "s_per_prompt": {k: round(v, 5) for k, v in seconds.items()},
+                "tracks_over_image": round(seconds["tracks"] / seconds["image"], 3),
+                "video_over_image": round(seconds["video"] / seconds["image"], 3),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

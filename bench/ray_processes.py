@@ -19,12 +19,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from tracklmm import env  # noqa: E402
+from tracklmm import env
 
 env.configure()
 
-from tracklmm.training.launcher import fit, init_ray  # noqa: E402
 from training_rate import bench_run  # noqa: E402
+
+from tracklmm.training.launcher import fit, init_ray  # noqa: E402
 
 
 def cpu_seconds() -> dict[int, tuple[str, float]]:
@@ -58,15 +59,29 @@ def main() -> None:
     sampler = threading.Thread(target=sample)
     sampler.start()
     start = time.perf_counter()
-    _, metrics, _ = fit("ray-processes", dict(config, probe=time.time(), cpus_per_worker=2), num_workers=1,
-                        use_gpu=False, cpus_per_worker=2, max_failures=0, runs_dir="runs/bench")
+    _, metrics, _ = fit(
+        "ray-processes",
+        dict(config, probe=time.time(), cpus_per_worker=2),
+        num_workers=1,
+        use_gpu=False,
+        cpus_per_worker=2,
+        max_failures=0,
+        runs_dir="runs/bench",
+    )
     wall = time.perf_counter() - start
     done.set()
     sampler.join()
     used = sorted(((cpu - before.get(pid, (name, 0.0))[1], name) for pid, (name, cpu) in last.items()), reverse=True)
-    print(json.dumps({"examples": len(examples), "fit_wall_s": round(wall, 1),
-                      "loop_s": round(len(examples) / metrics["samples_per_s"], 1),
-                      "cpu_s_by_process": [[round(cpu, 2), name] for cpu, name in used[:12] if cpu > 0.05]}))
+    print(
+        json.dumps(
+            {
+                "examples": len(examples),
+                "fit_wall_s": round(wall, 1),
+                "loop_s": round(len(examples) / metrics["samples_per_s"], 1),
+                "cpu_s_by_process": [[round(cpu, 2), name] for cpu, name in used[:12] if cpu > 0.05],
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

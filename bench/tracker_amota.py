@@ -21,7 +21,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from tracklmm import env  # noqa: E402
+from tracklmm import env
 
 env.configure()
 
@@ -37,27 +37,44 @@ from tracklmm.tracking.tracker import TrackerConfig  # noqa: E402
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--objects", type=int, default=60, help="road users per scene")
-    parser.add_argument("--scenes", type=int, default=2, help="val scenes (scored); one train and one test scene beside")
+    parser.add_argument(
+        "--scenes", type=int, default=2, help="val scenes (scored); one train and one test scene beside"
+    )
     parser.add_argument("--samples", type=int, default=20)
     args = parser.parse_args()
     params = load_params(Path(__file__).resolve().parents[1] / "params.yaml")
     synthetic = params.prepare.synthetic
     with tempfile.TemporaryDirectory(prefix="bench_tracker_") as tmp:
-        world = synthetic.model_copy(update={
-            "scenes": synthetic.scenes.model_copy(update={"train": 1, "val": args.scenes, "test": 1, "base": 0}),
-            "samples_per_scene": args.samples, "objects_per_scene": synthetic.objects_per_scene.model_copy(
-                update={"min": args.objects, "max": args.objects}), "write_lidar": False})
-        run_params = params.model_copy(update={"prepare": params.prepare.model_copy(
-            update={"out_dir": str(Path(tmp) / "prepared"), "synthetic": world})})
+        world = synthetic.model_copy(
+            update={
+                "scenes": synthetic.scenes.model_copy(update={"train": 1, "val": args.scenes, "test": 1, "base": 0}),
+                "samples_per_scene": args.samples,
+                "objects_per_scene": synthetic.objects_per_scene.model_copy(
+                    update={"min": args.objects, "max": args.objects}
+                ),
+                "write_lidar": False,
+            }
+        )
+        run_params = params.model_copy(
+            update={
+                "prepare": params.prepare.model_copy(
+                    update={"out_dir": str(Path(tmp) / "prepared"), "synthetic": world}
+                )
+            }
+        )
         run_prepare(run_params, no_images=True, progress=False)
         index = load_index(Path(tmp) / "prepared" / "index.json")
         nusc = index.open_nuscenes()
         scenes = index.scene_tokens("val")
         samples = [token for scene in scenes for token in scene_samples(nusc, scene)]
-        detections = simulate_detections(nusc, samples, DetectorNoise(**params.tracking.simulated_detector.model_dump()),
-                                         params.seed)
-        result = {"objects_per_scene": args.objects, "frames": len(samples),
-                  "detections_per_frame": round(float(np.mean([len(detections[s].score) for s in samples])), 1)}
+        detections = simulate_detections(
+            nusc, samples, DetectorNoise(**params.tracking.simulated_detector.model_dump()), params.seed
+        )
+        result = {
+            "objects_per_scene": args.objects,
+            "frames": len(samples),
+            "detections_per_frame": round(float(np.mean([len(detections[s].score) for s in samples])), 1),
+        }
         tracker = params.tracking.tracker
         for matching in ("greedy", "hungarian"):
             config = TrackerConfig(dict(tracker.gates), tracker.max_age, matching, tracker.motion)

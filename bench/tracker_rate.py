@@ -19,8 +19,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from tracklmm.tracking.boxes import TRACKING_CLASSES, FrameBoxes  # noqa: E402
-from tracklmm.tracking.tracker import TrackerConfig, track_scene  # noqa: E402
+from tracklmm.tracking.boxes import TRACKING_CLASSES, FrameBoxes
+from tracklmm.tracking.tracker import TrackerConfig, track_scene
 
 GATES = {"car": 4.0, "truck": 4.0, "bus": 5.5, "trailer": 3.0, "pedestrian": 1.0, "motorcycle": 13.0, "bicycle": 3.0}
 
@@ -34,9 +34,19 @@ def scene(n_objects: int, n_frames: int, rng: np.random.Generator) -> list[tuple
         t = 0.5 * k
         seen = rng.random(n_objects) > 0.05
         xy = start + velocity * t + rng.normal(0, 0.15, (n_objects, 2))
-        frames.append((t, FrameBoxes(np.column_stack([xy, np.ones(n_objects)])[seen], np.tile([1.9, 4.5, 1.6], (seen.sum(), 1)),
-                                     np.zeros(seen.sum()), (velocity + rng.normal(0, 0.3, velocity.shape))[seen], names[seen],
-                                     rng.uniform(0.3, 1.0, n_objects)[seen])))
+        frames.append(
+            (
+                t,
+                FrameBoxes(
+                    np.column_stack([xy, np.ones(n_objects)])[seen],
+                    np.tile([1.9, 4.5, 1.6], (seen.sum(), 1)),
+                    np.zeros(seen.sum()),
+                    (velocity + rng.normal(0, 0.3, velocity.shape))[seen],
+                    names[seen],
+                    rng.uniform(0.3, 1.0, n_objects)[seen],
+                ),
+            )
+        )
     return frames
 
 

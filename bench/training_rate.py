@@ -22,7 +22,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from tracklmm import env  # noqa: E402
+from tracklmm import env
 
 env.configure()
 
@@ -30,11 +30,11 @@ import torch  # noqa: E402
 
 from tracklmm.config import load_params  # noqa: E402
 from tracklmm.data.index import load_index  # noqa: E402
+from tracklmm.model.checkpoint import EVERYTHING  # noqa: E402
+from tracklmm.model.tokenizer import train_bpe  # noqa: E402
 from tracklmm.training import examples as ex  # noqa: E402
 from tracklmm.training.launcher import fit  # noqa: E402
 from tracklmm.training.loop import PlainSession, train_worker  # noqa: E402
-from tracklmm.model.tokenizer import train_bpe  # noqa: E402
-from tracklmm.model.checkpoint import EVERYTHING  # noqa: E402
 from tracklmm.training.stages import model_config, train_config  # noqa: E402
 
 
@@ -69,8 +69,15 @@ def main() -> None:
     def ray_fit(workers: int, repeat: int) -> tuple[float, float]:
         cpus = 2 // workers  # the two cores split between the workers: 1 x 2 threads, 2 x 1 thread (DDP)
         start = time.perf_counter()
-        _, metrics, _ = fit(f"bench-{workers}-{repeat}", dict(config, bench=(workers, repeat), cpus_per_worker=cpus),
-                            num_workers=workers, use_gpu=False, cpus_per_worker=cpus, max_failures=0, runs_dir="runs/bench")
+        _, metrics, _ = fit(
+            f"bench-{workers}-{repeat}",
+            dict(config, bench=(workers, repeat), cpus_per_worker=cpus),
+            num_workers=workers,
+            use_gpu=False,
+            cpus_per_worker=cpus,
+            max_failures=0,
+            runs_dir="runs/bench",
+        )
         return metrics["samples_per_s"], time.perf_counter() - start
 
     # Interleaved repeats: a noisy neighbour slows every kind of run alike; the overhead is a
@@ -86,8 +93,9 @@ def main() -> None:
         result[f"{kind}_wall_s"] = round(statistics.median(walls), 1)
         # wall minus the loop: process-free fixed cost of a fit (Ray start, worker imports, teardown)
         result[f"{kind}_fixed_s"] = round(statistics.median(w - len(examples) / r for r, w in measured), 1)
-    result["ray_1_overhead_in_loop"] = round(1 - result["ray_1_samples_per_s_in_loop"]
-                                             / result["plain_samples_per_s_in_loop"], 3)
+    result["ray_1_overhead_in_loop"] = round(
+        1 - result["ray_1_samples_per_s_in_loop"] / result["plain_samples_per_s_in_loop"], 3
+    )
     result["repeats"] = args.repeats
 
     # Without the cache every sample pays, per epoch: decode + resize of its 6 camera JPEGs and a
@@ -104,10 +112,13 @@ def main() -> None:
         encode_tokens(visual, batch)
     clip_per_sample = (time.perf_counter() - start) / len(sample_images)
     step_per_sample = 1 / result["plain_samples_per_s_in_loop"]
-    result.update(decode_s_per_sample_uncached=round(decode_per_sample, 5), clip_s_per_sample_uncached=round(clip_per_sample, 5),
-                  step_s_per_sample=round(step_per_sample, 5),
-                  cache_speedup=round((step_per_sample + decode_per_sample + clip_per_sample) / step_per_sample, 2),
-                  cache_speedup_clip_only=round((step_per_sample + clip_per_sample) / step_per_sample, 2))
+    result.update(
+        decode_s_per_sample_uncached=round(decode_per_sample, 5),
+        clip_s_per_sample_uncached=round(clip_per_sample, 5),
+        step_s_per_sample=round(step_per_sample, 5),
+        cache_speedup=round((step_per_sample + decode_per_sample + clip_per_sample) / step_per_sample, 2),
+        cache_speedup_clip_only=round((step_per_sample + clip_per_sample) / step_per_sample, 2),
+    )
     print(json.dumps(result))
 
 

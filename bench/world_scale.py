@@ -18,7 +18,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from tracklmm import env  # noqa: E402
+from tracklmm import env
 
 env.configure()
 
@@ -37,10 +37,16 @@ def main() -> None:
     params = load_params(Path(__file__).resolve().parents[1] / "params.yaml")
     train = max(1, round(args.scenes * 0.82))
     val = max(1, round(args.scenes * 0.18))
-    world = params.prepare.synthetic.model_copy(update={
-        "scenes": params.prepare.synthetic.scenes.model_copy(update={"train": train, "val": val, "test": args.scenes - train - val,
-                                                                   "base": 0}),
-        "samples_per_scene": args.samples, "write_images": False, "write_lidar": args.lidar})
+    world = params.prepare.synthetic.model_copy(
+        update={
+            "scenes": params.prepare.synthetic.scenes.model_copy(
+                update={"train": train, "val": val, "test": args.scenes - train - val, "base": 0}
+            ),
+            "samples_per_scene": args.samples,
+            "write_images": False,
+            "write_lidar": args.lidar,
+        }
+    )
     out = Path(args.out or tempfile.mkdtemp(prefix="world_scale_"))
     start = time.perf_counter()
     counts = generate_world(world, params.seed, out, progress=False)
@@ -48,11 +54,20 @@ def main() -> None:
     start = time.perf_counter()
     open_nuscenes(out / "nuscenes", world.version)
     loaded = time.perf_counter() - start
-    print(json.dumps({"scenes": args.scenes, "samples_per_scene": args.samples, **counts,
-                      "generate_s": round(generated, 1), "devkit_load_s": round(loaded, 1),
-                      "key_samples_per_s": round(counts["samples"] / generated, 1),
-                      "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2),
-                      "out": str(out)}))
+    print(
+        json.dumps(
+            {
+                "scenes": args.scenes,
+                "samples_per_scene": args.samples,
+                **counts,
+                "generate_s": round(generated, 1),
+                "devkit_load_s": round(loaded, 1),
+                "key_samples_per_s": round(counts["samples"] / generated, 1),
+                "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2),
+                "out": str(out),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

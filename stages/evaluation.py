@@ -9,5 +9,6 @@ def _arguments(parser):
 
 
 if __name__ == "__main__":
-    raise SystemExit(stage_main("evaluation", lambda params, args: run_evaluation(params, args.variant),
-                                add_arguments=_arguments))
+    raise SystemExit(
+        stage_main("evaluation", lambda params, args: run_evaluation(params, args.variant), add_arguments=_arguments)
+    )

@@ -9,5 +9,8 @@ def _arguments(parser):
 
 
 if __name__ == "__main__":
-    raise SystemExit(stage_main("prepare", lambda params, args: run_prepare(params, no_images=args.no_images),
-                                add_arguments=_arguments))
+    raise SystemExit(
+        stage_main(
+            "prepare", lambda params, args: run_prepare(params, no_images=args.no_images), add_arguments=_arguments
+        )
+    )

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import copy
 import json
+import os
+import tempfile
+import time
 from pathlib import Path
 
 import pytest
 import yaml
-
-import os
-import tempfile
-import time
 
 from tracklmm import env
 
@@ -56,27 +55,65 @@ def micro_params(tmp_path_factory):
     from tracklmm.config import parse_params
 
     root = tmp_path_factory.mktemp("micro")
-    return parse_params(deep_update(default_params_dict(), {
-        "prepare": {"out_dir": str(root / "prepared"), "synthetic": MICRO_WORLD},
-        "annotation": {"index": str(root / "prepared" / "index.json"), "out": str(root / "annotation" / "qa.json"),
-                       "stats": str(root / "metrics" / "annotation_stats.json"), "splits": ["train", "val", "test"]},
-        "drivelm": {"index": str(root / "prepared" / "index.json"), "out_dir": str(root / "drivelm"),
-                    "stats": str(root / "metrics" / "drivelm_stats.json")},
-        "tracking": {"index": str(root / "prepared" / "index.json"), "drivelm_dir": str(root / "drivelm"),
-                     "annotation": str(root / "annotation" / "qa.json"), "out_dir": str(root / "tracking"),
-                     "metrics": str(root / "metrics" / "tracking.json")},
-        "training": {"index": str(root / "prepared" / "index.json"), "drivelm_dir": str(root / "drivelm"),
-                     "annotation": str(root / "annotation" / "qa.json"), "windows": str(root / "tracking" / "windows.json"),
-                     "feature_cache": str(root / "clip_cache"), "runs_dir": str(root / "ray"), "max_examples": 96,
-                     "metrics_dir": str(root / "metrics" / "training"),
-                     "ray": {"num_workers": 2, "cpus_per_worker": 1},  # two workers: DDP and worker restarts are tested
-                     "base": {"out_dir": str(root / "models" / "base"), "epochs": 1, "batch_size": 8,
-                              "checkpoint_every": 2, "vocab_size": 600, "max_length": 160},
-                     "pretraining": {"out_dir": str(root / "models" / "pretrained"), "epochs": 1, "batch_size": 8,
-                                     "checkpoint_every": 2, "max_length": 160},
-                     "finetuning": {"out_dir": str(root / "models" / "finetuned"), "epochs": 1, "batch_size": 8,
-                                    "checkpoint_every": 2, "max_length": 160}},
-    }))
+    return parse_params(
+        deep_update(
+            default_params_dict(),
+            {
+                "prepare": {"out_dir": str(root / "prepared"), "synthetic": MICRO_WORLD},
+                "annotation": {
+                    "index": str(root / "prepared" / "index.json"),
+                    "out": str(root / "annotation" / "qa.json"),
+                    "stats": str(root / "metrics" / "annotation_stats.json"),
+                    "splits": ["train", "val", "test"],
+                },
+                "drivelm": {
+                    "index": str(root / "prepared" / "index.json"),
+                    "out_dir": str(root / "drivelm"),
+                    "stats": str(root / "metrics" / "drivelm_stats.json"),
+                },
+                "tracking": {
+                    "index": str(root / "prepared" / "index.json"),
+                    "drivelm_dir": str(root / "drivelm"),
+                    "annotation": str(root / "annotation" / "qa.json"),
+                    "out_dir": str(root / "tracking"),
+                    "metrics": str(root / "metrics" / "tracking.json"),
+                },
+                "training": {
+                    "index": str(root / "prepared" / "index.json"),
+                    "drivelm_dir": str(root / "drivelm"),
+                    "annotation": str(root / "annotation" / "qa.json"),
+                    "windows": str(root / "tracking" / "windows.json"),
+                    "feature_cache": str(root / "clip_cache"),
+                    "runs_dir": str(root / "ray"),
+                    "max_examples": 96,
+                    "metrics_dir": str(root / "metrics" / "training"),
+                    "ray": {"num_workers": 2, "cpus_per_worker": 1},  # two workers: DDP and worker restarts are tested
+                    "base": {
+                        "out_dir": str(root / "models" / "base"),
+                        "epochs": 1,
+                        "batch_size": 8,
+                        "checkpoint_every": 2,
+                        "vocab_size": 600,
+                        "max_length": 160,
+                    },
+                    "pretraining": {
+                        "out_dir": str(root / "models" / "pretrained"),
+                        "epochs": 1,
+                        "batch_size": 8,
+                        "checkpoint_every": 2,
+                        "max_length": 160,
+                    },
+                    "finetuning": {
+                        "out_dir": str(root / "models" / "finetuned"),
+                        "epochs": 1,
+                        "batch_size": 8,
+                        "checkpoint_every": 2,
+                        "max_length": 160,
+                    },
+                },
+            },
+        )
+    )
 
 
 @pytest.fixture(scope="session")
@@ -177,8 +214,15 @@ def pytest_sessionfinish(session, exitstatus):
     reporter = session.config.pluginmanager.get_plugin("terminalreporter")
     phases = [r for reports in (reporter.stats.values() if reporter else []) for r in reports if hasattr(r, "duration")]
     slowest = sorted(phases, key=lambda r: -r.duration)[:8]
-    write_json(REPO / ".cache" / "test_runtime.json",
-               {"wall_s": round(time.perf_counter() - session.config.stash[_STARTED], 1), "tests": session.testscollected,
-                "failed": session.testsfailed, "exit_status": int(exitstatus), "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                "slowest": [f"{r.duration:.1f} s {r.when} {r.nodeid}" for r in slowest]},
-               indent=1)
+    write_json(
+        REPO / ".cache" / "test_runtime.json",
+        {
+            "wall_s": round(time.perf_counter() - session.config.stash[_STARTED], 1),
+            "tests": session.testscollected,
+            "failed": session.testsfailed,
+            "exit_status": int(exitstatus),
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "slowest": [f"{r.duration:.1f} s {r.when} {r.nodeid}" for r in slowest],
+        },
+        indent=1,
+    )

@@ -40,7 +40,10 @@ def truth_lookup(micro_params, micro_simulations):
 
 def _turns(record):
     conv = record["conversations"]
-    return [(qa, conv[2 * n]["value"].removeprefix("<image>\n"), conv[2 * n + 1]["value"]) for n, qa in enumerate(record["qa"])]
+    return [
+        (qa, conv[2 * n]["value"].removeprefix("<image>\n"), conv[2 * n + 1]["value"])
+        for n, qa in enumerate(record["qa"])
+    ]
 
 
 def _true_window(sim, traj, k, window, frames_valid):
@@ -59,7 +62,7 @@ def _answers(records, truth_lookup, rules):
     instances, samples = truth_lookup
     for record in records:
         sim, k = samples[record["sample_token"]]
-        for qa, question, answer in _turns(record):
+        for qa, _question, answer in _turns(record):
             if qa["target"] == "ego":
                 traj, frames = sim.ego, int(sum(record["ego_mask"]))
             else:
@@ -74,7 +77,7 @@ def test_average_speed_within_0_1(annotated, truth_lookup, micro_params):
     records, _ = annotated
     rules = settings_from(micro_params).rules
     errors = []
-    for template, answer, (grid, state, _, _, _), _, _, _ in _answers(records, truth_lookup, rules):
+    for template, answer, (_grid, state, _, _, _), _, _, _ in _answers(records, truth_lookup, rules):
         if template.endswith("_speed"):
             errors.append(abs(float(answer.split()[0]) - state["speed"].mean()))
     assert len(errors) > 300 and max(errors) < 0.1
@@ -85,13 +88,18 @@ def test_acceleration_status_matches_truth(annotated, truth_lookup, micro_params
     rules = settings_from(micro_params).rules
     wrong, ambiguous, total = 0, 0, 0
     by_scenario: dict[str, set] = {}
-    for template, answer, (grid, state, _, _, _), _, sim, k in _answers(records, truth_lookup, rules):
+    for template, answer, (grid, state, _, _, _), _, sim, _k in _answers(records, truth_lookup, rules):
         if not template.endswith("_acceleration"):
             continue
         total += 1
         slope = np.polyfit(grid, state["speed"], 1)[0]
-        truth = "Accelerating." if slope > rules.accel_threshold else "Decelerating." if slope < -rules.accel_threshold \
+        truth = (
+            "Accelerating."
+            if slope > rules.accel_threshold
+            else "Decelerating."
+            if slope < -rules.accel_threshold
             else "Maintaining a steady speed."
+        )
         if abs(abs(slope) - rules.accel_threshold) < 0.1:
             ambiguous += 1
         elif answer != truth:
@@ -99,17 +107,27 @@ def test_acceleration_status_matches_truth(annotated, truth_lookup, micro_params
         if template == "ego_acceleration":
             by_scenario.setdefault(sim.scenario, set()).add(answer)
     assert total > 300 and wrong == 0 and ambiguous < total * 0.05
-    assert by_scenario == {"accelerating": {"Accelerating."}, "decelerating": {"Decelerating."},
-                           "steady": {"Maintaining a steady speed."}, "stopped": {"Maintaining a steady speed."},
-                           "turn_left": {"Maintaining a steady speed."}, "turn_right": {"Maintaining a steady speed."}}
+    assert by_scenario == {
+        "accelerating": {"Accelerating."},
+        "decelerating": {"Decelerating."},
+        "steady": {"Maintaining a steady speed."},
+        "stopped": {"Maintaining a steady speed."},
+        "turn_left": {"Maintaining a steady speed."},
+        "turn_right": {"Maintaining a steady speed."},
+    }
 
 
 def test_direction_matches_truth(annotated, truth_lookup, micro_params):
     records, _ = annotated
     rules = settings_from(micro_params).rules
-    answers = {"Going left.": "left", "Going right.": "right", "Going straight.": "straight", "Not moving.": "stationary"}
+    answers = {
+        "Going left.": "left",
+        "Going right.": "right",
+        "Going straight.": "straight",
+        "Not moving.": "stationary",
+    }
     seen, wrong = set(), 0
-    for template, answer, (grid, state, xy, _, _), _, _, _ in _answers(records, truth_lookup, rules):
+    for template, answer, (grid, _state, xy, _, _), _, _, _ in _answers(records, truth_lookup, rules):
         if template != "object_direction":
             continue
         velocity = (xy[-1] - xy[0]) / (grid[-1] - grid[0])
@@ -127,7 +145,7 @@ def test_predicted_position_within_stated_error(annotated, truth_lookup, micro_p
     records, _ = annotated
     rules = settings_from(micro_params).rules
     errors, excess = [], []
-    for template, answer, (grid, state, _, origin, rot), traj, sim, k in _answers(records, truth_lookup, rules):
+    for template, answer, (grid, _state, _, origin, rot), traj, sim, k in _answers(records, truth_lookup, rules):
         if not template.endswith("_prediction"):
             continue
         x, y = (float(v) for v in re.findall(NUMBER, answer))
@@ -135,9 +153,17 @@ def test_predicted_position_within_stated_error(annotated, truth_lookup, micro_p
         truth = (np.array([future["x"][0], future["y"][0]]) - origin) @ rot.T
         error = float(np.hypot(x - truth[0], y - truth[1]))
         span = traj.state(np.arange(grid[0], grid[-1] + rules.horizon_s, GRID_DT))
-        bound = kinematics.prediction_error_bound(
-            float(span["speed"].max()), float(np.abs(span["yaw_rate"]).max()), float(np.ptp(span["accel"])),
-            float(np.ptp(span["yaw_rate"])), float(grid[-1] - grid[0]), rules.horizon_s) + 0.08  # 0.1-m rounding
+        bound = (
+            kinematics.prediction_error_bound(
+                float(span["speed"].max()),
+                float(np.abs(span["yaw_rate"]).max()),
+                float(np.ptp(span["accel"])),
+                float(np.ptp(span["yaw_rate"])),
+                float(grid[-1] - grid[0]),
+                rules.horizon_s,
+            )
+            + 0.08
+        )  # 0.1-m rounding
         errors.append(error)
         excess.append(error - bound)
     assert len(errors) > 300
@@ -183,10 +209,22 @@ def test_stats_and_determinism(annotated, micro_params, tmp_path):
     on_disk = json.loads(open(micro_params.annotation.stats).read())
     assert on_disk == stats and stats["synthetic_world"] is True
     assert sum(stats["template"].values()) == stats["qas"] == sum(len(r["qa"]) for r in records)
-    assert set(stats["template"]) == {"object_speed", "object_acceleration", "object_direction", "object_prediction",
-                                      "ego_speed", "ego_acceleration", "ego_prediction"}
-    again = micro_params.model_copy(update={"annotation": micro_params.annotation.model_copy(update={
-        "out": str(tmp_path / "qa.json"), "stats": str(tmp_path / "stats.json"), "workers": 1})})
+    assert set(stats["template"]) == {
+        "object_speed",
+        "object_acceleration",
+        "object_direction",
+        "object_prediction",
+        "ego_speed",
+        "ego_acceleration",
+        "ego_prediction",
+    }
+    again = micro_params.model_copy(
+        update={
+            "annotation": micro_params.annotation.model_copy(
+                update={"out": str(tmp_path / "qa.json"), "stats": str(tmp_path / "stats.json"), "workers": 1}
+            )
+        }
+    )
     run_annotation(again, progress=False)
     assert (tmp_path / "qa.json").read_bytes() == open(micro_params.annotation.out, "rb").read()
 
@@ -194,9 +232,18 @@ def test_stats_and_determinism(annotated, micro_params, tmp_path):
 def _broken_copy(micro_params, micro_world, tmp_path):
     copy = tmp_path / "prepared"
     shutil.copytree(micro_world, copy)
-    params = micro_params.model_copy(update={"annotation": micro_params.annotation.model_copy(update={
-        "index": str(copy / "index.json"), "out": str(tmp_path / "out" / "qa.json"),
-        "stats": str(tmp_path / "out" / "stats.json"), "workers": 1})})
+    params = micro_params.model_copy(
+        update={
+            "annotation": micro_params.annotation.model_copy(
+                update={
+                    "index": str(copy / "index.json"),
+                    "out": str(tmp_path / "out" / "qa.json"),
+                    "stats": str(tmp_path / "out" / "stats.json"),
+                    "workers": 1,
+                }
+            )
+        }
+    )
     return copy, params
 
 

@@ -14,7 +14,6 @@ from pathlib import Path
 
 import pytest
 import yaml
-
 from conftest import REPO
 
 RAY = str(Path(sys.executable).parent / "ray")
@@ -44,13 +43,38 @@ def head():
     # Own ports throughout: the session's local Ray already holds the default agent port (52365).
     port, dashboard, agent = _free_port(), _free_port(), _free_port()
     # The head's job agent starts processes by name: the venv's bin must be on PATH (make test puts it there).
-    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "PATH": f"{Path(sys.executable).parent}:{os.environ.get('PATH', '')}"}
+    env = {
+        **os.environ,
+        "RAY_USAGE_STATS_ENABLED": "0",
+        "PATH": f"{Path(sys.executable).parent}:{os.environ.get('PATH', '')}",
+    }
     env.pop("RAY_TMPDIR", None)  # this head has its own --temp-dir
-    started = subprocess.run([RAY, "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port),
-                              "--dashboard-host", "127.0.0.1", "--dashboard-port", str(dashboard),
-                              "--dashboard-agent-listen-port", str(agent), "--num-cpus", "2",
-                              "--disable-usage-stats", "--temp-dir", temp_dir], env=env, capture_output=True,
-                             text=True, timeout=120)
+    started = subprocess.run(
+        [
+            RAY,
+            "start",
+            "--head",
+            "--node-ip-address",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--dashboard-host",
+            "127.0.0.1",
+            "--dashboard-port",
+            str(dashboard),
+            "--dashboard-agent-listen-port",
+            str(agent),
+            "--num-cpus",
+            "2",
+            "--disable-usage-stats",
+            "--temp-dir",
+            temp_dir,
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     if started.returncode != 0:
         _stop_cluster(temp_dir)
         pytest.fail(f"ray start failed: {started.stdout[-1500:]} {started.stderr[-1500:]}")
@@ -74,9 +98,24 @@ def test_job_submit_runs_a_training_stage_on_the_head(head, micro_trained, micro
     params_file = tmp_path / "params.yaml"
     params_file.write_text(yaml.safe_dump(params))
     runtime = {"env_vars": {"MLFLOW_TRACKING_URI": os.environ["MLFLOW_TRACKING_URI"]}}
-    submit = [RAY, "job", "submit", "--address", address, "--working-dir", str(REPO),
-              "--runtime-env-json", json.dumps(runtime), "--",
-              "python", "stages/finetuning.py", "--params", str(params_file), "--variant", "image"]
+    submit = [
+        RAY,
+        "job",
+        "submit",
+        "--address",
+        address,
+        "--working-dir",
+        str(REPO),
+        "--runtime-env-json",
+        json.dumps(runtime),
+        "--",
+        "python",
+        "stages/finetuning.py",
+        "--params",
+        str(params_file),
+        "--variant",
+        "image",
+    ]
     deadline = time.monotonic() + 90
     while True:  # the head's job agent comes up some seconds after `ray start` returns
         job = subprocess.run(submit, env=env, capture_output=True, text=True, timeout=360)

@@ -6,8 +6,8 @@ import subprocess
 import sys
 
 import pytest
+from conftest import REPO, deep_update, default_params_dict, write_params
 
-from conftest import REPO, default_params_dict, deep_update, write_params
 from tracklmm.config import load_params, parse_params
 from tracklmm.errors import InputError
 
@@ -26,8 +26,11 @@ def test_presets_validate():
         ({"prepare": {"synthetic": {"samples_per_scene": "twenty"}}}, "prepare.synthetic.samples_per_scene", "integer"),
         ({"prepare": {"synthetic": {"samples_per_scene": 3}}}, "prepare.synthetic.samples_per_scene", "greater than"),
         ({"prepare": {"source": "kitti"}}, "prepare.source", "'synthetic' or 'nuscenes'"),
-        ({"prepare": {"synthetic": {"objects_per_scene": {"min": 9, "max": 2}}}}, "prepare.synthetic.objects_per_scene",
-         "max (2) must be >= min (9)"),
+        (
+            {"prepare": {"synthetic": {"objects_per_scene": {"min": 9, "max": 2}}}},
+            "prepare.synthetic.objects_per_scene",
+            "max (2) must be >= min (9)",
+        ),
         ({"seed": 1.5}, "seed", "integer"),
     ],
 )
@@ -47,8 +50,13 @@ def test_missing_key_is_named():
 
 
 def _run_stage(params_path):
-    return subprocess.run([sys.executable, str(REPO / "stages" / "prepare.py"), "--params", str(params_path)],
-                          capture_output=True, text=True, cwd=params_path.parent, timeout=300)
+    return subprocess.run(
+        [sys.executable, str(REPO / "stages" / "prepare.py"), "--params", str(params_path)],
+        capture_output=True,
+        text=True,
+        cwd=params_path.parent,
+        timeout=300,
+    )
 
 
 def test_stage_bad_params_one_line_nonzero_nothing_written(tmp_path):
@@ -64,10 +72,17 @@ def test_stage_bad_params_one_line_nonzero_nothing_written(tmp_path):
 
 def test_stage_missing_dataroot(tmp_path):
     out = tmp_path / "prepared"
-    params = write_params(tmp_path / "real.yaml", {"annotation": {"splits": ["train"]},
-                                                   "prepare": {"source": "nuscenes", "out_dir": str(out),
-                                                              "nuscenes": {"dataroot": str(tmp_path / "nowhere"),
-                                                                           "drivelm_test": str(tmp_path / "test.json")}}})
+    params = write_params(
+        tmp_path / "real.yaml",
+        {
+            "annotation": {"splits": ["train"]},
+            "prepare": {
+                "source": "nuscenes",
+                "out_dir": str(out),
+                "nuscenes": {"dataroot": str(tmp_path / "nowhere"), "drivelm_test": str(tmp_path / "test.json")},
+            },
+        },
+    )
     result = _run_stage(params)
     assert result.returncode == 2
     assert "prepare.nuscenes.dataroot" in result.stderr and "nowhere" in result.stderr

@@ -22,28 +22,52 @@ CLIP_CFG = PRESET_DIR / PRESET.clip.config_file
 
 
 def _adapter_state(**changes):
-    sizes = dict(hidden_size=LLM.hidden_size, intermediate_size=LLM.intermediate_size, layers=LLM.num_hidden_layers,
-                 heads=LLM.num_attention_heads, adapter_len=LLM.adapter_len, adapter_layers=LLM.adapter_layers,
-                 v_dim=QF.dim, v_depth=QF.depth, clip_dim=PRESET.clip.token_dim, n_query=QF.n_query, seed=3)
+    sizes = dict(
+        hidden_size=LLM.hidden_size,
+        intermediate_size=LLM.intermediate_size,
+        layers=LLM.num_hidden_layers,
+        heads=LLM.num_attention_heads,
+        adapter_len=LLM.adapter_len,
+        adapter_layers=LLM.adapter_layers,
+        v_dim=QF.dim,
+        v_depth=QF.depth,
+        clip_dim=PRESET.clip.token_dim,
+        n_query=QF.n_query,
+        seed=3,
+    )
     return weights.adapter_state(**{**sizes, **changes})
 
 
 @pytest.fixture(scope="module")
 def standins(tmp_path_factory):
     root = tmp_path_factory.mktemp("standins")
-    llama = weights.write_hf_llama(root / "llama", vocab_size=LLM.vocab_size, hidden_size=LLM.hidden_size,
-                                   intermediate_size=LLM.intermediate_size, layers=LLM.num_hidden_layers,
-                                   heads=LLM.num_attention_heads, max_positions=LLM.max_position_embeddings,
-                                   tokenizer_corpus=["the car ahead is stopped", "going straight at 5.2 m/s"] * 40, seed=1)
+    llama = weights.write_hf_llama(
+        root / "llama",
+        vocab_size=LLM.vocab_size,
+        hidden_size=LLM.hidden_size,
+        intermediate_size=LLM.intermediate_size,
+        layers=LLM.num_hidden_layers,
+        heads=LLM.num_attention_heads,
+        max_positions=LLM.max_position_embeddings,
+        tokenizer_corpus=["the car ahead is stopped", "going straight at 5.2 m/s"] * 40,
+        seed=1,
+    )
     clip = weights.clip_model_state(PRESET.clip.model_name, CLIP_CFG, seed=2)
     state = _adapter_state()
     import json
 
     model_cfg = json.loads(CLIP_CFG.read_text())
-    return {"root": root, "llama": llama, "state": state, "clip": clip,
-            "adapter": weights.write_adapter_checkpoint(root / "BIAS-7B.pth", state),
-            "adapter_with_clip": weights.write_adapter_checkpoint(root / "with_clip" / "BIAS-7B.pth", state, clip_state=clip),
-            "open_clip": weights.write_open_clip(root / "clip" / "open_clip_model.safetensors", clip, model_cfg)}
+    return {
+        "root": root,
+        "llama": llama,
+        "state": state,
+        "clip": clip,
+        "adapter": weights.write_adapter_checkpoint(root / "BIAS-7B.pth", state),
+        "adapter_with_clip": weights.write_adapter_checkpoint(
+            root / "with_clip" / "BIAS-7B.pth", state, clip_state=clip
+        ),
+        "open_clip": weights.write_open_clip(root / "clip" / "open_clip_model.safetensors", clip, model_cfg),
+    }
 
 
 def _expected(standins) -> dict[str, torch.Tensor]:
@@ -51,30 +75,47 @@ def _expected(standins) -> dict[str, torch.Tensor]:
 
 
 def _convert(standins, tmp_path, *, clip_from: str = "open_clip", cfg=PRESET):
-    converted = convert_base(cfg, llm_path=standins["llama"],
-                             adapter_path=standins["adapter_with_clip" if clip_from == "adapter" else "adapter"],
-                             clip_path=standins["open_clip"] if clip_from == "open_clip" else None)
-    return save_checkpoint(tmp_path / "base", converted.cfg, converted.tensors, phase="converted",
-                           extra={"parents": [], "sources": converted.sources}), converted
+    converted = convert_base(
+        cfg,
+        llm_path=standins["llama"],
+        adapter_path=standins["adapter_with_clip" if clip_from == "adapter" else "adapter"],
+        clip_path=standins["open_clip"] if clip_from == "open_clip" else None,
+    )
+    return save_checkpoint(
+        tmp_path / "base",
+        converted.cfg,
+        converted.tensors,
+        phase="converted",
+        extra={"parents": [], "sources": converted.sources},
+    ), converted
 
 
 @pytest.mark.parametrize("clip_from", ["open_clip", "adapter"])
 def test_every_converted_tensor_equals_the_standins(clip_from, standins, tmp_path):
     base, converted = _convert(standins, tmp_path, clip_from=clip_from)
     stored = load_file(str(base / "model.safetensors"))
-    assert not any(name.startswith(("llm.model.embed", "llm.lm_head", "visual.")) or name.endswith("proj.weight")
-                   and name.startswith("llm.") for name in stored)  # the base holds no copy of the Llama or of CLIP
+    assert not any(
+        name.startswith(("llm.model.embed", "llm.lm_head", "visual."))
+        or name.endswith("proj.weight")
+        and name.startswith("llm.")
+        for name in stored
+    )  # the base holds no copy of the Llama or of CLIP
     model = load_model(base, with_clip=True)
     expected = _expected(standins)
     params = dict(model.named_parameters())
     assert set(params) == set(expected)
     different = [name for name, tensor in expected.items() if not torch.equal(params[name], tensor)]
     assert different == []
-    assert converted.report["ignored"][str(standins["adapter"] if clip_from == "open_clip" else
-                                           standins["adapter_with_clip"])] == {
+    assert converted.report["ignored"][
+        str(standins["adapter"] if clip_from == "open_clip" else standins["adapter_with_clip"])
+    ] == {
         "gates of the first 1 layer(s), which have no adapter prompt": 1,
-        **({"CLIP text tower: never used": sum(1 for n in standins["clip"] if not n.startswith("visual."))}
-           if clip_from == "adapter" else {})}
+        **(
+            {"CLIP text tower: never used": sum(1 for n in standins["clip"] if not n.startswith("visual."))}
+            if clip_from == "adapter"
+            else {}
+        ),
+    }
 
 
 def test_a_converted_model_answers_like_hf_plus_adapter_math(standins, tmp_path):
@@ -98,14 +139,17 @@ def _write_state(path, state):
     return weights.write_adapter_checkpoint(path, state)
 
 
-@pytest.mark.parametrize("case, words", [
-    ("lora", "lora_wq_l1"),
-    ("deeper_query_former", "visual_blocks.2."),
-    ("shallower_query_former", "no source provides"),
-    ("more_llm_layers", "llama.layers.4."),
-    ("missing_tensor", "llm.adapter_query.weight"),
-    ("wrong_width", "wrong shape"),
-])
+@pytest.mark.parametrize(
+    "case, words",
+    [
+        ("lora", "lora_wq_l1"),
+        ("deeper_query_former", "visual_blocks.2."),
+        ("shallower_query_former", "no source provides"),
+        ("more_llm_layers", "llama.layers.4."),
+        ("missing_tensor", "llm.adapter_query.weight"),
+        ("wrong_width", "wrong shape"),
+    ],
+)
 def test_a_checkpoint_that_does_not_fit_is_one_error_listing_the_tensors(case, words, standins, tmp_path):
     state = dict(standins["state"])
     if case == "lora":
@@ -146,11 +190,19 @@ def test_clip_can_no_longer_be_random_or_the_wrong_activation(standins, tmp_path
     gelu = dataclasses.replace(PRESET.clip, model_name="openclip-tiny-vit", config_file="openclip-tiny-vit.json")
     open_clip.add_model_config(PRESET_DIR / gelu.config_file)
     with pytest.raises(InputError, match="trained with QuickGELU"):
-        convert_base(PRESET.with_changes(clip=dataclasses.asdict(gelu)), llm_path=standins["llama"],
-                     adapter_path=standins["adapter_with_clip"], clip_path=None)
+        convert_base(
+            PRESET.with_changes(clip=dataclasses.asdict(gelu)),
+            llm_path=standins["llama"],
+            adapter_path=standins["adapter_with_clip"],
+            clip_path=None,
+        )
     with pytest.raises(InputError, match="quick_gelu=True"):  # the open_clip file's own config says QuickGELU
-        convert_base(PRESET.with_changes(clip=dataclasses.asdict(gelu)), llm_path=standins["llama"],
-                     adapter_path=standins["adapter"], clip_path=standins["open_clip"])
+        convert_base(
+            PRESET.with_changes(clip=dataclasses.asdict(gelu)),
+            llm_path=standins["llama"],
+            adapter_path=standins["adapter"],
+            clip_path=standins["open_clip"],
+        )
 
 
 def test_a_checkpoint_of_trainable_tensors_only_cannot_pass_for_a_whole_model(tmp_path):
@@ -167,8 +219,13 @@ def test_a_changed_user_file_is_noticed(standins, tmp_path):
     llama = tmp_path / "llama"
     shutil.copytree(standins["llama"], llama)
     converted = convert_base(PRESET, llm_path=llama, adapter_path=standins["adapter"], clip_path=standins["open_clip"])
-    base = save_checkpoint(tmp_path / "base", converted.cfg, converted.tensors, phase="converted",
-                           extra={"parents": [], "sources": converted.sources})
+    base = save_checkpoint(
+        tmp_path / "base",
+        converted.cfg,
+        converted.tensors,
+        phase="converted",
+        extra={"parents": [], "sources": converted.sources},
+    )
     load_model(base)
     tensors = load_file(str(llama / "model.safetensors"))
     tensors["lm_head.weight"] = tensors["lm_head.weight"] + 1

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 import yaml
+from conftest import deep_update, default_params_dict
 
-from conftest import default_params_dict, deep_update
 from tracklmm.cli import stage_main
 
 CASES = int(__import__("os").environ.get("TRACKLMM_CORRUPTION_CASES", "16"))
@@ -87,8 +87,12 @@ def test_corrupted_params(seed, tmp_path, capsys):
         line = rng.choice([line for line in text.splitlines() if ":" in line and not line.endswith(":")])
         text = text.replace(line + "\n", line + "\n" + line + "\n", 1)
     else:  # a reference inside the params that leads nowhere: a model field, a variant, a split
-        dangling = [("training", "model_overrides", {"llm.hidden_sizes": 64}), ("training", "track_overrides", {"encoder.dim": 8}),
-                    ("report", "variants", ["image", "tracks_nopretrain"]), ("annotation", "splits", ["train", "test", "base2"])]
+        dangling = [
+            ("training", "model_overrides", {"llm.hidden_sizes": 64}),
+            ("training", "track_overrides", {"encoder.dim": 8}),
+            ("report", "variants", ["image", "tracks_nopretrain"]),
+            ("annotation", "splits", ["train", "test", "base2"]),
+        ]
         section, key, value = rng.choice(dangling)
         raw[section][key] = value
     params = tmp_path / "params.yaml"
@@ -97,8 +101,20 @@ def test_corrupted_params(seed, tmp_path, capsys):
     from tracklmm.config import load_params, parse_params
 
     expected = parse_params(default_params_dict()).model_dump()
-    OUTCOMES.append(("params", kind, _outcome(code, capsys.readouterr().err, "params.yaml", tmp_path / "prepared",
-                                              lambda: load_params(params).model_dump(), expected)))
+    OUTCOMES.append(
+        (
+            "params",
+            kind,
+            _outcome(
+                code,
+                capsys.readouterr().err,
+                "params.yaml",
+                tmp_path / "prepared",
+                lambda: load_params(params).model_dump(),
+                expected,
+            ),
+        )
+    )
 
 
 # --------------------------------------------------------------------------- nuScenes tables
@@ -110,9 +126,12 @@ def world(tmp_path_factory):
     from tracklmm.data.prepare import run_prepare
 
     root = tmp_path_factory.mktemp("world")
-    run_prepare(parse_params(deep_update(default_params_dict(), {"prepare": {"out_dir": str(root / "w"),
-                                                                             "synthetic": SMALL_USER_WORLD}})),
-                progress=False)
+    run_prepare(
+        parse_params(
+            deep_update(default_params_dict(), {"prepare": {"out_dir": str(root / "w"), "synthetic": SMALL_USER_WORLD}})
+        ),
+        progress=False,
+    )
     return root / "w"
 
 
@@ -122,11 +141,27 @@ def _real_prepare(world: Path, tmp: Path, capsys):
     shutil.copytree(world, user)
     out = tmp / "prepared"
     params = tmp / "params.yaml"
-    params.write_text(yaml.safe_dump(deep_update(default_params_dict(), {
-        "annotation": {"splits": ["train"]}, "evaluation": {"split": "val"},
-        "prepare": {"source": "nuscenes", "out_dir": str(out), "nuscenes": {
-            "version": "v1.0-synthetic", "dataroot": str(user / "nuscenes"), "val_scenes": ["synth-0001"],
-            "drivelm_train": str(user / "drivelm" / "drivelm_nus.json")}}})))
+    params.write_text(
+        yaml.safe_dump(
+            deep_update(
+                default_params_dict(),
+                {
+                    "annotation": {"splits": ["train"]},
+                    "evaluation": {"split": "val"},
+                    "prepare": {
+                        "source": "nuscenes",
+                        "out_dir": str(out),
+                        "nuscenes": {
+                            "version": "v1.0-synthetic",
+                            "dataroot": str(user / "nuscenes"),
+                            "val_scenes": ["synth-0001"],
+                            "drivelm_train": str(user / "drivelm" / "drivelm_nus.json"),
+                        },
+                    },
+                },
+            )
+        )
+    )
 
     def run() -> tuple[int, str]:
         from tracklmm.data.prepare import run_prepare
@@ -204,8 +239,10 @@ def test_corrupted_drivelm_file(seed, world, tmp_path, capsys):
     qa = rng.choice(content["QA"][category])
     text = None
     if kind == "drop":
-        target = rng.choice([(qa, "Q"), (qa, "A"), (content, "image_paths"), (content, "QA"), (data[scene], "key_frames")]
-                            + [(info, "Visual_description") for info in content.get("key_object_infos", {}).values()])
+        target = rng.choice(
+            [(qa, "Q"), (qa, "A"), (content, "image_paths"), (content, "QA"), (data[scene], "key_frames")]
+            + [(info, "Visual_description") for info in content.get("key_object_infos", {}).values()]
+        )
         target[0].pop(target[1])
     elif kind == "wrong_type":
         target = rng.choice([(qa, "Q"), (qa, "A"), (content["QA"], category), (content, "key_object_infos")])
@@ -262,7 +299,7 @@ def test_corrupted_results_file(seed, tracking, micro_params, micro_pipeline, mi
         if tracking:
             data["results"][token].append(copy.deepcopy(box))  # one tracking id twice in a sample
         else:
-            text = json.dumps(data).replace('"results": {', '"results": {"%s": [], ' % token, 1)  # a key twice
+            text = json.dumps(data).replace('"results": {', f'"results": {{"{token}": [], ', 1)  # a key twice
     else:
         box["sample_token"] = rng.choice([t for t in samples if t != token])
     path = tmp_path / source.name
@@ -274,8 +311,11 @@ def test_corrupted_results_file(seed, tracking, micro_params, micro_pipeline, mi
         OUTCOMES.append(("results", kind, "error"))
         return
     OUTCOMES.append(("results", kind, "same"))
-    same = all(np.array_equal(getattr(loaded[t], f), getattr(valid[t], f)) for t in samples
-               for f in ("translation", "size", "yaw", "velocity", "score"))
+    same = all(
+        np.array_equal(getattr(loaded[t], f), getattr(valid[t], f))
+        for t in samples
+        for f in ("translation", "size", "yaw", "velocity", "score")
+    )
     assert same, f"accepted, but the boxes changed ({kind} {field})"
 
 
@@ -288,7 +328,10 @@ def test_corrupted_predictions(seed, tmp_path, capsys):
 
     questions, predictions, out = tmp_path / "q.json", tmp_path / "p.json", tmp_path / "m.json"
     questions.write_text(json.dumps(_questions()))
-    entries = [{"id": "scene_f_0", "question": "q0", "answer": "A"}, {"id": "scene_f_1", "question": "q1", "answer": "A car."}]
+    entries = [
+        {"id": "scene_f_0", "question": "q0", "answer": "A"},
+        {"id": "scene_f_1", "question": "q1", "answer": "A car."},
+    ]
     predictions.write_text(json.dumps(entries))
     args = ["--predictions", str(predictions), "--questions", str(questions), "--out", str(out)]
     assert main(args) == 0
@@ -312,8 +355,13 @@ def test_corrupted_predictions(seed, tmp_path, capsys):
         entry["id"] = "scene_g_9"
     predictions.write_text(text if text is not None else json.dumps(entries))
     code = main(args)
-    OUTCOMES.append(("predictions", kind, _outcome(code, capsys.readouterr().err, "p.json", out,
-                                                   lambda: json.loads(out.read_text()), expected)))
+    OUTCOMES.append(
+        (
+            "predictions",
+            kind,
+            _outcome(code, capsys.readouterr().err, "p.json", out, lambda: json.loads(out.read_text()), expected),
+        )
+    )
 
 
 def test_most_corruptions_are_caught_not_passed_over():

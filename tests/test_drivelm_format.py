@@ -21,8 +21,10 @@ from tracklmm.data.qa_sets import run_drivelm
 from tracklmm.errors import InputError
 
 T1, T2 = "<c1,CAM_BACK,1088.3,497.5>", "<c2,CAM_FRONT,864.2,468.3>"
-MCQ = re.compile(r"^(?P<q>.*) Please select the correct answer from the following options: "
-                 r"A\. (?P<A>.*?) B\. (?P<B>.*?) C\. (?P<C>.*?) D\. (?P<D>.*)$")
+MCQ = re.compile(
+    r"^(?P<q>.*) Please select the correct answer from the following options: "
+    r"A\. (?P<A>.*?) B\. (?P<B>.*?) C\. (?P<C>.*?) D\. (?P<D>.*)$"
+)
 
 
 def qa(q, a):
@@ -32,15 +34,30 @@ def qa(q, a):
 def hand_frame():
     """One key frame built so that each rule has a decoy in front of its target."""
     return {
-        "key_object_infos": {T1: {"Category": "Vehicle", "Status": "Moving", "Visual_description": "Brown SUV.",
-                                  "2d_bbox": [0, 0, 1, 1]},
-                             T2: {"Category": "Vehicle", "Status": "Moving", "Visual_description": "Black sedan.",
-                                  "2d_bbox": [0, 0, 1, 1]}},
+        "key_object_infos": {
+            T1: {
+                "Category": "Vehicle",
+                "Status": "Moving",
+                "Visual_description": "Brown SUV.",
+                "2d_bbox": [0, 0, 1, 1],
+            },
+            T2: {
+                "Category": "Vehicle",
+                "Status": "Moving",
+                "Visual_description": "Black sedan.",
+                "2d_bbox": [0, 0, 1, 1],
+            },
+        },
         "QA": {
             "perception": [
-                qa("What are objects to the front of the ego car?", "There is one brown SUV to the front of the ego car."),
-                qa("What are the important objects in the current scene?",
-                   f"There is a brown SUV and a black sedan. The IDs of these objects are {T1} and {T2}."),
+                qa(
+                    "What are objects to the front of the ego car?",
+                    "There is one brown SUV to the front of the ego car.",
+                ),
+                qa(
+                    "What are the important objects in the current scene?",
+                    f"There is a brown SUV and a black sedan. The IDs of these objects are {T1} and {T2}.",
+                ),
                 qa(f"What is the moving status of object {T1}?", "Turn left."),
                 qa(f"What is the moving status of object {T2}?", "Going ahead."),
             ],
@@ -57,17 +74,24 @@ def hand_frame():
                 qa(f"What actions taken by the ego vehicle can lead to a collision with {T2}?", "Back up."),
                 qa("In this scenario, what are safe actions to take for the ego vehicle?", "A second one."),
             ],
-            "behavior": [qa("Predict the behavior of the ego vehicle.",
-                            "The ego vehicle is going straight. The ego vehicle is driving fast.")],
+            "behavior": [
+                qa(
+                    "Predict the behavior of the ego vehicle.",
+                    "The ego vehicle is going straight. The ego vehicle is driving fast.",
+                )
+            ],
         },
-        "image_paths": {c: f"../nuscenes/samples/{c}/x.jpg" for c in
-                        ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")},
+        "image_paths": {
+            c: f"../nuscenes/samples/{c}/x.jpg"
+            for c in ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
+        },
     }
 
 
 def _extract(mode, seed=0):
     return extract_test_format({"scene": {"key_frames": {"frame": hand_frame()}}}, mode=mode, seed=seed)["scene"][
-        "key_frames"]["frame"]["QA"]
+        "key_frames"
+    ]["frame"]["QA"]
 
 
 def _options(question):
@@ -100,7 +124,9 @@ def test_selection_and_tags_follow_the_reference(mode):
     (behaviour,) = kept["behavior"]
     match, options = _options(behaviour["Q"])
     assert match.group("q") == "Predict the behavior of the ego vehicle." and behaviour["tag"] == [0]
-    assert options[LETTER_INDEX[behaviour["A"]]] == "The ego vehicle is going straight. The ego vehicle is driving fast."
+    assert (
+        options[LETTER_INDEX[behaviour["A"]]] == "The ego vehicle is going straight. The ego vehicle is driving fast."
+    )
     assert set(options) <= set(BEHAVIOUR_OPTIONS)
 
 
@@ -122,7 +148,9 @@ def test_answer_outside_the_options():
     import random
 
     stats = Counter()
-    question, letter = multiple_choice("Q?", "Spin around.", MOVING_STATUS_OPTIONS, random.Random(0), "fixed", stats, "x")
+    question, letter = multiple_choice(
+        "Q?", "Spin around.", MOVING_STATUS_OPTIONS, random.Random(0), "fixed", stats, "x"
+    )
     _, options = _options(question)
     assert options[LETTER_INDEX[letter]] == "Spin around." and stats["mcq_answer_not_in_options"] == 1
     with pytest.raises(InputError, match="not one of the reference's options"):
@@ -145,9 +173,17 @@ def test_llama_format_ids_order_and_images(tmp_path):
 
 
 def test_drivelm_stage_on_the_micro_world(micro_params, micro_world, micro_index, tmp_path):
-    params = micro_params.model_copy(update={"drivelm": micro_params.drivelm.model_copy(update={
-        "index": str(micro_world / "index.json"), "out_dir": str(tmp_path / "drivelm"),
-        "stats": str(tmp_path / "drivelm_stats.json")})})
+    params = micro_params.model_copy(
+        update={
+            "drivelm": micro_params.drivelm.model_copy(
+                update={
+                    "index": str(micro_world / "index.json"),
+                    "out_dir": str(tmp_path / "drivelm"),
+                    "stats": str(tmp_path / "drivelm_stats.json"),
+                }
+            )
+        }
+    )
     stats = run_drivelm(params)
     assert json.loads((tmp_path / "drivelm_stats.json").read_text()) == stats
     out = tmp_path / "drivelm"
@@ -186,8 +222,11 @@ def _carla_frame(front="images/0042.jpg"):
 
 
 def test_carla_reader(tmp_path):
-    for town, scenario, route, number in [("Town12", "Accident", "1044_0", "0042"), ("Town12", "Accident", "1044_0", "0043"),
-                                          ("Town13", "ParkingExit", "7_1", "0001")]:
+    for town, scenario, route, number in [
+        ("Town12", "Accident", "1044_0", "0042"),
+        ("Town12", "Accident", "1044_0", "0043"),
+        ("Town13", "ParkingExit", "7_1", "0001"),
+    ]:
         path = tmp_path / town / scenario / route / f"{number}.json"
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(_carla_frame()))

@@ -88,7 +88,9 @@ def test_ctags_parse_and_lie_inside_their_images(drivelm, micro_world, micro_ind
 def test_ctag_round_trip_and_errors():
     assert format_ctag(1, "CAM_BACK", 1088.34, 497.46) == "<c1,CAM_BACK,1088.3,497.5>"
     assert parse_ctags("see <c2,CAM_FRONT,10.0,20.5> and <c3,CAM_BACK_LEFT,1.0,2.0>.") == [
-        CTag(2, "CAM_FRONT", 10.0, 20.5), CTag(3, "CAM_BACK_LEFT", 1.0, 2.0)]
+        CTag(2, "CAM_FRONT", 10.0, 20.5),
+        CTag(3, "CAM_BACK_LEFT", 1.0, 2.0),
+    ]
     with pytest.raises(InputError, match="unknown camera 'CAM_TOP'") as err:
         parse_ctags("<c1,CAM_TOP,1.0,2.0>", file="f.json", field="x.Q")
     assert err.value.file == "f.json" and err.value.field == "x.Q"
@@ -111,15 +113,27 @@ def test_image_paths_cannot_escape_the_root(tmp_path):
         resolve_image_path("../nuscenes/samples/out/passwd", base, root)
 
 
-@pytest.mark.parametrize("content, field", [
-    ([], "(top level)"),
-    ({"s": {"frames": {}}}, "s.key_frames"),
-    ({"s": {"key_frames": {"f": {"QA": {"perception": [{"Q": "q"}]}, "image_paths": {}}}}}, "s.key_frames.f.QA.perception[0]"),
-    ({"s": {"key_frames": {"f": {"QA": {"sensing": []}, "image_paths": {}}}}}, "s.key_frames.f.QA"),
-    ({"s": {"key_frames": {"f": {"QA": {}, "image_paths": {"CAM_FRONT": "x"}}}}}, "s.key_frames.f.image_paths"),
-    ({"s": {"key_frames": {"f": {"key_object_infos": {"<c1,CAM_UP,1.0,1.0>": {}}, "QA": {}, "image_paths": {}}}}},
-     "s.key_frames.f.key_object_infos"),
-])
+@pytest.mark.parametrize(
+    "content, field",
+    [
+        ([], "(top level)"),
+        ({"s": {"frames": {}}}, "s.key_frames"),
+        (
+            {"s": {"key_frames": {"f": {"QA": {"perception": [{"Q": "q"}]}, "image_paths": {}}}}},
+            "s.key_frames.f.QA.perception[0]",
+        ),
+        ({"s": {"key_frames": {"f": {"QA": {"sensing": []}, "image_paths": {}}}}}, "s.key_frames.f.QA"),
+        ({"s": {"key_frames": {"f": {"QA": {}, "image_paths": {"CAM_FRONT": "x"}}}}}, "s.key_frames.f.image_paths"),
+        (
+            {
+                "s": {
+                    "key_frames": {"f": {"key_object_infos": {"<c1,CAM_UP,1.0,1.0>": {}}, "QA": {}, "image_paths": {}}}
+                }
+            },
+            "s.key_frames.f.key_object_infos",
+        ),
+    ],
+)
 def test_malformed_drivelm_files_name_the_field(tmp_path, content, field):
     import json
 

@@ -13,27 +13,39 @@ from pathlib import Path
 
 import pytest
 import yaml
-
 from conftest import REPO, WHOLE_PIPELINE, write_params
 
-SMALL = {"scenes": {"train": 2, "val": 1, "test": 1, "base": 1}, "samples_per_scene": 7, "image_width": 480,
-         "image_height": 270, "objects_per_scene": {"min": 4, "max": 6}}
+SMALL = {
+    "scenes": {"train": 2, "val": 1, "test": 1, "base": 1},
+    "samples_per_scene": 7,
+    "image_width": 480,
+    "image_height": 270,
+    "objects_per_scene": {"min": 4, "max": 6},
+}
 
 
 def make_clone(tmp: Path):
     """A git repository holding this checkout's files (a fresh clone's view), with the SMALL world;
     returns (root, run) where run(*cmd) runs a command there with a clean environment."""
-    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO, capture_output=True, text=True,
-                           check=True).stdout.split()
+    files = subprocess.run(
+        ["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO, capture_output=True, text=True, check=True
+    ).stdout.split()
     root = tmp / "clone"
     for name in files:
         if (REPO / name).is_file():
             (root / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(REPO / name, root / name)
     write_params(root / "params.yaml", {"prepare": {"synthetic": SMALL}})
-    env = {"PATH": f"{Path(sys.executable).parent}:/usr/bin:/bin", "HOME": str(tmp), "DVC_NO_ANALYTICS": "1",
-           "MLFLOW_TRACKING_URI": f"sqlite:///{root}/mlruns/mlflow.db",
-           "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@t"}
+    env = {
+        "PATH": f"{Path(sys.executable).parent}:/usr/bin:/bin",
+        "HOME": str(tmp),
+        "DVC_NO_ANALYTICS": "1",
+        "MLFLOW_TRACKING_URI": f"sqlite:///{root}/mlruns/mlflow.db",
+        "GIT_AUTHOR_NAME": "t",
+        "GIT_AUTHOR_EMAIL": "t@t",
+        "GIT_COMMITTER_NAME": "t",
+        "GIT_COMMITTER_EMAIL": "t@t",
+    }
 
     def run(*cmd, **popen):
         if popen:  # background: returns the process (its own session, so it can be stopped whole)
@@ -138,8 +150,13 @@ def test_whole_pipeline_end_to_end(request):
         assert (root / "data" / "evaluation" / variant / "predictions.json").is_file()
         scores = json.loads((root / "metrics" / "evaluation" / f"{variant}.json").read_text())
         assert scores["synthetic_world"] and 0.0 <= scores["final"]["score"] <= 1.0
-    for path in ("models/base/checkpoint", "models/base/tokenizer", "models/pretrained/checkpoint",
-                 "metrics/training/base_loss.csv", "metrics/report.json"):
+    for path in (
+        "models/base/checkpoint",
+        "models/base/tokenizer",
+        "models/pretrained/checkpoint",
+        "metrics/training/base_loss.csv",
+        "metrics/report.json",
+    ):
         assert (root / path).exists(), path
 
     status = run("dvc", "status")

@@ -10,12 +10,19 @@ from conftest import REPO
 
 
 def test_configure_sets_offline_quiet_and_local_caches():
-    code = ("import os; from tracklmm import env; env.configure(); "
-            "print('|'.join(os.environ[k] for k in ('HF_HUB_OFFLINE', 'DVC_NO_ANALYTICS', 'RAY_USAGE_STATS_ENABLED', "
-            "'MLFLOW_DISABLE_TELEMETRY', 'HF_HOME', 'RAY_TMPDIR', 'MLFLOW_TRACKING_URI', 'MPLBACKEND')))")
-    clean = {k: v for k, v in os.environ.items() if k not in ("HF_HUB_OFFLINE", "DVC_NO_ANALYTICS", "HF_HOME",
-                                                              "RAY_TMPDIR", "MLFLOW_TRACKING_URI", "MPLBACKEND")}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=clean, check=True).stdout.strip()
+    code = (
+        "import os; from tracklmm import env; env.configure(); "
+        "print('|'.join(os.environ[k] for k in ('HF_HUB_OFFLINE', 'DVC_NO_ANALYTICS', 'RAY_USAGE_STATS_ENABLED', "
+        "'MLFLOW_DISABLE_TELEMETRY', 'HF_HOME', 'RAY_TMPDIR', 'MLFLOW_TRACKING_URI', 'MPLBACKEND')))"
+    )
+    clean = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("HF_HUB_OFFLINE", "DVC_NO_ANALYTICS", "HF_HOME", "RAY_TMPDIR", "MLFLOW_TRACKING_URI", "MPLBACKEND")
+    }
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=clean, check=True
+    ).stdout.strip()
     offline, dvc, ray, mlflow, hf_home, ray_tmp, tracking, backend = out.split("|")
     assert (offline, dvc, ray, mlflow, backend) == ("1", "1", "0", "true", "Agg")
     assert hf_home.startswith(str(REPO))

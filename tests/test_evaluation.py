@@ -37,19 +37,34 @@ def questions_file(frames: dict) -> dict:
     from tracklmm.data.geometry import CAMERAS
 
     images = {camera: f"../nuscenes/samples/{camera}/x.jpg" for camera in CAMERAS}
-    return {"scene": {"key_frames": {name: {"QA": {"perception": p, "prediction": [], "planning": [], "behavior": []},
-                                            "image_paths": images} for name, p in frames.items()}}}
+    return {
+        "scene": {
+            "key_frames": {
+                name: {"QA": {"perception": p, "prediction": [], "planning": [], "behavior": []}, "image_paths": images}
+                for name, p in frames.items()
+            }
+        }
+    }
 
 
 def test_graph_filter_drops_questions_about_unmatched_objects():
-    questions = questions_file({"f": [
-        qa("What are the important objects?", f"There are {T1} and {T2}.", 2),
-        qa(f"What is the moving status of object {T1}?", "A", 0),
-        qa(f"What is the moving status of object {T2}?", "B", 0),
-        qa("Predict the behavior of the ego vehicle.", "C", 0)]})
+    questions = questions_file(
+        {
+            "f": [
+                qa("What are the important objects?", f"There are {T1} and {T2}.", 2),
+                qa(f"What is the moving status of object {T1}?", "A", 0),
+                qa(f"What is the moving status of object {T2}?", "B", 0),
+                qa("Predict the behavior of the ego vehicle.", "C", 0),
+            ]
+        }
+    )
     # QA 0's prediction finds T1 (within 16 px) but places T2 40 px off: T2's question is dropped.
-    predictions = {"scene_f_0": "<c1,CAM_BACK,1090.0,500.0> and <c2,CAM_FRONT,904.2,468.3>",
-                   "scene_f_1": "A", "scene_f_2": "B", "scene_f_3": "D"}
+    predictions = {
+        "scene_f_0": "<c1,CAM_BACK,1090.0,500.0> and <c2,CAM_FRONT,904.2,468.3>",
+        "scene_f_1": "A",
+        "scene_f_2": "B",
+        "scene_f_3": "D",
+    }
     result = evaluate(questions, predictions, judge=NoJudge())
     assert result["counts"]["dropped_by_graph"] == 1 and result["counts"]["tag_0"] == 2
     assert result["accuracy"] == 0.5  # "A" right, "D" wrong; "B" (right) was dropped, not scored
@@ -102,8 +117,9 @@ PAPER = {  # Table 1 of the paper: accuracy, ChatGPT, BLEU-1..4, ROUGE-L, CIDEr,
 @pytest.mark.parametrize("row", sorted(PAPER))
 def test_paper_finals_recompute(row):
     acc, judge, bleu, rouge, cider, match, final = PAPER[row]
-    language = language_term({"Bleu_1": bleu[0], "Bleu_2": bleu[1], "Bleu_3": bleu[2], "Bleu_4": bleu[3],
-                              "ROUGE_L": rouge, "CIDEr": cider})
+    language = language_term(
+        {"Bleu_1": bleu[0], "Bleu_2": bleu[1], "Bleu_3": bleu[2], "Bleu_4": bleu[3], "ROUGE_L": rouge, "CIDEr": cider}
+    )
     score = final_score({"judge": judge, "language": language, "match": match, "accuracy": acc}, "nuscenes")
     assert score["score"] == pytest.approx(final, abs=0.0015) and not score["partial"]
 
@@ -116,7 +132,11 @@ def test_paper_carla_final_is_consistent():
     mean_bleu = 3 * (implied - rouge / 3 - cider / 30)
     assert 0.55 < mean_bleu < bleu1
     score = final_score({"judge": judge, "language": implied, "accuracy": acc}, "carla")
-    assert score["score"] == pytest.approx(final) and score["weights"] == {"judge": 0.5, "language": 0.25, "accuracy": 0.25}
+    assert score["score"] == pytest.approx(final) and score["weights"] == {
+        "judge": 0.5,
+        "language": 0.25,
+        "accuracy": 0.25,
+    }
 
 
 def test_judge_none_is_partial_and_labelled():
@@ -130,9 +150,13 @@ def test_judge_none_is_partial_and_labelled():
 
 def test_embedding_judge_is_offline_and_ordered():
     judge = EmbeddingJudge()
-    same, near, far = judge.score_many([("Keep going at the same speed.", "Keep going at the same speed."),
-                                        ("Keep going.", "Keep going at the same speed."),
-                                        ("A red bus.", "Keep going at the same speed.")])
+    same, near, far = judge.score_many(
+        [
+            ("Keep going at the same speed.", "Keep going at the same speed."),
+            ("Keep going.", "Keep going at the same speed."),
+            ("A red bus.", "Keep going at the same speed."),
+        ]
+    )
     assert same == pytest.approx(100.0, abs=0.01) and far < near < same
 
 
@@ -192,13 +216,26 @@ def fake_endpoint():
 
 def test_openai_judge_against_a_local_endpoint(fake_endpoint, tmp_path, monkeypatch):
     monkeypatch.setenv("FAKE_KEY", "sk-test-not-logged")
-    judge = OpenAIJudge(base_url=fake_endpoint, model="gpt-3.5-turbo", api_key_env="FAKE_KEY",
-                        cache=tmp_path / "cache.sqlite", timeout_s=0.5, retries=2, backoff_s=0.01, concurrency=2)
+    judge = OpenAIJudge(
+        base_url=fake_endpoint,
+        model="gpt-3.5-turbo",
+        api_key_env="FAKE_KEY",
+        cache=tmp_path / "cache.sqlite",
+        timeout_s=0.5,
+        retries=2,
+        backoff_s=0.01,
+        concurrency=2,
+    )
     scores = judge.score_many([("good", "truth"), ("garbage", "truth"), ("flaky", "truth"), ("slow", "truth")])
     assert scores == [88.0, None, 70.0, 55.0]  # garbage never parses: a counted failure, not a crash
     assert FakeChat.calls["garbage"] == 3 and FakeChat.calls["flaky"] == 2 and FakeChat.calls["slow"] >= 2
-    again = OpenAIJudge(base_url=fake_endpoint, model="gpt-3.5-turbo", api_key_env="FAKE_KEY",
-                        cache=tmp_path / "cache.sqlite", retries=0)
+    again = OpenAIJudge(
+        base_url=fake_endpoint,
+        model="gpt-3.5-turbo",
+        api_key_env="FAKE_KEY",
+        cache=tmp_path / "cache.sqlite",
+        retries=0,
+    )
     assert again.score_many([("good", "truth"), ("flaky", "truth"), ("slow", "truth")]) == [88.0, 70.0, 55.0]
     assert again.requests == 0  # all from the cache
 
@@ -207,15 +244,24 @@ def _files(tmp_path, predictions, questions=None):
     questions = questions or questions_file({"f": [qa("q0", "A.", 2), qa("q1", "B", 0)]})
     (tmp_path / "q.json").write_text(json.dumps(questions))
     (tmp_path / "p.json").write_text(json.dumps(predictions))
-    return ["--predictions", str(tmp_path / "p.json"), "--questions", str(tmp_path / "q.json"),
-            "--out", str(tmp_path / "m.json")]
+    return [
+        "--predictions",
+        str(tmp_path / "p.json"),
+        "--questions",
+        str(tmp_path / "q.json"),
+        "--out",
+        str(tmp_path / "m.json"),
+    ]
 
 
-@pytest.mark.parametrize("predictions, field", [
-    ([{"id": "scene_f_0", "answer": "A."}], "scene_f_1"),
-    ([{"id": "scene_f_0", "answer": "A."}, {"id": "scene_f_0", "answer": "x"}], "scene_f_0"),
-    ([{"id": "scene_f_0", "answer": "A."}, {"id": "scene_f_1", "answer": 3}], "scene_f_1.answer"),
-])
+@pytest.mark.parametrize(
+    "predictions, field",
+    [
+        ([{"id": "scene_f_0", "answer": "A."}], "scene_f_1"),
+        ([{"id": "scene_f_0", "answer": "A."}, {"id": "scene_f_0", "answer": "x"}], "scene_f_0"),
+        ([{"id": "scene_f_0", "answer": "A."}, {"id": "scene_f_1", "answer": 3}], "scene_f_1.answer"),
+    ],
+)
 def test_cli_bad_predictions(tmp_path, capsys, predictions, field):
     from tracklmm.evaluation.__main__ import main
 

@@ -11,10 +11,21 @@ from tracklmm.evaluation.run import run_evaluation
 
 
 def test_evaluation_stage(micro_trained, micro_params, tmp_path):
-    params = micro_params.model_copy(update={"evaluation": micro_params.evaluation.model_copy(update={
-        "questions_dir": micro_params.drivelm.out_dir, "models_dir": micro_params.training.finetuning.out_dir,
-        "out_dir": str(tmp_path / "eval"), "metrics_dir": str(tmp_path / "metrics"), "judge": "embedding",
-        "max_new_tokens": 12, "judge_cache": str(tmp_path / "judge.sqlite")})})
+    params = micro_params.model_copy(
+        update={
+            "evaluation": micro_params.evaluation.model_copy(
+                update={
+                    "questions_dir": micro_params.drivelm.out_dir,
+                    "models_dir": micro_params.training.finetuning.out_dir,
+                    "out_dir": str(tmp_path / "eval"),
+                    "metrics_dir": str(tmp_path / "metrics"),
+                    "judge": "embedding",
+                    "max_new_tokens": 12,
+                    "judge_cache": str(tmp_path / "judge.sqlite"),
+                }
+            )
+        }
+    )
     result = run_evaluation(params, "tracks")
     predictions = json.loads((tmp_path / "eval" / "tracks" / "predictions.json").read_text())
     llama = json.loads(open(f"{micro_params.drivelm.out_dir}/test_llama.json").read())
@@ -37,15 +48,22 @@ def test_evaluation_stage(micro_trained, micro_params, tmp_path):
     client = mlflow.tracking.MlflowClient()
     champion = client.get_model_version_by_alias("tracklmm-tracks", "champion")
     assert float(champion.tags["final_score"]) == result["final"]["score"]
-    again = params.model_copy(update={"evaluation": params.evaluation.model_copy(update={
-        "out_dir": str(tmp_path / "eval2"), "metrics_dir": str(tmp_path / "metrics2")})})
+    again = params.model_copy(
+        update={
+            "evaluation": params.evaluation.model_copy(
+                update={"out_dir": str(tmp_path / "eval2"), "metrics_dir": str(tmp_path / "metrics2")}
+            )
+        }
+    )
     repeat = run_evaluation(again, "tracks")  # same machine, same model: the same numbers, intervals included
     assert {k: v for k, v in repeat.items() if k != "runtime"} == {k: v for k, v in result.items() if k != "runtime"}
 
 
 def test_question_kinds_and_options():
-    mcq = ("What is the moving status of object <c1,CAM_FRONT,1.0,2.0>? Please select the correct answer from the "
-           "following options: A. Going ahead. B. Turn left. C. Stopped. D. Back up.")
+    mcq = (
+        "What is the moving status of object <c1,CAM_FRONT,1.0,2.0>? Please select the correct answer from the "
+        "following options: A. Going ahead. B. Turn left. C. Stopped. D. Back up."
+    )
     assert kind_of(mcq, "A") == "moving status"
     assert kind_of("Predict the behavior of the ego vehicle. Please select ...", "B") == "ego behaviour"
     assert kind_of("Would <c1,CAM_FRONT,1.0,2.0> be in the moving direction of the ego vehicle?", "No.") == "yes/no"
@@ -56,12 +74,30 @@ def test_question_kinds_and_options():
 def test_prior_and_intervals():
     from tracklmm.evaluation.breakdown import interval, per_kind
 
-    question = ("What is the moving status of object <c1,CAM_FRONT,1.0,2.0>? Please select the correct answer from the "
-                "following options: A. {} B. {}")
-    rows = [{"kind": "moving status", "question": question.format("Stopped.", "Going ahead."), "gt": "A", "scored": True,
-             "correct": True} for _ in range(6)]
-    rows += [{"kind": "moving status", "question": question.format("Going ahead.", "Stopped."), "gt": "A", "scored": False,
-              "correct": False} for _ in range(4)]
+    question = (
+        "What is the moving status of object <c1,CAM_FRONT,1.0,2.0>? Please select the correct answer from the "
+        "following options: A. {} B. {}"
+    )
+    rows = [
+        {
+            "kind": "moving status",
+            "question": question.format("Stopped.", "Going ahead."),
+            "gt": "A",
+            "scored": True,
+            "correct": True,
+        }
+        for _ in range(6)
+    ]
+    rows += [
+        {
+            "kind": "moving status",
+            "question": question.format("Going ahead.", "Stopped."),
+            "gt": "A",
+            "scored": False,
+            "correct": False,
+        }
+        for _ in range(4)
+    ]
     entry = per_kind(rows, unfiltered=True)["moving status"]
     # "Stopped." is the most frequent right answer: answering it always gets the 6, misses the 4
     assert entry["prior_accuracy"] == 0.6 and entry["scored"] == 6 and entry["dropped_by_graph"] == 4

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import pytest
 import yaml
-
-from conftest import REPO, default_params_dict, deep_update
+from conftest import REPO, deep_update, default_params_dict
 from test_evaluation import FakeChat, fake_endpoint  # noqa: F401  (the fixture)
+
 from tracklmm.cli import stage_main
 
 
@@ -31,10 +31,33 @@ def _limit_file_size():
 def test_full_disk_is_one_line_and_leaves_nothing(tmp_path):
     out = tmp_path / "prepared"
     params = tmp_path / "params.yaml"
-    params.write_text(yaml.safe_dump(deep_update(default_params_dict(), {"annotation": {"splits": ["train"]}, "prepare": {"out_dir": str(out), "synthetic": {
-        "scenes": {"train": 1, "val": 1, "test": 1, "base": 0}, "samples_per_scene": 6, "image_width": 320, "image_height": 180}}})))
-    done = subprocess.run([sys.executable, str(REPO / "stages" / "prepare.py"), "--params", str(params)], capture_output=True,
-                          text=True, cwd=tmp_path, timeout=300, preexec_fn=_limit_file_size)
+    params.write_text(
+        yaml.safe_dump(
+            deep_update(
+                default_params_dict(),
+                {
+                    "annotation": {"splits": ["train"]},
+                    "prepare": {
+                        "out_dir": str(out),
+                        "synthetic": {
+                            "scenes": {"train": 1, "val": 1, "test": 1, "base": 0},
+                            "samples_per_scene": 6,
+                            "image_width": 320,
+                            "image_height": 180,
+                        },
+                    },
+                },
+            )
+        )
+    )
+    done = subprocess.run(
+        [sys.executable, str(REPO / "stages" / "prepare.py"), "--params", str(params)],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=300,
+        preexec_fn=_limit_file_size,
+    )
     lines = done.stderr.strip().splitlines()
     assert done.returncode == 1 and len(lines) == 1 and "Traceback" not in done.stderr, done.stderr
     assert lines[0].startswith("prepare: failed: cannot write") and "File too large" in lines[0]
@@ -54,20 +77,26 @@ def test_unreachable_mlflow_store_fails_before_training(micro_params, micro_pipe
     store = f"sqlite:///{tmp_path}/a_file/mlflow.db"  # no database can live there
     monkeypatch.setenv("MLFLOW_TRACKING_URI", store)
     base_out = tmp_path / "base"
-    params = _params_file(tmp_path, micro_params, training={"base": {"out_dir": str(base_out)},
-                                                            "feature_cache": str(tmp_path / "cache")})
+    params = _params_file(
+        tmp_path, micro_params, training={"base": {"out_dir": str(base_out)}, "feature_cache": str(tmp_path / "cache")}
+    )
     code = stage_main("base", lambda p, a: run_base(p), argv=["--params", str(params)])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and store in err[0] and "MLflow" in err[0], err
     assert not base_out.exists() and not (tmp_path / "cache").exists()  # failed before any CLIP or training work
 
 
-def test_training_out_of_restarts_fails_clearly_and_keeps_the_checkpoint(micro_params, micro_pipeline, tmp_path, capsys):
+def test_training_out_of_restarts_fails_clearly_and_keeps_the_checkpoint(
+    micro_params, micro_pipeline, tmp_path, capsys
+):
     from tracklmm.training.stages import run_base
 
     runs = tmp_path / "ray"
-    params = _params_file(tmp_path, micro_params, training={"runs_dir": str(runs), "ray": {"max_failures": 0},
-                                                            "base": {"out_dir": str(tmp_path / "base")}})
+    params = _params_file(
+        tmp_path,
+        micro_params,
+        training={"runs_dir": str(runs), "ray": {"max_failures": 0}, "base": {"out_dir": str(tmp_path / "base")}},
+    )
     code = stage_main("base", lambda p, a: run_base(p, crash_after_steps=4), argv=["--params", str(params)])
     err = capsys.readouterr().err.strip().splitlines()
     ours = [line for line in err if line.startswith("base: ")]  # the rest is Ray's forwarded worker log
@@ -82,8 +111,16 @@ def test_judge_retries_a_rate_limit(fake_endpoint, tmp_path, monkeypatch):  # no
 
     monkeypatch.setenv("FAKE_KEY", "sk-test")
     FakeChat.limited = {"busy"}
-    judge = OpenAIJudge(base_url=fake_endpoint, model="m", api_key_env="FAKE_KEY", cache=tmp_path / "c.sqlite", timeout_s=2,
-                        retries=2, backoff_s=0.01, concurrency=1)
+    judge = OpenAIJudge(
+        base_url=fake_endpoint,
+        model="m",
+        api_key_env="FAKE_KEY",
+        cache=tmp_path / "c.sqlite",
+        timeout_s=2,
+        retries=2,
+        backoff_s=0.01,
+        concurrency=1,
+    )
     assert judge.score_many([("busy", "truth")]) == [88.0]
     assert FakeChat.calls["busy"] == 2  # one 429, then the answer
 
@@ -112,8 +149,16 @@ def test_malicious_pickle_is_refused(tmp_path, monkeypatch):
 
 def test_servers_bind_localhost_only():
     """Every server we start or document: MLflow UI / serve, Ray head and dashboard, test servers."""
-    texts = {p: p.read_text() for p in [REPO / "Makefile", REPO / "README.md", *REPO.glob("src/tracklmm/**/*.py"),
-                                        *REPO.glob("tests/*.py"), *REPO.glob("notebooks/*.ipynb")]}
+    texts = {
+        p: p.read_text()
+        for p in [
+            REPO / "Makefile",
+            REPO / "README.md",
+            *REPO.glob("src/tracklmm/**/*.py"),
+            *REPO.glob("tests/*.py"),
+            *REPO.glob("notebooks/*.ipynb"),
+        ]
+    }
     everywhere = ".".join("0" * 4)  # spelled out so that this file does not match itself
     offenders = [str(p) for p, text in texts.items() if everywhere in text]
     assert not offenders
@@ -131,11 +176,23 @@ def test_api_key_never_reaches_the_run_store(micro_trained, micro_params, fake_e
 
     secret = "sk-fake-4f1c9e0d-never-store-me"
     monkeypatch.setenv("TRACKLMM_TEST_KEY", secret)
-    params = micro_params.model_copy(update={"evaluation": micro_params.evaluation.model_copy(update={
-        "questions_dir": micro_params.drivelm.out_dir, "models_dir": micro_params.training.finetuning.out_dir,
-        "out_dir": str(tmp_path / "eval"), "metrics_dir": str(tmp_path / "metrics"), "judge": "openai",
-        "judge_url": fake_endpoint, "judge_key_env": "TRACKLMM_TEST_KEY", "max_new_tokens": 8,
-        "judge_cache": str(tmp_path / "judge.sqlite")})})
+    params = micro_params.model_copy(
+        update={
+            "evaluation": micro_params.evaluation.model_copy(
+                update={
+                    "questions_dir": micro_params.drivelm.out_dir,
+                    "models_dir": micro_params.training.finetuning.out_dir,
+                    "out_dir": str(tmp_path / "eval"),
+                    "metrics_dir": str(tmp_path / "metrics"),
+                    "judge": "openai",
+                    "judge_url": fake_endpoint,
+                    "judge_key_env": "TRACKLMM_TEST_KEY",
+                    "max_new_tokens": 8,
+                    "judge_cache": str(tmp_path / "judge.sqlite"),
+                }
+            )
+        }
+    )
     result = run_evaluation(params, "tracks")
     assert result["judge"]["backend"] == "openai" and FakeChat.calls  # the endpoint was really asked
     store = Path(mlflow.get_tracking_uri().removeprefix("sqlite:///")).parent

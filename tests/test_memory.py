@@ -12,8 +12,15 @@ from tracklmm.model.config import load_preset
 from tracklmm.model.memory import Batch, activation_bytes, training_memory
 from tracklmm.training.loop import keep_trainable_fp32
 
-SMALL = {"llm.hidden_size": 128, "llm.intermediate_size": 344, "llm.num_hidden_layers": 3, "llm.num_attention_heads": 4,
-         "llm.num_key_value_heads": 4, "llm.adapter_layers": 2, "llm.vocab_size": 512}
+SMALL = {
+    "llm.hidden_size": 128,
+    "llm.intermediate_size": 344,
+    "llm.num_hidden_layers": 3,
+    "llm.num_attention_heads": 4,
+    "llm.num_key_value_heads": 4,
+    "llm.adapter_layers": 2,
+    "llm.vocab_size": 512,
+}
 
 
 def _model(phase: str, variant: str, **sizes):
@@ -30,13 +37,20 @@ def _batch(model, b: int, seq: int, answers: int) -> dict:
     tokens = (cfg.clip.image_size // 16) ** 2 + 1
     ids = torch.randint(3, 500, (b, seq))
     labels = torch.full_like(ids, -100)
-    labels[:, -(answers + 1):] = ids[:, -(answers + 1):]  # answers + 1 labelled: the shift predicts `answers` of them
-    batch = {"clip_tokens": torch.randn(b, cfg.views * frames, tokens, cfg.clip.token_dim), "input_ids": ids,
-             "attention_mask": torch.ones_like(ids), "labels": labels}
+    labels[:, -(answers + 1) :] = ids[:, -(answers + 1) :]  # answers + 1 labelled: the shift predicts `answers` of them
+    batch = {
+        "clip_tokens": torch.randn(b, cfg.views * frames, tokens, cfg.clip.token_dim),
+        "input_ids": ids,
+        "attention_mask": torch.ones_like(ids),
+        "labels": labels,
+    }
     if cfg.variant == "tracks":
-        batch.update(objects=torch.randn(b, cfg.max_objects, cfg.window, 5), ego=torch.randn(b, cfg.window, 5),
-                     object_mask=torch.ones(b, cfg.max_objects, cfg.window, dtype=torch.bool),
-                     ego_mask=torch.ones(b, cfg.window, dtype=torch.bool))
+        batch.update(
+            objects=torch.randn(b, cfg.max_objects, cfg.window, 5),
+            ego=torch.randn(b, cfg.window, 5),
+            object_mask=torch.ones(b, cfg.max_objects, cfg.window, dtype=torch.bool),
+            ego_mask=torch.ones(b, cfg.window, dtype=torch.bool),
+        )
     return batch
 
 
@@ -56,9 +70,17 @@ def _saved_bytes(model, batch) -> tuple[int, torch.Tensor]:
     return sum(seen.values()), loss
 
 
-@pytest.mark.parametrize("phase, variant, tolerance", [
-    ("finetuning", "tracks", 0.05), ("finetuning", "image", 0.05), ("finetuning", "video", 0.05),
-    ("pretraining", "tracks", 0.05), ("all", "tracks", 0.12), ("base", "image", 0.12)])
+@pytest.mark.parametrize(
+    "phase, variant, tolerance",
+    [
+        ("finetuning", "tracks", 0.05),
+        ("finetuning", "image", 0.05),
+        ("finetuning", "video", 0.05),
+        ("pretraining", "tracks", 0.05),
+        ("all", "tracks", 0.12),
+        ("base", "image", 0.12),
+    ],
+)
 def test_the_activation_estimate_is_what_autograd_keeps(phase, variant, tolerance):
     torch.manual_seed(0)
     for b, seq, answers, sizes in ((2, 48, 3, {}), (3, 96, 5, {"llm.hidden_size": 256, "llm.intermediate_size": 688})):
@@ -95,11 +117,29 @@ def test_the_gpu_check_runs_its_whole_path_small_on_the_cpu():
 
     from conftest import REPO
 
-    done = subprocess.run([sys.executable, str(REPO / "bench" / "gpu_check.py"), "--device", "cpu", "--preset", "tiny",
-                           "--images", "4", "--repeats", "1"], capture_output=True, text=True, timeout=300, cwd=REPO)
+    done = subprocess.run(
+        [
+            sys.executable,
+            str(REPO / "bench" / "gpu_check.py"),
+            "--device",
+            "cpu",
+            "--preset",
+            "tiny",
+            "--images",
+            "4",
+            "--repeats",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=REPO,
+    )
     assert done.returncode == 0, done.stderr[-2000:]
     result = json.loads(done.stdout.strip().splitlines()[-1])
-    assert {f"{v}_batch{b}_s_per_prompt" for v in ("image", "video", "tracks") for b in (1, 8)} <= set(result["generation"])
+    assert {f"{v}_batch{b}_s_per_prompt" for v in ("image", "video", "tracks") for b in (1, 8)} <= set(
+        result["generation"]
+    )
     assert result["finetuning_step"]["step_s"] > 0 and result["clip_cache_fill"]["images"] == 4
 
 
@@ -132,8 +172,16 @@ def test_a_worker_reads_the_clip_cache_lazily_so_its_ram_is_bounded(tmp_path):
         save_file({"tokens": torch.randn(tokens, width)}, str(cache.file(path)))
         paths.append(path)
     features = cache.features({p.name: p for p in paths})
-    examples = [Example(f"q{n}", "s", "<image>\nWhat is ahead?", "A car.", tuple(p.name for p in paths[n * images:(n + 1) * images]))
-                for n in range(len(paths) // images)]
+    examples = [
+        Example(
+            f"q{n}",
+            "s",
+            "<image>\nWhat is ahead?",
+            "A car.",
+            tuple(p.name for p in paths[n * images : (n + 1) * images]),
+        )
+        for n in range(len(paths) // images)
+    ]
     tokenizer = train_bpe(["What is ahead? A car."] * 20, 300, tmp_path / "tok")
     collate = Collator(tokenizer, features, None, max_length=64, mix_p=0.0, seed=0, with_tracks=False)
     bound = 3 * batch_size * images * tokens * width * 4

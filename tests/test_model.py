@@ -29,11 +29,16 @@ def batch_for(model: TrackLMM, b=2, length=12, seed=1) -> dict:
     ids = torch.randint(4, cfg.llm.vocab_size, (b, length), generator=g)
     mask = torch.ones(b, cfg.max_objects, cfg.window, dtype=torch.bool)
     mask[:, 4:] = False  # two padded object slots
-    return {"images": torch.randn(b, views, 3, cfg.clip.image_size, cfg.clip.image_size, generator=g),
-            "objects": torch.randn(b, cfg.max_objects, cfg.window, 5, generator=g) * 10 * mask[..., None],
-            "object_mask": mask, "ego": torch.randn(b, cfg.window, 5, generator=g),
-            "ego_mask": torch.ones(b, cfg.window, dtype=torch.bool), "input_ids": ids,
-            "attention_mask": torch.ones_like(ids), "labels": ids.clone()}
+    return {
+        "images": torch.randn(b, views, 3, cfg.clip.image_size, cfg.clip.image_size, generator=g),
+        "objects": torch.randn(b, cfg.max_objects, cfg.window, 5, generator=g) * 10 * mask[..., None],
+        "object_mask": mask,
+        "ego": torch.randn(b, cfg.window, 5, generator=g),
+        "ego_mask": torch.ones(b, cfg.window, dtype=torch.bool),
+        "input_ids": ids,
+        "attention_mask": torch.ones_like(ids),
+        "labels": ids.clone(),
+    }
 
 
 @pytest.mark.parametrize("variant", ["image", "video", "tracks"])
@@ -62,8 +67,9 @@ def test_answer_only_head_gives_the_causal_lm_loss():
     batch["labels"][1, 14:] = -100  # and right padding in one row
     with torch.no_grad():
         set_prompts(model.llm, model.visual_queries(batch), model.cfg.llm)
-        reference = model.llm(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"],
-                              labels=batch["labels"]).loss
+        reference = model.llm(
+            input_ids=batch["input_ids"], attention_mask=batch["attention_mask"], labels=batch["labels"]
+        ).loss
         set_prompts(model.llm, None, model.cfg.llm)
         out = model(batch)
     assert torch.allclose(out["loss"], reference, atol=1e-5)
@@ -152,11 +158,15 @@ def test_zero_gates_and_biases_reproduce_plain_llama():
 def test_trainable_sets_per_phase():
     model = make("tracks")
     pre = model.set_phase("pretraining")
-    assert pre and all(n.startswith(("object_encoder.", "ego_encoder.", "query_former.traj_proj",
-                                     "query_former.ego_proj")) for n in pre)
+    assert pre and all(
+        n.startswith(("object_encoder.", "ego_encoder.", "query_former.traj_proj", "query_former.ego_proj"))
+        for n in pre
+    )
     fine = set(model.set_phase("finetuning"))
     assert set(pre) < fine and "llm.model.norm.weight" in fine and "llm.model.layers.0.self_attn.q_proj.bias" in fine
-    assert not any(n.endswith("self_attn.gate") or "adapter_query" in n or n.startswith("query_former.blocks.") for n in fine)
+    assert not any(
+        n.endswith("self_attn.gate") or "adapter_query" in n or n.startswith("query_former.blocks.") for n in fine
+    )
     base = set(model.set_phase("base"))
     assert "llm.adapter_query.weight" in base and "llm.model.layers.3.self_attn.gate" in base
     assert not any(n.startswith(("object_encoder", "visual.")) for n in base)
@@ -174,10 +184,14 @@ def test_paper_preset_counts_and_flops():
     assert 18e6 < counts["object_encoder"] < 21e6 and 18e6 < counts["ego_encoder"] < 21e6
     assert 3.0e8 < counts["clip"] < 3.1e8  # ViT-L/14's vision tower
     model = build_on_meta(paper)
-    trainable = {phase: sum(p.numel() for n, p in model.named_parameters() if n in set(model.phase_parameter_names(phase)))
-                 for phase in ("pretraining", "finetuning", "base")}
+    trainable = {
+        phase: sum(p.numel() for n, p in model.named_parameters() if n in set(model.phase_parameter_names(phase)))
+        for phase in ("pretraining", "finetuning", "base")
+    }
     assert trainable["pretraining"] < trainable["finetuning"] < 1e8
-    flops = {v: prompt_flops(paper.with_changes(variant=v), prompt_tokens=128)["total"] for v in ("image", "video", "tracks")}
+    flops = {
+        v: prompt_flops(paper.with_changes(variant=v), prompt_tokens=128)["total"] for v in ("image", "video", "tracks")
+    }
     assert 1.0 < flops["tracks"] / flops["image"] < 1.01
     assert flops["video"] / flops["image"] > 2.0
 
@@ -202,8 +216,12 @@ def test_bad_checkpoints_are_refused(tmp_path):
     from safetensors.torch import load_file, save_file
 
     model = make("tracks")
-    good = save_checkpoint(tmp_path / "good", model.cfg, model_tensors(model, [n for n, _ in model.named_parameters()
-                                                                                if not n.startswith("visual.")]), phase="all")
+    good = save_checkpoint(
+        tmp_path / "good",
+        model.cfg,
+        model_tensors(model, [n for n, _ in model.named_parameters() if not n.startswith("visual.")]),
+        phase="all",
+    )
     tensors = load_file(str(good / "model.safetensors"))
     name = sorted(tensors)[0]
 
@@ -255,8 +273,10 @@ def test_rotary_permutation_is_hfs_layout():
     x = torch.randn(positions, heads * head_dim)
     inv_freq = 1.0 / (10000 ** (torch.arange(0, head_dim, 2).float() / head_dim))
     angles = torch.arange(positions).float()[:, None] * inv_freq[None]  # (positions, head_dim / 2)
-    meta = torch.view_as_real(torch.view_as_complex(x.view(positions, heads, head_dim // 2, 2).contiguous())
-                              * torch.polar(torch.ones_like(angles), angles)[:, None]).reshape(positions, -1)
+    meta = torch.view_as_real(
+        torch.view_as_complex(x.view(positions, heads, head_dim // 2, 2).contiguous())
+        * torch.polar(torch.ones_like(angles), angles)[:, None]
+    ).reshape(positions, -1)
     cos = torch.cat([angles.cos(), angles.cos()], -1)[None]
     sin = torch.cat([angles.sin(), angles.sin()], -1)[None]
     hf_x = permute_rotary(x.T, heads).T.reshape(1, positions, heads, head_dim).transpose(1, 2)
@@ -272,17 +292,21 @@ def test_tokenizer_training_and_answer_only_labels(tmp_path):
     tokenizer = train_bpe(corpus, vocab_size=300, directory=tmp_path / "tok")
     assert (tokenizer.pad_token_id, tokenizer.bos_token_id, tokenizer.eos_token_id) == (0, 1, 2)
     ids, labels = encode_for_training(tokenizer, "<image>\nWhat is the moving status?", "Going ahead.", max_length=64)
-    answer = [i for i, l in zip(ids, labels) if l != IGNORE]
+    answer = [i for i, label in zip(ids, labels) if label != IGNORE]
     assert tokenizer.decode(answer[:-1]).strip() == "Going ahead." and answer[-1] == tokenizer.eos_token_id
     assert ids[0] == tokenizer.bos_token_id and len(ids) == len(labels)
     short_ids, short_labels = encode_for_training(tokenizer, "word " * 200, "Going ahead.", max_length=32)
-    assert len(short_ids) <= 32 and [l for l in short_labels if l != IGNORE] == answer  # the prompt is cut, not the answer
+    assert (
+        len(short_ids) <= 32 and [label for label in short_labels if label != IGNORE] == answer
+    )  # the prompt is cut, not the answer
     batch, mask = encode_prompts(tokenizer, ["Short?", "A much longer question than the first one?"], max_length=512)
     assert mask[0, 0] == 0 and mask[0, -1] == 1 and batch[0, -1] != tokenizer.pad_token_id  # left padding
 
     tokenizer.save_pretrained(tmp_path / "hf")  # a Hugging Face tokenizer directory, as Llama-2 ships
     again = load_tokenizer(tmp_path / "hf")
-    assert again.encode("Going ahead.", add_special_tokens=False) == tokenizer.encode("Going ahead.", add_special_tokens=False)
+    assert again.encode("Going ahead.", add_special_tokens=False) == tokenizer.encode(
+        "Going ahead.", add_special_tokens=False
+    )
 
 
 def test_feature_cache_hits_and_keys(tmp_path):

@@ -7,9 +7,8 @@ import os
 import nbformat
 import pytest
 import yaml
-from nbclient import NotebookClient
-
 from conftest import REPO
+from nbclient import NotebookClient
 
 
 @pytest.fixture(scope="module")
@@ -18,10 +17,17 @@ def evaluated(micro_trained, micro_params, tmp_path_factory):
     from tracklmm.evaluation.run import run_evaluation
 
     root = tmp_path_factory.mktemp("nb")
-    evaluation = micro_params.evaluation.model_copy(update={
-        "models_dir": micro_params.training.finetuning.out_dir, "questions_dir": micro_params.drivelm.out_dir,
-        "out_dir": str(root / "evaluation"), "metrics_dir": str(root / "metrics"), "split": "val",
-        "max_new_tokens": 12, "judge": "none"})
+    evaluation = micro_params.evaluation.model_copy(
+        update={
+            "models_dir": micro_params.training.finetuning.out_dir,
+            "questions_dir": micro_params.drivelm.out_dir,
+            "out_dir": str(root / "evaluation"),
+            "metrics_dir": str(root / "metrics"),
+            "split": "val",
+            "max_new_tokens": 12,
+            "judge": "none",
+        }
+    )
     params = micro_params.model_copy(update={"evaluation": evaluation})
     result = run_evaluation(params, "tracks")
     path = root / "params.yaml"
@@ -34,7 +40,9 @@ def _execute(name: str, extra_env: dict) -> nbformat.NotebookNode:
     old = {key: os.environ.get(key) for key in extra_env}
     os.environ.update(extra_env)  # the kernel inherits this process's environment
     try:
-        NotebookClient(notebook, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(REPO)}}).execute()
+        NotebookClient(
+            notebook, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(REPO)}}
+        ).execute()
     finally:
         for key, value in old.items():
             if value is None:
@@ -45,8 +53,13 @@ def _execute(name: str, extra_env: dict) -> nbformat.NotebookNode:
 
 
 def _outputs(notebook, kind: str) -> list:
-    return [out for cell in notebook.cells if cell.cell_type == "code" for out in cell.outputs
-            if kind in out.get("data", {}) or out.get("output_type") == kind]
+    return [
+        out
+        for cell in notebook.cells
+        if cell.cell_type == "code"
+        for out in cell.outputs
+        if kind in out.get("data", {}) or out.get("output_type") == kind
+    ]
 
 
 @pytest.mark.timeout(400)

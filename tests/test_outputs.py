@@ -16,16 +16,21 @@ from pathlib import Path
 
 import pytest
 import yaml
-
 from conftest import REPO, deep_update
+
 from tracklmm.cli import stage_main
 from tracklmm.config import parse_params
 from tracklmm.errors import InputError, StageFailure
 from tracklmm.layout import stage_outputs
 from tracklmm.outputs import DIRECTORY, MARKER, METRICS, TAG, Output, StageOutputs, recover
 
-SMALL = {"scenes": {"train": 1, "val": 1, "test": 1, "base": 0}, "samples_per_scene": 6, "image_width": 320,
-         "image_height": 180, "objects_per_scene": {"min": 4, "max": 6}}
+SMALL = {
+    "scenes": {"train": 1, "val": 1, "test": 1, "base": 0},
+    "samples_per_scene": 6,
+    "image_width": 320,
+    "image_height": 180,
+    "objects_per_scene": {"min": 4, "max": 6},
+}
 
 
 def digest(path: Path, *, skip_marker: bool = False) -> str:
@@ -60,7 +65,9 @@ def one_line(code: int, err: str, expected_code: int = 2) -> str:
 def test_replaces_its_own_output_and_refuses_anything_else(tmp_path):
     out = tmp_path / "out"
     for n in range(2):  # the second run replaces the first's output: it carries the stage's marker
-        with StageOutputs("s", [Output("s.out_dir", out, DIRECTORY), Output("s.stats", tmp_path / "m.json", METRICS)]) as outs:
+        with StageOutputs(
+            "s", [Output("s.out_dir", out, DIRECTORY), Output("s.stats", tmp_path / "m.json", METRICS)]
+        ) as outs:
             directory, stats = outs.paths()
             (directory / "data.txt").write_text(f"run {n}")
             stats.write_text(json.dumps({"synthetic_world": True, "run": n}))
@@ -68,13 +75,20 @@ def test_replaces_its_own_output_and_refuses_anything_else(tmp_path):
     assert leftovers(tmp_path) == []
 
     cases = {  # what is in the way -> words of the refusal
-        "another stage's output": (lambda p: (p.mkdir(), (p / MARKER).write_text('{"stage": "t"}'), (p / "x").write_text("x")),
-                                   DIRECTORY, "output of stage 't'"),
+        "another stage's output": (
+            lambda p: (p.mkdir(), (p / MARKER).write_text('{"stage": "t"}'), (p / "x").write_text("x")),
+            DIRECTORY,
+            "output of stage 't'",
+        ),
         "a foreign directory": (foreign_directory, DIRECTORY, "not written by tracklmm"),
         "a file where a directory goes": (lambda p: p.write_text("notes"), DIRECTORY, "a file is in the way"),
         "a directory where a file goes": (foreign_directory, METRICS, "a directory is in the way"),
         "a foreign JSON file": (lambda p: p.write_text('{"name": "my package"}'), METRICS, "is not metrics JSON"),
-        "a symbolic link": (lambda p: p.symlink_to(foreign_directory(tmp_path / "elsewhere")), DIRECTORY, "symbolic link"),
+        "a symbolic link": (
+            lambda p: p.symlink_to(foreign_directory(tmp_path / "elsewhere")),
+            DIRECTORY,
+            "symbolic link",
+        ),
     }
     for n, (case, (make, kind, words)) in enumerate(cases.items()):
         target = tmp_path / f"case{n}"
@@ -95,7 +109,7 @@ def test_a_failure_in_the_work_leaves_the_old_output(tmp_path):
     with pytest.raises(ZeroDivisionError):
         with StageOutputs("s", [Output("k", out, DIRECTORY)]) as outs:
             (outs["k"] / "a").write_text("new")
-            1 / 0
+            raise ZeroDivisionError
     assert digest(out) == before and leftovers(tmp_path) == []
     with pytest.raises(RuntimeError, match="nothing was written for k"):
         with StageOutputs("s", [Output("k", out, DIRECTORY)]):
@@ -120,31 +134,74 @@ def _entry(target: str, *args, **kwargs):
 
 
 STAGE_OUTPUTS = {  # stage -> (run, variant, params changes giving every output of the stage a fresh path)
-    "prepare": (_entry("tracklmm.data.prepare:run_prepare", progress=False), None,
-                lambda o, m: {"prepare": {"out_dir": str(o / "prepared")}}),
-    "annotation": (_entry("tracklmm.annotation.run:run_annotation", progress=False), None,
-                   lambda o, m: {"annotation": {"out": str(o / "qa.json"), "stats": str(o / "stats.json")}}),
-    "drivelm": (_entry("tracklmm.data.qa_sets:run_drivelm"), None,
-                lambda o, m: {"drivelm": {"out_dir": str(o / "drivelm"), "stats": str(o / "stats.json")}}),
-    "tracking": (_entry("tracklmm.tracking.run:run_tracking", progress=False), None,
-                 lambda o, m: {"tracking": {"out_dir": str(o / "tracking"), "metrics": str(o / "t.json")}}),
-    "base": (_entry("tracklmm.training.stages:run_base"), None,
-             lambda o, m: {"training": {"base": {"out_dir": str(o / "base")}, "metrics_dir": str(o / "m")}}),
-    "pretraining": (_entry("tracklmm.training.stages:run_pretraining"), None,
-                    lambda o, m: {"training": {"pretraining": {"out_dir": str(o / "pre")}, "metrics_dir": str(o / "m")}}),
-    "finetuning": (_entry("tracklmm.training.stages:run_finetuning", "tracks"), "tracks",
-                   lambda o, m: {"training": {"finetuning": {"out_dir": str(o / "ft")}, "metrics_dir": str(o / "m")}}),
-    "evaluation": (_entry("tracklmm.evaluation.run:run_evaluation", "tracks"), "tracks",
-                   lambda o, m: {"evaluation": {"out_dir": str(o / "ev"), "metrics_dir": str(o / "m"), "judge": "none",
-                                                "questions_dir": m.drivelm.out_dir,
-                                                "models_dir": m.training.finetuning.out_dir}}),
-    "report": (_entry("tracklmm.report.table:write_report"), None,
-               lambda o, m: {"report": {"metrics_dir": str(o / "evaluated"), "variants": ["tracks"], "markdown": str(o / "r.md"),
-                                        "plot": str(o / "r.png"), "summary": str(o / "r.json")}}),
+    "prepare": (
+        _entry("tracklmm.data.prepare:run_prepare", progress=False),
+        None,
+        lambda o, m: {"prepare": {"out_dir": str(o / "prepared")}},
+    ),
+    "annotation": (
+        _entry("tracklmm.annotation.run:run_annotation", progress=False),
+        None,
+        lambda o, m: {"annotation": {"out": str(o / "qa.json"), "stats": str(o / "stats.json")}},
+    ),
+    "drivelm": (
+        _entry("tracklmm.data.qa_sets:run_drivelm"),
+        None,
+        lambda o, m: {"drivelm": {"out_dir": str(o / "drivelm"), "stats": str(o / "stats.json")}},
+    ),
+    "tracking": (
+        _entry("tracklmm.tracking.run:run_tracking", progress=False),
+        None,
+        lambda o, m: {"tracking": {"out_dir": str(o / "tracking"), "metrics": str(o / "t.json")}},
+    ),
+    "base": (
+        _entry("tracklmm.training.stages:run_base"),
+        None,
+        lambda o, m: {"training": {"base": {"out_dir": str(o / "base")}, "metrics_dir": str(o / "m")}},
+    ),
+    "pretraining": (
+        _entry("tracklmm.training.stages:run_pretraining"),
+        None,
+        lambda o, m: {"training": {"pretraining": {"out_dir": str(o / "pre")}, "metrics_dir": str(o / "m")}},
+    ),
+    "finetuning": (
+        _entry("tracklmm.training.stages:run_finetuning", "tracks"),
+        "tracks",
+        lambda o, m: {"training": {"finetuning": {"out_dir": str(o / "ft")}, "metrics_dir": str(o / "m")}},
+    ),
+    "evaluation": (
+        _entry("tracklmm.evaluation.run:run_evaluation", "tracks"),
+        "tracks",
+        lambda o, m: {
+            "evaluation": {
+                "out_dir": str(o / "ev"),
+                "metrics_dir": str(o / "m"),
+                "judge": "none",
+                "questions_dir": m.drivelm.out_dir,
+                "models_dir": m.training.finetuning.out_dir,
+            }
+        },
+    ),
+    "report": (
+        _entry("tracklmm.report.table:write_report"),
+        None,
+        lambda o, m: {
+            "report": {
+                "metrics_dir": str(o / "evaluated"),
+                "variants": ["tracks"],
+                "markdown": str(o / "r.md"),
+                "plot": str(o / "r.png"),
+                "summary": str(o / "r.json"),
+            }
+        },
+    ),
 }
 PREPARE = STAGE_OUTPUTS["prepare"][0]
-CASES = [(stage, n) for stage, (_, variant, _) in STAGE_OUTPUTS.items()
-         for n in range(len(stage_outputs(parse_params(yaml.safe_load((REPO / "params.yaml").read_text())), stage, variant)))]
+CASES = [
+    (stage, n)
+    for stage, (_, variant, _) in STAGE_OUTPUTS.items()
+    for n in range(len(stage_outputs(parse_params(yaml.safe_load((REPO / "params.yaml").read_text())), stage, variant)))
+]
 
 
 def _stage_params(micro_params, tmp_path: Path, stage: str, extra: dict | None = None) -> Path:
@@ -155,11 +212,21 @@ def _stage_params(micro_params, tmp_path: Path, stage: str, extra: dict | None =
     path.write_text(yaml.safe_dump(raw))
     if stage == "report":  # its input: one evaluation metrics file
         (tmp_path / "o" / "evaluated").mkdir(parents=True)
-        (tmp_path / "o" / "evaluated" / "tracks.json").write_text(json.dumps({
-            "accuracy": 0.5, "judge": {"score": 60.0, "stand_in": True}, "match": {"score": 30.0, "f1_mean": 0.0},
-            "split": "test", "counts": {"tag_0": 1, "dropped_by_graph": 0},
-            "language": dict.fromkeys(["Bleu_1", "Bleu_2", "Bleu_3", "Bleu_4", "ROUGE_L", "CIDEr"], 0.1),
-            "final": {"score": 0.5, "partial": False}, "label": "synthetic world", "synthetic_world": True}))
+        (tmp_path / "o" / "evaluated" / "tracks.json").write_text(
+            json.dumps(
+                {
+                    "accuracy": 0.5,
+                    "judge": {"score": 60.0, "stand_in": True},
+                    "match": {"score": 30.0, "f1_mean": 0.0},
+                    "split": "test",
+                    "counts": {"tag_0": 1, "dropped_by_graph": 0},
+                    "language": dict.fromkeys(["Bleu_1", "Bleu_2", "Bleu_3", "Bleu_4", "ROUGE_L", "CIDEr"], 0.1),
+                    "final": {"score": 0.5, "partial": False},
+                    "label": "synthetic world",
+                    "synthetic_world": True,
+                }
+            )
+        )
     return path
 
 
@@ -172,16 +239,25 @@ def test_every_stage_refuses_a_foreign_directory_at_any_output(stage, n, micro_t
     before = digest(tmp_path / "o")
     code = stage_main(stage, lambda params, args: run(params), argv=["--params", str(params_path)])
     line = one_line(code, capsys.readouterr().err)
-    assert line.startswith(f"{stage}: error: {target}: {outputs[n].key}: ") and ("refusing" in line or "replaces only" in line)
+    assert line.startswith(f"{stage}: error: {target}: {outputs[n].key}: ") and (
+        "refusing" in line or "replaces only" in line
+    )
     assert digest(tmp_path / "o") == before  # every byte still there, nothing else written
     assert leftovers(*{o.path.parent for o in outputs}) == []
 
 
 def _first_output_key(stage: str) -> list[str]:
-    return {"prepare": ["prepare", "out_dir"], "annotation": ["annotation", "out"], "drivelm": ["drivelm", "out_dir"],
-            "tracking": ["tracking", "out_dir"], "base": ["training", "base", "out_dir"],
-            "pretraining": ["training", "pretraining", "out_dir"], "finetuning": ["training", "finetuning", "out_dir"],
-            "evaluation": ["evaluation", "out_dir"], "report": ["report", "markdown"]}[stage]
+    return {
+        "prepare": ["prepare", "out_dir"],
+        "annotation": ["annotation", "out"],
+        "drivelm": ["drivelm", "out_dir"],
+        "tracking": ["tracking", "out_dir"],
+        "base": ["training", "base", "out_dir"],
+        "pretraining": ["training", "pretraining", "out_dir"],
+        "finetuning": ["training", "finetuning", "out_dir"],
+        "evaluation": ["evaluation", "out_dir"],
+        "report": ["report", "markdown"],
+    }[stage]
 
 
 def _nested(keys: list[str], value) -> dict:
@@ -189,8 +265,9 @@ def _nested(keys: list[str], value) -> dict:
 
 
 @pytest.mark.parametrize("stage", sorted(STAGE_OUTPUTS))
-def test_every_stage_refuses_the_dataroot_and_the_working_directory(stage, micro_params, micro_world, tmp_path,
-                                                                     capsys, monkeypatch):
+def test_every_stage_refuses_the_dataroot_and_the_working_directory(
+    stage, micro_params, micro_world, tmp_path, capsys, monkeypatch
+):
     run, _, _ = STAGE_OUTPUTS[stage]
     keys = _first_output_key(stage)
     dataroot = micro_world / "nuscenes"
@@ -209,6 +286,7 @@ def test_every_stage_refuses_the_dataroot_and_the_working_directory(stage, micro
 
 def test_evaluation_command_refuses_to_replace_what_it_did_not_write(tmp_path, capsys):
     from test_bad_input import _questions
+
     from tracklmm.evaluation.__main__ import main
 
     questions, predictions = tmp_path / "q.json", tmp_path / "p.json"
@@ -221,8 +299,11 @@ def test_evaluation_command_refuses_to_replace_what_it_did_not_write(tmp_path, c
         line = one_line(code, capsys.readouterr().err)
         assert line.startswith(f"evaluation: error: {target}: --out: ") and digest(tmp_path) == before
     code = main(["--predictions", str(predictions), "--questions", str(questions), "--out", str(tmp_path / "m.json")])
-    assert code == 0 and main(["--predictions", str(predictions), "--questions", str(questions),
-                               "--out", str(tmp_path / "m.json")]) == 0  # its own output: replaced
+    assert (
+        code == 0
+        and main(["--predictions", str(predictions), "--questions", str(questions), "--out", str(tmp_path / "m.json")])
+        == 0
+    )  # its own output: replaced
     assert leftovers(tmp_path) == []
 
 
@@ -231,11 +312,25 @@ def test_real_mode_output_around_the_users_data_is_refused_before_any_work(tmp_p
     (user / "nuscenes").mkdir()
     (user / "drivelm").mkdir()
     params = tmp_path / "p.yaml"
-    params.write_text(yaml.safe_dump(deep_update(yaml.safe_load((REPO / "params.yaml").read_text()), {
-        "annotation": {"splits": ["train"]}, "prepare": {
-        "source": "nuscenes", "out_dir": str(user),
-        "nuscenes": {"dataroot": str(user / "nuscenes"), "drivelm_train": str(user / "drivelm" / "train.json"),
-                     "drivelm_test": str(user / "drivelm" / "test.json")}}})))
+    params.write_text(
+        yaml.safe_dump(
+            deep_update(
+                yaml.safe_load((REPO / "params.yaml").read_text()),
+                {
+                    "annotation": {"splits": ["train"]},
+                    "prepare": {
+                        "source": "nuscenes",
+                        "out_dir": str(user),
+                        "nuscenes": {
+                            "dataroot": str(user / "nuscenes"),
+                            "drivelm_train": str(user / "drivelm" / "train.json"),
+                            "drivelm_test": str(user / "drivelm" / "test.json"),
+                        },
+                    },
+                },
+            )
+        )
+    )
     before = digest(user)
     code = stage_main("prepare", lambda p, a: None, argv=["--params", str(params)])
     line = one_line(code, capsys.readouterr().err)
@@ -244,15 +339,24 @@ def test_real_mode_output_around_the_users_data_is_refused_before_any_work(tmp_p
 
 def test_overlapping_outputs_are_refused_naming_both_keys(tmp_path, capsys):
     params = tmp_path / "p.yaml"
-    params.write_text(yaml.safe_dump(deep_update(yaml.safe_load((REPO / "params.yaml").read_text()), {
-        "tracking": {"metrics": "data/drivelm/tracking.json"}})))
+    params.write_text(
+        yaml.safe_dump(
+            deep_update(
+                yaml.safe_load((REPO / "params.yaml").read_text()),
+                {"tracking": {"metrics": "data/drivelm/tracking.json"}},
+            )
+        )
+    )
     code = stage_main("tracking", lambda p, a: None, argv=["--params", str(params)])
     line = one_line(code, capsys.readouterr().err)
     assert "tracking.metrics" in line and "drivelm.out_dir" in line
     for key, value in (("out_dir", "src/tracklmm"), ("out_dir", str(Path.home()))):
-        params.write_text(yaml.safe_dump(deep_update(yaml.safe_load((REPO / "params.yaml").read_text()),
-                                                     {"drivelm": {key: value}})))
-        line = one_line(stage_main("drivelm", lambda p, a: None, argv=["--params", str(params)]), capsys.readouterr().err)
+        params.write_text(
+            yaml.safe_dump(deep_update(yaml.safe_load((REPO / "params.yaml").read_text()), {"drivelm": {key: value}}))
+        )
+        line = one_line(
+            stage_main("drivelm", lambda p, a: None, argv=["--params", str(params)]), capsys.readouterr().err
+        )
         assert "drivelm.out_dir" in line
 
 
@@ -283,8 +387,20 @@ def test_kill_9_anywhere_in_the_swap_leaves_old_or_new_never_a_mix(micro_params,
 
     def params_for(copies: int, out: Path) -> Path:
         path = tmp_path / f"params-{copies}-{out.name}.yaml"
-        path.write_text(yaml.safe_dump(deep_update(json.loads(micro_params.model_dump_json()), {"drivelm": {
-            "out_dir": str(out / "drivelm"), "stats": str(out / "stats.json"), "train_mcq_copies": copies}})))
+        path.write_text(
+            yaml.safe_dump(
+                deep_update(
+                    json.loads(micro_params.model_dump_json()),
+                    {
+                        "drivelm": {
+                            "out_dir": str(out / "drivelm"),
+                            "stats": str(out / "stats.json"),
+                            "train_mcq_copies": copies,
+                        }
+                    },
+                )
+            )
+        )
         return path
 
     def state(out: Path) -> tuple[str, str]:
@@ -304,8 +420,13 @@ def test_kill_9_anywhere_in_the_swap_leaves_old_or_new_never_a_mix(micro_params,
     # The swap renames: 0 dir aside, 1 new dir in, 2 stats aside, 3 new stats in; then the commit.
     points = [("rename", 0, old), ("rename", 1, old), ("rename", 2, old), ("rename", 3, old), ("finish", 0, new)]
     for point, n, expected in points:
-        done = subprocess.run([sys.executable, str(killer), point, str(n), "--params", str(params_for(2, out))],
-                              cwd=REPO, capture_output=True, text=True, timeout=300)
+        done = subprocess.run(
+            [sys.executable, str(killer), point, str(n), "--params", str(params_for(2, out))],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert done.returncode == -signal.SIGKILL, done.stderr
         assert leftovers(out), "the killed run left its siblings (so the recovery below has work to do)"
         assert recover("drivelm", [out], set()) == 1
@@ -313,8 +434,13 @@ def test_kill_9_anywhere_in_the_swap_leaves_old_or_new_never_a_mix(micro_params,
         assert leftovers(out) == []
         if expected == new:  # back to the old state for the next point
             run_drivelm(load_params(params_for(1, out)))
-    done = subprocess.run([sys.executable, str(killer), "rename", "1", "--params", str(params_for(2, out))],
-                          cwd=REPO, capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [sys.executable, str(killer), "rename", "1", "--params", str(params_for(2, out))],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == -signal.SIGKILL and not (out / "drivelm").exists()  # between the two renames
     run_drivelm(load_params(params_for(2, out)))  # the next run repairs, then writes
     assert state(out) == new and leftovers(out) == []
@@ -323,11 +449,27 @@ def test_kill_9_anywhere_in_the_swap_leaves_old_or_new_never_a_mix(micro_params,
 # ------------------------------------------------------------------------- signals and faults
 def _small_world_params(tmp_path: Path, out: Path, seed: int) -> Path:
     path = tmp_path / f"params-{seed}.yaml"
-    path.write_text(yaml.safe_dump(deep_update(yaml.safe_load((REPO / "params.yaml").read_text()), {
-        "seed": seed, "annotation": {"splits": ["train"]},
-        "prepare": {"out_dir": str(out), "synthetic": {**SMALL, "scenes": {"train": 3, "val": 1, "test": 1, "base": 0},
-                                                                     "samples_per_scene": 20, "image_width": 1600,
-                                                                     "image_height": 900}}})))
+    path.write_text(
+        yaml.safe_dump(
+            deep_update(
+                yaml.safe_load((REPO / "params.yaml").read_text()),
+                {
+                    "seed": seed,
+                    "annotation": {"splits": ["train"]},
+                    "prepare": {
+                        "out_dir": str(out),
+                        "synthetic": {
+                            **SMALL,
+                            "scenes": {"train": 3, "val": 1, "test": 1, "base": 0},
+                            "samples_per_scene": 20,
+                            "image_width": 1600,
+                            "image_height": 900,
+                        },
+                    },
+                },
+            )
+        )
+    )
     return path
 
 
@@ -341,11 +483,18 @@ def _wait_for(condition, process, timeout=120) -> None:
 @pytest.mark.parametrize("signum, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_interrupted_stage_one_line_old_outputs_intact(signum, code, tmp_path):
     out = tmp_path / "prepared"
-    assert stage_main("prepare", lambda p, a: PREPARE(p), argv=["--params", str(_small_world_params(tmp_path, out, 0))]) == 0
+    assert (
+        stage_main("prepare", lambda p, a: PREPARE(p), argv=["--params", str(_small_world_params(tmp_path, out, 0))])
+        == 0
+    )
     before = digest(out)
-    process = subprocess.Popen([sys.executable, str(REPO / "stages" / "prepare.py"), "--params",
-                                str(_small_world_params(tmp_path, out, 1))], cwd=tmp_path, stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, text=True)
+    process = subprocess.Popen(
+        [sys.executable, str(REPO / "stages" / "prepare.py"), "--params", str(_small_world_params(tmp_path, out, 1))],
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     _wait_for(lambda: any((p / "nuscenes").exists() for p in tmp_path.glob(f".prepared{TAG}*.new")), process)
     process.send_signal(signum)
     _, err = process.communicate(timeout=120)
@@ -356,8 +505,13 @@ def test_interrupted_stage_one_line_old_outputs_intact(signum, code, tmp_path):
 def test_two_runs_at_once_the_second_fails_at_once(tmp_path, capsys):
     out = tmp_path / "prepared"
     params = _small_world_params(tmp_path, out, 0)
-    first = subprocess.Popen([sys.executable, str(REPO / "stages" / "prepare.py"), "--params", str(params)], cwd=tmp_path,
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = subprocess.Popen(
+        [sys.executable, str(REPO / "stages" / "prepare.py"), "--params", str(params)],
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     _wait_for(lambda: list(tmp_path.glob(f".prepared{TAG}*.new")), first)
     started = time.perf_counter()
     code = stage_main("prepare", lambda p, a: PREPARE(p), argv=["--params", str(params)])
@@ -365,15 +519,19 @@ def test_two_runs_at_once_the_second_fails_at_once(tmp_path, capsys):
     assert time.perf_counter() - started < 10 and f"is being written by process {first.pid} (prepare)" in line
     assert first.wait(timeout=300) == 0, first.communicate()
     index = json.loads((out / "index.json").read_text())
-    assert index["splits"]["train"]["samples"] == 3 * 20 and json.loads((out / MARKER).read_text())["stage"] == "prepare"
+    assert (
+        index["splits"]["train"]["samples"] == 3 * 20 and json.loads((out / MARKER).read_text())["stage"] == "prepare"
+    )
     assert leftovers(tmp_path) == []
 
 
 def test_broken_mlflow_store_leaves_the_old_outputs(micro_params, micro_pipeline, tmp_path, monkeypatch, capsys):
     from tracklmm.tracking.run import run_tracking
 
-    raw = deep_update(json.loads(micro_params.model_dump_json()), {"tracking": {
-        "out_dir": str(tmp_path / "tracking"), "metrics": str(tmp_path / "tracking.json")}})
+    raw = deep_update(
+        json.loads(micro_params.model_dump_json()),
+        {"tracking": {"out_dir": str(tmp_path / "tracking"), "metrics": str(tmp_path / "tracking.json")}},
+    )
     params = tmp_path / "p.yaml"
     params.write_text(yaml.safe_dump(raw))
     assert stage_main("tracking", lambda p, a: run_tracking(p, progress=False), argv=["--params", str(params)]) == 0
@@ -406,7 +564,10 @@ def test_an_immutable_old_output_stops_the_stage_before_any_work(tmp_path, capsy
     try:
         code = stage_main("prepare", run, argv=["--params", str(_small_world_params(tmp_path, out, 1))])
         line = one_line(code, capsys.readouterr().err, 1)
-        assert line == f"prepare: failed: cannot write {out / 'drivelm'}: not writable, so the old output could not be replaced"
+        assert (
+            line
+            == f"prepare: failed: cannot write {out / 'drivelm'}: not writable, so the old output could not be replaced"
+        )
     finally:
         subprocess.run(["chattr", "-i", str(out / "drivelm")], check=True)
     assert digest(out) == before and leftovers(tmp_path) == []

@@ -11,15 +11,20 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import REPO, deep_update, default_params_dict, write_params
 
-from conftest import REPO, default_params_dict, deep_update, write_params
 from tracklmm.config import parse_params
 from tracklmm.data.prepare import run_prepare
 from tracklmm.errors import InputError
 from tracklmm.outputs import MARKER
 
-SMALL = {"scenes": {"train": 1, "val": 1, "test": 1, "base": 0}, "samples_per_scene": 6, "image_width": 320,
-         "image_height": 180, "objects_per_scene": {"min": 4, "max": 6}}
+SMALL = {
+    "scenes": {"train": 1, "val": 1, "test": 1, "base": 0},
+    "samples_per_scene": 6,
+    "image_width": 320,
+    "image_height": 180,
+    "objects_per_scene": {"min": 4, "max": 6},
+}
 
 
 def _tree_digest(root: Path) -> str:
@@ -32,19 +37,36 @@ def _tree_digest(root: Path) -> str:
 
 
 def _synthetic(out: Path, seed: int = 0, **world) -> dict:
-    params = parse_params(deep_update(default_params_dict(), {
-        "seed": seed, "prepare": {"out_dir": str(out), "synthetic": deep_update(SMALL, world)}}))
+    params = parse_params(
+        deep_update(
+            default_params_dict(),
+            {"seed": seed, "prepare": {"out_dir": str(out), "synthetic": deep_update(SMALL, world)}},
+        )
+    )
     return run_prepare(params, progress=False)
 
 
 def _synthetic_in_subprocess(out: Path, seed: int, hash_seed: str) -> None:
     """A fresh interpreter per world, with its own PYTHONHASHSEED: set iteration order must not leak in."""
-    params = write_params(out.parent / f"{out.name}.yaml", {
-        "seed": seed, "annotation": {"splits": ["train"]},  # the SMALL world has no base scenes
-        "prepare": {"out_dir": str(out), "synthetic": deep_update(default_params_dict()["prepare"]["synthetic"], SMALL)}})
+    params = write_params(
+        out.parent / f"{out.name}.yaml",
+        {
+            "seed": seed,
+            "annotation": {"splits": ["train"]},  # the SMALL world has no base scenes
+            "prepare": {
+                "out_dir": str(out),
+                "synthetic": deep_update(default_params_dict()["prepare"]["synthetic"], SMALL),
+            },
+        },
+    )
     env = {**os.environ, "PYTHONHASHSEED": hash_seed}
-    subprocess.run([sys.executable, str(REPO / "stages" / "prepare.py"), "--params", str(params)], env=env, check=True,
-                   capture_output=True, timeout=300)
+    subprocess.run(
+        [sys.executable, str(REPO / "stages" / "prepare.py"), "--params", str(params)],
+        env=env,
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
 
 
 def test_same_seed_same_bytes_other_seed_other_world(tmp_path):
@@ -57,16 +79,26 @@ def test_same_seed_same_bytes_other_seed_other_world(tmp_path):
 
 
 def test_no_images_writes_metadata_only(tmp_path):
-    params = parse_params(deep_update(default_params_dict(), {"prepare": {"out_dir": str(tmp_path / "p"), "synthetic": SMALL}}))
+    params = parse_params(
+        deep_update(default_params_dict(), {"prepare": {"out_dir": str(tmp_path / "p"), "synthetic": SMALL}})
+    )
     index = run_prepare(params, no_images=True, progress=False)
     assert not list((tmp_path / "p").rglob("*.jpg")) and index["counts"]["samples"] == 18
 
 
 def _real_params(world: Path, index: dict, out: Path, **changes) -> object:
-    real = {"version": index["version"], "dataroot": str(world / index["dataroot"]),
-            "drivelm_train": str(world / index["drivelm"]["train"]), "val_scenes": ["synth-0003"]}
-    return parse_params(deep_update(default_params_dict(), {
-        "prepare": {"source": "nuscenes", "out_dir": str(out), "nuscenes": deep_update(real, changes)}}))
+    real = {
+        "version": index["version"],
+        "dataroot": str(world / index["dataroot"]),
+        "drivelm_train": str(world / index["drivelm"]["train"]),
+        "val_scenes": ["synth-0003"],
+    }
+    return parse_params(
+        deep_update(
+            default_params_dict(),
+            {"prepare": {"source": "nuscenes", "out_dir": str(out), "nuscenes": deep_update(real, changes)}},
+        )
+    )
 
 
 @pytest.fixture()
@@ -85,7 +117,9 @@ def test_real_mode_writes_the_same_index_shape(real_copy, micro_index, tmp_path)
     assert on_disk == written and set(on_disk) == set(micro_index)
     assert on_disk["source"] == "nuscenes" and not on_disk["synthetic"]
     assert on_disk["splits"]["val"]["scenes"] == ["synth-0003"]
-    assert "synth-0003" not in on_disk["splits"]["train"]["scenes"] and len(on_disk["splits"]["train"]["scenes"]) == 6  # 7 DriveLM scenes (base included) - 1
+    assert (
+        "synth-0003" not in on_disk["splits"]["train"]["scenes"] and len(on_disk["splits"]["train"]["scenes"]) == 6
+    )  # 7 DriveLM scenes (base included) - 1
     assert on_disk["splits"]["test"]["scenes"] == []
     assert Path(on_disk["dataroot"]).is_absolute()
     assert sorted(p.name for p in out.iterdir()) == [MARKER, "index.json"]  # the index and the stage's mark
@@ -99,17 +133,20 @@ def _break_table(world: Path, table: str, edit) -> Path:
     return path
 
 
-@pytest.mark.parametrize("breakage, expect_file, expect_field", [
-    ("missing_table", "sample_annotation.json", None),
-    ("record_without_field", "ego_pose.json", "translation"),
-    ("truncated_table", "scene.json", None),
-    ("missing_image", "drivelm_nus.json", "image_paths.CAM_BACK"),
-    ("drivelm_wrong_nesting", "drivelm_nus.json", "key_frames"),
-    ("ctag_unknown_camera", "drivelm_nus.json", "QA.perception"),
-    ("ctag_outside_image", "drivelm_nus.json", "QA.perception"),
-    ("image_path_escapes", "drivelm_nus.json", "image_paths.CAM_FRONT"),
-    ("unknown_held_out_scene", None, "prepare.nuscenes.val_scenes"),
-])
+@pytest.mark.parametrize(
+    "breakage, expect_file, expect_field",
+    [
+        ("missing_table", "sample_annotation.json", None),
+        ("record_without_field", "ego_pose.json", "translation"),
+        ("truncated_table", "scene.json", None),
+        ("missing_image", "drivelm_nus.json", "image_paths.CAM_BACK"),
+        ("drivelm_wrong_nesting", "drivelm_nus.json", "key_frames"),
+        ("ctag_unknown_camera", "drivelm_nus.json", "QA.perception"),
+        ("ctag_outside_image", "drivelm_nus.json", "QA.perception"),
+        ("image_path_escapes", "drivelm_nus.json", "image_paths.CAM_FRONT"),
+        ("unknown_held_out_scene", None, "prepare.nuscenes.val_scenes"),
+    ],
+)
 def test_real_mode_bad_input_names_file_and_field(real_copy, tmp_path, breakage, expect_file, expect_field):
     world, index = real_copy
     drivelm_path = world / index["drivelm"]["train"]

@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
-
 from conftest import REPO, deep_update
+
 from tracklmm.cli import stage_main
 from tracklmm.config import parse_params
 from tracklmm.errors import InputError
@@ -26,22 +26,55 @@ def route(tmp_path_factory):
     root = tmp_path_factory.mktemp("route")
     made = write_standins(root / "standins", REAL, train=2, test=1, samples=6, max_examples=24)
     out = root / "out"
-    raw = deep_update(made["params"], {
-        "mlflow": {"enabled": True, "experiment": "tracklmm-rehearsal"},  # apart from the other tests' runs
-        "prepare": {"out_dir": str(out / "prepared")},
-        "annotation": {"index": str(out / "prepared/index.json"), "out": str(out / "qa.json"), "stats": str(out / "a.json")},
-        "drivelm": {"index": str(out / "prepared/index.json"), "out_dir": str(out / "drivelm"), "stats": str(out / "d.json")},
-        "tracking": {"index": str(out / "prepared/index.json"), "drivelm_dir": str(out / "drivelm"),
-                     "annotation": str(out / "qa.json"), "out_dir": str(out / "tracking"), "metrics": str(out / "t.json")},
-        "training": {"index": str(out / "prepared/index.json"), "drivelm_dir": str(out / "drivelm"),
-                     "annotation": str(out / "qa.json"), "windows": str(out / "tracking/windows.json"),
-                     "feature_cache": str(out / "cache"), "runs_dir": str(out / "ray"), "metrics_dir": str(out / "m"),
-                     "base": {"out_dir": str(out / "base")}, "pretraining": {"out_dir": str(out / "pre")},
-                     "finetuning": {"out_dir": str(out / "ft"), "variants": ["image"]}},
-        "evaluation": {"questions_dir": str(out / "drivelm"), "models_dir": str(out / "ft"), "out_dir": str(out / "ev"),
-                       "metrics_dir": str(out / "em")},
-        "report": {"metrics_dir": str(out / "em"), "variants": ["image"], "markdown": str(out / "r.md"),
-                   "plot": str(out / "r.png"), "summary": str(out / "r.json")}})
+    raw = deep_update(
+        made["params"],
+        {
+            "mlflow": {"enabled": True, "experiment": "tracklmm-rehearsal"},  # apart from the other tests' runs
+            "prepare": {"out_dir": str(out / "prepared")},
+            "annotation": {
+                "index": str(out / "prepared/index.json"),
+                "out": str(out / "qa.json"),
+                "stats": str(out / "a.json"),
+            },
+            "drivelm": {
+                "index": str(out / "prepared/index.json"),
+                "out_dir": str(out / "drivelm"),
+                "stats": str(out / "d.json"),
+            },
+            "tracking": {
+                "index": str(out / "prepared/index.json"),
+                "drivelm_dir": str(out / "drivelm"),
+                "annotation": str(out / "qa.json"),
+                "out_dir": str(out / "tracking"),
+                "metrics": str(out / "t.json"),
+            },
+            "training": {
+                "index": str(out / "prepared/index.json"),
+                "drivelm_dir": str(out / "drivelm"),
+                "annotation": str(out / "qa.json"),
+                "windows": str(out / "tracking/windows.json"),
+                "feature_cache": str(out / "cache"),
+                "runs_dir": str(out / "ray"),
+                "metrics_dir": str(out / "m"),
+                "base": {"out_dir": str(out / "base")},
+                "pretraining": {"out_dir": str(out / "pre")},
+                "finetuning": {"out_dir": str(out / "ft"), "variants": ["image"]},
+            },
+            "evaluation": {
+                "questions_dir": str(out / "drivelm"),
+                "models_dir": str(out / "ft"),
+                "out_dir": str(out / "ev"),
+                "metrics_dir": str(out / "em"),
+            },
+            "report": {
+                "metrics_dir": str(out / "em"),
+                "variants": ["image"],
+                "markdown": str(out / "r.md"),
+                "plot": str(out / "r.png"),
+                "summary": str(out / "r.json"),
+            },
+        },
+    )
     params_path = root / "params.yaml"
     params_path.write_text(yaml.safe_dump(raw))
     from tracklmm.annotation.run import run_annotation
@@ -52,12 +85,20 @@ def route(tmp_path_factory):
     from tracklmm.tracking.run import run_tracking
     from tracklmm.training.stages import run_base, run_finetuning
 
-    runs = [("prepare", lambda p: run_prepare(p, progress=False)), ("annotation", lambda p: run_annotation(p, progress=False)),
-            ("drivelm", run_drivelm), ("tracking", lambda p: run_tracking(p, progress=False)), ("base", run_base),
-            ("finetuning", lambda p: run_finetuning(p, "image")), ("evaluation", lambda p: run_evaluation(p, "image")),
-            ("report", write_report)]
+    runs = [
+        ("prepare", lambda p: run_prepare(p, progress=False)),
+        ("annotation", lambda p: run_annotation(p, progress=False)),
+        ("drivelm", run_drivelm),
+        ("tracking", lambda p: run_tracking(p, progress=False)),
+        ("base", run_base),
+        ("finetuning", lambda p: run_finetuning(p, "image")),
+        ("evaluation", lambda p: run_evaluation(p, "image")),
+        ("report", write_report),
+    ]
     for stage, run in runs:
-        assert stage_main(stage, lambda params, args, run=run: run(params), argv=["--params", str(params_path)]) == 0, stage
+        assert stage_main(stage, lambda params, args, run=run: run(params), argv=["--params", str(params_path)]) == 0, (
+            stage
+        )
     return {"root": root, "out": out, "params": parse_params(raw), "params_path": params_path, "made": made}
 
 
@@ -65,8 +106,18 @@ def test_the_rehearsal_params_are_the_real_preset_but_for_paths_and_sizes():
     made = yaml.safe_load(REAL.read_text())
     from tracklmm.rehearsal.standins import rehearsal_params
 
-    files = {key: Path(f"/standins/{key}") for key in ("dataroot", "drivelm_train", "drivelm_test", "detections",
-                                                        "llm_path", "adapter_checkpoint", "clip_checkpoint")}
+    files = {
+        key: Path(f"/standins/{key}")
+        for key in (
+            "dataroot",
+            "drivelm_train",
+            "drivelm_test",
+            "detections",
+            "llm_path",
+            "adapter_checkpoint",
+            "clip_checkpoint",
+        )
+    }
     changed = changed_keys(made, rehearsal_params(made, files, max_examples=None))
     assert changed and [key for key in changed if key not in ALLOWED_CHANGES] == []
 
@@ -74,13 +125,20 @@ def test_the_rehearsal_params_are_the_real_preset_but_for_paths_and_sizes():
 def test_the_real_route_runs_on_the_standins(route):
     out, params = route["out"], route["params"]
     index = json.loads((out / "prepared" / "index.json").read_text())
-    assert index["source"] == "nuscenes" and index["version"] == "v1.0-trainval" and index["answers"] == {"train": True,
-                                                                                                       "test": False}
+    assert (
+        index["source"] == "nuscenes"
+        and index["version"] == "v1.0-trainval"
+        and index["answers"] == {"train": True, "test": False}
+    )
     tracking = json.loads((out / "t.json").read_text())
     assert tracking["eval_split"] == "val" and tracking["amota"] > 0.5  # the devkit's official val split
     assert tracking["gt_only_splits"] == ["train", "val"] and tracking["gt_only_samples"] == 2 * 6
     windows = json.loads((out / "tracking" / "windows.json").read_text())
-    assert sum(frame["tracker"] == "gt" for frame in windows["frames"].values()) == tracking["key_objects"]["frames_gt_only"] > 0
+    assert (
+        sum(frame["tracker"] == "gt" for frame in windows["frames"].values())
+        == tracking["key_objects"]["frames_gt_only"]
+        > 0
+    )
     questions = json.loads((out / "drivelm" / "test_llama.json").read_text())
     submission = json.loads((out / "ev" / "image" / "submission.json").read_text())
     assert [r["id"] for r in submission["results"]] == [q["id"] for q in questions] and questions
@@ -103,9 +161,15 @@ def test_the_converted_base_is_the_standins_and_the_registry_does_not_copy_them(
     model = load_model(route["out"] / "base" / "checkpoint", with_clip=True)
     from tracklmm.rehearsal.weights import expected_base_tensors
 
-    expected = expected_base_tensors(files["llm_path"], read_adapter(files["adapter_checkpoint"])[1],
-                                     clip_state(files["clip_checkpoint"]), model.cfg.llm)
-    assert all(torch.equal(p, expected[n]) for n, p in model.named_parameters()) and len(expected) == len(list(model.parameters()))
+    expected = expected_base_tensors(
+        files["llm_path"],
+        read_adapter(files["adapter_checkpoint"])[1],
+        clip_state(files["clip_checkpoint"]),
+        model.cfg.llm,
+    )
+    assert all(torch.equal(p, expected[n]) for n, p in model.named_parameters()) and len(expected) == len(
+        list(model.parameters())
+    )
     bundle = export_bundle(route["out"] / "ft" / "image" / "checkpoint", route["root"] / "bundle")
     from safetensors import safe_open
 
@@ -148,8 +212,10 @@ def test_params_that_cannot_evaluate_are_refused_naming_both_keys():
 
     raw = yaml.safe_load(REAL.read_text())
     check_consistency(parse_params(raw))  # the real preset: the test file, predictions only
-    for changes, words in (({"evaluation": {"split": "val"}}, "prepare.nuscenes.val_scenes is empty"),
-                           ({"prepare": {"nuscenes": {"drivelm_test": None}}}, "prepare.nuscenes.drivelm_test is null")):
+    for changes, words in (
+        ({"evaluation": {"split": "val"}}, "prepare.nuscenes.val_scenes is empty"),
+        ({"prepare": {"nuscenes": {"drivelm_test": None}}}, "prepare.nuscenes.drivelm_test is null"),
+    ):
         with pytest.raises(InputError, match=words) as err:
             check_consistency(parse_params(deep_update(raw, changes)))
         assert err.value.field == "evaluation.split"
@@ -168,8 +234,13 @@ def test_a_test_scene_in_the_train_file_and_answerless_questions(route, tmp_path
                     qa.pop("A")
     absent = tmp_path / "q_only.json"
     absent.write_text(json.dumps(test))
-    assert all(qa["A"] == "" for e in load_drivelm(absent, questions_only=True).values()
-               for f in e["key_frames"].values() for items in f["QA"].values() for qa in items)
+    assert all(
+        qa["A"] == ""
+        for e in load_drivelm(absent, questions_only=True).values()
+        for f in e["key_frames"].values()
+        for items in f["QA"].values()
+        for qa in items
+    )
     with pytest.raises(InputError, match="a QA needs string 'Q' and 'A'"):
         load_drivelm(absent)  # a train file must have its answers
     train = json.loads(Path(files["drivelm_train"]).read_text())

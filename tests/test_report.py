@@ -5,8 +5,8 @@ from __future__ import annotations
 import json
 
 import pytest
+from conftest import deep_update, default_params_dict
 
-from conftest import default_params_dict, deep_update
 from tracklmm.config import parse_params
 from tracklmm.errors import InputError
 from tracklmm.outputs import REPORT_HEADER
@@ -14,20 +14,51 @@ from tracklmm.report.table import write_report
 
 
 def _params(tmp_path, variants, name):
-    return parse_params(deep_update(default_params_dict(), {"report": {
-        "metrics_dir": str(tmp_path / "m"), "variants": variants, "markdown": str(tmp_path / f"{name}.md"),
-        "plot": str(tmp_path / f"{name}.png"), "summary": str(tmp_path / f"{name}.json")}}))
+    return parse_params(
+        deep_update(
+            default_params_dict(),
+            {
+                "report": {
+                    "metrics_dir": str(tmp_path / "m"),
+                    "variants": variants,
+                    "markdown": str(tmp_path / f"{name}.md"),
+                    "plot": str(tmp_path / f"{name}.png"),
+                    "summary": str(tmp_path / f"{name}.json"),
+                }
+            },
+        )
+    )
 
 
 def _metrics(final, motion, stand_in=True):
     language = {"Bleu_1": 0.5, "Bleu_2": 0.4, "Bleu_3": 0.3, "Bleu_4": 0.2, "ROUGE_L": 0.5, "CIDEr": 0.1}
-    kind = {"in_file": 40, "scored": 10, "dropped_by_graph": 30, "correct": 5, "accuracy": 0.5, "prior_accuracy": 0.4,
-            "unfiltered": {"n": 40, "correct": round(40 * motion), "accuracy": motion, "accuracy_ci95": [motion - 0.1, motion + 0.1]}}
-    return {"accuracy": 0.5, "accuracy_ci95": [0.4, 0.6], "by_kind": {"moving status": kind},
-            "judge": {"score": 60.0, "stand_in": stand_in}, "language": language,
-            "match": {"score": 30.0, "f1_mean": 0.0}, "final": {"score": final, "partial": False, "ci95": [final - 0.05, final + 0.05]},
-            "counts": {"tag_0": 10, "dropped_by_graph": 30}, "label": "synthetic world, embedding judge (stand-in)",
-            "split": "test", "synthetic_world": True}
+    kind = {
+        "in_file": 40,
+        "scored": 10,
+        "dropped_by_graph": 30,
+        "correct": 5,
+        "accuracy": 0.5,
+        "prior_accuracy": 0.4,
+        "unfiltered": {
+            "n": 40,
+            "correct": round(40 * motion),
+            "accuracy": motion,
+            "accuracy_ci95": [motion - 0.1, motion + 0.1],
+        },
+    }
+    return {
+        "accuracy": 0.5,
+        "accuracy_ci95": [0.4, 0.6],
+        "by_kind": {"moving status": kind},
+        "judge": {"score": 60.0, "stand_in": stand_in},
+        "language": language,
+        "match": {"score": 30.0, "f1_mean": 0.0},
+        "final": {"score": final, "partial": False, "ci95": [final - 0.05, final + 0.05]},
+        "counts": {"tag_0": 10, "dropped_by_graph": 30},
+        "label": "synthetic world, embedding judge (stand-in)",
+        "split": "test",
+        "synthetic_world": True,
+    }
 
 
 def test_report_table_and_plot(tmp_path):
@@ -39,7 +70,10 @@ def test_report_table_and_plot(tmp_path):
     assert header == REPORT_HEADER  # the mark that lets the next run replace it
     assert text.startswith("# Results (synthetic world, embedding judge (stand-in); test split)")
     assert "| DriveLM (image) |" in text and "| Ours (tracks) |" in text and "not ChatGPT" in text
-    assert summary["variants"]["tracks"]["Moving status, all*"] == 0.70 and (tmp_path / "r.png").read_bytes()[:4] == b"\x89PNG"
+    assert (
+        summary["variants"]["tracks"]["Moving status, all*"] == 0.70
+        and (tmp_path / "r.png").read_bytes()[:4] == b"\x89PNG"
+    )
     assert json.loads((tmp_path / "r.json").read_text())["synthetic_world"] is True
     with pytest.raises(InputError, match="no evaluation metrics"):
         write_report(_params(tmp_path, ["video"], "x"))

@@ -49,8 +49,22 @@ def tagged_question(micro_nusc, micro_params):
 def test_ask_puts_the_named_object_first(micro_trained, micro_params, params_file, tagged_question, capsys):
     scene, frame, question, instance = tagged_question
     checkpoint = Path(micro_params.training.finetuning.out_dir) / "tracks" / "checkpoint"
-    code = main(["--checkpoint", str(checkpoint), "--scene", scene, "--frame", str(frame), "--question", question,
-                 "--tracks", "gt", "--params", str(params_file)])
+    code = main(
+        [
+            "--checkpoint",
+            str(checkpoint),
+            "--scene",
+            scene,
+            "--frame",
+            str(frame),
+            "--question",
+            question,
+            "--tracks",
+            "gt",
+            "--params",
+            str(params_file),
+        ]
+    )
     out = capsys.readouterr().out.splitlines()
     assert code == 0  # out[0] is the answer (the micro model's may be empty)
     assert out[1].startswith("tracks used (gt")
@@ -60,8 +74,10 @@ def test_ask_puts_the_named_object_first(micro_trained, micro_params, params_fil
 
 def test_ask_from_the_registry_matches_the_folder(micro_trained, micro_params, tagged_question):
     scene, frame, question, _ = tagged_question
-    folder = Asker(*load_for_asking(str(Path(micro_params.training.finetuning.out_dir) / "tracks" / "checkpoint")),
-                   asker_settings(micro_params))
+    folder = Asker(
+        *load_for_asking(str(Path(micro_params.training.finetuning.out_dir) / "tracks" / "checkpoint")),
+        asker_settings(micro_params),
+    )
     registry = Asker(*load_for_asking("models:/tracklmm-tracks@candidate"), asker_settings(micro_params))
     sample = folder.sample_token(scene, str(frame))
     assert folder.answer(sample, question) == registry.answer(sample, question)
@@ -69,8 +85,20 @@ def test_ask_from_the_registry_matches_the_folder(micro_trained, micro_params, t
 
 def test_ask_bad_scene_is_one_line(micro_trained, micro_params, params_file, capsys):
     checkpoint = Path(micro_params.training.finetuning.out_dir) / "tracks" / "checkpoint"
-    code = main(["--checkpoint", str(checkpoint), "--scene", "no-such-scene", "--frame", "0", "--question", "Hi?",
-                 "--params", str(params_file)])
+    code = main(
+        [
+            "--checkpoint",
+            str(checkpoint),
+            "--scene",
+            "no-such-scene",
+            "--frame",
+            "0",
+            "--question",
+            "Hi?",
+            "--params",
+            str(params_file),
+        ]
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1
     assert err[0].startswith("ask: error: ") and "scene.json" in err[0] and "no-such-scene" in err[0]
@@ -91,10 +119,25 @@ def _free_port() -> int:
 def test_mlflow_models_serve_answers_like_ask(micro_trained, micro_params, tagged_question):
     scene, frame, question, _ = tagged_question
     port = _free_port()
-    server = subprocess.Popen([str(Path(sys.executable).parent / "mlflow"), "models", "serve", "-m",
-                               "models:/tracklmm-tracks@candidate", "--env-manager", "local", "-h", "127.0.0.1",
-                               "-p", str(port)], env=_env_with_venv(), stdout=subprocess.DEVNULL,
-                              stderr=subprocess.PIPE, start_new_session=True)
+    server = subprocess.Popen(
+        [
+            str(Path(sys.executable).parent / "mlflow"),
+            "models",
+            "serve",
+            "-m",
+            "models:/tracklmm-tracks@candidate",
+            "--env-manager",
+            "local",
+            "-h",
+            "127.0.0.1",
+            "-p",
+            str(port),
+        ],
+        env=_env_with_venv(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+    )
     try:
         deadline = time.time() + 180
         while True:
@@ -107,8 +150,9 @@ def test_mlflow_models_serve_answers_like_ask(micro_trained, micro_params, tagge
                     pytest.fail(f"mlflow models serve did not come up: {server.stderr.read().decode()[-2000:]}")
                 time.sleep(1)
         body = json.dumps({"dataframe_records": [{"scene": scene, "frame": str(frame), "question": question}]})
-        request = urllib.request.Request(f"http://127.0.0.1:{port}/invocations", data=body.encode(),
-                                         headers={"Content-Type": "application/json"})
+        request = urllib.request.Request(
+            f"http://127.0.0.1:{port}/invocations", data=body.encode(), headers={"Content-Type": "application/json"}
+        )
         with urllib.request.urlopen(request, timeout=60) as reply:
             served = json.loads(reply.read())["predictions"][0]
     finally:

@@ -23,9 +23,14 @@ def boxes(*items) -> FrameBoxes:
     """items: (x, y, vx, vy, name, score)."""
     if not items:
         return FrameBoxes.empty()
-    return FrameBoxes(np.array([[x, y, 1.0] for x, y, *_ in items]), np.tile([1.9, 4.5, 1.6], (len(items), 1)),
-                      np.zeros(len(items)), np.array([[vx, vy] for _, _, vx, vy, *_ in items], dtype=float),
-                      np.array([it[4] for it in items], dtype=object), np.array([it[5] for it in items], dtype=float))
+    return FrameBoxes(
+        np.array([[x, y, 1.0] for x, y, *_ in items]),
+        np.tile([1.9, 4.5, 1.6], (len(items), 1)),
+        np.zeros(len(items)),
+        np.array([[vx, vy] for _, _, vx, vy, *_ in items], dtype=float),
+        np.array([it[4] for it in items], dtype=object),
+        np.array([it[5] for it in items], dtype=float),
+    )
 
 
 def tracker(matching="greedy", motion="centerpoint", max_age=3) -> Tracker:
@@ -115,8 +120,14 @@ def test_sparse_greedy_equals_the_dense_specification(n):
         order = np.argsort(-rng.random(dets), kind="stable")
         expected = dense_greedy(probe, det_codes, anchor, track_codes, gate_of_code, order)
         assert greedy_match(probe, det_codes, anchor, track_codes, gate_of_code, order) == expected, trial
-        ranks = [int((np.hypot(*(anchor[track_codes == track_codes[t]] - probe[d]).T)
-                      < np.hypot(*(anchor[t] - probe[d]))).sum()) for d, t in expected]
+        ranks = [
+            int(
+                (
+                    np.hypot(*(anchor[track_codes == track_codes[t]] - probe[d]).T) < np.hypot(*(anchor[t] - probe[d]))
+                ).sum()
+            )
+            for d, t in expected
+        ]
         deep = deep or max(ranks, default=0) >= NEIGHBOURS
     assert deep or n == 1  # some detection took a track beyond its k-d tree candidates
 
@@ -139,8 +150,12 @@ def test_bev_nms_is_class_agnostic():
 def _pool(positions) -> Pool:
     tracks = np.zeros((len(positions), 5, 5))
     tracks[:, -1, :2] = positions
-    return Pool([str(i) for i in range(len(positions))], tracks, np.ones((len(positions), 5), bool),
-                np.column_stack([positions, np.zeros(len(positions))]))
+    return Pool(
+        [str(i) for i in range(len(positions))],
+        tracks,
+        np.ones((len(positions), 5), bool),
+        np.column_stack([positions, np.zeros(len(positions))]),
+    )
 
 
 def test_named_objects_first_then_the_nearest():
@@ -155,7 +170,9 @@ def test_named_objects_first_then_the_nearest():
 
 def test_ctag_matching_prefers_the_image_over_3d(micro_nusc):
     sample = micro_nusc.sample[0]["token"]
-    ego = micro_nusc.get("ego_pose", micro_nusc.get("sample_data", micro_nusc.sample[0]["data"]["CAM_FRONT"])["ego_pose_token"])
+    ego = micro_nusc.get(
+        "ego_pose", micro_nusc.get("sample_data", micro_nusc.sample[0]["data"]["CAM_FRONT"])["ego_pose_token"]
+    )
     from pyquaternion import Quaternion
 
     rot = Quaternion(ego["rotation"]).rotation_matrix
@@ -166,7 +183,10 @@ def test_ctag_matching_prefers_the_image_over_3d(micro_nusc):
     pool = Pool(["a", "b", "c"], np.zeros((3, 5, 5)), np.ones((3, 5), bool), centers)
     uv, front = project_to_camera(micro_nusc, sample, "CAM_FRONT", centers)
     assert front[:2].all() and np.hypot(*(uv[0] - uv[1])) > 30  # apart in the image
-    tags = [CTag(1, "CAM_FRONT", float(uv[1, 0]) + 2.0, float(uv[1, 1]) - 1.0), CTag(2, "CAM_FRONT", *map(float, uv[0]))]
+    tags = [
+        CTag(1, "CAM_FRONT", float(uv[1, 0]) + 2.0, float(uv[1, 1]) - 1.0),
+        CTag(2, "CAM_FRONT", *map(float, uv[0])),
+    ]
     assert match_ctags(micro_nusc, sample, pool, tags) == [1, 0]
 
 
@@ -184,10 +204,18 @@ def test_amota_on_simulated_detections(tracked, micro_params):
 
 def test_hungarian_matching_works_too(tracked, micro_params, tmp_path):
     cfg = micro_params.tracking
-    params = micro_params.model_copy(update={"mlflow": micro_params.mlflow.model_copy(update={"enabled": False}),
-                                             "tracking": cfg.model_copy(update={
-        "out_dir": str(tmp_path / "tracking"), "metrics": str(tmp_path / "m.json"),
-        "tracker": cfg.tracker.model_copy(update={"matching": "hungarian"})})})
+    params = micro_params.model_copy(
+        update={
+            "mlflow": micro_params.mlflow.model_copy(update={"enabled": False}),
+            "tracking": cfg.model_copy(
+                update={
+                    "out_dir": str(tmp_path / "tracking"),
+                    "metrics": str(tmp_path / "m.json"),
+                    "tracker": cfg.tracker.model_copy(update={"matching": "hungarian"}),
+                }
+            ),
+        }
+    )
     assert run_tracking(params, progress=False)["amota"] > 0.8
 
 
@@ -216,8 +244,9 @@ def test_windows_cover_every_question_and_force_ctag_objects(tracked, micro_para
         pool = content["frames"][question["sample_token"]]["gt"]
         assert len(question["gt"]) <= 6 and len(question["tracker"]) <= 6
         for tag in tags:
-            uv, _ = project_to_camera(micro_nusc, question["sample_token"], tag.camera,
-                                      np.array([pool["centers"][i] for i in question["gt"]]))
+            uv, _ = project_to_camera(
+                micro_nusc, question["sample_token"], tag.camera, np.array([pool["centers"][i] for i in question["gt"]])
+            )
             # The synthetic tags are the projected GT centres: one chosen object sits on the tag.
             assert np.hypot(uv[:, 0] - tag.u, uv[:, 1] - tag.v).min() < 1.0
             checked += 1
@@ -231,10 +260,18 @@ def test_windows_cover_every_question_and_force_ctag_objects(tracked, micro_para
 
 def test_external_tracks_are_accepted(tracked, micro_params, tmp_path):
     cfg = micro_params.tracking
-    params = micro_params.model_copy(update={"mlflow": micro_params.mlflow.model_copy(update={"enabled": False}),
-                                             "tracking": cfg.model_copy(update={
-        "out_dir": str(tmp_path / "tracking"), "metrics": str(tmp_path / "m.json"),
-        "external_tracks": f"{cfg.out_dir}/tracks.json"})})
+    params = micro_params.model_copy(
+        update={
+            "mlflow": micro_params.mlflow.model_copy(update={"enabled": False}),
+            "tracking": cfg.model_copy(
+                update={
+                    "out_dir": str(tmp_path / "tracking"),
+                    "metrics": str(tmp_path / "m.json"),
+                    "external_tracks": f"{cfg.out_dir}/tracks.json",
+                }
+            ),
+        }
+    )
     summary = run_tracking(params, progress=False)
     assert summary["amota"] == pytest.approx(tracked["amota"]) and summary["source"].startswith("external:")
     ours = json.loads(open(f"{cfg.out_dir}/windows.json").read())
@@ -250,16 +287,22 @@ def _detections_file(tmp_path, micro_params, edit):
     return path
 
 
-@pytest.mark.parametrize("breakage, field", [
-    ("missing_sample", "results.{token}"),
-    ("unknown_class", "results.{token}[0].detection_name"),
-    ("nan_translation", "results.{token}[0].translation"),
-    ("too_many_boxes", "results.{token}"),
-    ("wrong_schema", "results.{token}[0].size"),
-])
+@pytest.mark.parametrize(
+    "breakage, field",
+    [
+        ("missing_sample", "results.{token}"),
+        ("unknown_class", "results.{token}[0].detection_name"),
+        ("nan_translation", "results.{token}[0].translation"),
+        ("too_many_boxes", "results.{token}"),
+        ("wrong_schema", "results.{token}[0].size"),
+    ],
+)
 def test_bad_detection_files(tracked, micro_params, tmp_path, breakage, field):
-    token = next(t for t, boxes in json.loads(open(f"{micro_params.tracking.out_dir}/detections.json").read())["results"].items()
-                 if boxes)
+    token = next(
+        t
+        for t, boxes in json.loads(open(f"{micro_params.tracking.out_dir}/detections.json").read())["results"].items()
+        if boxes
+    )
 
     def edit(results):
         if breakage == "missing_sample":
@@ -275,8 +318,13 @@ def test_bad_detection_files(tracked, micro_params, tmp_path, breakage, field):
 
     path = _detections_file(tmp_path, micro_params, edit)
     cfg = micro_params.tracking
-    params = micro_params.model_copy(update={"tracking": cfg.model_copy(update={
-        "out_dir": str(tmp_path / "out"), "metrics": str(tmp_path / "m.json"), "detections": str(path)})})
+    params = micro_params.model_copy(
+        update={
+            "tracking": cfg.model_copy(
+                update={"out_dir": str(tmp_path / "out"), "metrics": str(tmp_path / "m.json"), "detections": str(path)}
+            )
+        }
+    )
     with pytest.raises(InputError) as err:
         run_tracking(params, progress=False)
     assert err.value.file == str(path) and err.value.field == field.format(token=token)

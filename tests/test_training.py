@@ -31,13 +31,20 @@ def test_base_survives_a_worker_crash_and_reports(base_run, micro_params, capfd)
     assert not any(n.startswith(("object_encoder.", "ego_encoder.", "query_former.traj_proj")) for n in tensors)
     rows = open(f"{micro_params.training.metrics_dir}/base_loss.csv").read().splitlines()
     # every optimiser step, the crashed-and-resumed ones included (metrics are written in batches)
-    assert rows[0] == "step,loss,lr" and [int(r.split(",")[0]) for r in rows[1:]] == list(range(1, metrics["steps"] + 1))
+    assert rows[0] == "step,loss,lr" and [int(r.split(",")[0]) for r in rows[1:]] == list(
+        range(1, metrics["steps"] + 1)
+    )
 
 
 def test_resumed_run_ends_like_an_uninterrupted_one(base_run, micro_params, tmp_path):
     """The fixture's run lost a worker after step 4 and resumed; this one runs straight through."""
-    straight = micro_params.model_copy(update={"training": micro_params.training.model_copy(update={
-        "base": micro_params.training.base.model_copy(update={"out_dir": str(tmp_path / "base")})})})
+    straight = micro_params.model_copy(
+        update={
+            "training": micro_params.training.model_copy(
+                update={"base": micro_params.training.base.model_copy(update={"out_dir": str(tmp_path / "base")})}
+            )
+        }
+    )
     run_base(straight)
     crashed = load_file(f"{micro_params.training.base.out_dir}/checkpoint/model.safetensors")
     clean = load_file(f"{tmp_path}/base/checkpoint/model.safetensors")
@@ -54,8 +61,10 @@ def test_pretraining_trains_only_its_set(pretrain_run, micro_params):
     pretrained = f"{micro_params.training.pretraining.out_dir}/checkpoint"
     meta, tensors = read_checkpoint(pretrained)
     assert meta["phase"] == "pretraining"
-    assert tensors and all(n.startswith(("object_encoder.", "ego_encoder.", "query_former.traj_proj",
-                                         "query_former.ego_proj")) for n in tensors)
+    assert tensors and all(
+        n.startswith(("object_encoder.", "ego_encoder.", "query_former.traj_proj", "query_former.ego_proj"))
+        for n in tensors
+    )
     assert [p.name for p in lineage(pretrained)] == ["checkpoint", "checkpoint"]
     base = load_file(f"{micro_params.training.base.out_dir}/checkpoint/model.safetensors")
     model = load_model(pretrained)
@@ -73,16 +82,22 @@ def test_finetuning_and_registry(micro_trained, micro_params):
     registered, tokenizer = load_registered("models:/tracklmm-tracks@candidate")
     local = load_model(f"{micro_params.training.finetuning.out_dir}/tracks/checkpoint")
     g = torch.Generator().manual_seed(0)
-    batch = {"clip_tokens": torch.randn(1, 6, 17, 64, generator=g), "objects": torch.randn(1, 6, 5, 5, generator=g),
-             "object_mask": torch.ones(1, 6, 5, dtype=torch.bool), "ego": torch.randn(1, 5, 5, generator=g),
-             "ego_mask": torch.ones(1, 5, dtype=torch.bool),
-             "input_ids": torch.tensor([tokenizer.encode("What is the moving status?")]),
-             "attention_mask": torch.ones(1, len(tokenizer.encode("What is the moving status?")), dtype=torch.long)}
+    batch = {
+        "clip_tokens": torch.randn(1, 6, 17, 64, generator=g),
+        "objects": torch.randn(1, 6, 5, 5, generator=g),
+        "object_mask": torch.ones(1, 6, 5, dtype=torch.bool),
+        "ego": torch.randn(1, 5, 5, generator=g),
+        "ego_mask": torch.ones(1, 5, dtype=torch.bool),
+        "input_ids": torch.tensor([tokenizer.encode("What is the moving status?")]),
+        "attention_mask": torch.ones(1, len(tokenizer.encode("What is the moving status?")), dtype=torch.long),
+    }
     with torch.no_grad():
         assert torch.equal(registered(batch)["logits"], local(batch)["logits"])
 
-    runs = mlflow.search_runs(experiment_names=["tracklmm"],  # other tests fine-tune other variants in this store
-                              filter_string="tags.stage = 'finetuning' and tags.variant = 'tracks'")
+    runs = mlflow.search_runs(
+        experiment_names=["tracklmm"],  # other tests fine-tune other variants in this store
+        filter_string="tags.stage = 'finetuning' and tags.variant = 'tracks'",
+    )
     run = runs.iloc[0]
     assert run["tags.variant"] == "tracks" and run["tags.data_source"] == "synthetic"
     assert run["params.finetuning.mix_p"] == "0.25" and "metrics.final_loss" in run
@@ -117,8 +132,9 @@ def test_bare_loop_without_ray(micro_trained, micro_params):
     cfg = model_config(micro_params, "image", base_cfg)
     examples = ex.drivelm_examples(Path(micro_params.training.drivelm_dir) / "train_llama.json")[:32]
     index = load_index(micro_params.training.index)
-    config = train_config(micro_params, micro_params.training.finetuning, cfg, examples, [base], tokenizer, index.dataroot,
-                          new=())
+    config = train_config(
+        micro_params, micro_params.training.finetuning, cfg, examples, [base], tokenizer, index.dataroot, new=()
+    )
     session = PlainSession()
     train_worker(config, session)
     assert session.reports and session.reports[-1]["step"] == 32 // 8

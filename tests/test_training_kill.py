@@ -13,9 +13,8 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
-from safetensors.torch import load_file
-
 from conftest import REPO
+from safetensors.torch import load_file
 
 
 @pytest.mark.slow
@@ -32,9 +31,11 @@ def test_kill_9_then_rerun_resumes(micro_params, micro_pipeline, tmp_path):
     runs = Path(micro_params.training.runs_dir)
     command = [sys.executable, str(REPO / "stages" / "base.py"), "--params", str(params)]
 
-    first = subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                             start_new_session=True)
+    first = subprocess.Popen(
+        command, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True
+    )
     deadline = time.time() + 240
+
     def registered_checkpoint() -> bool:
         """Ray Train resumes from what its manager snapshot lists, not from any checkpoint dir on disk."""
         for snapshot in runs.glob("base-image-*/checkpoint_manager_snapshot.json"):

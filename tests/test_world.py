@@ -30,8 +30,12 @@ def test_devkit_indexes_all_tables(micro_nusc, micro_index):
     for sd in sweeps[:20]:
         assert sd["timestamp"] < nusc.get("sample", sd["sample_token"])["timestamp"]
     # Headings are not axis-aligned.
-    yaws = [Quaternion(nusc.get("ego_pose", nusc.get("sample_data", s["data"]["LIDAR_TOP"])["ego_pose_token"])["rotation"]).yaw_pitch_roll[0]
-            for s in nusc.sample]
+    yaws = [
+        Quaternion(
+            nusc.get("ego_pose", nusc.get("sample_data", s["data"]["LIDAR_TOP"])["ego_pose_token"])["rotation"]
+        ).yaw_pitch_roll[0]
+        for s in nusc.sample
+    ]
     assert all(abs(np.degrees(y) % 90.0 - 45.0) < 44.0 for y in yaws[::12])
 
 
@@ -47,7 +51,9 @@ def test_lidar_points_fill_boxes(micro_nusc):
         ann = nusc.get("sample_annotation", box.token)
         inside = int(points_in_box(box, cloud.points[:3], wlh_factor=1.0).sum())
         assert inside >= ann["num_lidar_pts"]  # ground points may fall into a box too, never fewer
-    assert sum(nusc.get("sample_annotation", t)["num_lidar_pts"] > 0 for t in sample["anns"]) >= len(sample["anns"]) // 2
+    assert (
+        sum(nusc.get("sample_annotation", t)["num_lidar_pts"] > 0 for t in sample["anns"]) >= len(sample["anns"]) // 2
+    )
 
 
 def test_box_projections_land_on_painted_boxes(micro_nusc, micro_truth):
@@ -90,7 +96,9 @@ def _ego_track(nusc, scene):
     while token:
         sample = nusc.get("sample", token)
         pose = nusc.get("ego_pose", nusc.get("sample_data", sample["data"]["LIDAR_TOP"])["ego_pose_token"])
-        track.append((sample["timestamp"] / 1e6, *pose["translation"][:2], Quaternion(pose["rotation"]).yaw_pitch_roll[0]))
+        track.append(
+            (sample["timestamp"] / 1e6, *pose["translation"][:2], Quaternion(pose["rotation"]).yaw_pitch_roll[0])
+        )
         token = sample["next"]
     return np.array(track)
 
@@ -162,16 +170,30 @@ def test_detection_eval_on_gt_as_detections(micro_nusc, micro_index, tmp_path):
                 continue  # the evaluator drops GT boxes without points; a detection there is a false positive
             velocity = np.nan_to_num(nusc.box_velocity(token)[:2]).tolist()
             attrs = [nusc.get("attribute", t)["name"] for t in ann["attribute_tokens"]]
-            boxes.append({"sample_token": sample["token"], "translation": ann["translation"], "size": ann["size"],
-                          "rotation": ann["rotation"], "velocity": velocity, "detection_name": name,
-                          "detection_score": 0.9, "attribute_name": attrs[0] if attrs else ""})
+            boxes.append(
+                {
+                    "sample_token": sample["token"],
+                    "translation": ann["translation"],
+                    "size": ann["size"],
+                    "rotation": ann["rotation"],
+                    "velocity": velocity,
+                    "detection_name": name,
+                    "detection_score": 0.9,
+                    "attribute_name": attrs[0] if attrs else "",
+                }
+            )
         results[sample["token"]] = boxes
     path = tmp_path / "gt_as_detections.json"
     meta = {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False, "use_external": False}
     path.write_text(json.dumps({"meta": meta, "results": results}))
-    evaluator = DetectionEval(nusc, config_factory("detection_cvpr_2019"), str(path),
-                              eval_set=micro_index["splits"]["val"]["devkit_split"], output_dir=str(tmp_path / "eval"),
-                              verbose=False)
+    evaluator = DetectionEval(
+        nusc,
+        config_factory("detection_cvpr_2019"),
+        str(path),
+        eval_set=micro_index["splits"]["val"]["devkit_split"],
+        output_dir=str(tmp_path / "eval"),
+        verbose=False,
+    )
     metrics, _ = evaluator.evaluate()
     summary = metrics.serialize()
     # The devkit gives AP 0 to a class with no ground truth in the split, so average the rest.

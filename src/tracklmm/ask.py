@@ -42,10 +42,13 @@ def load_for_asking(checkpoint: str):
 def asker_settings(params: Params) -> dict:
     """What answering needs besides the model, as plain data with absolute paths (the pyfunc
     model stores it as its model_config)."""
-    return {"index": str(Path(params.training.index).resolve()),
-            "feature_cache": str(Path(params.training.feature_cache).resolve()),
-            "tracks": str((Path(params.tracking.out_dir) / "tracks.json").resolve()),
-            "key_objects": params.tracking.key_objects.model_dump(), "max_length": params.training.finetuning.max_length}
+    return {
+        "index": str(Path(params.training.index).resolve()),
+        "feature_cache": str(Path(params.training.feature_cache).resolve()),
+        "tracks": str((Path(params.tracking.out_dir) / "tracks.json").resolve()),
+        "key_objects": params.tracking.key_objects.model_dump(),
+        "max_length": params.training.finetuning.max_length,
+    }
 
 
 class Asker:
@@ -68,8 +71,9 @@ class Asker:
         """A scene (name or token) and a frame (0-based key-frame number or sample token)."""
         match = [s for s in self.nusc.scene if scene in (s["name"], s["token"])]
         if not match:
-            raise InputError(f"no scene named {scene!r}", file=self.index.dataroot / self.index.version / "scene.json",
-                             field="name")
+            raise InputError(
+                f"no scene named {scene!r}", file=self.index.dataroot / self.index.version / "scene.json", field="name"
+            )
         tokens, token = [], match[0]["first_sample_token"]
         while token:
             tokens.append(token)
@@ -78,8 +82,10 @@ class Asker:
             return frame
         if frame.isdigit() and int(frame) < len(tokens):
             return tokens[int(frame)]
-        raise InputError(f"frame {frame!r} is neither a sample token of the scene nor a key-frame number "
-                         f"0..{len(tokens) - 1}", field="--frame")
+        raise InputError(
+            f"frame {frame!r} is neither a sample token of the scene nor a key-frame number 0..{len(tokens) - 1}",
+            field="--frame",
+        )
 
     def tracker_tracks(self):
         if self._tracks is None:
@@ -96,17 +102,28 @@ class Asker:
         """The model's track inputs for this question and the ids of the objects they hold."""
         from tracklmm.tracking.keyobjects import TrackWindows, build_frame, match_ctags, select
 
-        entry, pools = build_frame(self.nusc, sample_token, self.tracker_tracks() if source == "tracker" else None,
-                                   self.key_cfg)
+        entry, pools = build_frame(
+            self.nusc, sample_token, self.tracker_tracks() if source == "tracker" else None, self.key_cfg
+        )
         pool = pools[source]
-        chosen = select(pool, match_ctags(self.nusc, sample_token, pool, parse_ctags(question, field="--question")),
-                        self.key_cfg.max_objects)
-        windows = TrackWindows({"window": self.key_cfg.window, "max_objects": self.key_cfg.max_objects,
-                                "frames": {sample_token: entry}, "questions": {ASK_ID: {"sample_token": sample_token,
-                                                                                         source: chosen}}})
+        chosen = select(
+            pool,
+            match_ctags(self.nusc, sample_token, pool, parse_ctags(question, field="--question")),
+            self.key_cfg.max_objects,
+        )
+        windows = TrackWindows(
+            {
+                "window": self.key_cfg.window,
+                "max_objects": self.key_cfg.max_objects,
+                "frames": {sample_token: entry},
+                "questions": {ASK_ID: {"sample_token": sample_token, source: chosen}},
+            }
+        )
         return windows.example(ASK_ID, source), [pool.ids[i] for i in chosen]
 
-    def answer(self, sample_token: str, question: str, *, track_source: str = "tracker", max_new_tokens: int = 48) -> dict:
+    def answer(
+        self, sample_token: str, question: str, *, track_source: str = "tracker", max_new_tokens: int = 48
+    ) -> dict:
         sample = self.nusc.get("sample", sample_token)
         images = tuple(self.nusc.get("sample_data", sample["data"][camera])["filename"] for camera in CAMERAS)
         example = Example(ASK_ID, sample_token, "<image>\n" + question, "", images)
@@ -124,17 +141,33 @@ class Asker:
             batch.update({key: torch.from_numpy(value[None]) for key, value in arrays.items()})
             for slot, object_id in enumerate(ids):
                 last = arrays["objects"][slot][arrays["object_mask"][slot]][-1]
-                used.append({"id": object_id, "x": round(float(last[0]), 2), "y": round(float(last[1]), 2),
-                             "speed": round(float(np.hypot(last[3], last[4])), 2)})
+                used.append(
+                    {
+                        "id": object_id,
+                        "x": round(float(last[0]), 2),
+                        "y": round(float(last[1]), 2),
+                        "speed": round(float(np.hypot(last[3], last[4])), 2),
+                    }
+                )
         from tracklmm.evaluation.inference import to_device
 
         batch = to_device(batch, self.device)
-        new = self.model.generate(batch, max_new_tokens=max_new_tokens, eos_token_id=self.tokenizer.eos_token_id,
-                                  pad_token_id=self.tokenizer.pad_token_id)[0]
-        text = self.tokenizer.decode([t for t in new.tolist() if t != self.tokenizer.pad_token_id],
-                                     skip_special_tokens=True).strip()
-        return {"answer": text, "variant": cfg.variant, "sample_token": sample_token,
-                "track_source": track_source if cfg.variant == "tracks" else None, "tracks": used}
+        new = self.model.generate(
+            batch,
+            max_new_tokens=max_new_tokens,
+            eos_token_id=self.tokenizer.eos_token_id,
+            pad_token_id=self.tokenizer.pad_token_id,
+        )[0]
+        text = self.tokenizer.decode(
+            [t for t in new.tolist() if t != self.tokenizer.pad_token_id], skip_special_tokens=True
+        ).strip()
+        return {
+            "answer": text,
+            "variant": cfg.variant,
+            "sample_token": sample_token,
+            "track_source": track_source if cfg.variant == "tracks" else None,
+            "tracks": used,
+        }
 
 
 def _print(result: dict) -> None:

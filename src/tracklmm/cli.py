@@ -107,7 +107,16 @@ def record_runtime(wall_s: float) -> None:
     stage, root = os.environ.get("DVC_STAGE"), os.environ.get("DVC_ROOT")
     if not stage or not root:
         return
-    peak_kb = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
-    write_json(Path(root) / ".cache" / "stage_runtime" / f"{stage.replace('@', '-')}.json",
-               {"stage": stage, "wall_s": round(wall_s, 1), "peak_rss_gb": round(peak_kb / 2**20, 3),
-                "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}, indent=1)
+    peak_kb = max(
+        resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    )
+    write_json(
+        Path(root) / ".cache" / "stage_runtime" / f"{stage.replace('@', '-')}.json",
+        {
+            "stage": stage,
+            "wall_s": round(wall_s, 1),
+            "peak_rss_gb": round(peak_kb / 2**20, 3),
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        },
+        indent=1,
+    )

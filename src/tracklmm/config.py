@@ -15,7 +15,6 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from tracklmm.errors import InputError
 from tracklmm.model.config import flatten_overrides, load_preset
 
-
 Scalar = str | int | float | bool
 TRACKING_CLASS_NAMES = ("bicycle", "bus", "car", "motorcycle", "pedestrian", "trailer", "truck")
 
@@ -30,7 +29,9 @@ class SceneCounts(Section):
     train: int = Field(..., ge=1, le=1000)
     val: int = Field(..., ge=1, le=1000)
     test: int = Field(..., ge=0, le=1000)
-    base: int = Field(..., ge=0, le=1000, description="scenes only the tiny base LMM is trained on (written after the others)")
+    base: int = Field(
+        ..., ge=0, le=1000, description="scenes only the tiny base LMM is trained on (written after the others)"
+    )
 
 
 class ObjectCount(Section):
@@ -38,7 +39,7 @@ class ObjectCount(Section):
     max: int = Field(..., ge=1, le=500)
 
     @model_validator(mode="after")
-    def _ordered(self) -> "ObjectCount":
+    def _ordered(self) -> ObjectCount:
         if self.max < self.min:
             raise ValueError(f"max ({self.max}) must be >= min ({self.min})")
         return self
@@ -49,7 +50,9 @@ class SyntheticWorld(Section):
 
     version: str = Field(..., pattern=r"^v1\.0-[A-Za-z0-9_-]+$")
     scenes: SceneCounts
-    samples_per_scene: int = Field(..., ge=6, le=400, description="key frames per scene at 2 Hz (>= 6: a 5-frame window + one)")
+    samples_per_scene: int = Field(
+        ..., ge=6, le=400, description="key frames per scene at 2 Hz (>= 6: a 5-frame window + one)"
+    )
     sweeps_per_sample: int = Field(..., ge=0, le=9, description="LIDAR_TOP sweeps between two key frames")
     objects_per_scene: ObjectCount
     image_width: int = Field(..., ge=64, le=4096)
@@ -68,11 +71,13 @@ class RealNuScenes(Section):
     drivelm_train: str
     drivelm_test: str | None
     image_base: str | None = Field(
-        ..., description="directory DriveLM image_paths are relative to; default: the DriveLM file's directory")
+        ..., description="directory DriveLM image_paths are relative to; default: the DriveLM file's directory"
+    )
     val_scenes: list[str] = Field(..., description="DriveLM train scenes held out for validation")
     check_images: bool
     ctags_outside_image: Literal["error", "drop_qa"] = Field(
-        ..., description="a c-tag outside its image: an error, or its QA (key-object entry) dropped and counted")
+        ..., description="a c-tag outside its image: an error, or its QA (key-object entry) dropped and counted"
+    )
 
 
 class Prepare(Section):
@@ -110,7 +115,7 @@ class Annotation(Section):
     workers: int = Field(..., ge=1, le=256)
 
     @model_validator(mode="after")
-    def _frames(self) -> "Annotation":
+    def _frames(self) -> Annotation:
         if self.min_track_frames > self.window:
             raise ValueError(f"min_track_frames ({self.min_track_frames}) must be <= window ({self.window})")
         return self
@@ -124,15 +129,17 @@ class DriveLMSets(Section):
     stats: str
     mode: Literal["fixed", "reference"]
     train_set: Literal["all", "test_format"] = Field(
-        ..., description="fine-tuning QAs: every QA of the train scenes, or their test-format extraction (tags, MCQs)")
+        ..., description="fine-tuning QAs: every QA of the train scenes, or their test-format extraction (tags, MCQs)"
+    )
     train_mcq_copies: int = Field(..., ge=0, le=50)  # multiple-choice copies of each train moving-status / behaviour QA
 
 
 class SimulatedDetector(Section):
     """Error model of the simulated detector (tracking/detections.py)."""
 
-    detect_prob: list[Annotated[float, Field(ge=0, le=1)]] = Field(..., min_length=4, max_length=4,
-                                                                 description="by visibility token 1..4")
+    detect_prob: list[Annotated[float, Field(ge=0, le=1)]] = Field(
+        ..., min_length=4, max_length=4, description="by visibility token 1..4"
+    )
     no_points_factor: float = Field(..., ge=0, le=1)
     position_sigma: float = Field(..., ge=0, le=10)  # m
     position_sigma_per_m: float = Field(..., ge=0, le=1)
@@ -149,8 +156,10 @@ class TrackerSettings(Section):
     matching: Literal["greedy", "hungarian"]
     motion: Literal["centerpoint", "kalman"]
     max_age: int = Field(..., ge=0, le=100)
-    gates: dict[Literal["bicycle", "bus", "car", "motorcycle", "pedestrian", "trailer", "truck"],
-                Annotated[float, Field(gt=0, le=50)]] = Field(..., description="m, one per tracking class")
+    gates: dict[
+        Literal["bicycle", "bus", "car", "motorcycle", "pedestrian", "trailer", "truck"],
+        Annotated[float, Field(gt=0, le=50)],
+    ] = Field(..., description="m, one per tracking class")
 
     @field_validator("gates")
     @classmethod
@@ -178,10 +187,14 @@ class Tracking(Section):
     detections: str = Field(..., description="'simulated' or the path of a nuScenes detection-results JSON")
     external_tracks: str | None = Field(..., description="a tracker's nuScenes tracking-results JSON; skips ours")
     eval_split: Literal["train", "val", "test"]
-    devkit_eval_split: str | None = Field(..., description="devkit split for AMOTA; null: the version's official one "
-                                                           "(val / mini_val) or a synthetic world's custom one")
+    devkit_eval_split: str | None = Field(
+        ...,
+        description="devkit split for AMOTA; null: the version's official one "
+        "(val / mini_val) or a synthetic world's custom one",
+    )
     gt_only_splits: list[Literal["train", "val", "test", "base"]] = Field(
-        ..., description="splits without detections: their 'tracker' tracks are their GT ones (logged)")
+        ..., description="splits without detections: their 'tracker' tracks are their GT ones (logged)"
+    )
     simulated_detector: SimulatedDetector
     tracker: TrackerSettings
     key_objects: KeyObjects
@@ -211,7 +224,7 @@ class TrainPhase(Section):
     checkpoint_every: int = Field(..., ge=1, le=10**8, description="optimiser steps between Ray Train checkpoints")
 
     @model_validator(mode="after")
-    def _warmup_inside(self) -> "TrainPhase":
+    def _warmup_inside(self) -> TrainPhase:
         if self.warmup_epochs > self.epochs:
             raise ValueError(f"warmup_epochs ({self.warmup_epochs}) must not exceed epochs ({self.epochs})")
         return self
@@ -219,20 +232,27 @@ class TrainPhase(Section):
 
 class BaseStage(TrainPhase):
     source: Literal["base", "train", "convert"] = Field(
-        ..., description="train the tiny base on the base split's QAs (scenes fine-tuning never sees) or on the "
-                         "fine-tuning set itself, or convert real weights")
+        ...,
+        description="train the tiny base on the base split's QAs (scenes fine-tuning never sees) or on the "
+        "fine-tuning set itself, or convert real weights",
+    )
     inputs: Literal["image", "tracks"] = Field(
-        ..., description="what the tiny base learns to read through its visual queries; 'tracks' trains a "
-                         "throwaway trajectory encoder that the base checkpoint leaves out")
+        ...,
+        description="what the tiny base learns to read through its visual queries; 'tracks' trains a "
+        "throwaway trajectory encoder that the base checkpoint leaves out",
+    )
     vocab_size: int = Field(..., ge=300, le=1_000_000)
-    llm_path: str | None = Field(..., description="convert: a Hugging Face Llama directory (config.json, *.safetensors)")
+    llm_path: str | None = Field(
+        ..., description="convert: a Hugging Face Llama directory (config.json, *.safetensors)"
+    )
     adapter_checkpoint: str | None = Field(..., description="convert: the LLaMA-Adapter-V2 checkpoint (BIAS-7B.pth)")
     tokenizer_path: str | None = Field(..., description="convert: the tokenizer directory; null: llm_path's")
-    clip_checkpoint: str | None = Field(..., description="convert: an open_clip weights file; null: the adapter "
-                                                          "checkpoint's clip.visual.* tensors")
+    clip_checkpoint: str | None = Field(
+        ..., description="convert: an open_clip weights file; null: the adapter checkpoint's clip.visual.* tensors"
+    )
 
     @model_validator(mode="after")
-    def _convert_needs_weights(self) -> "BaseStage":
+    def _convert_needs_weights(self) -> BaseStage:
         if self.source == "convert":
             for key in ("llm_path", "adapter_checkpoint"):
                 if not getattr(self, key):
@@ -242,17 +262,24 @@ class BaseStage(TrainPhase):
 
 class FinetuneStage(TrainPhase):
     variants: list[Literal["image", "video", "tracks", "tracks_nopretrain"]] = Field(..., min_length=1)
-    seed: int | None = Field(..., ge=0, le=2**32 - 1, description="null: the top-level seed; set it to sweep the "
-                                                                   "fine-tuning seed alone (the world stays as it is)")
+    seed: int | None = Field(
+        ...,
+        ge=0,
+        le=2**32 - 1,
+        description="null: the top-level seed; set it to sweep the fine-tuning seed alone (the world stays as it is)",
+    )
 
 
 class Training(Section):
     model_preset: str
     model_overrides: dict[str, Scalar | dict[str, Scalar]] = Field(
-        ..., description="'part.field': value (or part: {field: value}) on the preset")
+        ..., description="'part.field': value (or part: {field: value}) on the preset"
+    )
     track_overrides: dict[str, Scalar | dict[str, Scalar]] = Field(
-        ..., description="the same, for the tracks model only (pretraining, tracks fine-tuning): ablations that "
-                         "leave the base and the baselines as they are")
+        ...,
+        description="the same, for the tracks model only (pretraining, tracks fine-tuning): ablations that "
+        "leave the base and the baselines as they are",
+    )
     index: str
     drivelm_dir: str
     annotation: str
@@ -260,7 +287,9 @@ class Training(Section):
     feature_cache: str
     runs_dir: str
     metrics_dir: str = Field(..., description="per-run metrics JSON and loss CSV (dvc metrics / plots)")
-    max_examples: int | None = Field(..., ge=1, le=10**9, description="use only the first N examples (smoke runs, tests)")
+    max_examples: int | None = Field(
+        ..., ge=1, le=10**9, description="use only the first N examples (smoke runs, tests)"
+    )
     ray: RaySettings
     base: BaseStage
     pretraining: TrainPhase
@@ -349,7 +378,9 @@ def _empty_splits(params: Params) -> dict[str, str]:
     prep = params.prepare
     if prep.source == "synthetic":
         counts = prep.synthetic.scenes
-        return {split: f"prepare.synthetic.scenes.{split} is 0" for split in ("test", "base") if getattr(counts, split) == 0}
+        return {
+            split: f"prepare.synthetic.scenes.{split} is 0" for split in ("test", "base") if getattr(counts, split) == 0
+        }
     empty = {"base": "real data has no base split (it is the embedded world's)"}
     if not prep.nuscenes.val_scenes:
         empty["val"] = "prepare.nuscenes.val_scenes is empty"
@@ -371,6 +402,7 @@ def _strings(tree, prefix: str = ""):
 
 def check_consistency(params: Params, *, source: str = "params") -> None:
     """Knobs that contradict each other, refused together: the message names both keys."""
+
     def refuse(field: str, message: str) -> None:
         raise InputError(message, file=source, field=field)
 
@@ -385,11 +417,15 @@ def check_consistency(params: Params, *, source: str = "params") -> None:
         if split in empty:
             refuse("annotation.splits", f"names {split!r}, which has no scenes: {empty[split]}")
     if params.prepare.source == "synthetic" and params.tracking.eval_split in empty:
-        refuse("tracking.eval_split", f"{params.tracking.eval_split!r} has no scenes: {empty[params.tracking.eval_split]}")
+        refuse(
+            "tracking.eval_split", f"{params.tracking.eval_split!r} has no scenes: {empty[params.tracking.eval_split]}"
+        )
     extra = [v for v in params.report.variants if v not in params.training.finetuning.variants]
     if extra:
-        refuse("report.variants", f"{extra} are not fine-tuned: training.finetuning.variants is "
-                                  f"{params.training.finetuning.variants}")
+        refuse(
+            "report.variants",
+            f"{extra} are not fine-tuned: training.finetuning.variants is {params.training.finetuning.variants}",
+        )
     _check_model_against_data(params, refuse)
 
 
@@ -405,16 +441,23 @@ def _check_model_against_data(params: Params, refuse) -> None:
             refuse(f"training.{key}" + (f".{err.field}" if err.field else ""), err.message)
     keys = params.tracking.key_objects
     for name, model_value, data_value, data_key in (
-            ("window", cfg.window, keys.window, "tracking.key_objects.window"),
-            ("window", cfg.window, params.annotation.window, "annotation.window"),
-            ("max_objects", cfg.max_objects, keys.max_objects, "tracking.key_objects.max_objects")):
+        ("window", cfg.window, keys.window, "tracking.key_objects.window"),
+        ("window", cfg.window, params.annotation.window, "annotation.window"),
+        ("max_objects", cfg.max_objects, keys.max_objects, "tracking.key_objects.max_objects"),
+    ):
         if model_value != data_value:
-            refuse(data_key, f"{data_value}, but the model ({training.model_preset}) takes {name} {model_value}: "
-                             "the track windows would not fit it")
+            refuse(
+                data_key,
+                f"{data_value}, but the model ({training.model_preset}) takes {name} {model_value}: "
+                "the track windows would not fit it",
+            )
     longest = max(training.base.max_length, training.pretraining.max_length, training.finetuning.max_length)
     if longest + params.evaluation.max_new_tokens > cfg.llm.max_position_embeddings:
-        refuse("evaluation.max_new_tokens", f"max_length {longest} + {params.evaluation.max_new_tokens} new tokens "
-                                            f"exceed the LLM's max_position_embeddings {cfg.llm.max_position_embeddings}")
+        refuse(
+            "evaluation.max_new_tokens",
+            f"max_length {longest} + {params.evaluation.max_new_tokens} new tokens "
+            f"exceed the LLM's max_position_embeddings {cfg.llm.max_position_embeddings}",
+        )
 
 
 class _UniqueKeyLoader(yaml.SafeLoader):
@@ -439,7 +482,7 @@ def load_params(path: str | Path = "params.yaml") -> Params:
     if not path.is_file():
         raise InputError("params file not found", file=path)
     try:
-        raw = yaml.load(path.read_text(encoding="utf-8"), Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader)
+        raw = yaml.load(path.read_text(encoding="utf-8"), Loader=_UniqueKeyLoader)
     except UnicodeDecodeError as err:
         raise InputError(f"not UTF-8 text (byte {err.start})", file=path) from None
     except yaml.YAMLError as err:

@@ -25,6 +25,7 @@ def repo_root() -> Path:
             return directory
     return PACKAGE_CHECKOUT
 
+
 OFFLINE_AND_QUIET = {
     "HF_HUB_OFFLINE": "1",
     "TRANSFORMERS_OFFLINE": "1",
@@ -71,8 +72,13 @@ def configure(root: Path | None = None) -> None:
     root is pinned in ``TRACKLMM_ROOT`` so that Ray workers and subprocesses agree on it."""
     root = repo_root() if root is None else Path(root).resolve()
     (root / "mlruns").mkdir(exist_ok=True)
-    defaults = {**OFFLINE_AND_QUIET, **RAY_TRAIN_TUNING, **cache_dirs(root), "MLFLOW_TRACKING_URI": mlflow_tracking_uri(root),
-                "TRACKLMM_ROOT": str(root)}
+    defaults = {
+        **OFFLINE_AND_QUIET,
+        **RAY_TRAIN_TUNING,
+        **cache_dirs(root),
+        "MLFLOW_TRACKING_URI": mlflow_tracking_uri(root),
+        "TRACKLMM_ROOT": str(root),
+    }
     for key, value in defaults.items():
         os.environ.setdefault(key, value)
     # Ray and matplotlib fail on a missing cache dir rather than creating it.

@@ -62,8 +62,9 @@ def read_json(path: str | Path, *, what: str = "JSON file") -> Any:
     except RecursionError:
         raise InputError("nested too deeply to be a data file", file=path) from None
     except _DuplicateKey as err:
-        raise InputError("the same key twice in one object (JSON readers would keep only the last)", file=path,
-                         field=str(err)) from None
+        raise InputError(
+            "the same key twice in one object (JSON readers would keep only the last)", file=path, field=str(err)
+        ) from None
 
 
 class _DuplicateKey(ValueError):

@@ -42,26 +42,39 @@ def stage_outputs(params: Params, stage: str, variant: str | None = None) -> lis
         return [Output("annotation.out", Path(cfg.out), RECORDS), Output("annotation.stats", Path(cfg.stats), METRICS)]
     if stage == "drivelm":
         cfg = params.drivelm
-        return [Output("drivelm.out_dir", Path(cfg.out_dir), DIRECTORY), Output("drivelm.stats", Path(cfg.stats), METRICS)]
+        return [
+            Output("drivelm.out_dir", Path(cfg.out_dir), DIRECTORY),
+            Output("drivelm.stats", Path(cfg.stats), METRICS),
+        ]
     if stage == "tracking":
         cfg = params.tracking
-        return [Output("tracking.out_dir", Path(cfg.out_dir), DIRECTORY), Output("tracking.metrics", Path(cfg.metrics), METRICS)]
+        return [
+            Output("tracking.out_dir", Path(cfg.out_dir), DIRECTORY),
+            Output("tracking.metrics", Path(cfg.metrics), METRICS),
+        ]
     if stage in TRAINING_STAGES:
         settings = getattr(params.training, stage)
         out = Path(settings.out_dir) / (variant if stage == "finetuning" else "")
         label = training_run_label(stage, variant)
         metrics = Path(params.training.metrics_dir)
-        return [Output(f"training.{stage}.out_dir", out, DIRECTORY),
-                Output(f"training.metrics_dir ({label}.json)", metrics / f"{label}.json", METRICS),
-                Output(f"training.metrics_dir ({label}_loss.csv)", metrics / f"{label}_loss.csv", LOSS_CSV)]
+        return [
+            Output(f"training.{stage}.out_dir", out, DIRECTORY),
+            Output(f"training.metrics_dir ({label}.json)", metrics / f"{label}.json", METRICS),
+            Output(f"training.metrics_dir ({label}_loss.csv)", metrics / f"{label}_loss.csv", LOSS_CSV),
+        ]
     if stage == "evaluation":
         cfg = params.evaluation
-        return [Output("evaluation.out_dir", Path(cfg.out_dir) / variant, DIRECTORY),
-                Output(f"evaluation.metrics_dir ({variant}.json)", Path(cfg.metrics_dir) / f"{variant}.json", METRICS)]
+        return [
+            Output("evaluation.out_dir", Path(cfg.out_dir) / variant, DIRECTORY),
+            Output(f"evaluation.metrics_dir ({variant}.json)", Path(cfg.metrics_dir) / f"{variant}.json", METRICS),
+        ]
     if stage == "report":
         cfg = params.report
-        return [Output("report.markdown", Path(cfg.markdown), MARKDOWN_REPORT), Output("report.plot", Path(cfg.plot), PNG),
-                Output("report.summary", Path(cfg.summary), METRICS)]
+        return [
+            Output("report.markdown", Path(cfg.markdown), MARKDOWN_REPORT),
+            Output("report.plot", Path(cfg.plot), PNG),
+            Output("report.summary", Path(cfg.summary), METRICS),
+        ]
     raise ValueError(f"unknown stage {stage!r}")
 
 
@@ -70,8 +83,11 @@ def all_outputs(params: Params) -> list[tuple[str, Output]]:
     variants = params.training.finetuning.variants
     entries = [(stage, None) for stage in ("prepare", "annotation", "drivelm", "tracking", "base", "pretraining")]
     entries += [(stage, v) for stage in ("finetuning", "evaluation") for v in variants] + [("report", None)]
-    return [(stage_name(stage, variant), output) for stage, variant in entries
-            for output in stage_outputs(params, stage, variant)]
+    return [
+        (stage_name(stage, variant), output)
+        for stage, variant in entries
+        for output in stage_outputs(params, stage, variant)
+    ]
 
 
 @dataclass(frozen=True)
@@ -87,10 +103,15 @@ def inputs(params: Params) -> list[Read]:
     prep = params.prepare
     if prep.source == "nuscenes":
         real = prep.nuscenes
-        reads += [Read("prepare.nuscenes.dataroot", Path(real.dataroot), None),
-                  Read("prepare.nuscenes.drivelm_train", Path(real.drivelm_train), None)]
-        reads += [Read(f"prepare.nuscenes.{key}", Path(value), None)
-                  for key, value in (("drivelm_test", real.drivelm_test), ("image_base", real.image_base)) if value]
+        reads += [
+            Read("prepare.nuscenes.dataroot", Path(real.dataroot), None),
+            Read("prepare.nuscenes.drivelm_train", Path(real.drivelm_train), None),
+        ]
+        reads += [
+            Read(f"prepare.nuscenes.{key}", Path(value), None)
+            for key, value in (("drivelm_test", real.drivelm_test), ("image_base", real.image_base))
+            if value
+        ]
     track = params.tracking
     if track.detections != "simulated":
         reads.append(Read("tracking.detections", Path(track.detections), None))
@@ -98,14 +119,24 @@ def inputs(params: Params) -> list[Read]:
         reads.append(Read("tracking.external_tracks", Path(track.external_tracks), None))
     base = params.training.base
     if base.source == "convert":
-        reads += [Read(f"training.base.{key}", Path(value), None)
-                  for key, value in (("llm_path", base.llm_path), ("adapter_checkpoint", base.adapter_checkpoint),
-                                     ("tokenizer_path", base.tokenizer_path), ("clip_checkpoint", base.clip_checkpoint))
-                  if value]
-    produced = {"prepare": ["annotation.index", "drivelm.index", "tracking.index", "training.index"],
-                "drivelm": ["tracking.drivelm_dir", "training.drivelm_dir", "evaluation.questions_dir"],
-                "annotation": ["tracking.annotation", "training.annotation"], "tracking": ["training.windows"],
-                "finetuning": ["evaluation.models_dir"], "evaluation": ["report.metrics_dir"]}
+        reads += [
+            Read(f"training.base.{key}", Path(value), None)
+            for key, value in (
+                ("llm_path", base.llm_path),
+                ("adapter_checkpoint", base.adapter_checkpoint),
+                ("tokenizer_path", base.tokenizer_path),
+                ("clip_checkpoint", base.clip_checkpoint),
+            )
+            if value
+        ]
+    produced = {
+        "prepare": ["annotation.index", "drivelm.index", "tracking.index", "training.index"],
+        "drivelm": ["tracking.drivelm_dir", "training.drivelm_dir", "evaluation.questions_dir"],
+        "annotation": ["tracking.annotation", "training.annotation"],
+        "tracking": ["training.windows"],
+        "finetuning": ["evaluation.models_dir"],
+        "evaluation": ["report.metrics_dir"],
+    }
     for producer, keys in produced.items():
         for key in keys:
             section, field = key.split(".")
@@ -115,8 +146,11 @@ def inputs(params: Params) -> list[Read]:
 
 def caches(params: Params) -> list[tuple[str, Path]]:
     """Places stages add files to and never clear: they may not overlap an output or an input either."""
-    return [("training.feature_cache", Path(params.training.feature_cache)), ("training.runs_dir", Path(params.training.runs_dir)),
-            ("evaluation.judge_cache", Path(params.evaluation.judge_cache))]
+    return [
+        ("training.feature_cache", Path(params.training.feature_cache)),
+        ("training.runs_dir", Path(params.training.runs_dir)),
+        ("evaluation.judge_cache", Path(params.evaluation.judge_cache)),
+    ]
 
 
 def _real(path: Path) -> Path:
@@ -133,8 +167,12 @@ def check_layout(params: Params, *, source: str = "params", cwd: Path | None = N
     root = repo_root()
     written = [(stage, output.key, _real(output.path)) for stage, output in all_outputs(params)]
     written += [("cache", key, _real(path)) for key, path in caches(params)]
-    protected = [("the working directory", _real(cwd)), ("the repository", _real(root)),
-                 ("the home directory", _real(Path.home())), ("the params file", _real(Path(source)))]
+    protected = [
+        ("the working directory", _real(cwd)),
+        ("the repository", _real(root)),
+        ("the home directory", _real(Path.home())),
+        ("the params file", _real(Path(source))),
+    ]
     project = [(f"the project's {name}/", _real(root / name)) for name in PROJECT_DIRS]
     reads = inputs(params)
 
@@ -147,15 +185,24 @@ def check_layout(params: Params, *, source: str = "params", cwd: Path | None = N
                 refuse(key, f"{path} would {'be' if place == path else 'contain'} {what} ({place})")
         for what, place in project:
             if _within(path, place):
-                refuse(key, f"{path} lies inside {what}: outputs go to data/, models/, metrics/ or outside the checkout")
+                refuse(
+                    key, f"{path} lies inside {what}: outputs go to data/, models/, metrics/ or outside the checkout"
+                )
         for read in reads:
             place = _real(read.path)
             if _within(place, path) and (read.producer is None or not stage.startswith(read.producer)):
-                whose = "the user's input" if read.producer is None else f"an input of a later stage (made by {read.producer})"
-                refuse(key, f"{path} would {'be' if place == path else 'contain'} {read.key} ({place}), {whose}; "
-                            "an output never replaces an input")
-    for n, (stage, key, path) in enumerate(written):
-        for other_stage, other_key, other in written[n + 1:]:
+                whose = (
+                    "the user's input"
+                    if read.producer is None
+                    else f"an input of a later stage (made by {read.producer})"
+                )
+                refuse(
+                    key,
+                    f"{path} would {'be' if place == path else 'contain'} {read.key} ({place}), {whose}; "
+                    "an output never replaces an input",
+                )
+    for n, (_stage, key, path) in enumerate(written):
+        for _other_stage, other_key, other in written[n + 1 :]:
             if _within(path, other) or _within(other, path):
                 refuse(key, f"{path} overlaps {other_key} ({other}): two outputs (or caches) may not share a path")
 

@@ -75,10 +75,15 @@ def _first_line(path: Path, size: int = 4096) -> bytes:
 
 DIRECTORY = Kind("output directory", None)
 # Every metrics file the stages write is a JSON object labelled with its data (synthetic or not).
-METRICS = Kind("metrics JSON (an object with 'synthetic_world')", ".json",
-               lambda p: isinstance(data := _json(p), dict) and "synthetic_world" in data)
+METRICS = Kind(
+    "metrics JSON (an object with 'synthetic_world')",
+    ".json",
+    lambda p: isinstance(data := _json(p), dict) and "synthetic_world" in data,
+)
 # A records file can be large: recognised by how our writer starts it (a list of objects, id first).
-RECORDS = Kind("JSON list of records", ".json", lambda p: _first_line(p, 64).replace(b" ", b"")[:7] in (b"[]", b'[{"id":'))
+RECORDS = Kind(
+    "JSON list of records", ".json", lambda p: _first_line(p, 64).replace(b" ", b"")[:7] in (b"[]", b'[{"id":')
+)
 MARKDOWN_REPORT = Kind("tracklmm Markdown report", ".md", lambda p: _first_line(p) == REPORT_HEADER.encode())
 PNG = Kind("PNG image", ".png", lambda p: _first_line(p, 8) == b"\x89PNG\r")
 
@@ -89,12 +94,17 @@ def csv_with_header(header: list[str]) -> Kind:
 
 
 def markdown_titled(title_prefix: str) -> Kind:
-    return Kind(f"Markdown starting {title_prefix!r}", ".md", lambda p: _first_line(p).startswith(title_prefix.encode()))
+    return Kind(
+        f"Markdown starting {title_prefix!r}", ".md", lambda p: _first_line(p).startswith(title_prefix.encode())
+    )
 
 
 def json_object_with(*keys: str) -> Kind:
-    return Kind(f"JSON object with {', '.join(map(repr, keys))}", ".json",
-                lambda p: isinstance(data := _json(p), dict) and all(k in data for k in keys))
+    return Kind(
+        f"JSON object with {', '.join(map(repr, keys))}",
+        ".json",
+        lambda p: isinstance(data := _json(p), dict) and all(k in data for k in keys),
+    )
 
 
 @dataclass(frozen=True)
@@ -140,8 +150,10 @@ class _Lock:
                     holder = self.path.read_text(errors="replace").strip() or "another process"
                 except FileNotFoundError:
                     continue  # released meanwhile: try again
-                raise StageFailure(f"{output.key}: {output.path} is being written by {holder}; wait for it "
-                                   "to finish (two runs of a stage never share outputs)")
+                raise StageFailure(
+                    f"{output.key}: {output.path} is being written by {holder}; wait for it "
+                    "to finish (two runs of a stage never share outputs)"
+                )
             try:  # the file we locked may have been removed by the holder that just released it
                 same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
             except FileNotFoundError:
@@ -190,7 +202,9 @@ def signals_deferred() -> Iterator[None]:
         return
     pending: list[int] = []
     _deferred = pending
-    previous = {s: signal.signal(s, lambda signum, frame: pending.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = {
+        s: signal.signal(s, lambda signum, frame: pending.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)
+    }
     try:
         yield
     finally:
@@ -277,27 +291,40 @@ def refuse_unless_replaceable(output: Output, stage: str) -> None:
     path = output.path
     where = {"file": path, "field": output.key}
     if path.is_symlink():
-        raise InputError(f"{stage} writes {output.kind.name} here, but the path is a symbolic link; "
-                         "refusing to replace it", **where)
+        raise InputError(
+            f"{stage} writes {output.kind.name} here, but the path is a symbolic link; refusing to replace it", **where
+        )
     if not path.exists():
         return
     if output.kind.is_directory:
         if not path.is_dir():
-            raise InputError(f"{stage} writes a directory here, but a file is in the way; refusing to replace it", **where)
+            raise InputError(
+                f"{stage} writes a directory here, but a file is in the way; refusing to replace it", **where
+            )
         marker = _json(path / MARKER)
         if isinstance(marker, dict) and marker.get("stage") == stage:
             return
         if not any(path.iterdir()):
             return  # an empty directory holds nothing to lose
-        owner = f"the output of stage {marker.get('stage')!r}" if isinstance(marker, dict) else "not written by tracklmm"
-        raise InputError(f"this directory is {owner} (no {MARKER} naming {stage!r}); {stage} replaces only its own "
-                         "output: choose another path or move it away", **where)
+        owner = (
+            f"the output of stage {marker.get('stage')!r}" if isinstance(marker, dict) else "not written by tracklmm"
+        )
+        raise InputError(
+            f"this directory is {owner} (no {MARKER} naming {stage!r}); {stage} replaces only its own "
+            "output: choose another path or move it away",
+            **where,
+        )
     if path.is_dir():
-        raise InputError(f"{stage} writes a file ({output.kind.name}) here, but a directory is in the way; "
-                         "refusing to replace it", **where)
+        raise InputError(
+            f"{stage} writes a file ({output.kind.name}) here, but a directory is in the way; refusing to replace it",
+            **where,
+        )
     if output.kind.recognise is not None and not output.kind.recognise(path):
-        raise InputError(f"this file is not {output.kind.name} as {stage} writes it; {stage} replaces only its own "
-                         "output: choose another path or move it away", **where)
+        raise InputError(
+            f"this file is not {output.kind.name} as {stage} writes it; {stage} replaces only its own "
+            "output: choose another path or move it away",
+            **where,
+        )
 
 
 def _refuse_unless_removable(output: Output) -> None:
@@ -355,20 +382,43 @@ class StageOutputs:
     def _stage_siblings(self) -> None:
         entries = []
         for output in self.outputs:
-            entries.append({"key": output.key, "final": str(output.path), "staged": str(sibling(output.path, f"{self.txn}.new")),
-                            "aside": str(sibling(output.path, f"{self.txn}.old")),
-                            "lock": str(sibling(output.path, "lock")), "had_old": None})
+            entries.append(
+                {
+                    "key": output.key,
+                    "final": str(output.path),
+                    "staged": str(sibling(output.path, f"{self.txn}.new")),
+                    "aside": str(sibling(output.path, f"{self.txn}.old")),
+                    "lock": str(sibling(output.path, "lock")),
+                    "had_old": None,
+                }
+            )
         first = self.outputs[0].path
-        self._record = {"stage": self.stage, "txn": self.txn, "pid": os.getpid(), "state": "staging", "outputs": entries}
+        self._record = {
+            "stage": self.stage,
+            "txn": self.txn,
+            "pid": os.getpid(),
+            "state": "staging",
+            "outputs": entries,
+        }
         self._record_path = sibling(first, f"{self.txn}.txn")
         _write_record(self._record_path, self._record)  # the record first: a kill from here on is cleaned up
         for output, entry in zip(self.outputs, entries):
             staged = Path(entry["staged"])
             if output.kind.is_directory:
                 staged.mkdir()
-                (staged / MARKER).write_text(json.dumps(
-                    {"stage": self.stage, "output": output.key, "params_digest": self.digest, "txn": self.txn,
-                     "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}, indent=1) + "\n")
+                (staged / MARKER).write_text(
+                    json.dumps(
+                        {
+                            "stage": self.stage,
+                            "output": output.key,
+                            "params_digest": self.digest,
+                            "txn": self.txn,
+                            "written": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                        },
+                        indent=1,
+                    )
+                    + "\n"
+                )
             else:  # a probe: the place takes a file (the stage's own write replaces it)
                 staged.write_bytes(b"")
 
@@ -403,7 +453,7 @@ class StageOutputs:
     def _commit(self) -> None:
         for output, entry in zip(self.outputs, self._record["outputs"]):
             staged = Path(entry["staged"])
-            empty = (not any(staged.iterdir()) if output.kind.is_directory else staged.stat().st_size == 0)
+            empty = not any(staged.iterdir()) if output.kind.is_directory else staged.stat().st_size == 0
             if empty or (output.kind.is_directory and [p.name for p in staged.iterdir()] == [MARKER]):
                 self._discard()
                 raise RuntimeError(f"{self.stage}: nothing was written for {output.key} ({output.path})")

@@ -14,8 +14,15 @@ from PIL import Image, ImageDraw
 
 COLOUR_NAMES = ("red", "orange", "yellow", "green", "blue", "purple", "white", "gray", "black")
 # Hue bands in degrees for saturated pixels; unsaturated ones go by brightness.
-HUES = ((15.0, "red"), (40.0, "orange"), (70.0, "yellow"), (170.0, "green"), (260.0, "blue"), (320.0, "purple"),
-        (360.0, "red"))
+HUES = (
+    (15.0, "red"),
+    (40.0, "orange"),
+    (70.0, "yellow"),
+    (170.0, "green"),
+    (260.0, "blue"),
+    (320.0, "purple"),
+    (360.0, "red"),
+)
 BLACK_VALUE = 0.2
 GRAY_SATURATION = 0.18
 WHITE_VALUE = 0.8
@@ -48,8 +55,9 @@ def polygon_mask(polygon: np.ndarray, size: tuple[int, int], shrink: float = 1.0
     return np.array(canvas, dtype=bool)
 
 
-def dominant_colour(image: np.ndarray, target: np.ndarray, occluders: list[np.ndarray], shrink: float,
-                    min_pixels: int) -> tuple[str | None, float]:
+def dominant_colour(
+    image: np.ndarray, target: np.ndarray, occluders: list[np.ndarray], shrink: float, min_pixels: int
+) -> tuple[str | None, float]:
     """Name of the most frequent colour in the target polygon's visible pixels, and its share.
 
     image (H, W, 3) uint8; polygons in that image's pixel coordinates, nearer occluders listed.

@@ -28,13 +28,29 @@ from tracklmm.annotation.kinematics import (
     predict_position,
     relative_direction,
 )
-from tracklmm.data.geometry import CAMERAS, clip_polygon_to_rect, convex_hull, ego_sector, polygon_area, project_box_silhouette
+from tracklmm.data.geometry import (
+    CAMERAS,
+    clip_polygon_to_rect,
+    convex_hull,
+    ego_sector,
+    polygon_area,
+    project_box_silhouette,
+)
 from tracklmm.errors import InputError
 from tracklmm.tracking.windows import EgoFrame, annotation_window, ego_window, instance_history, sample_history
 
-CLASS_WORDS = {"car": "car", "truck": "truck", "bus": "bus", "trailer": "trailer",
-               "construction_vehicle": "construction vehicle", "pedestrian": "pedestrian",
-               "motorcycle": "motorcycle", "bicycle": "bicycle", "barrier": "barrier", "traffic_cone": "traffic cone"}
+CLASS_WORDS = {
+    "car": "car",
+    "truck": "truck",
+    "bus": "bus",
+    "trailer": "trailer",
+    "construction_vehicle": "construction vehicle",
+    "pedestrian": "pedestrian",
+    "motorcycle": "motorcycle",
+    "bicycle": "bicycle",
+    "barrier": "barrier",
+    "traffic_cone": "traffic cone",
+}
 
 OBJECT_TEMPLATES = {
     "object_speed": "What is the average speed of the {obj} along this trajectory?",
@@ -47,10 +63,17 @@ EGO_TEMPLATES = {
     "ego_acceleration": "Is the ego vehicle accelerating, decelerating, or maintaining a steady speed along its path?",
     "ego_prediction": "What is the predicted position of the ego vehicle after the last observed point?",
 }
-ACCELERATION_ANSWERS = {"accelerating": "Accelerating.", "decelerating": "Decelerating.",
-                        "steady": "Maintaining a steady speed."}
-DIRECTION_ANSWERS = {"left": "Going left.", "right": "Going right.", "straight": "Going straight.",
-                     "stationary": "Not moving."}
+ACCELERATION_ANSWERS = {
+    "accelerating": "Accelerating.",
+    "decelerating": "Decelerating.",
+    "steady": "Maintaining a steady speed.",
+}
+DIRECTION_ANSWERS = {
+    "left": "Going left.",
+    "right": "Going right.",
+    "straight": "Going straight.",
+    "stationary": "Not moving.",
+}
 
 
 @dataclass(frozen=True)
@@ -121,8 +144,9 @@ def _object_colours(nusc, sample: dict, tokens: list[str], settings: AnnotationS
             try:
                 images[camera] = _load_scaled(nusc.get_sample_data_path(sd["token"]), settings.decode_scale)
             except OSError as err:
-                raise InputError(f"camera image cannot be read ({err})", file=sd["filename"],
-                                 field=f"sample_data {sd['token']}") from None
+                raise InputError(
+                    f"camera image cannot be read ({err})", file=sd["filename"], field=f"sample_data {sd['token']}"
+                ) from None
         rgb, scale = images[camera]
         nearer = [p * scale for other, (p, d) in polygons[camera].items() if other != token and d < depth]
         name, _ = colour_mod.dominant_colour(rgb, polygon * scale, nearer, settings.shrink, settings.min_pixels)
@@ -155,7 +179,7 @@ def annotate_sample(nusc, sample_token: str, settings: AnnotationSettings, stats
             candidates.append((distance, token, CLASS_WORDS[name]))
     candidates.sort()
     tracks, masks, chosen = [], [], []
-    for distance, token, word in candidates:
+    for _distance, token, word in candidates:
         track, mask = annotation_window(nusc, instance_history(nusc, token, settings.window), history, frame)
         if mask.sum() < settings.min_track_frames:
             stats["objects_skipped_short_track"] += 1
@@ -174,8 +198,12 @@ def annotate_sample(nusc, sample_token: str, settings: AnnotationSettings, stats
     turns, qa = [], []
 
     def ask(template: str, question: str, answer: str, target) -> None:
-        turns.extend([{"from": "human", "value": "<image>\n" + question if not turns else question},
-                      {"from": "gpt", "value": answer}])
+        turns.extend(
+            [
+                {"from": "human", "value": "<image>\n" + question if not turns else question},
+                {"from": "gpt", "value": answer},
+            ]
+        )
         qa.append({"id": f"{sample_token}_{len(qa)}", "template": template, "target": target})
         stats[f"template:{template}"] += 1
 
@@ -185,8 +213,17 @@ def annotate_sample(nusc, sample_token: str, settings: AnnotationSettings, stats
         sector = ego_sector(*track[-1, :2])
         description = f"{name} {word} to the {sector}" if name else f"{word} to the {sector}"
         ann = nusc.get("sample_annotation", token)
-        objects.append({"instance_token": ann["instance_token"], "annotation_token": token, "class": word,
-                        "colour": name, "camera": camera, "region": region, "description": description})
+        objects.append(
+            {
+                "instance_token": ann["instance_token"],
+                "annotation_token": token,
+                "class": word,
+                "colour": name,
+                "camera": camera,
+                "region": region,
+                "description": description,
+            }
+        )
         stats[f"class:{word}"] += 1
         stats[f"colour:{name}"] += 1
         t, xy = times[mask], track[mask, :2]
@@ -194,13 +231,30 @@ def annotate_sample(nusc, sample_token: str, settings: AnnotationSettings, stats
         direction = relative_direction(t, xy, rules)
         stats[f"acceleration:{status}"] += 1
         stats[f"direction:{direction}"] += 1
-        ask("object_speed", OBJECT_TEMPLATES["object_speed"].format(obj=description), _speed_answer(average_speed(t, xy)), slot)
-        ask("object_acceleration", OBJECT_TEMPLATES["object_acceleration"].format(obj=description),
-            ACCELERATION_ANSWERS[status], slot)
-        ask("object_direction", OBJECT_TEMPLATES["object_direction"].format(obj=description), DIRECTION_ANSWERS[direction],
-            slot)
-        ask("object_prediction", OBJECT_TEMPLATES["object_prediction"].format(obj=description),
-            _position_answer(predict_position(t, xy, rules)), slot)
+        ask(
+            "object_speed",
+            OBJECT_TEMPLATES["object_speed"].format(obj=description),
+            _speed_answer(average_speed(t, xy)),
+            slot,
+        )
+        ask(
+            "object_acceleration",
+            OBJECT_TEMPLATES["object_acceleration"].format(obj=description),
+            ACCELERATION_ANSWERS[status],
+            slot,
+        )
+        ask(
+            "object_direction",
+            OBJECT_TEMPLATES["object_direction"].format(obj=description),
+            DIRECTION_ANSWERS[direction],
+            slot,
+        )
+        ask(
+            "object_prediction",
+            OBJECT_TEMPLATES["object_prediction"].format(obj=description),
+            _position_answer(predict_position(t, xy, rules)),
+            slot,
+        )
     t, xy = times[ego_mask], ego_track[ego_mask, :2]
     ask("ego_speed", EGO_TEMPLATES["ego_speed"], _speed_answer(average_speed(t, xy)), "ego")
     status = acceleration_status(t, xy, rules)
@@ -210,10 +264,19 @@ def annotate_sample(nusc, sample_token: str, settings: AnnotationSettings, stats
     stats["samples"] += 1
 
     images = [nusc.get("sample_data", sample["data"][camera])["filename"] for camera in CAMERAS]
-    return {"id": sample_token, "sample_token": sample_token, "scene_token": sample["scene_token"], "image": images,
-            "ego_track": np.round(ego_track, 3).tolist(), "ego_mask": ego_mask.tolist(),
-            "object_tracks": [np.round(tr, 3).tolist() for tr in tracks], "object_mask": [m.tolist() for m in masks],
-            "objects": objects, "conversations": turns, "qa": qa}
+    return {
+        "id": sample_token,
+        "sample_token": sample_token,
+        "scene_token": sample["scene_token"],
+        "image": images,
+        "ego_track": np.round(ego_track, 3).tolist(),
+        "ego_mask": ego_mask.tolist(),
+        "object_tracks": [np.round(tr, 3).tolist() for tr in tracks],
+        "object_mask": [m.tolist() for m in masks],
+        "objects": objects,
+        "conversations": turns,
+        "qa": qa,
+    }
 
 
 def annotate_scene(nusc, scene_token: str, settings: AnnotationSettings) -> tuple[list[dict], Counter]:
@@ -235,11 +298,14 @@ def _scene_job(scene_token: str):
     return annotate_scene(_WORKER_STATE["nusc"], scene_token, _WORKER_STATE["settings"])
 
 
-def annotate(nusc, scene_tokens: list[str], settings: AnnotationSettings, workers: int, progress: bool = True
-             ) -> tuple[list[dict], Counter]:
+def annotate(
+    nusc, scene_tokens: list[str], settings: AnnotationSettings, workers: int, progress: bool = True
+) -> tuple[list[dict], Counter]:
     """All scenes, in order. workers > 1 forks a process pool that shares the devkit's tables."""
     results = []
-    bar = tqdm(total=len(scene_tokens), desc="annotation scenes", disable=None if progress else True)  # None: bars only on a terminal
+    bar = tqdm(
+        total=len(scene_tokens), desc="annotation scenes", disable=None if progress else True
+    )  # None: bars only on a terminal
     if workers <= 1:
         for token in scene_tokens:
             results.append(annotate_scene(nusc, token, settings))

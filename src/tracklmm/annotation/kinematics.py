@@ -75,8 +75,9 @@ def predict_position(t: np.ndarray, xy: np.ndarray, rules: KinematicsRules) -> n
     return np.array([np.polyval(c, target - t[-1]) for c in coeffs])
 
 
-def prediction_error_bound(speed: float, yaw_rate: float, accel_change: float, yaw_rate_change: float,
-                           window_s: float, horizon_s: float) -> float:
+def prediction_error_bound(
+    speed: float, yaw_rate: float, accel_change: float, yaw_rate_change: float, window_s: float, horizon_s: float
+) -> float:
     """The error we state for the constant-acceleration predictor, in metres.
 
     A quadratic through a circular arc of radius v/w misses it by about v w^2 T^3 / 6 over the

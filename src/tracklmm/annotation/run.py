@@ -13,10 +13,17 @@ from tracklmm.layout import open_outputs
 def settings_from(params: Params) -> AnnotationSettings:
     cfg = params.annotation
     return AnnotationSettings(
-        window=cfg.window, min_track_frames=cfg.min_track_frames, max_objects=cfg.max_objects,
-        max_range_m=cfg.max_range_m, min_visibility=cfg.min_visibility,
+        window=cfg.window,
+        min_track_frames=cfg.min_track_frames,
+        max_objects=cfg.max_objects,
+        max_range_m=cfg.max_range_m,
+        min_visibility=cfg.min_visibility,
         rules=KinematicsRules(cfg.accel_threshold, cfg.moving_speed, cfg.straight_deg, cfg.prediction, cfg.horizon_s),
-        colour=cfg.colour.enabled, decode_scale=cfg.colour.decode_scale, shrink=cfg.colour.shrink, min_pixels=cfg.colour.min_pixels)
+        colour=cfg.colour.enabled,
+        decode_scale=cfg.colour.decode_scale,
+        shrink=cfg.colour.shrink,
+        min_pixels=cfg.colour.min_pixels,
+    )
 
 
 def run_annotation(params: Params, progress: bool = True) -> dict:
@@ -26,8 +33,12 @@ def run_annotation(params: Params, progress: bool = True) -> dict:
     scenes = [token for split in cfg.splits for token in index.scene_tokens(split)]
     with open_outputs(params, "annotation") as outs:
         records, counts = annotate(nusc, scenes, settings_from(params), cfg.workers, progress)
-        stats = {"synthetic_world": index.synthetic, "samples": counts.pop("samples", 0),
-                 "qas": sum(len(r["qa"]) for r in records), "objects": sum(len(r["objects"]) for r in records)}
+        stats = {
+            "synthetic_world": index.synthetic,
+            "samples": counts.pop("samples", 0),
+            "qas": sum(len(r["qa"]) for r in records),
+            "objects": sum(len(r["objects"]) for r in records),
+        }
         for key in sorted(counts):
             group, _, name = key.partition(":")
             if name:

@@ -29,21 +29,26 @@ def format_ctag(object_id: int, camera: str, u: float, v: float) -> str:
     return str(CTag(object_id, camera, round(u, 1), round(v, 1)))
 
 
-def parse_ctags(text: str, *, file: str | None = None, field: str | None = None,
-                image_size: tuple[int, int] | None = None) -> list[CTag]:
+def parse_ctags(
+    text: str, *, file: str | None = None, field: str | None = None, image_size: tuple[int, int] | None = None
+) -> list[CTag]:
     """All c-tags in text, in order. Unknown cameras and (if image_size is given) coordinates
     outside the image are errors naming the file and field."""
     tags = []
     for candidate in CANDIDATE.finditer(text):
         match = TAG_PATTERN.fullmatch(candidate.group(0))
         if match is None:
-            raise InputError(f"{candidate.group(0)!r} looks like a c-tag but does not parse (expected <cN,CAM_NAME,u,v>)",
-                             file=file, field=field)
+            raise InputError(
+                f"{candidate.group(0)!r} looks like a c-tag but does not parse (expected <cN,CAM_NAME,u,v>)",
+                file=file,
+                field=field,
+            )
         object_id, camera, u, v = int(match.group(1)), match.group(2), float(match.group(3)), float(match.group(4))
         if camera not in CAMERAS:
             raise InputError(f"c-tag {match.group(0)} names unknown camera {camera!r}", file=file, field=field)
         if image_size is not None and not (0 <= u <= image_size[0] and 0 <= v <= image_size[1]):
-            raise InputError(f"c-tag {match.group(0)} lies outside the {image_size[0]}x{image_size[1]} image",
-                             file=file, field=field)
+            raise InputError(
+                f"c-tag {match.group(0)} lies outside the {image_size[0]}x{image_size[1]} image", file=file, field=field
+            )
         tags.append(CTag(object_id, camera, u, v))
     return tags

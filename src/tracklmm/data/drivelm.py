@@ -12,8 +12,9 @@ from tracklmm.io import read_json
 QA_CATEGORIES = ("perception", "prediction", "planning", "behavior")
 
 
-def resolve_image_path(relative: str, base: Path, root: Path, *, file: str | None = None,
-                       field: str | None = None) -> Path:
+def resolve_image_path(
+    relative: str, base: Path, root: Path, *, file: str | None = None, field: str | None = None
+) -> Path:
     """DriveLM image paths are relative ("../nuscenes/samples/..."): resolve them against base and
     refuse any that lands outside root (absolute paths, '..' escapes, symlinks out)."""
     if not isinstance(relative, str) or not relative:
@@ -21,8 +22,9 @@ def resolve_image_path(relative: str, base: Path, root: Path, *, file: str | Non
     if "\x00" in relative:
         raise InputError("image path contains a NUL byte", file=file, field=field)
     if Path(relative).is_absolute():
-        raise InputError(f"absolute image path {relative!r} refused: paths must be relative to the data root",
-                         file=file, field=field)
+        raise InputError(
+            f"absolute image path {relative!r} refused: paths must be relative to the data root", file=file, field=field
+        )
     resolved = (Path(base) / relative).resolve()
     if not resolved.is_relative_to(Path(root).resolve()):
         raise InputError(f"image path {relative!r} escapes the data root {root}", file=file, field=field)
@@ -42,15 +44,22 @@ def load_drivelm(path: str | Path, *, questions_only: bool = False) -> dict:
             raise InputError("scene entry needs a 'key_frames' object", file=path, field=f"{scene}.key_frames")
         for frame, content in entry["key_frames"].items():
             check_key_frame(content, file=str(path), where=f"{scene}.key_frames.{frame}", questions_only=questions_only)
-    if not any(items for entry in data.values() for frame in entry["key_frames"].values() for items in frame["QA"].values()):
+    if not any(
+        items for entry in data.values() for frame in entry["key_frames"].values() for items in frame["QA"].values()
+    ):
         raise InputError("the file holds no QA at all", file=path, field="(top level)")
     return data
 
 
 def has_answers(data: dict) -> bool:
     """Whether a DriveLM file carries ground-truth answers (the challenge's test file does not)."""
-    return any(qa.get("A") for entry in data.values() for frame in entry["key_frames"].values()
-               for items in frame["QA"].values() for qa in items)
+    return any(
+        qa.get("A")
+        for entry in data.values()
+        for frame in entry["key_frames"].values()
+        for items in frame["QA"].values()
+        for qa in items
+    )
 
 
 def drop_items(data: dict, locations: list[str]) -> dict:
@@ -80,20 +89,30 @@ def _check_object_info(info, *, file: str, where: str) -> None:
     if not isinstance(info, dict):
         raise InputError("a key-object info must be an object", file=file, field=where)
     if not isinstance(info.get("Visual_description"), str):
-        raise InputError("needs a string 'Visual_description' (the test-format extraction reads it)", file=file,
-                         field=f"{where}.Visual_description")
+        raise InputError(
+            "needs a string 'Visual_description' (the test-format extraction reads it)",
+            file=file,
+            field=f"{where}.Visual_description",
+        )
     for key, allowed in (("Category", (str,)), ("Status", (str, type(None)))):
         if key in info and not isinstance(info[key], allowed):
-            raise InputError(f"must be {' or '.join('null' if t is type(None) else 'a string' for t in allowed)}",
-                             file=file, field=f"{where}.{key}")
+            raise InputError(
+                f"must be {' or '.join('null' if t is type(None) else 'a string' for t in allowed)}",
+                file=file,
+                field=f"{where}.{key}",
+            )
     box = info.get("2d_bbox")
-    if box is not None and not (isinstance(box, list) and len(box) == 4 and all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in box)):
+    if box is not None and not (
+        isinstance(box, list)
+        and len(box) == 4
+        and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in box)
+    ):
         raise InputError("must be 4 finite numbers [x1, y1, x2, y2]", file=file, field=f"{where}.2d_bbox")
 
 
-def check_key_frame(content, *, file: str, where: str, front_camera_only: bool = False,
-                    questions_only: bool = False) -> None:
+def check_key_frame(
+    content, *, file: str, where: str, front_camera_only: bool = False, questions_only: bool = False
+) -> None:
     """One key frame's key_object_infos, QA lists and image_paths. DriveLM-CARLA frames carry the
     front camera alone (the other five are null): ``front_camera_only``."""
     if not isinstance(content, dict):
@@ -124,8 +143,9 @@ def check_key_frame(content, *, file: str, where: str, front_camera_only: bool =
             parse_ctags(item["A"], file=file, field=f"{field}.A")
     images = content.get("image_paths")
     if not isinstance(images, dict) or set(images) != set(CAMERAS):
-        raise InputError(f"image_paths must name exactly the six cameras {list(CAMERAS)}", file=file,
-                         field=f"{where}.image_paths")
+        raise InputError(
+            f"image_paths must name exactly the six cameras {list(CAMERAS)}", file=file, field=f"{where}.image_paths"
+        )
     for camera, value in images.items():
         allowed_null = front_camera_only and camera != "CAM_FRONT"
         if not (isinstance(value, str) or (value is None and allowed_null)):

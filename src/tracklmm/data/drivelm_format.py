@@ -25,13 +25,26 @@ from tracklmm.data.drivelm import QA_CATEGORIES, resolve_image_path
 from tracklmm.data.geometry import CAMERAS
 from tracklmm.errors import InputError
 
-MOVING_STATUS_OPTIONS = ("Going ahead.", "Turn right.", "Turn left.", "Stopped.", "Back up.", "Reverse parking.",
-                         "Drive backward.")
-_STEER = ("going straight", "slightly steering to the left", "steering to the left", "slightly steering to the right",
-          "steering to the right")
+MOVING_STATUS_OPTIONS = (
+    "Going ahead.",
+    "Turn right.",
+    "Turn left.",
+    "Stopped.",
+    "Back up.",
+    "Reverse parking.",
+    "Drive backward.",
+)
+_STEER = (
+    "going straight",
+    "slightly steering to the left",
+    "steering to the left",
+    "slightly steering to the right",
+    "steering to the right",
+)
 _PACE = ("driving slowly", "driving with normal speed", "driving fast", "driving very fast")
 BEHAVIOUR_OPTIONS = tuple(f"The ego vehicle is {s}. The ego vehicle is {p}." for s in _STEER for p in _PACE) + (
-    "The ego vehicle is going straight. The ego vehicle is not moving.",)
+    "The ego vehicle is going straight. The ego vehicle is not moving.",
+)
 MCQ_SUFFIX = " Please select the correct answer from the following options:"
 LETTERS = "ABCD"
 MOVING_STATUS_QUESTION = "What is the moving status of object"
@@ -45,14 +58,18 @@ def _has_yes_no(answer: str, mode: str) -> bool:
     return re.search(r"\b(yes|no)\b", answer, flags=re.IGNORECASE) is not None
 
 
-def multiple_choice(question: str, answer: str, options: tuple[str, ...], rng: random.Random, mode: str,
-                    stats: Counter, where: str) -> tuple[str, str]:
+def multiple_choice(
+    question: str, answer: str, options: tuple[str, ...], rng: random.Random, mode: str, stats: Counter, where: str
+) -> tuple[str, str]:
     """The reference conversion: 3 distractors + the answer, shuffled, lettered A-D."""
     others = [option for option in options if option != answer]
     if len(others) == len(options):
         if mode == "reference":
-            raise InputError(f"answer {answer!r} is not one of the reference's options (the reference script crashes "
-                             f"here); use mode 'fixed'", field=where)
+            raise InputError(
+                f"answer {answer!r} is not one of the reference's options (the reference script crashes "
+                f"here); use mode 'fixed'",
+                field=where,
+            )
         stats["mcq_answer_not_in_options"] += 1
     choices = rng.sample(others, 3) + [answer]
     rng.shuffle(choices)
@@ -121,11 +138,13 @@ def extract_test_format(data: dict, *, mode: str, seed: int, stats: Counter | No
                     where = f"{scene}.key_frames.{frame}.QA.{category}[{n}]"
                     rng = random.Random(f"{seed}:{scene}:{frame}:{category}:{n}")
                     if category == "perception" and MOVING_STATUS_QUESTION.lower() in item["Q"].lower():
-                        item["Q"], item["A"] = multiple_choice(item["Q"], item["A"], MOVING_STATUS_OPTIONS, rng, mode,
-                                                               stats, where)
+                        item["Q"], item["A"] = multiple_choice(
+                            item["Q"], item["A"], MOVING_STATUS_OPTIONS, rng, mode, stats, where
+                        )
                     elif category == "behavior":
-                        item["Q"], item["A"] = multiple_choice(item["Q"], item["A"], BEHAVIOUR_OPTIONS, rng, mode,
-                                                               stats, where)
+                        item["Q"], item["A"] = multiple_choice(
+                            item["Q"], item["A"], BEHAVIOUR_OPTIONS, rng, mode, stats, where
+                        )
                     stats[f"tag_{item['tag'][0]}"] += 1
             frames[frame] = {"QA": kept, "image_paths": content["image_paths"]}
             stats["frames"] += 1
@@ -156,10 +175,18 @@ def training_mcq_records(data: dict, *, copies: int, seed: int, image_records: d
                     where = f"{scene}.key_frames.{frame}.QA[{i}]"
                     rng = random.Random(f"{seed}:train-mcq:{scene}:{frame}:{i}:{k}")
                     question, letter = multiple_choice(qa["Q"], qa["A"], options, rng, "fixed", stats, where)
-                    records.append({"id": f"{scene}_{frame}_{i}_mcq{k}", "scene_token": scene, "sample_token": frame,
-                                    "image": image_records[f"{scene}_{frame}"],
-                                    "conversations": [{"from": "human", "value": "<image>\n" + question},
-                                                      {"from": "gpt", "value": letter}]})
+                    records.append(
+                        {
+                            "id": f"{scene}_{frame}_{i}_mcq{k}",
+                            "scene_token": scene,
+                            "sample_token": frame,
+                            "image": image_records[f"{scene}_{frame}"],
+                            "conversations": [
+                                {"from": "human", "value": "<image>\n" + question},
+                                {"from": "gpt", "value": letter},
+                            ],
+                        }
+                    )
     return records
 
 
@@ -182,13 +209,21 @@ def to_llama(data: dict, *, image_base, dataroot, file: str | None = None) -> li
                 relative = content["image_paths"].get(camera)
                 if relative is None:
                     continue
-                path = resolve_image_path(relative, image_base, dataroot, file=file,
-                                          field=f"{scene}.key_frames.{frame}.image_paths.{camera}")
+                path = resolve_image_path(
+                    relative, image_base, dataroot, file=file, field=f"{scene}.key_frames.{frame}.image_paths.{camera}"
+                )
                 images.append(str(path.relative_to(dataroot.resolve())))
             for i, qa in enumerate(frame_questions(content)):
-                record = {"id": f"{scene}_{frame}_{i}", "scene_token": scene, "sample_token": frame, "image": images,
-                          "conversations": [{"from": "human", "value": "<image>\n" + qa["Q"]},
-                                            {"from": "gpt", "value": qa["A"]}]}
+                record = {
+                    "id": f"{scene}_{frame}_{i}",
+                    "scene_token": scene,
+                    "sample_token": frame,
+                    "image": images,
+                    "conversations": [
+                        {"from": "human", "value": "<image>\n" + qa["Q"]},
+                        {"from": "gpt", "value": qa["A"]},
+                    ],
+                }
                 if "tag" in qa:
                     record["tag"] = qa["tag"]
                 records.append(record)

@@ -76,11 +76,11 @@ def rotation_matrix_z(yaw: np.ndarray) -> np.ndarray:
 
 def box_corners(center: np.ndarray, size: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     """Corners of yaw-only boxes, (N, 8, 3); size is nuScenes' [width, length, height]."""
-    w, l, h = size[:, 0], size[:, 1], size[:, 2]
+    width, length, height = size[:, 0], size[:, 1], size[:, 2]
     sx = np.array([1, 1, 1, 1, -1, -1, -1, -1]) / 2.0
     sy = np.array([1, -1, -1, 1, 1, -1, -1, 1]) / 2.0
     sz = np.array([1, 1, -1, -1, 1, 1, -1, -1]) / 2.0
-    local = np.stack([l[:, None] * sx, w[:, None] * sy, h[:, None] * sz], -1)  # (N, 8, 3)
+    local = np.stack([length[:, None] * sx, width[:, None] * sy, height[:, None] * sz], -1)  # (N, 8, 3)
     rot = rotation_matrix_z(yaw)  # (N, 2, 2)
     xy = np.einsum("nij,nkj->nki", rot, local[..., :2])
     return np.concatenate([xy, local[..., 2:]], -1) + center[:, None, :]
@@ -95,7 +95,7 @@ class Pose:
     quaternion: Quaternion | None = None  # kept when known, so records need no matrix round trip
 
     @classmethod
-    def from_quaternion(cls, q: Quaternion, t) -> "Pose":
+    def from_quaternion(cls, q: Quaternion, t) -> Pose:
         return cls(q.rotation_matrix, np.asarray(t, dtype=float), q)
 
     def apply(self, points: np.ndarray) -> np.ndarray:
@@ -106,9 +106,7 @@ class Pose:
 
 
 # Box edges as corner-index pairs, for clipping against the camera's near plane.
-BOX_EDGES = np.array(
-    [[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4], [0, 4], [1, 5], [2, 6], [3, 7]]
-)
+BOX_EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4], [0, 4], [1, 5], [2, 6], [3, 7]])
 
 
 def project_box_silhouette(corners_cam: np.ndarray, K: np.ndarray, near: float = 0.1) -> np.ndarray | None:

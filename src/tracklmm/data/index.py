@@ -56,15 +56,26 @@ def load_index(path: str | Path) -> DataIndex:
 
     splits = raw.get("splits") if isinstance(raw, dict) else None
     if not isinstance(splits, dict) or not all(
-            isinstance(s, dict) and isinstance(s.get("scene_tokens"), list) for s in splits.values()):
-        raise InputError("not a prepared-data index (splits with scene_tokens): rerun the prepare stage", file=path,
-                         field="splits")
+        isinstance(s, dict) and isinstance(s.get("scene_tokens"), list) for s in splits.values()
+    ):
+        raise InputError(
+            "not a prepared-data index (splits with scene_tokens): rerun the prepare stage", file=path, field="splits"
+        )
     try:
-        return DataIndex(path=path, source=raw["source"], synthetic=raw["synthetic"], version=raw["version"],
-                         dataroot=resolve(raw["dataroot"]), drivelm_train=resolve(raw["drivelm"]["train"]),
-                         drivelm_test=resolve(raw["drivelm"]["test"]), image_base=resolve(raw["image_base"]),
-                         splits=raw["splits"], truth=resolve(raw.get("truth")),
-                         dropped=raw.get("dropped", {}).get("items", {}), answers=raw.get("answers", {}),
-                         tables_checked=raw.get("tables_checked"))
+        return DataIndex(
+            path=path,
+            source=raw["source"],
+            synthetic=raw["synthetic"],
+            version=raw["version"],
+            dataroot=resolve(raw["dataroot"]),
+            drivelm_train=resolve(raw["drivelm"]["train"]),
+            drivelm_test=resolve(raw["drivelm"]["test"]),
+            image_base=resolve(raw["image_base"]),
+            splits=raw["splits"],
+            truth=resolve(raw.get("truth")),
+            dropped=raw.get("dropped", {}).get("items", {}),
+            answers=raw.get("answers", {}),
+            tables_checked=raw.get("tables_checked"),
+        )
     except (KeyError, TypeError) as err:
         raise InputError(f"index is missing {err}", file=path) from None

@@ -31,26 +31,67 @@ SCHEMA: dict[str, dict[str, str]] = {
     "category": {"token": "token", "name": "str", "description": "str"},
     "attribute": {"token": "token", "name": "str"},
     "visibility": {"token": "token", "level": "str"},
-    "instance": {"token": "token", "category_token": "ref:category", "nbr_annotations": "count",
-                 "first_annotation_token": "ref:sample_annotation", "last_annotation_token": "ref:sample_annotation"},
+    "instance": {
+        "token": "token",
+        "category_token": "ref:category",
+        "nbr_annotations": "count",
+        "first_annotation_token": "ref:sample_annotation",
+        "last_annotation_token": "ref:sample_annotation",
+    },
     "sensor": {"token": "token", "channel": "str", "modality": "str"},
-    "calibrated_sensor": {"token": "token", "sensor_token": "ref:sensor", "translation": "vec3", "rotation": "quat",
-                          "camera_intrinsic": "intrinsic"},
+    "calibrated_sensor": {
+        "token": "token",
+        "sensor_token": "ref:sensor",
+        "translation": "vec3",
+        "rotation": "quat",
+        "camera_intrinsic": "intrinsic",
+    },
     "ego_pose": {"token": "token", "timestamp": "time", "translation": "vec3", "rotation": "quat"},
     "log": {"token": "token", "logfile": "str", "vehicle": "str", "date_captured": "str", "location": "str"},
-    "scene": {"token": "token", "name": "str", "log_token": "ref:log", "nbr_samples": "count",
-              "first_sample_token": "ref:sample", "last_sample_token": "ref:sample", "description": "str"},
-    "sample": {"token": "token", "timestamp": "time", "scene_token": "ref:scene", "prev": "ref?:sample",
-               "next": "ref?:sample"},
-    "sample_data": {"token": "token", "sample_token": "ref:sample", "ego_pose_token": "ref:ego_pose",
-                    "calibrated_sensor_token": "ref:calibrated_sensor", "timestamp": "time", "is_key_frame": "bool",
-                    "filename": "path", "fileformat": "str", "width": "count", "height": "count",
-                    "prev": "ref?:sample_data", "next": "ref?:sample_data"},
-    "sample_annotation": {"token": "token", "sample_token": "ref:sample", "instance_token": "ref:instance",
-                          "visibility_token": "ref:visibility", "attribute_tokens": "refs:attribute",
-                          "translation": "vec3", "size": "size3", "rotation": "quat",
-                          "prev": "ref?:sample_annotation", "next": "ref?:sample_annotation",
-                          "num_lidar_pts": "count", "num_radar_pts": "count"},
+    "scene": {
+        "token": "token",
+        "name": "str",
+        "log_token": "ref:log",
+        "nbr_samples": "count",
+        "first_sample_token": "ref:sample",
+        "last_sample_token": "ref:sample",
+        "description": "str",
+    },
+    "sample": {
+        "token": "token",
+        "timestamp": "time",
+        "scene_token": "ref:scene",
+        "prev": "ref?:sample",
+        "next": "ref?:sample",
+    },
+    "sample_data": {
+        "token": "token",
+        "sample_token": "ref:sample",
+        "ego_pose_token": "ref:ego_pose",
+        "calibrated_sensor_token": "ref:calibrated_sensor",
+        "timestamp": "time",
+        "is_key_frame": "bool",
+        "filename": "path",
+        "fileformat": "str",
+        "width": "count",
+        "height": "count",
+        "prev": "ref?:sample_data",
+        "next": "ref?:sample_data",
+    },
+    "sample_annotation": {
+        "token": "token",
+        "sample_token": "ref:sample",
+        "instance_token": "ref:instance",
+        "visibility_token": "ref:visibility",
+        "attribute_tokens": "refs:attribute",
+        "translation": "vec3",
+        "size": "size3",
+        "rotation": "quat",
+        "prev": "ref?:sample_annotation",
+        "next": "ref?:sample_annotation",
+        "num_lidar_pts": "count",
+        "num_radar_pts": "count",
+    },
     "map": {"token": "token", "log_tokens": "refs:log", "category": "str", "filename": "path"},
 }
 TABLE_FIELDS = {table: tuple(fields) for table, fields in SCHEMA.items()}
@@ -101,8 +142,12 @@ def _value_problem(kind: str, value) -> str | None:
     if base == "intrinsic":
         if value == []:
             return None
-        if not (isinstance(value, list) and len(value) == 3 and all(isinstance(r, list) and len(r) == 3 for r in value)
-                and all(_number(v) for r in value for v in r)):
+        if not (
+            isinstance(value, list)
+            and len(value) == 3
+            and all(isinstance(r, list) and len(r) == 3 for r in value)
+            and all(_number(v) for r in value for v in r)
+        ):
             return "must be a 3 x 3 matrix of finite numbers (or [] for a sensor that is no camera)"
         return None
     raise ValueError(kind)
@@ -133,8 +178,11 @@ def check_tables(dataroot: Path, version: str) -> dict[str, list[dict]]:
                 raise InputError("record is not an object", file=path, field=f"[{n}]")
             for name, kind in fields.items():
                 if name not in record:
-                    raise InputError(f"record {record.get('token', n)} has no field {name!r}", file=path,
-                                     field=_where(record, n, name))
+                    raise InputError(
+                        f"record {record.get('token', n)} has no field {name!r}",
+                        file=path,
+                        field=_where(record, n, name),
+                    )
                 problem = _value_problem(kind, record[name])
                 if problem:
                     raise InputError(problem, file=path, field=_where(record, n, name))
@@ -152,8 +200,11 @@ def check_tables(dataroot: Path, version: str) -> dict[str, list[dict]]:
                 values = record[name] if base == "refs" else [record[name]]
                 for value in values:
                     if value and value not in tokens[target]:
-                        raise InputError(f"refers to {value!r}, which is no record of {target}.json", file=path,
-                                         field=_where(record, n, name))
+                        raise InputError(
+                            f"refers to {value!r}, which is no record of {target}.json",
+                            file=path,
+                            field=_where(record, n, name),
+                        )
     _check_semantics(tables, tokens, table_dir)
     return tables
 
@@ -162,21 +213,37 @@ def _check_semantics(tables: dict[str, list[dict]], tokens: dict[str, dict[str, 
     path = {table: table_dir / f"{table}.json" for table in tables}
     for n, sensor in enumerate(tables["sensor"]):
         if sensor["modality"] not in MODALITIES:
-            raise InputError(f"modality {sensor['modality']!r} is none of {MODALITIES}", file=path["sensor"],
-                             field=_where(sensor, n, "modality"))
+            raise InputError(
+                f"modality {sensor['modality']!r} is none of {MODALITIES}",
+                file=path["sensor"],
+                field=_where(sensor, n, "modality"),
+            )
     modality = {s["token"]: s["modality"] for s in tables["sensor"]}
     for n, calibration in enumerate(tables["calibrated_sensor"]):
         camera = modality[calibration["sensor_token"]] == "camera"
         if camera == (calibration["camera_intrinsic"] == []):
-            raise InputError("a camera needs its 3 x 3 intrinsic, any other sensor []", file=path["calibrated_sensor"],
-                             field=_where(calibration, n, "camera_intrinsic"))
+            raise InputError(
+                "a camera needs its 3 x 3 intrinsic, any other sensor []",
+                file=path["calibrated_sensor"],
+                field=_where(calibration, n, "camera_intrinsic"),
+            )
     sample_time = {s["token"]: s["timestamp"] for s in tables["sample"]}
     channel_of = {c["token"]: c["sensor_token"] for c in tables["calibrated_sensor"]}
     _check_chain(tables["sample"], tokens["sample"], path["sample"], group="scene_token", time=lambda r: r["timestamp"])
-    _check_chain(tables["sample_data"], tokens["sample_data"], path["sample_data"],
-                 group=lambda r: channel_of[r["calibrated_sensor_token"]], time=lambda r: r["timestamp"])
-    _check_chain(tables["sample_annotation"], tokens["sample_annotation"], path["sample_annotation"],
-                 group="instance_token", time=lambda r: sample_time[r["sample_token"]])
+    _check_chain(
+        tables["sample_data"],
+        tokens["sample_data"],
+        path["sample_data"],
+        group=lambda r: channel_of[r["calibrated_sensor_token"]],
+        time=lambda r: r["timestamp"],
+    )
+    _check_chain(
+        tables["sample_annotation"],
+        tokens["sample_annotation"],
+        path["sample_annotation"],
+        group="instance_token",
+        time=lambda r: sample_time[r["sample_token"]],
+    )
     for n, scene in enumerate(tables["scene"]):
         for key in ("first_sample_token", "last_sample_token"):
             if tokens["sample"][scene[key]]["scene_token"] != scene["token"]:
@@ -184,18 +251,24 @@ def _check_semantics(tables: dict[str, list[dict]], tokens: dict[str, dict[str, 
     for n, instance in enumerate(tables["instance"]):
         for key in ("first_annotation_token", "last_annotation_token"):
             if tokens["sample_annotation"][instance[key]]["instance_token"] != instance["token"]:
-                raise InputError("names an annotation of another instance", file=path["instance"],
-                                 field=_where(instance, n, key))
+                raise InputError(
+                    "names an annotation of another instance", file=path["instance"], field=_where(instance, n, key)
+                )
     if not tables["map"]:
         raise InputError("map.json is empty; the devkit needs every log listed in some map", file=path["map"])
     for n, record in enumerate(tables["map"]):
         if not (table_dir.parent / record["filename"]).is_file():
-            raise InputError(f"map file {record['filename']} does not exist", file=path["map"], field=_where(record, n, "filename"))
+            raise InputError(
+                f"map file {record['filename']} does not exist", file=path["map"], field=_where(record, n, "filename")
+            )
     mapped = {log for record in tables["map"] for log in record["log_tokens"]}
     for n, log in enumerate(tables["log"]):
         if log["token"] not in mapped:
-            raise InputError("this log is in no map's log_tokens (the devkit needs it there)", file=path["log"],
-                             field=_where(log, n, "token"))
+            raise InputError(
+                "this log is in no map's log_tokens (the devkit needs it there)",
+                file=path["log"],
+                field=_where(log, n, "token"),
+            )
     _check_key_frame_sensors(tables, path["sample_data"])
 
 
@@ -210,12 +283,18 @@ def _check_chain(records: list[dict], by_token: dict[str, dict], path: Path, *, 
                 continue
             target = by_token[other]
             if target[back] != record["token"] or key_of(target) != key_of(record):
-                raise InputError(f"broken chain: {key} {other} does not point back (or leaves its sequence)",
-                                 file=path, field=_where(record, n, key))
+                raise InputError(
+                    f"broken chain: {key} {other} does not point back (or leaves its sequence)",
+                    file=path,
+                    field=_where(record, n, key),
+                )
             earlier, later = (target, record) if key == "prev" else (record, target)
             if time(earlier) >= time(later):
-                raise InputError(f"timestamps must increase along the chain ({time(earlier)} then {time(later)})",
-                                 file=path, field=_where(record, n, key))
+                raise InputError(
+                    f"timestamps must increase along the chain ({time(earlier)} then {time(later)})",
+                    file=path,
+                    field=_where(record, n, key),
+                )
 
 
 def _check_key_frame_sensors(tables: dict[str, list[dict]], path: Path) -> None:
@@ -232,7 +311,9 @@ def _check_key_frame_sensors(tables: dict[str, list[dict]], path: Path) -> None:
     for token, channels in have.items():
         missing = sorted(required - channels)
         if missing:
-            raise InputError(f"key sample {token} has no key-frame data for {', '.join(missing)}", file=path, field=missing[0])
+            raise InputError(
+                f"key sample {token} has no key-frame data for {', '.join(missing)}", file=path, field=missing[0]
+            )
 
 
 def tables_fingerprint(dataroot: Path, version: str) -> list:
@@ -262,5 +343,6 @@ def open_nuscenes(dataroot: str | Path, version: str, *, checked: list | None = 
         with contextlib.redirect_stdout(io.StringIO()):
             return NuScenes(version=version, dataroot=str(dataroot), verbose=False)
     except (AssertionError, KeyError, FileNotFoundError, ValueError, TypeError) as err:
-        raise InputError(f"the nuScenes devkit cannot index this dataroot ({type(err).__name__}: {err})",
-                         file=dataroot / version) from None
+        raise InputError(
+            f"the nuScenes devkit cannot index this dataroot ({type(err).__name__}: {err})", file=dataroot / version
+        ) from None

@@ -27,10 +27,21 @@ def _relative_to(path: Path, base: Path) -> str:
     return str(path.relative_to(base)) if path.is_relative_to(base) else str(path)
 
 
-def build_index(*, source: str, out_dir: Path, dataroot: Path, version: str, drivelm_train: Path,
-                drivelm_test: Path | None, image_base: Path | None, split_scenes: dict[str, list[str]] | None,
-                devkit_splits: dict[str, str] | None, val_scenes: list[str], check_images: bool,
-                ctags_outside_image: str = "error") -> dict:
+def build_index(
+    *,
+    source: str,
+    out_dir: Path,
+    dataroot: Path,
+    version: str,
+    drivelm_train: Path,
+    drivelm_test: Path | None,
+    image_base: Path | None,
+    split_scenes: dict[str, list[str]] | None,
+    devkit_splits: dict[str, str] | None,
+    val_scenes: list[str],
+    check_images: bool,
+    ctags_outside_image: str = "error",
+) -> dict:
     """Validate the dataroot and DriveLM files together and describe them for later stages.
 
     Synthetic worlds give their splits by scene name (``split_scenes``); real data derives them
@@ -41,42 +52,59 @@ def build_index(*, source: str, out_dir: Path, dataroot: Path, version: str, dri
     by_token = {scene["token"]: scene for scene in nusc.scene}
     files = {"train": drivelm_train, "test": drivelm_test}
     # The challenge's test file has questions only (answers empty or absent).
-    drivelm = {role: load_drivelm(path, questions_only=role == "test") for role, path in files.items() if path is not None}
+    drivelm = {
+        role: load_drivelm(path, questions_only=role == "test") for role, path in files.items() if path is not None
+    }
     dropped: dict[str, list[str]] = {}
     for role, data in drivelm.items():
-        dropped[role] = _check_drivelm_against_nuscenes(nusc, data, files[role], image_base or files[role].parent, dataroot,
-                                                        check_images, ctags_outside_image)
+        dropped[role] = _check_drivelm_against_nuscenes(
+            nusc, data, files[role], image_base or files[role].parent, dataroot, check_images, ctags_outside_image
+        )
     if "test" in drivelm:
         shared = sorted(set(drivelm["train"]) & set(drivelm["test"]))
         if shared:
-            raise InputError(f"{len(shared)} scene(s) are in both the train and the test file (e.g. {shared[0]}): "
-                             "prepare.nuscenes.drivelm_train and drivelm_test must not share scenes",
-                             file=drivelm_test, field=shared[0])
+            raise InputError(
+                f"{len(shared)} scene(s) are in both the train and the test file (e.g. {shared[0]}): "
+                "prepare.nuscenes.drivelm_train and drivelm_test must not share scenes",
+                file=drivelm_test,
+                field=shared[0],
+            )
 
     if split_scenes is None:
         held_out = set()
         for name_or_token in val_scenes:
             scene = by_name.get(name_or_token) or by_token.get(name_or_token)
             if scene is None:
-                raise InputError(f"held-out scene {name_or_token!r} is not in the nuScenes dataroot",
-                                 field="prepare.nuscenes.val_scenes")
+                raise InputError(
+                    f"held-out scene {name_or_token!r} is not in the nuScenes dataroot",
+                    field="prepare.nuscenes.val_scenes",
+                )
             if scene["token"] not in drivelm["train"]:
-                raise InputError(f"held-out scene {name_or_token!r} is not a scene of the DriveLM train file "
-                                 f"{drivelm_train}", field="prepare.nuscenes.val_scenes")
+                raise InputError(
+                    f"held-out scene {name_or_token!r} is not a scene of the DriveLM train file {drivelm_train}",
+                    field="prepare.nuscenes.val_scenes",
+                )
             held_out.add(scene["name"])
         train_names = [by_token[token]["name"] for token in drivelm["train"]]
-        split_scenes = {"train": [n for n in train_names if n not in held_out],
-                        "val": [n for n in train_names if n in held_out],
-                        "test": [by_token[token]["name"] for token in drivelm.get("test", {})]}
+        split_scenes = {
+            "train": [n for n in train_names if n not in held_out],
+            "val": [n for n in train_names if n in held_out],
+            "test": [by_token[token]["name"] for token in drivelm.get("test", {})],
+        }
     splits = {}
     for split, names in split_scenes.items():
         missing = [n for n in names if n not in by_name]
         if missing:
-            raise InputError(f"split {split!r} names scenes not in the dataroot: {missing[:3]}", file=dataroot / version)
+            raise InputError(
+                f"split {split!r} names scenes not in the dataroot: {missing[:3]}", file=dataroot / version
+            )
         tokens = [by_name[n]["token"] for n in names]
-        splits[split] = {"scenes": names, "scene_tokens": tokens,
-                         "samples": sum(by_name[n]["nbr_samples"] for n in names),
-                         "devkit_split": (devkit_splits or {}).get(split)}
+        splits[split] = {
+            "scenes": names,
+            "scene_tokens": tokens,
+            "samples": sum(by_name[n]["nbr_samples"] for n in names),
+            "devkit_split": (devkit_splits or {}).get(split),
+        }
     if not splits.get("train", {}).get("scenes"):
         raise InputError("the train split is empty", field="splits.train")
 
@@ -90,20 +118,26 @@ def build_index(*, source: str, out_dir: Path, dataroot: Path, version: str, dri
         "drivelm": {role: _relative_to(path, out_dir) if path else None for role, path in files.items()},
         "image_base": _relative_to(image_base, out_dir) if image_base else None,
         "splits": splits,
-        "counts": {"scenes": len(nusc.scene), "samples": len(nusc.sample),
-                   "sample_annotations": len(nusc.sample_annotation),
-                   "drivelm_frames": {role: sum(len(s["key_frames"]) for s in d.values()) for role, d in drivelm.items()}},
+        "counts": {
+            "scenes": len(nusc.scene),
+            "samples": len(nusc.sample),
+            "sample_annotations": len(nusc.sample_annotation),
+            "drivelm_frames": {role: sum(len(s["key_frames"]) for s in d.values()) for role, d in drivelm.items()},
+        },
         "answers": {role: has_answers(data) for role, data in drivelm.items()},
         "tables_checked": tables_fingerprint(dataroot, version),
         # QAs (and key-object entries) a c-tag outside its image put out, under ctags_outside_image: drop_qa
-        "dropped": {"ctags_outside_image": ctags_outside_image,
-                    "items": {role: items for role, items in dropped.items() if items},
-                    "count": sum(len(items) for items in dropped.values())},
+        "dropped": {
+            "ctags_outside_image": ctags_outside_image,
+            "items": {role: items for role, items in dropped.items() if items},
+            "count": sum(len(items) for items in dropped.values()),
+        },
     }
 
 
-def _check_drivelm_against_nuscenes(nusc, data: dict, file: Path, base: Path, root: Path, check_images: bool,
-                                    ctags_outside_image: str) -> list[str]:
+def _check_drivelm_against_nuscenes(
+    nusc, data: dict, file: Path, base: Path, root: Path, check_images: bool, ctags_outside_image: str
+) -> list[str]:
     """Every scene / key frame known to nuScenes, every image resolvable, every c-tag inside its
     image; a c-tag outside is an error, or (``drop_qa``) its QA or key-object entry is dropped
     downstream: returns their locations (``<scene>/<frame>/<category>/<n>`` or ``.../key_object_infos/<tag>``)."""
@@ -122,15 +156,20 @@ def _check_drivelm_against_nuscenes(nusc, data: dict, file: Path, base: Path, ro
             for camera in CAMERAS:
                 sd = nusc.get("sample_data", sample["data"][camera])
                 sizes[camera] = (sd["width"], sd["height"])
-                path = resolve_image_path(content["image_paths"][camera], base, root, file=str(file),
-                                          field=f"{where}.image_paths.{camera}")
+                path = resolve_image_path(
+                    content["image_paths"][camera], base, root, file=str(file), field=f"{where}.image_paths.{camera}"
+                )
                 if check_images:
                     _check_image(path, sizes[camera], file=file, field=f"{where}.image_paths.{camera}")
-            texts = [(tag, f"{where}.key_object_infos", f"{scene}/{frame}/key_object_infos/{tag}")
-                     for tag in content.get("key_object_infos", {})]
+            texts = [
+                (tag, f"{where}.key_object_infos", f"{scene}/{frame}/key_object_infos/{tag}")
+                for tag in content.get("key_object_infos", {})
+            ]
             for category in QA_CATEGORIES:
                 for n, item in enumerate(content["QA"].get(category, [])):
-                    texts += [(item["Q"] + " " + item["A"], f"{where}.QA.{category}[{n}]", f"{scene}/{frame}/{category}/{n}")]
+                    texts += [
+                        (item["Q"] + " " + item["A"], f"{where}.QA.{category}[{n}]", f"{scene}/{frame}/{category}/{n}")
+                    ]
             for text, field, location in texts:
                 for tag in parse_ctags(text, file=str(file), field=field):
                     try:
@@ -155,8 +194,11 @@ def _check_image(path: Path, size: tuple[int, int], *, file: Path, field: str) -
     except (UnidentifiedImageError, OSError) as err:
         raise InputError(f"{path} is not a readable image ({type(err).__name__})", file=file, field=field) from None
     if found != tuple(size):
-        raise InputError(f"{path} has image size {found[0]}x{found[1]}, its sample_data says {size[0]}x{size[1]}",
-                         file=file, field=field)
+        raise InputError(
+            f"{path} has image size {found[0]}x{found[1]}, its sample_data says {size[0]}x{size[1]}",
+            file=file,
+            field=field,
+        )
 
 
 def _check_camera_files(nusc, dataroot: Path, scene_tokens: list[str]) -> None:
@@ -164,9 +206,15 @@ def _check_camera_files(nusc, dataroot: Path, scene_tokens: list[str]) -> None:
     for sd in nusc.sample_data:
         if sd["sensor_modality"] != "camera" or not sd["is_key_frame"]:
             continue
-        if nusc.get("sample", sd["sample_token"])["scene_token"] in wanted and not (dataroot / sd["filename"]).is_file():
-            raise InputError(f"camera image {sd['filename']} does not exist", file=dataroot,
-                             field=f"sample_data {sd['token']}.filename")
+        if (
+            nusc.get("sample", sd["sample_token"])["scene_token"] in wanted
+            and not (dataroot / sd["filename"]).is_file()
+        ):
+            raise InputError(
+                f"camera image {sd['filename']} does not exist",
+                file=dataroot,
+                field=f"sample_data {sd['token']}.filename",
+            )
 
 
 def run_prepare(params: Params, no_images: bool = False, progress: bool = True) -> dict:
@@ -182,9 +230,18 @@ def run_prepare(params: Params, no_images: bool = False, progress: bool = True) 
             generate_world(world, params.seed, staged, progress=progress)
             names = _synthetic_split_names(staged / "nuscenes" / world.version / "splits.json", SPLIT_NAMES)
             index = build_index(
-                source="synthetic", out_dir=staged, dataroot=staged / "nuscenes", version=world.version,
-                drivelm_train=staged / "drivelm" / "drivelm_nus.json", drivelm_test=None, image_base=None,
-                split_scenes=names, devkit_splits=SPLIT_NAMES, val_scenes=[], check_images=world.write_images)
+                source="synthetic",
+                out_dir=staged,
+                dataroot=staged / "nuscenes",
+                version=world.version,
+                drivelm_train=staged / "drivelm" / "drivelm_nus.json",
+                drivelm_test=None,
+                image_base=None,
+                split_scenes=names,
+                devkit_splits=SPLIT_NAMES,
+                val_scenes=[],
+                check_images=world.write_images,
+            )
             index["truth"] = "truth.json"
             write_json(staged / INDEX_NAME, index, indent=1)
         return index
@@ -194,10 +251,19 @@ def run_prepare(params: Params, no_images: bool = False, progress: bool = True) 
     if not root.is_dir():
         raise InputError(f"dataroot {root} does not exist", file="params", field="prepare.nuscenes.dataroot")
     index = build_index(
-        source="nuscenes", out_dir=Path(cfg.out_dir), dataroot=root, version=real.version,
-        drivelm_train=Path(real.drivelm_train), drivelm_test=Path(real.drivelm_test) if real.drivelm_test else None,
-        image_base=Path(real.image_base) if real.image_base else None, split_scenes=None, devkit_splits=None,
-        val_scenes=real.val_scenes, check_images=real.check_images, ctags_outside_image=real.ctags_outside_image)
+        source="nuscenes",
+        out_dir=Path(cfg.out_dir),
+        dataroot=root,
+        version=real.version,
+        drivelm_train=Path(real.drivelm_train),
+        drivelm_test=Path(real.drivelm_test) if real.drivelm_test else None,
+        image_base=Path(real.image_base) if real.image_base else None,
+        split_scenes=None,
+        devkit_splits=None,
+        val_scenes=real.val_scenes,
+        check_images=real.check_images,
+        ctags_outside_image=real.ctags_outside_image,
+    )
     index["truth"] = None
     with open_outputs(params, "prepare") as outs:
         write_json(outs["prepare.out_dir"] / INDEX_NAME, index, indent=1)

@@ -34,8 +34,11 @@ def run_drivelm(params: Params) -> dict:
     train_file = index.drivelm_file("train")
     base = index.image_base_for(index.drivelm_train)
     outputs: dict[str, object] = {}
-    stats: dict = {"synthetic_world": index.synthetic, "mode": cfg.mode,
-                   "dropped_ctag_outside_image": {role: len(items) for role, items in index.dropped.items()}}
+    stats: dict = {
+        "synthetic_world": index.synthetic,
+        "mode": cfg.mode,
+        "dropped_ctag_outside_image": {role: len(items) for role, items in index.dropped.items()},
+    }
 
     def scenes_of(split: str, data: dict) -> dict:
         tokens = index.scene_tokens(split)
@@ -53,8 +56,11 @@ def run_drivelm(params: Params) -> dict:
             records = to_llama(extracted, image_base=base, dataroot=index.dataroot, file=str(index.drivelm_train))
         mcq = training_mcq_records(scenes, copies=cfg.train_mcq_copies, seed=params.seed, image_records=images)
         if not records + mcq:
-            raise InputError(f"the {split} split's DriveLM scenes leave no QA to train on", file=index.drivelm_train,
-                             field=f"splits.{split}")
+            raise InputError(
+                f"the {split} split's DriveLM scenes leave no QA to train on",
+                file=index.drivelm_train,
+                field=f"splits.{split}",
+            )
         outputs[f"{split}_llama.json"] = records + mcq
         stats[split] = {"scenes": len(scenes), "qas": len(records), "mcq_copies": len(mcq)}
 
@@ -62,8 +68,14 @@ def run_drivelm(params: Params) -> dict:
         if split == "test" and index.drivelm_test is not None:
             questions = index.drivelm_file("test")  # the challenge's test file: maybe questions only
             split_base, source = index.image_base_for(index.drivelm_test), index.drivelm_test
-            counts = Counter(f"tag_{qa['tag'][0]}" for s in questions.values() for f in s["key_frames"].values()
-                             for items in f["QA"].values() for qa in items if qa.get("tag"))
+            counts = Counter(
+                f"tag_{qa['tag'][0]}"
+                for s in questions.values()
+                for f in s["key_frames"].values()
+                for items in f["QA"].values()
+                for qa in items
+                if qa.get("tag")
+            )
         else:
             subset = scenes_of(split, train_file)
             if not subset:
@@ -71,15 +83,27 @@ def run_drivelm(params: Params) -> dict:
             counts = Counter()
             questions = extract_test_format(subset, mode=cfg.mode, seed=params.seed, stats=counts)
             split_base, source = base, index.drivelm_train
-        if not any(items for entry in questions.values() for frame in entry["key_frames"].values()
-                   for items in frame["QA"].values()):
-            raise InputError(f"the {split} split ends up with no question (its frames hold none the test format keeps)",
-                             file=source, field=f"splits.{split}")
+        if not any(
+            items
+            for entry in questions.values()
+            for frame in entry["key_frames"].values()
+            for items in frame["QA"].values()
+        ):
+            raise InputError(
+                f"the {split} split ends up with no question (its frames hold none the test format keeps)",
+                file=source,
+                field=f"splits.{split}",
+            )
         outputs[f"{split}_questions.json"] = questions
-        outputs[f"{split}_llama.json"] = to_llama(questions, image_base=split_base, dataroot=index.dataroot,
-                                                  file=str(source))
-        stats[split] = {"scenes": len(questions), "qas": len(outputs[f"{split}_llama.json"]),
-                        "answers": has_answers(questions), **dict(sorted(counts.items()))}
+        outputs[f"{split}_llama.json"] = to_llama(
+            questions, image_base=split_base, dataroot=index.dataroot, file=str(source)
+        )
+        stats[split] = {
+            "scenes": len(questions),
+            "qas": len(outputs[f"{split}_llama.json"]),
+            "answers": has_answers(questions),
+            **dict(sorted(counts.items())),
+        }
 
     with open_outputs(params, "drivelm") as outs:
         for name, content in outputs.items():

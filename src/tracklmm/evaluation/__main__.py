@@ -35,24 +35,38 @@ def main(argv=None) -> int:
     def body():
         questions = load_questions(args.questions)
         if not has_answers(questions, file=args.questions):
-            raise InputError("a questions-only file (no ground-truth answers) cannot be scored: the challenge server "
-                             "holds them", file=args.questions, field="A")
+            raise InputError(
+                "a questions-only file (no ground-truth answers) cannot be scored: the challenge server holds them",
+                file=args.questions,
+                field="A",
+            )
         counts: dict = {}
         predictions = load_predictions(args.predictions, questions, counts=counts)
         judge = {"none": NoJudge, "embedding": EmbeddingJudge}.get(args.judge)
-        judge = judge() if judge else OpenAIJudge(base_url=args.judge_url, model=args.judge_model,
-                                                  api_key_env=args.judge_key_env, cache=args.judge_cache)
-        with StageOutputs("evaluation command", [Output("--out", Path(args.out), json_object_with("final", "accuracy"))]) as outs:
+        judge = (
+            judge()
+            if judge
+            else OpenAIJudge(
+                base_url=args.judge_url, model=args.judge_model, api_key_env=args.judge_key_env, cache=args.judge_cache
+            )
+        )
+        with StageOutputs(
+            "evaluation command", [Output("--out", Path(args.out), json_object_with("final", "accuracy"))]
+        ) as outs:
             try:
-                result.update(evaluate(questions, predictions, judge=judge, mode=args.mode, preset=args.preset), **counts)
+                result.update(
+                    evaluate(questions, predictions, judge=judge, mode=args.mode, preset=args.preset), **counts
+                )
             except InputError as err:  # a ground-truth problem found while scoring: the questions file's
                 raise InputError(err.message, file=err.file or args.questions, field=err.field) from None
             write_json(outs["--out"], result, indent=1)
 
     code = guarded("evaluation", body, debug=args.debug)
     if code == 0:
-        print(f"final {result['final']['score']:.4f} ({result['final']['preset']}, judge {result['judge']['backend']}"
-              f"{', partial' if result['final']['partial'] else ''})")
+        print(
+            f"final {result['final']['score']:.4f} ({result['final']['preset']}, judge {result['judge']['backend']}"
+            f"{', partial' if result['final']['partial'] else ''})"
+        )
     return code
 
 

@@ -17,8 +17,10 @@ import numpy as np
 
 from tracklmm.data.drivelm_format import frame_questions
 
-KINDS = (("moving status", re.compile(r"moving status of object", re.I)),
-         ("ego behaviour", re.compile(r"behavior of the ego", re.I)))
+KINDS = (
+    ("moving status", re.compile(r"moving status of object", re.I)),
+    ("ego behaviour", re.compile(r"behavior of the ego", re.I)),
+)
 OPTION = re.compile(r"\b([A-D])\. (.+?)(?= [A-D]\. |$)")
 RESAMPLES = 2000
 
@@ -57,8 +59,16 @@ def accuracy_items(questions: dict, predictions: dict[str, str], dropped: set[st
                 if 0 not in qa["tag"]:
                     continue
                 qa_id = f"{scene}_{frame}_{i}"
-                rows.append({"id": qa_id, "kind": kind_of(qa["Q"], qa["A"]), "question": qa["Q"], "gt": qa["A"],
-                             "scored": qa_id not in dropped, "correct": predictions[qa_id] == qa["A"]})
+                rows.append(
+                    {
+                        "id": qa_id,
+                        "kind": kind_of(qa["Q"], qa["A"]),
+                        "question": qa["Q"],
+                        "gt": qa["A"],
+                        "scored": qa_id not in dropped,
+                        "correct": predictions[qa_id] == qa["A"],
+                    }
+                )
     return rows
 
 
@@ -82,23 +92,31 @@ def per_kind(rows: list[dict], *, unfiltered: bool) -> dict:
     for kind in sorted({r["kind"] for r in rows}):
         mine = [r for r in rows if r["kind"] == kind]
         scored = [r for r in mine if r["scored"]]
-        entry = {"in_file": len(mine), "scored": len(scored), "dropped_by_graph": len(mine) - len(scored),
-                 "correct": sum(r["correct"] for r in scored),
-                 "accuracy": round(sum(r["correct"] for r in scored) / len(scored), 4) if scored else None,
-                 "accuracy_ci95": interval([r["correct"] for r in scored])}
+        entry = {
+            "in_file": len(mine),
+            "scored": len(scored),
+            "dropped_by_graph": len(mine) - len(scored),
+            "correct": sum(r["correct"] for r in scored),
+            "accuracy": round(sum(r["correct"] for r in scored) / len(scored), 4) if scored else None,
+            "accuracy_ci95": interval([r["correct"] for r in scored]),
+        }
         prior = _prior_correct(mine)
         entry["prior_accuracy"] = round(sum(prior) / len(prior), 4)
         if unfiltered:  # ours: every question of the kind, whatever QA 0's answer matched
-            entry["unfiltered"] = {"n": len(mine), "correct": sum(r["correct"] for r in mine),
-                                   "accuracy": round(sum(r["correct"] for r in mine) / len(mine), 4),
-                                   "accuracy_ci95": interval([r["correct"] for r in mine]),
-                                   "prior_accuracy": entry["prior_accuracy"]}
+            entry["unfiltered"] = {
+                "n": len(mine),
+                "correct": sum(r["correct"] for r in mine),
+                "accuracy": round(sum(r["correct"] for r in mine) / len(mine), 4),
+                "accuracy_ci95": interval([r["correct"] for r in mine]),
+                "prior_accuracy": entry["prior_accuracy"],
+            }
         out[kind] = entry
     return out
 
 
-def bootstrap_final(components: dict[str, list[float]], weights: dict[str, float], point: float, *,
-                    seed: int = 0) -> list[float] | None:
+def bootstrap_final(
+    components: dict[str, list[float]], weights: dict[str, float], point: float, *, seed: int = 0
+) -> list[float] | None:
     """The final score's 95 % interval: each component's items resampled on their own (the
     language term through its per-item scores, as a shift of the corpus figure)."""
     used = {k: np.asarray(v, dtype=float) for k, v in components.items() if k in weights and len(v)}

@@ -22,10 +22,15 @@ def load_questions(path: str | Path) -> dict:
             for i, qa in enumerate(frame_questions(content)):
                 tag = qa.get("tag")
                 if not isinstance(tag, list) or not tag:
-                    raise InputError("question without 'tag': not a test-format file (run the drivelm stage)",
-                                     file=path, field=f"{scene}_{frame}_{i}.tag")
+                    raise InputError(
+                        "question without 'tag': not a test-format file (run the drivelm stage)",
+                        file=path,
+                        field=f"{scene}_{frame}_{i}.tag",
+                    )
                 if any(isinstance(t, bool) or t not in (0, 1, 2, 3) for t in tag):
-                    raise InputError(f"tag {tag} is not a list of 0 / 1 / 2 / 3", file=path, field=f"{scene}_{frame}_{i}.tag")
+                    raise InputError(
+                        f"tag {tag} is not a list of 0 / 1 / 2 / 3", file=path, field=f"{scene}_{frame}_{i}.tag"
+                    )
     return data
 
 
@@ -41,8 +46,12 @@ def has_answers(questions: dict, *, file: str | Path) -> bool:
                 else:
                     empty.append(f"{scene}_{frame}_{i}")
     if answered and empty:
-        raise InputError(f"{len(empty)} question(s) without an answer among {answered} with one: either every answer "
-                         "(scoring) or none (a questions-only file)", file=file, field=f"{empty[0]}.A")
+        raise InputError(
+            f"{len(empty)} question(s) without an answer among {answered} with one: either every answer "
+            "(scoring) or none (a questions-only file)",
+            file=file,
+            field=f"{empty[0]}.A",
+        )
     return not empty
 
 
@@ -95,8 +104,11 @@ def load_predictions(path: str | Path, questions: dict, *, counts: dict | None =
                 wanted.add(f"{scene}_{frame}_{i}")
     extra = sorted(set(answers) - wanted)
     if extra:
-        raise InputError(f"{len(extra)} prediction(s) for ids the questions file does not have (predictions of another "
-                         "split?)", file=path, field=extra[0])
+        raise InputError(
+            f"{len(extra)} prediction(s) for ids the questions file does not have (predictions of another split?)",
+            file=path,
+            field=extra[0],
+        )
     if counts is not None:
         counts["truncated_answers"] = truncated
     return answers

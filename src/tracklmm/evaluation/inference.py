@@ -24,11 +24,28 @@ def to_device(batch: dict, device: torch.device) -> dict:
     return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
 
-def generate_answers(model, tokenizer, examples: list[Example], *, features: dict, windows, batch_size: int,
-                     max_new_tokens: int, max_length: int, track_source: str) -> tuple[list[str], dict]:
+def generate_answers(
+    model,
+    tokenizer,
+    examples: list[Example],
+    *,
+    features: dict,
+    windows,
+    batch_size: int,
+    max_new_tokens: int,
+    max_length: int,
+    track_source: str,
+) -> tuple[list[str], dict]:
     mix = 1.0 if track_source == "tracker" else 0.0
-    collate = Collator(tokenizer, features, windows, max_length=max_length, mix_p=mix, seed=0,
-                       with_tracks=model.cfg.variant == "tracks")
+    collate = Collator(
+        tokenizer,
+        features,
+        windows,
+        max_length=max_length,
+        mix_p=mix,
+        seed=0,
+        with_tracks=model.cfg.variant == "tracks",
+    )
     answers: list[str] = []
     encoder_s = lmm_s = 0.0
     order = sorted(range(len(examples)), key=lambda i: len(examples[i].question))  # less padding
@@ -37,20 +54,25 @@ def generate_answers(model, tokenizer, examples: list[Example], *, features: dic
     # bf16 weights on a GPU: autocast runs each op in the precision it needs (norms in fp32)
     autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else contextlib.nullcontext()
     for start in range(0, len(order), batch_size):
-        chunk = [examples[i] for i in order[start:start + batch_size]]
+        chunk = [examples[i] for i in order[start : start + batch_size]]
         batch = to_device(collate.prompts(chunk), device)
         with torch.no_grad(), autocast:
             t0 = time.perf_counter()
             model.visual_queries(batch)  # timed alone: what the tracks add beside the LMM
             t1 = time.perf_counter()
-            new = model.generate(batch, max_new_tokens=max_new_tokens, eos_token_id=tokenizer.eos_token_id,
-                                 pad_token_id=tokenizer.pad_token_id)
+            new = model.generate(
+                batch,
+                max_new_tokens=max_new_tokens,
+                eos_token_id=tokenizer.eos_token_id,
+                pad_token_id=tokenizer.pad_token_id,
+            )
             t2 = time.perf_counter()
         encoder_s += t1 - t0
         lmm_s += (t2 - t1) - (t1 - t0)  # generate recomputes the visual queries once
-        for index, tokens in zip(order[start:start + batch_size], new):
-            text = tokenizer.decode([t for t in tokens.tolist() if t not in (tokenizer.pad_token_id,)],
-                                    skip_special_tokens=True)
+        for index, tokens in zip(order[start : start + batch_size], new):
+            text = tokenizer.decode(
+                [t for t in tokens.tolist() if t not in (tokenizer.pad_token_id,)], skip_special_tokens=True
+            )
             by_index[index] = text.strip()
     answers = [by_index[i] for i in range(len(examples))]
     n = max(len(examples), 1)
@@ -74,6 +96,9 @@ def load_bundle_tokenizer(checkpoint_dir):
     config = Path(checkpoint_dir) / "config.json"
     meta = json.loads(config.read_text())
     if "tokenizer" not in meta:
-        raise InputError("the checkpoint names no tokenizer (a fine-tuned checkpoint records its base's)", file=config,
-                         field="tokenizer")
+        raise InputError(
+            "the checkpoint names no tokenizer (a fine-tuned checkpoint records its base's)",
+            file=config,
+            field="tokenizer",
+        )
     return load_tokenizer((Path(checkpoint_dir) / meta["tokenizer"]).resolve())

@@ -18,9 +18,11 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 SYSTEM = "an evaluator who rates my answer based on the correct answer"
-INSTRUCTION = ("Rate my answer based on the correct answer out of 100, with higher scores indicating that the answer is "
-               "closer to the correct answer, and you should be accurate to single digits like 62, 78, 41,etc. Output "
-               "the number only")
+INSTRUCTION = (
+    "Rate my answer based on the correct answer out of 100, with higher scores indicating that the answer is "
+    "closer to the correct answer, and you should be accurate to single digits like 62, 78, 41,etc. Output "
+    "the number only"
+)
 PROMPT_VERSION = "drivelm-reference-v1"
 FIRST_NUMBER = re.compile(r"(?<!\d)(\d{1,3})(?:\.\d+)?(?!\d)")
 
@@ -102,8 +104,19 @@ class OpenAIJudge:
 
     backend, available, stand_in = "openai", True, False
 
-    def __init__(self, *, base_url: str, model: str, api_key_env: str, cache: str | Path, temperature: float = 0.0,
-                 timeout_s: float = 30.0, retries: int = 4, backoff_s: float = 1.0, concurrency: int = 4):
+    def __init__(
+        self,
+        *,
+        base_url: str,
+        model: str,
+        api_key_env: str,
+        cache: str | Path,
+        temperature: float = 0.0,
+        timeout_s: float = 30.0,
+        retries: int = 4,
+        backoff_s: float = 1.0,
+        concurrency: int = 4,
+    ):
         self.base_url, self.model, self.api_key_env = base_url.rstrip("/"), model, api_key_env
         self.temperature, self.timeout_s, self.retries, self.backoff_s = temperature, timeout_s, retries, backoff_s
         self.concurrency = concurrency
@@ -112,8 +125,14 @@ class OpenAIJudge:
         self._count = threading.Lock()
 
     def _request(self, prompt: str) -> str:
-        body = json.dumps({"model": self.model, "temperature": self.temperature, "max_tokens": 8,
-                           "messages": [{"role": "system", "content": SYSTEM}, {"role": "user", "content": prompt}]})
+        body = json.dumps(
+            {
+                "model": self.model,
+                "temperature": self.temperature,
+                "max_tokens": 8,
+                "messages": [{"role": "system", "content": SYSTEM}, {"role": "user", "content": prompt}],
+            }
+        )
         headers = {"Content-Type": "application/json"}
         key = os.environ.get(self.api_key_env)
         if key:

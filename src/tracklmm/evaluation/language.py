@@ -38,8 +38,9 @@ def language_scores(answers: list[str], references: list[str]) -> dict:
     if not answers:
         return {"n": 0, "tokenizer": None, **{key: None for key in KEYS}}
     ids = [str(i) for i in range(len(answers))]
-    tokens, tokenizer = tokenize({**{f"a{i}": [a] for i, a in zip(ids, answers)},
-                                  **{f"r{i}": [r] for i, r in zip(ids, references)}})
+    tokens, tokenizer = tokenize(
+        {**{f"a{i}": [a] for i, a in zip(ids, answers)}, **{f"r{i}": [r] for i, r in zip(ids, references)}}
+    )
     # An empty answer makes pycocoevalcap's BLEU divide by zero; one space keeps its length at 0.
     res = {i: [tokens[f"a{i}"][0] or " "] for i in ids}
     gts = {i: [tokens[f"r{i}"][0] or " "] for i in ids}
@@ -47,17 +48,27 @@ def language_scores(answers: list[str], references: list[str]) -> dict:
     rouge, rouge_items = Rouge().compute_score(gts, res)
     cider, cider_items = Cider().compute_score(gts, res)
     # Each item's share of the language term (sentence BLEU, ROUGE-L, CIDEr): for its interval only.
-    per_item = [float(sum(bleu_items[n][i] for n in range(4)) / 4 / 3 + rouge_items[i] / 3 + cider_items[i] / 10 / 3)
-                for i in range(len(ids))]
-    return {"n": len(answers), "tokenizer": tokenizer, "Bleu_1": bleu[0], "Bleu_2": bleu[1], "Bleu_3": bleu[2],
-            "Bleu_4": bleu[3], "ROUGE_L": float(rouge), "CIDEr": float(cider), "_per_item": per_item}
+    per_item = [
+        float(sum(bleu_items[n][i] for n in range(4)) / 4 / 3 + rouge_items[i] / 3 + cider_items[i] / 10 / 3)
+        for i in range(len(ids))
+    ]
+    return {
+        "n": len(answers),
+        "tokenizer": tokenizer,
+        "Bleu_1": bleu[0],
+        "Bleu_2": bleu[1],
+        "Bleu_3": bleu[2],
+        "Bleu_4": bleu[3],
+        "ROUGE_L": float(rouge),
+        "CIDEr": float(cider),
+        "_per_item": per_item,
+    }
 
 
 def language_term(scores: dict) -> float:
     """The challenge's language term: mean BLEU / 3 + ROUGE-L / 3 + CIDEr / 10 / 3 (by name, not by
     dict position as the reference does)."""
-    return (sum(scores[f"Bleu_{n}"] for n in range(1, 5)) / 4 / 3 + scores["ROUGE_L"] / 3
-            + scores["CIDEr"] / 10 / 3)
+    return sum(scores[f"Bleu_{n}"] for n in range(1, 5)) / 4 / 3 + scores["ROUGE_L"] / 3 + scores["CIDEr"] / 10 / 3
 
 
 NUMBER = re.compile(r"\d+\.\d+")

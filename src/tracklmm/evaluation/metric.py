@@ -25,8 +25,10 @@ from tracklmm.evaluation.breakdown import accuracy_items, bootstrap_final, inter
 from tracklmm.evaluation.language import NUMBER, PTB, language_scores, language_term
 
 MATCH_PIXELS = 16.0
-PRESETS = {"nuscenes": {"judge": 0.4, "language": 0.2, "match": 0.2, "accuracy": 0.2},
-           "carla": {"judge": 0.5, "language": 0.25, "accuracy": 0.25}}
+PRESETS = {
+    "nuscenes": {"judge": 0.4, "language": 0.2, "match": 0.2, "accuracy": 0.2},
+    "carla": {"judge": 0.5, "language": 0.25, "accuracy": 0.25},
+}
 LEADERBOARD_JUDGE = "gpt-3.5-turbo"
 
 
@@ -34,8 +36,10 @@ def _pairs(text: str, *, trim: bool, where: str) -> np.ndarray:
     numbers = [float(x) for x in NUMBER.findall(text)]
     if len(numbers) % 2:
         if not trim:
-            raise InputError("odd count of coordinates in the ground truth (the reference crashes here); "
-                             "use mode 'fixed'", field=where)
+            raise InputError(
+                "odd count of coordinates in the ground truth (the reference crashes here); use mode 'fixed'",
+                field=where,
+            )
         numbers = numbers[:-1]
     return np.array(numbers, dtype=float).reshape(-1, 2)
 
@@ -95,7 +99,9 @@ def route(questions: dict, predictions: dict[str, str], *, mode: str) -> Routed:
             for i, qa in enumerate(frame_questions(content)):
                 qa_id = where = f"{scene}_{frame}_{i}"
                 if "tag" not in qa:
-                    raise InputError("a test-format question needs its 'tag'", field=f"{scene}.key_frames.{frame}.QA[{i}]")
+                    raise InputError(
+                        "a test-format question needs its 'tag'", field=f"{scene}.key_frames.{frame}.QA[{i}]"
+                    )
                 answer, gt, tag = predictions[qa_id], qa["A"], qa["tag"]
                 if graph is None:
                     graph, _ = match_result(answer, gt, trim_gt=fixed, where=where)
@@ -125,8 +131,9 @@ def final_score(components: dict, preset: str) -> dict:
     return {"score": score, "preset": preset, "weights": weights, "partial": bool(missing), "missing": missing}
 
 
-def evaluate(questions: dict, predictions: dict[str, str], *, judge, mode: str = "reference",
-             preset: str = "nuscenes") -> dict:
+def evaluate(
+    questions: dict, predictions: dict[str, str], *, judge, mode: str = "reference", preset: str = "nuscenes"
+) -> dict:
     routed = route(questions, predictions, mode=mode)
     accuracy = float(np.mean([a == g for a, g in routed.accuracy])) if routed.accuracy else None
     judge_scores = judge.score_many(routed.judge) if routed.judge else []
@@ -143,38 +150,60 @@ def evaluate(questions: dict, predictions: dict[str, str], *, judge, mode: str =
         match_score = (f1_mean + (match_judge_mean or 0.0)) / 2
     else:
         match_score = None
-    components = {"judge": judge_mean if judge.available else None,
-                  "language": language_term(language) if language["n"] else None,
-                  "match": match_score, "accuracy": accuracy}
+    components = {
+        "judge": judge_mean if judge.available else None,
+        "language": language_term(language) if language["n"] else None,
+        "match": match_score,
+        "accuracy": accuracy,
+    }
     final = final_score(components, preset)
     # Per-item values of each present component, scaled as the final scales them: its interval.
-    items = {"accuracy": [float(a == g) for a, g in routed.accuracy],
-             "judge": [s / 100 for s in judge_scores if s is not None] if components["judge"] is not None else [],
-             "language": language_items if components["language"] is not None else [],
-             "match": ([(f + (j or 0.0)) / 200 for f, j in zip(f1, match_judge)] if match_score is not None else [])}
-    final["ci95"] = bootstrap_final(items, {k: w for k, w in final["weights"].items() if k not in final["missing"]},
-                                    final["score"])
+    items = {
+        "accuracy": [float(a == g) for a, g in routed.accuracy],
+        "judge": [s / 100 for s in judge_scores if s is not None] if components["judge"] is not None else [],
+        "language": language_items if components["language"] is not None else [],
+        "match": ([(f + (j or 0.0)) / 200 for f, j in zip(f1, match_judge)] if match_score is not None else []),
+    }
+    final["ci95"] = bootstrap_final(
+        items, {k: w for k, w in final["weights"].items() if k not in final["missing"]}, final["score"]
+    )
     rows = accuracy_items(questions, predictions, routed.dropped_ids)
     result = {
         "accuracy": accuracy,
         "accuracy_ci95": interval(items["accuracy"]),
-        "judge": {"score": components["judge"], "backend": judge.backend, "model": judge.model, "n": len(routed.judge),
-                  "failures": sum(s is None for s in judge_scores + match_judge), "stand_in": judge.stand_in},
+        "judge": {
+            "score": components["judge"],
+            "backend": judge.backend,
+            "model": judge.model,
+            "n": len(routed.judge),
+            "failures": sum(s is None for s in judge_scores + match_judge),
+            "stand_in": judge.stand_in,
+        },
         "language": language,
         "match": {"f1_mean": f1_mean, "judge": match_judge_mean, "score": match_score, "n": len(routed.match)},
         "final": final,
-        "counts": {"scored": routed.scored, "dropped_by_graph": routed.dropped, "tag_0": len(routed.accuracy),
-                   "tag_1": len(routed.judge), "tag_2": len(routed.language), "tag_3": len(routed.match)},
+        "counts": {
+            "scored": routed.scored,
+            "dropped_by_graph": routed.dropped,
+            "tag_0": len(routed.accuracy),
+            "tag_1": len(routed.judge),
+            "tag_2": len(routed.language),
+            "tag_3": len(routed.match),
+        },
         "by_kind": per_kind(rows, unfiltered=mode == "fixed"),
         "mode": mode,
-        "comparable_to_leaderboard": judge.model == LEADERBOARD_JUDGE and not judge.stand_in
-        and language["tokenizer"] in (PTB, None) and mode == "reference",
+        "comparable_to_leaderboard": judge.model == LEADERBOARD_JUDGE
+        and not judge.stand_in
+        and language["tokenizer"] in (PTB, None)
+        and mode == "reference",
     }
     if mode == "fixed":
         tolerant = [tolerant_letter(a) == g for a, g in routed.accuracy if g in "ABCD" and len(g) == 1]
         result["accuracy_mcq_tolerant"] = float(np.mean(tolerant)) if tolerant else None
-        result["unfiltered_note"] = ("by_kind.*.unfiltered: ours, every question of the kind scored whatever QA 0's "
-                                     "answer matched (the challenge drops those its graph filter drops)")
+        result["unfiltered_note"] = (
+            "by_kind.*.unfiltered: ours, every question of the kind scored whatever QA 0's "
+            "answer matched (the challenge drops those its graph filter drops)"
+        )
     return result
 
 

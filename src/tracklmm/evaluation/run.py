@@ -24,13 +24,19 @@ from tracklmm.layout import open_outputs
 from tracklmm.model.checkpoint import inference_device, load_model
 from tracklmm.training import examples as ex
 
+
 def make_judge(cfg):
     if cfg.judge == "none":
         return NoJudge()
     if cfg.judge == "embedding":
         return EmbeddingJudge()
-    return OpenAIJudge(base_url=cfg.judge_url, model=cfg.judge_model, api_key_env=cfg.judge_key_env,
-                       cache=cfg.judge_cache, temperature=cfg.judge_temperature)
+    return OpenAIJudge(
+        base_url=cfg.judge_url,
+        model=cfg.judge_model,
+        api_key_env=cfg.judge_key_env,
+        cache=cfg.judge_cache,
+        temperature=cfg.judge_temperature,
+    )
 
 
 def run_evaluation(params: Params, variant: str) -> dict:
@@ -56,36 +62,64 @@ def run_evaluation(params: Params, variant: str) -> dict:
 
     windows = TrackWindows.load(params.training.windows) if model.cfg.variant == "tracks" else None
     with open_outputs(params, "evaluation", variant) as outs:
-        features = cached_features(params.training.feature_cache, index.dataroot, model.cfg.clip, examples,
-                                   device=device)
-        answers, timing = generate_answers(model, tokenizer, examples, features=features, windows=windows,
-                                           batch_size=cfg.batch_size, max_new_tokens=cfg.max_new_tokens,
-                                           max_length=params.training.finetuning.max_length,
-                                           track_source=cfg.track_source)
-        predictions = [{"id": e.qa_id, "question": e.question.removeprefix("<image>\n"), "answer": a}
-                       for e, a in zip(examples, answers)]
+        features = cached_features(
+            params.training.feature_cache, index.dataroot, model.cfg.clip, examples, device=device
+        )
+        answers, timing = generate_answers(
+            model,
+            tokenizer,
+            examples,
+            features=features,
+            windows=windows,
+            batch_size=cfg.batch_size,
+            max_new_tokens=cfg.max_new_tokens,
+            max_length=params.training.finetuning.max_length,
+            track_source=cfg.track_source,
+        )
+        predictions = [
+            {"id": e.qa_id, "question": e.question.removeprefix("<image>\n"), "answer": a}
+            for e, a in zip(examples, answers)
+        ]
         data = "synthetic world" if index.synthetic else "nuScenes"
         if scored:
             judge = make_judge(cfg)
             try:
-                result = evaluate(questions, {p["id"]: p["answer"] for p in predictions}, judge=judge, mode=cfg.mode,
-                                  preset=cfg.preset)
+                result = evaluate(
+                    questions,
+                    {p["id"]: p["answer"] for p in predictions},
+                    judge=judge,
+                    mode=cfg.mode,
+                    preset=cfg.preset,
+                )
             except InputError as err:  # a ground-truth problem found while scoring: the questions file's
                 raise InputError(err.message, file=err.file or questions_path, field=err.field) from None
             result["label"] = f"{data}, {judge.backend} judge{' (stand-in)' if judge.stand_in else ''}"
         else:
-            result = {"scored": False, "label": f"{data}, not scored",
-                      "reason": "a questions-only file (the challenge's test set): its answers are held by the challenge "
-                                "server; submission.json is what to send",
-                      "counts": {"questions": len(predictions), "by_tag": question_tags(questions)}}
-        result.update(variant=variant, split=cfg.split, synthetic_world=index.synthetic, runtime=timing,
-                      track_source=cfg.track_source, tracker_tracks_are_gt=cfg.track_source == "tracker"
-                      and bool(windows) and cfg.split in windows.content.get("gt_only_splits", []))
+            result = {
+                "scored": False,
+                "label": f"{data}, not scored",
+                "reason": "a questions-only file (the challenge's test set): its answers are held by the challenge "
+                "server; submission.json is what to send",
+                "counts": {"questions": len(predictions), "by_tag": question_tags(questions)},
+            }
+        result.update(
+            variant=variant,
+            split=cfg.split,
+            synthetic_world=index.synthetic,
+            runtime=timing,
+            track_source=cfg.track_source,
+            tracker_tracks_are_gt=cfg.track_source == "tracker"
+            and bool(windows)
+            and cfg.split in windows.content.get("gt_only_splits", []),
+        )
         out_dir, metrics_path = outs.paths()
         write_json(out_dir / "predictions.json", predictions, indent=1)
         wrapper = cfg.submission.model_dump()
-        write_json(out_dir / "submission.json",
-                   {**wrapper, "method": f"{wrapper['method']}-{variant}", "results": predictions}, indent=1)
+        write_json(
+            out_dir / "submission.json",
+            {**wrapper, "method": f"{wrapper['method']}-{variant}", "results": predictions},
+            indent=1,
+        )
         write_json(metrics_path, result, indent=1)
     if params.mlflow.enabled:
         _log(params, checkpoint, variant, result)
@@ -108,8 +142,13 @@ def _log(params: Params, checkpoint: Path, variant: str, result: dict) -> None:
             client.set_tag(run_id, f"eval_{result['split']}", "predictions only (questions-only file, not scored)")
         return
     final = result["final"]["score"]
-    metrics = {"eval_final": final, "eval_accuracy": result["accuracy"], "eval_judge": result["judge"]["score"],
-               "eval_match": result["match"]["score"], "eval_match_f1": result["match"]["f1_mean"]}
+    metrics = {
+        "eval_final": final,
+        "eval_accuracy": result["accuracy"],
+        "eval_judge": result["judge"]["score"],
+        "eval_match": result["match"]["score"],
+        "eval_match_f1": result["match"]["f1_mean"],
+    }
     low_high = {"eval_final": result["final"].get("ci95"), "eval_accuracy": result.get("accuracy_ci95")}
     for kind, entry in result["by_kind"].items():
         name = f"eval_accuracy_{kind.replace(' ', '_').replace('/', '_')}"
@@ -123,7 +162,9 @@ def _log(params: Params, checkpoint: Path, variant: str, result: dict) -> None:
         for key, value in metrics.items():
             if value is not None:
                 client.log_metric(run_id, key, float(value))
-        client.set_tag(run_id, "eval_judge", result["judge"]["backend"] + (" (stand-in)" if result["judge"]["stand_in"] else ""))
+        client.set_tag(
+            run_id, "eval_judge", result["judge"]["backend"] + (" (stand-in)" if result["judge"]["stand_in"] else "")
+        )
     name = registered_name("finetuning", variant)
     versions = [v for v in client.search_model_versions(f"name='{name}'") if v.run_id == run_id]
     if not versions:

@@ -52,11 +52,22 @@ class AdapterAttention(LlamaAttention):
 
 
 def llama_config(cfg: LLMConfig) -> LlamaConfig:
-    return LlamaConfig(vocab_size=cfg.vocab_size, hidden_size=cfg.hidden_size, intermediate_size=cfg.intermediate_size,
-                       num_hidden_layers=cfg.num_hidden_layers, num_attention_heads=cfg.num_attention_heads,
-                       num_key_value_heads=cfg.num_key_value_heads, max_position_embeddings=cfg.max_position_embeddings,
-                       rms_norm_eps=cfg.rms_norm_eps, rope_theta=cfg.rope_theta, tie_word_embeddings=False,
-                       bos_token_id=1, eos_token_id=2, pad_token_id=0, attn_implementation="sdpa")
+    return LlamaConfig(
+        vocab_size=cfg.vocab_size,
+        hidden_size=cfg.hidden_size,
+        intermediate_size=cfg.intermediate_size,
+        num_hidden_layers=cfg.num_hidden_layers,
+        num_attention_heads=cfg.num_attention_heads,
+        num_key_value_heads=cfg.num_key_value_heads,
+        max_position_embeddings=cfg.max_position_embeddings,
+        rms_norm_eps=cfg.rms_norm_eps,
+        rope_theta=cfg.rope_theta,
+        tie_word_embeddings=False,
+        bos_token_id=1,
+        eos_token_id=2,
+        pad_token_id=0,
+        attn_implementation="sdpa",
+    )
 
 
 def add_adapter(model: LlamaForCausalLM, cfg: LLMConfig) -> LlamaForCausalLM:
@@ -66,16 +77,21 @@ def add_adapter(model: LlamaForCausalLM, cfg: LLMConfig) -> LlamaForCausalLM:
         for name in BIAS_TUNED:
             linear = layer.get_submodule(name)
             if linear.bias is None:
-                linear.bias = nn.Parameter(torch.zeros(linear.out_features, device=linear.weight.device,
-                                                       dtype=linear.weight.dtype))
-    for layer in layers[len(layers) - cfg.adapter_layers:]:
+                linear.bias = nn.Parameter(
+                    torch.zeros(linear.out_features, device=linear.weight.device, dtype=linear.weight.dtype)
+                )
+    for layer in layers[len(layers) - cfg.adapter_layers :]:
         attention = layer.self_attn
         attention.__class__ = AdapterAttention
-        attention.gate = nn.Parameter(torch.full((1, attention.config.num_attention_heads, 1, 1), cfg.gate_init,
-                                                 device=attention.q_proj.weight.device))
+        attention.gate = nn.Parameter(
+            torch.full(
+                (1, attention.config.num_attention_heads, 1, 1), cfg.gate_init, device=attention.q_proj.weight.device
+            )
+        )
         attention.q_proj.register_forward_hook(attention._keep_queries)
-    model.adapter_query = nn.Embedding(cfg.adapter_len * cfg.adapter_layers, cfg.hidden_size,
-                                       device=model.model.embed_tokens.weight.device)
+    model.adapter_query = nn.Embedding(
+        cfg.adapter_len * cfg.adapter_layers, cfg.hidden_size, device=model.model.embed_tokens.weight.device
+    )
     nn.init.normal_(model.adapter_query.weight, std=0.02)
     return model
 

@@ -40,8 +40,9 @@ def model_tensors(model, names: list[str] | None = None) -> dict[str, torch.Tens
     return {name: params[name].detach().to("cpu").contiguous() for name in sorted(names)}
 
 
-def save_checkpoint(directory: str | Path, cfg: ModelConfig, tensors: dict[str, torch.Tensor], *, phase: str,
-                    extra: dict | None = None) -> Path:
+def save_checkpoint(
+    directory: str | Path, cfg: ModelConfig, tensors: dict[str, torch.Tensor], *, phase: str, extra: dict | None = None
+) -> Path:
     """Write ``tensors`` and the config atomically into directory (never a pickle)."""
     with atomic_path(directory) as staged:
         staged.mkdir()
@@ -64,7 +65,9 @@ def read_checkpoint(directory: str | Path) -> tuple[dict, dict[str, torch.Tensor
     declared = meta.get("tensors", sorted(tensors))
     absent = sorted(set(declared) - set(tensors))
     if absent:  # config.json lists tensors the weights file lacks: never load random weights silently
-        raise InputError(f"checkpoint does not fit its config (declared but absent: {_listed(absent)})", file=weights_path)
+        raise InputError(
+            f"checkpoint does not fit its config (declared but absent: {_listed(absent)})", file=weights_path
+        )
     return meta, tensors
 
 
@@ -84,10 +87,15 @@ def _meta(path: Path) -> dict:
         raise InputError("must be a path (string)", file=path, field="tokenizer")
     sources = meta.get("sources", {})
     if not isinstance(sources, dict) or any(
-            not isinstance(r, dict) or not isinstance(r.get("path"), str) or not isinstance(r.get("files"), dict)
-            or any(not isinstance(f, dict) or not {"size", "mtime_ns", "sha256"} <= set(f) for f in r["files"].values())
-            for r in sources.values()):
-        raise InputError("each source needs 'path' and 'files' {path: {size, mtime_ns, sha256}}", file=path, field="sources")
+        not isinstance(r, dict)
+        or not isinstance(r.get("path"), str)
+        or not isinstance(r.get("files"), dict)
+        or any(not isinstance(f, dict) or not {"size", "mtime_ns", "sha256"} <= set(f) for f in r["files"].values())
+        for r in sources.values()
+    ):
+        raise InputError(
+            "each source needs 'path' and 'files' {path: {size, mtime_ns, sha256}}", file=path, field="sources"
+        )
     return meta
 
 
@@ -107,7 +115,9 @@ def lineage(*directories: str | Path) -> list[Path]:
             current = todo.pop()
             steps.insert(0, current)
             if len(steps) > 64:  # a real lineage has three steps: base, pretrained, fine-tuned
-                raise InputError("more than 64 ancestors: the parents loop back", file=current / CONFIG, field="parents")
+                raise InputError(
+                    "more than 64 ancestors: the parents loop back", file=current / CONFIG, field="parents"
+                )
             meta = _meta(current / CONFIG)
             todo.extend((current / p).resolve() for p in meta.get("parents", [])[::-1])
         chain += steps
@@ -143,19 +153,31 @@ def _load_user_files(model, sources: dict, step: Path, params: dict, provided: d
         mapped = hf_llama_tensors(Path(record["path"]))
         mapped.refuse_unknown()
         extra = sorted(set(mapped.tensors) - set(params))
-        wrong = [f"{n} {mapped.shapes[n]} != {tuple(params[n].shape)}" for n in sorted(mapped.tensors)
-                 if n in params and mapped.shapes[n] != tuple(params[n].shape)]
+        wrong = [
+            f"{n} {mapped.shapes[n]} != {tuple(params[n].shape)}"
+            for n in sorted(mapped.tensors)
+            if n in params and mapped.shapes[n] != tuple(params[n].shape)
+        ]
         if extra or wrong:
-            raise InputError(f"the Llama weights do not fit the model (unexpected: {_listed(extra)}; wrong shape: "
-                             f"{_listed(wrong)})", file=record["path"])
+            raise InputError(
+                f"the Llama weights do not fit the model (unexpected: {_listed(extra)}; wrong shape: {_listed(wrong)})",
+                file=record["path"],
+            )
         with torch.no_grad():
             for name, load in mapped.tensors.items():
                 params[name].copy_(load().to(params[name].dtype))
                 provided[name] = f"{record['path']} (Hugging Face Llama)"
 
 
-def assemble(cfg: ModelConfig, chain: list[Path], *, with_clip: bool = False, device: str | torch.device | None = None,
-             dtype: torch.dtype | None = None, new: tuple[str, ...] = ()):
+def assemble(
+    cfg: ModelConfig,
+    chain: list[Path],
+    *,
+    with_clip: bool = False,
+    device: str | torch.device | None = None,
+    dtype: torch.dtype | None = None,
+    new: tuple[str, ...] = (),
+):
     """The model ``cfg`` describes, filled from ``chain`` (oldest first); returns (model, where
     each tensor came from). Tensors matching a ``new`` pattern may stay as initialised; any other
     tensor no step provides is an error, as is a step's tensor the model does not have."""
@@ -173,11 +195,17 @@ def assemble(cfg: ModelConfig, chain: list[Path], *, with_clip: bool = False, de
         if meta.get("sources"):
             _load_user_files(model, meta["sources"], step, params, provided)
         unexpected = sorted(set(tensors) - set(params))
-        wrong = sorted(f"{n} {tuple(tensors[n].shape)} != {tuple(params[n].shape)}" for n in set(tensors) & set(params)
-                       if tensors[n].shape != params[n].shape)
+        wrong = sorted(
+            f"{n} {tuple(tensors[n].shape)} != {tuple(params[n].shape)}"
+            for n in set(tensors) & set(params)
+            if tensors[n].shape != params[n].shape
+        )
         if unexpected or wrong:
-            parts = [f"{label}: {_listed(items)}" for label, items in (("unexpected", unexpected), ("wrong shape", wrong))
-                     if items]
+            parts = [
+                f"{label}: {_listed(items)}"
+                for label, items in (("unexpected", unexpected), ("wrong shape", wrong))
+                if items
+            ]
             raise InputError("checkpoint does not fit the model (" + "; ".join(parts) + ")", file=step / WEIGHTS)
         with torch.no_grad():
             for name, value in tensors.items():
@@ -186,16 +214,25 @@ def assemble(cfg: ModelConfig, chain: list[Path], *, with_clip: bool = False, de
     patterns = [re.compile(p) for p in new]
     unset = sorted(n for n in params if n not in provided and not any(p.fullmatch(n) for p in patterns))
     if unset:
-        raise InputError(f"{len(unset)} tensor(s) of the model come from no checkpoint and would stay random: "
-                         f"{_listed(unset)}", file=chain[-1] / WEIGHTS if chain else None)
+        raise InputError(
+            f"{len(unset)} tensor(s) of the model come from no checkpoint and would stay random: {_listed(unset)}",
+            file=chain[-1] / WEIGHTS if chain else None,
+        )
     return model, provided
 
 
-def load_model(directory: str | Path, *, with_clip: bool = False, device: str | torch.device | None = None,
-               dtype: torch.dtype | None = None):
+def load_model(
+    directory: str | Path,
+    *,
+    with_clip: bool = False,
+    device: str | torch.device | None = None,
+    dtype: torch.dtype | None = None,
+):
     """The model a checkpoint describes, with its whole lineage, every tensor accounted for:
     the loader of every stage, evaluation, ``ask`` and serving."""
-    model, _ = assemble(checkpoint_config(directory), lineage(directory), with_clip=with_clip, device=device, dtype=dtype)
+    model, _ = assemble(
+        checkpoint_config(directory), lineage(directory), with_clip=with_clip, device=device, dtype=dtype
+    )
     return model.eval()
 
 

@@ -45,9 +45,12 @@ def build_visual(cfg: ClipConfig) -> nn.Module:
         if cfg.checkpoint:
             load_clip_weights(visual, cfg)
         elif not cfg.random_init:
-            raise InputError(f"no CLIP weights for {cfg.model_name}: a random image encoder would be built. Give the "
-                             "weights (training.base.clip_checkpoint, or a LLaMA-Adapter checkpoint with clip.* "
-                             "tensors) or declare random_init in the preset", field="model.clip.checkpoint")
+            raise InputError(
+                f"no CLIP weights for {cfg.model_name}: a random image encoder would be built. Give the "
+                "weights (training.base.clip_checkpoint, or a LLaMA-Adapter checkpoint with clip.* "
+                "tensors) or declare random_init in the preset",
+                field="model.clip.checkpoint",
+            )
     visual.requires_grad_(False)
     return visual.eval()
 
@@ -76,9 +79,12 @@ def load_clip_weights(visual: nn.Module, cfg: ClipConfig) -> None:
 
     where = {"file": cfg.checkpoint, "field": "model.clip.checkpoint"}
     if cfg.checkpoint_format == "llama_adapter" and not quick_gelu(cfg):
-        raise InputError(f"the LLaMA-Adapter checkpoint's CLIP is OpenAI's ViT-L/14, trained with QuickGELU; "
-                         f"{cfg.model_name} uses GELU: set model.clip.model_name to its -quickgelu variant "
-                         "(ViT-L-14-quickgelu)", **where)
+        raise InputError(
+            f"the LLaMA-Adapter checkpoint's CLIP is OpenAI's ViT-L/14, trained with QuickGELU; "
+            f"{cfg.model_name} uses GELU: set model.clip.model_name to its -quickgelu variant "
+            "(ViT-L-14-quickgelu)",
+            **where,
+        )
     sidecar = open_clip_sidecar(cfg.checkpoint) if cfg.checkpoint_format == "open_clip" else None
     if sidecar is not None:
         ours = open_clip.get_model_config(cfg.model_name) or {}
@@ -87,22 +93,40 @@ def load_clip_weights(visual: nn.Module, cfg: ClipConfig) -> None:
             if key == "quick_gelu":
                 theirs, mine = bool(theirs), bool(mine)
             if theirs != mine:
-                raise InputError(f"open_clip_config.json beside the weights says {key}={sidecar.get(key)!r}, "
-                                 f"{cfg.model_name} has {ours.get(key)!r}: the architecture must be the weights'", **where)
+                raise InputError(
+                    f"open_clip_config.json beside the weights says {key}={sidecar.get(key)!r}, "
+                    f"{cfg.model_name} has {ours.get(key)!r}: the architecture must be the weights'",
+                    **where,
+                )
         for key, value in (sidecar.get("vision_cfg") or {}).items():
-            if key in ("image_size", "layers", "width", "patch_size") and (ours.get("vision_cfg") or {}).get(key) != value:
-                raise InputError(f"open_clip_config.json beside the weights says vision_cfg.{key}={value!r}, "
-                                 f"{cfg.model_name} has {(ours.get('vision_cfg') or {}).get(key)!r}", **where)
+            if (
+                key in ("image_size", "layers", "width", "patch_size")
+                and (ours.get("vision_cfg") or {}).get(key) != value
+            ):
+                raise InputError(
+                    f"open_clip_config.json beside the weights says vision_cfg.{key}={value!r}, "
+                    f"{cfg.model_name} has {(ours.get('vision_cfg') or {}).get(key)!r}",
+                    **where,
+                )
     state = visual.state_dict()
-    mapped = clip_tensors(cfg.checkpoint, "clip." if cfg.checkpoint_format == "llama_adapter" else "",
-                          {name: tuple(t.shape) for name, t in state.items()})
+    mapped = clip_tensors(
+        cfg.checkpoint,
+        "clip." if cfg.checkpoint_format == "llama_adapter" else "",
+        {name: tuple(t.shape) for name, t in state.items()},
+    )
     mapped.refuse_unknown()
     missing = sorted(n for n in state if f"visual.{n}" not in mapped.tensors)
-    wrong = sorted(f"{n} {mapped.shapes[f'visual.{n}']} != {tuple(t.shape)}" for n, t in state.items()
-                   if f"visual.{n}" in mapped.shapes and mapped.shapes[f"visual.{n}"] != tuple(t.shape))
+    wrong = sorted(
+        f"{n} {mapped.shapes[f'visual.{n}']} != {tuple(t.shape)}"
+        for n, t in state.items()
+        if f"visual.{n}" in mapped.shapes and mapped.shapes[f"visual.{n}"] != tuple(t.shape)
+    )
     if missing or wrong:
-        parts = [f"{label}: {', '.join(items[:6])}{' ...' if len(items) > 6 else ''}"
-                 for label, items in (("missing", missing), ("wrong shape", wrong)) if items]
+        parts = [
+            f"{label}: {', '.join(items[:6])}{' ...' if len(items) > 6 else ''}"
+            for label, items in (("missing", missing), ("wrong shape", wrong))
+            if items
+        ]
         raise InputError(f"the CLIP weights do not fit {cfg.model_name} (" + "; ".join(parts) + ")", **where)
     with torch.no_grad():
         for name, tensor in state.items():
@@ -123,8 +147,9 @@ def preprocess(path: str | Path, size: int) -> torch.Tensor:
         with Image.open(path) as image:
             image = image.convert("RGB")
             scale = size / min(image.size)
-            resized = image.resize((max(size, round(image.width * scale)), max(size, round(image.height * scale))),
-                                   Image.BICUBIC)
+            resized = image.resize(
+                (max(size, round(image.width * scale)), max(size, round(image.height * scale))), Image.BICUBIC
+            )
     except (OSError, ValueError) as err:
         raise InputError(f"not a readable image ({err})", file=path) from None
     left, top = (resized.width - size) // 2, (resized.height - size) // 2
@@ -137,7 +162,9 @@ def cache_key(path: str | Path, cfg: ClipConfig) -> str:
     """Features depend on the image bytes and the encoder: hash both."""
     digest = hashlib.sha256()
     digest.update(Path(path).read_bytes())
-    digest.update(repr((cfg.model_name, cfg.config_file, cfg.checkpoint, cfg.checkpoint_sha256, cfg.image_size)).encode())
+    digest.update(
+        repr((cfg.model_name, cfg.config_file, cfg.checkpoint, cfg.checkpoint_sha256, cfg.image_size)).encode()
+    )
     return digest.hexdigest()
 
 
@@ -164,8 +191,9 @@ class FeatureCache:
     """Per-image CLIP tokens in one safetensors file per image, keyed by image hash + encoder
     config. The encoder is built only when an image is missing, on ``device``."""
 
-    def __init__(self, root: str | Path, cfg: ClipConfig, visual: nn.Module | None = None, *,
-                 device: str | torch.device = "cpu"):
+    def __init__(
+        self, root: str | Path, cfg: ClipConfig, visual: nn.Module | None = None, *, device: str | torch.device = "cpu"
+    ):
         self.root, self.cfg, self.visual, self.device = Path(root), cfg, visual, torch.device(device)
         self.root.mkdir(parents=True, exist_ok=True)
         self.hits = self.misses = 0
@@ -192,7 +220,7 @@ class FeatureCache:
         self.visual.to(self.device)
         dtype = next(self.visual.parameters()).dtype
         for start in range(0, len(todo), batch_size):
-            chunk = todo[start:start + batch_size]
+            chunk = todo[start : start + batch_size]
             batch = torch.stack([preprocess(path, self.cfg.image_size) for path in chunk]).to(self.device, dtype)
             with torch.no_grad():
                 tokens = encode_tokens(self.visual, batch).float().cpu()
@@ -209,8 +237,9 @@ class FeatureCache:
         files = {key: self.file(path) for key, path in paths.items()}
         missing = [key for key, file in files.items() if not file.is_file()]
         if missing:
-            raise InputError(f"{len(missing)} image(s) missing from the CLIP feature cache (e.g. {missing[0]})",
-                             file=self.root)
+            raise InputError(
+                f"{len(missing)} image(s) missing from the CLIP feature cache (e.g. {missing[0]})", file=self.root
+            )
         return CachedFeatures(files)
 
     def tokens(self, paths: list[str | Path]) -> torch.Tensor:

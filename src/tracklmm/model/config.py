@@ -99,11 +99,15 @@ class ModelConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, raw: dict, *, source: str = "model config") -> "ModelConfig":
+    def from_dict(cls, raw: dict, *, source: str = "model config") -> ModelConfig:
         if not isinstance(raw, dict):
             raise InputError("a model config is a JSON object", file=source)
-        parts = {"clip": ClipConfig, "trajectory": TrajectoryEncoderConfig, "query_former": QueryFormerConfig,
-                 "llm": LLMConfig}
+        parts = {
+            "clip": ClipConfig,
+            "trajectory": TrajectoryEncoderConfig,
+            "query_former": QueryFormerConfig,
+            "llm": LLMConfig,
+        }
         known = {f.name for f in dataclasses.fields(cls)}
         for key, value in raw.items():
             if key not in known:
@@ -123,7 +127,7 @@ class ModelConfig:
         _validate(config, source)
         return config
 
-    def with_changes(self, **changes) -> "ModelConfig":
+    def with_changes(self, **changes) -> ModelConfig:
         """A copy with top-level fields or 'part.field' keys replaced (unknown keys refused)."""
         raw = self.to_dict()
         for key, value in changes.items():
@@ -141,26 +145,45 @@ class ModelConfig:
 
 # (part, field): (kind, low, high): sizes are whole numbers >= low; rates and scales real, finite.
 _RANGES = {
-    ("", "views"): (int, 1, 64), ("", "video_frames"): (int, 1, 64), ("", "window"): (int, 1, 64),
-    ("", "max_objects"): (int, 1, 64), ("", "position_scale"): (float, 1e-6, 1e6), ("", "velocity_scale"): (float, 1e-6, 1e6),
-    ("clip", "image_size"): (int, 16, 4096), ("clip", "token_dim"): (int, 1, 65536),
-    ("trajectory", "dim"): (int, 1, 65536), ("trajectory", "depth"): (int, 1, 256), ("trajectory", "heads"): (int, 1, 1024),
-    ("trajectory", "mlp_ratio"): (float, 1e-3, 64), ("trajectory", "drop_path"): (float, 0, 0.999),
-    ("trajectory", "head_dropout"): (float, 0, 0.999), ("trajectory", "out_dim"): (int, 1, 65536),
-    ("query_former", "dim"): (int, 1, 65536), ("query_former", "depth"): (int, 1, 256),
-    ("query_former", "heads"): (int, 1, 1024), ("query_former", "mlp_ratio"): (float, 1e-3, 64),
-    ("query_former", "n_query"): (int, 1, 4096), ("query_former", "w_traj"): (float, -1e6, 1e6),
-    ("query_former", "w_ego"): (float, -1e6, 1e6), ("query_former", "w_clip"): (float, -1e6, 1e6),
-    ("llm", "vocab_size"): (int, 4, 10**7), ("llm", "hidden_size"): (int, 2, 10**6),
-    ("llm", "intermediate_size"): (int, 1, 10**7), ("llm", "num_hidden_layers"): (int, 1, 1024),
-    ("llm", "num_attention_heads"): (int, 1, 4096), ("llm", "num_key_value_heads"): (int, 1, 4096),
-    ("llm", "max_position_embeddings"): (int, 16, 10**7), ("llm", "rms_norm_eps"): (float, 1e-12, 1),
-    ("llm", "rope_theta"): (float, 1, 1e9), ("llm", "adapter_layers"): (int, 0, 1024), ("llm", "adapter_len"): (int, 1, 4096),
+    ("", "views"): (int, 1, 64),
+    ("", "video_frames"): (int, 1, 64),
+    ("", "window"): (int, 1, 64),
+    ("", "max_objects"): (int, 1, 64),
+    ("", "position_scale"): (float, 1e-6, 1e6),
+    ("", "velocity_scale"): (float, 1e-6, 1e6),
+    ("clip", "image_size"): (int, 16, 4096),
+    ("clip", "token_dim"): (int, 1, 65536),
+    ("trajectory", "dim"): (int, 1, 65536),
+    ("trajectory", "depth"): (int, 1, 256),
+    ("trajectory", "heads"): (int, 1, 1024),
+    ("trajectory", "mlp_ratio"): (float, 1e-3, 64),
+    ("trajectory", "drop_path"): (float, 0, 0.999),
+    ("trajectory", "head_dropout"): (float, 0, 0.999),
+    ("trajectory", "out_dim"): (int, 1, 65536),
+    ("query_former", "dim"): (int, 1, 65536),
+    ("query_former", "depth"): (int, 1, 256),
+    ("query_former", "heads"): (int, 1, 1024),
+    ("query_former", "mlp_ratio"): (float, 1e-3, 64),
+    ("query_former", "n_query"): (int, 1, 4096),
+    ("query_former", "w_traj"): (float, -1e6, 1e6),
+    ("query_former", "w_ego"): (float, -1e6, 1e6),
+    ("query_former", "w_clip"): (float, -1e6, 1e6),
+    ("llm", "vocab_size"): (int, 4, 10**7),
+    ("llm", "hidden_size"): (int, 2, 10**6),
+    ("llm", "intermediate_size"): (int, 1, 10**7),
+    ("llm", "num_hidden_layers"): (int, 1, 1024),
+    ("llm", "num_attention_heads"): (int, 1, 4096),
+    ("llm", "num_key_value_heads"): (int, 1, 4096),
+    ("llm", "max_position_embeddings"): (int, 16, 10**7),
+    ("llm", "rms_norm_eps"): (float, 1e-12, 1),
+    ("llm", "rope_theta"): (float, 1, 1e9),
+    ("llm", "adapter_layers"): (int, 0, 1024),
+    ("llm", "adapter_len"): (int, 1, 4096),
     ("llm", "gate_init"): (float, -1e3, 1e3),
 }
 
 
-def _validate(config: "ModelConfig", source: str) -> None:
+def _validate(config: ModelConfig, source: str) -> None:
     """Every size a positive whole number, every rate and scale a finite number in range, and the
     parts consistent: the model is buildable, or one error naming the field."""
     import math
@@ -188,8 +211,11 @@ def _validate(config: "ModelConfig", source: str) -> None:
     if llm.num_attention_heads % llm.num_key_value_heads:
         refuse("llm.num_key_value_heads", "must divide llm.num_attention_heads")
     if llm.adapter_len != qf.n_query:
-        refuse("llm.adapter_len", f"{llm.adapter_len} prompt tokens per layer, but query_former.n_query is {qf.n_query}: "
-                                  "the visual queries are added to the prompts one for one")
+        refuse(
+            "llm.adapter_len",
+            f"{llm.adapter_len} prompt tokens per layer, but query_former.n_query is {qf.n_query}: "
+            "the visual queries are added to the prompts one for one",
+        )
     for part, cfg in (("query_former", qf), ("trajectory", traj)):
         if cfg.dim % cfg.heads:
             refuse(f"{part}.heads", f"must divide {part}.dim ({cfg.dim})")

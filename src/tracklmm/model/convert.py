@@ -19,8 +19,16 @@ import torch
 
 from tracklmm.errors import InputError
 from tracklmm.model.config import ModelConfig
-from tracklmm.model.sources import (LLM_ARCHITECTURE, Mapped, fingerprint, hf_llama_tensors, hf_weight_files,
-                                    map_adapter, read_adapter, read_hf_config)
+from tracklmm.model.sources import (
+    LLM_ARCHITECTURE,
+    Mapped,
+    fingerprint,
+    hf_llama_tensors,
+    hf_weight_files,
+    map_adapter,
+    read_adapter,
+    read_hf_config,
+)
 
 
 @dataclass
@@ -34,11 +42,17 @@ class Converted:
 def llm_config_from(cfg: ModelConfig, llm_path: Path) -> ModelConfig:
     """The preset's LLM must be the checkpoint's: every disagreement listed, nothing replaced."""
     found = read_hf_config(llm_path)
-    wrong = [f"llm.{key}: the model config says {getattr(cfg.llm, key)!r}, config.json says {found[key]!r}"
-             for key in LLM_ARCHITECTURE if getattr(cfg.llm, key) != found[key]]
+    wrong = [
+        f"llm.{key}: the model config says {getattr(cfg.llm, key)!r}, config.json says {found[key]!r}"
+        for key in LLM_ARCHITECTURE
+        if getattr(cfg.llm, key) != found[key]
+    ]
     if wrong:
-        raise InputError("the model preset's LLM is not this checkpoint's (" + "; ".join(wrong) + "): choose the "
-                         "preset that matches or set training.model_overrides", file=Path(llm_path) / "config.json")
+        raise InputError(
+            "the model preset's LLM is not this checkpoint's (" + "; ".join(wrong) + "): choose the "
+            "preset that matches or set training.model_overrides",
+            file=Path(llm_path) / "config.json",
+        )
     return cfg
 
 
@@ -55,16 +69,20 @@ def _check_against_model(expected: dict[str, tuple], mapped: list[Mapped]) -> di
                 provided[name] = source.source
     missing = sorted(set(expected) - set(provided))
     if missing or wrong or extra:
-        parts = [f"{label} ({len(items)}): {', '.join(sorted(items)[:6])}{' ...' if len(items) > 6 else ''}"
-                 for label, items in (("no source provides", missing), ("wrong shape", wrong),
-                                      ("not in the model", extra)) if items]
-        raise InputError("the weights do not assemble into the configured model: " + "; ".join(parts),
-                         field="training.base")
+        parts = [
+            f"{label} ({len(items)}): {', '.join(sorted(items)[:6])}{' ...' if len(items) > 6 else ''}"
+            for label, items in (("no source provides", missing), ("wrong shape", wrong), ("not in the model", extra))
+            if items
+        ]
+        raise InputError(
+            "the weights do not assemble into the configured model: " + "; ".join(parts), field="training.base"
+        )
     return provided
 
 
-def convert_base(cfg: ModelConfig, *, llm_path: str | Path, adapter_path: str | Path,
-                 clip_path: str | Path | None = None) -> Converted:
+def convert_base(
+    cfg: ModelConfig, *, llm_path: str | Path, adapter_path: str | Path, clip_path: str | Path | None = None
+) -> Converted:
     """Check the three sources against ``cfg`` (an image model) and convert the adapter's tensors."""
     from tracklmm.model.clip_encoder import build_visual
     from tracklmm.model.lmm import TrackLMM
@@ -78,19 +96,37 @@ def convert_base(cfg: ModelConfig, *, llm_path: str | Path, adapter_path: str | 
     elif in_adapter:
         clip_file, clip_format = adapter_path, "llama_adapter"
     else:
-        raise InputError("no CLIP weights: this LLaMA-Adapter checkpoint has no clip.visual.* tensors (BIAS-7B ships "
-                         "none); set training.base.clip_checkpoint to an open_clip file of the CLIP it was trained with "
-                         "(OpenAI ViT-L/14)", file=adapter_path, field="training.base.clip_checkpoint")
+        raise InputError(
+            "no CLIP weights: this LLaMA-Adapter checkpoint has no clip.visual.* tensors (BIAS-7B ships "
+            "none); set training.base.clip_checkpoint to an open_clip file of the CLIP it was trained with "
+            "(OpenAI ViT-L/14)",
+            file=adapter_path,
+            field="training.base.clip_checkpoint",
+        )
     clip_record = fingerprint([clip_file])
-    cfg = cfg.with_changes(clip=dataclasses.asdict(dataclasses.replace(
-        cfg.clip, checkpoint=str(clip_file), checkpoint_format=clip_format, random_init=False,
-        checkpoint_sha256=clip_record[str(clip_file)]["sha256"])))
+    cfg = cfg.with_changes(
+        clip=dataclasses.asdict(
+            dataclasses.replace(
+                cfg.clip,
+                checkpoint=str(clip_file),
+                checkpoint_format=clip_format,
+                random_init=False,
+                checkpoint_sha256=clip_record[str(clip_file)]["sha256"],
+            )
+        )
+    )
     build_visual(cfg.clip)  # loads and checks every CLIP tensor, the activation included
 
     llm = cfg.llm
-    adapter = map_adapter(state, str(adapter_path), n_layers=llm.num_hidden_layers, adapter_layers=llm.adapter_layers,
-                          n_heads=llm.num_attention_heads, depth=cfg.query_former.depth,
-                          clip_from_adapter=clip_format == "llama_adapter")
+    adapter = map_adapter(
+        state,
+        str(adapter_path),
+        n_layers=llm.num_hidden_layers,
+        adapter_layers=llm.adapter_layers,
+        n_heads=llm.num_attention_heads,
+        depth=cfg.query_former.depth,
+        clip_from_adapter=clip_format == "llama_adapter",
+    )
     adapter.refuse_unknown()
     hf = hf_llama_tensors(llm_path)
     hf.refuse_unknown()
@@ -99,13 +135,27 @@ def convert_base(cfg: ModelConfig, *, llm_path: str | Path, adapter_path: str | 
     expected = {name: tuple(p.shape) for name, p in model.named_parameters()}
     provided = _check_against_model(expected, [hf, adapter])
     tensors = {name: load().to(torch.float32).contiguous() for name, load in adapter.tensors.items()}
-    sources = {"llm": {"kind": "hf_llama", "path": str(llm_path),
-                       "files": fingerprint([llm_path / "config.json", *hf_weight_files(llm_path)])},
-               "adapter": {"kind": "llama_adapter", "path": str(adapter_path), "config": adapter_config,
-                           "files": fingerprint([adapter_path])},
-               "clip": {"kind": clip_format, "path": str(clip_file), "files": clip_record}}
-    report = {"tensors": len(expected), "from_llm": sum(1 for s in provided.values() if s == hf.source),
-              "from_adapter": len(adapter.tensors), "clip": clip_format,
-              "ignored": {source.source: dict(Counter(source.ignored.values())) for source in (hf, adapter)
-                          if source.ignored}}
+    sources = {
+        "llm": {
+            "kind": "hf_llama",
+            "path": str(llm_path),
+            "files": fingerprint([llm_path / "config.json", *hf_weight_files(llm_path)]),
+        },
+        "adapter": {
+            "kind": "llama_adapter",
+            "path": str(adapter_path),
+            "config": adapter_config,
+            "files": fingerprint([adapter_path]),
+        },
+        "clip": {"kind": clip_format, "path": str(clip_file), "files": clip_record},
+    }
+    report = {
+        "tensors": len(expected),
+        "from_llm": sum(1 for s in provided.values() if s == hf.source),
+        "from_adapter": len(adapter.tensors),
+        "clip": clip_format,
+        "ignored": {
+            source.source: dict(Counter(source.ignored.values())) for source in (hf, adapter) if source.ignored
+        },
+    }
     return Converted(cfg, tensors, sources, report)

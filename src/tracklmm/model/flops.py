@@ -22,13 +22,15 @@ def build_on_meta(cfg: ModelConfig) -> TrackLMM:
 def example_batch(cfg: ModelConfig, prompt_tokens: int, device: str = "meta") -> dict:
     views = cfg.views * (cfg.video_frames if cfg.variant == "video" else 1)
     size = cfg.clip.image_size
-    return {"images": torch.zeros(1, views, 3, size, size, device=device),
-            "objects": torch.zeros(1, cfg.max_objects, cfg.window, 5, device=device),
-            "object_mask": torch.ones(1, cfg.max_objects, cfg.window, dtype=torch.bool, device=device),
-            "ego": torch.zeros(1, cfg.window, 5, device=device),
-            "ego_mask": torch.ones(1, cfg.window, dtype=torch.bool, device=device),
-            "input_ids": torch.zeros(1, prompt_tokens, dtype=torch.long, device=device),
-            "attention_mask": torch.ones(1, prompt_tokens, dtype=torch.long, device=device)}
+    return {
+        "images": torch.zeros(1, views, 3, size, size, device=device),
+        "objects": torch.zeros(1, cfg.max_objects, cfg.window, 5, device=device),
+        "object_mask": torch.ones(1, cfg.max_objects, cfg.window, dtype=torch.bool, device=device),
+        "ego": torch.zeros(1, cfg.window, 5, device=device),
+        "ego_mask": torch.ones(1, cfg.window, dtype=torch.bool, device=device),
+        "input_ids": torch.zeros(1, prompt_tokens, dtype=torch.long, device=device),
+        "attention_mask": torch.ones(1, prompt_tokens, dtype=torch.long, device=device),
+    }
 
 
 def prompt_flops(cfg: ModelConfig, prompt_tokens: int = 128) -> dict[str, int]:

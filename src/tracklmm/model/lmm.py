@@ -21,8 +21,11 @@ from tracklmm.model.query_former import QueryFormer
 from tracklmm.model.trajectory_encoder import TrajectoryEncoder
 
 # Which parameters train in each phase, as name patterns over TrackLMM.named_parameters().
-_LLM_NORMS_AND_BIASES = (r"llm\.model\.layers\.\d+\.(input_layernorm|post_attention_layernorm)\.weight",
-                         r"llm\.model\.norm\.weight", r"llm\.model\.layers\.\d+\.(self_attn\.(q|o)_proj|mlp\.\w+_proj)\.bias")
+_LLM_NORMS_AND_BIASES = (
+    r"llm\.model\.layers\.\d+\.(input_layernorm|post_attention_layernorm)\.weight",
+    r"llm\.model\.norm\.weight",
+    r"llm\.model\.layers\.\d+\.(self_attn\.(q|o)_proj|mlp\.\w+_proj)\.bias",
+)
 _TRACKS = (r"object_encoder\..*", r"ego_encoder\..*", r"query_former\.(traj|ego)_proj\..*")
 PHASES: dict[str, tuple[str, ...]] = {
     # trajectory encoders and their projections, everything else frozen (paper: pretraining)
@@ -32,8 +35,12 @@ PHASES: dict[str, tuple[str, ...]] = {
     # the released fine-tuning set: trajectory encoders + LLM norms and biases
     "finetuning": _TRACKS + _LLM_NORMS_AND_BIASES,
     # LLaMA-Adapter V2's own trainable set (visual instruction tuning of the base LMM)
-    "base": (r"query_former\.(clip_proj|clip_proj_norm|visual_query|blocks|visual_proj|visual_proj_norm)\..*",
-             r"llm\.adapter_query\.weight", r"llm\.model\.layers\.\d+\.self_attn\.gate") + _LLM_NORMS_AND_BIASES,
+    "base": (
+        r"query_former\.(clip_proj|clip_proj_norm|visual_query|blocks|visual_proj|visual_proj_norm)\..*",
+        r"llm\.adapter_query\.weight",
+        r"llm\.model\.layers\.\d+\.self_attn\.gate",
+    )
+    + _LLM_NORMS_AND_BIASES,
     # everything but CLIP: the tiny embedded base is trained from scratch
     "all": (r"(?!visual\.).*",),
 }
@@ -50,10 +57,12 @@ class TrackLMM(nn.Module):
         tracks = cfg.variant == "tracks"
         traj = cfg.trajectory
         self.object_encoder = TrajectoryEncoder(traj, cfg.window, cfg.max_objects) if tracks else None
-        self.ego_encoder = (TrajectoryEncoder(traj, cfg.window, 1) if tracks and cfg.use_ego and not cfg.share_encoders
-                            else None)
-        self.query_former = QueryFormer(cfg.query_former, cfg.clip.token_dim, traj.out_dim if tracks else None,
-                                        cfg.llm.hidden_size)
+        self.ego_encoder = (
+            TrajectoryEncoder(traj, cfg.window, 1) if tracks and cfg.use_ego and not cfg.share_encoders else None
+        )
+        self.query_former = QueryFormer(
+            cfg.query_former, cfg.clip.token_dim, traj.out_dim if tracks else None, cfg.llm.hidden_size
+        )
         self.llm = build_llm(cfg.llm)
 
     # -------------------------------------------------------------------------------- inputs
@@ -67,8 +76,9 @@ class TrackLMM(nn.Module):
         return tokens.view(*images.shape[:2], *tokens.shape[1:])
 
     def _normalise(self, tracks: torch.Tensor) -> torch.Tensor:
-        scale = torch.tensor([self.cfg.position_scale] * 3 + [self.cfg.velocity_scale] * 2, device=tracks.device,
-                             dtype=tracks.dtype)
+        scale = torch.tensor(
+            [self.cfg.position_scale] * 3 + [self.cfg.velocity_scale] * 2, device=tracks.device, dtype=tracks.dtype
+        )
         return (tracks / scale).to(self.object_encoder.embed.weight.dtype)
 
     def track_embeddings(self, batch: dict) -> tuple[torch.Tensor | None, torch.Tensor | None]:
@@ -100,7 +110,9 @@ class TrackLMM(nn.Module):
             if labels is None:
                 out = self.llm(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"])
                 return {"loss": None, "logits": out.logits}
-            hidden = self.llm.model(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"]).last_hidden_state
+            hidden = self.llm.model(
+                input_ids=batch["input_ids"], attention_mask=batch["attention_mask"]
+            ).last_hidden_state
         finally:
             set_prompts(self.llm, None, self.cfg.llm)
         targets = labels[:, 1:]
@@ -109,19 +121,32 @@ class TrackLMM(nn.Module):
         return {"loss": F.cross_entropy(logits.float(), targets[predicted]), "logits": logits}
 
     @torch.no_grad()
-    def generate(self, batch: dict, *, max_new_tokens: int, do_sample: bool = False, top_p: float = 0.9,
-                 temperature: float = 1.0, eos_token_id: int | None = None, pad_token_id: int | None = None) -> torch.Tensor:
+    def generate(
+        self,
+        batch: dict,
+        *,
+        max_new_tokens: int,
+        do_sample: bool = False,
+        top_p: float = 0.9,
+        temperature: float = 1.0,
+        eos_token_id: int | None = None,
+        pad_token_id: int | None = None,
+    ) -> torch.Tensor:
         """Batched generation with the KV cache; prompts left-padded. Returns only the new tokens."""
         set_prompts(self.llm, self.visual_queries(batch), self.cfg.llm)
         try:
-            options = {"do_sample": do_sample, "max_new_tokens": max_new_tokens, "eos_token_id": eos_token_id,
-                       "pad_token_id": pad_token_id}
+            options = {
+                "do_sample": do_sample,
+                "max_new_tokens": max_new_tokens,
+                "eos_token_id": eos_token_id,
+                "pad_token_id": pad_token_id,
+            }
             if do_sample:
                 options.update(top_p=top_p, temperature=temperature)
             out = self.llm.generate(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"], **options)
         finally:
             set_prompts(self.llm, None, self.cfg.llm)
-        return out[:, batch["input_ids"].shape[1]:]
+        return out[:, batch["input_ids"].shape[1] :]
 
     # ------------------------------------------------------------------------ parameters
     def phase_parameter_names(self, phase: str) -> list[str]:
@@ -139,6 +164,11 @@ class TrackLMM(nn.Module):
 
 
 def parameter_counts(model: TrackLMM) -> dict[str, int]:
-    parts = {"clip": model.visual, "object_encoder": model.object_encoder, "ego_encoder": model.ego_encoder,
-             "query_former": model.query_former, "llm": model.llm}
+    parts = {
+        "clip": model.visual,
+        "object_encoder": model.object_encoder,
+        "ego_encoder": model.ego_encoder,
+        "query_former": model.query_former,
+        "llm": model.llm,
+    }
     return {name: sum(p.numel() for p in part.parameters()) if part is not None else 0 for name, part in parts.items()}

@@ -73,7 +73,7 @@ def _llm_bytes(cfg: ModelConfig, trainable: set[str], prompt_grad: bool, b: int,
             prompt_kv_grad = prompt_grad or weights
             scores_grad = q_grad or prompt_kv_grad
             saved += (2 * bsh if prompt_kv_grad else 0) + (4 * basp if scores_grad else 0)  # q copy, fp32 softmax
-            saved += (2 * basp if prompt_kv_grad or trains(layer, "self_attn.gate") else 0)  # the gated scores
+            saved += 2 * basp if prompt_kv_grad or trains(layer, "self_attn.gate") else 0  # the gated scores
             saved += 2 * bsh if weights else 0  # the adapter output, into o_proj
             mid = mid or scores_grad
         norm_saved, normed = rms_norm(mid, trains(layer, "post_attention_layernorm"))
@@ -91,7 +91,9 @@ def _llm_bytes(cfg: ModelConfig, trainable: set[str], prompt_grad: bool, b: int,
 def activation_bytes(model, phase: str, batch: Batch, *, device: str = "cuda") -> dict[str, float]:
     """Bytes autograd keeps for one training batch of ``model`` (a TrackLMM, meta device is fine)."""
     cfg: ModelConfig = model.cfg
-    trainable = set(model.phase_parameter_names(phase)) - {n for n, _ in model.named_parameters() if n.startswith("visual.")}
+    trainable = set(model.phase_parameter_names(phase)) - {
+        n for n, _ in model.named_parameters() if n.startswith("visual.")
+    }
     llm, qf = cfg.llm, cfg.query_former
     b, s, h = batch.size, batch.seq, llm.hidden_size
     tracks = cfg.variant == "tracks"
@@ -100,8 +102,13 @@ def activation_bytes(model, phase: str, batch: Batch, *, device: str = "cuda") -
     out = {"llm_layers": _llm_bytes(cfg, trainable, prompt_grad, b, s)}
     n_answers = b * batch.answer_tokens
     final_norm = "llm.model.norm.weight" in trainable
-    out["lm_head"] = (4 * b * s * h + 4 * b * s + (2 * b * s * h if final_norm else 0)  # the final RMSNorm
-                      + 4 * n_answers * llm.vocab_size + 8 * n_answers)  # fp32 log-softmax of the answer logits
+    out["lm_head"] = (
+        4 * b * s * h
+        + 4 * b * s
+        + (2 * b * s * h if final_norm else 0)  # the final RMSNorm
+        + 4 * n_answers * llm.vocab_size
+        + 8 * n_answers
+    )  # fp32 log-softmax of the answer logits
     if tracks or qf_weights:
         frames = cfg.video_frames if cfg.variant == "video" else 1
         clip_tokens = tokens_per_image(cfg.clip)
@@ -132,8 +139,12 @@ def training_memory(model, phase: str, batch: Batch, *, device: str = "cuda") ->
         if not name.startswith("visual."):  # CLIP runs on cached features: not in the training model
             counts["trainable" if name in trainable else "frozen"] += param.numel()
     activations = activation_bytes(model, phase, batch, device=device)
-    memory = {"trainable_params": counts["trainable"], "weights": 2 * counts["frozen"] + 4 * counts["trainable"],
-              "grads_and_adamw": 12 * counts["trainable"], "activations": sum(activations.values()),
-              "activation_parts": activations}
+    memory = {
+        "trainable_params": counts["trainable"],
+        "weights": 2 * counts["frozen"] + 4 * counts["trainable"],
+        "grads_and_adamw": 12 * counts["trainable"],
+        "activations": sum(activations.values()),
+        "activation_parts": activations,
+    }
     memory["total"] = memory["weights"] + memory["grads_and_adamw"] + memory["activations"]
     return memory

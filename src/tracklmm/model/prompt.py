@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import torch
 
-PROMPT = ("Below is an instruction that describes a task. Write a response that appropriately completes the "
-          "request.\n\n### Instruction:\n{question}\n\n### Response:")
+PROMPT = (
+    "Below is an instruction that describes a task. Write a response that appropriately completes the "
+    "request.\n\n### Instruction:\n{question}\n\n### Response:"
+)
 IGNORE = -100
 
 
@@ -41,6 +43,8 @@ def pad_batch(sequences: list[list[int]], pad: int, *, left: bool) -> tuple[torc
 
 
 def encode_prompts(tokenizer, questions: list[str], max_length: int) -> tuple[torch.Tensor, torch.Tensor]:
-    sequences = [[tokenizer.bos_token_id] + tokenizer.encode(format_prompt(q), add_special_tokens=False)[-(max_length - 1):]
-                 for q in questions]
+    sequences = [
+        [tokenizer.bos_token_id] + tokenizer.encode(format_prompt(q), add_special_tokens=False)[-(max_length - 1) :]
+        for q in questions
+    ]
     return pad_batch(sequences, tokenizer.pad_token_id, left=True)

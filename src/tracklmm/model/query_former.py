@@ -33,8 +33,9 @@ class QueryFormer(nn.Module):
                 nn.init.zeros_(proj.weight)
                 nn.init.zeros_(proj.bias)
 
-    def forward(self, clip_tokens: torch.Tensor, traj: torch.Tensor | None = None,
-                ego: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, clip_tokens: torch.Tensor, traj: torch.Tensor | None = None, ego: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """clip_tokens (B, T, clip_dim); traj / ego (B, traj_dim) or None -> (B, n_query, llm_dim)."""
         cfg = self.cfg
         fused = cfg.w_clip * self.clip_proj_norm(self.clip_proj(clip_tokens))

@@ -37,7 +37,11 @@ def fingerprint(paths: list[Path]) -> dict[str, dict]:
     out = {}
     for path in paths:
         stat = Path(path).stat()
-        out[str(Path(path).resolve())] = {"size": stat.st_size, "mtime_ns": stat.st_mtime_ns, "sha256": _sha256(Path(path))}
+        out[str(Path(path).resolve())] = {
+            "size": stat.st_size,
+            "mtime_ns": stat.st_mtime_ns,
+            "sha256": _sha256(Path(path)),
+        }
     return out
 
 
@@ -51,8 +55,10 @@ def verify(files: dict[str, dict], *, where: str) -> None:
         if (stat.st_size, stat.st_mtime_ns) == (recorded["size"], recorded["mtime_ns"]):
             continue
         if stat.st_size != recorded["size"] or _sha256(path) != recorded["sha256"]:
-            raise InputError(f"this file changed since the model was converted (recorded in {where}); "
-                             "rerun the base stage", file=path)
+            raise InputError(
+                f"this file changed since the model was converted (recorded in {where}); rerun the base stage",
+                file=path,
+            )
 
 
 @dataclass
@@ -68,44 +74,69 @@ class Mapped:
     def refuse_unknown(self) -> None:
         if self.unknown:
             listed = ", ".join(sorted(self.unknown)[:10]) + (" ..." if len(self.unknown) > 10 else "")
-            raise InputError(f"{len(self.unknown)} tensor(s) that no rule maps or ignores (their weights would be "
-                             f"dropped): {listed}", file=self.source)
+            raise InputError(
+                f"{len(self.unknown)} tensor(s) that no rule maps or ignores (their weights would be "
+                f"dropped): {listed}",
+                file=self.source,
+            )
 
 
 # -------------------------------------------------------------------------- Hugging Face Llama
-LLM_ARCHITECTURE = ("vocab_size", "hidden_size", "intermediate_size", "num_hidden_layers", "num_attention_heads",
-                    "num_key_value_heads", "max_position_embeddings", "rms_norm_eps", "rope_theta")
+LLM_ARCHITECTURE = (
+    "vocab_size",
+    "hidden_size",
+    "intermediate_size",
+    "num_hidden_layers",
+    "num_attention_heads",
+    "num_key_value_heads",
+    "max_position_embeddings",
+    "rms_norm_eps",
+    "rope_theta",
+)
 
 
 def read_hf_config(directory: Path) -> dict:
     """The LLM sizes from a Hugging Face Llama ``config.json``; what we cannot build is refused."""
     path = Path(directory) / "config.json"
     if not path.is_file():
-        raise InputError("not a Hugging Face model directory (no config.json)", file=directory, field="training.base.llm_path")
+        raise InputError(
+            "not a Hugging Face model directory (no config.json)", file=directory, field="training.base.llm_path"
+        )
     try:
         raw = json.loads(path.read_text(encoding="utf-8"))
     except (ValueError, UnicodeDecodeError) as err:
         raise InputError(f"not valid JSON ({err})", file=path) from None
     if raw.get("model_type") != "llama":
-        raise InputError(f"model_type {raw.get('model_type')!r}: only Llama checkpoints are supported", file=path,
-                         field="model_type")
+        raise InputError(
+            f"model_type {raw.get('model_type')!r}: only Llama checkpoints are supported", file=path, field="model_type"
+        )
     rope = raw.get("rope_parameters") or {}
     scaling = raw.get("rope_scaling") or ({k: v for k, v in rope.items() if k != "rope_theta"} if rope else None)
     if scaling and (scaling.get("rope_type") or scaling.get("type")) not in (None, "default"):
         raise InputError(f"RoPE scaling {scaling} is not supported", file=path, field="rope_scaling")
-    for key, wanted in (("hidden_act", "silu"), ("tie_word_embeddings", False), ("attention_bias", False),
-                        ("mlp_bias", False)):
+    for key, wanted in (
+        ("hidden_act", "silu"),
+        ("tie_word_embeddings", False),
+        ("attention_bias", False),
+        ("mlp_bias", False),
+    ):
         if key in raw and raw[key] != wanted:
-            raise InputError(f"{raw[key]!r} is not supported (LLaMA-Adapter builds on {wanted!r})", file=path, field=key)
-    values = {"rope_theta": rope.get("rope_theta", raw.get("rope_theta", 10000.0)),
-              "num_key_value_heads": raw.get("num_key_value_heads", raw.get("num_attention_heads"))}
+            raise InputError(
+                f"{raw[key]!r} is not supported (LLaMA-Adapter builds on {wanted!r})", file=path, field=key
+            )
+    values = {
+        "rope_theta": rope.get("rope_theta", raw.get("rope_theta", 10000.0)),
+        "num_key_value_heads": raw.get("num_key_value_heads", raw.get("num_attention_heads")),
+    }
     for key in LLM_ARCHITECTURE:
         if key not in values:
             if key not in raw:
                 raise InputError("missing", file=path, field=key)
             values[key] = raw[key]
     if raw.get("head_dim") not in (None, values["hidden_size"] // values["num_attention_heads"]):
-        raise InputError("head_dim other than hidden_size / num_attention_heads is not supported", file=path, field="head_dim")
+        raise InputError(
+            "head_dim other than hidden_size / num_attention_heads is not supported", file=path, field="head_dim"
+        )
     return values
 
 
@@ -114,7 +145,9 @@ def hf_weight_files(directory: Path) -> list[Path]:
     files = sorted(directory.glob("*.safetensors"))
     if not files:
         pickled = sorted(p.name for p in directory.glob("*.bin")) + sorted(p.name for p in directory.glob("*.pth"))
-        why = f" (only {pickled[:2]}: pickles are never loaded; save it with safe_serialization=True)" if pickled else ""
+        why = (
+            f" (only {pickled[:2]}: pickles are never loaded; save it with safe_serialization=True)" if pickled else ""
+        )
         raise InputError(f"no *.safetensors weights{why}", file=directory, field="training.base.llm_path")
     return files
 
@@ -159,8 +192,10 @@ def read_torch_checkpoint(path: str | Path) -> dict:
         try:  # an old-format (non-zip) file cannot be memory-mapped
             return torch.load(path, map_location="cpu", weights_only=True)
         except Exception:
-            raise InputError(f"refused: not a tensors-only checkpoint ({type(err).__name__}); "
-                             "pickled code is never loaded", file=path) from None
+            raise InputError(
+                f"refused: not a tensors-only checkpoint ({type(err).__name__}); pickled code is never loaded",
+                file=path,
+            ) from None
 
 
 def read_adapter(path: str | Path) -> tuple[dict, dict[str, torch.Tensor]]:
@@ -170,10 +205,16 @@ def read_adapter(path: str | Path) -> tuple[dict, dict[str, torch.Tensor]]:
     state = raw["model"] if nested else raw
     config = raw.get("config", {}) if nested and isinstance(raw.get("config"), dict) else {}
     if not isinstance(state, dict) or not state or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise InputError("expected {'config': ..., 'model': {name: tensor}} or {name: tensor}", file=path, field="model")
+        raise InputError(
+            "expected {'config': ..., 'model': {name: tensor}} or {name: tensor}", file=path, field="model"
+        )
     if config.get("w_lora"):
-        raise InputError("a LoRA-BIAS checkpoint (config w_lora: true): its lora_* tensors have no place in this model; "
-                         "use the BIAS-7B checkpoint", file=path, field="config.w_lora")
+        raise InputError(
+            "a LoRA-BIAS checkpoint (config w_lora: true): its lora_* tensors have no place in this model; "
+            "use the BIAS-7B checkpoint",
+            file=path,
+            field="config.w_lora",
+        )
     return config, state
 
 
@@ -185,23 +226,42 @@ def permute_rotary(vector: torch.Tensor, n_heads: int) -> torch.Tensor:
     return vector.reshape(n_heads, dim // n_heads // 2, 2, *rest).transpose(1, 2).reshape(dim, *rest)
 
 
-_ADAPTER_NAMES = {"clip_proj.weight": "query_former.clip_proj.weight", "clip_proj.bias": "query_former.clip_proj.bias",
-                  "clip_proj_norm.weight": "query_former.clip_proj_norm.weight",
-                  "clip_proj_norm.bias": "query_former.clip_proj_norm.bias",
-                  "visual_proj.weight": "query_former.visual_proj.weight", "visual_proj.bias": "query_former.visual_proj.bias",
-                  "visual_proj_norm.weight": "query_former.visual_proj_norm.weight",
-                  "visual_proj_norm.bias": "query_former.visual_proj_norm.bias",
-                  "visual_query.weight": "query_former.visual_query.weight",
-                  "adapter_query.weight": "llm.adapter_query.weight", "llama.norm.weight": "llm.model.norm.weight"}
-_ADAPTER_LAYER = {"attention.gate": "self_attn.gate", "attention.wq.bias": "self_attn.q_proj.bias",
-                  "attention.wo.bias": "self_attn.o_proj.bias", "feed_forward.w1.bias": "mlp.gate_proj.bias",
-                  "feed_forward.w2.bias": "mlp.down_proj.bias", "feed_forward.w3.bias": "mlp.up_proj.bias",
-                  "attention_norm.weight": "input_layernorm.weight", "ffn_norm.weight": "post_attention_layernorm.weight"}
+_ADAPTER_NAMES = {
+    "clip_proj.weight": "query_former.clip_proj.weight",
+    "clip_proj.bias": "query_former.clip_proj.bias",
+    "clip_proj_norm.weight": "query_former.clip_proj_norm.weight",
+    "clip_proj_norm.bias": "query_former.clip_proj_norm.bias",
+    "visual_proj.weight": "query_former.visual_proj.weight",
+    "visual_proj.bias": "query_former.visual_proj.bias",
+    "visual_proj_norm.weight": "query_former.visual_proj_norm.weight",
+    "visual_proj_norm.bias": "query_former.visual_proj_norm.bias",
+    "visual_query.weight": "query_former.visual_query.weight",
+    "adapter_query.weight": "llm.adapter_query.weight",
+    "llama.norm.weight": "llm.model.norm.weight",
+}
+_ADAPTER_LAYER = {
+    "attention.gate": "self_attn.gate",
+    "attention.wq.bias": "self_attn.q_proj.bias",
+    "attention.wo.bias": "self_attn.o_proj.bias",
+    "feed_forward.w1.bias": "mlp.gate_proj.bias",
+    "feed_forward.w2.bias": "mlp.down_proj.bias",
+    "feed_forward.w3.bias": "mlp.up_proj.bias",
+    "attention_norm.weight": "input_layernorm.weight",
+    "ffn_norm.weight": "post_attention_layernorm.weight",
+}
 _BLOCK = r"(norm1|attn\.qkv|attn\.proj|norm2|mlp\.fc1|mlp\.fc2)\.(weight|bias)"
 
 
-def map_adapter(state: dict[str, torch.Tensor], source: str, *, n_layers: int, adapter_layers: int, n_heads: int,
-                depth: int, clip_from_adapter: bool) -> Mapped:
+def map_adapter(
+    state: dict[str, torch.Tensor],
+    source: str,
+    *,
+    n_layers: int,
+    adapter_layers: int,
+    n_heads: int,
+    depth: int,
+    clip_from_adapter: bool,
+) -> Mapped:
     """LLaMA-Adapter names -> ours, by rule. Ignored by rule: the gates of layers without adapter
     prompts (the checkpoint keeps one per layer, the model uses the last ``adapter_layers``), the
     CLIP text tower, and the adapter's CLIP when ``clip_from_adapter`` is False (another file
@@ -256,8 +316,8 @@ def clip_state(path: str | Path, prefix: str = "") -> dict[str, torch.Tensor]:
         state = raw.get("model", raw) if prefix else raw.get("state_dict", raw)
         if not isinstance(state, dict):
             raise InputError("expected a mapping of tensors", file=path)
-    state = {(k[len("module."):] if k.startswith("module.") else k): v for k, v in state.items()}
-    return {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix) and isinstance(v, torch.Tensor)}
+    state = {(k[len("module.") :] if k.startswith("module.") else k): v for k, v in state.items()}
+    return {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix) and isinstance(v, torch.Tensor)}
 
 
 def clip_tensors(path: str | Path, prefix: str, visual_names: dict[str, tuple]) -> Mapped:
@@ -272,8 +332,11 @@ def clip_tensors(path: str | Path, prefix: str, visual_names: dict[str, tuple]) 
                 mapped.shapes[ours] = tuple(tensor.shape)
             else:
                 mapped.unknown.append(prefix + name)
-        elif re.fullmatch(r"(transformer\..*|token_embedding\.weight|positional_embedding|ln_final\.(weight|bias)|"
-                          r"text_projection|logit_scale|attn_mask)", name):
+        elif re.fullmatch(
+            r"(transformer\..*|token_embedding\.weight|positional_embedding|ln_final\.(weight|bias)|"
+            r"text_projection|logit_scale|attn_mask)",
+            name,
+        ):
             mapped.ignored[prefix + name] = "CLIP text tower: never used"
         else:
             mapped.unknown.append(prefix + name)
@@ -289,4 +352,3 @@ def open_clip_sidecar(path: str | Path) -> dict | None:
         return json.loads(sidecar.read_text(encoding="utf-8")).get("model_cfg")
     except (ValueError, UnicodeDecodeError, AttributeError) as err:
         raise InputError(f"not a valid open_clip config ({err})", file=sidecar) from None
-

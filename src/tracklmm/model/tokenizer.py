@@ -20,8 +20,12 @@ def train_bpe(texts, vocab_size: int, directory: str | Path):
     tokenizer = Tokenizer(models.BPE(unk_token="<unk>"))
     tokenizer.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
     tokenizer.decoder = decoders.ByteLevel()
-    trainer = trainers.BpeTrainer(vocab_size=vocab_size, special_tokens=SPECIAL, show_progress=False,
-                                  initial_alphabet=pre_tokenizers.ByteLevel.alphabet())
+    trainer = trainers.BpeTrainer(
+        vocab_size=vocab_size,
+        special_tokens=SPECIAL,
+        show_progress=False,
+        initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
+    )
     tokenizer.train_from_iterator(texts, trainer=trainer)
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
@@ -37,8 +41,13 @@ def load_tokenizer(directory: str | Path):
     if not directory.is_dir():
         raise InputError("tokenizer directory not found", file=directory)
     if (directory / "tokenizer.json").is_file() and not (directory / "tokenizer_config.json").is_file():
-        return PreTrainedTokenizerFast(tokenizer_file=str(directory / "tokenizer.json"), pad_token="<pad>",
-                                       bos_token="<s>", eos_token="</s>", unk_token="<unk>")
+        return PreTrainedTokenizerFast(
+            tokenizer_file=str(directory / "tokenizer.json"),
+            pad_token="<pad>",
+            bos_token="<s>",
+            eos_token="</s>",
+            unk_token="<unk>",
+        )
     try:
         tokenizer = AutoTokenizer.from_pretrained(str(directory), local_files_only=True)
     except (OSError, ValueError) as err:

@@ -27,8 +27,9 @@ from tracklmm.outputs import DIRECTORY, MARKER, Output, refuse_unless_replaceabl
 def clone_checkout(source: Path, target: Path) -> Path:
     """A copy of a checkout's files as a fresh clone sees them (plus what is not committed yet),
     in a git repository of its own."""
-    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=source, capture_output=True, text=True,
-                           check=True).stdout.split()
+    files = subprocess.run(
+        ["git", "ls-files", "-co", "--exclude-standard"], cwd=source, capture_output=True, text=True, check=True
+    ).stdout.split()
     for name in files:
         if (source / name).is_file():
             (target / name).parent.mkdir(parents=True, exist_ok=True)
@@ -38,9 +39,16 @@ def clone_checkout(source: Path, target: Path) -> Path:
 
 def clean_env(root: Path, home: Path) -> dict[str, str]:
     """What a stage sees in a fresh shell: the venv on PATH, its own MLflow store and home."""
-    return {"PATH": f"{Path(sys.executable).parent}:/usr/bin:/bin", "HOME": str(home), "DVC_NO_ANALYTICS": "1",
-            "MLFLOW_TRACKING_URI": f"sqlite:///{root}/mlruns/mlflow.db", "GIT_AUTHOR_NAME": "rehearsal",
-            "GIT_AUTHOR_EMAIL": "r@localhost", "GIT_COMMITTER_NAME": "rehearsal", "GIT_COMMITTER_EMAIL": "r@localhost"}
+    return {
+        "PATH": f"{Path(sys.executable).parent}:/usr/bin:/bin",
+        "HOME": str(home),
+        "DVC_NO_ANALYTICS": "1",
+        "MLFLOW_TRACKING_URI": f"sqlite:///{root}/mlruns/mlflow.db",
+        "GIT_AUTHOR_NAME": "rehearsal",
+        "GIT_AUTHOR_EMAIL": "r@localhost",
+        "GIT_COMMITTER_NAME": "rehearsal",
+        "GIT_COMMITTER_EMAIL": "r@localhost",
+    }
 
 
 def check(repo: Path, standins: Path, params: dict) -> dict:
@@ -54,10 +62,15 @@ def check(repo: Path, standins: Path, params: dict) -> dict:
     base = load_model(repo / params["training"]["base"]["out_dir"] / "checkpoint", with_clip=True)
     files = params["training"]["base"]
     _, adapter = read_adapter(files["adapter_checkpoint"])
-    expected = expected_base_tensors(Path(files["llm_path"]), adapter, clip_state(files["clip_checkpoint"]), base.cfg.llm)
+    expected = expected_base_tensors(
+        Path(files["llm_path"]), adapter, clip_state(files["clip_checkpoint"]), base.cfg.llm
+    )
     actual = dict(base.named_parameters())
-    different = sorted(n for n in set(actual) | set(expected) if n not in actual or n not in expected
-                       or not torch.equal(actual[n], expected[n].to(actual[n].dtype)))
+    different = sorted(
+        n
+        for n in set(actual) | set(expected)
+        if n not in actual or n not in expected or not torch.equal(actual[n], expected[n].to(actual[n].dtype))
+    )
     assert not different, f"converted tensors differ from the stand-ins: {different[:5]}"
     questions = json.loads((repo / "data" / "drivelm" / "test_llama.json").read_text())
     variants = params["training"]["finetuning"]["variants"]
@@ -68,15 +81,20 @@ def check(repo: Path, standins: Path, params: dict) -> dict:
         assert metrics["scored"] is False and "accuracy" not in metrics, variant
     tracking = json.loads((repo / "metrics" / "tracking.json").read_text())
     assert tracking["eval_split"] == "val" and tracking["amota"] is not None and tracking["gt_only_samples"] > 0
-    return {"converted_tensors_equal": len(expected), "submissions": variants, "test_questions": len(questions),
-            "amota_official_val": round(tracking["amota"], 3), "gt_only_samples": tracking["gt_only_samples"]}
+    return {
+        "converted_tensors_equal": len(expected),
+        "submissions": variants,
+        "test_questions": len(questions),
+        "amota_official_val": round(tracking["amota"], 3),
+        "gt_only_samples": tracking["gt_only_samples"],
+    }
 
 
 def rehearse(work: Path, *, log=print) -> dict:
     """Stand-ins, a fresh copy of the checkout, ``dvc repro`` there, the checks; returns the figures."""
-    from tracklmm.rehearsal.standins import ALLOWED_CHANGES, changed_keys, write_standins
-
     import yaml
+
+    from tracklmm.rehearsal.standins import ALLOWED_CHANGES, changed_keys, write_standins
 
     started = time.perf_counter()
     work = Path(work).resolve()

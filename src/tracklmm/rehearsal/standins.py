@@ -24,13 +24,28 @@ from tracklmm.rehearsal import weights
 PRESET = "rehearsal"  # model/presets/rehearsal.json: the paper preset's shape at tiny widths
 # What the rehearsal may change in params/real-nuscenes.yaml: where the files are, and sizes
 # (world, model, steps, batches, workers; the CPU instead of GPUs). Tested.
-ALLOWED_CHANGES = ("prepare.nuscenes.dataroot", "prepare.nuscenes.drivelm_train", "prepare.nuscenes.drivelm_test",
-                   "tracking.detections", "training.model_preset", "training.max_examples",
-                   "training.base.llm_path", "training.base.adapter_checkpoint", "training.base.clip_checkpoint",
-                   "training.ray.num_workers", "training.ray.use_gpu", "training.ray.cpus_per_worker",
-                   "annotation.workers", "evaluation.batch_size", "evaluation.max_new_tokens",
-                   *(f"training.{stage}.{knob}" for stage in ("pretraining", "finetuning")
-                     for knob in ("epochs", "warmup_epochs", "batch_size", "max_length", "checkpoint_every")))
+ALLOWED_CHANGES = (
+    "prepare.nuscenes.dataroot",
+    "prepare.nuscenes.drivelm_train",
+    "prepare.nuscenes.drivelm_test",
+    "tracking.detections",
+    "training.model_preset",
+    "training.max_examples",
+    "training.base.llm_path",
+    "training.base.adapter_checkpoint",
+    "training.base.clip_checkpoint",
+    "training.ray.num_workers",
+    "training.ray.use_gpu",
+    "training.ray.cpus_per_worker",
+    "annotation.workers",
+    "evaluation.batch_size",
+    "evaluation.max_new_tokens",
+    *(
+        f"training.{stage}.{knob}"
+        for stage in ("pretraining", "finetuning")
+        for knob in ("epochs", "warmup_epochs", "batch_size", "max_length", "checkpoint_every")
+    ),
+)
 
 
 def _official_names(train: int, test: int) -> tuple[list[str], list[str]]:
@@ -49,30 +64,53 @@ def write_world(root: Path, *, train: int, test: int, samples: int, seed: int) -
 
     train_names, test_names = _official_names(train, test)
     # the generator's own split counts only decide the order of the names: train + val, then test
-    cfg = SyntheticWorld(version="v1.0-trainval", scenes={"train": train - 1, "val": 1, "test": test, "base": 0},
-                         samples_per_scene=samples, sweeps_per_sample=1, objects_per_scene={"min": 5, "max": 8},
-                         image_width=480, image_height=270, jpeg_quality=85, write_images=True, write_lidar=True,
-                         annotation_range_m=60.0)
+    cfg = SyntheticWorld(
+        version="v1.0-trainval",
+        scenes={"train": train - 1, "val": 1, "test": test, "base": 0},
+        samples_per_scene=samples,
+        sweeps_per_sample=1,
+        objects_per_scene={"min": 5, "max": 8},
+        image_width=480,
+        image_height=270,
+        jpeg_quality=85,
+        write_images=True,
+        write_lidar=True,
+        annotation_range_m=60.0,
+    )
     generate_world(cfg, seed, root, progress=False, scene_names=train_names + test_names, splits_file=False)
     drivelm = json.loads((root / "drivelm" / "drivelm_nus.json").read_text())
-    scenes = {scene["token"]: scene["name"] for scene in json.loads((root / "nuscenes" / cfg.version / "scene.json").read_text())}
+    scenes = {
+        scene["token"]: scene["name"]
+        for scene in json.loads((root / "nuscenes" / cfg.version / "scene.json").read_text())
+    }
     train_file = {token: entry for token, entry in drivelm.items() if scenes[token] in train_names}
-    test_file = extract_test_format({token: entry for token, entry in drivelm.items() if scenes[token] in test_names},
-                                    mode="reference", seed=seed)
+    test_file = extract_test_format(
+        {token: entry for token, entry in drivelm.items() if scenes[token] in test_names}, mode="reference", seed=seed
+    )
     for entry in test_file.values():  # the challenge's file: the questions, the answers empty
         for frame in entry["key_frames"].values():
             for items in frame["QA"].values():
                 for qa in items:
                     qa["A"] = ""
-    paths = {"dataroot": root / "nuscenes", "drivelm_train": root / "drivelm" / "v1_1_train_nus.json",
-             "drivelm_test": root / "drivelm" / "v1_1_val_nus_q_only.json"}
+    paths = {
+        "dataroot": root / "nuscenes",
+        "drivelm_train": root / "drivelm" / "v1_1_train_nus.json",
+        "drivelm_test": root / "drivelm" / "v1_1_val_nus_q_only.json",
+    }
     paths["drivelm_train"].write_text(json.dumps(train_file))
     paths["drivelm_test"].write_text(json.dumps(test_file))
     (root / "drivelm" / "drivelm_nus.json").unlink()
     (root / "truth.json").unlink()
-    return paths | {"test_scenes": test_names, "qa_text": [qa["Q"] + " " + qa["A"] for entry in drivelm.values()
-                                                           for frame in entry["key_frames"].values()
-                                                           for items in frame["QA"].values() for qa in items]}
+    return paths | {
+        "test_scenes": test_names,
+        "qa_text": [
+            qa["Q"] + " " + qa["A"]
+            for entry in drivelm.values()
+            for frame in entry["key_frames"].values()
+            for items in frame["QA"].values()
+            for qa in items
+        ],
+    }
 
 
 def write_detections(root: Path, dataroot: Path, scene_names: list[str], seed: int) -> Path:
@@ -83,9 +121,19 @@ def write_detections(root: Path, dataroot: Path, scene_names: list[str], seed: i
 
     nusc = open_nuscenes(dataroot, "v1.0-trainval")
     samples = [t for scene in nusc.scene if scene["name"] in scene_names for t in scene_samples(nusc, scene["token"])]
-    noise = DetectorNoise(detect_prob=[0.55, 0.8, 0.92, 0.97], no_points_factor=0.2, position_sigma=0.08,
-                          position_sigma_per_m=0.004, size_sigma=0.05, yaw_sigma=0.08, velocity_sigma=0.15,
-                          velocity_sigma_per_m=0.01, class_confusion=0.03, false_positives_per_sample=1.5, score_noise=0.05)
+    noise = DetectorNoise(
+        detect_prob=[0.55, 0.8, 0.92, 0.97],
+        no_points_factor=0.2,
+        position_sigma=0.08,
+        position_sigma_per_m=0.004,
+        size_sigma=0.05,
+        yaw_sigma=0.08,
+        velocity_sigma=0.15,
+        velocity_sigma_per_m=0.01,
+        class_confusion=0.03,
+        false_positives_per_sample=1.5,
+        score_noise=0.05,
+    )
     path = root / "detections" / "centerpoint_val.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(results_file(simulate_detections(nusc, samples, noise, seed), tracking=False)))
@@ -97,20 +145,39 @@ def write_weights(root: Path, corpus: list[str], seed: int) -> dict[str, Path]:
 
     preset = load_preset(PRESET)
     llm, qf = preset.llm, preset.query_former
-    llama = weights.write_hf_llama(root / "llama-2-7b-hf", vocab_size=llm.vocab_size, hidden_size=llm.hidden_size,
-                                   intermediate_size=llm.intermediate_size, layers=llm.num_hidden_layers,
-                                   heads=llm.num_attention_heads, max_positions=llm.max_position_embeddings,
-                                   rms_norm_eps=llm.rms_norm_eps, rope_theta=llm.rope_theta, tokenizer_corpus=corpus,
-                                   seed=seed)
-    state = weights.adapter_state(hidden_size=llm.hidden_size, intermediate_size=llm.intermediate_size,
-                                  layers=llm.num_hidden_layers, heads=llm.num_attention_heads, adapter_len=llm.adapter_len,
-                                  adapter_layers=llm.adapter_layers, v_dim=qf.dim, v_depth=qf.depth,
-                                  clip_dim=preset.clip.token_dim, n_query=qf.n_query, seed=seed + 1)
+    llama = weights.write_hf_llama(
+        root / "llama-2-7b-hf",
+        vocab_size=llm.vocab_size,
+        hidden_size=llm.hidden_size,
+        intermediate_size=llm.intermediate_size,
+        layers=llm.num_hidden_layers,
+        heads=llm.num_attention_heads,
+        max_positions=llm.max_position_embeddings,
+        rms_norm_eps=llm.rms_norm_eps,
+        rope_theta=llm.rope_theta,
+        tokenizer_corpus=corpus,
+        seed=seed,
+    )
+    state = weights.adapter_state(
+        hidden_size=llm.hidden_size,
+        intermediate_size=llm.intermediate_size,
+        layers=llm.num_hidden_layers,
+        heads=llm.num_attention_heads,
+        adapter_len=llm.adapter_len,
+        adapter_layers=llm.adapter_layers,
+        v_dim=qf.dim,
+        v_depth=qf.depth,
+        clip_dim=preset.clip.token_dim,
+        n_query=qf.n_query,
+        seed=seed + 1,
+    )
     adapter = weights.write_adapter_checkpoint(root / "llama_adapter" / "BIAS-7B.pth", state)
     config_file = PRESET_DIR / preset.clip.config_file
-    clip = weights.write_open_clip(root / "clip" / "ViT-L-14-openai.safetensors",
-                                   weights.clip_model_state(preset.clip.model_name, config_file, seed=seed + 2),
-                                   json.loads(config_file.read_text()))
+    clip = weights.write_open_clip(
+        root / "clip" / "ViT-L-14-openai.safetensors",
+        weights.clip_model_state(preset.clip.model_name, config_file, seed=seed + 2),
+        json.loads(config_file.read_text()),
+    )
     return {"llm_path": llama, "adapter_checkpoint": adapter, "clip_checkpoint": clip}
 
 
@@ -118,15 +185,21 @@ def rehearsal_params(real: dict, files: dict[str, Path], *, max_examples: int | 
     """params/real-nuscenes.yaml with the stand-ins' paths and sizes for 2 CPU cores."""
     params = json.loads(json.dumps(real))
     nus = params["prepare"]["nuscenes"]
-    nus.update(dataroot=str(files["dataroot"]), drivelm_train=str(files["drivelm_train"]),
-               drivelm_test=str(files["drivelm_test"]))
+    nus.update(
+        dataroot=str(files["dataroot"]),
+        drivelm_train=str(files["drivelm_train"]),
+        drivelm_test=str(files["drivelm_test"]),
+    )
     params["tracking"]["detections"] = str(files["detections"])
     params["annotation"]["workers"] = 1
     training = params["training"]
     training.update(model_preset=PRESET, max_examples=max_examples)
     training["ray"].update(num_workers=1, use_gpu=False, cpus_per_worker=2)
-    training["base"].update(llm_path=str(files["llm_path"]), adapter_checkpoint=str(files["adapter_checkpoint"]),
-                            clip_checkpoint=str(files["clip_checkpoint"]))
+    training["base"].update(
+        llm_path=str(files["llm_path"]),
+        adapter_checkpoint=str(files["adapter_checkpoint"]),
+        clip_checkpoint=str(files["clip_checkpoint"]),
+    )
     for stage in ("pretraining", "finetuning"):
         training[stage].update(epochs=1, warmup_epochs=0.2, batch_size=8, max_length=192, checkpoint_every=100)
     params["evaluation"].update(batch_size=16, max_new_tokens=16)
@@ -145,8 +218,16 @@ def changed_keys(before: dict, after: dict, prefix: str = "") -> list[str]:
     return keys
 
 
-def write_standins(root: Path, real_params: Path, *, train: int = 3, test: int = 2, samples: int = 8,
-                   seed: int = 0, max_examples: int | None = None) -> dict:
+def write_standins(
+    root: Path,
+    real_params: Path,
+    *,
+    train: int = 3,
+    test: int = 2,
+    samples: int = 8,
+    seed: int = 0,
+    max_examples: int | None = None,
+) -> dict:
     """Every stand-in under root; returns the paths and the rehearsal params (also root/params.yaml)."""
     root = Path(root)
     world = write_world(root, train=train, test=test, samples=samples, seed=seed)

@@ -22,19 +22,40 @@ def _random(generator: torch.Generator, *shape: int) -> torch.Tensor:
     return torch.randn(*shape, generator=generator) * 0.05
 
 
-def write_hf_llama(directory: Path, *, vocab_size: int, hidden_size: int, intermediate_size: int, layers: int,
-                   heads: int, max_positions: int, rms_norm_eps: float = 1e-5, rope_theta: float = 10000.0,
-                   tokenizer_corpus: list[str], seed: int = 0) -> Path:
+def write_hf_llama(
+    directory: Path,
+    *,
+    vocab_size: int,
+    hidden_size: int,
+    intermediate_size: int,
+    layers: int,
+    heads: int,
+    max_positions: int,
+    rms_norm_eps: float = 1e-5,
+    rope_theta: float = 10000.0,
+    tokenizer_corpus: list[str],
+    seed: int = 0,
+) -> Path:
     """A tiny Llama saved by transformers (safetensors) with a byte-level BPE tokenizer beside it."""
     from transformers import LlamaConfig, LlamaForCausalLM
 
     from tracklmm.model.tokenizer import train_bpe
 
     directory = Path(directory)
-    config = LlamaConfig(vocab_size=vocab_size, hidden_size=hidden_size, intermediate_size=intermediate_size,
-                         num_hidden_layers=layers, num_attention_heads=heads, num_key_value_heads=heads,
-                         max_position_embeddings=max_positions, rms_norm_eps=rms_norm_eps, rope_theta=rope_theta,
-                         bos_token_id=1, eos_token_id=2, tie_word_embeddings=False)
+    config = LlamaConfig(
+        vocab_size=vocab_size,
+        hidden_size=hidden_size,
+        intermediate_size=intermediate_size,
+        num_hidden_layers=layers,
+        num_attention_heads=heads,
+        num_key_value_heads=heads,
+        max_position_embeddings=max_positions,
+        rms_norm_eps=rms_norm_eps,
+        rope_theta=rope_theta,
+        bos_token_id=1,
+        eos_token_id=2,
+        tie_word_embeddings=False,
+    )
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         model = LlamaForCausalLM(config)
@@ -51,34 +72,67 @@ def write_hf_llama(directory: Path, *, vocab_size: int, hidden_size: int, interm
     return directory
 
 
-def adapter_state(*, hidden_size: int, intermediate_size: int, layers: int, heads: int, adapter_len: int,
-                  adapter_layers: int, v_dim: int, v_depth: int, clip_dim: int, n_query: int, seed: int = 0) -> dict:
+def adapter_state(
+    *,
+    hidden_size: int,
+    intermediate_size: int,
+    layers: int,
+    heads: int,
+    adapter_len: int,
+    adapter_layers: int,
+    v_dim: int,
+    v_depth: int,
+    clip_dim: int,
+    n_query: int,
+    seed: int = 0,
+) -> dict:
     """The BIAS-7B tensors (the trainable subset of LLaMA-Adapter V2), Meta names, random values."""
     g = torch.Generator().manual_seed(seed)
-    state = {"clip_proj.weight": _random(g, v_dim, clip_dim), "clip_proj.bias": _random(g, v_dim),
-             "clip_proj_norm.weight": 1 + _random(g, v_dim), "clip_proj_norm.bias": _random(g, v_dim),
-             "visual_query.weight": _random(g, n_query, v_dim),
-             "visual_proj.weight": _random(g, hidden_size, v_dim), "visual_proj.bias": _random(g, hidden_size),
-             "visual_proj_norm.weight": 1 + _random(g, hidden_size), "visual_proj_norm.bias": _random(g, hidden_size),
-             "adapter_query.weight": _random(g, adapter_len * adapter_layers, hidden_size),
-             "llama.norm.weight": 1 + _random(g, hidden_size)}
+    state = {
+        "clip_proj.weight": _random(g, v_dim, clip_dim),
+        "clip_proj.bias": _random(g, v_dim),
+        "clip_proj_norm.weight": 1 + _random(g, v_dim),
+        "clip_proj_norm.bias": _random(g, v_dim),
+        "visual_query.weight": _random(g, n_query, v_dim),
+        "visual_proj.weight": _random(g, hidden_size, v_dim),
+        "visual_proj.bias": _random(g, hidden_size),
+        "visual_proj_norm.weight": 1 + _random(g, hidden_size),
+        "visual_proj_norm.bias": _random(g, hidden_size),
+        "adapter_query.weight": _random(g, adapter_len * adapter_layers, hidden_size),
+        "llama.norm.weight": 1 + _random(g, hidden_size),
+    }
     for block in range(v_depth):
         p = f"visual_blocks.{block}."
-        state.update({p + "norm1.weight": 1 + _random(g, v_dim), p + "norm1.bias": _random(g, v_dim),
-                      p + "attn.qkv.weight": _random(g, 3 * v_dim, v_dim), p + "attn.qkv.bias": _random(g, 3 * v_dim),
-                      p + "attn.proj.weight": _random(g, v_dim, v_dim), p + "attn.proj.bias": _random(g, v_dim),
-                      p + "norm2.weight": 1 + _random(g, v_dim), p + "norm2.bias": _random(g, v_dim),
-                      p + "mlp.fc1.weight": _random(g, 4 * v_dim, v_dim), p + "mlp.fc1.bias": _random(g, 4 * v_dim),
-                      p + "mlp.fc2.weight": _random(g, v_dim, 4 * v_dim), p + "mlp.fc2.bias": _random(g, v_dim)})
+        state.update(
+            {
+                p + "norm1.weight": 1 + _random(g, v_dim),
+                p + "norm1.bias": _random(g, v_dim),
+                p + "attn.qkv.weight": _random(g, 3 * v_dim, v_dim),
+                p + "attn.qkv.bias": _random(g, 3 * v_dim),
+                p + "attn.proj.weight": _random(g, v_dim, v_dim),
+                p + "attn.proj.bias": _random(g, v_dim),
+                p + "norm2.weight": 1 + _random(g, v_dim),
+                p + "norm2.bias": _random(g, v_dim),
+                p + "mlp.fc1.weight": _random(g, 4 * v_dim, v_dim),
+                p + "mlp.fc1.bias": _random(g, 4 * v_dim),
+                p + "mlp.fc2.weight": _random(g, v_dim, 4 * v_dim),
+                p + "mlp.fc2.bias": _random(g, v_dim),
+            }
+        )
     for layer in range(layers):  # one gate per layer, as the release has; only the last adapter_layers are used
         p = f"llama.layers.{layer}."
-        state.update({p + "attention.gate": _random(g, 1, heads, 1, 1), p + "attention.wq.bias": _random(g, hidden_size),
-                      p + "attention.wo.bias": _random(g, hidden_size),
-                      p + "feed_forward.w1.bias": _random(g, intermediate_size),
-                      p + "feed_forward.w2.bias": _random(g, hidden_size),
-                      p + "feed_forward.w3.bias": _random(g, intermediate_size),
-                      p + "attention_norm.weight": 1 + _random(g, hidden_size),
-                      p + "ffn_norm.weight": 1 + _random(g, hidden_size)})
+        state.update(
+            {
+                p + "attention.gate": _random(g, 1, heads, 1, 1),
+                p + "attention.wq.bias": _random(g, hidden_size),
+                p + "attention.wo.bias": _random(g, hidden_size),
+                p + "feed_forward.w1.bias": _random(g, intermediate_size),
+                p + "feed_forward.w2.bias": _random(g, hidden_size),
+                p + "feed_forward.w3.bias": _random(g, intermediate_size),
+                p + "attention_norm.weight": 1 + _random(g, hidden_size),
+                p + "ffn_norm.weight": 1 + _random(g, hidden_size),
+            }
+        )
     return state
 
 
@@ -152,8 +206,17 @@ def expected_base_tensors(llama_dir: Path, adapter: dict, clip: dict, llm) -> di
             out[ours + "self_attn.gate"] = adapter[meta + "attention.gate"]
     out["llm.model.norm.weight"] = adapter["llama.norm.weight"]
     out["llm.adapter_query.weight"] = adapter["adapter_query.weight"]
-    for name in ("clip_proj.weight", "clip_proj.bias", "clip_proj_norm.weight", "clip_proj_norm.bias", "visual_query.weight",
-                 "visual_proj.weight", "visual_proj.bias", "visual_proj_norm.weight", "visual_proj_norm.bias"):
+    for name in (
+        "clip_proj.weight",
+        "clip_proj.bias",
+        "clip_proj_norm.weight",
+        "clip_proj_norm.bias",
+        "visual_query.weight",
+        "visual_proj.weight",
+        "visual_proj.bias",
+        "visual_proj_norm.weight",
+        "visual_proj_norm.bias",
+    ):
         out[f"query_former.{name}"] = adapter[name]
     for name, tensor in adapter.items():
         if name.startswith("visual_blocks."):

@@ -7,9 +7,19 @@ metrics; this is what notebooks/compare_ablations.ipynb tabulates and plots.
 
 from __future__ import annotations
 
-METRICS = ("eval_final", "eval_final_ci_low", "eval_final_ci_high", "eval_accuracy", "eval_accuracy_moving_status",
-           "eval_accuracy_moving_status_ci_low", "eval_accuracy_moving_status_ci_high", "eval_accuracy_ego_behaviour",
-           "eval_judge", "eval_match", "eval_match_f1")
+METRICS = (
+    "eval_final",
+    "eval_final_ci_low",
+    "eval_final_ci_high",
+    "eval_accuracy",
+    "eval_accuracy_moving_status",
+    "eval_accuracy_moving_status_ci_low",
+    "eval_accuracy_moving_status_ci_high",
+    "eval_accuracy_ego_behaviour",
+    "eval_judge",
+    "eval_match",
+    "eval_match_f1",
+)
 
 
 def evaluated_runs(experiment: str, tracking_uri: str | None = None) -> list[dict]:
@@ -20,17 +30,28 @@ def evaluated_runs(experiment: str, tracking_uri: str | None = None) -> list[dic
     found = client.get_experiment_by_name(experiment)
     if found is None:
         return []
-    runs = client.search_runs([found.experiment_id], filter_string="tags.stage = 'finetuning'",
-                              order_by=["attributes.start_time DESC"], max_results=1000)
+    runs = client.search_runs(
+        [found.experiment_id],
+        filter_string="tags.stage = 'finetuning'",
+        order_by=["attributes.start_time DESC"],
+        max_results=1000,
+    )
     rows = []
     for run in runs:
         if "eval_final" not in run.data.metrics:
             continue
         tags = run.data.tags
-        rows.append({"run_id": run.info.run_id, "ablation": tags.get("ablation", ""), "variant": tags.get("variant", ""),
-                     "dvc_experiment": tags.get("dvc_experiment", ""), "data": tags.get("data_source", ""),
-                     "judge_backend": tags.get("eval_judge", ""),
-                     **{name.removeprefix("eval_"): run.data.metrics.get(name) for name in METRICS}})
+        rows.append(
+            {
+                "run_id": run.info.run_id,
+                "ablation": tags.get("ablation", ""),
+                "variant": tags.get("variant", ""),
+                "dvc_experiment": tags.get("dvc_experiment", ""),
+                "data": tags.get("data_source", ""),
+                "judge_backend": tags.get("eval_judge", ""),
+                **{name.removeprefix("eval_"): run.data.metrics.get(name) for name in METRICS},
+            }
+        )
     return rows
 
 
@@ -56,13 +77,18 @@ def markdown_table(rows: list[dict], *, first: str = "ablation") -> str:
     """One row per run: the moving-status accuracy over every such question (ours) and the final
     score, each with its 95 % bootstrap interval, and where the data and the judge came from
     (a synthetic world and a stand-in judge say so in every row)."""
-    lines = [f"| {first} | variant | moving status, all* | ego behaviour, all* | accuracy | final | Match F1 | data | judge |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"| {first} | variant | moving status, all* | ego behaviour, all* | accuracy | final | Match F1 | data "
+        "| judge |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for row in rows:
         f1 = row.get("match_f1")
-        lines.append(f"| {row['ablation']} | {row['variant']} | {_with_ci(row, 'accuracy_moving_status')} | "
-                     f"{_with_ci(row, 'accuracy_ego_behaviour')} | {_with_ci(row, 'accuracy')} | {_with_ci(row, 'final')} | "
-                     f"{'-' if f1 is None else f'{f1:.1f}'} | {row['data'] or '-'} | {row['judge_backend'] or '-'} |")
+        lines.append(
+            f"| {row['ablation']} | {row['variant']} | {_with_ci(row, 'accuracy_moving_status')} | "
+            f"{_with_ci(row, 'accuracy_ego_behaviour')} | {_with_ci(row, 'accuracy')} | {_with_ci(row, 'final')} | "
+            f"{'-' if f1 is None else f'{f1:.1f}'} | {row['data'] or '-'} | {row['judge_backend'] or '-'} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -75,12 +101,22 @@ def seeds_table(rows: list[dict]) -> str:
     import statistics
 
     runs = [r for r in rows if r["ablation"] == "default" or r["ablation"].startswith(SEED_PREFIX)]
-    lines = [markdown_table(sorted(runs, key=lambda r: (r["variant"], r["ablation"])), first="seed").rstrip("\n"), "",
-             "| variant | seeds | moving status, all*: mean | min - max |", "|---|---|---|---|"]
+    lines = [
+        markdown_table(sorted(runs, key=lambda r: (r["variant"], r["ablation"])), first="seed").rstrip("\n"),
+        "",
+        "| variant | seeds | moving status, all*: mean | min - max |",
+        "|---|---|---|---|",
+    ]
     for variant in sorted({r["variant"] for r in runs}):
-        values = [r["accuracy_moving_status"] for r in runs if r["variant"] == variant and r["accuracy_moving_status"] is not None]
+        values = [
+            r["accuracy_moving_status"]
+            for r in runs
+            if r["variant"] == variant and r["accuracy_moving_status"] is not None
+        ]
         if values:
-            lines.append(f"| {variant} | {len(values)} | {statistics.mean(values):.3f} | {min(values):.3f} - {max(values):.3f} |")
+            lines.append(
+                f"| {variant} | {len(values)} | {statistics.mean(values):.3f} | {min(values):.3f} - {max(values):.3f} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -94,7 +130,9 @@ def main(argv=None) -> int:
     from tracklmm.outputs import Output, StageOutputs, markdown_titled
 
     env.configure()
-    parser = argparse.ArgumentParser(prog="python -m tracklmm.report.ablations", description=main.__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m tracklmm.report.ablations", description=main.__doc__.splitlines()[0]
+    )
     parser.add_argument("--experiment", default="tracklmm")
     parser.add_argument("--ablations", default="reports/ablations.md")
     parser.add_argument("--seeds", default="reports/seeds.md")
@@ -103,8 +141,10 @@ def main(argv=None) -> int:
     def body():
         rows = latest_per_ablation(evaluated_runs(args.experiment))
         ablations = [r for r in rows if not r["ablation"].startswith(SEED_PREFIX)]
-        outputs = [Output("--ablations", Path(args.ablations), markdown_titled("| ablation |")),
-                   Output("--seeds", Path(args.seeds), markdown_titled("| seed |"))]
+        outputs = [
+            Output("--ablations", Path(args.ablations), markdown_titled("| ablation |")),
+            Output("--seeds", Path(args.seeds), markdown_titled("| seed |")),
+        ]
         with StageOutputs("report ablations", outputs) as outs:
             ablation_path, seeds_path = outs.paths()
             ablation_path.write_text(markdown_table(ablations))

@@ -28,9 +28,15 @@ def tracker_boxes(frame_boxes):
     """FrameBoxes (global) -> devkit Boxes named by tracking id."""
     from nuscenes.utils.data_classes import Box
 
-    return [Box(frame_boxes.translation[i], frame_boxes.size[i], Quaternion(axis=[0, 0, 1], angle=float(frame_boxes.yaw[i])),
-                name=str(frame_boxes.track_id[i]) if frame_boxes.track_id is not None else str(frame_boxes.name[i]))
-            for i in range(len(frame_boxes))]
+    return [
+        Box(
+            frame_boxes.translation[i],
+            frame_boxes.size[i],
+            Quaternion(axis=[0, 0, 1], angle=float(frame_boxes.yaw[i])),
+            name=str(frame_boxes.track_id[i]) if frame_boxes.track_id is not None else str(frame_boxes.name[i]),
+        )
+        for i in range(len(frame_boxes))
+    ]
 
 
 def camera_figure(nusc, sample_token: str, tracks=None, questions: list[str] = (), dataroot=None):

@@ -23,8 +23,12 @@ def flatten(prefix: str, value) -> dict[str, object]:
 
 def git_commit() -> str:
     try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo_root(), capture_output=True, text=True,
-                              timeout=10).stdout.strip() or "unknown"
+        return (
+            subprocess.run(
+                ["git", "rev-parse", "HEAD"], cwd=repo_root(), capture_output=True, text=True, timeout=10
+            ).stdout.strip()
+            or "unknown"
+        )
     except (OSError, subprocess.SubprocessError):
         return "unknown"
 
@@ -53,8 +57,9 @@ def use_experiment(name: str) -> None:
             mlflow.set_experiment(name)
     except Exception as err:  # MlflowException, sqlalchemy's OperationalError, OSError: unreachable or locked
         first = (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
-        raise InputError(f"the MLflow store cannot be opened (unreachable or locked): {first}", file=uri,
-                         field="MLFLOW_TRACKING_URI") from None
+        raise InputError(
+            f"the MLflow store cannot be opened (unreachable or locked): {first}", file=uri, field="MLFLOW_TRACKING_URI"
+        ) from None
 
 
 def params_hash(stage_params: dict) -> str:
@@ -64,8 +69,15 @@ def params_hash(stage_params: dict) -> str:
     return hashlib.sha256(json.dumps(stage_params, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def log_stage_run(stage: str, *, experiment: str, params: dict, metrics: dict[str, float], tags: dict[str, str],
-                  artifacts: list[Path] = ()) -> str:
+def log_stage_run(
+    stage: str,
+    *,
+    experiment: str,
+    params: dict,
+    metrics: dict[str, float],
+    tags: dict[str, str],
+    artifacts: list[Path] = (),
+) -> str:
     """Log a finished stage as one run; returns its run id."""
     import mlflow
 
@@ -87,9 +99,16 @@ def start_stage_run(params, stage: str, stage_params: dict, tags: dict[str, str]
     use_experiment(params.mlflow.experiment)
     name = f"{stage}-{tags.get('variant', '')}".rstrip("-")
     with mlflow.start_run(run_name=name) as run:
-        mlflow.set_tags({"stage": stage, "git_commit": git_commit(), "seed": str(params.seed),
-                         "ablation": params.mlflow.ablation,
-                         "params_hash": params_hash(stage_params), **tags,
-                         **({"dvc_experiment": os.environ["DVC_EXP_NAME"]} if os.environ.get("DVC_EXP_NAME") else {})})
+        mlflow.set_tags(
+            {
+                "stage": stage,
+                "git_commit": git_commit(),
+                "seed": str(params.seed),
+                "ablation": params.mlflow.ablation,
+                "params_hash": params_hash(stage_params),
+                **tags,
+                **({"dvc_experiment": os.environ["DVC_EXP_NAME"]} if os.environ.get("DVC_EXP_NAME") else {}),
+            }
+        )
         mlflow.log_params({k: str(v)[:500] for k, v in flatten(stage, stage_params).items()})
         yield run

@@ -31,8 +31,11 @@ def export_bundle(checkpoint: str | Path, out: str | Path) -> Path:
         target = out / ("checkpoint" if n == len(chain) - 1 else f"lineage/{n}")
         shutil.copytree(step, target)
         meta = json.loads((target / CONFIG).read_text())
-        meta.update(parents=[os.path.relpath(out / f"lineage/{n - 1}", target)] if n else [],
-                    tokenizer=os.path.relpath(out / "tokenizer", target), exported_from=str(step))
+        meta.update(
+            parents=[os.path.relpath(out / f"lineage/{n - 1}", target)] if n else [],
+            tokenizer=os.path.relpath(out / "tokenizer", target),
+            exported_from=str(step),
+        )
         (target / CONFIG).write_text(json.dumps(meta, indent=1))
     load_model(out / "checkpoint")  # the bundle assembles (every tensor accounted for) before it is logged
     return out
@@ -47,10 +50,17 @@ def log_bundle_model(bundle: Path, model_config: dict):
 
     import mlflow
 
-    requirements = [f"{name}=={version(name)}" for name in ("torch", "transformers", "safetensors", "open_clip_torch",
-                                                             "nuscenes-devkit", "mlflow")]
-    return mlflow.pyfunc.log_model(name="model", python_model=str(PYFUNC_CODE), artifacts={"bundle": str(bundle)},
-                                   model_config=model_config, pip_requirements=requirements)
+    requirements = [
+        f"{name}=={version(name)}"
+        for name in ("torch", "transformers", "safetensors", "open_clip_torch", "nuscenes-devkit", "mlflow")
+    ]
+    return mlflow.pyfunc.log_model(
+        name="model",
+        python_model=str(PYFUNC_CODE),
+        artifacts={"bundle": str(bundle)},
+        model_config=model_config,
+        pip_requirements=requirements,
+    )
 
 
 def download(uri: str) -> Path:
@@ -71,5 +81,7 @@ def load_registered(uri: str, *, with_clip: bool = False, device=None, dtype=Non
     from tracklmm.model.tokenizer import load_tokenizer
 
     root = download(uri)
-    return (load_model(root / "checkpoint", with_clip=with_clip, device=device, dtype=dtype),
-            load_tokenizer(root / "tokenizer"))
+    return (
+        load_model(root / "checkpoint", with_clip=with_clip, device=device, dtype=dtype),
+        load_tokenizer(root / "tokenizer"),
+    )

@@ -1,9 +1,9 @@
 """The registered models as MLflow pyfunc (models from code): ``mlflow models serve`` answers
 DataFrame rows {scene, frame, question[, tracks]} with {answer, tracks}.
 
-The bundle (the lineage's checkpoints + tokenizer, see runs/registry.py) is the model's ``bundle`` artifact; images, tracker
-tracks and the CLIP feature cache are read from the checkout the model was logged from (absolute
-paths in ``model_config``, see tracklmm.ask.asker_settings): serve it where the pipeline ran.
+The bundle (the lineage's checkpoints + tokenizer, see runs/registry.py) is the model's ``bundle``
+artifact; images, tracker tracks and the CLIP feature cache are read from the checkout the model
+was logged from (absolute paths in ``model_config``, see tracklmm.ask.asker_settings): serve it where the pipeline ran.
 """
 
 from __future__ import annotations
@@ -25,8 +25,11 @@ class TrackLMMModel(PythonModel):
         env.configure()
         bundle = Path(context.artifacts["bundle"])
         device, dtype = inference_device()
-        self.asker = Asker(load_model(bundle / "checkpoint", device=device, dtype=dtype),
-                           load_tokenizer(bundle / "tokenizer"), context.model_config)
+        self.asker = Asker(
+            load_model(bundle / "checkpoint", device=device, dtype=dtype),
+            load_tokenizer(bundle / "tokenizer"),
+            context.model_config,
+        )
 
     def predict(self, context, model_input, params=None):
         rows = model_input.to_dict("records") if hasattr(model_input, "to_dict") else list(model_input)

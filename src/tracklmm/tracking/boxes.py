@@ -7,8 +7,18 @@ from dataclasses import dataclass
 import numpy as np
 from pyquaternion import Quaternion
 
-DETECTION_CLASSES = ("car", "truck", "bus", "trailer", "construction_vehicle", "pedestrian", "motorcycle", "bicycle",
-                     "barrier", "traffic_cone")
+DETECTION_CLASSES = (
+    "car",
+    "truck",
+    "bus",
+    "trailer",
+    "construction_vehicle",
+    "pedestrian",
+    "motorcycle",
+    "bicycle",
+    "barrier",
+    "traffic_cone",
+)
 TRACKING_CLASSES = ("bicycle", "bus", "car", "motorcycle", "pedestrian", "trailer", "truck")
 MAX_BOXES_PER_SAMPLE = 500
 
@@ -27,19 +37,27 @@ class FrameBoxes:
     track_id: np.ndarray | None = None
 
     @classmethod
-    def empty(cls) -> "FrameBoxes":
-        return cls(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 2)), np.array([], dtype=object),
-                   np.zeros(0))
+    def empty(cls) -> FrameBoxes:
+        return cls(
+            np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 2)), np.array([], dtype=object), np.zeros(0)
+        )
 
     def __len__(self) -> int:
         return len(self.score)
 
-    def subset(self, keep) -> "FrameBoxes":
-        return FrameBoxes(self.translation[keep], self.size[keep], self.yaw[keep], self.velocity[keep], self.name[keep],
-                          self.score[keep], None if self.track_id is None else self.track_id[keep])
+    def subset(self, keep) -> FrameBoxes:
+        return FrameBoxes(
+            self.translation[keep],
+            self.size[keep],
+            self.yaw[keep],
+            self.velocity[keep],
+            self.name[keep],
+            self.score[keep],
+            None if self.track_id is None else self.track_id[keep],
+        )
 
     @classmethod
-    def from_records(cls, records: list[dict], name_key: str, score_key: str, id_key: str | None = None) -> "FrameBoxes":
+    def from_records(cls, records: list[dict], name_key: str, score_key: str, id_key: str | None = None) -> FrameBoxes:
         if not records:
             out = cls.empty()
             if id_key:
@@ -52,21 +70,29 @@ class FrameBoxes:
             velocity=np.array([r["velocity"][:2] for r in records], dtype=float),
             name=np.array([r[name_key] for r in records], dtype=object),
             score=np.array([r[score_key] for r in records], dtype=float),
-            track_id=np.array([r[id_key] for r in records], dtype=object) if id_key else None)
+            track_id=np.array([r[id_key] for r in records], dtype=object) if id_key else None,
+        )
 
     def records(self, sample_token: str, tracking: bool) -> list[dict]:
         out = []
         for i in range(len(self)):
-            record = {"sample_token": sample_token, "translation": [round(float(v), 4) for v in self.translation[i]],
-                      "size": [round(float(v), 4) for v in self.size[i]],
-                      "rotation": [round(float(v), 6) for v in Quaternion(axis=[0, 0, 1], angle=float(self.yaw[i])).elements],
-                      "velocity": [round(float(v), 4) for v in self.velocity[i]]}
+            record = {
+                "sample_token": sample_token,
+                "translation": [round(float(v), 4) for v in self.translation[i]],
+                "size": [round(float(v), 4) for v in self.size[i]],
+                "rotation": [round(float(v), 6) for v in Quaternion(axis=[0, 0, 1], angle=float(self.yaw[i])).elements],
+                "velocity": [round(float(v), 4) for v in self.velocity[i]],
+            }
             if tracking:
-                record.update(tracking_id=str(self.track_id[i]), tracking_name=str(self.name[i]),
-                              tracking_score=round(float(self.score[i]), 4))
+                record.update(
+                    tracking_id=str(self.track_id[i]),
+                    tracking_name=str(self.name[i]),
+                    tracking_score=round(float(self.score[i]), 4),
+                )
             else:
-                record.update(detection_name=str(self.name[i]), detection_score=round(float(self.score[i]), 4),
-                              attribute_name="")
+                record.update(
+                    detection_name=str(self.name[i]), detection_score=round(float(self.score[i]), 4), attribute_name=""
+                )
             out.append(record)
         return out
 
@@ -74,8 +100,15 @@ class FrameBoxes:
 def bev_corners(translation: np.ndarray, size: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     """Bird's-eye-view box corners (N, 4, 2)."""
     half_l, half_w = size[:, 1] / 2, size[:, 0] / 2
-    local = np.stack([np.stack([half_l, half_w], -1), np.stack([-half_l, half_w], -1),
-                      np.stack([-half_l, -half_w], -1), np.stack([half_l, -half_w], -1)], 1)
+    local = np.stack(
+        [
+            np.stack([half_l, half_w], -1),
+            np.stack([-half_l, half_w], -1),
+            np.stack([-half_l, -half_w], -1),
+            np.stack([half_l, -half_w], -1),
+        ],
+        1,
+    )
     c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
     x = local[..., 0] * c - local[..., 1] * s + translation[:, None, 0]
     y = local[..., 0] * s + local[..., 1] * c + translation[:, None, 1]

@@ -26,8 +26,9 @@ def _real(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
-def _check_box(box, *, file: str, where: str, name_key: str, names: tuple[str, ...], score_key: str,
-               id_key: str | None) -> None:
+def _check_box(
+    box, *, file: str, where: str, name_key: str, names: tuple[str, ...], score_key: str, id_key: str | None
+) -> None:
     """One box of the nuScenes results format, every field as the format defines it."""
     if not isinstance(box, dict):
         raise InputError("a box must be an object", file=file, field=where)
@@ -43,8 +44,11 @@ def _check_box(box, *, file: str, where: str, name_key: str, names: tuple[str, .
     if abs(norm - 1) > QUATERNION_TOLERANCE:
         raise InputError(f"not a unit quaternion (norm {norm:.6g})", file=file, field=f"{where}.rotation")
     if box.get(name_key) not in names:
-        raise InputError(f"unknown class {box.get(name_key)!r} (expected one of {list(names)})", file=file,
-                         field=f"{where}.{name_key}")
+        raise InputError(
+            f"unknown class {box.get(name_key)!r} (expected one of {list(names)})",
+            file=file,
+            field=f"{where}.{name_key}",
+        )
     score = box.get(score_key)
     if not _real(score) or not 0 <= score <= 1:
         raise InputError(f"score must be a number in [0, 1] (got {score!r})", file=file, field=f"{where}.{score_key}")
@@ -62,41 +66,72 @@ def read_results(path: str | Path, *, tracking: bool) -> dict:
     return raw
 
 
-def load_results(path: str | Path, sample_tokens: list[str], *, tracking: bool, raw: dict | None = None,
-                 known: set[str] | None = None) -> dict[str, FrameBoxes]:
+def load_results(
+    path: str | Path,
+    sample_tokens: list[str],
+    *,
+    tracking: bool,
+    raw: dict | None = None,
+    known: set[str] | None = None,
+) -> dict[str, FrameBoxes]:
     """A nuScenes detection- (or tracking-) results file, checked, as FrameBoxes per sample;
     ``known``: every sample of the dataroot (a results file naming others is refused)."""
     path = Path(path)
     file = str(path)
     raw = raw if raw is not None else read_results(path, tracking=tracking)
     results = raw["results"]
-    name_key, score_key, id_key, names = (("tracking_name", "tracking_score", "tracking_id", TRACKING_CLASSES) if tracking
-                                          else ("detection_name", "detection_score", None, DETECTION_CLASSES))
+    name_key, score_key, id_key, names = (
+        ("tracking_name", "tracking_score", "tracking_id", TRACKING_CLASSES)
+        if tracking
+        else ("detection_name", "detection_score", None, DETECTION_CLASSES)
+    )
     foreign = [token for token in results if token not in known] if known is not None else []
     if foreign:
-        raise InputError(f"{len(foreign)} of its {len(results)} samples are no samples of this dataroot (e.g. {foreign[0]}): "
-                         "a results file of another dataset or version?", file=file, field=f"results.{foreign[0]}")
+        raise InputError(
+            f"{len(foreign)} of its {len(results)} samples are no samples of this dataroot (e.g. {foreign[0]}): "
+            "a results file of another dataset or version?",
+            file=file,
+            field=f"results.{foreign[0]}",
+        )
     out = {}
     for token in sample_tokens:
         if token not in results:
-            raise InputError("sample of the split missing from the results (an empty list is allowed)", file=file,
-                             field=f"results.{token}")
+            raise InputError(
+                "sample of the split missing from the results (an empty list is allowed)",
+                file=file,
+                field=f"results.{token}",
+            )
         boxes = results[token]
         if not isinstance(boxes, list):
             raise InputError("must be a list of boxes", file=file, field=f"results.{token}")
         if len(boxes) > MAX_BOXES_PER_SAMPLE:
-            raise InputError(f"{len(boxes)} boxes; nuScenes allows at most {MAX_BOXES_PER_SAMPLE} per sample", file=file,
-                             field=f"results.{token}")
+            raise InputError(
+                f"{len(boxes)} boxes; nuScenes allows at most {MAX_BOXES_PER_SAMPLE} per sample",
+                file=file,
+                field=f"results.{token}",
+            )
         ids: set = set()
         for i, box in enumerate(boxes):
-            _check_box(box, file=file, where=f"results.{token}[{i}]", name_key=name_key, names=names,
-                       score_key=score_key, id_key=id_key)
+            _check_box(
+                box,
+                file=file,
+                where=f"results.{token}[{i}]",
+                name_key=name_key,
+                names=names,
+                score_key=score_key,
+                id_key=id_key,
+            )
             if box.get("sample_token", token) != token:
-                raise InputError("box filed under another sample's token", file=file, field=f"results.{token}[{i}].sample_token")
+                raise InputError(
+                    "box filed under another sample's token", file=file, field=f"results.{token}[{i}].sample_token"
+                )
             if id_key is not None:
                 if box[id_key] in ids:
-                    raise InputError(f"tracking id {box[id_key]!r} twice in one sample", file=file,
-                                     field=f"results.{token}[{i}].{id_key}")
+                    raise InputError(
+                        f"tracking id {box[id_key]!r} twice in one sample",
+                        file=file,
+                        field=f"results.{token}[{i}].{id_key}",
+                    )
                 ids.add(box[id_key])
         out[token] = FrameBoxes.from_records(boxes, name_key, score_key, id_key)
     return out
@@ -163,18 +198,33 @@ def simulate_detections(nusc, sample_tokens: list[str], noise: DetectorNoise, se
                 name = _CONFUSION[name]
             quality = math.exp(-float(np.linalg.norm(offset)) / 0.5) * (0.6 + 0.1 * int(ann["visibility_token"]))
             score = float(np.clip(0.25 + 0.7 * quality + rng.normal(0.0, noise.score_noise), 0.01, 0.99))
-            records.append({"translation": [ann["translation"][0] + offset[0], ann["translation"][1] + offset[1],
-                                            ann["translation"][2] + rng.normal(0.0, 0.05)],
-                            "size": size.tolist(), "rotation": list(Quaternion(axis=[0, 0, 1], angle=yaw).elements),
-                            "velocity": velocity.tolist(), "detection_name": name, "detection_score": score})
+            records.append(
+                {
+                    "translation": [
+                        ann["translation"][0] + offset[0],
+                        ann["translation"][1] + offset[1],
+                        ann["translation"][2] + rng.normal(0.0, 0.05),
+                    ],
+                    "size": size.tolist(),
+                    "rotation": list(Quaternion(axis=[0, 0, 1], angle=yaw).elements),
+                    "velocity": velocity.tolist(),
+                    "detection_name": name,
+                    "detection_score": score,
+                }
+            )
         for _ in range(rng.poisson(noise.false_positives_per_sample)):
             name = DETECTION_CLASSES[int(rng.integers(len(DETECTION_CLASSES)))]
             radius, angle = rng.uniform(3.0, 50.0), rng.uniform(-np.pi, np.pi)
-            records.append({"translation": [ego_xy[0] + radius * np.cos(angle), ego_xy[1] + radius * np.sin(angle), 0.8],
-                            "size": [1.8, 4.2, 1.6] if name not in ("pedestrian", "traffic_cone") else [0.6, 0.6, 1.7],
-                            "rotation": list(Quaternion(axis=[0, 0, 1], angle=rng.uniform(-np.pi, np.pi)).elements),
-                            "velocity": rng.normal(0.0, 1.0, 2).tolist(), "detection_name": name,
-                            "detection_score": float(rng.uniform(0.02, 0.35))})
+            records.append(
+                {
+                    "translation": [ego_xy[0] + radius * np.cos(angle), ego_xy[1] + radius * np.sin(angle), 0.8],
+                    "size": [1.8, 4.2, 1.6] if name not in ("pedestrian", "traffic_cone") else [0.6, 0.6, 1.7],
+                    "rotation": list(Quaternion(axis=[0, 0, 1], angle=rng.uniform(-np.pi, np.pi)).elements),
+                    "velocity": rng.normal(0.0, 1.0, 2).tolist(),
+                    "detection_name": name,
+                    "detection_score": float(rng.uniform(0.02, 0.35)),
+                }
+            )
         records.sort(key=lambda r: -r["detection_score"])
         out[token] = FrameBoxes.from_records(records[:MAX_BOXES_PER_SAMPLE], "detection_name", "detection_score")
     return out

@@ -21,7 +21,14 @@ from pyquaternion import Quaternion
 from tracklmm.data.ctag import CTag
 from tracklmm.errors import InputError
 from tracklmm.tracking.boxes import FrameBoxes, nms_bev
-from tracklmm.tracking.windows import FEATURES, EgoFrame, annotation_window, ego_window, instance_history, sample_history
+from tracklmm.tracking.windows import (
+    FEATURES,
+    EgoFrame,
+    annotation_window,
+    ego_window,
+    instance_history,
+    sample_history,
+)
 
 
 @dataclass(frozen=True)
@@ -45,8 +52,12 @@ class Pool:
         return np.hypot(self.tracks[:, -1, 0], self.tracks[:, -1, 1])
 
     def as_json(self) -> dict:
-        return {"ids": self.ids, "tracks": np.round(self.tracks, 3).tolist(), "mask": self.mask.tolist(),
-                "centers": np.round(self.centers, 3).tolist()}
+        return {
+            "ids": self.ids,
+            "tracks": np.round(self.tracks, 3).tolist(),
+            "mask": self.mask.tolist(),
+            "centers": np.round(self.centers, 3).tolist(),
+        }
 
 
 def _empty_pool(window: int) -> Pool:
@@ -67,17 +78,24 @@ def gt_pool(nusc, sample_token: str, history: list, frame: EgoFrame, cfg: KeyObj
         track, mask = annotation_window(nusc, instance_history(nusc, ann_token, cfg.window), history, frame)
         items.append((ann["instance_token"], track, mask, ann["translation"]))
     if items:
-        pool = Pool([i[0] for i in items], np.stack([i[1] for i in items]), np.stack([i[2] for i in items]),
-                    np.array([i[3] for i in items], dtype=float))
+        pool = Pool(
+            [i[0] for i in items],
+            np.stack([i[1] for i in items]),
+            np.stack([i[2] for i in items]),
+            np.array([i[3] for i in items], dtype=float),
+        )
     return pool
 
 
-def tracker_pool(tracks_by_sample: dict[str, FrameBoxes], sample_token: str, history: list, frame: EgoFrame,
-                 cfg: KeyObjectConfig) -> Pool:
+def tracker_pool(
+    tracks_by_sample: dict[str, FrameBoxes], sample_token: str, history: list, frame: EgoFrame, cfg: KeyObjectConfig
+) -> Pool:
     current = tracks_by_sample[sample_token]
     current = current.subset(current.score >= cfg.min_score)
     current = current.subset(nms_bev(current, cfg.nms_iou))
-    near = np.hypot(*frame.points(current.translation)[:, :2].T) <= cfg.max_range_m if len(current) else np.zeros(0, bool)
+    near = (
+        np.hypot(*frame.points(current.translation)[:, :2].T) <= cfg.max_range_m if len(current) else np.zeros(0, bool)
+    )
     current = current.subset(near)
     if len(current) == 0:
         return _empty_pool(cfg.window)
@@ -146,17 +164,21 @@ class TrackWindows:
     """Read side of the windows file: padded model inputs per QA id and source."""
 
     def __init__(self, content: dict, path: str = "track windows"):
-        if not (isinstance(content, dict) and isinstance(content.get("frames"), dict)
-                and isinstance(content.get("questions"), dict)
-                and all(isinstance(content.get(k), int) and content[k] > 0 for k in ("window", "max_objects"))):
-            raise InputError("not a track-windows file (window, max_objects, frames, questions): rerun the tracking stage",
-                             file=path)
+        if not (
+            isinstance(content, dict)
+            and isinstance(content.get("frames"), dict)
+            and isinstance(content.get("questions"), dict)
+            and all(isinstance(content.get(k), int) and content[k] > 0 for k in ("window", "max_objects"))
+        ):
+            raise InputError(
+                "not a track-windows file (window, max_objects, frames, questions): rerun the tracking stage", file=path
+            )
         self.content, self.path = content, path
         self.max_objects = content["max_objects"]
         self.window = content["window"]
 
     @classmethod
-    def load(cls, path: str | Path) -> "TrackWindows":
+    def load(cls, path: str | Path) -> TrackWindows:
         from tracklmm.io import read_json
 
         return cls(read_json(path, what="track windows"), str(path))
@@ -176,8 +198,11 @@ class TrackWindows:
                 pool = frame[pool]
             return self._arrays(question[source], frame, pool)
         except (KeyError, IndexError, TypeError, ValueError) as err:
-            raise InputError(f"broken track windows for this QA ({type(err).__name__}: {err}); rerun the tracking stage",
-                             file=self.path, field=qa_id) from None
+            raise InputError(
+                f"broken track windows for this QA ({type(err).__name__}: {err}); rerun the tracking stage",
+                file=self.path,
+                field=qa_id,
+            ) from None
 
     def _arrays(self, chosen: list[int], frame: dict, pool: dict) -> dict[str, np.ndarray]:
         objects = np.zeros((self.max_objects, self.window, FEATURES), dtype=np.float32)
@@ -185,18 +210,26 @@ class TrackWindows:
         for slot, index in enumerate(chosen):
             objects[slot] = pool["tracks"][index]
             mask[slot] = pool["mask"][index]
-        return {"ego": np.array(frame["ego"], dtype=np.float32), "ego_mask": np.array(frame["ego_mask"], dtype=bool),
-                "objects": objects, "object_mask": mask}
+        return {
+            "ego": np.array(frame["ego"], dtype=np.float32),
+            "ego_mask": np.array(frame["ego_mask"], dtype=bool),
+            "objects": objects,
+            "object_mask": mask,
+        }
 
 
-def build_frame(nusc, sample_token: str, tracks_by_sample: dict[str, FrameBoxes] | None, cfg: KeyObjectConfig
-                ) -> tuple[dict, dict[str, Pool]]:
+def build_frame(
+    nusc, sample_token: str, tracks_by_sample: dict[str, FrameBoxes] | None, cfg: KeyObjectConfig
+) -> tuple[dict, dict[str, Pool]]:
     history = sample_history(nusc, sample_token, cfg.window)
     frame = EgoFrame(nusc, sample_token)
     ego, ego_mask = ego_window(nusc, history, frame)
     pools = {"gt": gt_pool(nusc, sample_token, history, frame, cfg)}
     if tracks_by_sample is not None:
         pools["tracker"] = tracker_pool(tracks_by_sample, sample_token, history, frame, cfg)
-    entry = {"ego": np.round(ego, 3).tolist(), "ego_mask": ego_mask.tolist(),
-             **{source: pool.as_json() for source, pool in pools.items()}}
+    entry = {
+        "ego": np.round(ego, 3).tolist(),
+        "ego_mask": ego_mask.tolist(),
+        **{source: pool.as_json() for source, pool in pools.items()},
+    }
     return entry, pools

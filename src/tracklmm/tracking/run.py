@@ -37,8 +37,9 @@ def scene_samples(nusc, scene_token: str) -> list[str]:
     return tokens
 
 
-def run_tracker(nusc, scenes: list[str], detections: dict[str, FrameBoxes], config: TrackerConfig,
-                timing: dict | None = None) -> dict[str, FrameBoxes]:
+def run_tracker(
+    nusc, scenes: list[str], detections: dict[str, FrameBoxes], config: TrackerConfig, timing: dict | None = None
+) -> dict[str, FrameBoxes]:
     """Track every scene; ``timing`` (if given) receives the tracker's own seconds and frames."""
     import time
 
@@ -69,9 +70,15 @@ def evaluate_tracks(index: DataIndex, tracks_path: Path, split_name: str, out_di
     from nuscenes.eval.tracking.evaluate import TrackingEval
 
     with contextlib.redirect_stdout(io.StringIO()):
-        evaluator = TrackingEval(config_factory("tracking_nips_2019"), str(tracks_path), eval_set=split_name,
-                                 output_dir=str(out_dir), nusc_version=index.version, nusc_dataroot=str(index.dataroot),
-                                 verbose=False)
+        evaluator = TrackingEval(
+            config_factory("tracking_nips_2019"),
+            str(tracks_path),
+            eval_set=split_name,
+            output_dir=str(out_dir),
+            nusc_version=index.version,
+            nusc_dataroot=str(index.dataroot),
+            verbose=False,
+        )
         metrics, _ = evaluator.evaluate()
     summary = metrics.serialize()
     keys = ("amota", "amotp", "recall", "motar", "mota", "motp", "mt", "ml", "faf", "tp", "fp", "fn", "ids", "frag")
@@ -80,7 +87,8 @@ def evaluate_tracks(index: DataIndex, tracks_path: Path, split_name: str, out_di
         return float(value) if np.isfinite(value) else None
 
     return {key: finite(summary[key]) for key in keys if key in summary} | {
-        "per_class_amota": {name: finite(v) for name, v in summary["label_metrics"]["amota"].items()}}
+        "per_class_amota": {name: finite(v) for name, v in summary["label_metrics"]["amota"].items()}
+    }
 
 
 def _questions(drivelm_dir: Path, annotation_path: Path) -> tuple[list[dict], list[dict]]:
@@ -93,13 +101,25 @@ def _questions(drivelm_dir: Path, annotation_path: Path) -> tuple[list[dict], li
     return drivelm, annotation
 
 
-def build_windows(nusc, tracks: dict[str, FrameBoxes], drivelm: list[dict], annotation: list[dict],
-                  cfg: KeyObjectConfig, gt_only: set[str] = frozenset()) -> tuple[dict, dict]:
+def build_windows(
+    nusc,
+    tracks: dict[str, FrameBoxes],
+    drivelm: list[dict],
+    annotation: list[dict],
+    cfg: KeyObjectConfig,
+    gt_only: set[str] = frozenset(),
+) -> tuple[dict, dict]:
     """Key-object windows per question; the samples in ``gt_only`` (of tracking.gt_only_splits)
     have no tracker tracks: their "tracker" windows are their GT ones, by name."""
     frames, pools, questions = {}, {}, {}
-    stats = {"questions": 0, "ctags": 0, "ctags_unmatched_gt": 0, "ctags_unmatched_tracker": 0,
-             "targets_unmatched_tracker": 0, "frames_gt_only": 0}
+    stats = {
+        "questions": 0,
+        "ctags": 0,
+        "ctags_unmatched_gt": 0,
+        "ctags_unmatched_tracker": 0,
+        "targets_unmatched_tracker": 0,
+        "frames_gt_only": 0,
+    }
 
     def frame_of(sample_token: str):
         if sample_token not in frames:
@@ -139,8 +159,11 @@ def build_windows(nusc, tracks: dict[str, FrameBoxes], drivelm: list[dict], anno
                         forced_tracker.append(nearest if gaps[nearest] <= TARGET_MATCH_M else None)
                     if not forced_tracker or forced_tracker[0] is None:
                         stats["targets_unmatched_tracker"] += 1
-            questions[qa["id"]] = {"sample_token": sample, "gt": select(pool["gt"], forced_gt, cfg.max_objects),
-                                   "tracker": select(pool["tracker"], forced_tracker, cfg.max_objects)}
+            questions[qa["id"]] = {
+                "sample_token": sample,
+                "gt": select(pool["gt"], forced_gt, cfg.max_objects),
+                "tracker": select(pool["tracker"], forced_tracker, cfg.max_objects),
+            }
     stats["questions"] = len(questions)
     stats["frames"] = len(frames)
     return {"window": cfg.window, "max_objects": cfg.max_objects, "frames": frames, "questions": questions}, stats
@@ -156,19 +179,31 @@ def devkit_split(cfg, index: DataIndex) -> str:
         if index.synthetic:
             name = index.splits.get(cfg.eval_split, {}).get("devkit_split")
             if name is None:
-                raise InputError(f"the index has no devkit split for tracking.eval_split {cfg.eval_split!r}", field=field)
+                raise InputError(
+                    f"the index has no devkit split for tracking.eval_split {cfg.eval_split!r}", field=field
+                )
             return name
         official = {"trainval": "val", "mini": "mini_val"}
         suffix = index.version.rsplit("-", 1)[-1]
         if suffix not in official:
             raise InputError(f"{index.version} has no ground truth to compute AMOTA on", field=field)
         return official[suffix]
-    needs = {"train": "trainval", "val": "trainval", "train_detect": "trainval", "train_track": "trainval",
-             "mini_train": "mini", "mini_val": "mini", "test": "test"}
+    needs = {
+        "train": "trainval",
+        "val": "trainval",
+        "train_detect": "trainval",
+        "train_track": "trainval",
+        "mini_train": "mini",
+        "mini_val": "mini",
+        "test": "test",
+    }
     if name in needs and not index.version.endswith(needs[name]):
         hint = {"trainval": "val", "mini": "mini_val"}.get(index.version.rsplit("-", 1)[-1])
-        raise InputError(f"split {name!r} belongs to v1.0-{needs[name]}, not {index.version}"
-                         + (f" (use {hint!r}, or null for it)" if hint else ""), field=field)
+        raise InputError(
+            f"split {name!r} belongs to v1.0-{needs[name]}, not {index.version}"
+            + (f" (use {hint!r}, or null for it)" if hint else ""),
+            field=field,
+        )
     if name == "test":
         raise InputError("the test split has no ground truth to compute AMOTA on", field=field)
     return name
@@ -198,11 +233,17 @@ def _check_coverage(raw: dict, file: str, splits: dict[str, list[str]], eval_nam
             continue
         where = {"file": file, "field": f"results.{absent[0]}"}
         if split == eval_name:
-            raise InputError(f"sample missing: {len(absent)} of the {len(samples)} samples of the AMOTA split {split!r} "
-                             "have no entry (an empty list is allowed); AMOTA needs tracker tracks there", **where)
-        raise InputError(f"sample missing: {len(absent)} of the {len(samples)} samples of split {split!r} have no entry "
-                         f"(an empty list is allowed); give them, or list {split!r} in tracking.gt_only_splits to use "
-                         "its GT tracks instead (an explicit choice, logged)", **where)
+            raise InputError(
+                f"sample missing: {len(absent)} of the {len(samples)} samples of the AMOTA split {split!r} "
+                "have no entry (an empty list is allowed); AMOTA needs tracker tracks there",
+                **where,
+            )
+        raise InputError(
+            f"sample missing: {len(absent)} of the {len(samples)} samples of split {split!r} have no entry "
+            f"(an empty list is allowed); give them, or list {split!r} in tracking.gt_only_splits to use "
+            "its GT tracks instead (an explicit choice, logged)",
+            **where,
+        )
 
 
 def run_tracking(params: Params, progress: bool = True) -> dict:
@@ -216,14 +257,18 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
     nusc = index.open_nuscenes()
     by_split = {split: index.scene_tokens(split) for split in ("train", "val", "test", "base") if split in index.splits}
     eval_scenes = _split_scenes(nusc, split_name)
-    gt_only_scenes = {t for split in cfg.gt_only_splits if split in by_split for t in by_split[split]} - set(eval_scenes)
+    gt_only_scenes = {t for split in cfg.gt_only_splits if split in by_split for t in by_split[split]} - set(
+        eval_scenes
+    )
     scenes = list(dict.fromkeys([t for tokens in by_split.values() for t in tokens] + eval_scenes))
     tracked = [scene for scene in scenes if scene not in gt_only_scenes]
     samples_of = {scene: scene_samples(nusc, scene) for scene in scenes}
     samples = [token for scene in tracked for token in samples_of[scene]]
     gt_only = {token for scene in gt_only_scenes for token in samples_of[scene]}
-    needed = {split: [t for scene in tokens if scene not in gt_only_scenes for t in samples_of[scene]]
-              for split, tokens in by_split.items()} | {split_name: [t for s in eval_scenes for t in samples_of[s]]}
+    needed = {
+        split: [t for scene in tokens if scene not in gt_only_scenes for t in samples_of[scene]]
+        for split, tokens in by_split.items()
+    } | {split_name: [t for s in eval_scenes for t in samples_of[s]]}
     outputs: dict[str, dict] = {}
     known = {s["token"] for s in nusc.sample}
 
@@ -248,9 +293,13 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
         if not cfg.external_tracks:
             tracker = cfg.tracker
             timing: dict = {}
-            tracks = run_tracker(nusc, tracked, detections,
-                                 TrackerConfig(dict(tracker.gates), tracker.max_age, tracker.matching, tracker.motion),
-                                 timing)
+            tracks = run_tracker(
+                nusc,
+                tracked,
+                detections,
+                TrackerConfig(dict(tracker.gates), tracker.max_age, tracker.matching, tracker.motion),
+                timing,
+            )
             source = f"{cfg.detections} detections, {tracker.matching} {tracker.motion} tracker"
         outputs["tracks.json"] = results_file(tracks, tracking=True)
         windows, window_stats = build_windows(nusc, tracks, drivelm, annotation, key_cfg, gt_only)
@@ -264,19 +313,33 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
             evaluated = Path(scratch) / "tracks_eval.json"
             write_json(evaluated, results_file({t: tracks[t] for t in needed[split_name]}, tracking=True))
             metrics = evaluate_tracks(index, evaluated, split_name, Path(scratch))
-        summary = {"synthetic_world": index.synthetic, "source": source, "eval_split": split_name,
-                   "eval_scenes": len(eval_scenes), "tracked_scenes": len(tracked),
-                   "gt_only_splits": sorted(cfg.gt_only_splits), "gt_only_samples": len(gt_only), **metrics,
-                   "key_objects": window_stats}
+        summary = {
+            "synthetic_world": index.synthetic,
+            "source": source,
+            "eval_split": split_name,
+            "eval_scenes": len(eval_scenes),
+            "tracked_scenes": len(tracked),
+            "gt_only_splits": sorted(cfg.gt_only_splits),
+            "gt_only_samples": len(gt_only),
+            **metrics,
+            "key_objects": window_stats,
+        }
         if not cfg.external_tracks:
             summary["tracker_ms_per_frame"] = 1000 * timing["tracker_s"] / max(timing["frames"], 1)
         write_json(outs["tracking.metrics"], summary, indent=1)
     if params.mlflow.enabled:  # what was written, after the swap
         from tracklmm.runs.mlflow_runs import log_stage_run
 
-        log_stage_run("tracking", experiment=params.mlflow.experiment, params=cfg.model_dump(),
-                      metrics={k: v for k, v in metrics.items() if isinstance(v, float)},
-                      tags={"data_source": "synthetic" if index.synthetic else "nuscenes", "tracks": source,
-                            "gt_only_splits": ",".join(sorted(cfg.gt_only_splits)) or "none"},
-                      artifacts=[Path(cfg.metrics)])
+        log_stage_run(
+            "tracking",
+            experiment=params.mlflow.experiment,
+            params=cfg.model_dump(),
+            metrics={k: v for k, v in metrics.items() if isinstance(v, float)},
+            tags={
+                "data_source": "synthetic" if index.synthetic else "nuscenes",
+                "tracks": source,
+                "gt_only_splits": ",".join(sorted(cfg.gt_only_splits)) or "none",
+            },
+            artifacts=[Path(cfg.metrics)],
+        )
     return summary

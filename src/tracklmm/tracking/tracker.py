@@ -40,8 +40,9 @@ NEIGHBOURS = 4  # candidate tracks per detection from the k-d tree; a detection 
 CLASS_SEPARATION = 1e4  # metres between classes in the k-d tree's third coordinate (>> any gate)
 
 
-def gated_neighbours(probe: np.ndarray, det_codes: np.ndarray, anchor: np.ndarray, track_codes: np.ndarray,
-                     gate_of_code: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def gated_neighbours(
+    probe: np.ndarray, det_codes: np.ndarray, anchor: np.ndarray, track_codes: np.ndarray, gate_of_code: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """The nearest same-class tracks inside the class gate of each detection, nearest first:
     (distance, track) arrays of shape (detections, NEIGHBOURS), inf / -1 where there is none.
 
@@ -49,8 +50,11 @@ def gated_neighbours(probe: np.ndarray, det_codes: np.ndarray, anchor: np.ndarra
     neighbours, so the work grows with the pairs near each other, not detections x tracks."""
     k = min(NEIGHBOURS, len(anchor))
     tree = cKDTree(np.column_stack([anchor, track_codes * CLASS_SEPARATION]))
-    found, where = tree.query(np.column_stack([probe, det_codes * CLASS_SEPARATION]), k=k,
-                              distance_upper_bound=np.nextafter(gate_of_code.max(), np.inf))
+    found, where = tree.query(
+        np.column_stack([probe, det_codes * CLASS_SEPARATION]),
+        k=k,
+        distance_upper_bound=np.nextafter(gate_of_code.max(), np.inf),
+    )
     found, where = found.reshape(len(probe), k), where.reshape(len(probe), k)
     inside = found <= gate_of_code[det_codes][:, None]
     distance = np.full((len(probe), NEIGHBOURS), np.inf)
@@ -60,8 +64,14 @@ def gated_neighbours(probe: np.ndarray, det_codes: np.ndarray, anchor: np.ndarra
     return distance, track
 
 
-def greedy_match(probe: np.ndarray, det_codes: np.ndarray, anchor: np.ndarray, track_codes: np.ndarray,
-                 gate_of_code: np.ndarray, order: np.ndarray) -> list[tuple[int, int]]:
+def greedy_match(
+    probe: np.ndarray,
+    det_codes: np.ndarray,
+    anchor: np.ndarray,
+    track_codes: np.ndarray,
+    gate_of_code: np.ndarray,
+    order: np.ndarray,
+) -> list[tuple[int, int]]:
     """Detections in ``order`` each take their nearest still-free track of their class inside its
     gate (CenterPoint's greedy), from the candidates of :func:`gated_neighbours`.
 
@@ -116,8 +126,14 @@ class Tracker:
         """Kalman: propagate state and covariance; returns predicted positions."""
         F = np.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=float)
         q = self.cfg.process_noise**2
-        Q = q * np.array([[dt**4 / 4, 0, dt**3 / 2, 0], [0, dt**4 / 4, 0, dt**3 / 2],
-                          [dt**3 / 2, 0, dt**2, 0], [0, dt**3 / 2, 0, dt**2]])
+        Q = q * np.array(
+            [
+                [dt**4 / 4, 0, dt**3 / 2, 0],
+                [0, dt**4 / 4, 0, dt**3 / 2],
+                [dt**3 / 2, 0, dt**2, 0],
+                [0, dt**3 / 2, 0, dt**2],
+            ]
+        )
         state = np.concatenate([self.xy, self.velocity], 1) @ F.T
         self.xy, self.velocity = state[:, :2], state[:, 2:]
         self.cov = F @ self.cov @ F.T + Q
@@ -146,8 +162,9 @@ class Tracker:
         if not len(detections) or not len(self.ids):
             pairs = []
         elif self.cfg.matching == "greedy":
-            pairs = greedy_match(probe, det_codes, anchor, self.name, self.gate_of_code,
-                                 np.argsort(-detections.score, kind="stable"))
+            pairs = greedy_match(
+                probe, det_codes, anchor, self.name, self.gate_of_code, np.argsort(-detections.score, kind="stable")
+            )
         else:
             cost = np.hypot(probe[:, None, 0] - anchor[None, :, 0], probe[:, None, 1] - anchor[None, :, 1])
             invalid = (det_codes[:, None] != self.name[None, :]) | (cost > self.gate_of_code[det_codes][:, None])

@@ -59,8 +59,9 @@ def ego_window(nusc, history: list[str | None], frame: EgoFrame) -> tuple[np.nda
     return track, mask
 
 
-def annotation_window(nusc, instance_annotations: dict[str, str], history: list[str | None], frame: EgoFrame
-                      ) -> tuple[np.ndarray, np.ndarray]:
+def annotation_window(
+    nusc, instance_annotations: dict[str, str], history: list[str | None], frame: EgoFrame
+) -> tuple[np.ndarray, np.ndarray]:
     """One GT object over the window: instance_annotations maps sample token -> annotation token."""
     track = np.zeros((len(history), FEATURES))
     mask = np.zeros(len(history), dtype=bool)

@@ -21,8 +21,17 @@ def uses_tracker(seed: int, epoch: int, qa_id: str, mix_p: float) -> bool:
 
 
 class Collator:
-    def __init__(self, tokenizer, features: dict[str, torch.Tensor], windows, *, max_length: int, mix_p: float,
-                 seed: int, with_tracks: bool):
+    def __init__(
+        self,
+        tokenizer,
+        features: dict[str, torch.Tensor],
+        windows,
+        *,
+        max_length: int,
+        mix_p: float,
+        seed: int,
+        with_tracks: bool,
+    ):
         self.tokenizer, self.features, self.windows = tokenizer, features, windows
         self.max_length, self.mix_p, self.seed, self.with_tracks = max_length, mix_p, seed, with_tracks
         self.epoch = 0
@@ -47,11 +56,18 @@ class Collator:
         return out
 
     def __call__(self, examples: list[Example]) -> dict:
-        ids, labels = zip(*(encode_for_training(self.tokenizer, e.question, e.answer, self.max_length) for e in examples))
+        ids, labels = zip(
+            *(encode_for_training(self.tokenizer, e.question, e.answer, self.max_length) for e in examples)
+        )
         input_ids, attention_mask = pad_batch(list(ids), self.tokenizer.pad_token_id, left=False)
         label_ids, _ = pad_batch(list(labels), IGNORE, left=False)
-        batch = {"input_ids": input_ids, "attention_mask": attention_mask, "labels": label_ids,
-                 "clip_tokens": self.clip_tokens(examples), "qa_ids": [e.qa_id for e in examples]}
+        batch = {
+            "input_ids": input_ids,
+            "attention_mask": attention_mask,
+            "labels": label_ids,
+            "clip_tokens": self.clip_tokens(examples),
+            "qa_ids": [e.qa_id for e in examples],
+        }
         if self.with_tracks:
             batch.update(self._tracks(examples))
         return batch
@@ -59,8 +75,12 @@ class Collator:
     def prompts(self, examples: list[Example]) -> dict:
         """For generation: left-padded prompts, no answers."""
         input_ids, attention_mask = encode_prompts(self.tokenizer, [e.question for e in examples], self.max_length)
-        batch = {"input_ids": input_ids, "attention_mask": attention_mask, "clip_tokens": self.clip_tokens(examples),
-                 "qa_ids": [e.qa_id for e in examples]}
+        batch = {
+            "input_ids": input_ids,
+            "attention_mask": attention_mask,
+            "clip_tokens": self.clip_tokens(examples),
+            "qa_ids": [e.qa_id for e in examples],
+        }
         if self.with_tracks:
             batch.update(self._tracks(examples))
         return batch

@@ -28,8 +28,9 @@ class Example:
 def _records(path: str | Path, what: str) -> list:
     records = read_json(path, what=what)
     if not isinstance(records, list) or not records:
-        raise InputError("expected a non-empty list of records (run the stage that writes it)", file=path,
-                         field="(top level)")
+        raise InputError(
+            "expected a non-empty list of records (run the stage that writes it)", file=path, field="(top level)"
+        )
     return records
 
 
@@ -46,9 +47,14 @@ def drivelm_examples(path: str | Path) -> list[Example]:
             raise InputError("a record must be an object", file=path, field=f"[{n}]")
         _strings(r, "id", "sample_token", file=path, where=f"[{n}]")
         turns, images = r.get("conversations"), r.get("image")
-        if not (isinstance(turns, list) and len(turns) >= 2 and all(isinstance(t, dict) and isinstance(t.get("value"), str)
-                                                                    for t in turns[:2])):
-            raise InputError("needs two conversation turns with string values", file=path, field=f"{r['id']}.conversations")
+        if not (
+            isinstance(turns, list)
+            and len(turns) >= 2
+            and all(isinstance(t, dict) and isinstance(t.get("value"), str) for t in turns[:2])
+        ):
+            raise InputError(
+                "needs two conversation turns with string values", file=path, field=f"{r['id']}.conversations"
+            )
         if not (isinstance(images, list) and images and all(isinstance(i, str) for i in images)):
             raise InputError("needs a list of image paths", file=path, field=f"{r['id']}.image")
         out.append(Example(r["id"], r["sample_token"], turns[0]["value"], turns[1]["value"], tuple(images)))
@@ -64,11 +70,21 @@ def annotation_examples(path: str | Path, scenes: set[str] | None = None) -> lis
                 continue
             turns = record["conversations"]
             for k, qa in enumerate(record["qa"]):
-                out.append(Example(qa["id"], record["sample_token"], turns[2 * k]["value"], turns[2 * k + 1]["value"],
-                                   tuple(record["image"])))
+                out.append(
+                    Example(
+                        qa["id"],
+                        record["sample_token"],
+                        turns[2 * k]["value"],
+                        turns[2 * k + 1]["value"],
+                        tuple(record["image"]),
+                    )
+                )
         except (KeyError, IndexError, TypeError) as err:
-            raise InputError(f"not an annotation record ({type(err).__name__}: {err}); rerun the annotation stage",
-                             file=path, field=f"[{n}]") from None
+            raise InputError(
+                f"not an annotation record ({type(err).__name__}: {err}); rerun the annotation stage",
+                file=path,
+                field=f"[{n}]",
+            ) from None
     return out
 
 
@@ -84,6 +100,11 @@ def with_video_frames(examples: list[Example], nusc, frames: int) -> list[Exampl
                 prev = nusc.get("sample", tokens[0])["prev"]
                 tokens.insert(0, prev or tokens[0])
             cache[example.sample_token] = tuple(
-                nusc.get("sample_data", nusc.get("sample", t)["data"][camera])["filename"] for t in tokens for camera in CAMERAS)
-        out.append(Example(example.qa_id, example.sample_token, example.question, example.answer, cache[example.sample_token]))
+                nusc.get("sample_data", nusc.get("sample", t)["data"][camera])["filename"]
+                for t in tokens
+                for camera in CAMERAS
+            )
+        out.append(
+            Example(example.qa_id, example.sample_token, example.question, example.answer, cache[example.sample_token])
+        )
     return out

@@ -43,9 +43,13 @@ def init_ray(address: str | None, num_cpus: int | None) -> None:
     if address:
         ray.init(address=address, log_to_driver=True)
     else:
-        ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=True,
-                 _temp_dir=os.environ.get("RAY_TMPDIR"),
-                 runtime_env={"worker_process_setup_hook": f"{__name__}.quiet_local_workers"})
+        ray.init(
+            num_cpus=num_cpus,
+            include_dashboard=False,
+            log_to_driver=True,
+            _temp_dir=os.environ.get("RAY_TMPDIR"),
+            runtime_env={"worker_process_setup_hook": f"{__name__}.quiet_local_workers"},
+        )
 
 
 def check_gpus(*, use_gpu: bool, num_workers: int, address: str | None) -> None:
@@ -56,20 +60,34 @@ def check_gpus(*, use_gpu: bool, num_workers: int, address: str | None) -> None:
         import torch
 
         if torch.cuda.device_count() < num_workers:
-            raise InputError(f"{num_workers} GPU worker(s) asked for, this machine has {torch.cuda.device_count()} GPU(s); "
-                             "set training.ray.use_gpu false or submit to a GPU cluster", field="training.ray.use_gpu")
+            raise InputError(
+                f"{num_workers} GPU worker(s) asked for, this machine has {torch.cuda.device_count()} GPU(s); "
+                "set training.ray.use_gpu false or submit to a GPU cluster",
+                field="training.ray.use_gpu",
+            )
         return
     import ray
 
     init_ray(address, None)
     gpus = ray.cluster_resources().get("GPU", 0)
     if gpus < num_workers:
-        raise InputError(f"{num_workers} GPU worker(s) asked for, the Ray cluster at {address} has {gpus:g} GPU(s)",
-                         field="training.ray.use_gpu")
+        raise InputError(
+            f"{num_workers} GPU worker(s) asked for, the Ray cluster at {address} has {gpus:g} GPU(s)",
+            field="training.ray.use_gpu",
+        )
 
 
-def fit(stage: str, config: dict, *, num_workers: int, use_gpu: bool, cpus_per_worker: float, max_failures: int,
-        runs_dir: str, address: str | None = None) -> tuple[Path, dict, str]:
+def fit(
+    stage: str,
+    config: dict,
+    *,
+    num_workers: int,
+    use_gpu: bool,
+    cpus_per_worker: float,
+    max_failures: int,
+    runs_dir: str,
+    address: str | None = None,
+) -> tuple[Path, dict, str]:
     """Train; returns (directory of the final Ray checkpoint, its last metrics, the run path)."""
     from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
     from ray.train.torch import TorchTrainer
@@ -83,16 +101,25 @@ def fit(stage: str, config: dict, *, num_workers: int, use_gpu: bool, cpus_per_w
     init_ray(address, None if address else max(2, int(num_workers * cpus_per_worker)))
     resources = {"CPU": cpus_per_worker} | ({"GPU": 1} if use_gpu else {})
     trainer = TorchTrainer(
-        train_worker, train_loop_config=config,
+        train_worker,
+        train_loop_config=config,
         scaling_config=ScalingConfig(num_workers=num_workers, use_gpu=use_gpu, resources_per_worker=resources),
-        run_config=RunConfig(name=name, storage_path=str(storage.resolve()),
-                             failure_config=FailureConfig(max_failures=max_failures),
-                             checkpoint_config=CheckpointConfig(num_to_keep=2)))
+        run_config=RunConfig(
+            name=name,
+            storage_path=str(storage.resolve()),
+            failure_config=FailureConfig(max_failures=max_failures),
+            checkpoint_config=CheckpointConfig(num_to_keep=2),
+        ),
+    )
     try:
         result = trainer.fit()
     except Exception as err:  # Ray's TrainingFailedError and its V2 counterpart: out of restarts
         checkpoints = sorted((storage / name).glob("checkpoint_*"), key=lambda p: p.stat().st_mtime)
-        kept = f"last checkpoint kept at {checkpoints[-1]}; rerunning the stage resumes there" if checkpoints else "no checkpoint yet"
+        kept = (
+            f"last checkpoint kept at {checkpoints[-1]}; rerunning the stage resumes there"
+            if checkpoints
+            else "no checkpoint yet"
+        )
         cause = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise StageFailure(f"training run {name} failed beyond max_failures={max_failures} ({cause}); {kept}") from err
     if result.checkpoint is None:

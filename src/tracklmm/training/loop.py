@@ -4,9 +4,9 @@ AdamW (betas 0.9 / 0.95, no weight decay on 1-D parameters), linear warm-up then
 cosine per optimiser step (transformers' scheduler), effective lr = base_lr x global batch / 256
 as the reference does, gradient accumulation, bf16 autocast on GPU and fp32 on CPU, fixed seeds.
 Every ``checkpoint_every`` optimiser steps the trainable tensors, the optimiser and the scheduler
-are reported as a Ray Train checkpoint (dropout is seeded per step, so no RNG state is needed); a restarted worker resumes from the
-latest one and skips the batches already done, so a resumed run ends where an uninterrupted run
-ends.
+are reported as a Ray Train checkpoint (dropout is seeded per step, so no RNG state is needed); a
+restarted worker resumes from the latest one and skips the batches already done, so a resumed run
+ends where an uninterrupted run ends.
 """
 
 from __future__ import annotations
@@ -49,8 +49,8 @@ class LengthGroupedBatches:
         window = self.batch_size * self.group
         batches = []
         for start in range(0, len(indices), window):
-            chunk = sorted(indices[start:start + window], key=lambda i: self.lengths[i])
-            batches.extend(chunk[i:i + self.batch_size] for i in range(0, len(chunk), self.batch_size))
+            chunk = sorted(indices[start : start + window], key=lambda i: self.lengths[i])
+            batches.extend(chunk[i : i + self.batch_size] for i in range(0, len(chunk), self.batch_size))
         random.Random(f"{self.seed}:{self.epoch}").shuffle(batches)
         return iter(batches)
 
@@ -120,7 +120,7 @@ class PlainSession:
         def get_world_size() -> int:
             return 1
 
-    class torch:  # noqa: N801  (mirrors ray.train.torch)
+    class torch:
         @staticmethod
         def get_device():
             return __import__("torch").device("cpu")
@@ -173,22 +173,32 @@ def train_worker(config: dict, session=None) -> None:
     tokenizer = load_tokenizer(config["tokenizer"])
     features = worker_features(config, cfg, examples, device, rank, world)
     windows = TrackWindows.load(config["windows"]) if cfg.variant == "tracks" else None
-    collate = Collator(tokenizer, features, windows, max_length=config["max_length"], mix_p=config["mix_p"],
-                       seed=config["seed"], with_tracks=cfg.variant == "tracks")
+    collate = Collator(
+        tokenizer,
+        features,
+        windows,
+        max_length=config["max_length"],
+        mix_p=config["mix_p"],
+        seed=config["seed"],
+        with_tracks=cfg.variant == "tracks",
+    )
     sampler = DistributedSampler(examples, num_replicas=world, rank=rank, shuffle=True, seed=config["seed"])
-    batches = LengthGroupedBatches(sampler, [len(e.question) + len(e.answer) for e in examples], config["batch_size"],
-                                   config["seed"])
+    batches = LengthGroupedBatches(
+        sampler, [len(e.question) + len(e.answer) for e in examples], config["batch_size"], config["seed"]
+    )
     loader = DataLoader(examples, batch_sampler=batches, collate_fn=collate)
 
     model.to(device)
     wrapped = model
     if world > 1:
-        wrapped = ray_train.torch.prepare_model(model, move_to_device=False,
-                                                parallel_strategy_kwargs={"find_unused_parameters": True})
+        wrapped = ray_train.torch.prepare_model(
+            model, move_to_device=False, parallel_strategy_kwargs={"find_unused_parameters": True}
+        )
     accumulation = config["grad_accum"]
     global_batch = config["batch_size"] * world * accumulation
-    optimizer = torch.optim.AdamW(param_groups(model, config["weight_decay"]),
-                                  lr=effective_lr(config["base_lr"], global_batch), betas=(0.9, 0.95))
+    optimizer = torch.optim.AdamW(
+        param_groups(model, config["weight_decay"]), lr=effective_lr(config["base_lr"], global_batch), betas=(0.9, 0.95)
+    )
     steps_per_epoch = max(1, math.ceil(len(loader) / accumulation))
     total = steps_per_epoch * config["epochs"]
     scheduler = get_cosine_schedule_with_warmup(optimizer, round(steps_per_epoch * config["warmup_epochs"]), total)
@@ -200,9 +210,13 @@ def train_worker(config: dict, session=None) -> None:
             state = _load_state(Path(directory), model, optimizer, scheduler)
         step, start_epoch, skip = state["step"], state["epoch"], state["batch_in_epoch"]
         if rank == 0:
-            print(f"resuming from the checkpoint at optimiser step {step} (epoch {start_epoch}, batch {skip})", flush=True)
+            print(
+                f"resuming from the checkpoint at optimiser step {step} (epoch {start_epoch}, batch {skip})", flush=True
+            )
 
-    autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else torch.autocast("cpu", enabled=False)
+    autocast = (
+        torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else torch.autocast("cpu", enabled=False)
+    )
     metric_log = _MetricLog(config) if rank == 0 and config.get("mlflow_run_id") else None
     seen, started = 0, time.perf_counter()
     for epoch in range(start_epoch, config["epochs"]):
@@ -225,8 +239,13 @@ def train_worker(config: dict, session=None) -> None:
             scheduler.step()
             optimizer.zero_grad(set_to_none=True)
             step += 1
-            metrics = {"loss": float(loss.detach()) * accumulation, "lr": scheduler.get_last_lr()[0], "epoch": epoch, "step": step,
-                       "samples_per_s": seen * world / max(time.perf_counter() - started, 1e-9)}
+            metrics = {
+                "loss": float(loss.detach()) * accumulation,
+                "lr": scheduler.get_last_lr()[0],
+                "epoch": epoch,
+                "step": step,
+                "samples_per_s": seen * world / max(time.perf_counter() - started, 1e-9),
+            }
             final = epoch == config["epochs"] - 1 and batch_index + 1 == len(loader)
             checkpointing = step % config["checkpoint_every"] == 0 or final
             if metric_log:
@@ -235,7 +254,9 @@ def train_worker(config: dict, session=None) -> None:
                 with tempfile.TemporaryDirectory() as directory:
                     saved = None
                     if rank == 0:
-                        next_epoch, next_batch = (epoch, batch_index + 1) if batch_index + 1 < len(loader) else (epoch + 1, 0)
+                        next_epoch, next_batch = (
+                            (epoch, batch_index + 1) if batch_index + 1 < len(loader) else (epoch + 1, 0)
+                        )
                         _save_state(Path(directory), model, optimizer, scheduler, step, next_epoch, next_batch)
                         saved = ray_train.Checkpoint.from_directory(directory)
                     ray_train.report(metrics, checkpoint=saved)

@@ -24,12 +24,12 @@ from tracklmm.data.index import load_index
 from tracklmm.errors import InputError
 from tracklmm.io import write_json
 from tracklmm.layout import open_outputs, stage_outputs
-from tracklmm.outputs import StageOutputs
-from tracklmm.runs.mlflow_runs import use_experiment
 from tracklmm.model.checkpoint import EVERYTHING, TRACK_PARTS, checkpoint_config, save_checkpoint
 from tracklmm.model.config import ModelConfig, flatten_overrides, load_preset
 from tracklmm.model.lmm import TrackLMM
 from tracklmm.model.tokenizer import train_bpe
+from tracklmm.outputs import StageOutputs
+from tracklmm.runs.mlflow_runs import use_experiment
 from tracklmm.training import examples as ex
 from tracklmm.training.launcher import check_gpus, fit
 
@@ -71,25 +71,60 @@ def align_with_base(cfg: ModelConfig, base: ModelConfig, explicit: dict[str, str
     return cfg.with_changes(**changes)
 
 
-def train_config(params: Params, settings: TrainPhase, cfg, examples: list[ex.Example], parents: list[Path],
-                 tokenizer_dir: Path, dataroot: Path, new: tuple[str, ...]) -> dict:
+def train_config(
+    params: Params,
+    settings: TrainPhase,
+    cfg,
+    examples: list[ex.Example],
+    parents: list[Path],
+    tokenizer_dir: Path,
+    dataroot: Path,
+    new: tuple[str, ...],
+) -> dict:
     """Everything a worker needs, as plain data (Ray ships it; its digest names the run). ``new``:
     the tensors this stage starts afresh (everything else must come from the parents)."""
     train = params.training
     seed = getattr(settings, "seed", None)
-    return {"seed": params.seed if seed is None else seed, "model": cfg.to_dict(), "parents": [str(p) for p in parents], "phase": settings.phase,
-            "new": list(new),
-            "examples": [list(e.__dict__.values()) for e in examples], "tokenizer": str(tokenizer_dir),
-            "feature_cache": str(Path(train.feature_cache).resolve()), "dataroot": str(Path(dataroot).resolve()),
-            "windows": str(Path(train.windows).resolve()), "max_length": settings.max_length, "mix_p": settings.mix_p,
-            "batch_size": settings.batch_size, "grad_accum": settings.grad_accum, "epochs": settings.epochs,
-            "warmup_epochs": settings.warmup_epochs, "base_lr": settings.base_lr, "weight_decay": settings.weight_decay,
-            "checkpoint_every": settings.checkpoint_every, "log_every": 20, "cpus_per_worker": train.ray.cpus_per_worker}
+    return {
+        "seed": params.seed if seed is None else seed,
+        "model": cfg.to_dict(),
+        "parents": [str(p) for p in parents],
+        "phase": settings.phase,
+        "new": list(new),
+        "examples": [list(e.__dict__.values()) for e in examples],
+        "tokenizer": str(tokenizer_dir),
+        "feature_cache": str(Path(train.feature_cache).resolve()),
+        "dataroot": str(Path(dataroot).resolve()),
+        "windows": str(Path(train.windows).resolve()),
+        "max_length": settings.max_length,
+        "mix_p": settings.mix_p,
+        "batch_size": settings.batch_size,
+        "grad_accum": settings.grad_accum,
+        "epochs": settings.epochs,
+        "warmup_epochs": settings.warmup_epochs,
+        "base_lr": settings.base_lr,
+        "weight_decay": settings.weight_decay,
+        "checkpoint_every": settings.checkpoint_every,
+        "log_every": 20,
+        "cpus_per_worker": train.ray.cpus_per_worker,
+    }
 
 
-def _run(params: Params, stage: str, settings: TrainPhase, cfg, examples: list[ex.Example], parents: list[Path],
-         tokenizer_dir: Path, dataroot: Path, *, outs: StageOutputs, tags: dict, new: tuple[str, ...],
-         crash_after_steps: int | None = None) -> dict:
+def _run(
+    params: Params,
+    stage: str,
+    settings: TrainPhase,
+    cfg,
+    examples: list[ex.Example],
+    parents: list[Path],
+    tokenizer_dir: Path,
+    dataroot: Path,
+    *,
+    outs: StageOutputs,
+    tags: dict,
+    new: tuple[str, ...],
+    crash_after_steps: int | None = None,
+) -> dict:
     """Train inside the stage's open outputs (``outs``, entered by the caller before any work),
     swap them in, then register the model: MLflow logs only what was written."""
     import mlflow
@@ -106,30 +141,52 @@ def _run(params: Params, stage: str, settings: TrainPhase, cfg, examples: list[e
         config = train_config(params, settings, cfg, examples, parents, tokenizer_dir, dataroot, new)
         config["crash_after_steps"] = crash_after_steps
         config.update(mlflow_run_id=run.info.run_id, mlflow_uri=os.environ["MLFLOW_TRACKING_URI"])
-        final_dir, metrics, _ = fit(f"{stage}-{tags['variant']}", config, num_workers=train.ray.num_workers,
-                                    use_gpu=train.ray.use_gpu, cpus_per_worker=train.ray.cpus_per_worker,
-                                    max_failures=train.ray.max_failures, runs_dir=train.runs_dir,
-                                    address=train.ray.address)
+        final_dir, metrics, _ = fit(
+            f"{stage}-{tags['variant']}",
+            config,
+            num_workers=train.ray.num_workers,
+            use_gpu=train.ray.use_gpu,
+            cpus_per_worker=train.ray.cpus_per_worker,
+            max_failures=train.ray.max_failures,
+            runs_dir=train.runs_dir,
+            address=train.ray.address,
+        )
         # The base keeps no trajectory encoder (it only taught the LMM to read its visual
         # queries): its checkpoint is an image model, and later stages start their encoders anew.
         saved_cfg = cfg if stage != "base" else cfg.with_changes(variant="image")
         with torch.device("meta"):
             names = {name for name, _ in TrackLMM(saved_cfg, with_clip=False).named_parameters()}
-        trained = {name: value.float() for name, value in load_file(str(final_dir / "trainable.safetensors")).items()
-                   if name in names}
-        summary = {"synthetic_world": tags["data_source"] == "synthetic", "stage": stage, "variant": tags["variant"],
-                   "final_loss": metrics.get("loss"), "steps": metrics.get("step"),
-                   "samples_per_s": metrics.get("samples_per_s"), "examples": len(examples)}
+        trained = {
+            name: value.float()
+            for name, value in load_file(str(final_dir / "trainable.safetensors")).items()
+            if name in names
+        }
+        summary = {
+            "synthetic_world": tags["data_source"] == "synthetic",
+            "stage": stage,
+            "variant": tags["variant"],
+            "final_loss": metrics.get("loss"),
+            "steps": metrics.get("step"),
+            "samples_per_s": metrics.get("samples_per_s"),
+            "examples": len(examples),
+        }
         staged, metrics_path, loss_path = outs.paths()
         if stage == "base":
             shutil.copytree(tokenizer_dir, staged / BASE_TOKENIZER)
             tokenizer_dir = final_checkpoint.parent / BASE_TOKENIZER
         # Parents and tokenizer relative to the checkpoint (the staged sibling sits at the same
         # depth): the models folder can move.
-        save_checkpoint(staged / CHECKPOINT, saved_cfg, trained, phase=settings.phase,
-                        extra={"parents": [os.path.relpath(p, final_checkpoint) for p in parents],
-                               "tokenizer": os.path.relpath(tokenizer_dir, final_checkpoint),
-                               "mlflow_run_id": run.info.run_id})
+        save_checkpoint(
+            staged / CHECKPOINT,
+            saved_cfg,
+            trained,
+            phase=settings.phase,
+            extra={
+                "parents": [os.path.relpath(p, final_checkpoint) for p in parents],
+                "tokenizer": os.path.relpath(tokenizer_dir, final_checkpoint),
+                "mlflow_run_id": run.info.run_id,
+            },
+        )
         write_json(metrics_path, summary, indent=1)
         with open(loss_path, "w", newline="") as handle:
             writer = csv.writer(handle)
@@ -137,7 +194,9 @@ def _run(params: Params, stage: str, settings: TrainPhase, cfg, examples: list[e
             writer.writerows(_history(run.info.run_id))
         outs.commit()
         shutil.rmtree(final_dir, ignore_errors=True)  # Ray's copy of what is now the stage's checkpoint
-        mlflow.log_metrics({k: float(v) for k, v in summary.items() if isinstance(v, (int, float)) and not isinstance(v, bool)})
+        mlflow.log_metrics(
+            {k: float(v) for k, v in summary.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+        )
         version = register_bundle(params, final_checkpoint, registered_name(stage, tags["variant"]))
         summary["registered"] = {"name": registered_name(stage, tags["variant"]), "version": version}
     return summary
@@ -167,10 +226,12 @@ def register_bundle(params: Params, checkpoint: Path, name: str) -> str:
     try:
         client.get_registered_model(name)
     except mlflow.exceptions.MlflowException:
-        client.create_registered_model(name, description="tracklmm models: pyfunc over a bundle (safetensors + "
-                                                         "config + tokenizer)")
-    version = client.create_model_version(name, source=info.model_uri, run_id=run.info.run_id,
-                                          model_id=info.model_id).version
+        client.create_registered_model(
+            name, description="tracklmm models: pyfunc over a bundle (safetensors + config + tokenizer)"
+        )
+    version = client.create_model_version(
+        name, source=info.model_uri, run_id=run.info.run_id, model_id=info.model_id
+    ).version
     client.set_registered_model_alias(name, "candidate", version)
     return str(version)
 
@@ -201,8 +262,11 @@ def run_base(params: Params, crash_after_steps: int | None = None) -> dict:
     finetuning_set = Path(train.drivelm_dir) / "train_llama.json"
     base_set = Path(train.drivelm_dir) / "base_llama.json" if settings.source == "base" else finetuning_set
     if not base_set.is_file():
-        raise InputError("no base-split QAs: the world needs prepare.synthetic.scenes.base > 0 for base.source 'base'",
-                         file=base_set, field="training.base.source")
+        raise InputError(
+            "no base-split QAs: the world needs prepare.synthetic.scenes.base > 0 for base.source 'base'",
+            file=base_set,
+            field="training.base.source",
+        )
     drivelm = ex.drivelm_examples(base_set)
     if settings.source == "base":  # and the Algorithm-1 QAs of the base scenes: the language of pretraining
         drivelm += ex.annotation_examples(train.annotation, scenes=set(index.scene_tokens("base")))
@@ -218,9 +282,20 @@ def run_base(params: Params, crash_after_steps: int | None = None) -> dict:
         tokenizer_dir = Path(train.runs_dir) / "base-tokenizer"
         tokenizer = train_bpe(corpus, settings.vocab_size, tokenizer_dir)
         cfg = cfg.with_changes(**{"llm.vocab_size": len(tokenizer)})
-        return _run(params, "base", settings, cfg, drivelm, [], tokenizer_dir.resolve(), index.dataroot, outs=outs,
-                    tags={"variant": "image", "base_inputs": settings.inputs, "data_source": source}, new=EVERYTHING,
-                    crash_after_steps=crash_after_steps)
+        return _run(
+            params,
+            "base",
+            settings,
+            cfg,
+            drivelm,
+            [],
+            tokenizer_dir.resolve(),
+            index.dataroot,
+            outs=outs,
+            tags={"variant": "image", "base_inputs": settings.inputs, "data_source": source},
+            new=EVERYTHING,
+            crash_after_steps=crash_after_steps,
+        )
 
 
 def _convert_base(params: Params, source: str) -> dict:
@@ -237,22 +312,46 @@ def _convert_base(params: Params, source: str) -> dict:
     tokenizer = load_tokenizer(settings.tokenizer_path or settings.llm_path)
     final_checkpoint = (stage_outputs(params, "base")[0].path / CHECKPOINT).resolve()
     with open_outputs(params, "base") as outs:
-        with start_stage_run(params, "base", settings.model_dump() | {"model": cfg.to_dict()},
-                             {"variant": "image", "base_inputs": "converted", "data_source": source}) as run:
-            converted = convert_base(cfg, llm_path=settings.llm_path, adapter_path=settings.adapter_checkpoint,
-                                     clip_path=settings.clip_checkpoint)
+        with start_stage_run(
+            params,
+            "base",
+            settings.model_dump() | {"model": cfg.to_dict()},
+            {"variant": "image", "base_inputs": "converted", "data_source": source},
+        ) as run:
+            converted = convert_base(
+                cfg,
+                llm_path=settings.llm_path,
+                adapter_path=settings.adapter_checkpoint,
+                clip_path=settings.clip_checkpoint,
+            )
             if len(tokenizer) > converted.cfg.llm.vocab_size:
-                raise InputError(f"the tokenizer has {len(tokenizer)} tokens, the Llama's vocabulary "
-                                 f"{converted.cfg.llm.vocab_size}", file=settings.tokenizer_path or settings.llm_path,
-                                 field="training.base.tokenizer_path")
+                raise InputError(
+                    f"the tokenizer has {len(tokenizer)} tokens, the Llama's vocabulary {converted.cfg.llm.vocab_size}",
+                    file=settings.tokenizer_path or settings.llm_path,
+                    field="training.base.tokenizer_path",
+                )
             staged, metrics_path, loss_path = outs.paths()
             tokenizer.save_pretrained(str(staged / BASE_TOKENIZER))
-            save_checkpoint(staged / CHECKPOINT, converted.cfg, converted.tensors, phase="converted",
-                            extra={"parents": [], "tokenizer": os.path.relpath(final_checkpoint.parent / BASE_TOKENIZER,
-                                                                              final_checkpoint),
-                                   "sources": converted.sources, "mlflow_run_id": run.info.run_id})
-            summary = {"synthetic_world": source == "synthetic", "stage": "base", "variant": "image",
-                       "source": "convert", "steps": 0, **converted.report}
+            save_checkpoint(
+                staged / CHECKPOINT,
+                converted.cfg,
+                converted.tensors,
+                phase="converted",
+                extra={
+                    "parents": [],
+                    "tokenizer": os.path.relpath(final_checkpoint.parent / BASE_TOKENIZER, final_checkpoint),
+                    "sources": converted.sources,
+                    "mlflow_run_id": run.info.run_id,
+                },
+            )
+            summary = {
+                "synthetic_world": source == "synthetic",
+                "stage": "base",
+                "variant": "image",
+                "source": "convert",
+                "steps": 0,
+                **converted.report,
+            }
             write_json(metrics_path, summary, indent=1)
             loss_path.write_text("step,loss,lr\n")  # nothing was trained
             outs.commit()
@@ -276,14 +375,27 @@ def run_pretraining(params: Params) -> dict:
     cfg = model_config(params, "tracks", base_cfg)
     examples = ex.annotation_examples(train.annotation)
     with open_outputs(params, "pretraining") as outs:
-        return _run(params, "pretraining", train.pretraining, cfg, examples, [base], tokenizer, index.dataroot,
-                    outs=outs, tags={"variant": "tracks", "data_source": source}, new=TRACK_PARTS)
+        return _run(
+            params,
+            "pretraining",
+            train.pretraining,
+            cfg,
+            examples,
+            [base],
+            tokenizer,
+            index.dataroot,
+            outs=outs,
+            tags={"variant": "tracks", "data_source": source},
+            new=TRACK_PARTS,
+        )
 
 
 def run_finetuning(params: Params, variant: str) -> dict:
     train = params.training
     if variant not in train.finetuning.variants:
-        raise InputError(f"variant {variant!r} is not in training.finetuning.variants", field="training.finetuning.variants")
+        raise InputError(
+            f"variant {variant!r} is not in training.finetuning.variants", field="training.finetuning.variants"
+        )
     index, source = _data(params)
     base, tokenizer, base_cfg = _base_checkpoint(params)
     model_variant = "tracks" if variant.startswith("tracks") else variant
@@ -299,6 +411,16 @@ def run_finetuning(params: Params, variant: str) -> dict:
     if model_variant == "video":
         examples = ex.with_video_frames(examples, index.open_nuscenes(), cfg.video_frames)
     with open_outputs(params, "finetuning", variant) as outs:
-        return _run(params, "finetuning", train.finetuning, cfg, examples, parents, tokenizer, index.dataroot,
-                    outs=outs, new=new,
-                    tags={"variant": variant, "data_source": source, "pretrained": str(variant == "tracks").lower()})
+        return _run(
+            params,
+            "finetuning",
+            train.finetuning,
+            cfg,
+            examples,
+            parents,
+            tokenizer,
+            index.dataroot,
+            outs=outs,
+            new=new,
+            tags={"variant": variant, "data_source": source, "pretrained": str(variant == "tracks").lower()},
+        )

@@ -30,8 +30,12 @@ ACCEL_TARGET = 0.4  # m/s^2 over the next 1.5 s: accelerate / decelerate as the 
 NUMBER_WORDS = {1: "one", 2: "two", 3: "three", 4: "four", 5: "five"}
 ORDINALS = ("Firstly", "Secondly", "Thirdly")
 COLLISION_ACTIONS = {
-    "front": "Accelerate and go straight.", "front left": "Sharp left turn.", "front right": "Sharp right turn.",
-    "back": "Back up.", "back left": "Back up and turn left.", "back right": "Back up and turn right.",
+    "front": "Accelerate and go straight.",
+    "front left": "Sharp left turn.",
+    "front right": "Sharp right turn.",
+    "back": "Back up.",
+    "back left": "Back up and turn left.",
+    "back right": "Back up and turn right.",
 }
 AGENT_CATEGORIES = {"Vehicle", "Pedestrian"}
 
@@ -95,8 +99,10 @@ def _ego_path(frame) -> np.ndarray:
     heading = float(frame.ego_future_yaw[-1])
     end = path[-1] + max(PATH_LENGTH - travelled, 0.0) * np.array([np.cos(heading), np.sin(heading)])
     path = np.concatenate([path, end[None]])
-    fine = [np.linspace(path[i], path[i + 1], max(2, int(np.linalg.norm(path[i + 1] - path[i]) / 0.5)), endpoint=False)
-            for i in range(len(path) - 1)]
+    fine = [
+        np.linspace(path[i], path[i + 1], max(2, int(np.linalg.norm(path[i + 1] - path[i]) / 0.5)), endpoint=False)
+        for i in range(len(path) - 1)
+    ]
     return np.concatenate(fine + [path[-1:]])
 
 
@@ -129,8 +135,12 @@ def _state_phrase(obj) -> str:
     word = obj.plan.cls.word
     if word in ("barrier", "traffic cone"):
         return f"a {'road barrier' if word == 'barrier' else 'traffic cone'}"
-    return {"Stopped.": status_word(obj) or "stopped", "Turn left.": "turning left", "Turn right.": "turning right",
-            "Going ahead.": "going ahead"}[moving_status(obj)]
+    return {
+        "Stopped.": status_word(obj) or "stopped",
+        "Turn left.": "turning left",
+        "Turn right.": "turning right",
+        "Going ahead.": "going ahead",
+    }[moving_status(obj)]
 
 
 def behaviour(frame) -> str:
@@ -140,10 +150,22 @@ def behaviour(frame) -> str:
     if speed <= MOVING_SPEED:
         return "The ego vehicle is going straight. The ego vehicle is not moving."
     side = "left" if rate > 0 else "right"
-    steer = ("going straight" if abs(rate) < 0.02 else
-             f"slightly steering to the {side}" if abs(rate) < 0.1 else f"steering to the {side}")
-    pace = ("driving slowly" if speed < 3.0 else "driving with normal speed" if speed < 7.0 else
-            "driving fast" if speed < 11.0 else "driving very fast")
+    steer = (
+        "going straight"
+        if abs(rate) < 0.02
+        else f"slightly steering to the {side}"
+        if abs(rate) < 0.1
+        else f"steering to the {side}"
+    )
+    pace = (
+        "driving slowly"
+        if speed < 3.0
+        else "driving with normal speed"
+        if speed < 7.0
+        else "driving fast"
+        if speed < 11.0
+        else "driving very fast"
+    )
     return f"The ego vehicle is {steer}. The ego vehicle is {pace}."
 
 
@@ -196,17 +218,25 @@ def frame_entry(frame, rng: np.random.Generator) -> dict:
     tagged = [(o, t) for o in seen if (t := _tag_for(o, width, height)) is not None]
     # Key objects: the nearest look-alike lane users (the world's motion test), then what is in the
     # ego's path, nearest first.
-    tagged.sort(key=lambda item: (item[0].plan.role != "lane", item[0].plan.role == "lane" or not in_path[item[0].index],
-                                  np.hypot(*item[0].center_ego[:2])))
+    tagged.sort(
+        key=lambda item: (
+            item[0].plan.role != "lane",
+            item[0].plan.role == "lane" or not in_path[item[0].index],
+            np.hypot(*item[0].center_ego[:2]),
+        )
+    )
     key = tagged[:MAX_KEY_OBJECTS]
     tags, infos = {}, {}
     for n, (obj, (camera, proj)) in enumerate(key, start=1):
         tag = format_ctag(n, camera, float(proj.center_uv[0]), float(proj.center_uv[1]))
         tags[obj.index] = tag
         status = status_word(obj)
-        infos[tag] = {"Category": category_of(obj), "Status": None if status is None else status.capitalize(),
-                      "Visual_description": f"{obj.plan.colour.capitalize()} {obj.plan.cls.word}.",
-                      "2d_bbox": [round(v, 1) for v in proj.bbox]}
+        infos[tag] = {
+            "Category": category_of(obj),
+            "Status": None if status is None else status.capitalize(),
+            "Visual_description": f"{obj.plan.colour.capitalize()} {obj.plan.cls.word}.",
+            "2d_bbox": [round(v, 1) for v in proj.bbox],
+        }
 
     perception, prediction, planning = [], [], []
     by_direction: dict[str, list] = {d: [] for d in SECTORS}
@@ -221,10 +251,18 @@ def frame_entry(frame, rng: np.random.Generator) -> dict:
         for obj in objs:
             classes.setdefault(obj.plan.cls.word, []).append(obj)
         parts = [f"{_count(len(v))} {_noun(v[0].plan.cls, len(v))}" for v in classes.values()]
-        listing = parts[0] if len(parts) == 1 else ", ".join(parts[:-1]) + (", and " if len(parts) > 2 else " and ") + parts[-1]
+        listing = (
+            parts[0]
+            if len(parts) == 1
+            else ", ".join(parts[:-1]) + (", and " if len(parts) > 2 else " and ") + parts[-1]
+        )
         verb = "is" if len(next(iter(classes.values()))) == 1 else "are"  # agrees with the first item
-        perception.append(_qa(f"What are objects to the {direction} of the ego car?",
-                              f"There {verb} {listing} to the {direction} of the ego car."))
+        perception.append(
+            _qa(
+                f"What are objects to the {direction} of the ego car?",
+                f"There {verb} {listing} to the {direction} of the ego car.",
+            )
+        )
         for members in classes.values():
             cls = members[0].plan.cls
             statuses: dict[str, int] = {}
@@ -233,13 +271,16 @@ def frame_entry(frame, rng: np.random.Generator) -> dict:
                     statuses[word] = statuses.get(word, 0) + 1
             if not statuses:
                 continue
-            for word, n in statuses.items():
+            for word in statuses:
                 groups.append((direction, cls, word))
             plural = len(members) > 1
-            question = (f"What is the status of the {_noun(cls, len(members))} that "
-                        f"{'are' if plural else 'is'} to the {direction} of the ego car?")
-            answer = ", and ".join(f"{_count(n)} {_noun(cls, n)} {'is' if n == 1 else 'are'} {word}"
-                                   for word, n in statuses.items())
+            question = (
+                f"What is the status of the {_noun(cls, len(members))} that "
+                f"{'are' if plural else 'is'} to the {direction} of the ego car?"
+            )
+            answer = ", and ".join(
+                f"{_count(n)} {_noun(cls, n)} {'is' if n == 1 else 'are'} {word}" for word, n in statuses.items()
+            )
             perception.append(_qa(question, answer[0].upper() + answer[1:] + "."))
     if groups:
         direction, cls, word = groups[int(rng.integers(len(groups)))]
@@ -252,19 +293,29 @@ def frame_entry(frame, rng: np.random.Generator) -> dict:
             perception.append(_qa(f"Are there {word} {cls.plural} to the {direction} of the ego car?", "No."))
     moving = sum(1 for o in seen if status_word(o) == "moving")
     still = len(seen) - moving
-    perception.append(_qa("Please describe the current scene.",
-                          f"There are {moving} moving road users and {still} stationary objects around the ego car. "
-                          + behaviour(frame).split(". ")[0] + "."))
+    perception.append(
+        _qa(
+            "Please describe the current scene.",
+            f"There are {moving} moving road users and {still} stationary objects around the ego car. "
+            + behaviour(frame).split(". ")[0]
+            + ".",
+        )
+    )
     if key:
-        mentions = [f"a {obj.plan.colour} {obj.plan.cls.word} to the {ego_sector(*obj.center_ego[:2])} of the ego vehicle"
-                    for obj, _ in key]
+        mentions = [
+            f"a {obj.plan.colour} {obj.plan.cls.word} to the {ego_sector(*obj.center_ego[:2])} of the ego vehicle"
+            for obj, _ in key
+        ]
         listing = mentions[0] if len(mentions) == 1 else ", ".join(mentions[:-1]) + ", and " + mentions[-1]
         ids = [tags[obj.index] for obj, _ in key]
         id_list = ids[0] if len(ids) == 1 else ", ".join(ids[:-1]) + ", and " + ids[-1]
-        perception.append(_qa(
-            "What are the important objects in the current scene? Those objects will be considered for the future "
-            "reasoning and driving decision.",
-            f"There is {listing}. The IDs of these objects are {id_list}."))
+        perception.append(
+            _qa(
+                "What are the important objects in the current scene? Those objects will be considered for the future "
+                "reasoning and driving decision.",
+                f"There is {listing}. The IDs of these objects are {id_list}.",
+            )
+        )
     # The look-alike lane users first: the test format keeps a frame's first moving-status question,
     # and theirs is the one a single image cannot answer.
     for obj, _ in sorted(key, key=lambda item: item[0].plan.role != "lane"):
@@ -279,34 +330,53 @@ def frame_entry(frame, rng: np.random.Generator) -> dict:
         tag = tags[obj.index]
         barrier = obj.plan.cls.word in ("barrier", "traffic cone")
         prediction.append(_qa(f"Is {tag} a traffic sign or a road barrier?", "Yes." if barrier else "No."))
-        prediction.append(_qa(f"Would {tag} be in the moving direction of the ego vehicle?",
-                              "Yes." if in_path[obj.index] else "No."))
+        prediction.append(
+            _qa(f"Would {tag} be in the moving direction of the ego vehicle?", "Yes." if in_path[obj.index] else "No.")
+        )
         prediction.append(_qa(f"What is the future state of {tag}?", future_state(obj)))
         action, _ = ego_action(frame, obj, in_path[obj.index])
-        notices.append(f"{ORDINALS[n]} notice that {tag}. The object is {_state_phrase(obj)}, "
-                       f"so the ego vehicle should {action.replace('keep going at', 'keep going ahead at')}.")
+        notices.append(
+            f"{ORDINALS[n]} notice that {tag}. The object is {_state_phrase(obj)}, "
+            f"so the ego vehicle should {action.replace('keep going at', 'keep going ahead at')}."
+        )
     if key:
-        prediction.append(_qa(
-            "What object should the ego vehicle notice first when the ego vehicle is getting to the next possible "
-            "location? What is the state of the object that is first noticed by the ego vehicle and what action should "
-            "the ego vehicle take? What object should the ego vehicle notice second when the ego vehicle is getting to "
-            "the next possible location? What is the state of the object perceived by the ego vehicle as second and what "
-            "action should the ego vehicle take? What object should the ego vehicle notice third? What is the state of "
-            "the object perceived by the ego vehicle as third and what action should the ego vehicle take?",
-            " ".join(notices)))
+        prediction.append(
+            _qa(
+                "What object should the ego vehicle notice first when the ego vehicle is getting to the next "
+                "possible location? What is the state of the object that is first noticed by the ego vehicle and "
+                "what action should the ego vehicle take? What object should the ego vehicle notice second when the "
+                "ego vehicle is getting to the next possible location? What is the state of the object perceived by "
+                "the ego vehicle as second and what action should the ego vehicle take? What object should the ego "
+                "vehicle notice third? What is the state of the object perceived by the ego vehicle as third and what "
+                "action should the ego vehicle take?",
+                " ".join(notices),
+            )
+        )
 
     hazard = False
     for obj, _ in key:
         tag = tags[obj.index]
         action, reason = ego_action(frame, obj, in_path[obj.index])
         hazard |= action.startswith("decelerate")
-        planning.append(_qa(f"Is {tag} an object that the ego vehicle should consider in the current scene?",
-                            "Yes." if in_path[obj.index] or np.hypot(*obj.center_ego[:2]) < 10.0 else "No."))
-        planning.append(_qa(f"What actions could the ego vehicle take based on {tag}? Why take this action and what's "
-                            f"the probability?",
-                            f"The action is to {action}. The reason is {reason}, which has a high probability."))
-        planning.append(_qa(f"What actions taken by the ego vehicle can lead to a collision with {tag}?",
-                            COLLISION_ACTIONS[ego_sector(*obj.center_ego[:2])]))
+        planning.append(
+            _qa(
+                f"Is {tag} an object that the ego vehicle should consider in the current scene?",
+                "Yes." if in_path[obj.index] or np.hypot(*obj.center_ego[:2]) < 10.0 else "No.",
+            )
+        )
+        planning.append(
+            _qa(
+                f"What actions could the ego vehicle take based on {tag}? Why take this action and what's "
+                f"the probability?",
+                f"The action is to {action}. The reason is {reason}, which has a high probability.",
+            )
+        )
+        planning.append(
+            _qa(
+                f"What actions taken by the ego vehicle can lead to a collision with {tag}?",
+                COLLISION_ACTIONS[ego_sector(*obj.center_ego[:2])],
+            )
+        )
     turning = abs(float(frame.ego_future_yaw[-1])) > FUTURE_TURN or abs(frame.ego_yaw_rate) > TURN_RATE
     if ego_stopped(frame):
         safe, danger = "Remain stationary, accelerate gently when the road ahead is clear.", "Accelerate suddenly."
@@ -321,10 +391,16 @@ def frame_entry(frame, rng: np.random.Generator) -> dict:
     planning.append(_qa("What is the target action of the ego vehicle?", target_action(frame)))
 
     images = {camera: f"../nuscenes/{frame.image_files[camera]}" for camera in CAMERAS}
-    return {"key_object_infos": infos,
-            "QA": {"perception": perception, "prediction": prediction, "planning": planning,
-                   "behavior": [_qa("Predict the behavior of the ego vehicle.", behaviour(frame))]},
-            "image_paths": images}
+    return {
+        "key_object_infos": infos,
+        "QA": {
+            "perception": perception,
+            "prediction": prediction,
+            "planning": planning,
+            "behavior": [_qa("Predict the behavior of the ego vehicle.", behaviour(frame))],
+        },
+        "image_paths": images,
+    }
 
 
 SCENARIO_TEXT = {
@@ -338,5 +414,7 @@ SCENARIO_TEXT = {
 
 
 def scene_entry(scenario: str, frames: list, rng: np.random.Generator) -> dict:
-    return {"scene_description": SCENARIO_TEXT[scenario],
-            "key_frames": {f.sample_token: frame_entry(f, rng) for f in frames if f.frame_index >= MIN_HISTORY}}
+    return {
+        "scene_description": SCENARIO_TEXT[scenario],
+        "key_frames": {f.sample_token: frame_entry(f, rng) for f in frames if f.frame_index >= MIN_HISTORY},
+    }

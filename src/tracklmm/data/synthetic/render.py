@@ -44,8 +44,13 @@ class Camera:
 
 def camera_rig(width: int, height: int) -> list[Camera]:
     return [
-        Camera(spec.channel, Pose.from_quaternion(camera_rotation(spec), spec.translation), intrinsic(spec, width, height),
-               width, height)
+        Camera(
+            spec.channel,
+            Pose.from_quaternion(camera_rotation(spec), spec.translation),
+            intrinsic(spec, width, height),
+            width,
+            height,
+        )
         for spec in RIG
     ]
 
@@ -168,15 +173,16 @@ def lidar_points(
         n = int(min(rng.poisson(expected), 500))
         if n == 0:
             continue
-        local = (rng.uniform(-0.48, 0.48, size=(n, 3)) * sizes[i][[1, 0, 2]])
+        local = rng.uniform(-0.48, 0.48, size=(n, 3)) * sizes[i][[1, 0, 2]]
         c, s = np.cos(yaws[i]), np.sin(yaws[i])
         xy = local[:, :2] @ np.array([[c, s], [-s, c]])
         chunks.append(np.column_stack([xy + centers[i, :2], local[:, 2] + centers[i, 2]]))
         counts[i] = n
     radius = rng.uniform(3.0, 50.0, n_ground)
     angle = rng.uniform(-np.pi, np.pi, n_ground)
-    ground = np.column_stack([origin[0] + radius * np.cos(angle), origin[1] + radius * np.sin(angle),
-                              np.full(n_ground, 0.02)])
+    ground = np.column_stack(
+        [origin[0] + radius * np.cos(angle), origin[1] + radius * np.sin(angle), np.full(n_ground, 0.02)]
+    )
     world = np.concatenate(chunks + [ground]) if chunks else ground
     sensor = sensor_global.inverse_apply(world)
     intensity = rng.uniform(0.0, 100.0, len(sensor))

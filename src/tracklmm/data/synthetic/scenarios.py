@@ -46,12 +46,26 @@ GROUND_RGB = (95, 95, 98)
 CLASSES: dict[str, ObjectClass] = {
     c.word: c
     for c in (
-        ObjectClass("vehicle.car", "car", "cars", (1.9, 4.6, 1.7), ("red", "blue", "white", "black", "gray", "green", "yellow")),
+        ObjectClass(
+            "vehicle.car", "car", "cars", (1.9, 4.6, 1.7), ("red", "blue", "white", "black", "gray", "green", "yellow")
+        ),
         ObjectClass("vehicle.truck", "truck", "trucks", (2.5, 7.0, 3.0), ("white", "red", "blue", "yellow")),
         ObjectClass("vehicle.bus.rigid", "bus", "buses", (2.9, 11.0, 3.4), ("white", "red", "yellow")),
         ObjectClass("vehicle.trailer", "trailer", "trailers", (2.5, 9.0, 3.5), ("white", "gray")),
-        ObjectClass("vehicle.construction", "construction vehicle", "construction vehicles", (2.8, 6.5, 3.2), ("yellow", "orange")),
-        ObjectClass("human.pedestrian.adult", "pedestrian", "pedestrians", (0.7, 0.7, 1.75), ("red", "blue", "green", "black", "white", "yellow")),
+        ObjectClass(
+            "vehicle.construction",
+            "construction vehicle",
+            "construction vehicles",
+            (2.8, 6.5, 3.2),
+            ("yellow", "orange"),
+        ),
+        ObjectClass(
+            "human.pedestrian.adult",
+            "pedestrian",
+            "pedestrians",
+            (0.7, 0.7, 1.75),
+            ("red", "blue", "green", "black", "white", "yellow"),
+        ),
         ObjectClass("vehicle.bicycle", "bicycle", "bicycles", (0.6, 1.8, 1.4), ("red", "blue", "green", "black")),
         ObjectClass("vehicle.motorcycle", "motorcycle", "motorcycles", (0.8, 2.1, 1.5), ("red", "black", "blue")),
         ObjectClass("movable_object.barrier", "barrier", "barriers", (2.0, 0.5, 1.0), ("orange", "white")),
@@ -59,8 +73,20 @@ CLASSES: dict[str, ObjectClass] = {
     )
 }
 
-ROLES = ("lane", "leading", "following", "oncoming", "neighbour", "crossing", "parked", "stopping", "turning",
-         "walking", "standing", "static")
+ROLES = (
+    "lane",
+    "leading",
+    "following",
+    "oncoming",
+    "neighbour",
+    "crossing",
+    "parked",
+    "stopping",
+    "turning",
+    "walking",
+    "standing",
+    "static",
+)
 # Roles a class can take, and how often each role is drawn.
 ROLE_CLASSES = {
     "lane": ("car", "car", "car", "truck"),
@@ -112,8 +138,8 @@ def ego_motion(scenario: str, rng: np.random.Generator, duration: float) -> Moti
 
 
 def _sized(cls: ObjectClass, rng: np.random.Generator) -> tuple[float, float, float]:
-    w, l, h = (dim * rng.uniform(0.92, 1.08) for dim in cls.size)
-    return (round(w, 3), round(l, 3), round(h, 3))
+    width, length, height = (dim * rng.uniform(0.92, 1.08) for dim in cls.size)
+    return (round(width, 3), round(length, 3), round(height, 3))
 
 
 def _object_motion(role: str, ego: MotionSpec, rng: np.random.Generator, duration: float) -> MotionSpec:
@@ -133,8 +159,10 @@ def _object_motion(role: str, ego: MotionSpec, rng: np.random.Generator, duratio
         # A turner weaves: it steers one way for 2.5 s, then the other (left first or right first),
         # so its heading stays within the lane users' spread while its track shows the turning.
         sign, rate, offset = (1.0 if motion == "turn_left" else -1.0), rng.uniform(0.1, 0.16), rng.uniform(0.0, 2.5)
-        phases = tuple(Phase(offset + 2.5 * k, offset + 2.5 * (k + 1), sign * rate * (-1) ** k)
-                       for k in range(int(duration / 2.5) + 1))
+        phases = tuple(
+            Phase(offset + 2.5 * k, offset + 2.5 * (k + 1), sign * rate * (-1) ** k)
+            for k in range(int(duration / 2.5) + 1)
+        )
         return MotionSpec(rng.uniform(8.0, 30.0), lane, yaw0, speed, accel=ego.accel, yaw_rate=phases)
     if role == "leading":
         v = max(ego.v0 + rng.uniform(-2.0, 2.0), 2.0)
@@ -145,20 +173,32 @@ def _object_motion(role: str, ego: MotionSpec, rng: np.random.Generator, duratio
         accel = (Phase(rng.uniform(0, 4), rng.uniform(5, 8), rng.choice([-0.6, 0.0, 0.6])),)
         return MotionSpec(x0, rng.uniform(-0.3, 0.3), heading_noise, v, accel=accel, yaw_rate=rates)
     if role == "following":
-        return MotionSpec(rng.uniform(-25.0, -9.0), rng.uniform(-0.3, 0.3), heading_noise,
-                          max(ego.v0 + rng.uniform(-1.0, 1.0), 0.0), accel=ego.accel, yaw_rate=ego.yaw_rate)
+        return MotionSpec(
+            rng.uniform(-25.0, -9.0),
+            rng.uniform(-0.3, 0.3),
+            heading_noise,
+            max(ego.v0 + rng.uniform(-1.0, 1.0), 0.0),
+            accel=ego.accel,
+            yaw_rate=ego.yaw_rate,
+        )
     if role == "oncoming":
-        return MotionSpec(rng.uniform(30.0, 80.0), LANE_WIDTH + rng.uniform(-0.3, 0.3), np.pi + heading_noise,
-                          rng.uniform(6.0, 12.0))
+        return MotionSpec(
+            rng.uniform(30.0, 80.0), LANE_WIDTH + rng.uniform(-0.3, 0.3), np.pi + heading_noise, rng.uniform(6.0, 12.0)
+        )
     if role == "neighbour":
-        return MotionSpec(rng.uniform(-15.0, 35.0), -LANE_WIDTH + rng.uniform(-0.3, 0.3), heading_noise,
-                          max(ego.v0 + rng.uniform(-3.0, 3.0), 3.0))
+        return MotionSpec(
+            rng.uniform(-15.0, 35.0),
+            -LANE_WIDTH + rng.uniform(-0.3, 0.3),
+            heading_noise,
+            max(ego.v0 + rng.uniform(-3.0, 3.0), 3.0),
+        )
     if role == "crossing":
         y0 = side * rng.uniform(8.0, 14.0)
         return MotionSpec(rng.uniform(12.0, 35.0), y0, -side * np.pi / 2 + heading_noise, rng.uniform(1.1, 1.6))
     if role == "parked":
-        return MotionSpec(rng.uniform(-20.0, 60.0), side * rng.uniform(5.8, 7.0),
-                          rng.choice([0.0, np.pi]) + heading_noise, 0.0)
+        return MotionSpec(
+            rng.uniform(-20.0, 60.0), side * rng.uniform(5.8, 7.0), rng.choice([0.0, np.pi]) + heading_noise, 0.0
+        )
     if role == "stopping":
         v0, a = rng.uniform(5.0, 10.0), -rng.uniform(1.5, 2.5)
         start = rng.uniform(0.5, 4.0)
@@ -168,10 +208,16 @@ def _object_motion(role: str, ego: MotionSpec, rng: np.random.Generator, duratio
         start = rng.uniform(1.0, 5.0)
         rate = side * rng.uniform(0.3, 0.4)
         x0, y0, yaw0 = rng.uniform(20.0, 45.0), LANE_WIDTH, np.pi + heading_noise
-        return MotionSpec(x0, y0, yaw0, rng.uniform(4.0, 7.0), yaw_rate=(Phase(start, start + np.pi / 2 / abs(rate), rate),))
+        return MotionSpec(
+            x0, y0, yaw0, rng.uniform(4.0, 7.0), yaw_rate=(Phase(start, start + np.pi / 2 / abs(rate), rate),)
+        )
     if role == "walking":
-        return MotionSpec(rng.uniform(-10.0, 40.0), side * rng.uniform(6.5, 8.5), rng.choice([0.0, np.pi]) + heading_noise,
-                          rng.uniform(1.0, 1.6))
+        return MotionSpec(
+            rng.uniform(-10.0, 40.0),
+            side * rng.uniform(6.5, 8.5),
+            rng.choice([0.0, np.pi]) + heading_noise,
+            rng.uniform(1.0, 1.6),
+        )
     if role == "standing":
         return MotionSpec(rng.uniform(0.0, 40.0), side * rng.uniform(6.5, 8.5), rng.uniform(-np.pi, np.pi), 0.0)
     if role == "static":
@@ -191,5 +237,7 @@ def plan_objects(ego: MotionSpec, n_objects: int, rng: np.random.Generator, dura
         if role not in ("parked", "static", "standing") and rng.uniform() < 1 / 6:
             cut = rng.uniform(0.25, 0.6) * duration
             lifetime = (cut, duration) if rng.uniform() < 0.5 else (0.0, cut + duration * 0.3)
-        plans.append(ObjectPlan(role, cls, colour, _sized(cls, rng), _object_motion(role, ego, rng, duration), lifetime))
+        plans.append(
+            ObjectPlan(role, cls, colour, _sized(cls, rng), _object_motion(role, ego, rng, duration), lifetime)
+        )
     return plans

@@ -33,7 +33,7 @@ class SceneSimulation:
     spans: list[tuple[int, int] | None]  # first / last annotated key frame per object
 
     @classmethod
-    def run(cls, index: int, cfg: SyntheticWorld, seed: int, rng: np.random.Generator) -> "SceneSimulation":
+    def run(cls, index: int, cfg: SyntheticWorld, seed: int, rng: np.random.Generator) -> SceneSimulation:
         scenario = EGO_SCENARIOS[(index + seed) % len(EGO_SCENARIOS)]
         key_times = np.arange(cfg.samples_per_scene) * KEYFRAME_DT
         duration = float(key_times[-1]) + FUTURE_S
@@ -45,8 +45,17 @@ class SceneSimulation:
         heading = float(rng.uniform(0.0, 2 * np.pi))
         if abs((heading % (np.pi / 2)) - np.pi / 4) > np.pi / 4 - np.deg2rad(5):
             heading += np.deg2rad(10)
-        sim = cls(index, scenario, simulate(ego_spec, duration), plans, [simulate(p.motion, duration) for p in plans],
-                  origin, heading, key_times, [])
+        sim = cls(
+            index,
+            scenario,
+            simulate(ego_spec, duration),
+            plans,
+            [simulate(p.motion, duration) for p in plans],
+            origin,
+            heading,
+            key_times,
+            [],
+        )
         sim.spans = sim._annotation_spans(cfg.annotation_range_m)
         return sim
 
@@ -79,8 +88,9 @@ class SceneSimulation:
     def boxes(self, objects: list[int], t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict]]:
         """Global centres (N, 3), sizes (N, 3), yaws (N,) and local states of the objects at t."""
         states = [self.trajectories[i].state([t]) for i in objects]
-        centers = np.array([[*self._to_global(st["x"][0], st["y"][0]), self.plans[i].size[2] / 2]
-                            for i, st in zip(objects, states)]).reshape(-1, 3)
+        centers = np.array(
+            [[*self._to_global(st["x"][0], st["y"][0]), self.plans[i].size[2] / 2] for i, st in zip(objects, states)]
+        ).reshape(-1, 3)
         sizes = np.array([self.plans[i].size for i in objects]).reshape(-1, 3)
         yaws = np.array([self.heading + st["yaw"][0] for st in states])
         return centers, sizes, yaws, states

@@ -23,7 +23,17 @@ from PIL import Image
 from tqdm import tqdm
 
 from tracklmm.config import SyntheticWorld
-from tracklmm.data.geometry import CAMERAS, LIDAR, LIDAR_ROTATION, LIDAR_TRANSLATION, RIG, Pose, camera_rotation, intrinsic, yaw_quaternion
+from tracklmm.data.geometry import (
+    CAMERAS,
+    LIDAR,
+    LIDAR_ROTATION,
+    LIDAR_TRANSLATION,
+    RIG,
+    Pose,
+    camera_rotation,
+    intrinsic,
+    yaw_quaternion,
+)
 from tracklmm.data.synthetic import drivelm_qa
 from tracklmm.data.synthetic.motion import MOVING_SPEED
 from tracklmm.data.synthetic.render import FrameRenderer, lidar_points, visibility_token
@@ -33,8 +43,21 @@ from tracklmm.data.synthetic.simulation import FUTURE_STEPS, KEYFRAME_DT, SceneS
 BASE_TIMESTAMP_US = 1_533_151_603_547_590  # mid-2018, like nuScenes
 LOCATIONS = ("singapore-onenorth", "boston-seaport", "singapore-queenstown", "singapore-hollandvillage")
 SPLIT_NAMES = {"train": "synthetic_train", "val": "synthetic_val", "test": "synthetic_test", "base": "synthetic_base"}
-TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log", "scene",
-          "sample", "sample_data", "sample_annotation", "map")
+TABLES = (
+    "category",
+    "attribute",
+    "visibility",
+    "instance",
+    "sensor",
+    "calibrated_sensor",
+    "ego_pose",
+    "log",
+    "scene",
+    "sample",
+    "sample_data",
+    "sample_annotation",
+    "map",
+)
 
 ATTRIBUTES = {
     "vehicle.moving": "Vehicle is moving.",
@@ -46,10 +69,12 @@ ATTRIBUTES = {
     "pedestrian.standing": "The human is standing.",
     "pedestrian.moving": "The human is moving.",
 }
-VISIBILITY = {"1": ("v0-40", "visibility of whole object is between 0 and 40%"),
-              "2": ("v40-60", "visibility of whole object is between 40 and 60%"),
-              "3": ("v60-80", "visibility of whole object is between 60 and 80%"),
-              "4": ("v80-100", "visibility of whole object is between 80 and 100%")}
+VISIBILITY = {
+    "1": ("v0-40", "visibility of whole object is between 0 and 40%"),
+    "2": ("v40-60", "visibility of whole object is between 40 and 60%"),
+    "3": ("v60-80", "visibility of whole object is between 60 and 80%"),
+    "4": ("v80-100", "visibility of whole object is between 80 and 100%"),
+}
 
 
 def token(seed: int, table: str, *key) -> str:
@@ -147,8 +172,15 @@ class WorldWriter:
     """``scene_names`` (by index) replaces the synth-NNNN names, ``splits_file`` False leaves out
     the custom splits.json: a world named and split like v1.0-trainval (the rehearsal's)."""
 
-    def __init__(self, cfg: SyntheticWorld, seed: int, out_dir: Path, *, scene_names: list[str] | None = None,
-                 splits_file: bool = True):
+    def __init__(
+        self,
+        cfg: SyntheticWorld,
+        seed: int,
+        out_dir: Path,
+        *,
+        scene_names: list[str] | None = None,
+        splits_file: bool = True,
+    ):
         self.cfg, self.seed, self.out = cfg, seed, Path(out_dir)
         self.scene_names, self.splits_file = scene_names, splits_file
         self.root = self.out / "nuscenes"
@@ -168,46 +200,77 @@ class WorldWriter:
         split_of = ["train"] * counts.train + ["val"] * counts.val + ["test"] * counts.test + ["base"] * counts.base
         self.jpeg = _JpegWriter(self.cfg.jpeg_quality)
         try:
-            for index in tqdm(range(len(split_of)), desc="synthetic scenes",
-                              disable=None if progress else True):  # None: bars only on a terminal
+            for index in tqdm(
+                range(len(split_of)), desc="synthetic scenes", disable=None if progress else True
+            ):  # None: bars only on a terminal
                 self._scene(index, split_of[index])
         finally:
             self.jpeg.close()
         self._write_files()
-        return {"scenes": len(split_of), "samples": len(self.tables["sample"]),
-                "annotations": len(self.tables["sample_annotation"]),
-                "drivelm_frames": sum(len(s["key_frames"]) for s in self.drivelm.values())}
+        return {
+            "scenes": len(split_of),
+            "samples": len(self.tables["sample"]),
+            "annotations": len(self.tables["sample_annotation"]),
+            "drivelm_frames": sum(len(s["key_frames"]) for s in self.drivelm.values()),
+        }
 
     # ------------------------------------------------------------------------ fixed records
     def _static_tables(self) -> None:
         t = self.tables
         for cls in CLASSES.values():
-            t["category"].append({"token": self.token("category", cls.category), "name": cls.category,
-                                  "description": f"Synthetic {cls.word}."})
+            t["category"].append(
+                {
+                    "token": self.token("category", cls.category),
+                    "name": cls.category,
+                    "description": f"Synthetic {cls.word}.",
+                }
+            )
         for name, desc in ATTRIBUTES.items():
             t["attribute"].append({"token": self.token("attribute", name), "name": name, "description": desc})
         for vis_token, (level, desc) in VISIBILITY.items():
             t["visibility"].append({"token": vis_token, "level": level, "description": desc})
         for channel in (*CAMERAS, LIDAR):
-            t["sensor"].append({"token": self.token("sensor", channel), "channel": channel,
-                                "modality": "lidar" if channel == LIDAR else "camera"})
+            t["sensor"].append(
+                {
+                    "token": self.token("sensor", channel),
+                    "channel": channel,
+                    "modality": "lidar" if channel == LIDAR else "camera",
+                }
+            )
         for location in LOCATIONS:
             map_token = self.token("map", location)
-            t["map"].append({"token": map_token, "log_tokens": [], "category": "semantic_prior",
-                             "filename": f"maps/{map_token}.png"})
+            t["map"].append(
+                {
+                    "token": map_token,
+                    "log_tokens": [],
+                    "category": "semantic_prior",
+                    "filename": f"maps/{map_token}.png",
+                }
+            )
 
     def _calibration(self, scene: int) -> dict[str, str]:
         tokens = {}
         for spec in RIG:
             tokens[spec.channel] = self.token("calibrated_sensor", scene, spec.channel)
-            self.tables["calibrated_sensor"].append({
-                "token": tokens[spec.channel], "sensor_token": self.token("sensor", spec.channel),
-                "translation": list(spec.translation), "rotation": list(camera_rotation(spec).elements),
-                "camera_intrinsic": intrinsic(spec, self.cfg.image_width, self.cfg.image_height).tolist()})
+            self.tables["calibrated_sensor"].append(
+                {
+                    "token": tokens[spec.channel],
+                    "sensor_token": self.token("sensor", spec.channel),
+                    "translation": list(spec.translation),
+                    "rotation": list(camera_rotation(spec).elements),
+                    "camera_intrinsic": intrinsic(spec, self.cfg.image_width, self.cfg.image_height).tolist(),
+                }
+            )
         tokens[LIDAR] = self.token("calibrated_sensor", scene, LIDAR)
-        self.tables["calibrated_sensor"].append({
-            "token": tokens[LIDAR], "sensor_token": self.token("sensor", LIDAR), "translation": list(LIDAR_TRANSLATION),
-            "rotation": list(LIDAR_ROTATION.elements), "camera_intrinsic": []})
+        self.tables["calibrated_sensor"].append(
+            {
+                "token": tokens[LIDAR],
+                "sensor_token": self.token("sensor", LIDAR),
+                "translation": list(LIDAR_TRANSLATION),
+                "rotation": list(LIDAR_ROTATION.elements),
+                "camera_intrinsic": [],
+            }
+        )
         return tokens
 
     # ------------------------------------------------------------------------------ scenes
@@ -221,38 +284,67 @@ class WorldWriter:
         vehicle = f"n{15 + index % 3:03d}"
         logfile = f"{vehicle}-{day}-10-{index % 60:02d}-00+0800"
         log_token = self.token("log", index)
-        self.tables["log"].append({"token": log_token, "logfile": logfile, "vehicle": vehicle, "date_captured": day,
-                                   "location": location})
+        self.tables["log"].append(
+            {"token": log_token, "logfile": logfile, "vehicle": vehicle, "date_captured": day, "location": location}
+        )
         next(m for m in self.tables["map"] if m["token"] == self.token("map", location))["log_tokens"].append(log_token)
         name = self.scene_names[index] if self.scene_names else f"synth-{index:04d}"
         self.splits[SPLIT_NAMES[split]].append(name)
         self.truth["scenes"][scene_token] = {"name": name, "split": split, "ego_scenario": sim.scenario}
         n_keys = len(sim.key_times)
-        scene = _Scene(sim, scene_token, logfile, start_us, self._calibration(index),
-                       [self.token("sample", index, k) for k in range(n_keys)], rng,
-                       {channel: [] for channel in (*CAMERAS, LIDAR)})
+        scene = _Scene(
+            sim,
+            scene_token,
+            logfile,
+            start_us,
+            self._calibration(index),
+            [self.token("sample", index, k) for k in range(n_keys)],
+            rng,
+            {channel: [] for channel in (*CAMERAS, LIDAR)},
+        )
 
         for k, sample_token in enumerate(scene.sample_tokens):
-            self.tables["sample"].append({
-                "token": sample_token, "timestamp": scene.timestamp(sim.key_times[k]),
-                "prev": scene.sample_tokens[k - 1] if k > 0 else "",
-                "next": scene.sample_tokens[k + 1] if k < n_keys - 1 else "", "scene_token": scene_token})
-        self.tables["scene"].append({
-            "token": scene_token, "log_token": log_token, "nbr_samples": n_keys,
-            "first_sample_token": scene.sample_tokens[0], "last_sample_token": scene.sample_tokens[-1], "name": name,
-            "description": f"Synthetic scene, ego {sim.scenario.replace('_', ' ')}, {len(sim.plans)} road users."})
+            self.tables["sample"].append(
+                {
+                    "token": sample_token,
+                    "timestamp": scene.timestamp(sim.key_times[k]),
+                    "prev": scene.sample_tokens[k - 1] if k > 0 else "",
+                    "next": scene.sample_tokens[k + 1] if k < n_keys - 1 else "",
+                    "scene_token": scene_token,
+                }
+            )
+        self.tables["scene"].append(
+            {
+                "token": scene_token,
+                "log_token": log_token,
+                "nbr_samples": n_keys,
+                "first_sample_token": scene.sample_tokens[0],
+                "last_sample_token": scene.sample_tokens[-1],
+                "name": name,
+                "description": f"Synthetic scene, ego {sim.scenario.replace('_', ' ')}, {len(sim.plans)} road users.",
+            }
+        )
         for i, (plan, span) in enumerate(zip(sim.plans, sim.spans)):
             if span is None:
                 continue
             instance = self.token("instance", index, i)
-            self.tables["instance"].append({
-                "token": instance, "category_token": self.token("category", plan.cls.category),
-                "nbr_annotations": span[1] - span[0] + 1,
-                "first_annotation_token": self.token("sample_annotation", index, i, span[0]),
-                "last_annotation_token": self.token("sample_annotation", index, i, span[1])})
-            self.truth["instances"][instance] = {"category": plan.cls.category, "word": plan.cls.word,
-                                                 "colour": plan.colour, "rgb": list(COLOURS[plan.colour]),
-                                                 "role": plan.role, "size": list(plan.size)}
+            self.tables["instance"].append(
+                {
+                    "token": instance,
+                    "category_token": self.token("category", plan.cls.category),
+                    "nbr_annotations": span[1] - span[0] + 1,
+                    "first_annotation_token": self.token("sample_annotation", index, i, span[0]),
+                    "last_annotation_token": self.token("sample_annotation", index, i, span[1]),
+                }
+            )
+            self.truth["instances"][instance] = {
+                "category": plan.cls.category,
+                "word": plan.cls.word,
+                "colour": plan.colour,
+                "rgb": list(COLOURS[plan.colour]),
+                "role": plan.role,
+                "size": list(plan.size),
+            }
 
         frames = [self._key_frame(scene, k) for k in range(n_keys)]
         for records in scene.sample_data.values():
@@ -275,8 +367,9 @@ class WorldWriter:
         pose = sim.ego_pose(t)
         centers, sizes, yaws, states = sim.boxes(present, t)
         counts = self._lidar(scene, k, 0, t, key_frame=True, boxes=(centers, sizes, yaws))
-        projections, images = self.renderer.render(pose, centers, sizes, yaws,
-                                                   [COLOURS[sim.plans[i].colour] for i in present], cfg.write_images)
+        projections, images = self.renderer.render(
+            pose, centers, sizes, yaws, [COLOURS[sim.plans[i].colour] for i in present], cfg.write_images
+        )
         image_files = {}
         for channel, image in zip(CAMERAS, images):
             image_files[channel] = f"samples/{channel}/{scene.logfile}__{channel}__{ts}.jpg"
@@ -295,52 +388,94 @@ class WorldWriter:
             visible = sum(p[slot].visible_px for p in projections if slot in p)
             area = sum(p[slot].area_px for p in projections if slot in p)
             attribute = attribute_of(plan, float(st["speed"][0]))
-            self.tables["sample_annotation"].append({
-                "token": ann_token, "sample_token": sample_token, "instance_token": self.token("instance", index, i),
-                "visibility_token": visibility_token(visible, area),
-                "attribute_tokens": [self.token("attribute", attribute)] if attribute else [],
-                "translation": [round(float(v), 4) for v in centers[slot]], "size": list(plan.size),
-                "rotation": list(yaw_quaternion(yaws[slot]).elements),
-                "prev": self.token("sample_annotation", index, i, k - 1) if k > span[0] else "",
-                "next": self.token("sample_annotation", index, i, k + 1) if k < span[1] else "",
-                "num_lidar_pts": int(counts[slot]), "num_radar_pts": 0})
+            self.tables["sample_annotation"].append(
+                {
+                    "token": ann_token,
+                    "sample_token": sample_token,
+                    "instance_token": self.token("instance", index, i),
+                    "visibility_token": visibility_token(visible, area),
+                    "attribute_tokens": [self.token("attribute", attribute)] if attribute else [],
+                    "translation": [round(float(v), 4) for v in centers[slot]],
+                    "size": list(plan.size),
+                    "rotation": list(yaw_quaternion(yaws[slot]).elements),
+                    "prev": self.token("sample_annotation", index, i, k - 1) if k > span[0] else "",
+                    "next": self.token("sample_annotation", index, i, k + 1) if k < span[1] else "",
+                    "num_lidar_pts": int(counts[slot]),
+                    "num_radar_pts": 0,
+                }
+            )
             self.truth["annotations"][ann_token] = {
-                "speed": round(float(st["speed"][0]), 4), "accel": round(float(st["accel"][0]), 4),
+                "speed": round(float(st["speed"][0]), 4),
+                "accel": round(float(st["accel"][0]), 4),
                 "yaw_rate": round(float(st["yaw_rate"][0]), 4),
                 "velocity": [round(float(v), 4) for v in sim.global_velocity(st)],
-                "visible_fraction": round(visible / area, 4) if area > 0 else 0.0}
+                "visible_fraction": round(visible / area, 4) if area > 0 else 0.0,
+            }
             future = sim.trajectories[i].state(t + FUTURE_STEPS)
             position = (np.array([st["x"][0], st["y"][0]]) - ego_xy) @ to_ego.T
-            objects.append(ObjectState(
-                index=i, plan=plan, center_ego=np.array([position[0], position[1], plan.size[2] / 2]),
-                velocity_ego=to_ego @ np.array([st["vx"][0], st["vy"][0]]),
-                speed=float(st["speed"][0]), accel=float(st["accel"][0]), yaw_rate=float(st["yaw_rate"][0]),
-                future_ego=(np.stack([future["x"], future["y"]], 1) - ego_xy) @ to_ego.T,
-                future_yaw_change=float(future["yaw"][-1] - st["yaw"][0]), future_speed=float(future["speed"][-1]),
-                projections={CAMERAS[c]: p[slot] for c, p in enumerate(projections) if slot in p}))
-        self.truth["ego"][sample_token] = {key: round(float(ego_now[key][0]), 4) for key in ("speed", "accel", "yaw_rate")}
+            objects.append(
+                ObjectState(
+                    index=i,
+                    plan=plan,
+                    center_ego=np.array([position[0], position[1], plan.size[2] / 2]),
+                    velocity_ego=to_ego @ np.array([st["vx"][0], st["vy"][0]]),
+                    speed=float(st["speed"][0]),
+                    accel=float(st["accel"][0]),
+                    yaw_rate=float(st["yaw_rate"][0]),
+                    future_ego=(np.stack([future["x"], future["y"]], 1) - ego_xy) @ to_ego.T,
+                    future_yaw_change=float(future["yaw"][-1] - st["yaw"][0]),
+                    future_speed=float(future["speed"][-1]),
+                    projections={CAMERAS[c]: p[slot] for c, p in enumerate(projections) if slot in p},
+                )
+            )
+        self.truth["ego"][sample_token] = {
+            key: round(float(ego_now[key][0]), 4) for key in ("speed", "accel", "yaw_rate")
+        }
         return FrameTruth(
-            scene_token=scene.token, sample_token=sample_token, frame_index=k,
-            ego_speed=float(ego_now["speed"][0]), ego_accel=float(ego_now["accel"][0]),
+            scene_token=scene.token,
+            sample_token=sample_token,
+            frame_index=k,
+            ego_speed=float(ego_now["speed"][0]),
+            ego_accel=float(ego_now["accel"][0]),
             ego_yaw_rate=float(ego_now["yaw_rate"][0]),
             ego_future=(np.stack([ego_future["x"], ego_future["y"]], 1) - ego_xy) @ to_ego.T,
-            ego_future_speed=ego_future["speed"], ego_future_yaw=ego_future["yaw"] - ego_now["yaw"][0],
-            image_files=image_files, objects=objects, image_size=(cfg.image_width, cfg.image_height))
+            ego_future_speed=ego_future["speed"],
+            ego_future_yaw=ego_future["yaw"] - ego_now["yaw"][0],
+            image_files=image_files,
+            objects=objects,
+            image_size=(cfg.image_width, cfg.image_height),
+        )
 
-    def _sample_data(self, scene: _Scene, k: int, channel: str, sweep: int, ts: int, pose: Pose, filename: str,
-                     key_frame: bool) -> None:
+    def _sample_data(
+        self, scene: _Scene, k: int, channel: str, sweep: int, ts: int, pose: Pose, filename: str, key_frame: bool
+    ) -> None:
         index = scene.sim.index
         pose_token = self.token("ego_pose", index, k, channel, sweep)
-        self.tables["ego_pose"].append({"token": pose_token, "timestamp": ts,
-                                        "rotation": [round(float(v), 8) for v in pose.quaternion.elements],
-                                        "translation": [round(float(v), 4) for v in pose.translation]})
+        self.tables["ego_pose"].append(
+            {
+                "token": pose_token,
+                "timestamp": ts,
+                "rotation": [round(float(v), 8) for v in pose.quaternion.elements],
+                "translation": [round(float(v), 4) for v in pose.translation],
+            }
+        )
         is_camera = channel != LIDAR
-        scene.sample_data[channel].append({
-            "token": self.token("sample_data", index, k, channel, sweep), "sample_token": scene.sample_tokens[k],
-            "ego_pose_token": pose_token, "calibrated_sensor_token": scene.calibration[channel], "timestamp": ts,
-            "fileformat": "jpg" if is_camera else "pcd", "is_key_frame": key_frame,
-            "height": self.cfg.image_height if is_camera else 0, "width": self.cfg.image_width if is_camera else 0,
-            "filename": filename, "prev": "", "next": ""})
+        scene.sample_data[channel].append(
+            {
+                "token": self.token("sample_data", index, k, channel, sweep),
+                "sample_token": scene.sample_tokens[k],
+                "ego_pose_token": pose_token,
+                "calibrated_sensor_token": scene.calibration[channel],
+                "timestamp": ts,
+                "fileformat": "jpg" if is_camera else "pcd",
+                "is_key_frame": key_frame,
+                "height": self.cfg.image_height if is_camera else 0,
+                "width": self.cfg.image_width if is_camera else 0,
+                "filename": filename,
+                "prev": "",
+                "next": "",
+            }
+        )
 
     def _lidar(self, scene: _Scene, k: int, sweep: int, t: float, key_frame: bool, boxes=None) -> np.ndarray:
         """One LIDAR_TOP record (key frame or sweep of sample k) and its points; returns the
