@@ -3,88 +3,133 @@ stages:
     cmd: python stages/prepare.py --params params.yaml
     deps:
       - stages/prepare.py
-      - src/tracklmm/data/synthetic
-      - src/tracklmm/data/prepare.py
-      - src/tracklmm/data/drivelm.py
-      - src/tracklmm/data/nuscenes_db.py
-      - src/tracklmm/data/geometry.py
-      - src/tracklmm/data/ctag.py
+      - src/tracklmm/__init__.py
+      - src/tracklmm/cli.py
+      - src/tracklmm/config.py
+      - src/tracklmm/env.py
+      - src/tracklmm/errors.py
+      - src/tracklmm/io.py
+      - src/tracklmm/layout.py
+      - src/tracklmm/outputs.py
+      - src/tracklmm/data
+      - src/tracklmm/model/__init__.py
+      - src/tracklmm/model/config.py
     params:
       - seed
       - prepare
     outs:
-      - data/prepared
+      - ${prepare.out_dir}
 
   annotation:
     cmd: python stages/annotation.py --params params.yaml
     deps:
       - stages/annotation.py
+      - src/tracklmm/__init__.py
+      - src/tracklmm/cli.py
+      - src/tracklmm/config.py
+      - src/tracklmm/env.py
+      - src/tracklmm/errors.py
+      - src/tracklmm/io.py
+      - src/tracklmm/layout.py
+      - src/tracklmm/outputs.py
+      - src/tracklmm/data
       - src/tracklmm/annotation
+      - src/tracklmm/tracking/__init__.py
       - src/tracklmm/tracking/windows.py
-      - src/tracklmm/data/geometry.py
-      - src/tracklmm/data/index.py
-      - src/tracklmm/data/nuscenes_db.py
-      - data/prepared
+      - src/tracklmm/model/__init__.py
+      - src/tracklmm/model/config.py
+      - ${prepare.out_dir}
     params:
       - annotation
     outs:
-      - data/annotation/pretrain_qa.json
+      - ${annotation.out}
     metrics:
-      - metrics/annotation_stats.json:
+      - ${annotation.stats}:
           cache: false
 
   drivelm:
     cmd: python stages/drivelm.py --params params.yaml
     deps:
       - stages/drivelm.py
-      - src/tracklmm/data/qa_sets.py
-      - src/tracklmm/data/drivelm_format.py
-      - src/tracklmm/data/drivelm.py
-      - src/tracklmm/data/index.py
-      - data/prepared
+      - src/tracklmm/__init__.py
+      - src/tracklmm/cli.py
+      - src/tracklmm/config.py
+      - src/tracklmm/env.py
+      - src/tracklmm/errors.py
+      - src/tracklmm/io.py
+      - src/tracklmm/layout.py
+      - src/tracklmm/outputs.py
+      - src/tracklmm/data
+      - src/tracklmm/model/__init__.py
+      - src/tracklmm/model/config.py
+      - ${prepare.out_dir}
     params:
       - seed
       - drivelm
     outs:
-      - data/drivelm
+      - ${drivelm.out_dir}
     metrics:
-      - metrics/drivelm_stats.json:
+      - ${drivelm.stats}:
           cache: false
 
   tracking:
     cmd: python stages/tracking.py --params params.yaml
     deps:
       - stages/tracking.py
+      - src/tracklmm/__init__.py
+      - src/tracklmm/cli.py
+      - src/tracklmm/config.py
+      - src/tracklmm/env.py
+      - src/tracklmm/errors.py
+      - src/tracklmm/io.py
+      - src/tracklmm/layout.py
+      - src/tracklmm/outputs.py
+      - src/tracklmm/data
       - src/tracklmm/tracking
+      - src/tracklmm/runs/__init__.py
       - src/tracklmm/runs/mlflow_runs.py
-      - data/prepared
-      - data/drivelm
-      - data/annotation/pretrain_qa.json
+      - src/tracklmm/model/__init__.py
+      - src/tracklmm/model/config.py
+      - ${prepare.out_dir}
+      - ${drivelm.out_dir}
+      - ${annotation.out}
     params:
       - seed
       - mlflow.experiment
       - mlflow.enabled
       - tracking
     outs:
-      - data/tracking
+      - ${tracking.out_dir}
     metrics:
-      - metrics/tracking.json:
+      - ${tracking.metrics}:
           cache: false
 
   base:
     cmd: python stages/base.py --params params.yaml
     deps:
       - stages/base.py
+      - src/tracklmm/__init__.py
+      - src/tracklmm/cli.py
+      - src/tracklmm/config.py
+      - src/tracklmm/env.py
+      - src/tracklmm/errors.py
+      - src/tracklmm/io.py
+      - src/tracklmm/layout.py
+      - src/tracklmm/outputs.py
+      - src/tracklmm/data
       - src/tracklmm/model
-      - src/tracklmm/training
+      - src/tracklmm/inputs
       - src/tracklmm/runs
-      - src/tracklmm/tracking/keyobjects.py
-      - src/tracklmm/ask.py
+      - src/tracklmm/training
       - src/tracklmm/serving
-      - data/prepared
-      - data/drivelm
-      - data/annotation/pretrain_qa.json
-      - data/tracking
+      - src/tracklmm/tracking/__init__.py
+      - src/tracklmm/tracking/boxes.py
+      - src/tracklmm/tracking/keyobjects.py
+      - src/tracklmm/tracking/windows.py
+      - ${prepare.out_dir}
+      - ${drivelm.out_dir}
+      - ${annotation.out}
+      - ${tracking.out_dir}
     params:
       - seed
       - mlflow.experiment
@@ -96,12 +141,12 @@ stages:
       - training.ray
       - training.base
     outs:
-      - models/base
+      - ${training.base.out_dir}
     metrics:
-      - metrics/training/base.json:
+      - ${training.metrics_dir}/base.json:
           cache: false
     plots:
-      - metrics/training/base_loss.csv:
+      - ${training.metrics_dir}/base_loss.csv:
           x: step
           y: loss
           cache: false
@@ -110,15 +155,27 @@ stages:
     cmd: python stages/pretraining.py --params params.yaml
     deps:
       - stages/pretraining.py
+      - src/tracklmm/__init__.py
+      - src/tracklmm/cli.py
+      - src/tracklmm/config.py
+      - src/tracklmm/env.py
+      - src/tracklmm/errors.py
+      - src/tracklmm/io.py
+      - src/tracklmm/layout.py
+      - src/tracklmm/outputs.py
+      - src/tracklmm/data
       - src/tracklmm/model
-      - src/tracklmm/training
+      - src/tracklmm/inputs
       - src/tracklmm/runs
-      - src/tracklmm/tracking/keyobjects.py
-      - src/tracklmm/ask.py
+      - src/tracklmm/training
       - src/tracklmm/serving
-      - models/base
-      - data/annotation/pretrain_qa.json
-      - data/tracking
+      - src/tracklmm/tracking/__init__.py
+      - src/tracklmm/tracking/boxes.py
+      - src/tracklmm/tracking/keyobjects.py
+      - src/tracklmm/tracking/windows.py
+      - ${training.base.out_dir}
+      - ${annotation.out}
+      - ${tracking.out_dir}
     params:
       - seed
       - mlflow.experiment
@@ -131,12 +188,12 @@ stages:
       - training.ray
       - training.pretraining
     outs:
-      - models/pretrained
+      - ${training.pretraining.out_dir}
     metrics:
-      - metrics/training/pretraining.json:
+      - ${training.metrics_dir}/pretraining.json:
           cache: false
     plots:
-      - metrics/training/pretraining_loss.csv:
+      - ${training.metrics_dir}/pretraining_loss.csv:
           x: step
           y: loss
           cache: false
@@ -147,16 +204,28 @@ stages:
     cmd: python stages/finetuning.py --params params.yaml --variant ${item.variant}
     deps:
       - stages/finetuning.py
+      - src/tracklmm/__init__.py
+      - src/tracklmm/cli.py
+      - src/tracklmm/config.py
+      - src/tracklmm/env.py
+      - src/tracklmm/errors.py
+      - src/tracklmm/io.py
+      - src/tracklmm/layout.py
+      - src/tracklmm/outputs.py
+      - src/tracklmm/data
       - src/tracklmm/model
-      - src/tracklmm/training
+      - src/tracklmm/inputs
       - src/tracklmm/runs
-      - src/tracklmm/tracking/keyobjects.py
-      - src/tracklmm/ask.py
+      - src/tracklmm/training
       - src/tracklmm/serving
-      - models/base
-      - models/pretrained
-      - data/drivelm
-      - data/tracking
+      - src/tracklmm/tracking/__init__.py
+      - src/tracklmm/tracking/boxes.py
+      - src/tracklmm/tracking/keyobjects.py
+      - src/tracklmm/tracking/windows.py
+      - ${training.base.out_dir}
+      - ${training.pretraining.out_dir}
+      - ${drivelm.out_dir}
+      - ${tracking.out_dir}
     params:
       - seed
       - mlflow
@@ -179,12 +248,12 @@ stages:
       - training.finetuning.checkpoint_every
       - training.finetuning.seed
     outs:
-      - models/finetuned/${item.variant}
+      - ${training.finetuning.out_dir}/${item.variant}
     metrics:
-      - metrics/training/finetuning-${item.variant}.json:
+      - ${training.metrics_dir}/finetuning-${item.variant}.json:
           cache: false
     plots:
-      - metrics/training/finetuning-${item.variant}_loss.csv:
+      - ${training.metrics_dir}/finetuning-${item.variant}_loss.csv:
           x: step
           y: loss
           cache: false
@@ -195,47 +264,72 @@ stages:
     cmd: python stages/evaluation.py --params params.yaml --variant ${item.variant}
     deps:
       - stages/evaluation.py
-      - src/tracklmm/evaluation
+      - src/tracklmm/__init__.py
+      - src/tracklmm/cli.py
+      - src/tracklmm/config.py
+      - src/tracklmm/env.py
+      - src/tracklmm/errors.py
+      - src/tracklmm/io.py
+      - src/tracklmm/layout.py
+      - src/tracklmm/outputs.py
+      - src/tracklmm/data
       - src/tracklmm/model
-      - src/tracklmm/training/collate.py
-      - src/tracklmm/training/examples.py
-      - src/tracklmm/tracking/keyobjects.py
+      - src/tracklmm/inputs
       - src/tracklmm/runs
-      - models/finetuned/${item.variant}
-      - data/drivelm
-      - data/tracking
+      - src/tracklmm/evaluation
+      - src/tracklmm/tracking/__init__.py
+      - src/tracklmm/tracking/boxes.py
+      - src/tracklmm/tracking/keyobjects.py
+      - src/tracklmm/tracking/windows.py
+      - ${training.finetuning.out_dir}/${item.variant}
+      - ${drivelm.out_dir}
+      - ${tracking.out_dir}
     params:
       - seed
       - mlflow
       - evaluation
+      - training.index
       - training.feature_cache
       - training.windows
       - training.finetuning.max_length
     outs:
-      - data/evaluation/${item.variant}
+      - ${evaluation.out_dir}/${item.variant}
     metrics:
-      - metrics/evaluation/${item.variant}.json:
+      - ${evaluation.metrics_dir}/${item.variant}.json:
           cache: false
 
   report:
     cmd: python stages/report.py --params params.yaml
     deps:
       - stages/report.py
-      - src/tracklmm/report
+      - src/tracklmm/__init__.py
+      - src/tracklmm/cli.py
+      - src/tracklmm/config.py
+      - src/tracklmm/env.py
+      - src/tracklmm/errors.py
+      - src/tracklmm/io.py
+      - src/tracklmm/layout.py
+      - src/tracklmm/outputs.py
+      - src/tracklmm/data
+      - src/tracklmm/evaluation/__init__.py
       - src/tracklmm/evaluation/breakdown.py
-      - metrics/evaluation
-      - data/evaluation
-      - data/drivelm
+      - src/tracklmm/evaluation/files.py
+      - src/tracklmm/report
+      - src/tracklmm/model/__init__.py
+      - src/tracklmm/model/config.py
+      - ${evaluation.metrics_dir}
+      - ${evaluation.out_dir}
+      - ${drivelm.out_dir}
     params:
       - report
       - evaluation.out_dir
       - evaluation.questions_dir
       - evaluation.split
     outs:
-      - reports/results.md:
+      - ${report.markdown}:
           cache: false
-      - reports/results.png:
+      - ${report.plot}:
           cache: false
     metrics:
-      - metrics/report.json:
+      - ${report.summary}:
           cache: false

@@ -30,9 +30,9 @@ import torch  # noqa: E402
 
 from tracklmm.config import load_params  # noqa: E402
 from tracklmm.data.index import load_index  # noqa: E402
+from tracklmm.inputs import examples as ex  # noqa: E402
 from tracklmm.model.checkpoint import EVERYTHING  # noqa: E402
 from tracklmm.model.tokenizer import train_bpe  # noqa: E402
-from tracklmm.training import examples as ex  # noqa: E402
 from tracklmm.training.launcher import fit  # noqa: E402
 from tracklmm.training.loop import PlainSession, train_worker  # noqa: E402
 from tracklmm.training.stages import model_config, train_config  # noqa: E402

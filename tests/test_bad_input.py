@@ -733,6 +733,10 @@ PARAMS_ROWS = {
         _params_dict({"training": {"track_overrides": {"trajectory.heads": 5}}}),
         "training.track_overrides.trajectory.heads",
     ),
+    "override_unknown_output_norm": (
+        _params_dict({"training": {"track_overrides": {"trajectory.output_norm": "max"}}}),
+        "training.track_overrides.trajectory.output_norm",
+    ),
     "split_list_names_an_empty_split": (
         _params_dict({"prepare": {"synthetic": {"scenes": {"base": 0}}}}),
         "annotation.splits",

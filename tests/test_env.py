@@ -39,3 +39,23 @@ def test_user_choice_wins():
 
 def test_dvc_analytics_off_in_repo_config():
     assert "analytics = false" in (REPO / ".dvc" / "config").read_text()
+
+
+def test_the_experiment_is_marked_as_model_training(tmp_path, monkeypatch):
+    """MLflow 3's UI opens a model-training experiment on its runs, not on the GenAI tracing page;
+    a store made before the mark gets it on the next use."""
+    import mlflow
+    from mlflow.tracking import MlflowClient
+
+    from tracklmm.runs.mlflow_runs import EXPERIMENT_KIND, MODEL_TRAINING, use_experiment
+
+    uri = f"sqlite:///{tmp_path / 'm.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    use_experiment("fresh")
+    client = MlflowClient(tracking_uri=uri)
+    assert client.get_experiment_by_name("fresh").tags[EXPERIMENT_KIND] == MODEL_TRAINING
+    mlflow.set_tracking_uri(uri)
+    mlflow.create_experiment("older")
+    assert EXPERIMENT_KIND not in client.get_experiment_by_name("older").tags
+    use_experiment("older")
+    assert client.get_experiment_by_name("older").tags[EXPERIMENT_KIND] == MODEL_TRAINING

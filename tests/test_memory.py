@@ -157,10 +157,10 @@ def test_a_worker_reads_the_clip_cache_lazily_so_its_ram_is_bounded(tmp_path):
     from safetensors.torch import save_file
     from torch.utils.data import DataLoader
 
+    from tracklmm.inputs.collate import Collator
+    from tracklmm.inputs.examples import Example
     from tracklmm.model.clip_encoder import FeatureCache
     from tracklmm.model.tokenizer import train_bpe
-    from tracklmm.training.collate import Collator
-    from tracklmm.training.examples import Example
 
     clip = dataclasses.replace(load_preset("tiny").clip, image_size=64)
     tokens, width, images, batch_size = 256, 1024, 6, 4

@@ -92,6 +92,18 @@ def test_zero_initialised_tracks_start_as_a_no_op():
     assert model.query_former.traj_proj.weight.grad.abs().sum() > 0  # the projections still learn
 
 
+@pytest.mark.parametrize("norm, rms", [("l2", TINY.trajectory.out_dim**-0.5), ("rms", 1.0)])
+def test_track_embedding_scale_matches_the_clip_tokens_only_with_rms(norm, rms):
+    """The query former adds the track embedding to LayerNormed CLIP tokens (RMS 1 per component):
+    "l2" hands it a unit vector (the released code), "rms" one of RMS 1."""
+    from tracklmm.model.trajectory_encoder import TrajectoryEncoder
+
+    encoder = TrajectoryEncoder(dataclasses.replace(TINY.trajectory, output_norm=norm), 5, 3).eval()
+    with torch.no_grad():
+        out = encoder(torch.randn(4, 3, 5, 5), torch.ones(4, 3, 5, dtype=torch.bool))
+    assert torch.allclose(out.pow(2).mean(-1).sqrt(), torch.full((4,), rms), rtol=1e-5)
+
+
 def test_track_embedding_sees_speed_only_with_the_embed_bias():
     """Linear without bias -> LayerNorm (the released code) cannot tell a straight track at v from
     one at 2 v; with the bias (our default) it can."""
@@ -265,11 +277,22 @@ def test_bad_checkpoints_are_refused(tmp_path):
         load_model(pickled)
 
 
-def test_rotary_permutation_is_hfs_layout():
-    """Rotating Meta's interleaved pairs (2i, 2i+1) equals HF's rotate_half on the permuted rows."""
+@pytest.mark.parametrize("layout", ["ours", "identity", "reversed pairs", "random"])
+def test_rotary_permutation_is_hfs_layout(layout):
+    """Rotating Meta's interleaved pairs (2i, 2i+1) equals HF's rotate_half on the permuted rows,
+    and no other row order does (the check is not one any permutation passes)."""
     from transformers.models.llama.modeling_llama import apply_rotary_pos_emb
 
     heads, head_dim, positions = 2, 8, 5
+    order = {
+        "identity": torch.arange(heads * head_dim),
+        "reversed pairs": torch.arange(heads * head_dim).view(-1, 2).flip(-1).flatten(),
+        "random": torch.randperm(heads * head_dim, generator=torch.Generator().manual_seed(0)),
+    }
+
+    def permute(vector, n_heads):
+        return permute_rotary(vector, n_heads) if layout == "ours" else vector[order[layout]]
+
     x = torch.randn(positions, heads * head_dim)
     inv_freq = 1.0 / (10000 ** (torch.arange(0, head_dim, 2).float() / head_dim))
     angles = torch.arange(positions).float()[:, None] * inv_freq[None]  # (positions, head_dim / 2)
@@ -279,9 +302,10 @@ def test_rotary_permutation_is_hfs_layout():
     ).reshape(positions, -1)
     cos = torch.cat([angles.cos(), angles.cos()], -1)[None]
     sin = torch.cat([angles.sin(), angles.sin()], -1)[None]
-    hf_x = permute_rotary(x.T, heads).T.reshape(1, positions, heads, head_dim).transpose(1, 2)
+    hf_x = permute(x.T, heads).T.reshape(1, positions, heads, head_dim).transpose(1, 2)
     hf, _ = apply_rotary_pos_emb(hf_x, hf_x, cos, sin)
-    assert torch.allclose(hf.transpose(1, 2).reshape(positions, -1), permute_rotary(meta.T, heads).T, atol=1e-5)
+    same = torch.allclose(hf.transpose(1, 2).reshape(positions, -1), permute(meta.T, heads).T, atol=1e-5)
+    assert same is (layout == "ours")
 
 
 def test_tokenizer_training_and_answer_only_labels(tmp_path):
@@ -330,3 +354,33 @@ def test_feature_cache_hits_and_keys(tmp_path):
     (tmp_path / "bad.jpg").write_text("not an image")
     with pytest.raises(InputError, match="not a readable image"):
         cache.tokens([tmp_path / "bad.jpg"])
+
+
+def test_kv_cached_generation_equals_recomputing_every_step():
+    """Greedy generation with the KV cache (what evaluation runs) gives the tokens and logits a
+    full forward over the whole sequence gives at every step, padded rows included."""
+    model = make("tracks", **{"query_former.zero_init_tracks": False})
+    with torch.no_grad():
+        for layer in model.llm.model.layers:  # biases and gates away from their no-op init
+            for name, p in layer.named_parameters():
+                if name.endswith("bias") or name.endswith("gate"):
+                    p.normal_(0, 0.3)
+    batch = batch_for(model, b=2, length=10)
+    batch["attention_mask"][1, :3] = 0  # row 1 left-padded, as evaluation batches are
+    batch.pop("labels")
+    new = 6
+    cached = model.generate(batch, max_new_tokens=new, eos_token_id=None, pad_token_id=0)
+    assert cached.shape == (2, new)
+    ids, mask = batch["input_ids"], batch["attention_mask"]
+    with torch.no_grad():
+        set_prompts(model.llm, model.visual_queries(batch), model.cfg.llm)
+        try:
+            for step in range(new):
+                positions = (mask.cumsum(-1) - 1).clamp(min=0)
+                logits = model.llm(input_ids=ids, attention_mask=mask, position_ids=positions, use_cache=False).logits
+                token = logits[:, -1].argmax(-1)
+                assert torch.equal(token, cached[:, step]), step
+                ids = torch.cat([ids, token[:, None]], 1)
+                mask = torch.cat([mask, torch.ones_like(mask[:, :1])], 1)
+        finally:
+            set_prompts(model.llm, None, model.cfg.llm)

@@ -91,3 +91,59 @@ def test_report_refuses_a_metrics_file_that_lacks_a_field(tmp_path, drop):
         write_report(_params(tmp_path, ["image"], "r"))
     assert err.value.field == drop and err.value.file.endswith("image.json")
     assert not (tmp_path / "r.md").exists()
+
+
+def test_ablation_and_seed_tables_hold_only_runs_on_the_current_data(tmp_path, monkeypatch):
+    """python -m tracklmm.report.ablations reads the params' MLflow experiment and keeps the newest
+    evaluated run of each (ablation, variant) on the data the params point at."""
+    import time
+
+    from mlflow.tracking import MlflowClient
+
+    from tracklmm.report.ablations import main
+    from tracklmm.runs.mlflow_runs import data_digest
+
+    uri = f"sqlite:///{tmp_path / 'm.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    index = tmp_path / "index.json"
+    index.write_text('{"world": 1}')
+    params = tmp_path / "params.yaml"
+    raw = deep_update(default_params_dict(), {"mlflow": {"experiment": "abl"}, "training": {"index": str(index)}})
+    params.write_text(__import__("yaml").safe_dump(raw))
+    client = MlflowClient(tracking_uri=uri)
+    experiment = client.create_experiment("abl")
+    here, elsewhere = data_digest(index), "0123456789abcdef"
+
+    def run(ablation, variant, moving, digest=here, evaluated=True):
+        made = client.create_run(
+            experiment,
+            tags={
+                "stage": "finetuning",
+                "ablation": ablation,
+                "variant": variant,
+                "data_digest": digest,
+                "data_source": "synthetic",
+                "eval_judge": "embedding (stand-in)",
+            },
+        )
+        if evaluated:
+            for name, value in {"eval_final": 0.5, "eval_accuracy": 0.5, "eval_accuracy_moving_status": moving}.items():
+                client.log_metric(made.info.run_id, name, value)
+        time.sleep(0.01)  # start times order the runs
+
+    run("default", "tracks", 0.40)
+    run("default", "tracks", 0.45)  # the rerun: the newer one counts
+    run("seed-1", "tracks", 0.55)
+    run("seed-2", "tracks", 0.65)
+    run("pre-none", "tracks_nopretrain", 0.30)
+    run("pre-none", "tracks_nopretrain", 0.99, digest=elsewhere)  # another world
+    run("mix-0", "tracks_nopretrain", 0.99, evaluated=False)  # never evaluated
+    out = tmp_path / "r"
+    out.mkdir()
+    args = ["--params", str(params), "--ablations", str(out / "a.md"), "--seeds", str(out / "s.md")]
+    assert main(args) == 0
+    ablations, seeds = (out / "a.md").read_text(), (out / "s.md").read_text()
+    assert "| pre-none | tracks_nopretrain | 0.300 |" in ablations and "0.990" not in ablations
+    assert "| default | tracks | 0.450 |" in ablations and "seed-1" not in ablations and "mix-0" not in ablations
+    assert "synthetic" in ablations and "stand-in" in ablations
+    assert "| tracks | 3 | 0.550 | 0.450 - 0.650 |" in seeds  # mean and range over the default and two seeds

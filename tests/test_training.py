@@ -10,8 +10,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from tracklmm.inputs.collate import uses_tracker
 from tracklmm.model.checkpoint import lineage, load_model, read_checkpoint
-from tracklmm.training.collate import uses_tracker
 from tracklmm.training.stages import run_base
 
 
@@ -124,7 +124,7 @@ def test_bare_loop_without_ray(micro_trained, micro_params):
     from pathlib import Path
 
     from tracklmm.data.index import load_index
-    from tracklmm.training import examples as ex
+    from tracklmm.inputs import examples as ex
     from tracklmm.training.loop import PlainSession, train_worker
     from tracklmm.training.stages import _base_checkpoint, model_config, train_config
 

@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from tracklmm.config import Params
 from tracklmm.data.ctag import parse_ctags
 from tracklmm.data.geometry import CAMERAS
 from tracklmm.errors import InputError
-from tracklmm.training.examples import Example, with_video_frames
+from tracklmm.inputs.examples import Example, with_video_frames
+from tracklmm.runs.registry import asker_settings
 
 ASK_ID = "ask"
 
@@ -37,18 +37,6 @@ def load_for_asking(checkpoint: str):
     if not (path / "config.json").is_file():
         raise InputError("not a checkpoint folder (no config.json) or a models:/ URI", file=path)
     return load_model(path, device=device, dtype=dtype), load_bundle_tokenizer(path)
-
-
-def asker_settings(params: Params) -> dict:
-    """What answering needs besides the model, as plain data with absolute paths (the pyfunc
-    model stores it as its model_config)."""
-    return {
-        "index": str(Path(params.training.index).resolve()),
-        "feature_cache": str(Path(params.training.feature_cache).resolve()),
-        "tracks": str((Path(params.tracking.out_dir) / "tracks.json").resolve()),
-        "key_objects": params.tracking.key_objects.model_dump(),
-        "max_length": params.training.finetuning.max_length,
-    }
 
 
 class Asker:

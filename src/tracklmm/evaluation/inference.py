@@ -14,10 +14,10 @@ import time
 
 import torch
 
+from tracklmm.inputs.collate import Collator
+from tracklmm.inputs.examples import Example
 from tracklmm.model.clip_encoder import FeatureCache
 from tracklmm.model.tokenizer import load_tokenizer
-from tracklmm.training.collate import Collator
-from tracklmm.training.examples import Example
 
 
 def to_device(batch: dict, device: torch.device) -> dict:

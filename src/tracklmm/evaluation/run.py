@@ -19,10 +19,10 @@ from tracklmm.evaluation.files import has_answers, load_questions, question_tags
 from tracklmm.evaluation.inference import cached_features, generate_answers, load_bundle_tokenizer
 from tracklmm.evaluation.judges import EmbeddingJudge, NoJudge, OpenAIJudge
 from tracklmm.evaluation.metric import evaluate
+from tracklmm.inputs import examples as ex
 from tracklmm.io import write_json
 from tracklmm.layout import open_outputs
 from tracklmm.model.checkpoint import inference_device, load_model
-from tracklmm.training import examples as ex
 
 
 def make_judge(cfg):
@@ -131,7 +131,7 @@ def _log(params: Params, checkpoint: Path, variant: str, result: dict) -> None:
     from mlflow.tracking import MlflowClient
 
     from tracklmm.runs.mlflow_runs import use_experiment
-    from tracklmm.training.stages import registered_name
+    from tracklmm.runs.registry import registered_name
 
     use_experiment(params.mlflow.experiment)
     meta = json.loads((checkpoint / "config.json").read_text())

@@ -35,6 +35,10 @@ class TrajectoryEncoderConfig:
     # LN(W x) for every c > 0: a straight track at 5 m/s and at 10 m/s give the same token, so
     # the ego's speed is lost. A bias breaks that; False reproduces the released code.
     embed_bias: bool = True
+    # The released code hands the query former an L2-normalised vector (RMS 1/sqrt(out_dim) per
+    # component) to add to LayerNormed CLIP tokens (RMS 1): at init the track term is a few
+    # percent of a token, too faint for a small model to pick up. "rms" scales it to RMS 1.
+    output_norm: str = "l2"
     dim: int = 512
     depth: int = 6
     heads: int = 8
@@ -201,6 +205,8 @@ def _validate(config: ModelConfig, source: str) -> None:
             refuse(field, f"{value!r} is outside [{low}, {high}]")
     if config.variant not in VARIANTS:
         refuse("variant", f"must be one of {VARIANTS}")
+    if config.trajectory.output_norm not in ("l2", "rms"):
+        refuse("trajectory.output_norm", "must be 'l2' or 'rms'")
     if config.query_former.fusion not in ("add", "tokens"):
         refuse("query_former.fusion", "must be 'add' or 'tokens'")
     llm, qf, traj = config.llm, config.query_former, config.trajectory

@@ -65,6 +65,7 @@ class TrajectoryEncoder(nn.Module):
         self.norm = nn.LayerNorm(cfg.dim)
         self.head_dropout = nn.Dropout(cfg.head_dropout)
         self.head = nn.Linear(cfg.dim, cfg.out_dim)
+        self.output_norm = cfg.output_norm
         nn.init.trunc_normal_(self.pos_embed, std=0.02)
         nn.init.trunc_normal_(self.cls_token, std=0.02)
 
@@ -76,4 +77,5 @@ class TrajectoryEncoder(nn.Module):
         keep = torch.cat([torch.ones(b, 1, dtype=torch.bool, device=x.device), frame_mask.any(-1)], 1)
         for block in self.blocks:
             x = block(x, keep)
-        return F.normalize(self.head(self.head_dropout(self.norm(x)[:, 0])), dim=-1)
+        unit = F.normalize(self.head(self.head_dropout(self.norm(x)[:, 0])), dim=-1)  # (B, out_dim)
+        return unit * unit.shape[-1] ** 0.5 if self.output_norm == "rms" else unit

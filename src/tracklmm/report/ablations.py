@@ -22,8 +22,9 @@ METRICS = (
 )
 
 
-def evaluated_runs(experiment: str, tracking_uri: str | None = None) -> list[dict]:
-    """Newest first; runs that were never evaluated are left out."""
+def evaluated_runs(experiment: str, tracking_uri: str | None = None, *, data_digest: str | None = None) -> list[dict]:
+    """Newest first; runs that were never evaluated are left out, and with ``data_digest`` the
+    runs on other data (another world, an older version of it)."""
     from mlflow.tracking import MlflowClient
 
     client = MlflowClient(tracking_uri=tracking_uri)
@@ -38,15 +39,16 @@ def evaluated_runs(experiment: str, tracking_uri: str | None = None) -> list[dic
     )
     rows = []
     for run in runs:
-        if "eval_final" not in run.data.metrics:
-            continue
         tags = run.data.tags
+        if "eval_final" not in run.data.metrics or (data_digest and tags.get("data_digest") != data_digest):
+            continue
         rows.append(
             {
                 "run_id": run.info.run_id,
                 "ablation": tags.get("ablation", ""),
                 "variant": tags.get("variant", ""),
                 "dvc_experiment": tags.get("dvc_experiment", ""),
+                "seed": tags.get("seed", ""),
                 "data": tags.get("data_source", ""),
                 "judge_backend": tags.get("eval_judge", ""),
                 **{name.removeprefix("eval_"): run.data.metrics.get(name) for name in METRICS},
@@ -121,7 +123,8 @@ def seeds_table(rows: list[dict]) -> str:
 
 
 def main(argv=None) -> int:
-    """python -m tracklmm.report.ablations: reports/ablations.md and reports/seeds.md from MLflow."""
+    """python -m tracklmm.report.ablations: reports/ablations.md and reports/seeds.md from MLflow
+    (the runs of the params' experiment on the data the params point at)."""
     import argparse
     from pathlib import Path
 
@@ -133,13 +136,18 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m tracklmm.report.ablations", description=main.__doc__.splitlines()[0]
     )
-    parser.add_argument("--experiment", default="tracklmm")
+    parser.add_argument("--params", default="params.yaml", help="its MLflow experiment and prepared data")
     parser.add_argument("--ablations", default="reports/ablations.md")
     parser.add_argument("--seeds", default="reports/seeds.md")
     args = parser.parse_args(argv)
 
     def body():
-        rows = latest_per_ablation(evaluated_runs(args.experiment))
+        from tracklmm.config import load_params
+        from tracklmm.runs.mlflow_runs import data_digest
+
+        params = load_params(args.params)
+        found = evaluated_runs(params.mlflow.experiment, data_digest=data_digest(params.training.index))
+        rows = latest_per_ablation(found)
         ablations = [r for r in rows if not r["ablation"].startswith(SEED_PREFIX)]
         outputs = [
             Output("--ablations", Path(args.ablations), markdown_titled("| ablation |")),

@@ -41,6 +41,11 @@ def artifact_root(tracking_uri: str) -> str | None:
     return None
 
 
+# MLflow 3's UI opens an experiment on its runs only when it is marked as model training; unmarked,
+# it shows the GenAI tracing page.
+EXPERIMENT_KIND, MODEL_TRAINING = "mlflow.experimentKind", "custom_model_development"
+
+
 def use_experiment(name: str) -> None:
     """Point MLflow at the configured store and experiment, creating it with our artifact root."""
     import mlflow
@@ -53,13 +58,27 @@ def use_experiment(name: str) -> None:
         with warnings.catch_warnings():  # MLflow's own store setup trips a SQLAlchemy deprecation notice
             warnings.simplefilter("ignore", DeprecationWarning)
             if mlflow.get_experiment_by_name(name) is None:
-                mlflow.create_experiment(name, artifact_location=artifact_root(uri))
-            mlflow.set_experiment(name)
+                mlflow.create_experiment(
+                    name, artifact_location=artifact_root(uri), tags={EXPERIMENT_KIND: MODEL_TRAINING}
+                )
+            experiment = mlflow.set_experiment(name)
+            if experiment.tags.get(EXPERIMENT_KIND) != MODEL_TRAINING:  # a store made before the tag
+                mlflow.set_experiment_tag(EXPERIMENT_KIND, MODEL_TRAINING)
     except Exception as err:  # MlflowException, sqlalchemy's OperationalError, OSError: unreachable or locked
         first = (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
         raise InputError(
             f"the MLflow store cannot be opened (unreachable or locked): {first}", file=uri, field="MLFLOW_TRACKING_URI"
         ) from None
+
+
+def data_digest(index_path) -> str:
+    """The prepared data a run saw: index.json's digest (it records every table's sha256), so
+    tables of runs compare only runs on the same world."""
+    import hashlib
+    from pathlib import Path
+
+    path = Path(index_path)
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else "none"
 
 
 def params_hash(stage_params: dict) -> str:
@@ -106,6 +125,7 @@ def start_stage_run(params, stage: str, stage_params: dict, tags: dict[str, str]
                 "seed": str(params.seed),
                 "ablation": params.mlflow.ablation,
                 "params_hash": params_hash(stage_params),
+                "data_digest": data_digest(params.training.index),
                 **tags,
                 **({"dvc_experiment": os.environ["DVC_EXP_NAME"]} if os.environ.get("DVC_EXP_NAME") else {}),
             }

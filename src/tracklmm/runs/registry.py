@@ -15,7 +15,25 @@ import os
 import shutil
 from pathlib import Path
 
+from tracklmm.config import Params
 from tracklmm.model.checkpoint import CONFIG, lineage, load_model, read_checkpoint
+
+
+def registered_name(stage: str, variant: str) -> str:
+    """The registry name of a stage's model (fine-tuning: one per variant)."""
+    return {"base": "tracklmm-base", "pretraining": "tracklmm-pretrained"}.get(stage, f"tracklmm-{variant}")
+
+
+def asker_settings(params: Params) -> dict:
+    """What answering needs besides the model, as plain data with absolute paths (the pyfunc
+    model stores it as its model_config; ``ask`` reads it the same way)."""
+    return {
+        "index": str(Path(params.training.index).resolve()),
+        "feature_cache": str(Path(params.training.feature_cache).resolve()),
+        "tracks": str((Path(params.tracking.out_dir) / "tracks.json").resolve()),
+        "key_objects": params.tracking.key_objects.model_dump(),
+        "max_length": params.training.finetuning.max_length,
+    }
 
 
 def export_bundle(checkpoint: str | Path, out: str | Path) -> Path:

@@ -3,7 +3,8 @@ DataFrame rows {scene, frame, question[, tracks]} with {answer, tracks}.
 
 The bundle (the lineage's checkpoints + tokenizer, see runs/registry.py) is the model's ``bundle``
 artifact; images, tracker tracks and the CLIP feature cache are read from the checkout the model
-was logged from (absolute paths in ``model_config``, see tracklmm.ask.asker_settings): serve it where the pipeline ran.
+was logged from (absolute paths in ``model_config``, see tracklmm.runs.registry.asker_settings):
+serve it where the pipeline ran.
 """
 
 from __future__ import annotations

@@ -22,12 +22,12 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch.utils.data import DataLoader, DistributedSampler
 
+from tracklmm.inputs.collate import Collator
+from tracklmm.inputs.examples import Example
 from tracklmm.model.checkpoint import assemble, lineage
 from tracklmm.model.config import ModelConfig
 from tracklmm.model.tokenizer import load_tokenizer
 from tracklmm.tracking.keyobjects import TrackWindows
-from tracklmm.training.collate import Collator
-from tracklmm.training.examples import Example
 
 
 class LengthGroupedBatches:

@@ -22,6 +22,7 @@ from safetensors.torch import load_file
 from tracklmm.config import Params, TrainPhase
 from tracklmm.data.index import load_index
 from tracklmm.errors import InputError
+from tracklmm.inputs import examples as ex
 from tracklmm.io import write_json
 from tracklmm.layout import open_outputs, stage_outputs
 from tracklmm.model.checkpoint import EVERYTHING, TRACK_PARTS, checkpoint_config, save_checkpoint
@@ -30,7 +31,7 @@ from tracklmm.model.lmm import TrackLMM
 from tracklmm.model.tokenizer import train_bpe
 from tracklmm.outputs import StageOutputs
 from tracklmm.runs.mlflow_runs import use_experiment
-from tracklmm.training import examples as ex
+from tracklmm.runs.registry import registered_name
 from tracklmm.training.launcher import check_gpus, fit
 
 BASE_TOKENIZER = "tokenizer"
@@ -71,6 +72,12 @@ def align_with_base(cfg: ModelConfig, base: ModelConfig, explicit: dict[str, str
     return cfg.with_changes(**changes)
 
 
+def stage_seed(params: Params, settings: TrainPhase) -> int:
+    """A phase's own seed (fine-tuning has one, for seeds sweeps) or the top-level one."""
+    seed = getattr(settings, "seed", None)
+    return params.seed if seed is None else seed
+
+
 def train_config(
     params: Params,
     settings: TrainPhase,
@@ -84,9 +91,8 @@ def train_config(
     """Everything a worker needs, as plain data (Ray ships it; its digest names the run). ``new``:
     the tensors this stage starts afresh (everything else must come from the parents)."""
     train = params.training
-    seed = getattr(settings, "seed", None)
     return {
-        "seed": params.seed if seed is None else seed,
+        "seed": stage_seed(params, settings),
         "model": cfg.to_dict(),
         "parents": [str(p) for p in parents],
         "phase": settings.phase,
@@ -137,6 +143,7 @@ def _run(
     variant = tags["variant"] if stage == "finetuning" else None
     final_checkpoint = (stage_outputs(params, stage, variant)[0].path / CHECKPOINT).resolve()
     # An unreachable MLflow store fails the stage before any CLIP or training work.
+    tags = {**tags, "seed": str(stage_seed(params, settings))}  # a seeds sweep sets the fine-tuning one
     with start_stage_run(params, stage, settings.model_dump() | {"model": cfg.to_dict()}, tags) as run:
         config = train_config(params, settings, cfg, examples, parents, tokenizer_dir, dataroot, new)
         config["crash_after_steps"] = crash_after_steps
@@ -202,10 +209,6 @@ def _run(
     return summary
 
 
-def registered_name(stage: str, variant: str) -> str:
-    return {"base": "tracklmm-base", "pretraining": "tracklmm-pretrained"}.get(stage, f"tracklmm-{variant}")
-
-
 def register_bundle(params: Params, checkpoint: Path, name: str) -> str:
     """Log the checkpoint as a bundle (its lineage's own tensors, the tokenizer beside it)
     as the run's pyfunc model ``model``, register it as a new version of ``name``, alias it
@@ -215,8 +218,7 @@ def register_bundle(params: Params, checkpoint: Path, name: str) -> str:
     import mlflow
     from mlflow.tracking import MlflowClient
 
-    from tracklmm.ask import asker_settings
-    from tracklmm.runs.registry import export_bundle, log_bundle_model
+    from tracklmm.runs.registry import asker_settings, export_bundle, log_bundle_model
 
     with tempfile.TemporaryDirectory() as tmp:
         bundle = export_bundle(checkpoint, Path(tmp) / "bundle")

@@ -12,8 +12,8 @@ import random
 import numpy as np
 import torch
 
+from tracklmm.inputs.examples import Example
 from tracklmm.model.prompt import IGNORE, encode_for_training, encode_prompts, pad_batch
-from tracklmm.training.examples import Example
 
 
 def uses_tracker(seed: int, epoch: int, qa_id: str, mix_p: float) -> bool:

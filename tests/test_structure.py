@@ -1,0 +1,90 @@
+"""The package's shape: no import cycle between its parts, counting imports inside functions,
+which hide a cycle from Python but not from a reader (issue 21)."""
+
+from __future__ import annotations
+
+import ast
+from collections import defaultdict
+
+from conftest import REPO
+
+PACKAGE = REPO / "src" / "tracklmm"
+
+
+def part_of(module: str) -> str:
+    """tracklmm.training.stages -> tracklmm.training; tracklmm.ask -> tracklmm.ask."""
+    return ".".join(module.split(".")[:2])
+
+
+def import_graph() -> dict[str, dict[str, list[str]]]:
+    """part -> imported part -> where (file:line), every import statement of every module."""
+    edges: dict[str, dict[str, list[str]]] = defaultdict(lambda: defaultdict(list))
+    for path in PACKAGE.rglob("*.py"):
+        relative = path.relative_to(PACKAGE.parent).with_suffix("")
+        module = ".".join(relative.parts).removesuffix(".__init__")
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                names = [node.module]
+            else:
+                continue
+            for name in names:
+                if name.startswith("tracklmm.") and part_of(name) != part_of(module):
+                    edges[part_of(module)][part_of(name)].append(f"{relative}.py:{node.lineno}")
+    return edges
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components with more than one part (Tarjan)."""
+    order, low, stack, on_stack, found = {}, {}, [], set(), []
+
+    def visit(node: str) -> None:
+        order[node] = low[node] = len(order)
+        stack.append(node)
+        on_stack.add(node)
+        for other in graph.get(node, ()):
+            if other not in order:
+                visit(other)
+                low[node] = min(low[node], low[other])
+            elif other in on_stack:
+                low[node] = min(low[node], order[other])
+        if low[node] == order[node]:
+            component = []
+            while True:
+                top = stack.pop()
+                on_stack.discard(top)
+                component.append(top)
+                if top == node:
+                    break
+            if len(component) > 1:
+                found.append(sorted(component))
+
+    for node in list(graph):
+        if node not in order:
+            visit(node)
+    return found
+
+
+def test_cycles_finds_a_cycle_and_only_a_cycle():
+    assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert cycles({"a": {"b"}, "b": {"c"}}) == []
+
+
+def test_no_import_cycle_between_the_parts_of_the_package():
+    edges = import_graph()
+    assert {"tracklmm.training", "tracklmm.evaluation", "tracklmm.model"} <= set(edges)  # the walk saw the package
+    found = cycles({part: set(targets) for part, targets in edges.items()})
+    where = [
+        f"{a} -> {b} ({', '.join(edges[a][b])})"
+        for component in found
+        for a in component
+        for b in component
+        if b in edges[a]
+    ]
+    assert not found, "import cycles:\n" + "\n".join(where)
+
+
+def test_training_never_imports_serving_or_ask():
+    edges = import_graph()
+    assert not {"tracklmm.serving", "tracklmm.ask"} & set(edges["tracklmm.training"]), dict(edges["tracklmm.training"])
