@@ -34,3 +34,32 @@ def test_the_readme_results_are_the_report_of_the_committed_metrics():
 def test_the_readme_tables_of_seeds_and_ablations_are_the_written_files():
     for name in ("seeds", "ablations"):
         assert block(name) == (REPO / "reports" / f"{name}.md").read_text(), name
+
+
+def test_the_readme_claims_about_moving_status_hold():
+    """What "What this run shows" says, checked on the committed metrics: change the run, and this
+    test says which sentence to rewrite."""
+    summary = json.loads((REPO / "metrics" / "report.json").read_text())
+    assert "do **not** help on the questions they exist for" in README
+    difference = summary["paired_differences"]["tracks - image: moving status"]
+    assert difference["ci95"][0] <= 0, "tracks beat image on moving status: rewrite the README's first claim"
+    for variant in ("image", "video", "tracks"):
+        moving = summary["rows"][variant]["by_kind"]["moving status"]
+        assert moving["unfiltered"]["accuracy"] < moving["prior_accuracy"], variant
+        assert moving["dropped_by_graph"] == moving["in_file"], variant  # the graph filter drops them all
+        assert summary["rows"][variant]["match"]["f1_mean"] == 0.0, variant
+
+
+def test_the_readme_claim_about_seeds_holds():
+    """ "the moving-status ranges of the three variants overlap", read from the seeds table."""
+    assert "the moving-status ranges of the three variants overlap" in README
+    ranges = {}
+    for line in (REPO / "reports" / "seeds.md").read_text().splitlines():
+        cells = [cell.strip() for cell in line.strip("|").split("|")]
+        if len(cells) == 4 and cells[1].isdigit():
+            low, high = (float(x) for x in cells[3].split(" - "))
+            ranges[cells[0]] = (low, high, int(cells[1]))
+    assert set(ranges) == {"image", "video", "tracks"} and all(n >= 3 for *_, n in ranges.values()), ranges
+    for a in ranges:
+        for b in ranges:
+            assert ranges[a][0] <= ranges[b][1], (a, b, ranges)  # every pair of ranges overlaps
