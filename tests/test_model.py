@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from tracklmm.errors import InputError
-from tracklmm.model.adapter import llama_config, set_prompts
+from tracklmm.model.adapter import adapter_prompts, llama_config
 from tracklmm.model.checkpoint import load_model, model_tensors, save_checkpoint
 from tracklmm.model.config import load_preset
 from tracklmm.model.lmm import TrackLMM, parameter_counts
@@ -66,11 +66,12 @@ def test_answer_only_head_gives_the_causal_lm_loss():
     batch["labels"][:, :9] = -100  # a prompt without loss
     batch["labels"][1, 14:] = -100  # and right padding in one row
     with torch.no_grad():
-        set_prompts(model.llm, model.visual_queries(batch), model.cfg.llm)
         reference = model.llm(
-            input_ids=batch["input_ids"], attention_mask=batch["attention_mask"], labels=batch["labels"]
+            input_ids=batch["input_ids"],
+            attention_mask=batch["attention_mask"],
+            labels=batch["labels"],
+            adapter_prompts=adapter_prompts(model.llm, model.visual_queries(batch), model.cfg.llm),
         ).loss
-        set_prompts(model.llm, None, model.cfg.llm)
         out = model(batch)
     assert torch.allclose(out["loss"], reference, atol=1e-5)
     assert out["logits"].shape == (7 + 5, model.cfg.llm.vocab_size)  # labels 9..15 and 9..13 are predicted
@@ -159,12 +160,12 @@ def test_zero_gates_and_biases_reproduce_plain_llama():
     plain = LlamaForCausalLM(llama_config(TINY.llm)).eval()
     plain.load_state_dict({k: v for k, v in model.llm.state_dict().items() if k in plain.state_dict()})
     ids = batch_for(model)["input_ids"]
-    set_prompts(model.llm, torch.randn(2, TINY.llm.adapter_len, TINY.llm.hidden_size), TINY.llm)
+    prompts = adapter_prompts(model.llm, torch.randn(2, TINY.llm.adapter_len, TINY.llm.hidden_size), TINY.llm)
     with torch.no_grad():
-        assert torch.equal(model.llm(ids).logits, plain(ids).logits)
+        assert torch.equal(model.llm(ids, adapter_prompts=prompts).logits, plain(ids).logits)
         model.llm.model.layers[-1].self_attn.gate.fill_(0.3)
-        assert not torch.allclose(model.llm(ids).logits, plain(ids).logits)
-    set_prompts(model.llm, None, TINY.llm)
+        assert not torch.allclose(model.llm(ids, adapter_prompts=prompts).logits, plain(ids).logits)
+        assert torch.equal(model.llm(ids).logits, plain(ids).logits)  # no prompts passed: the plain Llama
 
 
 def test_trainable_sets_per_phase():
@@ -373,14 +374,61 @@ def test_kv_cached_generation_equals_recomputing_every_step():
     assert cached.shape == (2, new)
     ids, mask = batch["input_ids"], batch["attention_mask"]
     with torch.no_grad():
-        set_prompts(model.llm, model.visual_queries(batch), model.cfg.llm)
-        try:
-            for step in range(new):
-                positions = (mask.cumsum(-1) - 1).clamp(min=0)
-                logits = model.llm(input_ids=ids, attention_mask=mask, position_ids=positions, use_cache=False).logits
-                token = logits[:, -1].argmax(-1)
-                assert torch.equal(token, cached[:, step]), step
-                ids = torch.cat([ids, token[:, None]], 1)
-                mask = torch.cat([mask, torch.ones_like(mask[:, :1])], 1)
-        finally:
-            set_prompts(model.llm, None, model.cfg.llm)
+        prompts = adapter_prompts(model.llm, model.visual_queries(batch), model.cfg.llm)
+        for step in range(new):
+            positions = (mask.cumsum(-1) - 1).clamp(min=0)
+            logits = model.llm(
+                input_ids=ids, attention_mask=mask, position_ids=positions, use_cache=False, adapter_prompts=prompts
+            ).logits
+            token = logits[:, -1].argmax(-1)
+            assert torch.equal(token, cached[:, step]), step
+            ids = torch.cat([ids, token[:, None]], 1)
+            mask = torch.cat([mask, torch.ones_like(mask[:, :1])], 1)
+
+
+def test_one_adapter_layer_against_the_llama_adapter_v2_equations():
+    """One layer's attention written out from the paper's equations, independently of transformers:
+    softmax(Q K^T / sqrt(d) + causal) V  +  tanh(g) * softmax(Q Kp^T / sqrt(d)) Vp, both through
+    W_o, with Q, K rotated (half-split RoPE) and the prompt's Kp, Vp = W_k P, W_v P unrotated."""
+    model = make("image")
+    with torch.no_grad():
+        for layer in model.llm.model.layers:
+            for name, p in layer.named_parameters():
+                if name.endswith("bias") or name.endswith("gate"):
+                    p.normal_(0, 0.5)
+    cfg = model.cfg.llm
+    layer = model.llm.model.layers[-1]
+    attention = layer.self_attn
+    b, s, hidden, heads = 2, 7, cfg.hidden_size, cfg.num_attention_heads
+    d = hidden // heads
+    x = torch.randn(b, s, hidden)
+    prompt = torch.randn(b, cfg.adapter_len, hidden)
+    positions = torch.arange(s)
+
+    inv_freq = 1.0 / cfg.rope_theta ** (torch.arange(0, d, 2).float() / d)
+    angles = positions[:, None].float() * inv_freq[None]  # (S, d / 2)
+    cos, sin = torch.cat([angles.cos()] * 2, -1), torch.cat([angles.sin()] * 2, -1)  # (S, d)
+
+    def rope(t):  # (B, heads, S, d): pairs (i, i + d/2) rotated by position * freq_i
+        first, second = t[..., : d // 2], t[..., d // 2 :]
+        return t * cos + torch.cat([-second, first], -1) * sin
+
+    def split(t):  # (B, T, hidden) -> (B, heads, T, d)
+        return t.view(b, t.shape[1], heads, d).transpose(1, 2)
+
+    q = rope(split(x @ attention.q_proj.weight.T + attention.q_proj.bias))
+    k = rope(split(x @ attention.k_proj.weight.T))
+    v = split(x @ attention.v_proj.weight.T)
+    causal = torch.full((s, s), float("-inf")).triu(1)
+    plain = torch.softmax(q @ k.transpose(-1, -2) / d**0.5 + causal, -1) @ v
+    kp, vp = split(prompt @ attention.k_proj.weight.T), split(prompt @ attention.v_proj.weight.T)
+    gated = torch.tanh(attention.gate) * torch.softmax(q @ kp.transpose(-1, -2) / d**0.5, -1) @ vp
+    expected = (plain + gated).transpose(1, 2).reshape(b, s, hidden) @ attention.o_proj.weight.T
+    expected = expected + attention.o_proj.bias
+
+    rotary = model.llm.model.rotary_emb(x, positions[None].expand(b, -1))
+    prompts = [None] * cfg.adapter_layers
+    prompts[attention.prompt_index] = prompt
+    with torch.no_grad():
+        got, _ = attention(x, rotary, attention_mask=None, adapter_prompts=tuple(prompts))
+    assert torch.allclose(got, expected, atol=1e-4), (got - expected).abs().max()

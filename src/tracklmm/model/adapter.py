@@ -3,9 +3,10 @@
 What it adds to the plain model:
 - adapter prompts: ``adapter_len`` learnable tokens for each of the last ``adapter_layers``
   layers; the visual queries are added to each layer's prompt;
-- one overridden attention (``AdapterAttention``): the layer's own rotated queries attend to the
-  prompt through the layer's own k / v projections (no RoPE on the prompt), with a separate
-  softmax, scaled per head by tanh(gate), gate zero-initialised, added before o_proj;
+- one overridden attention (``AdapterAttention``, in the last ``adapter_layers`` layers): the
+  layer's own rotated queries attend to the prompt through the layer's own k / v projections (no
+  RoPE on the prompt), with a separate softmax, scaled per head by tanh(gate), projected by o_proj's
+  weight and added to the attention output; the prompts are an argument of each forward;
 - bias tuning: zero-initialised biases on q_proj, o_proj and the three MLP projections.
 With gates and biases at zero the model computes exactly what the plain Llama computes.
 """
@@ -16,7 +17,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 from transformers import LlamaConfig, LlamaForCausalLM
-from transformers.models.llama.modeling_llama import LlamaAttention, apply_rotary_pos_emb
+from transformers.modeling_utils import ALL_ATTENTION_FUNCTIONS
+from transformers.models.llama.modeling_llama import LlamaAttention, apply_rotary_pos_emb, eager_attention_forward
 
 from tracklmm.model.config import LLMConfig
 
@@ -24,31 +26,76 @@ BIAS_TUNED = ("self_attn.q_proj", "self_attn.o_proj", "mlp.gate_proj", "mlp.up_p
 
 
 class AdapterAttention(LlamaAttention):
-    """LlamaAttention plus gated attention over the layer's adapter prompt (set per forward)."""
+    """LlamaAttention plus gated attention over this layer's adapter prompt, which comes with each
+    forward (``adapter_prompts``: one (B, adapter_len, hidden) per adapter layer): nothing is kept
+    on the module between calls."""
 
-    prompt: torch.Tensor | None = None  # (B, adapter_len, hidden) for the current forward
-    _queries: torch.Tensor | None = None
+    def __init__(self, config: LlamaConfig, layer_idx: int, prompt_index: int, gate_init: float):
+        super().__init__(config, layer_idx)
+        self.prompt_index = prompt_index  # this layer's prompt is adapter_prompts[prompt_index]
+        self.gate = nn.Parameter(torch.full((1, config.num_attention_heads, 1, 1), gate_init))
 
-    def _keep_queries(self, module, inputs, output) -> None:
-        self._queries = output
-
-    def forward(self, hidden_states: torch.Tensor, *args, **kwargs):
-        out, weights = super().forward(hidden_states, *args, **kwargs)
-        if self.prompt is None:
-            return out, weights
-        cos, sin = kwargs.get("position_embeddings") or args[0]
+    def forward(
+        self,
+        hidden_states: torch.Tensor,
+        position_embeddings: tuple[torch.Tensor, torch.Tensor],
+        attention_mask: torch.Tensor | None = None,
+        cache=None,
+        adapter_prompts: tuple[torch.Tensor, ...] | None = None,
+        **kwargs,
+    ):
         b, s = hidden_states.shape[:2]
-        q = self._queries.view(b, s, -1, self.head_dim).transpose(1, 2)
-        q, _ = apply_rotary_pos_emb(q, q, cos, sin)
-        prompt = self.prompt.to(hidden_states.dtype)
-        k = self.k_proj(prompt).view(b, prompt.shape[1], -1, self.head_dim).transpose(1, 2)
+        shape = (b, s, -1, self.head_dim)
+        queries = self.q_proj(hidden_states)  # (B, S, heads * head_dim)
+        q = queries.view(shape).transpose(1, 2)  # (B, heads, S, head_dim)
+        k = self.k_proj(hidden_states).view(shape).transpose(1, 2)  # (B, kv_heads, S, head_dim)
+        v = self.v_proj(hidden_states).view(shape).transpose(1, 2)
+        cos, sin = position_embeddings
+        q, k = apply_rotary_pos_emb(q, k, cos, sin)
+        if cache is not None:
+            k, v = cache.update(k, v, self.layer_idx, kwargs=kwargs)
+        attend = ALL_ATTENTION_FUNCTIONS.get_interface(self.config._attn_implementation, eager_attention_forward)
+        out, weights = attend(
+            self,
+            q,
+            k,
+            v,
+            attention_mask,
+            dropout=0.0 if not self.training else self.attention_dropout,
+            scaling=self.scaling,
+            **kwargs,
+        )
+        out = self.o_proj(out.reshape(b, s, -1).contiguous())  # (B, S, hidden)
+        if adapter_prompts is None:
+            return out, weights
+        # The prompt's queries: the same projection, rotated on a branch of their own (one graph
+        # node fewer changes the gradients' summation order, so trained numbers by a float bit).
+        own = queries.view(shape).transpose(1, 2)
+        rotated, _ = apply_rotary_pos_emb(own, own, cos, sin)
+        adapted = self.prompt_attention(rotated, adapter_prompts[self.prompt_index])
+        return out + F.linear(adapted, self.o_proj.weight), weights
+
+    def prompt_attention(self, q: torch.Tensor, prompt: torch.Tensor) -> torch.Tensor:
+        """The rotated queries (B, heads, S, head_dim) attend to the prompt (B, adapter_len, hidden)
+        through the layer's own k / v (no RoPE on the prompt), with their own softmax, per head
+        scaled by tanh(gate) -> (B, S, heads * head_dim), before o_proj."""
+        b, s = q.shape[0], q.shape[2]
+        prompt = prompt.to(q.dtype)
+        k = self.k_proj(prompt).view(b, prompt.shape[1], -1, self.head_dim).transpose(1, 2)  # (B, kv_heads, L, hd)
         v = self.v_proj(prompt).view(b, prompt.shape[1], -1, self.head_dim).transpose(1, 2)
-        k = k.repeat_interleave(self.num_key_value_groups, dim=1)
+        k = k.repeat_interleave(self.num_key_value_groups, dim=1)  # (B, heads, L, head_dim)
         v = v.repeat_interleave(self.num_key_value_groups, dim=1)
         scores = F.softmax(torch.matmul(q, k.transpose(2, 3)).float() * self.scaling, dim=-1).to(q.dtype)
-        adapted = torch.matmul(torch.tanh(self.gate).to(q.dtype) * scores, v)
-        adapted = adapted.transpose(1, 2).reshape(b, s, -1)
-        return out + F.linear(adapted, self.o_proj.weight), weights
+        adapted = torch.matmul(torch.tanh(self.gate).to(q.dtype) * scores, v)  # (B, heads, S, head_dim)
+        return adapted.transpose(1, 2).reshape(b, s, -1)
+
+
+class AdapterLlamaForCausalLM(LlamaForCausalLM):
+    """LlamaForCausalLM whose forward takes ``adapter_prompts`` and hands them down to every layer
+    (generate passes them to each step's forward)."""
+
+    def forward(self, *args, adapter_prompts: tuple[torch.Tensor, ...] | None = None, **kwargs):
+        return super().forward(*args, adapter_prompts=adapter_prompts, **kwargs)
 
 
 def llama_config(cfg: LLMConfig) -> LlamaConfig:
@@ -70,9 +117,20 @@ def llama_config(cfg: LLMConfig) -> LlamaConfig:
     )
 
 
-def add_adapter(model: LlamaForCausalLM, cfg: LLMConfig) -> LlamaForCausalLM:
-    """Turn a plain Llama into LLaMA-Adapter V2 in place (biases, prompts, gated attention)."""
+def add_adapter(model: AdapterLlamaForCausalLM, cfg: LLMConfig) -> AdapterLlamaForCausalLM:
+    """Give the Llama its adapter parts in place: the gated prompt attention in the last
+    ``adapter_layers`` layers, the prompts, the tuned biases."""
     layers = model.model.layers
+    first = len(layers) - cfg.adapter_layers
+    for index, layer in enumerate(layers[first:]):
+        plain = layer.self_attn
+        with torch.device("meta"):  # its own projections are the plain layer's: nothing to initialise
+            adapted = AdapterAttention(plain.config, plain.layer_idx, index, cfg.gate_init)
+        for name in ("q_proj", "k_proj", "v_proj", "o_proj"):
+            setattr(adapted, name, getattr(plain, name))
+        device = plain.q_proj.weight.device
+        adapted.gate = nn.Parameter(torch.full_like(adapted.gate, cfg.gate_init, device=device))
+        layer.self_attn = adapted
     for layer in layers:
         for name in BIAS_TUNED:
             linear = layer.get_submodule(name)
@@ -80,15 +138,6 @@ def add_adapter(model: LlamaForCausalLM, cfg: LLMConfig) -> LlamaForCausalLM:
                 linear.bias = nn.Parameter(
                     torch.zeros(linear.out_features, device=linear.weight.device, dtype=linear.weight.dtype)
                 )
-    for layer in layers[len(layers) - cfg.adapter_layers :]:
-        attention = layer.self_attn
-        attention.__class__ = AdapterAttention
-        attention.gate = nn.Parameter(
-            torch.full(
-                (1, attention.config.num_attention_heads, 1, 1), cfg.gate_init, device=attention.q_proj.weight.device
-            )
-        )
-        attention.q_proj.register_forward_hook(attention._keep_queries)
     model.adapter_query = nn.Embedding(
         cfg.adapter_len * cfg.adapter_layers, cfg.hidden_size, device=model.model.embed_tokens.weight.device
     )
@@ -96,21 +145,13 @@ def add_adapter(model: LlamaForCausalLM, cfg: LLMConfig) -> LlamaForCausalLM:
     return model
 
 
-def adapter_layers(model: LlamaForCausalLM) -> list[AdapterAttention]:
-    return [layer.self_attn for layer in model.model.layers if isinstance(layer.self_attn, AdapterAttention)]
-
-
-def set_prompts(model: LlamaForCausalLM, visual_queries: torch.Tensor | None, cfg: LLMConfig) -> None:
-    """Give each adapter layer its prompt for the next forward / generate (None: plain Llama)."""
-    layers = adapter_layers(model)
-    if visual_queries is None:
-        for attention in layers:
-            attention.prompt = None
-        return
+def adapter_prompts(model: LlamaForCausalLM, visual_queries: torch.Tensor, cfg: LLMConfig) -> tuple[torch.Tensor, ...]:
+    """Each adapter layer's prompt plus the visual queries (B, adapter_len, hidden): one
+    (B, adapter_len, hidden) per adapter layer, passed to the LLM's forward / generate as
+    ``adapter_prompts``."""
     prompts = model.adapter_query.weight.view(cfg.adapter_layers, cfg.adapter_len, cfg.hidden_size)
-    for attention, prompt in zip(layers, prompts):
-        attention.prompt = prompt[None] + visual_queries
+    return tuple(prompt[None] + visual_queries for prompt in prompts)
 
 
-def build_llm(cfg: LLMConfig) -> LlamaForCausalLM:
-    return add_adapter(LlamaForCausalLM(llama_config(cfg)), cfg)
+def build_llm(cfg: LLMConfig) -> AdapterLlamaForCausalLM:
+    return add_adapter(AdapterLlamaForCausalLM(llama_config(cfg)), cfg)

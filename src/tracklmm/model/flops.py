@@ -47,11 +47,10 @@ def prompt_flops(cfg: ModelConfig, prompt_tokens: int = 128) -> dict[str, int]:
     with FlopCounterMode(display=False) as counter:
         queries = model.query_former(tokens.flatten(1, 2), traj, ego)
     parts["query_former"] = counter.get_total_flops()
-    from tracklmm.model.adapter import set_prompts
+    from tracklmm.model.adapter import adapter_prompts
 
-    set_prompts(model.llm, queries, cfg.llm)
-    with FlopCounterMode(display=False) as counter:
-        model.llm(input_ids=batch["input_ids"])  # no padding: a mask would need data on meta tensors
+    with FlopCounterMode(display=False) as counter:  # no padding: a mask would need data on meta tensors
+        model.llm(input_ids=batch["input_ids"], adapter_prompts=adapter_prompts(model.llm, queries, cfg.llm))
     parts["llm"] = counter.get_total_flops()
     parts["total"] = sum(parts.values())
     return parts

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from tracklmm.model.adapter import build_llm, set_prompts
+from tracklmm.model.adapter import adapter_prompts, build_llm
 from tracklmm.model.clip_encoder import build_visual, encode_tokens
 from tracklmm.model.config import ModelConfig
 from tracklmm.model.prompt import IGNORE
@@ -104,17 +104,16 @@ class TrackLMM(nn.Module):
         as LlamaForCausalLM's, without a vocabulary-wide projection of every prompt token (the
         head is ~40 % of the tiny model's FLOPs per token and MCQ answers are one letter). The
         returned logits are then those positions' only, (n_answer_tokens, vocab)."""
-        set_prompts(self.llm, self.visual_queries(batch), self.cfg.llm)
-        try:
-            labels = batch.get("labels")
-            if labels is None:
-                out = self.llm(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"])
-                return {"loss": None, "logits": out.logits}
-            hidden = self.llm.model(
-                input_ids=batch["input_ids"], attention_mask=batch["attention_mask"]
-            ).last_hidden_state
-        finally:
-            set_prompts(self.llm, None, self.cfg.llm)
+        prompts = adapter_prompts(self.llm, self.visual_queries(batch), self.cfg.llm)
+        inputs = {
+            "input_ids": batch["input_ids"],
+            "attention_mask": batch["attention_mask"],
+            "adapter_prompts": prompts,
+        }
+        labels = batch.get("labels")
+        if labels is None:
+            return {"loss": None, "logits": self.llm(**inputs).logits}
+        hidden = self.llm.model(**inputs).last_hidden_state
         targets = labels[:, 1:]
         predicted = targets != IGNORE
         logits = self.llm.lm_head(hidden[:, :-1][predicted])
@@ -133,19 +132,20 @@ class TrackLMM(nn.Module):
         pad_token_id: int | None = None,
     ) -> torch.Tensor:
         """Batched generation with the KV cache; prompts left-padded. Returns only the new tokens."""
-        set_prompts(self.llm, self.visual_queries(batch), self.cfg.llm)
-        try:
-            options = {
-                "do_sample": do_sample,
-                "max_new_tokens": max_new_tokens,
-                "eos_token_id": eos_token_id,
-                "pad_token_id": pad_token_id,
-            }
-            if do_sample:
-                options.update(top_p=top_p, temperature=temperature)
-            out = self.llm.generate(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"], **options)
-        finally:
-            set_prompts(self.llm, None, self.cfg.llm)
+        options = {
+            "do_sample": do_sample,
+            "max_new_tokens": max_new_tokens,
+            "eos_token_id": eos_token_id,
+            "pad_token_id": pad_token_id,
+        }
+        if do_sample:
+            options.update(top_p=top_p, temperature=temperature)
+        out = self.llm.generate(
+            input_ids=batch["input_ids"],
+            attention_mask=batch["attention_mask"],
+            adapter_prompts=adapter_prompts(self.llm, self.visual_queries(batch), self.cfg.llm),  # every step's
+            **options,
+        )
         return out[:, batch["input_ids"].shape[1] :]
 
     # ------------------------------------------------------------------------ parameters
