@@ -212,7 +212,7 @@ class TrainPhase(Section):
     """One training stage's knobs (paper values in params/real-nuscenes.yaml)."""
 
     out_dir: str
-    phase: Literal["pretraining", "pretraining_objects", "finetuning", "base", "all", "finetuning_qformer"]
+    phase: Literal["pretraining", "pretraining_objects", "finetuning", "base", "all"]
     epochs: int = Field(..., ge=1, le=10_000)
     warmup_epochs: float = Field(..., ge=0, le=10_000)
     base_lr: float = Field(..., gt=0, le=10)

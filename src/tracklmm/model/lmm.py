@@ -44,9 +44,6 @@ PHASES: dict[str, tuple[str, ...]] = {
     # everything but CLIP: the tiny embedded base is trained from scratch
     "all": (r"(?!visual\.).*",),
 }
-# The embedded default's fine-tuning: the released set plus the query former and the adapter
-# prompts, because the tiny base is far weaker than LLaMA-Adapter's (measured in issue 8).
-PHASES["finetuning_qformer"] = PHASES["finetuning"] + PHASES["base"]
 
 
 class TrackLMM(nn.Module):
