@@ -129,45 +129,34 @@ def _run(
     outs: StageOutputs,
     tags: dict,
     new: tuple[str, ...],
+    variant: str | None = None,
+    saved_cfg: ModelConfig | None = None,
+    ship_tokenizer: bool = False,
     crash_after_steps: int | None = None,
 ) -> dict:
     """Train inside the stage's open outputs (``outs``, entered by the caller before any work),
-    swap them in, then register the model: MLflow logs only what was written."""
-    import mlflow
+    swap them in, then register the model: MLflow logs only what was written.
 
+    ``variant``: the stage's output variant (fine-tuning's); ``saved_cfg``: the model the checkpoint
+    describes when it is not the trained one (the base drops its throwaway track encoder);
+    ``ship_tokenizer``: copy ``tokenizer_dir`` into the outputs (the base fits it)."""
     from tracklmm.runs.mlflow_runs import start_stage_run
 
     train = params.training
     check_gpus(use_gpu=train.ray.use_gpu, num_workers=train.ray.num_workers, address=train.ray.address)
     examples = examples[: train.max_examples] if train.max_examples else examples
-    variant = tags["variant"] if stage == "finetuning" else None
     final_checkpoint = (stage_outputs(params, stage, variant)[0].path / CHECKPOINT).resolve()
-    # An unreachable MLflow store fails the stage before any CLIP or training work.
+    saved_cfg = saved_cfg or cfg
     tags = {**tags, "seed": str(stage_seed(params, settings))}  # a seeds sweep sets the fine-tuning one
+    # An unreachable MLflow store fails the stage before any CLIP or training work.
     with start_stage_run(params, stage, settings.model_dump() | {"model": cfg.to_dict()}, tags) as run:
         config = train_config(params, settings, cfg, examples, parents, tokenizer_dir, dataroot, new)
-        config["crash_after_steps"] = crash_after_steps
-        config.update(mlflow_run_id=run.info.run_id, mlflow_uri=os.environ["MLFLOW_TRACKING_URI"])
-        final_dir, metrics, _ = fit(
-            f"{stage}-{tags['variant']}",
-            config,
-            num_workers=train.ray.num_workers,
-            use_gpu=train.ray.use_gpu,
-            cpus_per_worker=train.ray.cpus_per_worker,
-            max_failures=train.ray.max_failures,
-            runs_dir=train.runs_dir,
-            address=train.ray.address,
+        config.update(
+            crash_after_steps=crash_after_steps,
+            mlflow_run_id=run.info.run_id,
+            mlflow_uri=os.environ["MLFLOW_TRACKING_URI"],
         )
-        # The base keeps no trajectory encoder (it only taught the LMM to read its visual
-        # queries): its checkpoint is an image model, and later stages start their encoders anew.
-        saved_cfg = cfg if stage != "base" else cfg.with_changes(variant="image")
-        with torch.device("meta"):
-            names = {name for name, _ in TrackLMM(saved_cfg, with_clip=False).named_parameters()}
-        trained = {
-            name: value.float()
-            for name, value in load_file(str(final_dir / "trainable.safetensors")).items()
-            if name in names
-        }
+        final_dir, metrics = _fit(f"{stage}-{tags['variant']}", config, train.ray, train.runs_dir)
         summary = {
             "synthetic_world": tags["data_source"] == "synthetic",
             "stage": stage,
@@ -178,7 +167,7 @@ def _run(
             "examples": len(examples),
         }
         staged, metrics_path, loss_path = outs.paths()
-        if stage == "base":
+        if ship_tokenizer:
             shutil.copytree(tokenizer_dir, staged / BASE_TOKENIZER)
             tokenizer_dir = final_checkpoint.parent / BASE_TOKENIZER
         # Parents and tokenizer relative to the checkpoint (the staged sibling sits at the same
@@ -186,7 +175,7 @@ def _run(
         save_checkpoint(
             staged / CHECKPOINT,
             saved_cfg,
-            trained,
+            _trained_tensors(final_dir, saved_cfg),
             phase=settings.phase,
             extra={
                 "parents": [os.path.relpath(p, final_checkpoint) for p in parents],
@@ -195,18 +184,56 @@ def _run(
             },
         )
         write_json(metrics_path, summary, indent=1)
-        with open(loss_path, "w", newline="") as handle:
-            writer = csv.writer(handle)
-            writer.writerow(["step", "loss", "lr"])
-            writer.writerows(_history(run.info.run_id))
+        _write_loss_csv(loss_path, run.info.run_id)
         outs.commit()
         shutil.rmtree(final_dir, ignore_errors=True)  # Ray's copy of what is now the stage's checkpoint
-        mlflow.log_metrics(
-            {k: float(v) for k, v in summary.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+        summary["registered"] = _log_and_register(
+            params, summary, final_checkpoint, registered_name(stage, tags["variant"])
         )
-        version = register_bundle(params, final_checkpoint, registered_name(stage, tags["variant"]))
-        summary["registered"] = {"name": registered_name(stage, tags["variant"]), "version": version}
     return summary
+
+
+def _fit(name: str, config: dict, ray_settings, runs_dir: str) -> tuple[Path, dict]:
+    """The Ray Train fit: its final trainable tensors' folder and last reported metrics."""
+    final_dir, metrics, _ = fit(
+        name,
+        config,
+        num_workers=ray_settings.num_workers,
+        use_gpu=ray_settings.use_gpu,
+        cpus_per_worker=ray_settings.cpus_per_worker,
+        max_failures=ray_settings.max_failures,
+        runs_dir=runs_dir,
+        address=ray_settings.address,
+    )
+    return final_dir, metrics
+
+
+def _trained_tensors(final_dir: Path, saved_cfg: ModelConfig) -> dict[str, torch.Tensor]:
+    """The fit's trainable tensors that the saved model has (fp32)."""
+    with torch.device("meta"):
+        names = {name for name, _ in TrackLMM(saved_cfg, with_clip=False).named_parameters()}
+    return {
+        name: value.float()
+        for name, value in load_file(str(final_dir / "trainable.safetensors")).items()
+        if name in names
+    }
+
+
+def _write_loss_csv(path: Path, run_id: str) -> None:
+    with open(path, "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["step", "loss", "lr"])
+        writer.writerows(_history(run_id))
+
+
+def _log_and_register(params: Params, summary: dict, checkpoint: Path, name: str) -> dict:
+    """After the swap: the summary's numbers on the MLflow run, the checkpoint as a new registry version."""
+    import mlflow
+
+    mlflow.log_metrics(
+        {k: float(v) for k, v in summary.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+    )
+    return {"name": name, "version": register_bundle(params, checkpoint, name)}
 
 
 def register_bundle(params: Params, checkpoint: Path, name: str) -> str:
@@ -296,6 +323,10 @@ def run_base(params: Params, crash_after_steps: int | None = None) -> dict:
             outs=outs,
             tags={"variant": "image", "base_inputs": settings.inputs, "data_source": source},
             new=EVERYTHING,
+            # The base keeps no trajectory encoder (it only taught the LMM to read its visual
+            # queries): its checkpoint is an image model, and later stages start their encoders anew.
+            saved_cfg=cfg.with_changes(variant="image"),
+            ship_tokenizer=True,
             crash_after_steps=crash_after_steps,
         )
 
@@ -424,5 +455,6 @@ def run_finetuning(params: Params, variant: str) -> dict:
             index.dataroot,
             outs=outs,
             new=new,
+            variant=variant,
             tags={"variant": variant, "data_source": source, "pretrained": str(variant == "tracks").lower()},
         )
