@@ -145,3 +145,17 @@ def test_bare_loop_without_ray(micro_trained, micro_params):
     other = PlainSession()
     train_worker({**config, "seed": config["seed"] + 1}, other)
     assert [r["loss"] for r in other.reports] != [r["loss"] for r in session.reports]
+
+
+def test_a_fixed_track_source_overrides_mixing():
+    from tracklmm.inputs.collate import Collator
+    from tracklmm.inputs.examples import Example
+
+    examples = [Example(f"qa{i}", "s", "q", "a", ()) for i in range(200)]
+    mixed = Collator(None, {}, None, max_length=8, with_tracks=True, mix_p=0.5)
+    assert {mixed.source(e) for e in examples} == {"gt", "tracker"}
+    for source in ("gt", "tracker"):
+        fixed = Collator(None, {}, None, max_length=8, with_tracks=True, mix_p=0.5, track_source=source)
+        assert {fixed.source(e) for e in examples} == {source}
+    with pytest.raises(ValueError, match="track_source"):
+        Collator(None, {}, None, max_length=8, with_tracks=True, track_source="both")

@@ -36,14 +36,12 @@ def generate_answers(
     max_length: int,
     track_source: str,
 ) -> tuple[list[str], dict]:
-    mix = 1.0 if track_source == "tracker" else 0.0
     collate = Collator(
         tokenizer,
         features,
         windows,
         max_length=max_length,
-        mix_p=mix,
-        seed=0,
+        track_source=track_source,
         with_tracks=model.cfg.variant == "tracks",
     )
     answers: list[str] = []

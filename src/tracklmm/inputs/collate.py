@@ -1,8 +1,9 @@
 """Batches: tokens with answer-only labels, cached CLIP tokens, and GT or tracker tracks.
 
-GT / tracker mixing: each example uses the tracker's tracks with probability ``mix_p`` (the
-paper's best: 0.25), drawn from a stream seeded by (seed, epoch, QA id), so a resumed run draws
-exactly what an uninterrupted one would.
+GT / tracker mixing (training): each example uses the tracker's tracks with probability ``mix_p``
+(the paper's best: 0.25), drawn from a stream seeded by (seed, epoch, QA id), so a resumed run
+draws exactly what an uninterrupted one would. ``track_source`` ("gt" or "tracker", evaluation
+and probes) takes every example's tracks from that one source instead.
 """
 
 from __future__ import annotations
@@ -28,19 +29,28 @@ class Collator:
         windows,
         *,
         max_length: int,
-        mix_p: float,
-        seed: int,
         with_tracks: bool,
+        mix_p: float = 0.0,
+        seed: int = 0,
+        track_source: str | None = None,
     ):
+        if track_source not in (None, "gt", "tracker"):
+            raise ValueError(f"track_source must be 'gt' or 'tracker', not {track_source!r}")
         self.tokenizer, self.features, self.windows = tokenizer, features, windows
         self.max_length, self.mix_p, self.seed, self.with_tracks = max_length, mix_p, seed, with_tracks
+        self.track_source = track_source
         self.epoch = 0
+
+    def source(self, example: Example) -> str:
+        """Whose tracks this example gets in this epoch: the fixed source, else the mixing draw."""
+        if self.track_source is not None:
+            return self.track_source
+        return "tracker" if uses_tracker(self.seed, self.epoch, example.qa_id, self.mix_p) else "gt"
 
     def _tracks(self, examples: list[Example]) -> dict[str, torch.Tensor]:
         parts = {"ego": [], "ego_mask": [], "objects": [], "object_mask": []}
         for example in examples:
-            source = "tracker" if uses_tracker(self.seed, self.epoch, example.qa_id, self.mix_p) else "gt"
-            arrays = self.windows.example(example.qa_id, source)
+            arrays = self.windows.example(example.qa_id, self.source(example))
             for key in parts:
                 parts[key].append(arrays[key])
         return {key: torch.from_numpy(np.stack(values)) for key, values in parts.items()}
