@@ -375,6 +375,17 @@ def test_kv_cached_generation_equals_recomputing_every_step():
     ids, mask = batch["input_ids"], batch["attention_mask"]
     with torch.no_grad():
         prompts = adapter_prompts(model.llm, model.visual_queries(batch), model.cfg.llm)
+        scores = model.llm.generate(
+            input_ids=ids,
+            attention_mask=mask,
+            adapter_prompts=prompts,
+            max_new_tokens=new,
+            do_sample=False,
+            eos_token_id=None,
+            pad_token_id=0,
+            output_scores=True,
+            return_dict_in_generate=True,
+        ).scores
         for step in range(new):
             positions = (mask.cumsum(-1) - 1).clamp(min=0)
             logits = model.llm(
@@ -382,6 +393,7 @@ def test_kv_cached_generation_equals_recomputing_every_step():
             ).logits
             token = logits[:, -1].argmax(-1)
             assert torch.equal(token, cached[:, step]), step
+            assert torch.allclose(scores[step], logits[:, -1], atol=1e-4), step  # left-padded row included
             ids = torch.cat([ids, token[:, None]], 1)
             mask = torch.cat([mask, torch.ones_like(mask[:, :1])], 1)
 

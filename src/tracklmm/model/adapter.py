@@ -94,8 +94,33 @@ class AdapterLlamaForCausalLM(LlamaForCausalLM):
     """LlamaForCausalLM whose forward takes ``adapter_prompts`` and hands them down to every layer
     (generate passes them to each step's forward)."""
 
-    def forward(self, *args, adapter_prompts: tuple[torch.Tensor, ...] | None = None, **kwargs):
-        return super().forward(*args, adapter_prompts=adapter_prompts, **kwargs)
+    def forward(
+        self,
+        input_ids: torch.LongTensor | None = None,
+        attention_mask: torch.Tensor | None = None,
+        position_ids: torch.LongTensor | None = None,
+        cache=None,
+        inputs_embeds: torch.Tensor | None = None,
+        labels: torch.LongTensor | None = None,
+        use_cache: bool | None = None,
+        logits_to_keep: int | torch.Tensor = 0,
+        adapter_prompts: tuple[torch.Tensor, ...] | None = None,
+        **kwargs,
+    ):
+        # The parent's parameters spelled out: generate inspects this signature to decide which
+        # inputs to build (position ids from a left-padded attention mask among them).
+        return super().forward(
+            input_ids=input_ids,
+            attention_mask=attention_mask,
+            position_ids=position_ids,
+            cache=cache,
+            inputs_embeds=inputs_embeds,
+            labels=labels,
+            use_cache=use_cache,
+            logits_to_keep=logits_to_keep,
+            adapter_prompts=adapter_prompts,
+            **kwargs,
+        )
 
 
 def llama_config(cfg: LLMConfig) -> LlamaConfig:
