@@ -126,6 +126,7 @@ def main(argv=None) -> int:
     """python -m tracklmm.report.ablations: reports/ablations.md and reports/seeds.md from MLflow
     (the runs of the params' experiment on the data the params point at)."""
     import argparse
+    import os
     from pathlib import Path
 
     from tracklmm import env
@@ -146,7 +147,9 @@ def main(argv=None) -> int:
         from tracklmm.runs.mlflow_runs import data_digest
 
         params = load_params(args.params)
-        found = evaluated_runs(params.mlflow.experiment, data_digest=data_digest(params.training.index))
+        found = evaluated_runs(
+            params.mlflow.experiment, os.environ["MLFLOW_TRACKING_URI"], data_digest=data_digest(params.training.index)
+        )
         rows = latest_per_ablation(found)
         ablations = [r for r in rows if not r["ablation"].startswith(SEED_PREFIX)]
         outputs = [
