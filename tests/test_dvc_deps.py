@@ -4,12 +4,12 @@ every path that params.yaml also names is written once, as ``${key}``."""
 
 from __future__ import annotations
 
-import ast
 import re
 from pathlib import Path
 
 import yaml
 from conftest import REPO
+from imports import import_statements
 
 SOURCE = REPO / "src"
 
@@ -25,12 +25,8 @@ def module_file(module: str) -> Path | None:
 def imported_modules(path: Path) -> set[str]:
     """The tracklmm modules one file imports (``from a import b`` counts a.b when b is a module)."""
     found = set()
-    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
-        if isinstance(node, ast.Import):
-            found |= {alias.name for alias in node.names}
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            found.add(node.module)
-            found |= {f"{node.module}.{alias.name}" for alias in node.names}
+    for _, module, names in import_statements(path):
+        found |= {module, *(f"{module}.{name}" for name in names)}
     return {name for name in found if name.split(".")[0] == "tracklmm" and module_file(name)}
 
 

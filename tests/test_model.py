@@ -357,15 +357,20 @@ def test_feature_cache_hits_and_keys(tmp_path):
         cache.tokens([tmp_path / "bad.jpg"])
 
 
+def _wake_biases_and_gates(model: TrackLMM, std: float) -> None:
+    """The LLM's tuned biases and adapter gates away from their no-op init, so they count."""
+    with torch.no_grad():
+        for layer in model.llm.model.layers:
+            for name, p in layer.named_parameters():
+                if name.endswith("bias") or name.endswith("gate"):
+                    p.normal_(0, std)
+
+
 def test_kv_cached_generation_equals_recomputing_every_step():
     """Greedy generation with the KV cache (what evaluation runs) gives the tokens and logits a
     full forward over the whole sequence gives at every step, padded rows included."""
     model = make("tracks", **{"query_former.zero_init_tracks": False})
-    with torch.no_grad():
-        for layer in model.llm.model.layers:  # biases and gates away from their no-op init
-            for name, p in layer.named_parameters():
-                if name.endswith("bias") or name.endswith("gate"):
-                    p.normal_(0, 0.3)
+    _wake_biases_and_gates(model, 0.3)
     batch = batch_for(model, b=2, length=10)
     batch["attention_mask"][1, :3] = 0  # row 1 left-padded, as evaluation batches are
     batch.pop("labels")
@@ -403,11 +408,7 @@ def test_one_adapter_layer_against_the_llama_adapter_v2_equations():
     softmax(Q K^T / sqrt(d) + causal) V  +  tanh(g) * softmax(Q Kp^T / sqrt(d)) Vp, both through
     W_o, with Q, K rotated (half-split RoPE) and the prompt's Kp, Vp = W_k P, W_v P unrotated."""
     model = make("image")
-    with torch.no_grad():
-        for layer in model.llm.model.layers:
-            for name, p in layer.named_parameters():
-                if name.endswith("bias") or name.endswith("gate"):
-                    p.normal_(0, 0.5)
+    _wake_biases_and_gates(model, 0.5)
     cfg = model.cfg.llm
     layer = model.llm.model.layers[-1]
     attention = layer.self_attn

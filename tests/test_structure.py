@@ -3,10 +3,10 @@ which hide a cycle from Python but not from a reader (issue 21)."""
 
 from __future__ import annotations
 
-import ast
 from collections import defaultdict
 
 from conftest import REPO
+from imports import import_statements
 
 PACKAGE = REPO / "src" / "tracklmm"
 
@@ -22,16 +22,9 @@ def import_graph() -> dict[str, dict[str, list[str]]]:
     for path in PACKAGE.rglob("*.py"):
         relative = path.relative_to(PACKAGE.parent).with_suffix("")
         module = ".".join(relative.parts).removesuffix(".__init__")
-        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
-            if isinstance(node, ast.Import):
-                names = [alias.name for alias in node.names]
-            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-                names = [node.module]
-            else:
-                continue
-            for name in names:
-                if name.startswith("tracklmm.") and part_of(name) != part_of(module):
-                    edges[part_of(module)][part_of(name)].append(f"{relative}.py:{node.lineno}")
+        for line, name, _ in import_statements(path):
+            if name.startswith("tracklmm.") and part_of(name) != part_of(module):
+                edges[part_of(module)][part_of(name)].append(f"{relative}.py:{line}")
     return edges
 
 
