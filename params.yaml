@@ -6,7 +6,7 @@ seed: 0
 
 mlflow:                      # tracking URI: src/tracklmm/env.py (absolute sqlite under mlruns/)
   experiment: tracklmm
-  enabled: true
+  enabled: true              # false: nothing is logged or registered (the stages still write every output)
   ablation: default          # tag on every training run; set per experiment: dvc exp run -S mlflow.ablation=...
 
 prepare:

@@ -100,12 +100,13 @@ def main() -> None:
 
     # Without the cache every sample pays, per epoch: decode + resize of its 6 camera JPEGs and a
     # frozen-CLIP forward. Measured on the world's real files, against the measured step.
-    from tracklmm.model.clip_encoder import build_visual, encode_tokens, preprocess
+    from tracklmm.model.clip_encoder import build_visual, encode_tokens, image_transform, load_image
 
     visual = build_visual(cfg.clip)
     sample_images = [[index.dataroot / p for p in e.images] for e in examples[: settings.batch_size]]
     start = time.perf_counter()
-    batch = torch.stack([preprocess(path, cfg.clip.image_size) for paths in sample_images for path in paths])
+    transform = image_transform(cfg.clip)
+    batch = torch.stack([load_image(path, transform) for paths in sample_images for path in paths])
     decode_per_sample = (time.perf_counter() - start) / len(sample_images)
     start = time.perf_counter()
     with torch.no_grad():

@@ -175,10 +175,11 @@ def micro_nusc(micro_world, micro_index):
 def micro_trained(micro_params, micro_pipeline):
     """base (with one worker crash on the way), pretraining and the tracks fine-tuning on Ray Train."""
     import ray
+    from fault_worker import crash_once
 
     from tracklmm.training.stages import run_base, run_finetuning, run_pretraining
 
-    base = run_base(micro_params, crash_after_steps=4)
+    base = run_base(micro_params, worker=crash_once(after_steps=4))
     pretrained = run_pretraining(micro_params)
     tracks = run_finetuning(micro_params, "tracks")
     yield {"base": base, "pretraining": pretrained, "tracks": tracks}

@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 import yaml
 from conftest import REPO, deep_update, default_params_dict
+from fault_worker import crash_once
 from test_evaluation import FakeChat, fake_endpoint  # noqa: F401  (the fixture)
 
 from tracklmm.cli import stage_main
@@ -97,7 +98,8 @@ def test_training_out_of_restarts_fails_clearly_and_keeps_the_checkpoint(
         micro_params,
         training={"runs_dir": str(runs), "ray": {"max_failures": 0}, "base": {"out_dir": str(tmp_path / "base")}},
     )
-    code = stage_main("base", lambda p, a: run_base(p, crash_after_steps=4), argv=["--params", str(params)])
+    dies = crash_once(after_steps=4)
+    code = stage_main("base", lambda p, a: run_base(p, worker=dies), argv=["--params", str(params)])
     err = capsys.readouterr().err.strip().splitlines()
     ours = [line for line in err if line.startswith("base: ")]  # the rest is Ray's forwarded worker log
     assert code == 1 and len(ours) == 1 and err[-1] == ours[0] and "max_failures" in ours[0], err[-5:]

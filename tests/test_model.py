@@ -357,6 +357,30 @@ def test_feature_cache_hits_and_keys(tmp_path):
         cache.tokens([tmp_path / "bad.jpg"])
 
 
+def test_clip_tokens_are_open_clips_own(tmp_path):
+    """The tokens are the tower's own outputs on open_clip's own transform: the class token is
+    open_clip's image embedding, the patches its last block's output through ln_post and proj."""
+    import numpy as np
+    import open_clip
+    from PIL import Image
+
+    from tracklmm.model.clip_encoder import encode_tokens, image_transform, load_image
+
+    visual = make("image").visual
+    path = tmp_path / "view.jpg"
+    Image.fromarray(np.random.default_rng(0).integers(0, 255, (90, 160, 3), dtype=np.uint8)).save(path)
+    image = load_image(path, image_transform(make("image").cfg.clip))
+    reference = open_clip.image_transform(64, is_train=False, mean=open_clip.OPENAI_DATASET_MEAN)
+    assert torch.equal(image, reference(Image.open(path).convert("RGB")))
+    with torch.no_grad():
+        tokens = encode_tokens(visual, image[None])
+        parts = visual.forward_intermediates(image[None], indices=1, output_fmt="NLC", output_extra_tokens=True)
+    last = torch.cat([parts["image_intermediates_prefix"][-1], parts["image_intermediates"][-1]], 1)
+    assert tokens.shape == (1, (64 // 16) ** 2 + 1, 64)
+    torch.testing.assert_close(tokens[:, 0], parts["image_features"])
+    torch.testing.assert_close(tokens, visual.ln_post(last) @ visual.proj)
+
+
 def _wake_biases_and_gates(model: TrackLMM, std: float) -> None:
     """The LLM's tuned biases and adapter gates away from their no-op init, so they count."""
     with torch.no_grad():

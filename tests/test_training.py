@@ -37,19 +37,32 @@ def test_base_survives_a_worker_crash_and_reports(base_run, micro_params, capfd)
 
 
 def test_resumed_run_ends_like_an_uninterrupted_one(base_run, micro_params, tmp_path):
-    """The fixture's run lost a worker after step 4 and resumed; this one runs straight through."""
+    """The fixture's run lost a worker after step 4 and resumed; this one runs straight through,
+    with MLflow off: no run is logged, and the loss curve still comes out (from the checkpoint)."""
+    metrics_dir = tmp_path / "metrics"
     straight = micro_params.model_copy(
         update={
+            "mlflow": micro_params.mlflow.model_copy(update={"enabled": False}),
             "training": micro_params.training.model_copy(
-                update={"base": micro_params.training.base.model_copy(update={"out_dir": str(tmp_path / "base")})}
-            )
+                update={
+                    "metrics_dir": str(metrics_dir),
+                    "base": micro_params.training.base.model_copy(update={"out_dir": str(tmp_path / "base")}),
+                }
+            ),
         }
     )
-    run_base(straight)
+    experiment = mlflow.get_experiment_by_name(micro_params.mlflow.experiment).experiment_id
+    logged = len(mlflow.search_runs([experiment]))
+    summary = run_base(straight)
+    assert summary["registered"] is None and len(mlflow.search_runs([experiment])) == logged
+    assert "mlflow_run_id" not in read_checkpoint(f"{tmp_path}/base/checkpoint")[0]
     crashed = load_file(f"{micro_params.training.base.out_dir}/checkpoint/model.safetensors")
     clean = load_file(f"{tmp_path}/base/checkpoint/model.safetensors")
     assert crashed.keys() == clean.keys()
     assert all(torch.equal(crashed[k], clean[k]) for k in clean)
+    # the same curve, step for step: the resumed run kept the steps before its crash, once each
+    curve = (metrics_dir / "base_loss.csv").read_text()
+    assert curve == open(f"{micro_params.training.metrics_dir}/base_loss.csv").read() and curve.count("\n") > 2
 
 
 @pytest.fixture(scope="module")

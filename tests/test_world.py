@@ -10,8 +10,17 @@ from nuscenes.utils.geometry_utils import BoxVisibility, view_points
 from PIL import Image
 from pyquaternion import Quaternion
 
-from tracklmm.data.geometry import CAMERAS
+from tracklmm.data.geometry import CAMERAS, image_polygon, polygon_area
 from tracklmm.data.synthetic.scenarios import EGO_SCENARIOS
+
+
+def test_image_polygon_is_the_hull_clipped_to_the_image():
+    # a 200 x 100 box's corners (and an interior point the hull drops), its left half off the image
+    inside = image_polygon(np.array([[-100, 10], [100, 10], [100, 110], [-100, 110], [0, 50]]), 1600, 900)
+    assert polygon_area(inside) == pytest.approx(100 * 100)
+    assert inside[:, 0].min() == 0.0 and len(inside) == 4
+    assert image_polygon(np.array([[-50, -50], [-10, -50], [-10, -10]]), 1600, 900).shape == (0, 2)  # all outside
+    assert polygon_area(image_polygon(np.array([[1, 1], [2, 2], [3, 3]]), 1600, 900)) == 0.0  # collinear
 
 
 def test_devkit_indexes_all_tables(micro_nusc, micro_index):

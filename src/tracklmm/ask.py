@@ -15,20 +15,28 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from tracklmm import env
+from tracklmm.cli import guarded
+from tracklmm.config import load_params
 from tracklmm.data.ctag import parse_ctags
 from tracklmm.data.geometry import CAMERAS
+from tracklmm.data.index import load_index
 from tracklmm.errors import InputError
+from tracklmm.evaluation.inference import load_bundle_tokenizer, to_device
 from tracklmm.inputs.examples import Example, with_video_frames
-from tracklmm.runs.registry import asker_settings
+from tracklmm.layout import check_layout
+from tracklmm.model.checkpoint import inference_device, load_model
+from tracklmm.model.clip_encoder import FeatureCache
+from tracklmm.model.prompt import encode_prompts
+from tracklmm.runs.registry import asker_settings, load_registered
+from tracklmm.tracking.detections import load_results
+from tracklmm.tracking.keyobjects import KeyObjectConfig, TrackWindows, build_frame, match_ctags, select
 
 ASK_ID = "ask"
 
 
 def load_for_asking(checkpoint: str):
     """(model, tokenizer) from a checkpoint folder or a ``models:/`` URI."""
-    from tracklmm.evaluation.inference import load_bundle_tokenizer
-    from tracklmm.model.checkpoint import inference_device, load_model
-    from tracklmm.runs.registry import load_registered
 
     device, dtype = inference_device()
     if checkpoint.startswith("models:/"):
@@ -43,9 +51,6 @@ class Asker:
     """A loaded model plus the scene data it needs; ``answer`` takes one frame and question."""
 
     def __init__(self, model, tokenizer, settings: dict):
-        from tracklmm.data.index import load_index
-        from tracklmm.model.clip_encoder import FeatureCache
-        from tracklmm.tracking.keyobjects import KeyObjectConfig
 
         self.model, self.tokenizer, self.settings = model.eval(), tokenizer, settings
         self.index = load_index(settings["index"])
@@ -77,8 +82,6 @@ class Asker:
 
     def tracker_tracks(self):
         if self._tracks is None:
-            from tracklmm.tracking.detections import load_results
-
             tracks_path = Path(self.settings["tracks"])
             if not tracks_path.is_file():
                 raise InputError("no tracker tracks (run the tracking stage first)", file=tracks_path)
@@ -88,7 +91,6 @@ class Asker:
 
     def key_objects(self, sample_token: str, question: str, source: str) -> tuple[dict, list[str]]:
         """The model's track inputs for this question and the ids of the objects they hold."""
-        from tracklmm.tracking.keyobjects import TrackWindows, build_frame, match_ctags, select
 
         entry, pools = build_frame(
             self.nusc, sample_token, self.tracker_tracks() if source == "tracker" else None, self.key_cfg
@@ -119,7 +121,6 @@ class Asker:
         if cfg.variant == "video":
             example = with_video_frames([example], self.nusc, cfg.video_frames)[0]
         tokens = self.cache.tokens([self.index.dataroot / p for p in example.images])
-        from tracklmm.model.prompt import encode_prompts
 
         input_ids, attention_mask = encode_prompts(self.tokenizer, [example.question], self.settings["max_length"])
         batch = {"input_ids": input_ids, "attention_mask": attention_mask, "clip_tokens": tokens[None]}
@@ -137,7 +138,6 @@ class Asker:
                         "speed": round(float(np.hypot(last[3], last[4])), 2),
                     }
                 )
-        from tracklmm.evaluation.inference import to_device
 
         batch = to_device(batch, self.device)
         new = self.model.generate(
@@ -167,10 +167,6 @@ def _print(result: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from tracklmm import env
-    from tracklmm.cli import guarded
-    from tracklmm.config import load_params
-    from tracklmm.layout import check_layout
 
     env.configure()
     parser = argparse.ArgumentParser(prog="python -m tracklmm.ask", description=__doc__.splitlines()[0])

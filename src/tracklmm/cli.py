@@ -16,6 +16,7 @@ from pathlib import Path
 from tracklmm import env
 from tracklmm.config import Params, load_params
 from tracklmm.errors import InputError, StageFailure
+from tracklmm.io import write_json
 from tracklmm.layout import check_layout
 from tracklmm.outputs import Interrupted
 
@@ -102,7 +103,6 @@ def record_runtime(wall_s: float) -> None:
     """Under `dvc repro` (DVC sets DVC_STAGE and DVC_ROOT), keep the stage's wall time and peak
     RSS for bench/ (figure 6) in ``$DVC_ROOT/.cache/stage_runtime/<stage>.json``. Peak RSS is
     getrusage's: the largest single process among this one and its reaped children."""
-    from tracklmm.io import write_json
 
     stage, root = os.environ.get("DVC_STAGE"), os.environ.get("DVC_ROOT")
     if not stage or not root:

@@ -6,7 +6,9 @@ the same variables so that tools started outside Python (dvc, ray, mlflow) see t
 
 from __future__ import annotations
 
+import hashlib
 import os
+import tempfile
 from pathlib import Path
 
 PACKAGE_CHECKOUT = Path(__file__).resolve().parents[2]
@@ -47,8 +49,6 @@ RAY_TRAIN_TUNING = {"RAY_TRAIN_HEALTH_CHECK_INTERVAL_S": "0.25"}
 def cache_dirs(root: Path) -> dict[str, str]:
     """Caches that libraries would otherwise put under ~ (never ~/.cache); Ray's results go to
     the repo's runs/ (training.runs_dir), never ~/ray_results."""
-    import hashlib
-    import tempfile
 
     cache = root / ".cache"
     # Ray's session dir holds unix sockets, whose paths may not exceed 107 bytes: keep it short,

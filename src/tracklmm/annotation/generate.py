@@ -30,9 +30,8 @@ from tracklmm.annotation.kinematics import (
 )
 from tracklmm.data.geometry import (
     CAMERAS,
-    clip_polygon_to_rect,
-    convex_hull,
     ego_sector,
+    image_polygon,
     polygon_area,
     project_box_silhouette,
 )
@@ -111,7 +110,7 @@ def _silhouettes(nusc, sample: dict, ann_tokens: set[str]) -> dict[str, dict[str
             silhouette = project_box_silhouette(box.corners().T, K)
             if silhouette is None:
                 continue
-            polygon = clip_polygon_to_rect(convex_hull(silhouette), sd["width"], sd["height"])
+            polygon = image_polygon(silhouette, sd["width"], sd["height"])
             if polygon_area(polygon) > 0:
                 seen[box.token] = (polygon, float(np.linalg.norm(box.center)))
         out[camera] = seen

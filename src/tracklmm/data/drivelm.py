@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from tracklmm.data.ctag import parse_ctags
@@ -84,7 +85,6 @@ def drop_items(data: dict, locations: list[str]) -> dict:
 def _check_object_info(info, *, file: str, where: str) -> None:
     """The fields the stages read (Visual_description: the test-format extraction's class words)
     and the types of the rest."""
-    import math
 
     if not isinstance(info, dict):
         raise InputError("a key-object info must be an object", file=file, field=where)

@@ -11,7 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
 from pyquaternion import Quaternion
+from shapely.geometry import MultiPoint, Polygon
 
 CAMERAS = (
     "CAM_FRONT",
@@ -132,52 +134,17 @@ def project_box_silhouette(corners_cam: np.ndarray, K: np.ndarray, near: float =
     return uvw[:, :2] / uvw[:, 2:3]
 
 
-def convex_hull(points: np.ndarray) -> np.ndarray:
-    """Andrew's monotone chain; (M, 2) -> hull vertices counter-clockwise (no repeats)."""
-    pts = np.unique(np.round(points, 6), axis=0)
-    if len(pts) < 3:
-        return pts
-
-    def half(seq):
-        chain: list[np.ndarray] = []
-        for p in seq:
-            while len(chain) >= 2:
-                o, a = chain[-2], chain[-1]
-                if (a[0] - o[0]) * (p[1] - o[1]) - (a[1] - o[1]) * (p[0] - o[0]) > 0:
-                    break
-                chain.pop()
-            chain.append(p)
-        return chain
-
-    lower, upper = half(pts), half(pts[::-1])
-    return np.array(lower[:-1] + upper[:-1])
-
-
-def clip_polygon_to_rect(poly: np.ndarray, width: float, height: float) -> np.ndarray:
-    """Sutherland-Hodgman clip of a convex polygon to [0, width] x [0, height]."""
-    out = poly
-    for axis, bound, keep_below in ((0, 0.0, False), (0, width, True), (1, 0.0, False), (1, height, True)):
-        if len(out) == 0:
-            break
-        inside = out[:, axis] <= bound if keep_below else out[:, axis] >= bound
-        result = []
-        for i in range(len(out)):
-            cur, nxt = out[i], out[(i + 1) % len(out)]
-            cin, nin = inside[i], inside[(i + 1) % len(out)]
-            if cin:
-                result.append(cur)
-            if cin != nin:
-                frac = (bound - cur[axis]) / (nxt[axis] - cur[axis])
-                result.append(cur + frac * (nxt - cur))
-        out = np.array(result) if result else np.zeros((0, 2))
-    return out
+def image_polygon(points: np.ndarray, width: float, height: float) -> np.ndarray:
+    """The convex hull of image-plane points clipped to [0, width] x [0, height] (shapely), as
+    (M, 2) vertices without the closing repeat; (0, 2) when nothing of it lies in the image."""
+    clipped = MultiPoint(points).convex_hull.intersection(shapely.box(0.0, 0.0, width, height))
+    if not isinstance(clipped, Polygon) or clipped.is_empty:
+        return np.zeros((0, 2))
+    return np.asarray(clipped.exterior.coords)[:-1]
 
 
 def polygon_area(poly: np.ndarray) -> float:
-    if len(poly) < 3:
-        return 0.0
-    x, y = poly[:, 0], poly[:, 1]
-    return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+    return float(Polygon(poly).area) if len(poly) >= 3 else 0.0
 
 
 SECTORS = ("front", "front left", "front right", "back", "back left", "back right")

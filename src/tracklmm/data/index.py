@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from tracklmm.data.drivelm import drop_items, load_drivelm
+from tracklmm.data.nuscenes_db import open_nuscenes
 from tracklmm.errors import InputError
 from tracklmm.io import read_json
 
@@ -32,7 +34,6 @@ class DataIndex:
 
     def drivelm_file(self, role: str) -> dict:
         """The DriveLM file of ``role`` (train / test), with the QAs prepare decided to drop dropped."""
-        from tracklmm.data.drivelm import drop_items, load_drivelm
 
         path = self.drivelm_train if role == "train" else self.drivelm_test
         return drop_items(load_drivelm(path, questions_only=role == "test"), self.dropped.get(role, []))
@@ -41,7 +42,6 @@ class DataIndex:
         return self.image_base or drivelm_file.parent
 
     def open_nuscenes(self):
-        from tracklmm.data.nuscenes_db import open_nuscenes
 
         return open_nuscenes(self.dataroot, self.version, checked=self.tables_checked)
 

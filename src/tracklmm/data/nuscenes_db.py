@@ -12,11 +12,13 @@ read at every key sample. Each problem is one InputError naming the table, the r
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import math
 import os
 from pathlib import Path
 
+from tracklmm.data.geometry import CAMERAS
 from tracklmm.errors import InputError
 from tracklmm.io import read_json
 
@@ -299,7 +301,6 @@ def _check_chain(records: list[dict], by_token: dict[str, dict], path: Path, *, 
 
 def _check_key_frame_sensors(tables: dict[str, list[dict]], path: Path) -> None:
     """Every key sample has a key-frame record for each camera and LIDAR_TOP the dataset has."""
-    from tracklmm.data.geometry import CAMERAS
 
     channel_of = {s["token"]: s["channel"] for s in tables["sensor"]}
     sensor_of = {c["token"]: channel_of.get(c["sensor_token"]) for c in tables["calibrated_sensor"]}
@@ -319,7 +320,6 @@ def _check_key_frame_sensors(tables: dict[str, list[dict]], path: Path) -> None:
 def tables_fingerprint(dataroot: Path, version: str) -> list:
     """Each table's content hash (seconds for trainval, where checking it takes a minute): a
     later stage re-checks the tables only if they changed since prepare checked them."""
-    import hashlib
 
     out = []
     for table in SCHEMA:
@@ -332,6 +332,7 @@ def open_nuscenes(dataroot: str | Path, version: str, *, checked: list | None = 
     """Checked devkit handle; its chatter goes nowhere, its failures become one InputError.
     ``checked``: the fingerprint prepare recorded after checking these tables (skips the check
     while the tables are unchanged)."""
+    # the devkit (matplotlib, cv2: ~1.5 s) only where its tables or evaluations are used
     from nuscenes.nuscenes import NuScenes
 
     dataroot = Path(dataroot)

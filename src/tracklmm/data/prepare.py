@@ -6,14 +6,18 @@ dataroot and version for the devkit, the DriveLM files, and the train / val / te
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
+
+from PIL import Image, UnidentifiedImageError
 
 from tracklmm.config import Params
 from tracklmm.data.ctag import parse_ctags
 from tracklmm.data.drivelm import QA_CATEGORIES, has_answers, load_drivelm, resolve_image_path
 from tracklmm.data.geometry import CAMERAS
 from tracklmm.data.nuscenes_db import open_nuscenes, tables_fingerprint
+from tracklmm.data.synthetic.world import SPLIT_NAMES, generate_world
 from tracklmm.errors import InputError
 from tracklmm.io import write_json
 from tracklmm.layout import open_outputs
@@ -184,7 +188,6 @@ def _check_drivelm_against_nuscenes(
 
 def _check_image(path: Path, size: tuple[int, int], *, file: Path, field: str) -> None:
     """The file exists, decodes as an image (header only) and has the size its sample_data states."""
-    from PIL import Image, UnidentifiedImageError
 
     if not path.is_file():
         raise InputError(f"image {path} does not exist", file=file, field=field)
@@ -222,8 +225,6 @@ def run_prepare(params: Params, no_images: bool = False, progress: bool = True) 
     stage's owned output: the previous one is replaced only if this stage wrote it."""
     cfg = params.prepare
     if cfg.source == "synthetic":
-        from tracklmm.data.synthetic.world import SPLIT_NAMES, generate_world
-
         world = cfg.synthetic.model_copy(update={"write_images": False}) if no_images else cfg.synthetic
         with open_outputs(params, "prepare") as outs:
             staged = outs["prepare.out_dir"]
@@ -271,7 +272,6 @@ def run_prepare(params: Params, no_images: bool = False, progress: bool = True) 
 
 
 def _synthetic_split_names(splits_file: Path, split_names: dict[str, str]) -> dict[str, list[str]]:
-    import json
 
     on_disk = json.loads(splits_file.read_text(encoding="utf-8"))
     return {split: on_disk[name] for split, name in split_names.items() if on_disk.get(name)}

@@ -10,10 +10,13 @@ per-frame detection and tracking times.
 from __future__ import annotations
 
 import contextlib
+import json
 import time
+from pathlib import Path
 
 import torch
 
+from tracklmm.errors import InputError
 from tracklmm.inputs.collate import Collator
 from tracklmm.inputs.examples import Example
 from tracklmm.model.clip_encoder import FeatureCache
@@ -86,10 +89,6 @@ def cached_features(cache_dir: str, dataroot, clip_cfg, examples: list[Example],
 
 
 def load_bundle_tokenizer(checkpoint_dir):
-    import json
-    from pathlib import Path
-
-    from tracklmm.errors import InputError
 
     config = Path(checkpoint_dir) / "config.json"
     meta = json.loads(config.read_text())

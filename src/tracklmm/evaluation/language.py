@@ -23,6 +23,7 @@ def _fallback_tokenize(items: dict[str, list[str]]) -> dict[str, list[str]]:
 def tokenize(items: dict[str, list[str]]) -> tuple[dict[str, list[str]], str]:
     if shutil.which("java") is None:
         return _fallback_tokenize(items), FALLBACK
+    # pycocoevalcap (and its Java tokenizer) only where language metrics are computed
     from pycocoevalcap.tokenizer.ptbtokenizer import PTBTokenizer
 
     wrapped = {key: [{"caption": text} for text in texts] for key, texts in items.items()}
@@ -31,6 +32,7 @@ def tokenize(items: dict[str, list[str]]) -> tuple[dict[str, list[str]], str]:
 
 def language_scores(answers: list[str], references: list[str]) -> dict:
     """Corpus-level scores for aligned answer / reference lists (one reference per item)."""
+    # pycocoevalcap (and its Java tokenizer) only where language metrics are computed
     from pycocoevalcap.bleu.bleu import Bleu
     from pycocoevalcap.cider.cider import Cider
     from pycocoevalcap.rouge.rouge import Rouge

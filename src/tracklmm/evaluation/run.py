@@ -23,6 +23,9 @@ from tracklmm.inputs import examples as ex
 from tracklmm.io import write_json
 from tracklmm.layout import open_outputs
 from tracklmm.model.checkpoint import inference_device, load_model
+from tracklmm.runs.mlflow_runs import use_experiment
+from tracklmm.runs.registry import registered_name
+from tracklmm.tracking.keyobjects import TrackWindows
 
 
 def make_judge(cfg):
@@ -42,8 +45,6 @@ def make_judge(cfg):
 def run_evaluation(params: Params, variant: str) -> dict:
     cfg = params.evaluation
     if params.mlflow.enabled:  # an unreachable store fails the stage before any work or output
-        from tracklmm.runs.mlflow_runs import use_experiment
-
         use_experiment(params.mlflow.experiment)
     index = load_index(params.training.index)
     checkpoint = Path(cfg.models_dir) / variant / "checkpoint"
@@ -58,7 +59,6 @@ def run_evaluation(params: Params, variant: str) -> dict:
     tokenizer = load_bundle_tokenizer(checkpoint)
     if model.cfg.variant == "video":
         examples = ex.with_video_frames(examples, index.open_nuscenes(), model.cfg.video_frames)
-    from tracklmm.tracking.keyobjects import TrackWindows
 
     windows = TrackWindows.load(params.training.windows) if model.cfg.variant == "tracks" else None
     with open_outputs(params, "evaluation", variant) as outs:
@@ -127,11 +127,9 @@ def run_evaluation(params: Params, variant: str) -> dict:
 
 
 def _log(params: Params, checkpoint: Path, variant: str, result: dict) -> None:
+    # mlflow (~1.3 s to import) only where a run is logged or read
     import mlflow
     from mlflow.tracking import MlflowClient
-
-    from tracklmm.runs.mlflow_runs import use_experiment
-    from tracklmm.runs.registry import registered_name
 
     use_experiment(params.mlflow.experiment)
     meta = json.loads((checkpoint / "config.json").read_text())

@@ -23,8 +23,10 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from tracklmm.errors import InputError
-from tracklmm.io import atomic_path
+from tracklmm.io import atomic_path, read_json
 from tracklmm.model.config import ModelConfig
+from tracklmm.model.lmm import TrackLMM
+from tracklmm.model.sources import hf_llama_tensors, verify
 
 WEIGHTS = "model.safetensors"
 CONFIG = "config.json"
@@ -73,7 +75,6 @@ def read_checkpoint(directory: str | Path) -> tuple[dict, dict[str, torch.Tensor
 
 def _meta(path: Path) -> dict:
     """A checkpoint's config.json, its fields checked (model config, tensor names, parents, tokenizer)."""
-    from tracklmm.io import read_json
 
     if not path.is_file():
         raise InputError(f"not a checkpoint directory (no {CONFIG})", file=path.parent)
@@ -144,7 +145,6 @@ def default_dtype(dtype: torch.dtype | None):
 
 def _load_user_files(model, sources: dict, step: Path, params: dict, provided: dict) -> None:
     """A converted base's weights that live in the user's files (the Hugging Face Llama)."""
-    from tracklmm.model.sources import hf_llama_tensors, verify
 
     for role, record in sources.items():
         verify(record["files"], where=str(step / CONFIG))
@@ -181,7 +181,6 @@ def assemble(
     """The model ``cfg`` describes, filled from ``chain`` (oldest first); returns (model, where
     each tensor came from). Tensors matching a ``new`` pattern may stay as initialised; any other
     tensor no step provides is an error, as is a step's tensor the model does not have."""
-    from tracklmm.model.lmm import TrackLMM
 
     with default_dtype(dtype), torch.device(device or "cpu"):
         model = TrackLMM(cfg, with_clip=with_clip)

@@ -13,16 +13,17 @@ import os
 from collections.abc import Mapping
 from pathlib import Path
 
-import numpy as np
 import torch
 from PIL import Image
+from safetensors.torch import load_file, save_file
 from torch import nn
 
 from tracklmm.errors import InputError
 from tracklmm.model.config import PRESET_DIR, ClipConfig
+from tracklmm.model.sources import clip_tensors, open_clip_sidecar
 
-CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
-CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
+# Part of every cache key: how an image becomes tokens (open_clip's eval transform, its forward).
+TOKEN_RECIPE = "open_clip.image_transform+output_tokens"
 
 
 def build_visual(cfg: ClipConfig) -> nn.Module:
@@ -30,6 +31,7 @@ def build_visual(cfg: ClipConfig) -> nn.Module:
     (every visual tensor from the file, every file tensor used or ignored by rule, the activation
     checked), or random by declaration (``random_init``: the tiny preset). On the meta device
     (counting parameters and FLOPs) the architecture alone."""
+    # open_clip (timm, torchvision: ~2.6 s) only where a CLIP tower is built
     import open_clip
 
     if cfg.config_file:
@@ -41,6 +43,13 @@ def build_visual(cfg: ClipConfig) -> nn.Module:
         torch.manual_seed(0)
         model = open_clip.create_model(cfg.model_name, device=device)
     visual = model.visual
+    if visual.attn_pool is not None or visual.pool_type != "tok" or visual.final_ln_after_pool:
+        raise InputError(
+            f"{cfg.model_name}: LLaMA-Adapter reads the class token and every patch after ln_post; this "
+            "tower pools otherwise (attentional pool, pool_type != 'tok' or ln after pool)",
+            field="model.clip.model_name",
+        )
+    visual.output_tokens = True  # forward returns the projected class token and the patch tokens
     if device.type != "meta":
         if cfg.checkpoint:
             load_clip_weights(visual, cfg)
@@ -57,6 +66,7 @@ def build_visual(cfg: ClipConfig) -> nn.Module:
 
 def tokens_per_image(cfg: ClipConfig) -> int:
     """The class token and every patch: what encode_tokens returns per view."""
+    # open_clip (timm, torchvision: ~2.6 s) only where a CLIP tower is built
     import open_clip
 
     if cfg.config_file:
@@ -66,6 +76,7 @@ def tokens_per_image(cfg: ClipConfig) -> int:
 
 
 def quick_gelu(cfg: ClipConfig) -> bool:
+    # open_clip (timm, torchvision: ~2.6 s) only where a CLIP tower is built
     import open_clip
 
     return bool((open_clip.get_model_config(cfg.model_name) or {}).get("quick_gelu", False))
@@ -73,9 +84,8 @@ def quick_gelu(cfg: ClipConfig) -> bool:
 
 def load_clip_weights(visual: nn.Module, cfg: ClipConfig) -> None:
     """Fill ``visual`` from ``cfg.checkpoint``, strictly: same tensors, same shapes, same activation."""
+    # open_clip (timm, torchvision: ~2.6 s) only where a CLIP tower is built
     import open_clip
-
-    from tracklmm.model.sources import clip_tensors, open_clip_sidecar
 
     where = {"file": cfg.checkpoint, "field": "model.clip.checkpoint"}
     if cfg.checkpoint_format == "llama_adapter" and not quick_gelu(cfg):
@@ -134,28 +144,30 @@ def load_clip_weights(visual: nn.Module, cfg: ClipConfig) -> None:
 
 
 def encode_tokens(visual: nn.Module, images: torch.Tensor) -> torch.Tensor:
-    """(N, 3, H, W) normalised images -> (N, tokens, token_dim)."""
-    x = visual._embeds(images)
-    x = visual.transformer(x)
-    x = visual.ln_post(x)
-    return x @ visual.proj if visual.proj is not None else x
+    """(N, 3, H, W) transformed images -> (N, 1 + patches, token_dim): open_clip's forward (with
+    ``output_tokens``) gives the projected class token and the patches after ln_post; the patches
+    get the same projection here."""
+    pooled, patches = visual(images)
+    if visual.proj is not None:
+        patches = patches @ visual.proj
+    return torch.cat([pooled[:, None], patches], 1)
 
 
-def preprocess(path: str | Path, size: int) -> torch.Tensor:
-    """CLIP's preprocessing: bicubic resize of the short side, centre crop, mean / std."""
+def image_transform(cfg: ClipConfig):
+    """open_clip's evaluation transform: bicubic resize of the short side, centre crop, OpenAI mean / std."""
+    # open_clip (timm, torchvision: ~2.6 s) only where a CLIP tower is built
+    import open_clip
+
+    return open_clip.image_transform(cfg.image_size, is_train=False)
+
+
+def load_image(path: str | Path, transform) -> torch.Tensor:
+    """One image file through ``transform``; an unreadable file is an input error naming it."""
     try:
         with Image.open(path) as image:
-            image = image.convert("RGB")
-            scale = size / min(image.size)
-            resized = image.resize(
-                (max(size, round(image.width * scale)), max(size, round(image.height * scale))), Image.BICUBIC
-            )
+            return transform(image.convert("RGB"))
     except (OSError, ValueError) as err:
         raise InputError(f"not a readable image ({err})", file=path) from None
-    left, top = (resized.width - size) // 2, (resized.height - size) // 2
-    array = np.asarray(resized.crop((left, top, left + size, top + size)), dtype=np.float32) / 255.0
-    tensor = torch.from_numpy(array).permute(2, 0, 1)
-    return (tensor - torch.tensor(CLIP_MEAN)[:, None, None]) / torch.tensor(CLIP_STD)[:, None, None]
 
 
 def cache_key(path: str | Path, cfg: ClipConfig) -> str:
@@ -163,7 +175,9 @@ def cache_key(path: str | Path, cfg: ClipConfig) -> str:
     digest = hashlib.sha256()
     digest.update(Path(path).read_bytes())
     digest.update(
-        repr((cfg.model_name, cfg.config_file, cfg.checkpoint, cfg.checkpoint_sha256, cfg.image_size)).encode()
+        repr(
+            (TOKEN_RECIPE, cfg.model_name, cfg.config_file, cfg.checkpoint, cfg.checkpoint_sha256, cfg.image_size)
+        ).encode()
     )
     return digest.hexdigest()
 
@@ -176,7 +190,6 @@ class CachedFeatures(Mapping):
         self.files = files
 
     def __getitem__(self, key: str) -> torch.Tensor:
-        from safetensors.torch import load_file
 
         return load_file(str(self.files[key]))["tokens"]
 
@@ -208,7 +221,6 @@ class FeatureCache:
     def fill(self, paths: list[str | Path], *, rank: int = 0, world: int = 1, batch_size: int = 64) -> int:
         """Compute the tokens of the images the cache lacks (this worker's share: every
         ``world``-th image from ``rank``); returns how many were computed."""
-        from safetensors.torch import save_file
 
         share = [Path(p) for i, p in enumerate(paths) if i % world == rank]
         todo = [p for p in share if not self.file(p).is_file()]
@@ -219,9 +231,10 @@ class FeatureCache:
             self.visual = build_visual(self.cfg)
         self.visual.to(self.device)
         dtype = next(self.visual.parameters()).dtype
+        transform = image_transform(self.cfg)
         for start in range(0, len(todo), batch_size):
             chunk = todo[start : start + batch_size]
-            batch = torch.stack([preprocess(path, self.cfg.image_size) for path in chunk]).to(self.device, dtype)
+            batch = torch.stack([load_image(path, transform) for path in chunk]).to(self.device, dtype)
             with torch.no_grad():
                 tokens = encode_tokens(self.visual, batch).float().cpu()
             for path, value in zip(chunk, tokens):

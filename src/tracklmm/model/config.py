@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -190,7 +191,6 @@ _RANGES = {
 def _validate(config: ModelConfig, source: str) -> None:
     """Every size a positive whole number, every rate and scale a finite number in range, and the
     parts consistent: the model is buildable, or one error naming the field."""
-    import math
 
     def refuse(field: str, message: str) -> None:
         raise InputError(message, file=source, field=field)

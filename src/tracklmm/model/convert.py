@@ -18,7 +18,9 @@ from pathlib import Path
 import torch
 
 from tracklmm.errors import InputError
+from tracklmm.model.clip_encoder import build_visual
 from tracklmm.model.config import ModelConfig
+from tracklmm.model.lmm import TrackLMM
 from tracklmm.model.sources import (
     LLM_ARCHITECTURE,
     Mapped,
@@ -84,8 +86,6 @@ def convert_base(
     cfg: ModelConfig, *, llm_path: str | Path, adapter_path: str | Path, clip_path: str | Path | None = None
 ) -> Converted:
     """Check the three sources against ``cfg`` (an image model) and convert the adapter's tensors."""
-    from tracklmm.model.clip_encoder import build_visual
-    from tracklmm.model.lmm import TrackLMM
 
     llm_path, adapter_path = Path(llm_path).resolve(), Path(adapter_path).resolve()
     cfg = llm_config_from(cfg.with_changes(variant="image"), llm_path)

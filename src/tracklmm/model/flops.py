@@ -10,6 +10,7 @@ from __future__ import annotations
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from tracklmm.model.adapter import adapter_prompts
 from tracklmm.model.config import ModelConfig
 from tracklmm.model.lmm import TrackLMM
 
@@ -47,7 +48,6 @@ def prompt_flops(cfg: ModelConfig, prompt_tokens: int = 128) -> dict[str, int]:
     with FlopCounterMode(display=False) as counter:
         queries = model.query_former(tokens.flatten(1, 2), traj, ego)
     parts["query_former"] = counter.get_total_flops()
-    from tracklmm.model.adapter import adapter_prompts
 
     with FlopCounterMode(display=False) as counter:  # no padding: a mask would need data on meta tensors
         model.llm(input_ids=batch["input_ids"], adapter_prompts=adapter_prompts(model.llm, queries, cfg.llm))

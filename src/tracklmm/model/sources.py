@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
+from safetensors import safe_open
+from safetensors.torch import load_file
 
 from tracklmm.errors import InputError
 
@@ -155,7 +157,6 @@ def hf_weight_files(directory: Path) -> list[Path]:
 def hf_llama_tensors(directory: Path) -> Mapped:
     """HF names -> ours (``llm.`` + name); the rotary ``inv_freq`` buffers some files carry are
     recomputed from the config, so they are ignored by rule."""
-    from safetensors import safe_open
 
     mapped = Mapped(str(directory))
     for file in hf_weight_files(directory):
@@ -173,7 +174,6 @@ def hf_llama_tensors(directory: Path) -> Mapped:
 
 def _lazy_safetensor(file: Path, name: str) -> Callable[[], torch.Tensor]:
     def load() -> torch.Tensor:
-        from safetensors import safe_open
 
         with safe_open(str(file), framework="pt") as handle:
             return handle.get_tensor(name)
@@ -308,8 +308,6 @@ def clip_state(path: str | Path, prefix: str = "") -> dict[str, torch.Tensor]:
     if not path.is_file():
         raise InputError("CLIP checkpoint not found", file=path, field="model.clip.checkpoint")
     if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
         state = load_file(str(path))
     else:
         raw = read_torch_checkpoint(path)

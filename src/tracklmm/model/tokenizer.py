@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
+
 from tracklmm.errors import InputError
 
 SPECIAL = ["<pad>", "<s>", "</s>", "<unk>"]
@@ -15,7 +17,6 @@ SPECIAL = ["<pad>", "<s>", "</s>", "<unk>"]
 
 def train_bpe(texts, vocab_size: int, directory: str | Path):
     """Byte-level BPE over texts, saved as tokenizer.json under directory; returns it loaded."""
-    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
 
     tokenizer = Tokenizer(models.BPE(unk_token="<unk>"))
     tokenizer.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
@@ -35,6 +36,7 @@ def train_bpe(texts, vocab_size: int, directory: str | Path):
 
 def load_tokenizer(directory: str | Path):
     """A trained tokenizer.json, or a Hugging Face tokenizer directory (Llama-2), offline only."""
+    # transformers only where a tokenizer, model or scheduler is built
     from transformers import AutoTokenizer, PreTrainedTokenizerFast
 
     directory = Path(directory)

@@ -2,7 +2,7 @@
 
 token_i = Linear(window*5 -> d)(flattened track i) -> LayerNorm (the released code's Linear has no
 bias, which makes the token blind to a track's scale: see TrajectoryEncoderConfig); a learnable class token
-is prepended, learnable positional embeddings added, pre-LN blocks with drop-path, and the head
+is prepended, learnable positional embeddings added, pre-LN blocks (timm's, with drop-path), and the head
 (LayerNorm -> class token -> dropout -> Linear(d -> out)) gives one L2-normalised vector.
 Unlike the released code, every object slot is used and padded slots are masked out of the
 attention, so they cannot change the output.
@@ -12,45 +12,10 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from timm.models.vision_transformer import Block
 from torch import nn
 
 from tracklmm.model.config import TrajectoryEncoderConfig
-
-
-class DropPath(nn.Module):
-    """Stochastic depth: drop a residual branch per sample while training."""
-
-    def __init__(self, rate: float):
-        super().__init__()
-        self.rate = rate
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if not self.training or self.rate == 0.0:
-            return x
-        keep = torch.rand(x.shape[0], *([1] * (x.dim() - 1)), device=x.device, dtype=x.dtype) >= self.rate
-        return x * keep / (1.0 - self.rate)
-
-
-class MaskedBlock(nn.Module):
-    """Pre-LN transformer block whose attention ignores padded tokens."""
-
-    def __init__(self, dim: int, heads: int, mlp_ratio: float, drop_path: float):
-        super().__init__()
-        self.heads = heads
-        self.norm1 = nn.LayerNorm(dim)
-        self.qkv = nn.Linear(dim, 3 * dim)
-        self.proj = nn.Linear(dim, dim)
-        self.norm2 = nn.LayerNorm(dim)
-        hidden = int(dim * mlp_ratio)
-        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
-        self.drop_path = DropPath(drop_path)
-
-    def forward(self, x: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
-        b, n, d = x.shape
-        q, k, v = self.qkv(self.norm1(x)).view(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
-        attn = F.scaled_dot_product_attention(q, k, v, attn_mask=keep[:, None, None, :])
-        x = x + self.drop_path(self.proj(attn.transpose(1, 2).reshape(b, n, d)))
-        return x + self.drop_path(self.mlp(self.norm2(x)))
 
 
 class TrajectoryEncoder(nn.Module):
@@ -61,7 +26,9 @@ class TrajectoryEncoder(nn.Module):
         self.cls_token = nn.Parameter(torch.zeros(1, 1, cfg.dim))
         self.pos_embed = nn.Parameter(torch.zeros(1, max_tokens + 1, cfg.dim))
         rates = [cfg.drop_path * i / max(cfg.depth - 1, 1) for i in range(cfg.depth)]  # linear from 0
-        self.blocks = nn.ModuleList(MaskedBlock(cfg.dim, cfg.heads, cfg.mlp_ratio, r) for r in rates)
+        self.blocks = nn.ModuleList(
+            Block(cfg.dim, cfg.heads, cfg.mlp_ratio, qkv_bias=True, drop_path=rate) for rate in rates
+        )
         self.norm = nn.LayerNorm(cfg.dim)
         self.head_dropout = nn.Dropout(cfg.head_dropout)
         self.head = nn.Linear(cfg.dim, cfg.out_dim)
@@ -74,8 +41,8 @@ class TrajectoryEncoder(nn.Module):
         b, n = tracks.shape[:2]
         tokens = self.embed_norm(self.embed((tracks * frame_mask[..., None]).flatten(2)))
         x = torch.cat([self.cls_token.expand(b, -1, -1), tokens], 1) + self.pos_embed[:, : n + 1]
-        keep = torch.cat([torch.ones(b, 1, dtype=torch.bool, device=x.device), frame_mask.any(-1)], 1)
+        keep = torch.cat([torch.ones(b, 1, dtype=torch.bool, device=x.device), frame_mask.any(-1)], 1)  # (B, N+1)
         for block in self.blocks:
-            x = block(x, keep)
+            x = block(x, attn_mask=keep[:, None, None, :])  # every query sees the class token and real tracks
         unit = F.normalize(self.head(self.head_dropout(self.norm(x)[:, 0])), dim=-1)  # (B, out_dim)
         return unit * unit.shape[-1] ** 0.5 if self.output_norm == "rms" else unit

@@ -12,6 +12,7 @@ no scores, AMOTA ran on ``val``.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import shutil
@@ -20,8 +21,16 @@ import sys
 import time
 from pathlib import Path
 
+import torch
+import yaml
+
+from tracklmm import env
 from tracklmm.env import PACKAGE_CHECKOUT
+from tracklmm.model.checkpoint import load_model
+from tracklmm.model.sources import clip_state, read_adapter
 from tracklmm.outputs import DIRECTORY, MARKER, Output, refuse_unless_replaceable
+from tracklmm.rehearsal.standins import ALLOWED_CHANGES, changed_keys, write_standins
+from tracklmm.rehearsal.weights import expected_base_tensors
 
 
 def clone_checkout(source: Path, target: Path) -> Path:
@@ -53,11 +62,6 @@ def clean_env(root: Path, home: Path) -> dict[str, str]:
 
 def check(repo: Path, standins: Path, params: dict) -> dict:
     """What the rehearsal must show; returns the figures, raises AssertionError on a miss."""
-    import torch
-
-    from tracklmm.model.checkpoint import load_model
-    from tracklmm.model.sources import clip_state, read_adapter
-    from tracklmm.rehearsal.weights import expected_base_tensors
 
     base = load_model(repo / params["training"]["base"]["out_dir"] / "checkpoint", with_clip=True)
     files = params["training"]["base"]
@@ -92,9 +96,6 @@ def check(repo: Path, standins: Path, params: dict) -> dict:
 
 def rehearse(work: Path, *, log=print) -> dict:
     """Stand-ins, a fresh copy of the checkout, ``dvc repro`` there, the checks; returns the figures."""
-    import yaml
-
-    from tracklmm.rehearsal.standins import ALLOWED_CHANGES, changed_keys, write_standins
 
     started = time.perf_counter()
     work = Path(work).resolve()
@@ -127,9 +128,6 @@ def rehearse(work: Path, *, log=print) -> dict:
 
 
 def main() -> int:
-    import argparse
-
-    from tracklmm import env
 
     parser = argparse.ArgumentParser(prog="python -m tracklmm.rehearsal", description=__doc__.splitlines()[0])
     parser.add_argument("--work", default=".cache/rehearsal", help="scratch folder (replaced on every run)")

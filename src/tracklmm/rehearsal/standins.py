@@ -19,7 +19,14 @@ from pathlib import Path
 
 import yaml
 
+from tracklmm.config import SyntheticWorld
+from tracklmm.data.drivelm_format import extract_test_format
+from tracklmm.data.nuscenes_db import open_nuscenes
+from tracklmm.data.synthetic.world import generate_world
+from tracklmm.model.config import PRESET_DIR, load_preset
 from tracklmm.rehearsal import weights
+from tracklmm.tracking.detections import DetectorNoise, results_file, simulate_detections
+from tracklmm.tracking.run import scene_samples
 
 PRESET = "rehearsal"  # model/presets/rehearsal.json: the paper preset's shape at tiny widths
 # What the rehearsal may change in params/real-nuscenes.yaml: where the files are, and sizes
@@ -49,6 +56,7 @@ ALLOWED_CHANGES = (
 
 
 def _official_names(train: int, test: int) -> tuple[list[str], list[str]]:
+    # the devkit (matplotlib, cv2: ~1.5 s) only where its tables or evaluations are used
     from nuscenes.utils.splits import create_splits_scenes
 
     splits = create_splits_scenes()
@@ -58,9 +66,6 @@ def _official_names(train: int, test: int) -> tuple[list[str], list[str]]:
 def write_world(root: Path, *, train: int, test: int, samples: int, seed: int) -> dict[str, Path]:
     """The nuScenes world (``train`` scenes for DriveLM's train file, ``test`` for its test file)
     and the two DriveLM files; returns their paths."""
-    from tracklmm.config import SyntheticWorld
-    from tracklmm.data.drivelm_format import extract_test_format
-    from tracklmm.data.synthetic.world import generate_world
 
     train_names, test_names = _official_names(train, test)
     # the generator's own split counts only decide the order of the names: train + val, then test
@@ -115,9 +120,6 @@ def write_world(root: Path, *, train: int, test: int, samples: int, seed: int) -
 
 def write_detections(root: Path, dataroot: Path, scene_names: list[str], seed: int) -> Path:
     """Simulated detections of the official val scenes, in the detection-results format."""
-    from tracklmm.data.nuscenes_db import open_nuscenes
-    from tracklmm.tracking.detections import DetectorNoise, results_file, simulate_detections
-    from tracklmm.tracking.run import scene_samples
 
     nusc = open_nuscenes(dataroot, "v1.0-trainval")
     samples = [t for scene in nusc.scene if scene["name"] in scene_names for t in scene_samples(nusc, scene["token"])]
@@ -141,7 +143,6 @@ def write_detections(root: Path, dataroot: Path, scene_names: list[str], seed: i
 
 
 def write_weights(root: Path, corpus: list[str], seed: int) -> dict[str, Path]:
-    from tracklmm.model.config import PRESET_DIR, load_preset
 
     preset = load_preset(PRESET)
     llm, qf = preset.llm, preset.query_former

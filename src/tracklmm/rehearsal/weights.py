@@ -16,6 +16,9 @@ import json
 from pathlib import Path
 
 import torch
+from safetensors.torch import load_file, save_file
+
+from tracklmm.model.tokenizer import train_bpe
 
 
 def _random(generator: torch.Generator, *shape: int) -> torch.Tensor:
@@ -37,9 +40,8 @@ def write_hf_llama(
     seed: int = 0,
 ) -> Path:
     """A tiny Llama saved by transformers (safetensors) with a byte-level BPE tokenizer beside it."""
+    # transformers only where a tokenizer, model or scheduler is built
     from transformers import LlamaConfig, LlamaForCausalLM
-
-    from tracklmm.model.tokenizer import train_bpe
 
     directory = Path(directory)
     config = LlamaConfig(
@@ -154,6 +156,7 @@ def write_adapter_checkpoint(path: Path, state: dict, *, clip_state: dict | None
 
 def clip_model_state(model_name: str, config_file: Path | None = None, seed: int = 0) -> dict:
     """A whole open_clip CLIP's state (vision and text towers), random, as OpenAI's layout names it."""
+    # open_clip (timm, torchvision: ~2.6 s) only where a CLIP tower is built
     import open_clip
 
     if config_file:
@@ -166,7 +169,6 @@ def clip_model_state(model_name: str, config_file: Path | None = None, seed: int
 
 def write_open_clip(path: Path, state: dict, model_cfg: dict) -> Path:
     """open_clip's own file layout: safetensors weights and ``open_clip_config.json`` beside them."""
-    from safetensors.torch import save_file
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -187,7 +189,6 @@ def expected_base_tensors(llama_dir: Path, adapter: dict, clip: dict, llm) -> di
     layouts alone (not by the converter): the HF Llama as saved, the adapter's Meta names mapped
     by hand (w1 the gate, w3 the up projection, the wq bias re-ordered for HF's rotary layout, the
     adapter's trained norms over the Llama's), CLIP's visual tower."""
-    from safetensors.torch import load_file
 
     out = {f"llm.{name}": tensor for name, tensor in load_file(str(Path(llama_dir) / "model.safetensors")).items()}
     head = llm.hidden_size // llm.num_attention_heads

@@ -7,6 +7,17 @@ metrics; this is what notebooks/compare_ablations.ipynb tabulates and plots.
 
 from __future__ import annotations
 
+import argparse
+import os
+import statistics
+from pathlib import Path
+
+from tracklmm import env
+from tracklmm.cli import guarded
+from tracklmm.config import load_params
+from tracklmm.outputs import Output, StageOutputs, markdown_titled
+from tracklmm.runs.mlflow_runs import data_digest
+
 METRICS = (
     "eval_final",
     "eval_final_ci_low",
@@ -25,6 +36,7 @@ METRICS = (
 def evaluated_runs(experiment: str, tracking_uri: str | None = None, *, data_digest: str | None = None) -> list[dict]:
     """Newest first; runs that were never evaluated are left out, and with ``data_digest`` the
     runs on other data (another world, an older version of it)."""
+    # mlflow (~1.3 s to import) only where a run is logged or read
     from mlflow.tracking import MlflowClient
 
     client = MlflowClient(tracking_uri=tracking_uri)
@@ -100,7 +112,6 @@ SEED_PREFIX = "seed-"
 def seeds_table(rows: list[dict]) -> str:
     """The default run and its fine-tuning seeds (ablations named seed-<n>), variant by variant,
     with the spread over seeds of the moving-status accuracy."""
-    import statistics
 
     runs = [r for r in rows if r["ablation"] == "default" or r["ablation"].startswith(SEED_PREFIX)]
     lines = [
@@ -125,13 +136,6 @@ def seeds_table(rows: list[dict]) -> str:
 def main(argv=None) -> int:
     """python -m tracklmm.report.ablations: reports/ablations.md and reports/seeds.md from MLflow
     (the runs of the params' experiment on the data the params point at)."""
-    import argparse
-    import os
-    from pathlib import Path
-
-    from tracklmm import env
-    from tracklmm.cli import guarded
-    from tracklmm.outputs import Output, StageOutputs, markdown_titled
 
     env.configure()
     parser = argparse.ArgumentParser(
@@ -143,8 +147,6 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     def body():
-        from tracklmm.config import load_params
-        from tracklmm.runs.mlflow_runs import data_digest
 
         params = load_params(args.params)
         found = evaluated_runs(

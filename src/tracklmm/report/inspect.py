@@ -7,6 +7,7 @@ Projection is the devkit's (Box.translate / rotate / render with the camera intr
 from __future__ import annotations
 
 import numpy as np
+from PIL import Image
 from pyquaternion import Quaternion
 
 from tracklmm.data.ctag import parse_ctags
@@ -26,6 +27,7 @@ def _to_camera(nusc, sample_data: dict, box):
 
 def tracker_boxes(frame_boxes):
     """FrameBoxes (global) -> devkit Boxes named by tracking id."""
+    # the devkit (matplotlib, cv2: ~1.5 s) only where its tables or evaluations are used
     from nuscenes.utils.data_classes import Box
 
     return [
@@ -41,9 +43,9 @@ def tracker_boxes(frame_boxes):
 
 def camera_figure(nusc, sample_token: str, tracks=None, questions: list[str] = (), dataroot=None):
     """2 x 3 grid: GT boxes green, tracker boxes orange, c-tags of the questions as red crosses."""
+    # matplotlib only where a figure is drawn
     import matplotlib.pyplot as plt
     from nuscenes.utils.geometry_utils import BoxVisibility, box_in_image
-    from PIL import Image
 
     sample = nusc.get("sample", sample_token)
     tags = [tag for q in questions for tag in parse_ctags(q)]
@@ -76,6 +78,7 @@ def camera_figure(nusc, sample_token: str, tracks=None, questions: list[str] = (
 def bev_figure(windows, qa_id: str):
     """Ego and key-object trajectories over the window, GT and tracker side by side (ego frame,
     x forward, y left; the question's first slot, its named object, drawn thicker)."""
+    # matplotlib only where a figure is drawn
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 5), sharex=True, sharey=True)

@@ -6,8 +6,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+
 from tracklmm.config import Params
 from tracklmm.errors import InputError
+from tracklmm.evaluation.breakdown import RESAMPLES, accuracy_items
+from tracklmm.evaluation.files import load_questions
 from tracklmm.io import read_json, write_json
 from tracklmm.layout import open_outputs
 from tracklmm.outputs import REPORT_HEADER
@@ -68,9 +72,6 @@ def _cell(m: dict, value, render) -> str:
 def paired_differences(correct: dict[str, dict[str, list[bool]]], pairs: list[tuple[str, str]]) -> dict:
     """Accuracy of ``a`` minus ``b`` per kind, over the same questions, with a 95 % paired
     bootstrap interval (questions resampled, both variants together)."""
-    import numpy as np
-
-    from tracklmm.evaluation.breakdown import RESAMPLES
 
     out = {}
     for a, b in pairs:
@@ -89,7 +90,6 @@ def paired_differences(correct: dict[str, dict[str, list[bool]]], pairs: list[tu
 
 
 def _correct_by_kind(questions: dict, predictions_path: Path) -> dict[str, list[bool]]:
-    from tracklmm.evaluation.breakdown import accuracy_items
 
     answers = {p["id"]: p["answer"] for p in json.loads(predictions_path.read_text())}
     out: dict[str, list[bool]] = {}
@@ -170,8 +170,6 @@ def build_summary(
     scored = [v for v, m in rows.items() if m.get("scored", True)]
     differences = {}
     if predictions_dir is not None and questions_path is not None and questions_path.is_file() and len(scored) > 1:
-        from tracklmm.evaluation.files import load_questions
-
         questions = load_questions(questions_path)
         correct = {
             v: _correct_by_kind(questions, Path(predictions_dir) / v / "predictions.json")
@@ -275,9 +273,11 @@ def write_report(params: Params) -> dict:
         questions_path=Path(evaluation.questions_dir) / f"{evaluation.split}_questions.json",
     )
     text = render(summary)
+    # matplotlib only where a figure is drawn
     import matplotlib
 
     matplotlib.use("Agg")
+    # matplotlib only where a figure is drawn
     import matplotlib.pyplot as plt
 
     with open_outputs(params, "report") as outs:

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import json
 import os
 import subprocess
 import warnings
 from pathlib import Path
 
 from tracklmm.env import repo_root
+from tracklmm.errors import InputError
 
 
 def flatten(prefix: str, value) -> dict[str, object]:
@@ -48,9 +51,8 @@ EXPERIMENT_KIND, MODEL_TRAINING = "mlflow.experimentKind", "custom_model_develop
 
 def use_experiment(name: str) -> None:
     """Point MLflow at the configured store and experiment, creating it with our artifact root."""
+    # mlflow (~1.3 s to import) only where a run is logged or read
     import mlflow
-
-    from tracklmm.errors import InputError
 
     uri = os.environ["MLFLOW_TRACKING_URI"]
     mlflow.set_tracking_uri(uri)
@@ -74,16 +76,12 @@ def use_experiment(name: str) -> None:
 def data_digest(index_path) -> str:
     """The prepared data a run saw: index.json's digest (it records every table's sha256), so
     tables of runs compare only runs on the same world."""
-    import hashlib
-    from pathlib import Path
 
     path = Path(index_path)
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else "none"
 
 
 def params_hash(stage_params: dict) -> str:
-    import hashlib
-    import json
 
     return hashlib.sha256(json.dumps(stage_params, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -98,6 +96,7 @@ def log_stage_run(
     artifacts: list[Path] = (),
 ) -> str:
     """Log a finished stage as one run; returns its run id."""
+    # mlflow (~1.3 s to import) only where a run is logged or read
     import mlflow
 
     use_experiment(experiment)
@@ -113,6 +112,7 @@ def log_stage_run(
 @contextlib.contextmanager
 def start_stage_run(params, stage: str, stage_params: dict, tags: dict[str, str]):
     """An active MLflow run for a training stage; fails fast if the store cannot be opened."""
+    # mlflow (~1.3 s to import) only where a run is logged or read
     import mlflow
 
     use_experiment(params.mlflow.experiment)

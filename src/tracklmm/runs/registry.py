@@ -13,10 +13,13 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from importlib.metadata import version
 from pathlib import Path
 
 from tracklmm.config import Params
+from tracklmm.errors import InputError
 from tracklmm.model.checkpoint import CONFIG, lineage, load_model, read_checkpoint
+from tracklmm.model.tokenizer import load_tokenizer
 
 
 def registered_name(stage: str, variant: str) -> str:
@@ -64,8 +67,8 @@ PYFUNC_CODE = Path(__file__).resolve().parent.parent / "serving" / "pyfunc_model
 
 def log_bundle_model(bundle: Path, model_config: dict):
     """Log the bundle as the active run's pyfunc model ``model``; returns MLflow's ModelInfo."""
-    from importlib.metadata import version
 
+    # mlflow (~1.3 s to import) only where a run is logged or read
     import mlflow
 
     requirements = [
@@ -83,9 +86,8 @@ def log_bundle_model(bundle: Path, model_config: dict):
 
 def download(uri: str) -> Path:
     """A registered bundle (``models:/name@alias`` or ``models:/name/version``) on local disk."""
+    # mlflow (~1.3 s to import) only where a run is logged or read
     import mlflow
-
-    from tracklmm.errors import InputError
 
     try:
         root = Path(mlflow.artifacts.download_artifacts(uri))
@@ -96,7 +98,6 @@ def download(uri: str) -> Path:
 
 def load_registered(uri: str, *, with_clip: bool = False, device=None, dtype=None):
     """(model, tokenizer) from a registered bundle."""
-    from tracklmm.model.tokenizer import load_tokenizer
 
     root = download(uri)
     return (

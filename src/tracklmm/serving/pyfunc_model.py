@@ -15,13 +15,14 @@ from pathlib import Path
 import mlflow
 from mlflow.pyfunc import PythonModel
 
+from tracklmm import env
+from tracklmm.ask import Asker
+from tracklmm.model.checkpoint import inference_device, load_model
+from tracklmm.model.tokenizer import load_tokenizer
+
 
 class TrackLMMModel(PythonModel):
     def load_context(self, context) -> None:
-        from tracklmm import env
-        from tracklmm.ask import Asker
-        from tracklmm.model.checkpoint import inference_device, load_model
-        from tracklmm.model.tokenizer import load_tokenizer
 
         env.configure()
         bundle = Path(context.artifacts["bundle"])

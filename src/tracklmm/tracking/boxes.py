@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
 from pyquaternion import Quaternion
 
 DETECTION_CLASSES = (
@@ -117,7 +118,6 @@ def bev_corners(translation: np.ndarray, size: np.ndarray, yaw: np.ndarray) -> n
 
 def bev_iou(boxes: FrameBoxes) -> np.ndarray:
     """Pairwise bird's-eye-view IoU of rotated boxes (N, N), through shapely's vectorised ops."""
-    import shapely
 
     polygons = shapely.polygons(bev_corners(boxes.translation, boxes.size, boxes.yaw))
     inter = shapely.area(shapely.intersection(polygons[:, None], polygons[None, :]))

@@ -20,6 +20,7 @@ from pyquaternion import Quaternion
 
 from tracklmm.data.ctag import CTag
 from tracklmm.errors import InputError
+from tracklmm.io import read_json
 from tracklmm.tracking.boxes import FrameBoxes, nms_bev
 from tracklmm.tracking.windows import (
     FEATURES,
@@ -65,6 +66,7 @@ def _empty_pool(window: int) -> Pool:
 
 
 def gt_pool(nusc, sample_token: str, history: list, frame: EgoFrame, cfg: KeyObjectConfig) -> Pool:
+    # the devkit (matplotlib, cv2: ~1.5 s) only where its tables or evaluations are used
     from nuscenes.eval.detection.utils import category_to_detection_name
 
     pool = _empty_pool(cfg.window)
@@ -179,7 +181,6 @@ class TrackWindows:
 
     @classmethod
     def load(cls, path: str | Path) -> TrackWindows:
-        from tracklmm.io import read_json
 
         return cls(read_json(path, what="track windows"), str(path))
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import io
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,7 @@ from tracklmm.data.index import DataIndex, load_index
 from tracklmm.errors import InputError
 from tracklmm.io import read_json, write_json
 from tracklmm.layout import open_outputs
+from tracklmm.runs.mlflow_runs import log_stage_run, use_experiment
 from tracklmm.tracking.boxes import TRACKING_CLASSES, FrameBoxes
 from tracklmm.tracking.detections import DetectorNoise, load_results, read_results, results_file, simulate_detections
 from tracklmm.tracking.keyobjects import KeyObjectConfig, build_frame, match_ctags, select
@@ -41,7 +43,6 @@ def run_tracker(
     nusc, scenes: list[str], detections: dict[str, FrameBoxes], config: TrackerConfig, timing: dict | None = None
 ) -> dict[str, FrameBoxes]:
     """Track every scene; ``timing`` (if given) receives the tracker's own seconds and frames."""
-    import time
 
     tracks = {}
     spent, frames_done = 0.0, 0
@@ -66,6 +67,7 @@ def run_tracker(
 
 def evaluate_tracks(index: DataIndex, tracks_path: Path, split_name: str, out_dir: Path) -> dict:
     """The devkit's tracking evaluation (AMOTA, AMOTP, MOTA, IDS, ...) on one split."""
+    # the devkit (matplotlib, cv2: ~1.5 s) only where its tables or evaluations are used
     from nuscenes.eval.common.config import config_factory
     from nuscenes.eval.tracking.evaluate import TrackingEval
 
@@ -211,6 +213,7 @@ def devkit_split(cfg, index: DataIndex) -> str:
 
 def _split_scenes(nusc, name: str) -> list[str]:
     """Tokens of the devkit split's scenes that this dataroot holds (the devkit scores those)."""
+    # the devkit (matplotlib, cv2: ~1.5 s) only where its tables or evaluations are used
     from nuscenes.utils.splits import get_scenes_of_split
 
     try:
@@ -249,8 +252,6 @@ def _check_coverage(raw: dict, file: str, splits: dict[str, list[str]], eval_nam
 def run_tracking(params: Params, progress: bool = True) -> dict:
     cfg = params.tracking
     if params.mlflow.enabled:  # an unreachable store fails the stage before any work or output
-        from tracklmm.runs.mlflow_runs import use_experiment
-
         use_experiment(params.mlflow.experiment)
     index = load_index(cfg.index)
     split_name = devkit_split(cfg, index)
@@ -328,8 +329,6 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
             summary["tracker_ms_per_frame"] = 1000 * timing["tracker_s"] / max(timing["frames"], 1)
         write_json(outs["tracking.metrics"], summary, indent=1)
     if params.mlflow.enabled:  # what was written, after the swap
-        from tracklmm.runs.mlflow_runs import log_stage_run
-
         log_stage_run(
             "tracking",
             experiment=params.mlflow.experiment,

@@ -11,16 +11,20 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import shutil
 from pathlib import Path
 
+import torch
+
 from tracklmm.env import repo_root
 from tracklmm.errors import InputError, StageFailure
+from tracklmm.training.loop import train_worker
 
 
 def run_name(stage: str, config: dict) -> str:
-    stable = {k: v for k, v in config.items() if k not in ("mlflow_run_id", "crash_after_steps")}
+    stable = {k: v for k, v in config.items() if k != "mlflow_run_id"}
     digest = hashlib.sha256(json.dumps(stable, sort_keys=True, default=str).encode()).hexdigest()[:12]
     return f"{stage}-{digest}"
 
@@ -30,12 +34,12 @@ def quiet_local_workers() -> None:
     API (served by the dashboard, which a local run does without: ~1 GB of RSS) whether the
     controller still lives, fails, and logs a warning every second of every fit (~140 lines a
     stage). A local Ray ends with its driver, so the cleaner has nothing to clean: mute it."""
-    import logging
 
     logging.getLogger("ray.train.v2._internal.execution.controller.placement_group_cleaner").setLevel(logging.ERROR)
 
 
 def init_ray(address: str | None, num_cpus: int | None) -> None:
+    # Ray only where training launches
     import ray
 
     if ray.is_initialized():
@@ -57,8 +61,6 @@ def check_gpus(*, use_gpu: bool, num_workers: int, address: str | None) -> None:
     if not use_gpu:
         return
     if address is None:
-        import torch
-
         if torch.cuda.device_count() < num_workers:
             raise InputError(
                 f"{num_workers} GPU worker(s) asked for, this machine has {torch.cuda.device_count()} GPU(s); "
@@ -66,6 +68,7 @@ def check_gpus(*, use_gpu: bool, num_workers: int, address: str | None) -> None:
                 field="training.ray.use_gpu",
             )
         return
+    # Ray only where training launches
     import ray
 
     init_ray(address, None)
@@ -87,12 +90,13 @@ def fit(
     max_failures: int,
     runs_dir: str,
     address: str | None = None,
+    worker=None,
 ) -> tuple[Path, dict, str]:
-    """Train; returns (directory of the final Ray checkpoint, its last metrics, the run path)."""
+    """Train; returns (directory of the final Ray checkpoint, its last metrics, the run path).
+    ``worker``: the per-worker function, ``train_worker`` unless a test wraps it (fault tests)."""
+    # Ray only where training launches
     from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
     from ray.train.torch import TorchTrainer
-
-    from tracklmm.training.loop import train_worker
 
     storage = Path(runs_dir)
     storage = storage if storage.is_absolute() else (repo_root() / storage)
@@ -101,7 +105,7 @@ def fit(
     init_ray(address, None if address else max(2, int(num_workers * cpus_per_worker)))
     resources = {"CPU": cpus_per_worker} | ({"GPU": 1} if use_gpu else {})
     trainer = TorchTrainer(
-        train_worker,
+        worker or train_worker,
         train_loop_config=config,
         scaling_config=ScalingConfig(num_workers=num_workers, use_gpu=use_gpu, resources_per_worker=resources),
         run_config=RunConfig(

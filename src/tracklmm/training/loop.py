@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
+import random
 import tempfile
 import time
 from pathlib import Path
@@ -22,12 +22,16 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch.utils.data import DataLoader, DistributedSampler
 
+from tracklmm import env
 from tracklmm.inputs.collate import Collator
 from tracklmm.inputs.examples import Example
 from tracklmm.model.checkpoint import assemble, lineage
+from tracklmm.model.clip_encoder import FeatureCache
 from tracklmm.model.config import ModelConfig
 from tracklmm.model.tokenizer import load_tokenizer
 from tracklmm.tracking.keyobjects import TrackWindows
+
+HISTORY = "history.json"
 
 
 class LengthGroupedBatches:
@@ -43,7 +47,6 @@ class LengthGroupedBatches:
         self.sampler.set_epoch(epoch)
 
     def __iter__(self):
-        import random
 
         indices = list(self.sampler)
         window = self.batch_size * self.group
@@ -80,7 +83,6 @@ def effective_lr(base_lr: float, global_batch: int) -> float:
 def worker_features(config: dict, cfg, examples: list[Example], device, rank: int, world: int):
     """The CLIP tokens of every image the examples use: this worker computes its share of those
     the cache lacks (where the GPUs are), waits for the others, then reads them lazily."""
-    from tracklmm.model.clip_encoder import FeatureCache
 
     paths = sorted({p for e in examples for p in e.images})
     cache = FeatureCache(config["feature_cache"], cfg.clip, device=device)
@@ -90,11 +92,16 @@ def worker_features(config: dict, cfg, examples: list[Example], device, rank: in
     return cache.features({p: Path(config["dataroot"]) / p for p in paths})
 
 
-def _save_state(directory: Path, model, optimizer, scheduler, step: int, epoch: int, batch_in_epoch: int) -> None:
+def _save_state(
+    directory: Path, model, optimizer, scheduler, step: int, epoch: int, batch_in_epoch: int, history: list
+) -> None:
+    """The trainable tensors, optimiser, scheduler, position, and every step's (step, loss, lr) so
+    far: the final checkpoint carries the whole loss curve, whether or not MLflow logged it."""
     trainable = {n: p.detach().cpu().contiguous() for n, p in model.named_parameters() if p.requires_grad}
     save_file(trainable, str(directory / "trainable.safetensors"))
     torch.save({"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict()}, directory / "optimizer.pt")
     (directory / "state.json").write_text(json.dumps({"step": step, "epoch": epoch, "batch_in_epoch": batch_in_epoch}))
+    (directory / HISTORY).write_text(json.dumps(history))
 
 
 def _load_state(directory: Path, model, optimizer, scheduler) -> dict:
@@ -105,7 +112,12 @@ def _load_state(directory: Path, model, optimizer, scheduler) -> dict:
     state = torch.load(directory / "optimizer.pt", map_location="cpu", weights_only=True)
     optimizer.load_state_dict(state["optimizer"])
     scheduler.load_state_dict(state["scheduler"])
-    return json.loads((directory / "state.json").read_text())
+    return json.loads((directory / "state.json").read_text()) | {"history": read_history(directory)}
+
+
+def read_history(directory: Path) -> list[list[float]]:
+    """A checkpoint's loss curve: [step, loss, lr] per optimiser step up to its own."""
+    return json.loads((Path(directory) / HISTORY).read_text())
 
 
 class PlainSession:
@@ -146,12 +158,12 @@ class PlainSession:
 def train_worker(config: dict, session=None) -> None:
     """One worker's training; ``config`` is plain data so Ray can ship it. ``session`` replaces
     ray.train (PlainSession for the bare loop)."""
+    # transformers only where a tokenizer, model or scheduler is built
     from transformers import get_cosine_schedule_with_warmup
-
-    from tracklmm import env
 
     env.configure()
     if session is None:
+        # Ray only where training launches
         import ray.train as session
     ray_train = session
     # Ray gives each worker OMP_NUM_THREADS=1 whatever its CPU share: use the CPUs it was granted.
@@ -203,12 +215,12 @@ def train_worker(config: dict, session=None) -> None:
     total = steps_per_epoch * config["epochs"]
     scheduler = get_cosine_schedule_with_warmup(optimizer, round(steps_per_epoch * config["warmup_epochs"]), total)
 
-    step, start_epoch, skip = 0, 0, 0
+    step, start_epoch, skip, history = 0, 0, 0, []
     checkpoint = ray_train.get_checkpoint()
     if checkpoint:
         with checkpoint.as_directory() as directory:
             state = _load_state(Path(directory), model, optimizer, scheduler)
-        step, start_epoch, skip = state["step"], state["epoch"], state["batch_in_epoch"]
+        step, start_epoch, skip, history = state["step"], state["epoch"], state["batch_in_epoch"], state["history"]
         if rank == 0:
             print(
                 f"resuming from the checkpoint at optimiser step {step} (epoch {start_epoch}, batch {skip})", flush=True
@@ -246,6 +258,7 @@ def train_worker(config: dict, session=None) -> None:
                 "step": step,
                 "samples_per_s": seen * world / max(time.perf_counter() - started, 1e-9),
             }
+            history.append([step, metrics["loss"], metrics["lr"]])
             final = epoch == config["epochs"] - 1 and batch_index + 1 == len(loader)
             checkpointing = step % config["checkpoint_every"] == 0 or final
             if metric_log:
@@ -257,11 +270,9 @@ def train_worker(config: dict, session=None) -> None:
                         next_epoch, next_batch = (
                             (epoch, batch_index + 1) if batch_index + 1 < len(loader) else (epoch + 1, 0)
                         )
-                        _save_state(Path(directory), model, optimizer, scheduler, step, next_epoch, next_batch)
+                        _save_state(Path(directory), model, optimizer, scheduler, step, next_epoch, next_batch, history)
                         saved = ray_train.Checkpoint.from_directory(directory)
                     ray_train.report(metrics, checkpoint=saved)
-            if config.get("crash_after_steps") and checkpoint is None and step >= config["crash_after_steps"]:
-                os._exit(1)  # fault tests: a worker dies once, after a checkpoint; Ray Train restarts it
 
 
 class _MetricLog:
@@ -269,12 +280,14 @@ class _MetricLog:
     ``log_every`` steps and at each checkpoint (a resumed run then has no gap in its history)."""
 
     def __init__(self, config: dict):
+        # mlflow (~1.3 s to import) only where a run is logged or read
         from mlflow.tracking import MlflowClient
 
         self.client, self.run_id = MlflowClient(tracking_uri=config["mlflow_uri"]), config["mlflow_run_id"]
         self.every, self.pending = config["log_every"], []
 
     def add(self, metrics: dict, step: int, *, flush: bool) -> None:
+        # mlflow (~1.3 s to import) only where a run is logged or read
         from mlflow.entities import Metric
 
         timestamp = int(time.time() * 1000)

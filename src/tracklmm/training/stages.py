@@ -10,10 +10,12 @@ registered as a new version with the alias ``candidate``.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import os
 import shutil
+import tempfile
 from pathlib import Path
 
 import torch
@@ -27,12 +29,14 @@ from tracklmm.io import write_json
 from tracklmm.layout import open_outputs, stage_outputs
 from tracklmm.model.checkpoint import EVERYTHING, TRACK_PARTS, checkpoint_config, save_checkpoint
 from tracklmm.model.config import ModelConfig, flatten_overrides, load_preset
+from tracklmm.model.convert import convert_base
 from tracklmm.model.lmm import TrackLMM
-from tracklmm.model.tokenizer import train_bpe
+from tracklmm.model.tokenizer import load_tokenizer, train_bpe
 from tracklmm.outputs import StageOutputs
-from tracklmm.runs.mlflow_runs import use_experiment
-from tracklmm.runs.registry import registered_name
+from tracklmm.runs.mlflow_runs import start_stage_run, use_experiment
+from tracklmm.runs.registry import asker_settings, export_bundle, log_bundle_model, registered_name
 from tracklmm.training.launcher import check_gpus, fit
+from tracklmm.training.loop import read_history
 
 BASE_TOKENIZER = "tokenizer"
 CHECKPOINT = "checkpoint"
@@ -132,15 +136,16 @@ def _run(
     variant: str | None = None,
     saved_cfg: ModelConfig | None = None,
     ship_tokenizer: bool = False,
-    crash_after_steps: int | None = None,
+    worker=None,
 ) -> dict:
     """Train inside the stage's open outputs (``outs``, entered by the caller before any work),
     swap them in, then register the model: MLflow logs only what was written.
 
     ``variant``: the stage's output variant (fine-tuning's); ``saved_cfg``: the model the checkpoint
     describes when it is not the trained one (the base drops its throwaway track encoder);
-    ``ship_tokenizer``: copy ``tokenizer_dir`` into the outputs (the base fits it)."""
-    from tracklmm.runs.mlflow_runs import start_stage_run
+    ``ship_tokenizer``: copy ``tokenizer_dir`` into the outputs (the base fits it); ``worker``: the
+    per-worker function (tests wrap it to inject faults). With ``mlflow.enabled: false`` nothing is
+    logged or registered; the loss curve comes from the final checkpoint either way."""
 
     train = params.training
     check_gpus(use_gpu=train.ray.use_gpu, num_workers=train.ray.num_workers, address=train.ray.address)
@@ -149,14 +154,16 @@ def _run(
     saved_cfg = saved_cfg or cfg
     tags = {**tags, "seed": str(stage_seed(params, settings))}  # a seeds sweep sets the fine-tuning one
     # An unreachable MLflow store fails the stage before any CLIP or training work.
-    with start_stage_run(params, stage, settings.model_dump() | {"model": cfg.to_dict()}, tags) as run:
+    mlflow_run = (
+        start_stage_run(params, stage, settings.model_dump() | {"model": cfg.to_dict()}, tags)
+        if params.mlflow.enabled
+        else contextlib.nullcontext()
+    )
+    with mlflow_run as run:
+        run_id = run.info.run_id if run else None
         config = train_config(params, settings, cfg, examples, parents, tokenizer_dir, dataroot, new)
-        config.update(
-            crash_after_steps=crash_after_steps,
-            mlflow_run_id=run.info.run_id,
-            mlflow_uri=os.environ["MLFLOW_TRACKING_URI"],
-        )
-        final_dir, metrics = _fit(f"{stage}-{tags['variant']}", config, train.ray, train.runs_dir)
+        config.update(mlflow_run_id=run_id, mlflow_uri=os.environ["MLFLOW_TRACKING_URI"])
+        final_dir, metrics = _fit(f"{stage}-{tags['variant']}", config, train.ray, train.runs_dir, worker)
         summary = {
             "synthetic_world": tags["data_source"] == "synthetic",
             "stage": stage,
@@ -180,20 +187,22 @@ def _run(
             extra={
                 "parents": [os.path.relpath(p, final_checkpoint) for p in parents],
                 "tokenizer": os.path.relpath(tokenizer_dir, final_checkpoint),
-                "mlflow_run_id": run.info.run_id,
+                **({"mlflow_run_id": run_id} if run_id else {}),
             },
         )
         write_json(metrics_path, summary, indent=1)
-        _write_loss_csv(loss_path, run.info.run_id)
+        _write_loss_csv(loss_path, read_history(final_dir))
         outs.commit()
         shutil.rmtree(final_dir, ignore_errors=True)  # Ray's copy of what is now the stage's checkpoint
-        summary["registered"] = _log_and_register(
-            params, summary, final_checkpoint, registered_name(stage, tags["variant"])
+        summary["registered"] = (
+            _log_and_register(params, summary, final_checkpoint, registered_name(stage, tags["variant"]))
+            if run
+            else None
         )
     return summary
 
 
-def _fit(name: str, config: dict, ray_settings, runs_dir: str) -> tuple[Path, dict]:
+def _fit(name: str, config: dict, ray_settings, runs_dir: str, worker=None) -> tuple[Path, dict]:
     """The Ray Train fit: its final trainable tensors' folder and last reported metrics."""
     final_dir, metrics, _ = fit(
         name,
@@ -204,6 +213,7 @@ def _fit(name: str, config: dict, ray_settings, runs_dir: str) -> tuple[Path, di
         max_failures=ray_settings.max_failures,
         runs_dir=runs_dir,
         address=ray_settings.address,
+        worker=worker,
     )
     return final_dir, metrics
 
@@ -219,15 +229,16 @@ def _trained_tensors(final_dir: Path, saved_cfg: ModelConfig) -> dict[str, torch
     }
 
 
-def _write_loss_csv(path: Path, run_id: str) -> None:
+def _write_loss_csv(path: Path, history: list[list[float]]) -> None:
     with open(path, "w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(["step", "loss", "lr"])
-        writer.writerows(_history(run_id))
+        writer.writerows((int(step), loss, lr) for step, loss, lr in history)
 
 
 def _log_and_register(params: Params, summary: dict, checkpoint: Path, name: str) -> dict:
     """After the swap: the summary's numbers on the MLflow run, the checkpoint as a new registry version."""
+    # mlflow (~1.3 s to import) only where a run is logged or read
     import mlflow
 
     mlflow.log_metrics(
@@ -240,12 +251,10 @@ def register_bundle(params: Params, checkpoint: Path, name: str) -> str:
     """Log the checkpoint as a bundle (its lineage's own tensors, the tokenizer beside it)
     as the run's pyfunc model ``model``, register it as a new version of ``name``, alias it
     ``candidate``. Returns the version."""
-    import tempfile
 
+    # mlflow (~1.3 s to import) only where a run is logged or read
     import mlflow
     from mlflow.tracking import MlflowClient
-
-    from tracklmm.runs.registry import asker_settings, export_bundle, log_bundle_model
 
     with tempfile.TemporaryDirectory() as tmp:
         bundle = export_bundle(checkpoint, Path(tmp) / "bundle")
@@ -265,23 +274,15 @@ def register_bundle(params: Params, checkpoint: Path, name: str) -> str:
     return str(version)
 
 
-def _history(run_id: str) -> list[tuple[int, float, float]]:
-    from mlflow.tracking import MlflowClient
-
-    client = MlflowClient()
-    loss = {m.step: m.value for m in client.get_metric_history(run_id, "loss")}
-    lr = {m.step: m.value for m in client.get_metric_history(run_id, "lr")}
-    return [(step, loss[step], lr.get(step, float("nan"))) for step in sorted(loss)]
-
-
 def _data(params: Params):
     index = load_index(params.training.index)
     return index, "synthetic" if index.synthetic else "nuscenes"
 
 
-def run_base(params: Params, crash_after_steps: int | None = None) -> dict:
+def run_base(params: Params, worker=None) -> dict:
     """The base LMM: converted from the user's Llama + LLaMA-Adapter + CLIP (``source: convert``,
-    the paper route), or the tiny one trained here on scenes fine-tuning never sees."""
+    the paper route), or the tiny one trained here on scenes fine-tuning never sees. ``worker``:
+    see ``_run``."""
     train = params.training
     settings = train.base
     index, source = _data(params)
@@ -307,7 +308,8 @@ def run_base(params: Params, crash_after_steps: int | None = None) -> dict:
         corpus += [e.question + " " + e.answer for e in ex.drivelm_examples(finetuning_set)]
     corpus += [e.question + " " + e.answer for e in ex.annotation_examples(train.annotation)]
     with open_outputs(params, "base") as outs:
-        use_experiment(params.mlflow.experiment)  # an unreachable store fails before the tokenizer is fitted
+        if params.mlflow.enabled:
+            use_experiment(params.mlflow.experiment)  # an unreachable store fails before the tokenizer is fitted
         tokenizer_dir = Path(train.runs_dir) / "base-tokenizer"
         tokenizer = train_bpe(corpus, settings.vocab_size, tokenizer_dir)
         cfg = cfg.with_changes(**{"llm.vocab_size": len(tokenizer)})
@@ -327,30 +329,32 @@ def run_base(params: Params, crash_after_steps: int | None = None) -> dict:
             # queries): its checkpoint is an image model, and later stages start their encoders anew.
             saved_cfg=cfg.with_changes(variant="image"),
             ship_tokenizer=True,
-            crash_after_steps=crash_after_steps,
+            worker=worker,
         )
 
 
 def _convert_base(params: Params, source: str) -> dict:
     """The paper route's base: nothing is trained; the checkpoint holds the adapter's converted
     tensors and names the user's files (path + content hash), which every later load reads."""
+    # mlflow (~1.3 s to import) only where a run is logged or read
     import mlflow
-
-    from tracklmm.model.convert import convert_base
-    from tracklmm.model.tokenizer import load_tokenizer
-    from tracklmm.runs.mlflow_runs import start_stage_run
 
     settings = params.training.base
     cfg = model_config(params, "image")
     tokenizer = load_tokenizer(settings.tokenizer_path or settings.llm_path)
     final_checkpoint = (stage_outputs(params, "base")[0].path / CHECKPOINT).resolve()
     with open_outputs(params, "base") as outs:
-        with start_stage_run(
-            params,
-            "base",
-            settings.model_dump() | {"model": cfg.to_dict()},
-            {"variant": "image", "base_inputs": "converted", "data_source": source},
-        ) as run:
+        mlflow_run = (
+            start_stage_run(
+                params,
+                "base",
+                settings.model_dump() | {"model": cfg.to_dict()},
+                {"variant": "image", "base_inputs": "converted", "data_source": source},
+            )
+            if params.mlflow.enabled
+            else contextlib.nullcontext()
+        )
+        with mlflow_run as run:
             converted = convert_base(
                 cfg,
                 llm_path=settings.llm_path,
@@ -374,7 +378,7 @@ def _convert_base(params: Params, source: str) -> dict:
                     "parents": [],
                     "tokenizer": os.path.relpath(final_checkpoint.parent / BASE_TOKENIZER, final_checkpoint),
                     "sources": converted.sources,
-                    "mlflow_run_id": run.info.run_id,
+                    **({"mlflow_run_id": run.info.run_id} if run else {}),
                 },
             )
             summary = {
@@ -388,9 +392,11 @@ def _convert_base(params: Params, source: str) -> dict:
             write_json(metrics_path, summary, indent=1)
             loss_path.write_text("step,loss,lr\n")  # nothing was trained
             outs.commit()
-            mlflow.log_metrics({"converted_tensors": float(len(converted.tensors))})
-            version = register_bundle(params, final_checkpoint, registered_name("base", "image"))
-            summary["registered"] = {"name": registered_name("base", "image"), "version": version}
+            summary["registered"] = None
+            if run:
+                mlflow.log_metrics({"converted_tensors": float(len(converted.tensors))})
+                version = register_bundle(params, final_checkpoint, registered_name("base", "image"))
+                summary["registered"] = {"name": registered_name("base", "image"), "version": version}
     return summary
 
 

@@ -21,8 +21,7 @@ from tracklmm.data.geometry import (
     Pose,
     box_corners,
     camera_rotation,
-    clip_polygon_to_rect,
-    convex_hull,
+    image_polygon,
     intrinsic,
     polygon_area,
     project_box_silhouette,
@@ -111,7 +110,7 @@ class FrameRenderer:
                 silhouette = project_box_silhouette(corners_cam[i], cam.K)
                 if silhouette is None:
                     continue
-                polygon = clip_polygon_to_rect(convex_hull(silhouette), cam.width, cam.height)
+                polygon = image_polygon(silhouette, cam.width, cam.height)
                 area = polygon_area(polygon)
                 if area <= 0.0:
                     continue
