@@ -173,6 +173,7 @@ stages:
       - src/tracklmm/tracking/boxes.py
       - src/tracklmm/tracking/keyobjects.py
       - src/tracklmm/tracking/windows.py
+      - ${prepare.out_dir}
       - ${training.base.out_dir}
       - ${annotation.out}
       - ${tracking.out_dir}
@@ -222,6 +223,7 @@ stages:
       - src/tracklmm/tracking/boxes.py
       - src/tracklmm/tracking/keyobjects.py
       - src/tracklmm/tracking/windows.py
+      - ${prepare.out_dir}
       - ${training.base.out_dir}
       - ${training.pretraining.out_dir}
       - ${drivelm.out_dir}
@@ -247,6 +249,7 @@ stages:
       - training.finetuning.mix_p
       - training.finetuning.checkpoint_every
       - training.finetuning.seed
+      - training.pretraining.phase
     outs:
       - ${training.finetuning.out_dir}/${item.variant}
     metrics:

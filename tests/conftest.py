@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from params_reads import recording
 
 from tracklmm import env
 
@@ -123,9 +124,12 @@ def micro_pipeline(micro_params, micro_world):
     from tracklmm.data.qa_sets import run_drivelm
     from tracklmm.tracking.run import run_tracking
 
-    annotation = run_annotation(micro_params, progress=False)
-    drivelm = run_drivelm(micro_params)
-    tracking = run_tracking(micro_params, progress=False)
+    with recording("annotation", micro_params):
+        annotation = run_annotation(micro_params, progress=False)
+    with recording("drivelm", micro_params):
+        drivelm = run_drivelm(micro_params)
+    with recording("tracking", micro_params):
+        tracking = run_tracking(micro_params, progress=False)
     return {"annotation": annotation, "drivelm": drivelm, "tracking": tracking}
 
 
@@ -134,7 +138,8 @@ def micro_world(micro_params) -> Path:
     """The prepare stage's output for a micro world; returns its directory (index.json inside)."""
     from tracklmm.data.prepare import run_prepare
 
-    run_prepare(micro_params, progress=False)
+    with recording("prepare", micro_params):
+        run_prepare(micro_params, progress=False)
     return Path(micro_params.prepare.out_dir)
 
 
@@ -179,9 +184,12 @@ def micro_trained(micro_params, micro_pipeline):
 
     from tracklmm.training.stages import run_base, run_finetuning, run_pretraining
 
-    base = run_base(micro_params, worker=crash_once(after_steps=4))
-    pretrained = run_pretraining(micro_params)
-    tracks = run_finetuning(micro_params, "tracks")
+    with recording("base", micro_params):
+        base = run_base(micro_params, worker=crash_once(after_steps=4))
+    with recording("pretraining", micro_params):
+        pretrained = run_pretraining(micro_params)
+    with recording("finetuning", micro_params):
+        tracks = run_finetuning(micro_params, "tracks")
     yield {"base": base, "pretraining": pretrained, "tracks": tracks}
     ray.shutdown()
 

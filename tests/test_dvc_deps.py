@@ -1,6 +1,7 @@
 """dvc.yaml cannot drift from the code (issue 21): every module a stage's script imports, directly
 or through other modules (imports inside functions included), is among the stage's deps, and
-every path that params.yaml also names is written once, as ``${key}``."""
+every path that params.yaml also names is written once, as ``${key}``; every params key a stage
+reads while it runs (on the micro world) is among the stage's ``params``."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from pathlib import Path
 import yaml
 from conftest import REPO
 from imports import import_statements
+from params_reads import READS
 
 SOURCE = REPO / "src"
 
@@ -101,3 +103,39 @@ def test_paths_named_in_params_are_templated_in_dvc_yaml():
                 if path.rstrip("/") in by_value:
                     written_twice.append(f"{name}.{section}: {path} (params: {by_value[path.rstrip('/')]})")
     assert not written_twice, "\n".join(written_twice)
+
+
+# Read to check a request, not to make an output: fine-tuning checks that its variant is listed.
+CHECKS_ONLY = {"finetuning": {"training.finetuning.variants"}}
+# Content-addressed caches and Ray's scratch space: where they are changes no output.
+CACHES = {"training.feature_cache", "training.runs_dir"}
+
+
+def stage_paths(stage: dict, params: dict) -> list[Path]:
+    """The stage's deps and outputs with ``${key}`` resolved from params.yaml."""
+
+    def resolve(text: str) -> str:
+        known = _string_params(params)  # a matrix's ${item.*} stays as written
+        return re.sub(r"\$\{([^}]+)\}", lambda m: known.get(m.group(1), m.group(0)), text)
+
+    entries = [e for section in ("deps", "outs", "metrics", "plots") for e in stage.get(section, [])]
+    return [Path(resolve(next(iter(e)) if isinstance(e, dict) else e)) for e in entries]
+
+
+def test_every_stage_declares_the_params_it_reads(micro_trained):
+    """The keys each stage read while the fixtures ran it (tests/params_reads.py) against dvc.yaml:
+    a key is covered by its own or a parent section's entry in the stage's ``params``, or, for a
+    path, by a dep or output that holds it."""
+    params = yaml.safe_load((REPO / "params.yaml").read_text())
+    paths = _string_params(params)
+    assert {"prepare", "annotation", "drivelm", "tracking", "base", "pretraining", "finetuning"} <= READS.keys()
+    missing = []
+    for name, keys in sorted(READS.items()):
+        declared, held = stages()[name]["params"], stage_paths(stages()[name], params)
+        for key in sorted(keys - CHECKS_ONLY.get(name, set()) - CACHES):
+            if any(key == p or key.startswith(f"{p}.") for p in declared):
+                continue
+            if key in paths and any(Path(paths[key]) == d or d in Path(paths[key]).parents for d in held):
+                continue
+            missing.append(f"{name}: {key}")
+    assert all(READS.values()) and not missing, "\n".join(missing)
