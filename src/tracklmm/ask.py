@@ -51,7 +51,6 @@ class Asker:
     """A loaded model plus the scene data it needs; ``answer`` takes one frame and question."""
 
     def __init__(self, model, tokenizer, settings: dict):
-
         self.model, self.tokenizer, self.settings = model.eval(), tokenizer, settings
         self.index = load_index(settings["index"])
         self.nusc = self.index.open_nuscenes()
@@ -167,7 +166,6 @@ def _print(result: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-
     env.configure()
     parser = argparse.ArgumentParser(prog="python -m tracklmm.ask", description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", required=True, help="checkpoint folder or models:/<name>@<alias>")

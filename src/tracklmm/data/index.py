@@ -42,7 +42,6 @@ class DataIndex:
         return self.image_base or drivelm_file.parent
 
     def open_nuscenes(self):
-
         return open_nuscenes(self.dataroot, self.version, checked=self.tables_checked)
 
 

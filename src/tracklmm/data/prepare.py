@@ -272,6 +272,5 @@ def run_prepare(params: Params, no_images: bool = False, progress: bool = True) 
 
 
 def _synthetic_split_names(splits_file: Path, split_names: dict[str, str]) -> dict[str, list[str]]:
-
     on_disk = json.loads(splits_file.read_text(encoding="utf-8"))
     return {split: on_disk[name] for split, name in split_names.items() if on_disk.get(name)}

@@ -89,7 +89,6 @@ def cached_features(cache_dir: str, dataroot, clip_cfg, examples: list[Example],
 
 
 def load_bundle_tokenizer(checkpoint_dir):
-
     config = Path(checkpoint_dir) / "config.json"
     meta = json.loads(config.read_text())
     if "tokenizer" not in meta:

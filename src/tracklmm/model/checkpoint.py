@@ -25,7 +25,6 @@ from safetensors.torch import load_file, save_file
 from tracklmm.errors import InputError
 from tracklmm.io import atomic_path, read_json
 from tracklmm.model.config import ModelConfig
-from tracklmm.model.lmm import TrackLMM
 from tracklmm.model.sources import hf_llama_tensors, verify
 
 WEIGHTS = "model.safetensors"
@@ -181,6 +180,9 @@ def assemble(
     """The model ``cfg`` describes, filled from ``chain`` (oldest first); returns (model, where
     each tensor came from). Tensors matching a ``new`` pattern may stay as initialised; any other
     tensor no step provides is an error, as is a step's tensor the model does not have."""
+    # the model (transformers, ~3 s to import) only where one is built: readers of a checkpoint's
+    # config and the stages' input checks stay fast
+    from tracklmm.model.lmm import TrackLMM
 
     with default_dtype(dtype), torch.device(device or "cpu"):
         model = TrackLMM(cfg, with_clip=with_clip)

@@ -190,7 +190,6 @@ class CachedFeatures(Mapping):
         self.files = files
 
     def __getitem__(self, key: str) -> torch.Tensor:
-
         return load_file(str(self.files[key]))["tokens"]
 
     def __iter__(self):

@@ -174,7 +174,6 @@ def hf_llama_tensors(directory: Path) -> Mapped:
 
 def _lazy_safetensor(file: Path, name: str) -> Callable[[], torch.Tensor]:
     def load() -> torch.Tensor:
-
         with safe_open(str(file), framework="pt") as handle:
             return handle.get_tensor(name)
 

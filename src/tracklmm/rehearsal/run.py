@@ -128,7 +128,6 @@ def rehearse(work: Path, *, log=print) -> dict:
 
 
 def main() -> int:
-
     parser = argparse.ArgumentParser(prog="python -m tracklmm.rehearsal", description=__doc__.splitlines()[0])
     parser.add_argument("--work", default=".cache/rehearsal", help="scratch folder (replaced on every run)")
     args = parser.parse_args()

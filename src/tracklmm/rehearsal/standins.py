@@ -143,7 +143,6 @@ def write_detections(root: Path, dataroot: Path, scene_names: list[str], seed: i
 
 
 def write_weights(root: Path, corpus: list[str], seed: int) -> dict[str, Path]:
-
     preset = load_preset(PRESET)
     llm, qf = preset.llm, preset.query_former
     llama = weights.write_hf_llama(

@@ -147,7 +147,6 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     def body():
-
         params = load_params(args.params)
         found = evaluated_runs(
             params.mlflow.experiment, os.environ["MLFLOW_TRACKING_URI"], data_digest=data_digest(params.training.index)

@@ -90,7 +90,6 @@ def paired_differences(correct: dict[str, dict[str, list[bool]]], pairs: list[tu
 
 
 def _correct_by_kind(questions: dict, predictions_path: Path) -> dict[str, list[bool]]:
-
     answers = {p["id"]: p["answer"] for p in json.loads(predictions_path.read_text())}
     out: dict[str, list[bool]] = {}
     for row in accuracy_items(questions, answers, set()):

@@ -82,7 +82,6 @@ def data_digest(index_path) -> str:
 
 
 def params_hash(stage_params: dict) -> str:
-
     return hashlib.sha256(json.dumps(stage_params, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

@@ -23,7 +23,6 @@ from tracklmm.model.tokenizer import load_tokenizer
 
 class TrackLMMModel(PythonModel):
     def load_context(self, context) -> None:
-
         env.configure()
         bundle = Path(context.artifacts["bundle"])
         device, dtype = inference_device()

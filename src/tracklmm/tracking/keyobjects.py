@@ -181,7 +181,6 @@ class TrackWindows:
 
     @classmethod
     def load(cls, path: str | Path) -> TrackWindows:
-
         return cls(read_json(path, what="track windows"), str(path))
 
     def __contains__(self, qa_id: str) -> bool:

@@ -47,7 +47,6 @@ class LengthGroupedBatches:
         self.sampler.set_epoch(epoch)
 
     def __iter__(self):
-
         indices = list(self.sampler)
         window = self.batch_size * self.group
         batches = []
