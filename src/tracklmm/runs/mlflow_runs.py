@@ -110,7 +110,11 @@ def log_stage_run(
 
 @contextlib.contextmanager
 def start_stage_run(params, stage: str, stage_params: dict, tags: dict[str, str]):
-    """An active MLflow run for a training stage; fails fast if the store cannot be opened."""
+    """An active MLflow run for a training stage (None with ``mlflow.enabled: false``); fails fast
+    if the store cannot be opened."""
+    if not params.mlflow.enabled:
+        yield None
+        return
     # mlflow (~1.3 s to import) only where a run is logged or read
     import mlflow
 

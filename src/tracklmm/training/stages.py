@@ -10,7 +10,6 @@ registered as a new version with the alias ``candidate``.
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import dataclasses
 import os
@@ -154,12 +153,7 @@ def _run(
     saved_cfg = saved_cfg or cfg
     tags = {**tags, "seed": str(stage_seed(params, settings))}  # a seeds sweep sets the fine-tuning one
     # An unreachable MLflow store fails the stage before any CLIP or training work.
-    mlflow_run = (
-        start_stage_run(params, stage, settings.model_dump() | {"model": cfg.to_dict()}, tags)
-        if params.mlflow.enabled
-        else contextlib.nullcontext()
-    )
-    with mlflow_run as run:
+    with start_stage_run(params, stage, settings.model_dump() | {"model": cfg.to_dict()}, tags) as run:
         run_id = run.info.run_id if run else None
         config = train_config(params, settings, cfg, examples, parents, tokenizer_dir, dataroot, new)
         config.update(mlflow_run_id=run_id, mlflow_uri=os.environ["MLFLOW_TRACKING_URI"])
@@ -344,17 +338,12 @@ def _convert_base(params: Params, source: str) -> dict:
     tokenizer = load_tokenizer(settings.tokenizer_path or settings.llm_path)
     final_checkpoint = (stage_outputs(params, "base")[0].path / CHECKPOINT).resolve()
     with open_outputs(params, "base") as outs:
-        mlflow_run = (
-            start_stage_run(
-                params,
-                "base",
-                settings.model_dump() | {"model": cfg.to_dict()},
-                {"variant": "image", "base_inputs": "converted", "data_source": source},
-            )
-            if params.mlflow.enabled
-            else contextlib.nullcontext()
-        )
-        with mlflow_run as run:
+        with start_stage_run(
+            params,
+            "base",
+            settings.model_dump() | {"model": cfg.to_dict()},
+            {"variant": "image", "base_inputs": "converted", "data_source": source},
+        ) as run:
             converted = convert_base(
                 cfg,
                 llm_path=settings.llm_path,
