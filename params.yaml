@@ -118,6 +118,7 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
     out_dir: models/base
     inputs: tracks             # what the base learns to read: tracks (a throwaway encoder; images here carry little) or image
     vocab_size: 4096
+    split_digits: false       # true: numbers tokenised digit by digit, as Llama's tokenizer does (issue 20's recipe)
     llm_path: null
     adapter_checkpoint: null
     tokenizer_path: null       # convert: null = llm_path's tokenizer files
@@ -176,6 +177,7 @@ evaluation:                  # generate answers for the test-format questions, s
   batch_size: 32
   max_new_tokens: 48
   track_source: tracker      # the paper evaluates with tracker tracks
+  mcq_answer: generate         # or likelihood: each option's text scored as the answer, the best one's letter (ours; README, Results)
   submission:                # the challenge's wrapper of predictions.json -> <out_dir>/<variant>/submission.json
     method: tracklmm
     team: ""

@@ -117,6 +117,7 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
     out_dir: models/base
     inputs: image              # unused with source: convert
     vocab_size: 2048
+    split_digits: false       # true: numbers tokenised digit by digit, as Llama's tokenizer does (issue 20's recipe)
     llm_path: /data/llama-2-7b-hf
     adapter_checkpoint: /data/llama_adapter/BIAS-7B.pth
     tokenizer_path: null       # null: the tokenizer files in llm_path
@@ -175,6 +176,7 @@ evaluation:                  # generate answers for the test-format questions, s
   batch_size: 8
   max_new_tokens: 128
   track_source: tracker      # the paper evaluates with tracker tracks
+  mcq_answer: generate         # or likelihood: each option's text scored as the answer, the best one's letter (ours; README, Results)
   submission:                # the challenge's wrapper of predictions.json -> <out_dir>/<variant>/submission.json
     method: tracklmm
     team: ""

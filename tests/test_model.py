@@ -469,3 +469,32 @@ def test_one_adapter_layer_against_the_llama_adapter_v2_equations():
     with torch.no_grad():
         got, _ = attention(x, rotary, attention_mask=None, adapter_prompts=tuple(prompts))
     assert torch.allclose(got, expected, atol=1e-4), (got - expected).abs().max()
+
+
+def test_fusion_late_adds_the_track_projections_after_the_query_former():
+    """late: the visual queries are the image-only query former's output plus traj_proj(traj) and
+    ego_proj(ego), the same vector on every query, at the LLM's width."""
+    model = make("tracks", **{"query_former.fusion": "late", "query_former.zero_init_tracks": False})
+    former = model.query_former
+    assert former.traj_proj.out_features == model.cfg.llm.hidden_size
+    batch = batch_for(model)
+    with torch.no_grad():
+        traj, ego = model.track_embeddings(batch)
+        tokens = model.clip_tokens(batch).flatten(1, 2)
+        image_only = former(tokens)
+        expected = image_only + former.traj_proj(traj)[:, None] + former.ego_proj(ego)[:, None]
+        assert torch.allclose(model.visual_queries(batch), expected, atol=1e-6)
+        assert not torch.allclose(expected, image_only, atol=1e-3)
+
+
+def test_split_digits_tokenizes_numbers_digit_by_digit(tmp_path):
+    from tracklmm.model.tokenizer import train_bpe
+
+    corpus = ["What is the moving status of object <c1,CAM_FRONT,452.3,710.0>? Going ahead."] * 50
+    whole = train_bpe(corpus, vocab_size=300, directory=tmp_path / "whole")
+    split = train_bpe(corpus, vocab_size=300, directory=tmp_path / "split", split_digits=True)
+    assert "452" in whole.convert_ids_to_tokens(whole.encode("452.3", add_special_tokens=False))
+    pieces = split.convert_ids_to_tokens(split.encode("<c1,CAM_FRONT,452.3,710.0>", add_special_tokens=False))
+    assert [p for p in pieces if any(ch.isdigit() for ch in p)] == list("145237100")
+    text = "object <c1,CAM_FRONT,452.3,710.0> at 12.5 m/s."
+    assert split.decode(split.encode(text, add_special_tokens=False)) == text

@@ -242,6 +242,9 @@ class BaseStage(TrainPhase):
         "throwaway trajectory encoder that the base checkpoint leaves out",
     )
     vocab_size: int = Field(..., ge=300, le=1_000_000)
+    split_digits: bool = Field(
+        ..., description="the trained tokenizer splits numbers into digits, as Llama's does (no token per coordinate)"
+    )
     llm_path: str | None = Field(
         ..., description="convert: a Hugging Face Llama directory (config.json, *.safetensors)"
     )
@@ -324,6 +327,9 @@ class Evaluation(Section):
     batch_size: int = Field(..., ge=1, le=4096)
     max_new_tokens: int = Field(..., ge=1, le=4096)
     track_source: Literal["tracker", "gt"]
+    mcq_answer: Literal["generate", "likelihood"] = Field(
+        ..., description="generate: the model writes the letter (the challenge's way); likelihood: its likeliest option"
+    )
     submission: Submission
 
 

@@ -75,6 +75,7 @@ def run_evaluation(params: Params, variant: str) -> dict:
             max_new_tokens=cfg.max_new_tokens,
             max_length=params.training.finetuning.max_length,
             track_source=cfg.track_source,
+            mcq=cfg.mcq_answer,
         )
         predictions = [
             {"id": e.qa_id, "question": e.question.removeprefix("<image>\n"), "answer": a}

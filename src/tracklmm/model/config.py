@@ -56,7 +56,8 @@ class QueryFormerConfig:
     heads: int = 16
     mlp_ratio: float = 4.0
     n_query: int = 10
-    fusion: str = "add"  # add: broadcast-add one vector per branch; tokens: append them as extra tokens
+    # add: broadcast-add one vector per branch; tokens: append them as extra tokens; late: add them after the blocks
+    fusion: str = "add"
     w_traj: float = 1.0
     w_ego: float = 1.0
     w_clip: float = 1.0
@@ -207,8 +208,8 @@ def _validate(config: ModelConfig, source: str) -> None:
         refuse("variant", f"must be one of {VARIANTS}")
     if config.trajectory.output_norm not in ("l2", "rms"):
         refuse("trajectory.output_norm", "must be 'l2' or 'rms'")
-    if config.query_former.fusion not in ("add", "tokens"):
-        refuse("query_former.fusion", "must be 'add' or 'tokens'")
+    if config.query_former.fusion not in ("add", "tokens", "late"):
+        refuse("query_former.fusion", "must be 'add', 'tokens' or 'late'")
     llm, qf, traj = config.llm, config.query_former, config.trajectory
     if llm.adapter_layers > llm.num_hidden_layers:
         refuse("llm.adapter_layers", "exceeds the LLM's layers")

@@ -4,7 +4,10 @@ F_fused = w_clip F_clip + w_traj F_traj + w_ego F_ego, with F_traj / F_ego one v
 ``add`` broadcast-adds them to every CLIP token (the released code), ``tokens`` appends them as two
 extra tokens instead. [visual_query ; F_fused] runs through ViT blocks (timm's Block, whose
 parameter names are the LLaMA-Adapter checkpoint's); the first n_query outputs, projected to the
-LLM width and normalised, are the visual queries.
+LLM width and normalised, are the visual queries. ``late`` (ours, not the paper's) skips the
+blocks for the tracks: each branch is projected straight to the LLM width and added to every
+visual query after the final LayerNorm, where a small model's query former cannot average it
+away (issue 20: in the tiny default the blocks' output varies ~1 % across inputs).
 """
 
 from __future__ import annotations
@@ -22,8 +25,9 @@ class QueryFormer(nn.Module):
         self.cfg = cfg
         self.clip_proj = nn.Linear(clip_dim, cfg.dim)
         self.clip_proj_norm = nn.LayerNorm(cfg.dim)
-        self.traj_proj = nn.Linear(traj_dim, cfg.dim) if traj_dim else None
-        self.ego_proj = nn.Linear(traj_dim, cfg.dim) if traj_dim else None
+        track_width = llm_dim if cfg.fusion == "late" else cfg.dim
+        self.traj_proj = nn.Linear(traj_dim, track_width) if traj_dim else None
+        self.ego_proj = nn.Linear(traj_dim, track_width) if traj_dim else None
         self.visual_query = nn.Embedding(cfg.n_query, cfg.dim)
         self.blocks = nn.ModuleList(Block(cfg.dim, cfg.heads, cfg.mlp_ratio, qkv_bias=True) for _ in range(cfg.depth))
         self.visual_proj = nn.Linear(cfg.dim, llm_dim)
@@ -43,13 +47,17 @@ class QueryFormer(nn.Module):
         for vector, proj, weight in ((traj, self.traj_proj, cfg.w_traj), (ego, self.ego_proj, cfg.w_ego)):
             if vector is None or proj is None:
                 continue
-            term = weight * proj(vector)[:, None, :]
+            term = weight * proj(vector)[:, None, :]  # (B, 1, dim), (B, 1, llm_dim) for late
             if cfg.fusion == "add":
                 fused = fused + term
             else:
                 extra.append(term)
+        tokens = extra if cfg.fusion == "tokens" else []
         queries = self.visual_query.weight[None].expand(clip_tokens.shape[0], -1, -1)
-        x = torch.cat([queries, fused, *extra], 1)
+        x = torch.cat([queries, fused, *tokens], 1)
         for block in self.blocks:
             x = block(x)
-        return self.visual_proj_norm(self.visual_proj(x[:, : cfg.n_query]))
+        out = self.visual_proj_norm(self.visual_proj(x[:, : cfg.n_query]))  # (B, n_query, llm_dim)
+        for term in extra if cfg.fusion == "late" else []:
+            out = out + term
+        return out

@@ -15,11 +15,19 @@ from tracklmm.errors import InputError
 SPECIAL = ["<pad>", "<s>", "</s>", "<unk>"]
 
 
-def train_bpe(texts, vocab_size: int, directory: str | Path):
-    """Byte-level BPE over texts, saved as tokenizer.json under directory; returns it loaded."""
+def train_bpe(texts, vocab_size: int, directory: str | Path, *, split_digits: bool = False):
+    """Byte-level BPE over texts, saved as tokenizer.json under directory; returns it loaded.
+    ``split_digits``: every digit its own token, as Llama's tokenizer splits them, so a number is
+    read digit by digit: without it a c-tag coordinate such as 452 is one token, a key a small
+    model memorises its question by."""
 
     tokenizer = Tokenizer(models.BPE(unk_token="<unk>"))
-    tokenizer.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+    byte_level = pre_tokenizers.ByteLevel(add_prefix_space=False)
+    tokenizer.pre_tokenizer = (
+        pre_tokenizers.Sequence([pre_tokenizers.Digits(individual_digits=True), byte_level])
+        if split_digits
+        else byte_level
+    )
     tokenizer.decoder = decoders.ByteLevel()
     trainer = trainers.BpeTrainer(
         vocab_size=vocab_size,

@@ -305,7 +305,7 @@ def run_base(params: Params, worker=None) -> dict:
         if params.mlflow.enabled:
             use_experiment(params.mlflow.experiment)  # an unreachable store fails before the tokenizer is fitted
         tokenizer_dir = Path(train.runs_dir) / "base-tokenizer"
-        tokenizer = train_bpe(corpus, settings.vocab_size, tokenizer_dir)
+        tokenizer = train_bpe(corpus, settings.vocab_size, tokenizer_dir, split_digits=settings.split_digits)
         cfg = cfg.with_changes(**{"llm.vocab_size": len(tokenizer)})
         return _run(
             params,
