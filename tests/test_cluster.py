@@ -91,7 +91,7 @@ def test_job_submit_runs_a_training_stage_on_the_head(head, micro_trained, micro
     address, env = head
     out = tmp_path / "finetuned"
     params = micro_params.model_dump(mode="json")
-    params["training"]["ray"]["address"] = "auto"
+    params["training"]["ray"].update(address="auto", num_workers=1)  # DDP is tested in-session: one worker start less
     params["training"]["finetuning"]["out_dir"] = str(out)
     params["training"]["metrics_dir"] = str(tmp_path / "metrics")
     params["mlflow"]["ablation"] = "cluster-test"

@@ -57,38 +57,8 @@ def make_clone(tmp: Path):
     return root, run
 
 
-@pytest.fixture(scope="module")
-def clone(tmp_path_factory):
-    return make_clone(tmp_path_factory.mktemp("dvc"))
-
-
 def _ran(output: str) -> set[str]:
     return {line.split("'")[1] for line in output.splitlines() if line.startswith("Running stage")}
-
-
-@pytest.mark.slow
-def test_repro_runs_reruns_only_what_changed(clone):
-    """A knob of annotation reruns annotation and what reads it (tracking), not prepare or drivelm."""
-    root, run = clone
-    first = run("dvc", "repro", "tracking")
-    assert first.returncode == 0, first.stdout + first.stderr
-    assert _ran(first.stdout) == {"prepare", "annotation", "drivelm", "tracking"}
-    assert json.loads((root / "metrics" / "tracking.json").read_text())["amota"] > 0.5
-    assert (root / "data" / "drivelm" / "val_questions.json").is_file()
-    index = json.loads((root / "data" / "prepared" / "index.json").read_text())
-    assert index["counts"]["scenes"] == 5
-    assert json.loads((root / "metrics" / "annotation_stats.json").read_text())["samples"] > 0
-
-    second = run("dvc", "repro", "tracking")
-    assert second.returncode == 0 and _ran(second.stdout) == set(), second.stdout
-
-    params = yaml.safe_load((root / "params.yaml").read_text())
-    params["annotation"]["horizon_s"] = 1.0
-    (root / "params.yaml").write_text(yaml.safe_dump(params))
-    third = run("dvc", "repro", "tracking")
-    assert third.returncode == 0 and _ran(third.stdout) == {"annotation", "tracking"}, third.stdout
-    status = run("dvc", "status", "tracking")
-    assert "up to date" in status.stdout.lower(), status.stdout
 
 
 TINY_TRAINING = {"epochs": 1, "batch_size": 8, "checkpoint_every": 100, "max_length": 160}
@@ -133,7 +103,8 @@ class WholePipeline:
 @pytest.mark.timeout(900)
 def test_whole_pipeline_end_to_end(request):
     """`dvc repro` of every stage on the small world: report, outputs, MLflow runs and champions,
-    then a clean `dvc status` (rerun-only-what-changed: test_repro_runs_reruns_only_what_changed)."""
+    a clean `dvc status`; then a rerun runs nothing, and a knob of annotation reruns annotation
+    and what reads it (tracking), not prepare or drivelm."""
     pipeline = request.config.stash[WHOLE_PIPELINE]
     root, run, params = pipeline.root, pipeline.run, pipeline.params
     returncode, output = pipeline.wait(timeout=850)
@@ -163,6 +134,9 @@ def test_whole_pipeline_end_to_end(request):
     assert status.returncode == 0 and "up to date" in status.stdout.lower(), status.stdout
     metrics = run("dvc", "metrics", "show", "--json")
     assert metrics.returncode == 0 and "report.json" in metrics.stdout
+    assert json.loads((root / "metrics" / "tracking.json").read_text())["amota"] > 0.5
+    assert json.loads((root / "data" / "prepared" / "index.json").read_text())["counts"]["scenes"] == 5
+    assert json.loads((root / "metrics" / "annotation_stats.json").read_text())["samples"] > 0
 
     from mlflow.tracking import MlflowClient
 
@@ -175,3 +149,13 @@ def test_whole_pipeline_end_to_end(request):
     for variant in VARIANTS:
         champion = client.get_model_version_by_alias(f"tracklmm-{variant}", "champion")
         assert float(champion.tags["final_score"]) >= 0.0
+
+    again = run("dvc", "repro")
+    assert again.returncode == 0 and _ran(again.stdout) == set(), again.stdout
+    changed = yaml.safe_load((root / "params.yaml").read_text())
+    changed["annotation"]["horizon_s"] = 1.0
+    (root / "params.yaml").write_text(yaml.safe_dump(changed))
+    rerun = run("dvc", "repro", "tracking")
+    assert rerun.returncode == 0 and _ran(rerun.stdout) == {"annotation", "tracking"}, rerun.stdout
+    status = run("dvc", "status", "tracking")
+    assert "up to date" in status.stdout.lower(), status.stdout

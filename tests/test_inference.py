@@ -60,29 +60,9 @@ def test_the_likeliest_option_is_chosen_whatever_its_letter(tmp_path):
     for index, order in zip((0, 2, 3), orders):
         assert OPTIONS[order["ABCD".index(letters[index])]] == best
 
-    answers, timing = generate_answers(
-        model,
-        tokenizer,
-        examples,
-        features=features,
-        windows=None,
-        batch_size=4,
-        max_new_tokens=4,
-        max_length=128,
-        track_source="tracker",
-        mcq="likelihood",
-    )
+    settings = {"features": features, "windows": None, "batch_size": 4, "max_new_tokens": 4, "max_length": 128}
+    answers, timing = generate_answers(model, tokenizer, examples, **settings, track_source="tracker", mcq="likelihood")
     assert [answers[i] for i in (0, 2, 3)] == [letters[i] for i in (0, 2, 3)]
     assert timing["mcq_answer"] == "likelihood" and timing["mcqs_by_likelihood"] == 3
-    generated, _ = generate_answers(
-        model,
-        tokenizer,
-        examples,
-        features=features,
-        windows=None,
-        batch_size=4,
-        max_new_tokens=4,
-        max_length=128,
-        track_source="tracker",
-    )
+    generated, _ = generate_answers(model, tokenizer, examples, **settings, track_source="tracker")
     assert generated[1] == answers[1]  # the open question is generated either way
