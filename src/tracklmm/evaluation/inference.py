@@ -107,8 +107,8 @@ def choose_options(model, collate: Collator, examples: list[Example], *, batch_s
     """The multiple-choice questions among ``examples`` answered by likelihood: each option's text
     is scored as the answer to the question's stem (the sum of its tokens' log-probabilities,
     teacher forced, as lm-evaluation-harness scores multiple choice), and the answer is the best
-    option's letter. Ours, not the challenge's: its baseline generates the letter, which a model
-    trained from scratch on a few thousand QAs never learns to bind to the option it means.
+    option's letter. Ours, not the challenge's: its baseline generates the letter, which the tiny model
+    trained from scratch on a few thousand QAs does not learn to bind to the option it means.
     Returns example index -> letter."""
     candidates = []  # (example index, letter, the stem -> option-text example)
     for index, example in enumerate(examples):
