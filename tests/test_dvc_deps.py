@@ -114,8 +114,9 @@ CACHES = {"training.feature_cache", "training.runs_dir"}
 def stage_paths(stage: dict, params: dict) -> list[Path]:
     """The stage's deps and outputs with ``${key}`` resolved from params.yaml."""
 
+    known = _string_params(params)  # a matrix's ${item.*} stays as written
+
     def resolve(text: str) -> str:
-        known = _string_params(params)  # a matrix's ${item.*} stays as written
         return re.sub(r"\$\{([^}]+)\}", lambda m: known.get(m.group(1), m.group(0)), text)
 
     entries = [e for section in ("deps", "outs", "metrics", "plots") for e in stage.get(section, [])]
@@ -129,9 +130,10 @@ def test_every_stage_declares_the_params_it_reads(micro_trained):
     params = yaml.safe_load((REPO / "params.yaml").read_text())
     paths = _string_params(params)
     assert {"prepare", "annotation", "drivelm", "tracking", "base", "pretraining", "finetuning"} <= READS.keys()
-    missing = []
+    declared_stages, missing = stages(), []
     for name, keys in sorted(READS.items()):
-        declared, held = stages()[name]["params"], stage_paths(stages()[name], params)
+        stage = declared_stages[name]
+        declared, held = stage["params"], stage_paths(stage, params)
         for key in sorted(keys - CHECKS_ONLY.get(name, set()) - CACHES):
             if any(key == p or key.startswith(f"{p}.") for p in declared):
                 continue

@@ -29,6 +29,11 @@ from tracklmm.model.tokenizer import load_tokenizer
 MCQ_ANSWERING = ("generate", "likelihood")
 
 
+def autocast(device: torch.device):
+    """bf16 weights on a GPU: autocast runs each op in the precision it needs (norms in fp32)."""
+    return torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else contextlib.nullcontext()
+
+
 def to_device(batch: dict, device: torch.device) -> dict:
     return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
@@ -66,12 +71,10 @@ def generate_answers(
     order = sorted(
         (i for i in range(len(examples)) if i not in by_index), key=lambda i: len(examples[i].question)
     )  # less padding
-    # bf16 weights on a GPU: autocast runs each op in the precision it needs (norms in fp32)
-    autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else contextlib.nullcontext()
     for start in range(0, len(order), batch_size):
         chunk = [examples[i] for i in order[start : start + batch_size]]
         batch = to_device(collate.prompts(chunk), device)
-        with torch.no_grad(), autocast:
+        with torch.no_grad(), autocast(device):
             t0 = time.perf_counter()
             model.visual_queries(batch)  # timed alone: what the tracks add beside the LMM
             t1 = time.perf_counter()
@@ -119,10 +122,9 @@ def choose_options(model, collate: Collator, examples: list[Example], *, batch_s
         for letter, text in choices.items():
             candidates.append((index, letter, Example(example.qa_id, example.sample_token, stem, text, example.images)))
     scores: list[float] = []
-    autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else contextlib.nullcontext()
     for start in range(0, len(candidates), batch_size):
         batch = to_device(collate([c[2] for c in candidates[start : start + batch_size]]), device)
-        with torch.no_grad(), autocast:
+        with torch.no_grad(), autocast(device):
             logits = model(batch)["logits"]  # (answer tokens of the batch, vocab), row by row
         targets = batch["labels"][:, 1:]
         predicted = targets != IGNORE  # (B, S-1)

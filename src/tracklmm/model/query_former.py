@@ -43,21 +43,22 @@ class QueryFormer(nn.Module):
         """clip_tokens (B, T, clip_dim); traj / ego (B, traj_dim) or None -> (B, n_query, llm_dim)."""
         cfg = self.cfg
         fused = cfg.w_clip * self.clip_proj_norm(self.clip_proj(clip_tokens))
-        extra = []
+        tokens, late = [], []
         for vector, proj, weight in ((traj, self.traj_proj, cfg.w_traj), (ego, self.ego_proj, cfg.w_ego)):
             if vector is None or proj is None:
                 continue
             term = weight * proj(vector)[:, None, :]  # (B, 1, dim), (B, 1, llm_dim) for late
             if cfg.fusion == "add":
                 fused = fused + term
+            elif cfg.fusion == "tokens":
+                tokens.append(term)
             else:
-                extra.append(term)
-        tokens = extra if cfg.fusion == "tokens" else []
+                late.append(term)
         queries = self.visual_query.weight[None].expand(clip_tokens.shape[0], -1, -1)
         x = torch.cat([queries, fused, *tokens], 1)
         for block in self.blocks:
             x = block(x)
         out = self.visual_proj_norm(self.visual_proj(x[:, : cfg.n_query]))  # (B, n_query, llm_dim)
-        for term in extra if cfg.fusion == "late" else []:
+        for term in late:
             out = out + term
         return out
