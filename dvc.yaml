@@ -228,6 +228,7 @@ stages:
       - ${training.pretraining.out_dir}
       - ${drivelm.out_dir}
       - ${tracking.out_dir}
+      - ${training.annotation}
     params:
       - seed
       - mlflow
@@ -249,6 +250,8 @@ stages:
       - training.finetuning.mix_p
       - training.finetuning.checkpoint_every
       - training.finetuning.seed
+      - training.finetuning.annotation_share
+      - training.annotation
       - training.pretraining.phase
     outs:
       - ${training.finetuning.out_dir}/${item.variant}

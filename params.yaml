@@ -58,7 +58,8 @@ drivelm:                     # fine-tuning set (train) and test-format sets (val
   stats: metrics/drivelm_stats.json
   mode: fixed                # or reference: the challenge scripts' behaviour, defects included
   train_set: test_format     # fine-tuning QAs: test_format (what the test asks, MCQs as MCQs) or all
-  train_mcq_copies: 4        # MCQ copies (letter answers) of each train moving-status / behaviour QA
+  train_mcq_copies: 0        # MCQ copies (letter answers) of each train moving-status / behaviour QA, for mcq_answer: generate
+  train_direct_copies: 4     # copies of each train moving-status / behaviour QA as DriveLM asks it: what mcq_answer: likelihood reads
 
 tracking:                    # detections -> tracks -> AMOTA -> per-question key-object windows
   index: data/prepared/index.json
@@ -97,7 +98,10 @@ tracking:                    # detections -> tracks -> AMOTA -> per-question key
 
 training:                    # base -> pretraining -> finetuning, each inside Ray Train (src/tracklmm/training/)
   model_preset: tiny            # src/tracklmm/model/presets/<name>.json
-  model_overrides: {}        # 'part.field': value on the preset, every model, e.g. {trajectory.depth: 4}
+  model_overrides:           # 'part.field': value on the preset, every model. The tiny default's (issue 20, README Results):
+    query_former.fusion: late            # track vectors added after the query former, not averaged away by it
+    query_former.zero_init_tracks: false
+    trajectory.output_norm: rms          # unit-RMS track vectors, the scale of the visual queries
   track_overrides: {}        # the same for the tracks model only, e.g. {query_former.fusion: tokens, share_encoders: true}
   index: data/prepared/index.json
   drivelm_dir: data/drivelm
@@ -118,7 +122,7 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
     out_dir: models/base
     inputs: tracks             # what the base learns to read: tracks (a throwaway encoder; images here carry little) or image
     vocab_size: 4096
-    split_digits: false       # true: numbers tokenised digit by digit, as Llama's tokenizer does (issue 20's recipe)
+    split_digits: true         # numbers tokenised digit by digit, as Llama's tokenizer does: no c-tag coordinate is one token
     llm_path: null
     adapter_checkpoint: null
     tokenizer_path: null       # convert: null = llm_path's tokenizer files
@@ -148,6 +152,7 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
   finetuning:                # DriveLM fine-tuning, one run per variant (a DVC matrix)
     out_dir: models/finetuned
     seed: null                 # null: the top-level seed; a seeds sweep sets it (dvc exp run -S training.finetuning.seed=1)
+    annotation_share: 0.0      # fraction of the train scenes' pretraining QAs rehearsed in every variant's fine-tuning (ours)
     variants: [image, video, tracks]   # + tracks_nopretrain: the no-pretraining ablation (README, Ablations)
     phase: all                 # the tiny LLM must still learn what LLaMA-7B brings (MCQs): everything but CLIP
     epochs: 3                  # 1 epoch: too few MCQ steps for any variant to leave the answer prior (issue 8)
@@ -177,7 +182,7 @@ evaluation:                  # generate answers for the test-format questions, s
   batch_size: 32
   max_new_tokens: 48
   track_source: tracker      # the paper evaluates with tracker tracks
-  mcq_answer: generate         # or likelihood: each option's text scored as the answer, the best one's letter (ours; README, Results)
+  mcq_answer: likelihood     # each option's text scored as the answer, the likeliest one's letter (ours); generate: the model writes a letter
   submission:                # the challenge's wrapper of predictions.json -> <out_dir>/<variant>/submission.json
     method: tracklmm
     team: ""

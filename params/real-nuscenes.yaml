@@ -58,6 +58,7 @@ drivelm:                     # fine-tuning set (train) and test-format sets (val
   mode: fixed                # or reference: the challenge scripts' behaviour, defects included
   train_set: all            # fine-tuning QAs: all (every train QA) or test_format
   train_mcq_copies: 0        # the challenge training set as it is (a 7B LLaMA reads MCQs untrained)
+  train_direct_copies: 0     # copies of each train moving-status / behaviour QA as DriveLM asks it (answer text; for mcq_answer: likelihood)
 
 tracking:                    # detections -> tracks -> AMOTA -> per-question key-object windows
   index: data/prepared/index.json
@@ -147,6 +148,7 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
   finetuning:                # DriveLM fine-tuning, one run per variant (a DVC matrix)
     out_dir: models/finetuned
     seed: null                 # null: the top-level seed; a seeds sweep sets it (dvc exp run -S training.finetuning.seed=1)
+    annotation_share: 0.0      # fraction of the train scenes' pretraining QAs rehearsed in every variant's fine-tuning (ours)
     variants: [image, video, tracks, tracks_nopretrain]
     phase: finetuning
     epochs: 4

@@ -16,6 +16,7 @@ from tracklmm.data.drivelm_format import (
     extract_test_format,
     multiple_choice,
     to_llama,
+    training_mcq_records,
 )
 from tracklmm.data.qa_sets import run_drivelm
 from tracklmm.errors import InputError
@@ -157,6 +158,29 @@ def test_answer_outside_the_options():
         multiple_choice("Q?", "Spin around.", MOVING_STATUS_OPTIONS, random.Random(0), "reference", Counter(), "x")
 
 
+def test_training_copies_letter_and_direct():
+    """MCQ copies answer by letter, each its own shuffle; direct copies are the QA as asked, answered
+    by its text: the moving-status QAs and the behaviour QA only, ``copies`` of each."""
+    data = {"scene": {"key_frames": {"frame": hand_frame()}}}
+    images = {"scene_frame": ["samples/CAM_FRONT/x.jpg"]}
+    mcq = training_mcq_records(data, copies=3, seed=0, image_records=images)
+    direct = training_mcq_records(data, copies=2, seed=0, image_records=images, direct=True)
+    asked = {r["conversations"][0]["value"]: r["conversations"][1]["value"] for r in direct}
+    assert asked == {
+        f"<image>\nWhat is the moving status of object {T1}?": "Turn left.",
+        f"<image>\nWhat is the moving status of object {T2}?": "Going ahead.",
+        "<image>\nPredict the behavior of the ego vehicle.": (
+            "The ego vehicle is going straight. The ego vehicle is driving fast."
+        ),
+    }
+    assert len(direct) == 2 * 3 and len(mcq) == 3 * 3
+    assert [r["id"] for r in direct][:2] == ["scene_frame_2_direct0", "scene_frame_2_direct1"]  # QA 2, copies 0, 1
+    assert all(r["conversations"][1]["value"] in "ABCD" for r in mcq)
+    assert all(MCQ.match(r["conversations"][0]["value"].removeprefix("<image>\n")) for r in mcq)
+    assert not any("options" in question for question in asked)
+    assert all(r["image"] == images["scene_frame"] for r in mcq + direct)
+
+
 def test_llama_format_ids_order_and_images(tmp_path):
     root = tmp_path / "nuscenes"
     for camera in hand_frame()["image_paths"]:
@@ -180,6 +204,8 @@ def test_drivelm_stage_on_the_micro_world(micro_params, micro_world, micro_index
                     "index": str(micro_world / "index.json"),
                     "out_dir": str(tmp_path / "drivelm"),
                     "stats": str(tmp_path / "drivelm_stats.json"),
+                    "train_mcq_copies": 2,
+                    "train_direct_copies": 3,
                 }
             )
         }
@@ -190,14 +216,20 @@ def test_drivelm_stage_on_the_micro_world(micro_params, micro_world, micro_index
     train = json.loads((out / "train_llama.json").read_text())
     train_scenes = set(micro_index["splits"]["train"]["scene_tokens"])
     assert {r["scene_token"] for r in train} == train_scenes
-    # test_format (the default): the train scenes' test-format QAs, then the MCQ copies with letter answers
+    # test_format (the default): the train scenes' test-format QAs, then the MCQ copies with letter
+    # answers, then the direct copies (the QA as asked, its answer's text)
     assert params.drivelm.train_set == "test_format"
     mcq = [r for r in train if "_mcq" in r["id"]]
-    assert len(train) - len(mcq) == stats["train"]["qas"] and len(mcq) == stats["train"]["mcq_copies"] > 0
+    direct = [r for r in train if "_direct" in r["id"]]
+    assert len(train) - len(mcq) - len(direct) == stats["train"]["qas"]
+    assert len(mcq) == stats["train"]["mcq_copies"] > 0 and len(direct) == stats["train"]["direct_copies"]
+    assert train[-len(mcq) - len(direct) :] == mcq + direct
     assert all(r["conversations"][1]["value"] in ("A", "B", "C", "D") for r in mcq)
-    copies = params.drivelm.train_mcq_copies
     first = [r for r in mcq if r["id"].rsplit("_mcq", 1)[0] == mcq[0]["id"].rsplit("_mcq", 1)[0]]
-    assert len(first) == copies and len({r["conversations"][0]["value"] for r in first}) > 1  # own shuffles
+    assert len(first) == 2 and len({r["conversations"][0]["value"] for r in first}) > 1  # own shuffles
+    assert len(direct) == len(mcq) // 2 * 3  # the same QAs, 3 copies each
+    assert not any("Please select" in r["conversations"][0]["value"] for r in direct)
+    assert all(r["conversations"][1]["value"] not in ("A", "B", "C", "D") for r in direct)
     assert len({r["id"] for r in train}) == len(train)
     base = json.loads((out / "base_llama.json").read_text())
     assert {r["scene_token"] for r in base} == set(micro_index["splits"]["base"]["scene_tokens"])

@@ -172,3 +172,30 @@ def test_a_fixed_track_source_overrides_mixing():
         assert {fixed.source(e) for e in examples} == {source}
     with pytest.raises(ValueError, match="track_source"):
         Collator(None, {}, None, max_length=8, with_tracks=True, track_source="both")
+
+
+def test_rehearsal_draws_the_train_scenes_pretraining_qas(micro_params, micro_pipeline, micro_index):
+    from tracklmm.data.index import load_index
+    from tracklmm.inputs.examples import annotation_examples
+    from tracklmm.training.stages import rehearsal_examples
+
+    index = load_index(micro_params.training.index)
+    assert rehearsal_examples(micro_params, index) == []  # the default share is 0
+
+    def with_share(share, seed=None):
+        finetuning = micro_params.training.finetuning.model_copy(update={"annotation_share": share, "seed": seed})
+        return micro_params.model_copy(
+            update={"training": micro_params.training.model_copy(update={"finetuning": finetuning})}
+        )
+
+    train_scenes = set(micro_index["splits"]["train"]["scene_tokens"])
+    pool = annotation_examples(micro_params.training.annotation, scenes=train_scenes)
+    everything = annotation_examples(micro_params.training.annotation)
+    assert len(everything) > len(pool) > 0  # the annotation file also holds other splits' QAs here
+    half = rehearsal_examples(with_share(0.5), index)
+    assert len(half) == round(len(pool) / 2) and set(half) <= set(pool)
+    assert rehearsal_examples(with_share(0.5), index) == half  # every variant draws the same QAs
+    assert rehearsal_examples(with_share(0.5, seed=7), index) != half  # a fine-tuning seed draws its own
+    assert sorted(rehearsal_examples(with_share(1.0), index), key=lambda e: e.qa_id) == sorted(
+        pool, key=lambda e: e.qa_id
+    )

@@ -132,6 +132,13 @@ class DriveLMSets(Section):
         ..., description="fine-tuning QAs: every QA of the train scenes, or their test-format extraction (tags, MCQs)"
     )
     train_mcq_copies: int = Field(..., ge=0, le=50)  # multiple-choice copies of each train moving-status / behaviour QA
+    train_direct_copies: int = Field(
+        ...,
+        ge=0,
+        le=50,
+        description="copies of each train moving-status / behaviour QA as DriveLM asks it (no options, the "
+        "answer's text): what option-likelihood scoring (evaluation.mcq_answer: likelihood) reads",
+    )
 
 
 class SimulatedDetector(Section):
@@ -270,6 +277,13 @@ class FinetuneStage(TrainPhase):
         ge=0,
         le=2**32 - 1,
         description="null: the top-level seed; set it to sweep the fine-tuning seed alone (the world stays as it is)",
+    )
+    annotation_share: float = Field(
+        ...,
+        ge=0,
+        le=1,
+        description="this fraction of the train scenes' pretraining QAs (Algorithm 1) joins every variant's "
+        "fine-tuning set, a rehearsal so that fine-tuning does not wash out what pretraining taught",
     )
 
 

@@ -152,12 +152,16 @@ def extract_test_format(data: dict, *, mode: str, seed: int, stats: Counter | No
     return out
 
 
-def training_mcq_records(data: dict, *, copies: int, seed: int, image_records: dict[str, list[str]]) -> list[dict]:
-    """Multiple-choice copies of every moving-status and behaviour QA of a (train) file, as
-    LLaMA-format records ``<scene>_<frame>_<i>_mcq<k>``, each with its own seeded shuffle.
+def training_mcq_records(
+    data: dict, *, copies: int, seed: int, image_records: dict[str, list[str]], direct: bool = False
+) -> list[dict]:
+    """Copies of every moving-status and behaviour QA of a (train) file, as LLaMA-format records
+    ``<scene>_<frame>_<i>_mcq<k>`` (each with its own seeded shuffle, a letter answer) or, with
+    ``direct``, ``..._direct<k>`` (the QA as DriveLM asks it: no options, the answer's text).
 
     The test format asks these as 4-option questions answered by a letter, which free-text training
-    QAs never show; a 7B LLaMA copes, a model trained from scratch does not (issue 8).
+    QAs never show; a 7B LLaMA copes, a model trained from scratch does not (issue 8). Scoring each
+    option's text instead (evaluation.mcq_answer: likelihood) reads the direct form.
     ``image_records`` maps ``<scene>_<frame>`` to the frame's dataroot-relative image paths.
     """
     stats: Counter = Counter()
@@ -172,18 +176,22 @@ def training_mcq_records(data: dict, *, copies: int, seed: int, image_records: d
                 else:
                     continue
                 for k in range(copies):
-                    where = f"{scene}.key_frames.{frame}.QA[{i}]"
-                    rng = random.Random(f"{seed}:train-mcq:{scene}:{frame}:{i}:{k}")
-                    question, letter = multiple_choice(qa["Q"], qa["A"], options, rng, "fixed", stats, where)
+                    if direct:
+                        suffix, question, answer = f"direct{k}", qa["Q"], qa["A"]
+                    else:
+                        where = f"{scene}.key_frames.{frame}.QA[{i}]"
+                        rng = random.Random(f"{seed}:train-mcq:{scene}:{frame}:{i}:{k}")
+                        suffix = f"mcq{k}"
+                        question, answer = multiple_choice(qa["Q"], qa["A"], options, rng, "fixed", stats, where)
                     records.append(
                         {
-                            "id": f"{scene}_{frame}_{i}_mcq{k}",
+                            "id": f"{scene}_{frame}_{i}_{suffix}",
                             "scene_token": scene,
                             "sample_token": frame,
                             "image": image_records[f"{scene}_{frame}"],
                             "conversations": [
                                 {"from": "human", "value": "<image>\n" + question},
-                                {"from": "gpt", "value": letter},
+                                {"from": "gpt", "value": answer},
                             ],
                         }
                     )

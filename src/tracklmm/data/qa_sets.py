@@ -5,7 +5,8 @@ Writes under ``out_dir``:
   (``train_set: all``) or their test-format extraction (``test_format``: the questions the test
   asks, MCQs with letter answers, as the challenge's baseline trains), followed by
   ``train_mcq_copies`` multiple-choice copies of each moving-status and behaviour QA (letter answers,
-  the test format's; 0 = the plain challenge training set);
+  the test format's; 0 = the plain challenge training set) and ``train_direct_copies`` copies of the
+  same QAs as DriveLM asks them (answer text: what option-likelihood scoring reads);
 - ``base_llama.json`` (synthetic world with a ``base`` split): the same for the base scenes, the
   tiny base LMM's corpus: scenes fine-tuning never sees, as a real pretrained LMM never saw DriveLM;
 - ``{val,test}_questions.json``: test-format files (kept QAs, tags, MCQs) with the ground-truth
@@ -55,14 +56,19 @@ def run_drivelm(params: Params) -> dict:
             extracted = extract_test_format(scenes, mode=cfg.mode, seed=params.seed)
             records = to_llama(extracted, image_base=base, dataroot=index.dataroot, file=str(index.drivelm_train))
         mcq = training_mcq_records(scenes, copies=cfg.train_mcq_copies, seed=params.seed, image_records=images)
-        if not records + mcq:
+        direct = training_mcq_records(
+            scenes, copies=cfg.train_direct_copies, seed=params.seed, image_records=images, direct=True
+        )
+        if not records + mcq + direct:
             raise InputError(
                 f"the {split} split's DriveLM scenes leave no QA to train on",
                 file=index.drivelm_train,
                 field=f"splits.{split}",
             )
-        outputs[f"{split}_llama.json"] = records + mcq
+        outputs[f"{split}_llama.json"] = records + mcq + direct
         stats[split] = {"scenes": len(scenes), "qas": len(records), "mcq_copies": len(mcq)}
+        if direct:
+            stats[split]["direct_copies"] = len(direct)
 
     for split in ("val", "test"):
         if split == "test" and index.drivelm_test is not None:

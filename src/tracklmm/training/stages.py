@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import os
+import random
 import shutil
 import tempfile
 from pathlib import Path
@@ -418,6 +419,17 @@ def run_pretraining(params: Params) -> dict:
         )
 
 
+def rehearsal_examples(params: Params, index) -> list[ex.Example]:
+    """``finetuning.annotation_share`` of the train scenes' pretraining QAs, the same seeded draw for
+    every variant (ours, not the paper's: the tiny model forgets the track reading otherwise)."""
+    share = params.training.finetuning.annotation_share
+    if not share:
+        return []
+    pool = ex.annotation_examples(params.training.annotation, scenes=set(index.scene_tokens("train")))
+    rng = random.Random(f"{stage_seed(params, params.training.finetuning)}:annotation-share")
+    return rng.sample(pool, round(share * len(pool)))
+
+
 def run_finetuning(params: Params, variant: str) -> dict:
     train = params.training
     if variant not in train.finetuning.variants:
@@ -436,6 +448,7 @@ def run_finetuning(params: Params, variant: str) -> dict:
     elif model_variant == "tracks":
         new = TRACK_PARTS  # no pretraining: the encoders start afresh
     examples = ex.drivelm_examples(Path(train.drivelm_dir) / "train_llama.json")
+    examples += rehearsal_examples(params, index)
     if model_variant == "video":
         examples = ex.with_video_frames(examples, index.open_nuscenes(), cfg.video_frames)
     with open_outputs(params, "finetuning", variant) as outs:

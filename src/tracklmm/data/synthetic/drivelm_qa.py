@@ -19,6 +19,7 @@ SCENE_RANGE_M = 40.0  # objects farther away are not talked about
 MIN_VISIBLE_IMAGE_FRACTION = 1e-4  # of the image area, to count as seen
 TAG_MIN_VISIBLE = 0.3  # fraction of its silhouette that must be visible in the tag's camera
 MAX_KEY_OBJECTS = 3
+LANE_KEY_OBJECTS = 2  # of them lane users, when that many are tagged
 TURN_RATE = 0.08  # rad/s: "Turn left." / "Turn right." as a current moving status
 FUTURE_TURN = 0.35  # rad of heading change within 3 s: a turn in the future state / target action
 EGO_HALF_WIDTH = 1.3  # metres, with margin: an object whose side comes this close to the ego's path is in it
@@ -216,15 +217,17 @@ def frame_entry(frame, rng: np.random.Generator) -> dict:
     in_path = {o.index: in_moving_direction(frame, o, path) for o in seen}
 
     tagged = [(o, t) for o in seen if (t := _tag_for(o, width, height)) is not None]
-    # Key objects: the nearest look-alike lane users (the world's motion test), then what is in the
-    # ego's path, nearest first.
-    tagged.sort(
-        key=lambda item: (
-            item[0].plan.role != "lane",
-            item[0].plan.role == "lane" or not in_path[item[0].index],
-            np.hypot(*item[0].center_ego[:2]),
-        )
+    # Key objects: two look-alike lane users (the world's motion test) in a seeded order, then what
+    # is in the ego's path, nearest first. Not nearest-first among lane users: the test format asks
+    # the moving status of the first key object only, and the nearest is most often the one stopped
+    # in traffic (the ego closes in on it), which would make "Stopped." a safe guess.
+    lanes = [item for item in tagged if item[0].plan.role == "lane"]
+    lanes = [lanes[i] for i in rng.permutation(len(lanes))]
+    others = sorted(
+        (item for item in tagged if item[0].plan.role != "lane"),
+        key=lambda item: (not in_path[item[0].index], np.hypot(*item[0].center_ego[:2])),
     )
+    tagged = lanes[:LANE_KEY_OBJECTS] + others + lanes[LANE_KEY_OBJECTS:]
     key = tagged[:MAX_KEY_OBJECTS]
     tags, infos = {}, {}
     for n, (obj, (camera, proj)) in enumerate(key, start=1):

@@ -4,8 +4,9 @@ Ego scenarios cycle through accelerating, decelerating, steady, stopped, turning
 right, so every split sees each. Objects are drawn from road-user roles (look-alike lane users,
 leading, following, oncoming, neighbouring lane, crossing, parked, stopping, turning, walking,
 standing, static barriers and cones) with seeded parameters. Lane users are the world's motion
-test: cars and trucks ahead in the ego's lane or the next, at an angle, each going, stopped in
-traffic, turning left or turning right with equal odds, so their moving status needs their track.
+test: cars and trucks ahead in the ego's lane or the next, at an angle, one going, one stopped in
+traffic, one turning left and one turning right in every scene, so their moving status needs their
+track and its answers come in balanced numbers.
 """
 
 from __future__ import annotations
@@ -103,10 +104,13 @@ ROLE_CLASSES = {
     "static": ("barrier", "barrier", "traffic cone"),
 }
 ROLE_WEIGHTS = np.array([3.0, 0.4, 0.8, 1.2, 0.8, 0.8, 1.4, 0.3, 0.3, 1.0, 0.6, 1.0])
-LANE_USERS = 3  # every scene has at least this many look-alike lane users (the first objects drawn)
-# A lane user's motion, drawn uniformly: what its moving status will be, in look-alike shapes,
-# colours, places and headings, so that one image cannot tell it (issue 20).
+# A lane user's motion: what its moving status will be, in look-alike shapes, colours, places and
+# headings, so that one image cannot tell it (issue 20). Every scene has one lane user of each
+# (the first objects drawn, in a seeded order), so the moving-status answers come in balanced
+# numbers and no answer is a safe guess.
 LANE_MOTIONS = ("going", "stopped", "turn_left", "turn_right")
+LANE_USERS = len(LANE_MOTIONS)
+WEAVE_S = 3.5  # seconds a turning lane user steers one way: most 2 s track windows see one direction
 
 
 @dataclass(frozen=True)
@@ -142,13 +146,15 @@ def _sized(cls: ObjectClass, rng: np.random.Generator) -> tuple[float, float, fl
     return (round(width, 3), round(length, 3), round(height, 3))
 
 
-def _object_motion(role: str, ego: MotionSpec, rng: np.random.Generator, duration: float) -> MotionSpec:
+def _object_motion(
+    role: str, ego: MotionSpec, rng: np.random.Generator, duration: float, lane_motion: str = "going"
+) -> MotionSpec:
     side = rng.choice([-1.0, 1.0])
     heading_noise = rng.normal(0.0, 0.004)  # lane keeping: < 0.2 m drift over 40 m
     if role == "lane":
         # In the ego's lane or the one to its right, ahead; at an angle whatever it does, so that the
         # heading in one frame says nothing of a turn: going, stopped in traffic, or turning.
-        motion = str(rng.choice(LANE_MOTIONS))
+        motion = lane_motion
         lane, yaw0 = rng.choice([0.0, -LANE_WIDTH]), rng.uniform(-0.45, 0.45)
         if motion == "stopped":  # far enough ahead that the ego reaches it late in the scene
             return MotionSpec(rng.uniform(12.0, 30.0) + ego.v0 * rng.uniform(0.0, 4.0), lane, yaw0, 0.0)
@@ -156,12 +162,13 @@ def _object_motion(role: str, ego: MotionSpec, rng: np.random.Generator, duratio
         speed = float(np.clip(ego.v0 + rng.uniform(-2.0, 2.0), 2.5, 14.0)) if ego.v0 >= 1.0 else rng.uniform(0.6, 1.5)
         if motion == "going":
             return MotionSpec(rng.uniform(8.0, 30.0), lane, yaw0, speed, accel=ego.accel)
-        # A turner weaves: it steers one way for 2.5 s, then the other (left first or right first),
+        # A turner weaves: it steers one way for WEAVE_S, then the other (left first or right first),
         # so its heading stays within the lane users' spread while its track shows the turning.
-        sign, rate, offset = (1.0 if motion == "turn_left" else -1.0), rng.uniform(0.1, 0.16), rng.uniform(0.0, 2.5)
+        sign, rate = (1.0 if motion == "turn_left" else -1.0), rng.uniform(0.15, 0.22)
+        offset = rng.uniform(0.0, WEAVE_S)
         phases = tuple(
-            Phase(offset + 2.5 * k, offset + 2.5 * (k + 1), sign * rate * (-1) ** k)
-            for k in range(int(duration / 2.5) + 1)
+            Phase(offset + WEAVE_S * k, offset + WEAVE_S * (k + 1), sign * rate * (-1) ** k)
+            for k in range(int(duration / WEAVE_S) + 1)
         )
         return MotionSpec(rng.uniform(8.0, 30.0), lane, yaw0, speed, accel=ego.accel, yaw_rate=phases)
     if role == "leading":
@@ -229,6 +236,7 @@ def plan_objects(ego: MotionSpec, n_objects: int, rng: np.random.Generator, dura
     """Draw n_objects road users; about one in six appears or leaves during the scene."""
     plans = []
     weights = ROLE_WEIGHTS / ROLE_WEIGHTS.sum()
+    lane_motions = [str(m) for m in rng.permutation(LANE_MOTIONS)]
     for number in range(n_objects):
         role = "lane" if number < LANE_USERS else str(rng.choice(ROLES, p=weights))
         cls = CLASSES[str(rng.choice(ROLE_CLASSES[role]))]
@@ -238,6 +246,13 @@ def plan_objects(ego: MotionSpec, n_objects: int, rng: np.random.Generator, dura
             cut = rng.uniform(0.25, 0.6) * duration
             lifetime = (cut, duration) if rng.uniform() < 0.5 else (0.0, cut + duration * 0.3)
         plans.append(
-            ObjectPlan(role, cls, colour, _sized(cls, rng), _object_motion(role, ego, rng, duration), lifetime)
+            ObjectPlan(
+                role,
+                cls,
+                colour,
+                _sized(cls, rng),
+                _object_motion(role, ego, rng, duration, lane_motions[number % LANE_USERS]),
+                lifetime,
+            )
         )
     return plans
