@@ -16,7 +16,7 @@ from tracklmm.data.drivelm_format import (
     extract_test_format,
     multiple_choice,
     to_llama,
-    training_mcq_records,
+    training_copies,
 )
 from tracklmm.data.qa_sets import run_drivelm
 from tracklmm.errors import InputError
@@ -163,8 +163,8 @@ def test_training_copies_letter_and_direct():
     by its text: the moving-status QAs and the behaviour QA only, ``copies`` of each."""
     data = {"scene": {"key_frames": {"frame": hand_frame()}}}
     images = {"scene_frame": ["samples/CAM_FRONT/x.jpg"]}
-    mcq = training_mcq_records(data, copies=3, seed=0, image_records=images)
-    direct = training_mcq_records(data, copies=2, seed=0, image_records=images, direct=True)
+    mcq = training_copies(data, copies=3, seed=0, image_records=images)
+    direct = training_copies(data, copies=2, seed=0, image_records=images, direct=True)
     asked = {r["conversations"][0]["value"]: r["conversations"][1]["value"] for r in direct}
     assert asked == {
         f"<image>\nWhat is the moving status of object {T1}?": "Turn left.",

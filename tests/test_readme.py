@@ -36,13 +36,17 @@ def test_the_readme_tables_of_seeds_and_ablations_are_the_written_files():
         assert block(name) == (REPO / "reports" / f"{name}.md").read_text(), name
 
 
-def test_the_readme_claims_about_moving_status_hold():
+def test_the_readme_claims_about_motion_hold():
     """What "What this run shows" says, checked on the committed metrics: change the run, and this
     test says which sentence to rewrite."""
     summary = json.loads((REPO / "metrics" / "report.json").read_text())
+    assert "The ego track helps on the question it exists for" in README
+    for other in ("image", "video"):
+        ego = summary["paired_differences"][f"tracks - {other}: ego behaviour"]
+        assert ego["ci95"][0] > 0, f"tracks do not beat {other} on ego behaviour: rewrite the README's first claim"
     assert "do **not** help on the questions they exist for" in README
     difference = summary["paired_differences"]["tracks - image: moving status"]
-    assert difference["ci95"][0] <= 0, "tracks beat image on moving status: rewrite the README's first claim"
+    assert difference["ci95"][0] <= 0, "tracks beat image on moving status: rewrite the README's second claim"
     for variant in ("image", "video", "tracks"):
         moving = summary["rows"][variant]["by_kind"]["moving status"]
         assert moving["unfiltered"]["accuracy"] < moving["prior_accuracy"], variant
@@ -50,12 +54,22 @@ def test_the_readme_claims_about_moving_status_hold():
         assert summary["rows"][variant]["match"]["f1_mean"] == 0.0, variant
 
 
-def test_the_readme_claim_about_seeds_holds():
-    """ "the moving-status ranges of the three variants overlap", read from the seeds table."""
-    assert "the moving-status ranges of the three variants overlap" in README
-    ranges = {}
+def _seeds_table() -> list[list[str]]:
+    rows = []
     for line in (REPO / "reports" / "seeds.md").read_text().splitlines():
         cells = [cell.strip() for cell in line.strip("|").split("|")]
+        if cells and cells[0] != "seed" and not set(cells[0]) <= {"-"}:
+            rows.append(cells)
+    return rows
+
+
+def test_the_readme_claims_about_seeds_hold():
+    """ "the moving-status ranges of the three variants overlap" and "On ego behaviour the tracks
+    model is above both baselines in every seed", read from the seeds table."""
+    assert "the moving-status ranges of the three variants overlap" in README
+    assert "On ego behaviour the tracks model is above both baselines in every seed" in " ".join(README.split())
+    ranges = {}
+    for cells in _seeds_table():
         if len(cells) == 4 and cells[1].isdigit():
             low, high = (float(x) for x in cells[3].split(" - "))
             ranges[cells[0]] = (low, high, int(cells[1]))
@@ -63,3 +77,10 @@ def test_the_readme_claim_about_seeds_holds():
     for a in ranges:
         for b in ranges:
             assert ranges[a][0] <= ranges[b][1], (a, b, ranges)  # every pair of ranges overlaps
+    ego: dict[str, dict[str, float]] = {}
+    for cells in _seeds_table():
+        if len(cells) == 9:
+            ego.setdefault(cells[0], {})[cells[1]] = float(cells[3])
+    assert len(ego) >= 3 and all(set(row) == {"image", "video", "tracks"} for row in ego.values()), ego
+    for seed, row in ego.items():
+        assert row["tracks"] > max(row["image"], row["video"]), (seed, row)

@@ -152,7 +152,7 @@ def extract_test_format(data: dict, *, mode: str, seed: int, stats: Counter | No
     return out
 
 
-def training_mcq_records(
+def training_copies(
     data: dict, *, copies: int, seed: int, image_records: dict[str, list[str]], direct: bool = False
 ) -> list[dict]:
     """Copies of every moving-status and behaviour QA of a (train) file, as LLaMA-format records

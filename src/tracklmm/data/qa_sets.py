@@ -22,7 +22,7 @@ from collections import Counter
 
 from tracklmm.config import Params
 from tracklmm.data.drivelm import has_answers
-from tracklmm.data.drivelm_format import extract_test_format, to_llama, training_mcq_records
+from tracklmm.data.drivelm_format import extract_test_format, to_llama, training_copies
 from tracklmm.data.index import load_index
 from tracklmm.errors import InputError
 from tracklmm.io import write_json
@@ -55,8 +55,8 @@ def run_drivelm(params: Params) -> dict:
         if split == "train" and cfg.train_set == "test_format":
             extracted = extract_test_format(scenes, mode=cfg.mode, seed=params.seed)
             records = to_llama(extracted, image_base=base, dataroot=index.dataroot, file=str(index.drivelm_train))
-        mcq = training_mcq_records(scenes, copies=cfg.train_mcq_copies, seed=params.seed, image_records=images)
-        direct = training_mcq_records(
+        mcq = training_copies(scenes, copies=cfg.train_mcq_copies, seed=params.seed, image_records=images)
+        direct = training_copies(
             scenes, copies=cfg.train_direct_copies, seed=params.seed, image_records=images, direct=True
         )
         if not records + mcq + direct:
