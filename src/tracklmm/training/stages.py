@@ -421,7 +421,7 @@ def run_pretraining(params: Params) -> dict:
 
 def rehearsal_examples(params: Params, index) -> list[ex.Example]:
     """``finetuning.annotation_share`` of the train scenes' pretraining QAs, the same seeded draw for
-    every variant (ours, not the paper's: the tiny model forgets the track reading otherwise)."""
+    every variant (ours, not the paper's: without it the tiny model forgets the pretraining QAs)."""
     share = params.training.finetuning.annotation_share
     if not share:
         return []
