@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import logging
 import os
 import shutil
 from pathlib import Path
@@ -21,21 +20,13 @@ import torch
 from tracklmm.env import repo_root
 from tracklmm.errors import InputError, StageFailure
 from tracklmm.training.loop import train_worker
+from tracklmm.training.ray_hooks import quiet_local_workers
 
 
 def run_name(stage: str, config: dict) -> str:
     stable = {k: v for k, v in config.items() if k != "mlflow_run_id"}
     digest = hashlib.sha256(json.dumps(stable, sort_keys=True, default=str).encode()).hexdigest()[:12]
     return f"{stage}-{digest}"
-
-
-def quiet_local_workers() -> None:
-    """Ray worker set-up hook for the local Ray. Train's placement-group cleaner asks the state
-    API (served by the dashboard, which a local run does without: ~1 GB of RSS) whether the
-    controller still lives, fails, and logs a warning every second of every fit (~140 lines a
-    stage). A local Ray ends with its driver, so the cleaner has nothing to clean: mute it."""
-
-    logging.getLogger("ray.train.v2._internal.execution.controller.placement_group_cleaner").setLevel(logging.ERROR)
 
 
 def init_ray(address: str | None, num_cpus: int | None) -> None:
@@ -52,7 +43,9 @@ def init_ray(address: str | None, num_cpus: int | None) -> None:
             include_dashboard=False,
             log_to_driver=True,
             _temp_dir=os.environ.get("RAY_TMPDIR"),
-            runtime_env={"worker_process_setup_hook": f"{__name__}.quiet_local_workers"},
+            runtime_env={
+                "worker_process_setup_hook": f"{quiet_local_workers.__module__}.{quiet_local_workers.__name__}"
+            },
         )
 
 
