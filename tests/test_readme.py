@@ -68,8 +68,9 @@ def test_the_readme_claims_about_seeds_hold():
     model is above both baselines in every seed", read from the seeds table."""
     assert "the moving-status ranges of the three variants overlap" in README
     assert "On ego behaviour the tracks model is above both baselines in every seed" in " ".join(README.split())
+    table = _seeds_table()
     ranges = {}
-    for cells in _seeds_table():
+    for cells in table:
         if len(cells) == 4 and cells[1].isdigit():
             low, high = (float(x) for x in cells[3].split(" - "))
             ranges[cells[0]] = (low, high, int(cells[1]))
@@ -78,7 +79,7 @@ def test_the_readme_claims_about_seeds_hold():
         for b in ranges:
             assert ranges[a][0] <= ranges[b][1], (a, b, ranges)  # every pair of ranges overlaps
     ego: dict[str, dict[str, float]] = {}
-    for cells in _seeds_table():
+    for cells in table:
         if len(cells) == 9:
             ego.setdefault(cells[0], {})[cells[1]] = float(cells[3])
     assert len(ego) >= 3 and all(set(row) == {"image", "video", "tracks"} for row in ego.values()), ego
