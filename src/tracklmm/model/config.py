@@ -40,6 +40,11 @@ class TrajectoryEncoderConfig:
     # component) to add to LayerNormed CLIP tokens (RMS 1): at init the track term is a few
     # percent of a token, too faint for a small model to pick up. "rms" scales it to RMS 1.
     output_norm: str = "l2"
+    # The released code reads the class token alone. Trained only through the LLM, it pools the six
+    # slots without favouring any: in the tiny default a linear probe on it tells the asked object's
+    # moving status no better than the answer prior, while the first slot's token (the object the
+    # question names, keyobjects.select) tells it (issue 20). "cls_first" reads both, concatenated.
+    readout: str = "cls"
     dim: int = 512
     depth: int = 6
     heads: int = 8
@@ -208,6 +213,8 @@ def _validate(config: ModelConfig, source: str) -> None:
         refuse("variant", f"must be one of {VARIANTS}")
     if config.trajectory.output_norm not in ("l2", "rms"):
         refuse("trajectory.output_norm", "must be 'l2' or 'rms'")
+    if config.trajectory.readout not in ("cls", "cls_first"):
+        refuse("trajectory.readout", "must be 'cls' or 'cls_first'")
     if config.query_former.fusion not in ("add", "tokens", "late"):
         refuse("query_former.fusion", "must be 'add', 'tokens' or 'late'")
     llm, qf, traj = config.llm, config.query_former, config.trajectory

@@ -3,7 +3,9 @@
 token_i = Linear(window*5 -> d)(flattened track i) -> LayerNorm (the released code's Linear has no
 bias, which makes the token blind to a track's scale: see TrajectoryEncoderConfig); a learnable class token
 is prepended, learnable positional embeddings added, pre-LN blocks (timm's, with drop-path), and the head
-(LayerNorm -> class token -> dropout -> Linear(d -> out)) gives one L2-normalised vector.
+(LayerNorm -> class token -> dropout -> Linear(d -> out)) gives one L2-normalised vector. ``readout:
+cls_first`` (ours) feeds the head the class token and the first slot's token, concatenated: the first
+slot holds the object the question names.
 Unlike the released code, every object slot is used and padded slots are masked out of the
 attention, so they cannot change the output.
 """
@@ -31,7 +33,8 @@ class TrajectoryEncoder(nn.Module):
         )
         self.norm = nn.LayerNorm(cfg.dim)
         self.head_dropout = nn.Dropout(cfg.head_dropout)
-        self.head = nn.Linear(cfg.dim, cfg.out_dim)
+        self.readout = cfg.readout
+        self.head = nn.Linear(cfg.dim * (2 if cfg.readout == "cls_first" else 1), cfg.out_dim)
         self.output_norm = cfg.output_norm
         nn.init.trunc_normal_(self.pos_embed, std=0.02)
         nn.init.trunc_normal_(self.cls_token, std=0.02)
@@ -44,5 +47,7 @@ class TrajectoryEncoder(nn.Module):
         keep = torch.cat([torch.ones(b, 1, dtype=torch.bool, device=x.device), frame_mask.any(-1)], 1)  # (B, N+1)
         for block in self.blocks:
             x = block(x, attn_mask=keep[:, None, None, :])  # every query sees the class token and real tracks
-        unit = F.normalize(self.head(self.head_dropout(self.norm(x)[:, 0])), dim=-1)  # (B, out_dim)
+        x = self.norm(x)  # (B, N+1, dim)
+        read = x[:, 0] if self.readout == "cls" else x[:, :2].flatten(1)  # (B, dim) or class + first slot (B, 2 dim)
+        unit = F.normalize(self.head(self.head_dropout(read)), dim=-1)  # (B, out_dim)
         return unit * unit.shape[-1] ** 0.5 if self.output_norm == "rms" else unit
