@@ -102,6 +102,7 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
     query_former.fusion: late            # track vectors added after the query former, not averaged away by it
     query_former.zero_init_tracks: false
     trajectory.output_norm: rms          # unit-RMS track vectors, the scale of the visual queries
+    trajectory.readout: cls_first        # the head reads the class token and the first slot (the object the question names)
   track_overrides: {}        # the same for the tracks model only, e.g. {query_former.fusion: tokens, share_encoders: true}
   index: data/prepared/index.json
   drivelm_dir: data/drivelm

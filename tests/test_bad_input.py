@@ -737,6 +737,10 @@ PARAMS_ROWS = {
         _params_dict({"training": {"track_overrides": {"trajectory.output_norm": "max"}}}),
         "training.track_overrides.trajectory.output_norm",
     ),
+    "override_unknown_readout": (
+        _params_dict({"training": {"model_overrides": {"trajectory.readout": "mean"}}}),
+        "training.model_overrides.trajectory.readout",
+    ),
     "split_list_names_an_empty_split": (
         _params_dict({"prepare": {"synthetic": {"scenes": {"base": 0}}}}),
         "annotation.splits",

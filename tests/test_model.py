@@ -105,6 +105,25 @@ def test_track_embedding_scale_matches_the_clip_tokens_only_with_rms(norm, rms):
     assert torch.allclose(out.pow(2).mean(-1).sqrt(), torch.full((4,), rms), rtol=1e-5)
 
 
+@pytest.mark.parametrize("readout, sees_first_slot", [("cls", False), ("cls_first", True)])
+def test_without_blocks_only_cls_first_reads_the_named_object(readout, sees_first_slot):
+    """With no blocks the class token never meets a track: the "cls" head (the released code) then
+    gives one vector whatever the tracks, and "cls_first" still reads the first slot (the object
+    the question names), and only that slot."""
+    from tracklmm.model.trajectory_encoder import TrajectoryEncoder
+
+    torch.manual_seed(0)
+    encoder = TrajectoryEncoder(dataclasses.replace(TINY.trajectory, depth=0, readout=readout), 5, 3).eval()
+    tracks, mask = torch.randn(2, 3, 5, 5), torch.ones(2, 3, 5, dtype=torch.bool)
+    first_changed, others_changed = tracks.clone(), tracks.clone()
+    first_changed[:, 0] += 1.0
+    others_changed[:, 1:] += 1.0
+    with torch.no_grad():
+        out, out_first, out_others = (encoder(t, mask) for t in (tracks, first_changed, others_changed))
+    assert ((out - out_first).abs().max() > 1e-3) == sees_first_slot
+    assert (out - out_others).abs().max() < 1e-6
+
+
 def test_track_embedding_sees_speed_only_with_the_embed_bias():
     """Linear without bias -> LayerNorm (the released code) cannot tell a straight track at v from
     one at 2 v; with the bias (our default) it can."""

@@ -44,13 +44,19 @@ def test_the_readme_claims_about_motion_hold():
     for other in ("image", "video"):
         ego = summary["paired_differences"][f"tracks - {other}: ego behaviour"]
         assert ego["ci95"][0] > 0, f"tracks do not beat {other} on ego behaviour: rewrite the README's first claim"
-    assert "do **not** help on the questions they exist for" in README
-    difference = summary["paired_differences"]["tracks - image: moving status"]
-    assert difference["ci95"][0] <= 0, "tracks beat image on moving status: rewrite the README's second claim"
-    for variant in ("image", "video", "tracks"):
-        moving = summary["rows"][variant]["by_kind"]["moving status"]
-        assert moving["unfiltered"]["accuracy"] < moving["prior_accuracy"], variant
-        assert moving["dropped_by_graph"] == moving["in_file"], variant  # the graph filter drops them all
+    assert "Object tracks help on the questions they exist for" in README
+    for other in ("image", "video"):
+        moving = summary["paired_differences"][f"tracks - {other}: moving status"]
+        assert moving["ci95"][0] > 0, f"tracks do not beat {other} on moving status: rewrite the README's second claim"
+    rows = {variant: summary["rows"][variant]["by_kind"]["moving status"] for variant in ("image", "video", "tracks")}
+    assert "by at least 0.15 (issue 20's bar)" in " ".join(README.split())
+    assert rows["tracks"]["unfiltered"]["accuracy"] >= rows["image"]["unfiltered"]["accuracy"] + 0.15
+    assert rows["tracks"]["unfiltered"]["accuracy_ci95"][0] > rows["tracks"]["prior_accuracy"]
+    assert "the image and the video model do not beat the majority-answer prior" in " ".join(README.split())
+    for variant in ("image", "video"):
+        assert rows[variant]["unfiltered"]["accuracy"] <= rows[variant]["prior_accuracy"], variant
+    for variant in rows:
+        assert rows[variant]["dropped_by_graph"] == rows[variant]["in_file"], variant  # the graph filter drops them all
         assert summary["rows"][variant]["match"]["f1_mean"] == 0.0, variant
 
 
