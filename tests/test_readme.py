@@ -70,10 +70,11 @@ def _seeds_table() -> list[list[str]]:
 
 
 def test_the_readme_claims_about_seeds_hold():
-    """ "the moving-status ranges of the three variants overlap" and "On ego behaviour the tracks
-    model is above both baselines in every seed", read from the seeds table."""
-    assert "the moving-status ranges of the three variants overlap" in README
-    assert "On ego behaviour the tracks model is above both baselines in every seed" in " ".join(README.split())
+    """The seeds sentences under the seeds table, read from that table."""
+    text = " ".join(README.split())
+    assert "the tracks model's moving-status range lies above the ranges of both baselines" in text
+    assert "the image and video ranges overlap" in text
+    assert "On ego behaviour the tracks model is above both baselines in every seed" in text
     table = _seeds_table()
     ranges = {}
     for cells in table:
@@ -81,9 +82,9 @@ def test_the_readme_claims_about_seeds_hold():
             low, high = (float(x) for x in cells[3].split(" - "))
             ranges[cells[0]] = (low, high, int(cells[1]))
     assert set(ranges) == {"image", "video", "tracks"} and all(n >= 3 for *_, n in ranges.values()), ranges
-    for a in ranges:
-        for b in ranges:
-            assert ranges[a][0] <= ranges[b][1], (a, b, ranges)  # every pair of ranges overlaps
+    for baseline in ("image", "video"):
+        assert ranges["tracks"][0] > ranges[baseline][1], (baseline, ranges)
+    assert ranges["image"][0] <= ranges["video"][1] and ranges["video"][0] <= ranges["image"][1], ranges
     ego: dict[str, dict[str, float]] = {}
     for cells in table:
         if len(cells) == 9:

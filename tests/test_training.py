@@ -65,6 +65,36 @@ def test_resumed_run_ends_like_an_uninterrupted_one(base_run, micro_params, tmp_
     assert curve == open(f"{micro_params.training.metrics_dir}/base_loss.csv").read() and curve.count("\n") > 2
 
 
+def test_pretraining_the_object_encoder_alone_keeps_the_ego_encoder_it_ran_with(base_run, micro_params, tmp_path):
+    """``pretraining_objects`` (the paper's "trajectory encoder pretrained" ablation) trains the
+    object encoder and leaves the ego encoder at its initialisation: the checkpoint holds both, so
+    the registered bundle assembles (it failed on the missing ego tensors), and fine-tuning starts
+    the ego encoder from the tensors pretraining ran with."""
+    from tracklmm.training.stages import run_pretraining
+
+    train = micro_params.training
+    objects_only = micro_params.model_copy(
+        update={
+            "training": train.model_copy(
+                update={
+                    "metrics_dir": str(tmp_path / "metrics"),
+                    "max_examples": 16,
+                    "ray": train.ray.model_copy(update={"num_workers": 1}),
+                    "pretraining": train.pretraining.model_copy(
+                        update={"out_dir": str(tmp_path / "pretrained"), "phase": "pretraining_objects"}
+                    ),
+                }
+            ),
+        }
+    )
+    summary = run_pretraining(objects_only)
+    assert summary["registered"]["name"] == "tracklmm-pretrained"
+    meta, tensors = read_checkpoint(tmp_path / "pretrained" / "checkpoint")
+    assert meta["phase"] == "pretraining_objects"
+    assert any(n.startswith("ego_encoder.") for n in tensors) and any(n.startswith("object_encoder.") for n in tensors)
+    load_model(tmp_path / "pretrained" / "checkpoint")  # every tensor accounted for, or an InputError
+
+
 @pytest.fixture(scope="module")
 def pretrain_run(micro_trained):
     return micro_trained["pretraining"]

@@ -72,7 +72,7 @@ class TrackLMM(nn.Module):
             tokens = encode_tokens(self.visual, images.flatten(0, 1))
         return tokens.view(*images.shape[:2], *tokens.shape[1:])
 
-    def _normalise(self, tracks: torch.Tensor) -> torch.Tensor:
+    def scale_tracks(self, tracks: torch.Tensor) -> torch.Tensor:
         scale = torch.tensor(
             [self.cfg.position_scale] * 3 + [self.cfg.velocity_scale] * 2, device=tracks.device, dtype=tracks.dtype
         )
@@ -81,11 +81,11 @@ class TrackLMM(nn.Module):
     def track_embeddings(self, batch: dict) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         if self.object_encoder is None:
             return None, None
-        objects = self.object_encoder(self._normalise(batch["objects"]), batch["object_mask"])
+        objects = self.object_encoder(self.scale_tracks(batch["objects"]), batch["object_mask"])
         if not self.cfg.use_ego:
             return objects, None
         ego_encoder = self.ego_encoder or self.object_encoder
-        ego = ego_encoder(self._normalise(batch["ego"])[:, None], batch["ego_mask"][:, None])
+        ego = ego_encoder(self.scale_tracks(batch["ego"])[:, None], batch["ego_mask"][:, None])
         return objects, ego
 
     def visual_queries(self, batch: dict) -> torch.Tensor:

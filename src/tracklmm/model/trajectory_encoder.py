@@ -39,15 +39,23 @@ class TrajectoryEncoder(nn.Module):
         nn.init.trunc_normal_(self.pos_embed, std=0.02)
         nn.init.trunc_normal_(self.cls_token, std=0.02)
 
-    def forward(self, tracks: torch.Tensor, frame_mask: torch.Tensor) -> torch.Tensor:
-        """tracks (B, N, window, 5) already normalised, frame_mask (B, N, window) -> (B, out_dim)."""
+    def tokens(self, tracks: torch.Tensor, frame_mask: torch.Tensor) -> torch.Tensor:
+        """tracks (B, N, window, 5) already scaled, frame_mask (B, N, window) -> (B, N+1, dim), the
+        class token first, after the final LayerNorm."""
         b, n = tracks.shape[:2]
         tokens = self.embed_norm(self.embed((tracks * frame_mask[..., None]).flatten(2)))
         x = torch.cat([self.cls_token.expand(b, -1, -1), tokens], 1) + self.pos_embed[:, : n + 1]
         keep = torch.cat([torch.ones(b, 1, dtype=torch.bool, device=x.device), frame_mask.any(-1)], 1)  # (B, N+1)
         for block in self.blocks:
             x = block(x, attn_mask=keep[:, None, None, :])  # every query sees the class token and real tracks
-        x = self.norm(x)  # (B, N+1, dim)
-        read = x[:, 0] if self.readout == "cls" else x[:, :2].flatten(1)  # (B, dim) or class + first slot (B, 2 dim)
-        unit = F.normalize(self.head(self.head_dropout(read)), dim=-1)  # (B, out_dim)
+        return self.norm(x)
+
+    def read(self, tokens: torch.Tensor) -> torch.Tensor:
+        """(B, N+1, dim) -> (B, out_dim): the class token, or it and the first slot's token concatenated."""
+        read = tokens[:, 0] if self.readout == "cls" else tokens[:, :2].flatten(1)  # (B, dim) or (B, 2 dim)
+        unit = F.normalize(self.head(self.head_dropout(read)), dim=-1)
         return unit * unit.shape[-1] ** 0.5 if self.output_norm == "rms" else unit
+
+    def forward(self, tracks: torch.Tensor, frame_mask: torch.Tensor) -> torch.Tensor:
+        """tracks (B, N, window, 5) already scaled, frame_mask (B, N, window) -> (B, out_dim)."""
+        return self.read(self.tokens(tracks, frame_mask))

@@ -92,12 +92,24 @@ def worker_features(config: dict, cfg, examples: list[Example], device, rank: in
 
 
 def _save_state(
-    directory: Path, model, optimizer, scheduler, step: int, epoch: int, batch_in_epoch: int, history: list
+    directory: Path,
+    model,
+    optimizer,
+    scheduler,
+    step: int,
+    epoch: int,
+    batch_in_epoch: int,
+    history: list,
+    initialised: set[str],
 ) -> None:
-    """The trainable tensors, optimiser, scheduler, position, and every step's (step, loss, lr) so
-    far: the final checkpoint carries the whole loss curve, whether or not MLflow logged it."""
-    trainable = {n: p.detach().cpu().contiguous() for n, p in model.named_parameters() if p.requires_grad}
-    save_file(trainable, str(directory / "trainable.safetensors"))
+    """The trainable tensors and those this run initialised (a part its phase keeps frozen at
+    init, e.g. the ego encoder under ``pretraining_objects``: the model ran with it, so its
+    checkpoint holds it), optimiser, scheduler, position, and every step's (step, loss, lr) so far:
+    the final checkpoint carries the whole loss curve, whether or not MLflow logged it."""
+    kept = {
+        n: p.detach().cpu().contiguous() for n, p in model.named_parameters() if p.requires_grad or n in initialised
+    }
+    save_file(kept, str(directory / "trainable.safetensors"))
     torch.save({"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict()}, directory / "optimizer.pt")
     (directory / "state.json").write_text(json.dumps({"step": step, "epoch": epoch, "batch_in_epoch": batch_in_epoch}))
     (directory / HISTORY).write_text(json.dumps(history))
@@ -175,7 +187,10 @@ def train_worker(config: dict, session=None) -> None:
     # On a GPU the frozen weights live in bf16 (half the memory of a 7B model), the trained ones
     # in fp32 for AdamW; on the CPU everything is fp32.
     frozen_dtype = torch.bfloat16 if device.type == "cuda" else None
-    model, _ = assemble(cfg, lineage(*config["parents"]), device=device, dtype=frozen_dtype, new=tuple(config["new"]))
+    model, provided = assemble(
+        cfg, lineage(*config["parents"]), device=device, dtype=frozen_dtype, new=tuple(config["new"])
+    )
+    initialised = {name for name, _ in model.named_parameters() if name not in provided}
     model.set_phase(config["phase"])
     keep_trainable_fp32(model)
     torch.manual_seed(config["seed"] + rank)
@@ -269,7 +284,17 @@ def train_worker(config: dict, session=None) -> None:
                         next_epoch, next_batch = (
                             (epoch, batch_index + 1) if batch_index + 1 < len(loader) else (epoch + 1, 0)
                         )
-                        _save_state(Path(directory), model, optimizer, scheduler, step, next_epoch, next_batch, history)
+                        _save_state(
+                            Path(directory),
+                            model,
+                            optimizer,
+                            scheduler,
+                            step,
+                            next_epoch,
+                            next_batch,
+                            history,
+                            initialised=initialised,
+                        )
                         saved = ray_train.Checkpoint.from_directory(directory)
                     ray_train.report(metrics, checkpoint=saved)
 

@@ -1,9 +1,9 @@
 """The base, pretraining and finetuning stages: examples, features, Ray Train, outputs, MLflow.
 
-Outputs per stage (``out_dir``): ``checkpoint/`` (trainable tensors as safetensors + config,
-with its parents: base <- pretrained <- finetuned) and ``tokenizer/`` (base only; later stages
-read the base's); under ``metrics_dir``: ``<run>.json`` (dvc metrics) and ``<run>_loss.csv``
-(dvc plots). Every run is an
+Outputs per stage (``out_dir``): ``checkpoint/`` (the tensors the stage trained or initialised, as
+safetensors + config, with its parents: base <- pretrained <- finetuned) and ``tokenizer/`` (base
+only; later stages read the base's); under ``metrics_dir``: ``<run>.json`` (dvc metrics) and
+``<run>_loss.csv`` (dvc plots). Every run is an
 MLflow run (params, tags, per-step loss and lr, the checkpoint as artifact) and its model is
 registered as a new version with the alias ``candidate``.
 """
@@ -214,7 +214,7 @@ def _fit(name: str, config: dict, ray_settings, runs_dir: str, worker=None) -> t
 
 
 def _trained_tensors(final_dir: Path, saved_cfg: ModelConfig) -> dict[str, torch.Tensor]:
-    """The fit's trainable tensors that the saved model has (fp32)."""
+    """The fit's saved tensors (trained, or initialised by it and kept frozen) that the saved model has (fp32)."""
     with torch.device("meta"):
         names = {name for name, _ in TrackLMM(saved_cfg, with_clip=False).named_parameters()}
     return {
@@ -443,8 +443,6 @@ def run_finetuning(params: Params, variant: str) -> dict:
     parents, new = [base], ()
     if variant == "tracks":
         parents.append((Path(train.pretraining.out_dir) / CHECKPOINT).resolve())
-        # a pretraining phase that left a part out (pretraining_objects: the ego's) starts it here
-        new = () if train.pretraining.phase == "pretraining" else TRACK_PARTS
     elif model_variant == "tracks":
         new = TRACK_PARTS  # no pretraining: the encoders start afresh
     examples = ex.drivelm_examples(Path(train.drivelm_dir) / "train_llama.json")
