@@ -88,7 +88,7 @@ def micro_params(tmp_path_factory):
                     "runs_dir": str(root / "ray"),
                     "max_examples": 96,
                     "metrics_dir": str(root / "metrics" / "training"),
-                    "ray": {"num_workers": 2, "cpus_per_worker": 1},  # two workers: DDP and worker restarts are tested
+                    "ray": {"num_workers": 2, "cpus_per_worker": 1},  # two workers: DDP and restarts (base)
                     "base": {
                         "out_dir": str(root / "models" / "base"),
                         "epochs": 1,
@@ -178,7 +178,8 @@ def micro_nusc(micro_world, micro_index):
 
 @pytest.fixture(scope="session")
 def micro_trained(micro_params, micro_pipeline):
-    """base (with one worker crash on the way), pretraining and the tracks fine-tuning on Ray Train."""
+    """base (two workers, DDP, with one worker crash on the way), then pretraining and the tracks
+    fine-tuning on Ray Train with one worker (the embedded default's layout; a worker start less each)."""
     import ray
     from fault_worker import crash_once
 
@@ -186,10 +187,14 @@ def micro_trained(micro_params, micro_pipeline):
 
     with recording("base", micro_params):
         base = run_base(micro_params, worker=crash_once(after_steps=4))
-    with recording("pretraining", micro_params):
-        pretrained = run_pretraining(micro_params)
-    with recording("finetuning", micro_params):
-        tracks = run_finetuning(micro_params, "tracks")
+    train = micro_params.training
+    one_worker = micro_params.model_copy(
+        update={"training": train.model_copy(update={"ray": train.ray.model_copy(update={"num_workers": 1})})}
+    )
+    with recording("pretraining", one_worker):
+        pretrained = run_pretraining(one_worker)
+    with recording("finetuning", one_worker):
+        tracks = run_finetuning(one_worker, "tracks")
     yield {"base": base, "pretraining": pretrained, "tracks": tracks}
     ray.shutdown()
 

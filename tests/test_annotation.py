@@ -285,3 +285,20 @@ def test_kinematics_units():
     assert kinematics.relative_direction(t, crossing, rules) == "left"
     assert kinematics.relative_direction(t, crossing[:, ::-1] * [1, -1], rules) == "straight"
     assert kinematics.relative_direction(t, -crossing, rules) == "right"
+
+
+def test_a_worker_that_dies_fails_the_stage_at_once(micro_params, micro_world, tmp_path, monkeypatch):
+    """A killed worker process (out of memory, a crash in native code) fails the stage with one
+    message and no output; multiprocessing.Pool would have waited for its result forever."""
+    import os
+
+    from tracklmm.annotation import generate
+    from tracklmm.errors import StageFailure
+
+    _, params = _broken_copy(micro_params, micro_world, tmp_path)
+    params = params.model_copy(update={"annotation": params.annotation.model_copy(update={"workers": 2})})
+    monkeypatch.setattr(generate, "annotate_scene", lambda *args: os._exit(9))  # the forked workers inherit it
+    with pytest.raises(StageFailure) as err:
+        run_annotation(params, progress=False)
+    assert "annotation worker process died" in str(err.value) and "annotation.workers: 1" in str(err.value)
+    assert not (tmp_path / "out").exists()

@@ -48,9 +48,24 @@ def make_clone(tmp: Path):
     }
 
     def run(*cmd, **popen):
-        if popen:  # background: returns the process (its own session, so it can be stopped whole)
-            return subprocess.Popen(cmd, cwd=root, env=env, start_new_session=True, **popen)
-        return subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True, timeout=600)
+        """In its own session: a background run (``popen`` given) can be stopped whole, and a
+        foreground one that outlives 600 s is killed with its stages and fails with its output."""
+        process = subprocess.Popen(
+            cmd,
+            cwd=root,
+            env=env,
+            start_new_session=True,
+            **(popen or {"stdout": subprocess.PIPE, "stderr": subprocess.PIPE, "text": True}),
+        )
+        if popen:
+            return process
+        try:
+            stdout, stderr = process.communicate(timeout=600)
+        except subprocess.TimeoutExpired:
+            os.killpg(process.pid, signal.SIGKILL)
+            stdout, stderr = process.communicate()
+            pytest.fail(f"{' '.join(cmd)} still running after 600 s:\n{stdout[-3000:]}\n{stderr[-3000:]}")
+        return subprocess.CompletedProcess(cmd, process.returncode, stdout, stderr)
 
     assert run("git", "init", "-q").returncode == 0
     assert run("git", "add", "-A").returncode == 0 and run("git", "commit", "-qm", "x").returncode == 0

@@ -96,7 +96,11 @@ def test_training_out_of_restarts_fails_clearly_and_keeps_the_checkpoint(
     params = _params_file(
         tmp_path,
         micro_params,
-        training={"runs_dir": str(runs), "ray": {"max_failures": 0}, "base": {"out_dir": str(tmp_path / "base")}},
+        training={
+            "runs_dir": str(runs),
+            "ray": {"max_failures": 0, "num_workers": 1},  # restarts with two workers: test_training
+            "base": {"out_dir": str(tmp_path / "base")},
+        },
     )
     dies = crash_once(after_steps=4)
     code = stage_main("base", lambda p, a: run_base(p, worker=dies), argv=["--params", str(params)])

@@ -211,11 +211,11 @@ def test_paper_preset_counts_and_flops():
     from tracklmm.model.flops import build_on_meta, prompt_flops
 
     paper = load_preset("paper")
-    counts = parameter_counts(build_on_meta(paper))
+    model = build_on_meta(paper)
+    counts = parameter_counts(model)
     assert 6.6e9 < counts["llm"] < 6.8e9
     assert 18e6 < counts["object_encoder"] < 21e6 and 18e6 < counts["ego_encoder"] < 21e6
     assert 3.0e8 < counts["clip"] < 3.1e8  # ViT-L/14's vision tower
-    model = build_on_meta(paper)
     trainable = {
         phase: sum(p.numel() for n, p in model.named_parameters() if n in set(model.phase_parameter_names(phase)))
         for phase in ("pretraining", "finetuning", "base")

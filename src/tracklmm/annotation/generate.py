@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import multiprocessing
 from collections import Counter
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,7 +37,7 @@ from tracklmm.data.geometry import (
     polygon_area,
     project_box_silhouette,
 )
-from tracklmm.errors import InputError
+from tracklmm.errors import InputError, StageFailure
 from tracklmm.tracking.windows import EgoFrame, annotation_window, ego_window, instance_history, sample_history
 
 CLASS_WORDS = {
@@ -310,12 +312,19 @@ def annotate(
             results.append(annotate_scene(nusc, token, settings))
             bar.update()
     else:
+        # An executor, not multiprocessing.Pool: a worker that dies fails the stage here (Pool's
+        # imap would wait for its result forever), and its shutdown waits for clean worker exits.
         _WORKER_STATE.update(nusc=nusc, settings=settings)
         try:
-            with multiprocessing.get_context("fork").Pool(workers) as pool:
-                for result in pool.imap(_scene_job, scene_tokens, chunksize=1):
+            with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
+                for result in pool.map(_scene_job, scene_tokens):
                     results.append(result)
                     bar.update()
+        except BrokenProcessPool as err:
+            raise StageFailure(
+                f"an annotation worker process died ({err}); nothing was written. "
+                "annotation.workers: 1 runs the scenes in this process"
+            ) from err
         finally:
             _WORKER_STATE.clear()
     bar.close()
