@@ -36,6 +36,15 @@ def test_base_survives_a_worker_crash_and_reports(base_run, micro_params, capfd)
     )
 
 
+def test_a_local_fit_leaves_out_what_only_a_cluster_uses(base_run):
+    """No preemption watcher and no Train metrics on a local Ray (the fixture's runs are local)."""
+    import os
+
+    from tracklmm.env import LOCAL_RAY_TRAIN
+
+    assert LOCAL_RAY_TRAIN and all(os.environ.get(key) == value for key, value in LOCAL_RAY_TRAIN.items())
+
+
 def test_resumed_run_ends_like_an_uninterrupted_one(base_run, micro_params, tmp_path):
     """The fixture's run lost a worker after step 4 and resumed; this one runs straight through,
     with MLflow off: no run is logged, and the loss curve still comes out (from the checkpoint)."""

@@ -26,6 +26,7 @@ def test_kill_9_then_rerun_resumes(micro_params, micro_pipeline, tmp_path):
         run_base(micro_params)
     raw = micro_params.model_dump()
     raw["training"]["base"]["out_dir"] = str(tmp_path / "base")
+    raw["mlflow"]["enabled"] = False  # resuming is the point here; the MLflow runs are test_training's
     params = tmp_path / "params.yaml"
     params.write_text(yaml.safe_dump(raw))
     runs = Path(micro_params.training.runs_dir)

@@ -45,6 +45,11 @@ OFFLINE_AND_QUIET = {
 # start and end (measured, bench/README.md). A local run polls often; a cluster may set its own.
 RAY_TRAIN_TUNING = {"RAY_TRAIN_HEALTH_CHECK_INTERVAL_S": "0.25"}
 
+# A local Ray (no address) is this machine alone: no preemptible node for Ray Train's preemption
+# watcher (an actor process per fit) and no dashboard to show its metrics. Set by the launcher for
+# local runs only, unless the user chose a value; a cluster keeps Ray's defaults.
+LOCAL_RAY_TRAIN = {"RAY_TRAIN_ENABLE_PREEMPTION_WATCHER": "0", "RAY_TRAIN_METRICS_ENABLED": "0"}
+
 
 def cache_dirs(root: Path) -> dict[str, str]:
     """Caches that libraries would otherwise put under ~ (never ~/.cache); Ray's results go to

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import torch
 
-from tracklmm.env import repo_root
+from tracklmm.env import LOCAL_RAY_TRAIN, repo_root
 from tracklmm.errors import InputError, StageFailure
 from tracklmm.training.loop import train_worker
 from tracklmm.training.ray_hooks import quiet_local_workers
@@ -95,6 +95,9 @@ def fit(
     storage = storage if storage.is_absolute() else (repo_root() / storage)
     storage.mkdir(parents=True, exist_ok=True)
     name = run_name(stage, config)
+    if not address:
+        for key, value in LOCAL_RAY_TRAIN.items():
+            os.environ.setdefault(key, value)
     init_ray(address, None if address else max(2, int(num_workers * cpus_per_worker)))
     resources = {"CPU": cpus_per_worker} | ({"GPU": 1} if use_gpu else {})
     trainer = TorchTrainer(
