@@ -72,19 +72,20 @@ def accuracy_items(questions: dict, predictions: dict[str, str], dropped: set[st
     return rows
 
 
+def majority_guesses(answers: list[str], offered: list[list[str]]) -> list[str]:
+    """The majority-answer prior's guess per question: of the answer texts it offers, the one most
+    frequent among ``answers`` (ties: the first offered); without options, the most frequent answer."""
+    counts = Counter(answers)
+    top = counts.most_common(1)[0][0] if counts else None
+    return [max(texts, key=lambda text: counts[text]) if texts else top for texts in offered]
+
+
 def _prior_correct(rows: list[dict]) -> list[bool]:
-    """Always the kind's most frequent correct answer text among the options offered (for a
-    question without options: the most frequent answer itself)."""
-    texts = Counter(options(r["question"]).get(r["gt"], r["gt"]) for r in rows)
-    out = []
-    for row in rows:
-        offered = options(row["question"])
-        if offered:
-            best = max(offered, key=lambda letter: (texts[offered[letter]], -ord(letter)))
-            out.append(best == row["gt"])
-        else:
-            out.append(row["gt"] == texts.most_common(1)[0][0])
-    return out
+    """Always the kind's most frequent correct answer text among the options offered."""
+    offered = [options(r["question"]) for r in rows]
+    answers = [choices.get(r["gt"], r["gt"]) for choices, r in zip(offered, rows)]
+    guesses = majority_guesses(answers, [list(choices.values()) for choices in offered])
+    return [guess == answer for guess, answer in zip(guesses, answers)]
 
 
 def per_kind(rows: list[dict], *, unfiltered: bool) -> dict:

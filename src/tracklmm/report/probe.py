@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +24,7 @@ from tracklmm import env
 from tracklmm.cli import guarded
 from tracklmm.config import load_params
 from tracklmm.errors import InputError
-from tracklmm.evaluation.breakdown import kind_of, options
+from tracklmm.evaluation.breakdown import kind_of, majority_guesses, options
 from tracklmm.inputs.examples import drivelm_examples
 from tracklmm.model.checkpoint import load_model
 from tracklmm.tracking.keyobjects import TrackWindows
@@ -47,10 +46,10 @@ def moving_status_items(path: Path) -> list[dict]:
 
 
 def prior_accuracy(items: list[dict]) -> float:
-    """Always the most frequent answer among those offered (evaluation.breakdown's rule)."""
-    counts = Counter(item["answer"] for item in items)
-    guesses = [max(item["options"] or [item["answer"]], key=lambda text: counts[text]) for item in items]
-    return float(np.mean([guess == item["answer"] for guess, item in zip(guesses, items)]))
+    """Always the most frequent answer among those offered (the evaluation's prior)."""
+    answers = [item["answer"] for item in items]
+    guesses = majority_guesses(answers, [item["options"] for item in items])
+    return float(np.mean([guess == answer for guess, answer in zip(guesses, answers)]))
 
 
 def option_accuracy(train_x: np.ndarray, train_answers: list[str], test_x: np.ndarray, test_items: list[dict]) -> float:
