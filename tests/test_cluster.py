@@ -1,4 +1,5 @@
-"""`ray job submit` of a training stage to a Ray head on 127.0.0.1 (the README's "Scaling out")."""
+"""`ray job submit` of a training stage to a Ray head on 127.0.0.1 (the README's "Scaling out"),
+resuming a local run of it that was killed with kill -9."""
 
 from __future__ import annotations
 
@@ -13,8 +14,10 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 import yaml
 from conftest import REPO
+from safetensors.torch import load_file
 
 RAY = str(Path(sys.executable).parent / "ray")
 
@@ -26,14 +29,32 @@ def _free_port() -> int:
 
 
 def _stop_cluster(temp_dir: str) -> None:
-    """Kill only this head's processes (`ray stop` would also kill the test session's own Ray)."""
+    """Kill this head's processes and every process they started (`ray stop` would also kill the
+    test session's own Ray). The agents rename themselves (``ray::DashboardAgent``), so their
+    command lines do not name the temp dir; an agent left behind spins a core for a minute."""
+    children: dict[int, list[int]] = {}
+    head: list[int] = []
     for proc in Path("/proc").iterdir():
         if not proc.name.isdigit():
             continue
         try:
-            if temp_dir in (proc / "cmdline").read_bytes().decode(errors="replace"):
-                os.kill(int(proc.name), signal.SIGKILL)
-        except (OSError, ProcessLookupError):
+            stat = (proc / "stat").read_text()
+            cmdline = (proc / "cmdline").read_bytes().decode(errors="replace")
+        except OSError:
+            continue
+        children.setdefault(int(stat[stat.rindex(")") + 2 :].split()[1]), []).append(int(proc.name))
+        if temp_dir in cmdline:
+            head.append(int(proc.name))
+    doomed, pending = set(), list(head)
+    while pending:
+        pid = pending.pop()
+        if pid not in doomed:
+            doomed.add(pid)
+            pending.extend(children.get(pid, []))
+    for pid in doomed:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
             continue
 
 
@@ -84,53 +105,74 @@ def head():
         _stop_cluster(temp_dir)
 
 
+def _registered_checkpoint(runs: Path) -> bool:
+    """Ray Train resumes from what its manager snapshot lists, not from any checkpoint dir on disk."""
+    for snapshot in runs.glob("base-image-*/checkpoint_manager_snapshot.json"):
+        try:
+            if "checkpoint_" in snapshot.read_text():
+                return True
+        except OSError:
+            pass
+    return False
+
+
+@pytest.mark.slow
 @pytest.mark.timeout(400)
-def test_job_submit_runs_a_training_stage_on_the_head(head, micro_trained, micro_params, tmp_path):
-    """The finetuning stage as a Ray job: it joins the head (address auto), trains, writes its
-    checkpoint and its MLflow run where the params say."""
+def test_a_killed_stage_resumes_as_a_job_on_the_head(head, micro_trained, micro_params, tmp_path):
+    """kill -9 of a whole local training stage (driver, its Ray and its workers) once it has a
+    checkpoint; then the same stage as a Ray job on the head (the README's "Scaling out"): it joins
+    the head (address auto), resumes from that checkpoint and says so, ends with the tensors of the
+    fixture's base run (test_training holds those to an uninterrupted run's), and logs its MLflow
+    run where the params say."""
     address, env = head
-    out = tmp_path / "finetuned"
-    params = micro_params.model_dump(mode="json")
-    params["training"]["ray"].update(address="auto", num_workers=1)  # DDP is tested in-session: one worker start less
-    params["training"]["finetuning"]["out_dir"] = str(out)
-    params["training"]["metrics_dir"] = str(tmp_path / "metrics")
-    params["mlflow"]["ablation"] = "cluster-test"
-    params_file = tmp_path / "params.yaml"
-    params_file.write_text(yaml.safe_dump(params))
+    out = tmp_path / "base"
+    raw = micro_params.model_dump(mode="json")
+    raw["training"]["base"]["out_dir"] = str(out)
+    raw["training"]["metrics_dir"] = str(tmp_path / "metrics")
+    raw["mlflow"].update(enabled=False)  # a killed run would stay RUNNING in the store
+    local = tmp_path / "local.yaml"
+    local.write_text(yaml.safe_dump(raw))
+    raw["mlflow"].update(enabled=True, ablation="cluster-test")
+    raw["training"]["ray"]["address"] = "auto"  # neither is part of the run's name: the job resumes it
+    on_head = tmp_path / "params.yaml"
+    on_head.write_text(yaml.safe_dump(raw))
+
+    first = subprocess.Popen(
+        [sys.executable, str(REPO / "stages" / "base.py"), "--params", str(local)],
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and not _registered_checkpoint(Path(micro_params.training.runs_dir)):
+        assert first.poll() is None, "the local stage ended before it wrote a checkpoint"
+        time.sleep(0.05)
+    os.killpg(first.pid, signal.SIGKILL)
+    first.wait(timeout=30)
+    assert first.returncode == -signal.SIGKILL and not out.exists()
+
     runtime = {"env_vars": {"MLFLOW_TRACKING_URI": os.environ["MLFLOW_TRACKING_URI"]}}
-    submit = [
-        RAY,
-        "job",
-        "submit",
-        "--address",
-        address,
-        "--working-dir",
-        str(REPO),
-        "--runtime-env-json",
-        json.dumps(runtime),
-        "--",
-        "python",
-        "stages/finetuning.py",
-        "--params",
-        str(params_file),
-        "--variant",
-        "image",
-    ]
+    submit = [RAY, "job", "submit", "--address", address, "--working-dir", str(REPO)]
+    submit += ["--runtime-env-json", json.dumps(runtime), "--", "python", "stages/base.py", "--params", str(on_head)]
     deadline = time.monotonic() + 90
     while True:  # the head's job agent comes up some seconds after `ray start` returns
         job = subprocess.run(submit, env=env, capture_output=True, text=True, timeout=360)
         if "No available agent" not in job.stderr or time.monotonic() > deadline:
             break
         time.sleep(3)
-    assert job.returncode == 0, job.stdout[-3000:] + job.stderr[-3000:]
-    assert "succeeded" in job.stdout.lower()
-    assert (out / "image" / "checkpoint" / "config.json").is_file()
-    summary = json.loads((tmp_path / "metrics" / "finetuning-image.json").read_text())
-    assert summary["steps"] >= 1 and summary["variant"] == "image"
+    log = job.stdout + job.stderr
+    assert job.returncode == 0 and "succeeded" in job.stdout.lower(), log[-6000:]
+    assert "resuming from the checkpoint at optimiser step" in log
+    resumed = load_file(str(out / "checkpoint" / "model.safetensors"))
+    clean = load_file(str(Path(micro_params.training.base.out_dir) / "checkpoint" / "model.safetensors"))
+    assert resumed.keys() == clean.keys() and all(torch.equal(resumed[k], clean[k]) for k in clean)
+    summary = json.loads((tmp_path / "metrics" / "base.json").read_text())
+    assert summary["steps"] == json.loads((Path(micro_params.training.metrics_dir) / "base.json").read_text())["steps"]
 
     from mlflow.tracking import MlflowClient
 
     client = MlflowClient()
     experiment = client.get_experiment_by_name(micro_params.mlflow.experiment)
     runs = client.search_runs([experiment.experiment_id], "tags.ablation = 'cluster-test'")
-    assert [r.data.tags["variant"] for r in runs] == ["image"]
+    assert [(r.data.tags["stage"], r.info.status) for r in runs] == [("base", "FINISHED")]

@@ -1,6 +1,6 @@
 """Faults survived and nothing let in (issue 10): full disk, an unreachable MLflow store, training
 out of restarts, a rate-limited judge, a malicious pickle, servers on 127.0.0.1, API keys kept out
-of the run store. (kill -9 resume: test_training_kill.py; a worker crash within max_failures:
+of the run store. (kill -9 resume: test_cluster.py; a worker crash within max_failures:
 test_training.py; judge timeouts / 500s / garbage and its cache: test_evaluation.py.)"""
 
 from __future__ import annotations
