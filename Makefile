@@ -36,7 +36,7 @@ repro: install
 test: install
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/python -m pytest -rs --durations=15
+	$(BIN)/python -m pytest -n 2 --dist loadgroup -rs --durations=15
 
 # The paper route end to end on stand-ins in the real formats (tiny widths): dvc repro of the
 # real preset in a fresh copy of this checkout under .cache/rehearsal, then its checks.

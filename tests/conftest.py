@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import json
 import os
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -15,13 +16,17 @@ from params_reads import recording
 
 from tracklmm import env
 
+# Two xdist workers and the background pipeline share this machine's cores: one intra-op thread
+# per process (Ray's training workers set their CPU share), else idle torch threads spin for a core.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 # Test runs never write into the repository's MLflow store.
 os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{tempfile.mkdtemp(prefix='tracklmm-mlflow-')}/mlflow.db"
 env.configure()
 
 REPO = Path(__file__).resolve().parents[1]
 _STARTED = pytest.StashKey[float]()
-WHOLE_PIPELINE = pytest.StashKey[object]()  # test_dvc.WholePipeline, when its test is selected
+WHOLE_PIPELINE = pytest.StashKey[object]()  # test_dvc.WholePipeline, in the process that started it
+PIPELINE_DIR = "TRACKLMM_TEST_PIPELINE_DIR"  # the environment carries its place to xdist's workers
 
 MICRO_WORLD = {
     # Six scenes, one of each ego scenario (seed 0 cycles them in order), short but with a full window.
@@ -203,17 +208,52 @@ def pytest_sessionstart(session):
     session.config.stash[_STARTED] = time.perf_counter()
 
 
+def _xdist_controller(config) -> bool:
+    return bool(getattr(config.option, "numprocesses", None)) and not hasattr(config, "workerinput")
+
+
+def _xdist_worker(config) -> bool:
+    return hasattr(config, "workerinput")
+
+
+def pytest_configure(config):
+    """Under xdist the controller starts the whole pipeline, in a place named before the workers
+    start (they inherit this environment)."""
+    if _xdist_controller(config):
+        os.environ[PIPELINE_DIR] = tempfile.mkdtemp(prefix="tracklmm-pipeline-")
+
+
 @pytest.hookimpl(trylast=True)  # after -k / -m deselection
 def pytest_collection_modifyitems(session, config, items):
-    """The whole-pipeline test's `dvc repro` starts now, in the background, and its test moves
-    last: the pipeline mostly waits on process starts, so it overlaps the rest of the suite."""
+    """The tests that read the session's trained micro models run in one xdist worker (they are
+    trained once, with their Ray session). The whole-pipeline test moves last, and its `dvc repro`
+    starts now, in the background (by the xdist controller when there is one): the pipeline mostly
+    waits on process starts, so it overlaps the rest of the suite."""
+    for item in items:
+        if "micro_trained" in item.fixturenames:
+            item.add_marker(pytest.mark.xdist_group("micro_trained"))
     whole = [item for item in items if item.originalname == "test_whole_pipeline_end_to_end"]
     if not whole or config.option.collectonly:
         return
     items[:] = [item for item in items if item not in whole] + whole
+    if not _xdist_worker(config):
+        os.environ[PIPELINE_DIR] = tempfile.mkdtemp(prefix="tracklmm-pipeline-")
+        _start_pipeline(config)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_node_collection_finished(node, ids):
+    """The xdist controller: a worker's collection holds the whole-pipeline test."""
+    if any(nodeid.endswith("::test_whole_pipeline_end_to_end") for nodeid in ids):
+        _start_pipeline(node.config)
+
+
+def _start_pipeline(config) -> None:
+    if WHOLE_PIPELINE in config.stash:
+        return
     from test_dvc import WholePipeline
 
-    config.stash[WHOLE_PIPELINE] = WholePipeline()
+    config.stash[WHOLE_PIPELINE] = WholePipeline.start(Path(os.environ[PIPELINE_DIR]))
 
 
 def pytest_sessionfinish(session, exitstatus):
@@ -221,6 +261,10 @@ def pytest_sessionfinish(session, exitstatus):
     for bench/ (figure 6): .cache/test_runtime.json, full runs only."""
     if WHOLE_PIPELINE in session.config.stash:
         session.config.stash[WHOLE_PIPELINE].stop()
+    elif _xdist_controller(session.config):  # its place, named but not used
+        shutil.rmtree(os.environ[PIPELINE_DIR], ignore_errors=True)
+    if _xdist_worker(session.config):
+        return
     if session.config.args not in ([], [str(REPO)], ["tests"], [str(REPO / "tests")]) or not session.testscollected:
         return
     from tracklmm.io import write_json

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -22,87 +23,86 @@ from safetensors.torch import load_file
 RAY = str(Path(sys.executable).parent / "ray")
 
 
-def _free_port() -> int:
+def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         return sock.getsockname()[1]
 
 
-def _stop_cluster(temp_dir: str) -> None:
-    """Kill this head's processes and every process they started (`ray stop` would also kill the
-    test session's own Ray). The agents rename themselves (``ray::DashboardAgent``), so their
-    command lines do not name the temp dir; an agent left behind spins a core for a minute."""
-    children: dict[int, list[int]] = {}
-    head: list[int] = []
-    for proc in Path("/proc").iterdir():
-        if not proc.name.isdigit():
-            continue
-        try:
-            stat = (proc / "stat").read_text()
-            cmdline = (proc / "cmdline").read_bytes().decode(errors="replace")
-        except OSError:
-            continue
-        children.setdefault(int(stat[stat.rindex(")") + 2 :].split()[1]), []).append(int(proc.name))
-        if temp_dir in cmdline:
-            head.append(int(proc.name))
-    doomed, pending = set(), list(head)
-    while pending:
-        pid = pending.pop()
-        if pid not in doomed:
-            doomed.add(pid)
-            pending.extend(children.get(pid, []))
-    for pid in doomed:
-        try:
-            os.kill(pid, signal.SIGKILL)
-        except ProcessLookupError:
-            continue
+class RayHead:
+    """A head on 127.0.0.1 with its own ports, temp dir and dashboard (the job API), on ``start()``.
+    ``env``: the head's environment, which its workers inherit."""
+
+    def __init__(self, env: dict, num_cpus: int = 2):
+        self.temp_dir = tempfile.mkdtemp(prefix="rh", dir="/tmp")  # short: Ray's unix sockets live under it
+        self.port, self.dashboard_port = free_port(), free_port()
+        # The head's job agent starts processes by name: the venv's bin must be on PATH.
+        self.env = {**env, "RAY_USAGE_STATS_ENABLED": "0", "PATH": f"{Path(sys.executable).parent}:{env['PATH']}"}
+        self.env.pop("RAY_TMPDIR", None)  # this head has its own --temp-dir
+        self.command = [RAY, "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(self.port)]
+        self.command += ["--dashboard-host", "127.0.0.1", "--dashboard-port", str(self.dashboard_port)]
+        # Own ports throughout: another Ray on this machine may hold the default agent port (52365).
+        self.command += ["--dashboard-agent-listen-port", str(free_port()), "--num-cpus", str(num_cpus)]
+        self.command += ["--disable-usage-stats", "--temp-dir", self.temp_dir]
+
+    def start(self) -> RayHead:
+        """Returns once the head is up; a failed start raises RuntimeError with Ray's output. Ray
+        2.61 heads require an auth token (~/.ray/auth_token): made first where HOME has none."""
+        token = subprocess.run([RAY, "get-auth-token", "--generate"], env=self.env, capture_output=True, timeout=60)
+        if token.returncode != 0:
+            raise RuntimeError(f"ray get-auth-token --generate failed: {token.stderr.decode()[-1500:]}")
+        started = subprocess.run(self.command, env=self.env, capture_output=True, text=True, timeout=120)
+        if started.returncode != 0:
+            self.stop()
+            raise RuntimeError(f"ray start failed: {started.stdout[-1500:]} {started.stderr[-1500:]}")
+        return self
+
+    @property
+    def job_address(self) -> str:
+        """What `ray job submit --address` takes."""
+        return f"http://127.0.0.1:{self.dashboard_port}"
+
+    def stop(self) -> None:
+        """Kill this head's processes and every process they started (`ray stop` would kill every Ray
+        on the machine). The agents rename themselves (``ray::DashboardAgent``), so their command
+        lines do not name the temp dir; an agent left behind spins a core for a minute."""
+        children: dict[int, list[int]] = {}
+        head: list[int] = []
+        for proc in Path("/proc").iterdir():
+            if not proc.name.isdigit():
+                continue
+            try:
+                stat = (proc / "stat").read_text()
+                cmdline = (proc / "cmdline").read_bytes().decode(errors="replace")
+            except OSError:
+                continue
+            children.setdefault(int(stat[stat.rindex(")") + 2 :].split()[1]), []).append(int(proc.name))
+            if self.temp_dir in cmdline:
+                head.append(int(proc.name))
+        doomed, pending = set(), list(head)
+        while pending:
+            pid = pending.pop()
+            if pid not in doomed:
+                doomed.add(pid)
+                pending.extend(children.get(pid, []))
+        for pid in doomed:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                continue
+        shutil.rmtree(self.temp_dir, ignore_errors=True)
 
 
 @pytest.fixture(scope="module")
 def head():
-    temp_dir = tempfile.mkdtemp(prefix="rh", dir="/tmp")  # short: Ray's unix sockets live under it
-    # Own ports throughout: the session's local Ray already holds the default agent port (52365).
-    port, dashboard, agent = _free_port(), _free_port(), _free_port()
-    # The head's job agent starts processes by name: the venv's bin must be on PATH (make test puts it there).
-    env = {
-        **os.environ,
-        "RAY_USAGE_STATS_ENABLED": "0",
-        "PATH": f"{Path(sys.executable).parent}:{os.environ.get('PATH', '')}",
-    }
-    env.pop("RAY_TMPDIR", None)  # this head has its own --temp-dir
-    started = subprocess.run(
-        [
-            RAY,
-            "start",
-            "--head",
-            "--node-ip-address",
-            "127.0.0.1",
-            "--port",
-            str(port),
-            "--dashboard-host",
-            "127.0.0.1",
-            "--dashboard-port",
-            str(dashboard),
-            "--dashboard-agent-listen-port",
-            str(agent),
-            "--num-cpus",
-            "2",
-            "--disable-usage-stats",
-            "--temp-dir",
-            temp_dir,
-        ],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    if started.returncode != 0:
-        _stop_cluster(temp_dir)
-        pytest.fail(f"ray start failed: {started.stdout[-1500:]} {started.stderr[-1500:]}")
     try:
-        yield f"http://127.0.0.1:{dashboard}", env
+        head = RayHead(dict(os.environ)).start()
+    except RuntimeError as err:
+        pytest.fail(str(err))
+    try:
+        yield head
     finally:
-        _stop_cluster(temp_dir)
+        head.stop()
 
 
 def _registered_checkpoint(runs: Path) -> bool:
@@ -124,7 +124,6 @@ def test_a_killed_stage_resumes_as_a_job_on_the_head(head, micro_trained, micro_
     the head (address auto), resumes from that checkpoint and says so, ends with the tensors of the
     fixture's base run (test_training holds those to an uninterrupted run's), and logs its MLflow
     run where the params say."""
-    address, env = head
     out = tmp_path / "base"
     raw = micro_params.model_dump(mode="json")
     raw["training"]["base"]["out_dir"] = str(out)
@@ -137,11 +136,13 @@ def test_a_killed_stage_resumes_as_a_job_on_the_head(head, micro_trained, micro_
     on_head = tmp_path / "params.yaml"
     on_head.write_text(yaml.safe_dump(raw))
 
+    first_log = open(tmp_path / "local.log", "w")
     first = subprocess.Popen(
         [sys.executable, str(REPO / "stages" / "base.py"), "--params", str(local)],
         cwd=tmp_path,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},  # its log survives the kill
+        stdout=first_log,
+        stderr=subprocess.STDOUT,
         start_new_session=True,
     )
     deadline = time.monotonic() + 240
@@ -150,14 +151,18 @@ def test_a_killed_stage_resumes_as_a_job_on_the_head(head, micro_trained, micro_
         time.sleep(0.05)
     os.killpg(first.pid, signal.SIGKILL)
     first.wait(timeout=30)
+    first_log.close()
     assert first.returncode == -signal.SIGKILL and not out.exists()
+    # Train's placement-group cleaner asks a state API that a local Ray does without: muted (ray_hooks.py)
+    assert "Started training worker group" in (tmp_path / "local.log").read_text()
+    assert "State API may be temporarily unavailable" not in (tmp_path / "local.log").read_text()
 
     runtime = {"env_vars": {"MLFLOW_TRACKING_URI": os.environ["MLFLOW_TRACKING_URI"]}}
-    submit = [RAY, "job", "submit", "--address", address, "--working-dir", str(REPO)]
+    submit = [RAY, "job", "submit", "--address", head.job_address, "--working-dir", str(REPO)]
     submit += ["--runtime-env-json", json.dumps(runtime), "--", "python", "stages/base.py", "--params", str(on_head)]
     deadline = time.monotonic() + 90
     while True:  # the head's job agent comes up some seconds after `ray start` returns
-        job = subprocess.run(submit, env=env, capture_output=True, text=True, timeout=360)
+        job = subprocess.run(submit, env=head.env, capture_output=True, text=True, timeout=360)
         if "No available agent" not in job.stderr or time.monotonic() > deadline:
             break
         time.sleep(3)

@@ -8,12 +8,12 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
+import time
 from pathlib import Path
 
 import pytest
 import yaml
-from conftest import REPO, WHOLE_PIPELINE, write_params
+from conftest import PIPELINE_DIR, REPO, write_params
 
 SMALL = {
     "scenes": {"train": 2, "val": 1, "test": 1, "base": 1},
@@ -36,9 +36,18 @@ def make_clone(tmp: Path):
             (root / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(REPO / name, root / name)
     write_params(root / "params.yaml", {"prepare": {"synthetic": SMALL}})
+    run = runner(root, tmp)
+    assert run("git", "init", "-q").returncode == 0
+    assert run("git", "add", "-A").returncode == 0 and run("git", "commit", "-qm", "x").returncode == 0
+    return root, run
+
+
+def runner(root: Path, home: Path):
+    """run(*cmd) in ``root`` with a fresh shell's environment (``home`` as HOME, the clone's own
+    MLflow store; the suite's thread count passes through, conftest)."""
     env = {
         "PATH": f"{Path(sys.executable).parent}:/usr/bin:/bin",
-        "HOME": str(tmp),
+        "HOME": str(home),
         "DVC_NO_ANALYTICS": "1",
         "MLFLOW_TRACKING_URI": f"sqlite:///{root}/mlruns/mlflow.db",
         "GIT_AUTHOR_NAME": "t",
@@ -46,6 +55,8 @@ def make_clone(tmp: Path):
         "GIT_COMMITTER_NAME": "t",
         "GIT_COMMITTER_EMAIL": "t@t",
     }
+    if "OMP_NUM_THREADS" in os.environ:
+        env["OMP_NUM_THREADS"] = os.environ["OMP_NUM_THREADS"]
 
     def run(*cmd, **popen):
         """In its own session: a background run (``popen`` given) can be stopped whole, and a
@@ -67,9 +78,7 @@ def make_clone(tmp: Path):
             pytest.fail(f"{' '.join(cmd)} still running after 600 s:\n{stdout[-3000:]}\n{stderr[-3000:]}")
         return subprocess.CompletedProcess(cmd, process.returncode, stdout, stderr)
 
-    assert run("git", "init", "-q").returncode == 0
-    assert run("git", "add", "-A").returncode == 0 and run("git", "commit", "-qm", "x").returncode == 0
-    return root, run
+    return run
 
 
 def _ran(output: str) -> set[str]:
@@ -81,34 +90,54 @@ VARIANTS = ("image", "tracks")  # the matrix comes from params: two variants cov
 
 
 class WholePipeline:
-    """`dvc repro` of every stage in its own clone, started in the background when the session
-    begins (conftest): it spends most of its time starting processes, so it overlaps the rest of
-    the suite; its test runs last and checks what it made."""
+    """`dvc repro` of every stage in its own clone under ``tmp``, started in the background once the
+    tests are collected (conftest: by this process, or by the xdist controller, whose workers find
+    ``tmp`` in the environment): it spends most of its time starting processes, so it overlaps the
+    rest of the suite; its test runs last and checks what it made. Its exit status lands in a file,
+    so the test can wait for it from another process."""
 
-    def __init__(self):
-        self.tmp = Path(tempfile.mkdtemp(prefix="tracklmm-pipeline-"))
-        self.root, self.run = make_clone(self.tmp)
-        params = yaml.safe_load((self.root / "params.yaml").read_text())
+    def __init__(self, tmp: Path):
+        self.tmp, self.root = tmp, tmp / "clone"
+        self.log, self.status = tmp / "repro.log", tmp / "repro.status"
+        self.process: subprocess.Popen | None = None
+
+    @classmethod
+    def start(cls, tmp: Path) -> WholePipeline:
+        pipeline = cls(tmp)
+        root, run = make_clone(tmp)
+        params = yaml.safe_load((root / "params.yaml").read_text())
         training = params["training"]
-        training.update(max_examples=24, runs_dir=str(self.root / "runs" / "ray"))
+        training.update(max_examples=24, runs_dir=str(root / "runs" / "ray"))
         training["ray"]["num_workers"] = 1
         training["base"].update(TINY_TRAINING, vocab_size=500)
         training["pretraining"].update(TINY_TRAINING)
         training["finetuning"].update(TINY_TRAINING)
         params["evaluation"]["max_new_tokens"] = 8
         training["finetuning"]["variants"] = params["report"]["variants"] = list(VARIANTS)
-        (self.root / "params.yaml").write_text(yaml.safe_dump(params))
-        self.params = params
-        self.log = self.tmp / "repro.log"
-        with open(self.log, "w") as handle:
-            self.process = self.run("dvc", "repro", stdout=handle, stderr=subprocess.STDOUT)
+        (root / "params.yaml").write_text(yaml.safe_dump(params))
+        log, status = pipeline.log, pipeline.status
+        script = f"dvc repro > {log} 2>&1; echo $? > {status}.part && mv {status}.part {status}"
+        pipeline.process = run("sh", "-c", script, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+        return pipeline
+
+    @property
+    def params(self) -> dict:
+        return yaml.safe_load((self.root / "params.yaml").read_text())
+
+    def run(self, *cmd):
+        return runner(self.root, self.tmp)(*cmd)
 
     def wait(self, timeout: float) -> tuple[int, str]:
-        returncode = self.process.wait(timeout=timeout)
-        return returncode, self.log.read_text()
+        deadline = time.monotonic() + timeout
+        while not self.status.is_file():
+            if time.monotonic() > deadline:
+                pytest.fail(f"dvc repro still running after {timeout:.0f} s:\n{self.log.read_text()[-3000:]}")
+            time.sleep(0.5)
+        return int(self.status.read_text()), self.log.read_text()
 
     def stop(self) -> None:
-        if self.process.poll() is None:
+        """By the process that started it, at the end of the session."""
+        if self.process is not None and self.process.poll() is None:
             os.killpg(self.process.pid, signal.SIGKILL)
             self.process.wait()
         shutil.rmtree(self.tmp, ignore_errors=True)
@@ -116,11 +145,11 @@ class WholePipeline:
 
 @pytest.mark.slow
 @pytest.mark.timeout(900)
-def test_whole_pipeline_end_to_end(request):
+def test_whole_pipeline_end_to_end():
     """`dvc repro` of every stage on the small world: report, outputs, MLflow runs and champions,
     a clean `dvc status`; then a rerun runs nothing, and a knob of annotation reruns annotation
     and what reads it (tracking), not prepare or drivelm."""
-    pipeline = request.config.stash[WHOLE_PIPELINE]
+    pipeline = WholePipeline(Path(os.environ[PIPELINE_DIR]))
     root, run, params = pipeline.root, pipeline.run, pipeline.params
     returncode, output = pipeline.wait(timeout=850)
     assert returncode == 0, output[-6000:]

@@ -216,8 +216,9 @@ def test_paper_preset_counts_and_flops():
     assert 6.6e9 < counts["llm"] < 6.8e9
     assert 18e6 < counts["object_encoder"] < 21e6 and 18e6 < counts["ego_encoder"] < 21e6
     assert 3.0e8 < counts["clip"] < 3.1e8  # ViT-L/14's vision tower
+    sizes = {name: p.numel() for name, p in model.named_parameters()}
     trainable = {
-        phase: sum(p.numel() for n, p in model.named_parameters() if n in set(model.phase_parameter_names(phase)))
+        phase: sum(sizes[name] for name in model.phase_parameter_names(phase))
         for phase in ("pretraining", "finetuning", "base")
     }
     assert trainable["pretraining"] < trainable["finetuning"] < 1e8
