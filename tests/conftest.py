@@ -244,7 +244,7 @@ def pytest_collection_modifyitems(session, config, items):
 @pytest.hookimpl(optionalhook=True)
 def pytest_xdist_node_collection_finished(node, ids):
     """The xdist controller: a worker's collection holds the whole-pipeline test."""
-    if any(nodeid.endswith("::test_whole_pipeline_end_to_end") for nodeid in ids):
+    if not node.config.option.collectonly and any(n.endswith("::test_whole_pipeline_end_to_end") for n in ids):
         _start_pipeline(node.config)
 
 
