@@ -33,7 +33,7 @@ class RayHead:
     """A head on 127.0.0.1 with its own ports, temp dir and dashboard (the job API), on ``start()``.
     ``env``: the head's environment, which its workers inherit."""
 
-    def __init__(self, env: dict, num_cpus: int = 2):
+    def __init__(self, env: dict):
         self.temp_dir = tempfile.mkdtemp(prefix="rh", dir="/tmp")  # short: Ray's unix sockets live under it
         self.port, self.dashboard_port = free_port(), free_port()
         # The head's job agent starts processes by name: the venv's bin must be on PATH.
@@ -42,7 +42,7 @@ class RayHead:
         self.command = [RAY, "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(self.port)]
         self.command += ["--dashboard-host", "127.0.0.1", "--dashboard-port", str(self.dashboard_port)]
         # Own ports throughout: another Ray on this machine may hold the default agent port (52365).
-        self.command += ["--dashboard-agent-listen-port", str(free_port()), "--num-cpus", str(num_cpus)]
+        self.command += ["--dashboard-agent-listen-port", str(free_port()), "--num-cpus", "2"]
         self.command += ["--disable-usage-stats", "--temp-dir", self.temp_dir]
 
     def start(self) -> RayHead:
@@ -136,26 +136,26 @@ def test_a_killed_stage_resumes_as_a_job_on_the_head(head, micro_trained, micro_
     on_head = tmp_path / "params.yaml"
     on_head.write_text(yaml.safe_dump(raw))
 
-    first_log = open(tmp_path / "local.log", "w")
-    first = subprocess.Popen(
-        [sys.executable, str(REPO / "stages" / "base.py"), "--params", str(local)],
-        cwd=tmp_path,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},  # its log survives the kill
-        stdout=first_log,
-        stderr=subprocess.STDOUT,
-        start_new_session=True,
-    )
-    deadline = time.monotonic() + 240
-    while time.monotonic() < deadline and not _registered_checkpoint(Path(micro_params.training.runs_dir)):
-        assert first.poll() is None, "the local stage ended before it wrote a checkpoint"
-        time.sleep(0.05)
-    os.killpg(first.pid, signal.SIGKILL)
-    first.wait(timeout=30)
-    first_log.close()
+    local_log = tmp_path / "local.log"
+    with open(local_log, "w") as log:
+        first = subprocess.Popen(
+            [sys.executable, str(REPO / "stages" / "base.py"), "--params", str(local)],
+            cwd=tmp_path,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},  # its log survives the kill
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and not _registered_checkpoint(Path(micro_params.training.runs_dir)):
+            assert first.poll() is None, f"the local stage ended before a checkpoint: {local_log.read_text()[-3000:]}"
+            time.sleep(0.05)
+        os.killpg(first.pid, signal.SIGKILL)
+        first.wait(timeout=30)
     assert first.returncode == -signal.SIGKILL and not out.exists()
     # Train's placement-group cleaner asks a state API that a local Ray does without: muted (ray_hooks.py)
-    assert "Started training worker group" in (tmp_path / "local.log").read_text()
-    assert "State API may be temporarily unavailable" not in (tmp_path / "local.log").read_text()
+    assert "Started training worker group" in local_log.read_text()
+    assert "State API may be temporarily unavailable" not in local_log.read_text()
 
     runtime = {"env_vars": {"MLFLOW_TRACKING_URI": os.environ["MLFLOW_TRACKING_URI"]}}
     submit = [RAY, "job", "submit", "--address", head.job_address, "--working-dir", str(REPO)]
