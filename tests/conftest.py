@@ -208,18 +208,14 @@ def pytest_sessionstart(session):
     session.config.stash[_STARTED] = time.perf_counter()
 
 
-def _xdist_controller(config) -> bool:
-    return bool(getattr(config.option, "numprocesses", None)) and not hasattr(config, "workerinput")
-
-
 def _xdist_worker(config) -> bool:
     return hasattr(config, "workerinput")
 
 
 def pytest_configure(config):
-    """Under xdist the controller starts the whole pipeline, in a place named before the workers
-    start (they inherit this environment)."""
-    if _xdist_controller(config):
+    """The whole pipeline's place, named by the process that may start it (pytest, or xdist's
+    controller) before any worker starts: the workers inherit this environment."""
+    if not _xdist_worker(config):
         os.environ[PIPELINE_DIR] = tempfile.mkdtemp(prefix="tracklmm-pipeline-")
 
 
@@ -237,7 +233,6 @@ def pytest_collection_modifyitems(session, config, items):
         return
     items[:] = [item for item in items if item not in whole] + whole
     if not _xdist_worker(config):
-        os.environ[PIPELINE_DIR] = tempfile.mkdtemp(prefix="tracklmm-pipeline-")
         _start_pipeline(config)
 
 
@@ -261,7 +256,7 @@ def pytest_sessionfinish(session, exitstatus):
     for bench/ (figure 6): .cache/test_runtime.json, full runs only."""
     if WHOLE_PIPELINE in session.config.stash:
         session.config.stash[WHOLE_PIPELINE].stop()
-    elif _xdist_controller(session.config):  # its place, named but not used
+    elif not _xdist_worker(session.config):  # its place, named but not used
         shutil.rmtree(os.environ[PIPELINE_DIR], ignore_errors=True)
     if _xdist_worker(session.config):
         return

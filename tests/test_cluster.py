@@ -3,6 +3,7 @@ resuming a local run of it that was killed with kill -9."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -14,6 +15,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import psutil
 import pytest
 import torch
 import yaml
@@ -30,32 +32,29 @@ def free_port() -> int:
 
 
 class RayHead:
-    """A head on 127.0.0.1 with its own ports, temp dir and dashboard (the job API), on ``start()``.
-    ``env``: the head's environment, which its workers inherit."""
+    """`ray start --head` on 127.0.0.1 with its own ports, temp dir and dashboard (the job API);
+    ``env``: the head's environment, which its workers inherit. A failed start raises RuntimeError
+    with Ray's output. Ray 2.61 heads require an auth token (~/.ray/auth_token): made first where
+    HOME has none."""
 
     def __init__(self, env: dict):
         self.temp_dir = tempfile.mkdtemp(prefix="rh", dir="/tmp")  # short: Ray's unix sockets live under it
-        self.port, self.dashboard_port = free_port(), free_port()
+        self.dashboard_port = free_port()
         # The head's job agent starts processes by name: the venv's bin must be on PATH.
         self.env = {**env, "RAY_USAGE_STATS_ENABLED": "0", "PATH": f"{Path(sys.executable).parent}:{env['PATH']}"}
         self.env.pop("RAY_TMPDIR", None)  # this head has its own --temp-dir
-        self.command = [RAY, "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(self.port)]
-        self.command += ["--dashboard-host", "127.0.0.1", "--dashboard-port", str(self.dashboard_port)]
+        command = [RAY, "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(free_port())]
+        command += ["--dashboard-host", "127.0.0.1", "--dashboard-port", str(self.dashboard_port)]
         # Own ports throughout: another Ray on this machine may hold the default agent port (52365).
-        self.command += ["--dashboard-agent-listen-port", str(free_port()), "--num-cpus", "2"]
-        self.command += ["--disable-usage-stats", "--temp-dir", self.temp_dir]
-
-    def start(self) -> RayHead:
-        """Returns once the head is up; a failed start raises RuntimeError with Ray's output. Ray
-        2.61 heads require an auth token (~/.ray/auth_token): made first where HOME has none."""
+        command += ["--dashboard-agent-listen-port", str(free_port()), "--num-cpus", "2"]
+        command += ["--disable-usage-stats", "--temp-dir", self.temp_dir]
         token = subprocess.run([RAY, "get-auth-token", "--generate"], env=self.env, capture_output=True, timeout=60)
         if token.returncode != 0:
             raise RuntimeError(f"ray get-auth-token --generate failed: {token.stderr.decode()[-1500:]}")
-        started = subprocess.run(self.command, env=self.env, capture_output=True, text=True, timeout=120)
+        started = subprocess.run(command, env=self.env, capture_output=True, text=True, timeout=120)
         if started.returncode != 0:
             self.stop()
             raise RuntimeError(f"ray start failed: {started.stdout[-1500:]} {started.stderr[-1500:]}")
-        return self
 
     @property
     def job_address(self) -> str:
@@ -65,38 +64,23 @@ class RayHead:
     def stop(self) -> None:
         """Kill this head's processes and every process they started (`ray stop` would kill every Ray
         on the machine). The agents rename themselves (``ray::DashboardAgent``), so their command
-        lines do not name the temp dir; an agent left behind spins a core for a minute."""
-        children: dict[int, list[int]] = {}
-        head: list[int] = []
-        for proc in Path("/proc").iterdir():
-            if not proc.name.isdigit():
-                continue
-            try:
-                stat = (proc / "stat").read_text()
-                cmdline = (proc / "cmdline").read_bytes().decode(errors="replace")
-            except OSError:
-                continue
-            children.setdefault(int(stat[stat.rindex(")") + 2 :].split()[1]), []).append(int(proc.name))
-            if self.temp_dir in cmdline:
-                head.append(int(proc.name))
-        doomed, pending = set(), list(head)
-        while pending:
-            pid = pending.pop()
-            if pid not in doomed:
-                doomed.add(pid)
-                pending.extend(children.get(pid, []))
-        for pid in doomed:
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                continue
+        lines do not name the temp dir; an agent left behind spins a core for a minute. The whole
+        tree is listed before any kill: an orphan's parent is no longer its head's."""
+        doomed = set()
+        for proc in psutil.process_iter(["cmdline"]):
+            if self.temp_dir in " ".join(proc.info["cmdline"] or []):
+                with contextlib.suppress(psutil.NoSuchProcess):
+                    doomed |= {proc, *proc.children(recursive=True)}
+        for proc in doomed:
+            with contextlib.suppress(psutil.NoSuchProcess):
+                proc.kill()
         shutil.rmtree(self.temp_dir, ignore_errors=True)
 
 
 @pytest.fixture(scope="module")
 def head():
     try:
-        head = RayHead(dict(os.environ)).start()
+        head = RayHead(dict(os.environ))
     except RuntimeError as err:
         pytest.fail(str(err))
     try:
