@@ -6,6 +6,7 @@ import copy
 import json
 import os
 import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -183,15 +184,15 @@ def micro_nusc(micro_world, micro_index):
 
 @pytest.fixture(scope="session")
 def micro_trained(micro_params, micro_pipeline):
-    """base (two workers, DDP, with one worker crash on the way), then pretraining and the tracks
-    fine-tuning on Ray Train with one worker (the embedded default's layout; a worker start less each)."""
+    """base (two workers, DDP, uninterrupted: test_cluster's crashed, killed and resumed run must
+    end as it does), then pretraining and the tracks fine-tuning on Ray Train with one worker (the
+    embedded default's layout; a worker start less each)."""
     import ray
-    from fault_worker import crash_once
 
     from tracklmm.training.stages import run_base, run_finetuning, run_pretraining
 
     with recording("base", micro_params):
-        base = run_base(micro_params, worker=crash_once(after_steps=4))
+        base = run_base(micro_params)
     train = micro_params.training
     one_worker = micro_params.model_copy(
         update={"training": train.model_copy(update={"ray": train.ray.model_copy(update={"num_workers": 1})})}
@@ -219,19 +220,25 @@ def pytest_configure(config):
         os.environ[PIPELINE_DIR] = tempfile.mkdtemp(prefix="tracklmm-pipeline-")
 
 
+# Tests that run last: the cluster test's two-worker fits can use both cores once the other xdist
+# worker is done (the tests of its group before it run one process each); the whole pipeline's test
+# waits for its `dvc repro`.
+LAST = ("test_a_crashed_and_killed_stage_resumes_as_a_job_on_the_head", "test_whole_pipeline_end_to_end")
+
+
 @pytest.hookimpl(trylast=True)  # after -k / -m deselection
 def pytest_collection_modifyitems(session, config, items):
     """The tests that read the session's trained micro models run in one xdist worker (they are
-    trained once, with their Ray session). The whole-pipeline test moves last, and its `dvc repro`
+    trained once, with their Ray session); ``LAST`` moves last. The whole pipeline's `dvc repro`
     starts now, in the background (by the xdist controller when there is one): the pipeline mostly
     waits on process starts, so it overlaps the rest of the suite."""
     for item in items:
         if "micro_trained" in item.fixturenames:
             item.add_marker(pytest.mark.xdist_group("micro_trained"))
-    whole = [item for item in items if item.originalname == "test_whole_pipeline_end_to_end"]
-    if not whole or config.option.collectonly:
+    last = [item for name in LAST for item in items if item.originalname == name]
+    items[:] = [item for item in items if item not in last] + last
+    if config.option.collectonly or not any(item.originalname == LAST[-1] for item in items):
         return
-    items[:] = [item for item in items if item not in whole] + whole
     if not _xdist_worker(config):
         _start_pipeline(config)
 
@@ -252,8 +259,11 @@ def _start_pipeline(config) -> None:
 
 
 def pytest_sessionfinish(session, exitstatus):
-    """Stop the background pipeline if its test did not wait for it; record the suite's wall time
-    for bench/ (figure 6): .cache/test_runtime.json, full runs only."""
+    """Stop this process's Ray, and the background pipeline if its test did not wait for it; record
+    the suite's wall time for bench/ (figure 6): .cache/test_runtime.json, full runs only."""
+    ray = sys.modules.get("ray")  # imported by the tests that ran Ray, if any
+    if ray is not None and ray.is_initialized():
+        ray.shutdown()  # now: an xdist worker (and its Ray) lives on, idle, until the last one is done
     if WHOLE_PIPELINE in session.config.stash:
         session.config.stash[WHOLE_PIPELINE].stop()
     elif not _xdist_worker(session.config):  # its place, named but not used

@@ -1,11 +1,12 @@
 """`ray job submit` of a training stage to a Ray head on 127.0.0.1 (the README's "Scaling out"),
-resuming a local run of it that was killed with kill -9."""
+resuming a local run of it that lost its workers once and was then killed with kill -9."""
 
 from __future__ import annotations
 
 import contextlib
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -89,28 +90,32 @@ def head():
         head.stop()
 
 
-def _registered_checkpoint(runs: Path) -> bool:
-    """Ray Train resumes from what its manager snapshot lists, not from any checkpoint dir on disk."""
+def _registered_step(runs: Path) -> int:
+    """The optimiser step of the newest checkpoint Ray Train has registered (0: none yet): it resumes
+    from what its manager snapshot lists, not from any checkpoint dir on disk."""
+    steps = [0]
     for snapshot in runs.glob("base-image-*/checkpoint_manager_snapshot.json"):
         try:
-            if "checkpoint_" in snapshot.read_text():
-                return True
-        except OSError:
-            pass
-    return False
+            latest = json.loads(snapshot.read_text()).get("latest_checkpoint_result") or {}
+        except (OSError, ValueError):  # being written
+            continue
+        steps.append(int(latest.get("metrics", {}).get("step", 0)))
+    return max(steps)
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(400)
-def test_a_killed_stage_resumes_as_a_job_on_the_head(head, micro_trained, micro_params, tmp_path):
-    """kill -9 of a whole local training stage (driver, its Ray and its workers) once it has a
-    checkpoint; then the same stage as a Ray job on the head (the README's "Scaling out"): it joins
-    the head (address auto), resumes from that checkpoint and says so, ends with the tensors of the
-    fixture's base run (test_training holds those to an uninterrupted run's), and logs its MLflow
-    run where the params say."""
+def test_a_crashed_and_killed_stage_resumes_as_a_job_on_the_head(head, micro_trained, micro_params, tmp_path):
+    """A local base stage whose two workers die after step 1 (Ray Train restarts them from the last
+    checkpoint it registered), killed with kill -9 as a whole (driver, its Ray, its workers) once
+    the restarted workers have checkpointed step 2 (where they wait); then the same stage as a Ray
+    job on the head (the README's "Scaling out"): it joins the head (address auto), resumes from
+    step 2 and says so, and ends with the tensors and the loss curve of the fixture's
+    uninterrupted base run, every step once; it logs its MLflow run where the params say, and the
+    killed run (MLflow off) logged none."""
     out = tmp_path / "base"
     raw = micro_params.model_dump(mode="json")
-    raw["training"]["base"]["out_dir"] = str(out)
+    raw["training"]["base"].update(out_dir=str(out), checkpoint_every=1)
     raw["training"]["metrics_dir"] = str(tmp_path / "metrics")
     raw["mlflow"].update(enabled=False)  # a killed run would stay RUNNING in the store
     local = tmp_path / "local.yaml"
@@ -120,23 +125,34 @@ def test_a_killed_stage_resumes_as_a_job_on_the_head(head, micro_trained, micro_
     on_head = tmp_path / "params.yaml"
     on_head.write_text(yaml.safe_dump(raw))
 
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient()
+    experiment = client.get_experiment_by_name(micro_params.mlflow.experiment)
+    logged = len(client.search_runs([experiment.experiment_id]))
     local_log = tmp_path / "local.log"
+    crashing = [sys.executable, str(REPO / "tests" / "fault_worker.py"), "--params", str(local)]
+    crashing += ["--crash-after", "1", "--crash-mark", str(tmp_path / "crashed"), "--hold-at", "2"]
     with open(local_log, "w") as log:
         first = subprocess.Popen(
-            [sys.executable, str(REPO / "stages" / "base.py"), "--params", str(local)],
+            crashing,
             cwd=tmp_path,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},  # its log survives the kill
             stdout=log,
             stderr=subprocess.STDOUT,
             start_new_session=True,
         )
+        # The first workers exit right after reporting step 1: a checkpoint of step 2 is the restarted
+        # workers', who wait there.
         deadline = time.monotonic() + 240
-        while time.monotonic() < deadline and not _registered_checkpoint(Path(micro_params.training.runs_dir)):
-            assert first.poll() is None, f"the local stage ended before a checkpoint: {local_log.read_text()[-3000:]}"
+        while time.monotonic() < deadline and _registered_step(Path(micro_params.training.runs_dir)) < 2:
+            assert first.poll() is None, f"the local stage ended before step 2: {local_log.read_text()[-3000:]}"
             time.sleep(0.05)
         os.killpg(first.pid, signal.SIGKILL)
         first.wait(timeout=30)
     assert first.returncode == -signal.SIGKILL and not out.exists()
+    assert sorted(p.name for p in tmp_path.glob("crashed.*")) == ["crashed.rank0", "crashed.rank1"]
+    assert len(client.search_runs([experiment.experiment_id])) == logged
     # Train's placement-group cleaner asks a state API that a local Ray does without: muted (ray_hooks.py)
     assert "Started training worker group" in local_log.read_text()
     assert "State API may be temporarily unavailable" not in local_log.read_text()
@@ -152,16 +168,16 @@ def test_a_killed_stage_resumes_as_a_job_on_the_head(head, micro_trained, micro_
         time.sleep(3)
     log = job.stdout + job.stderr
     assert job.returncode == 0 and "succeeded" in job.stdout.lower(), log[-6000:]
-    assert "resuming from the checkpoint at optimiser step" in log
+    resumed_at = re.search(r"resuming from the checkpoint at optimiser step (\d+)", log)
+    assert resumed_at and resumed_at.group(1) == "2", log[-3000:]
     resumed = load_file(str(out / "checkpoint" / "model.safetensors"))
     clean = load_file(str(Path(micro_params.training.base.out_dir) / "checkpoint" / "model.safetensors"))
     assert resumed.keys() == clean.keys() and all(torch.equal(resumed[k], clean[k]) for k in clean)
     summary = json.loads((tmp_path / "metrics" / "base.json").read_text())
     assert summary["steps"] == json.loads((Path(micro_params.training.metrics_dir) / "base.json").read_text())["steps"]
+    # the same curve, step for step: the steps before the crash and the kill, once each
+    curve = (tmp_path / "metrics" / "base_loss.csv").read_text()
+    assert curve == (Path(micro_params.training.metrics_dir) / "base_loss.csv").read_text() and curve.count("\n") > 2
 
-    from mlflow.tracking import MlflowClient
-
-    client = MlflowClient()
-    experiment = client.get_experiment_by_name(micro_params.mlflow.experiment)
     runs = client.search_runs([experiment.experiment_id], "tags.ablation = 'cluster-test'")
     assert [(r.data.tags["stage"], r.info.status) for r in runs] == [("base", "FINISHED")]

@@ -86,7 +86,10 @@ def _ran(output: str) -> set[str]:
 
 
 TINY_TRAINING = {"epochs": 1, "batch_size": 8, "checkpoint_every": 100, "max_length": 160}
-VARIANTS = ("image", "tracks")  # the matrix comes from params: two variants cover every stage, at half the time
+# The matrix comes from params. tracks (the paper's method) alone runs every stage of dvc.yaml; the
+# image variant is the same stages' code with another model (the rehearsal runs it end to end), and
+# each variant more is a fit, a Ray session and an evaluation (~45 CPU s).
+VARIANTS = ("tracks",)
 
 
 class WholePipeline:
@@ -158,7 +161,7 @@ def test_whole_pipeline_end_to_end():
     assert expected <= _ran(output)
     report = (root / "reports" / "results.md").read_text()
     assert "synthetic world" in report and "stand-in" in report
-    assert all(f"| {name} |" in report for name in ("DriveLM (image)", "Ours (tracks)")) and "video" not in report
+    assert "| Ours (tracks) |" in report and "DriveLM (image)" not in report and "video" not in report
     assert (root / "reports" / "results.png").stat().st_size > 1000
     for variant in VARIANTS:
         assert (root / "models" / "finetuned" / variant / "checkpoint" / "model.safetensors").is_file()

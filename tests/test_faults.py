@@ -1,7 +1,7 @@
 """Faults survived and nothing let in (issue 10): full disk, an unreachable MLflow store, training
 out of restarts, a rate-limited judge, a malicious pickle, servers on 127.0.0.1, API keys kept out
-of the run store. (kill -9 resume: test_cluster.py; a worker crash within max_failures:
-test_training.py; judge timeouts / 500s / garbage and its cache: test_evaluation.py.)"""
+of the run store. (A worker crash within max_failures, then kill -9 and resume: test_cluster.py;
+judge timeouts / 500s / garbage and its cache: test_evaluation.py.)"""
 
 from __future__ import annotations
 
@@ -98,11 +98,11 @@ def test_training_out_of_restarts_fails_clearly_and_keeps_the_checkpoint(
         micro_params,
         training={
             "runs_dir": str(runs),
-            "ray": {"max_failures": 0, "num_workers": 1},  # restarts with two workers: test_training
+            "ray": {"max_failures": 0, "num_workers": 1},  # restarts with two workers: test_cluster
             "base": {"out_dir": str(tmp_path / "base")},
         },
     )
-    dies = crash_once(after_steps=4)
+    dies = crash_once(after_steps=4, mark=tmp_path / "crashed")
     code = stage_main("base", lambda p, a: run_base(p, worker=dies), argv=["--params", str(params)])
     err = capsys.readouterr().err.strip().splitlines()
     ours = [line for line in err if line.startswith("base: ")]  # the rest is Ray's forwarded worker log

@@ -178,6 +178,48 @@ def test_the_converted_base_is_the_standins_and_the_registry_does_not_copy_them(
     assert check.__doc__  # the same checks `make rehearsal` runs
 
 
+def test_pretraining_the_object_encoder_alone_keeps_the_ego_encoder_it_ran_with(route, tmp_path):
+    """``pretraining_objects`` (the paper's "trajectory encoder pretrained" ablation), here on the
+    converted base, trains the object encoder and leaves the ego encoder at its initialisation: the
+    checkpoint holds both, so its registry bundle assembles (it failed on the missing ego tensors),
+    and fine-tuning starts the ego encoder from the tensors pretraining ran with. With MLflow off:
+    no run is logged, nothing registered, and the loss curve still comes out (from the final
+    checkpoint)."""
+    import mlflow
+
+    from tracklmm.model.checkpoint import read_checkpoint
+    from tracklmm.runs.registry import export_bundle
+    from tracklmm.training.stages import run_pretraining
+
+    params = route["params"]
+    train = params.training
+    objects_only = params.model_copy(
+        update={
+            "mlflow": params.mlflow.model_copy(update={"enabled": False}),
+            "training": train.model_copy(
+                update={
+                    "metrics_dir": str(tmp_path / "metrics"),
+                    "pretraining": train.pretraining.model_copy(
+                        update={"out_dir": str(tmp_path / "pretrained"), "phase": "pretraining_objects"}
+                    ),
+                }
+            ),
+        }
+    )
+    experiment = mlflow.get_experiment_by_name(params.mlflow.experiment).experiment_id
+    logged = len(mlflow.search_runs([experiment]))
+    summary = run_pretraining(objects_only)
+    assert summary["registered"] is None and len(mlflow.search_runs([experiment])) == logged
+    meta, tensors = read_checkpoint(tmp_path / "pretrained" / "checkpoint")
+    assert meta["phase"] == "pretraining_objects" and "mlflow_run_id" not in meta
+    assert any(n.startswith("ego_encoder.") for n in tensors) and any(n.startswith("object_encoder.") for n in tensors)
+    export_bundle(tmp_path / "pretrained" / "checkpoint", tmp_path / "bundle")  # every tensor accounted for
+    rows = (tmp_path / "metrics" / "pretraining_loss.csv").read_text().splitlines()
+    assert rows[0] == "step,loss,lr" and [int(r.split(",")[0]) for r in rows[1:]] == list(
+        range(1, summary["steps"] + 1)
+    )
+
+
 def test_without_train_detections_the_stage_names_the_split_and_the_knob(route, tmp_path, capsys):
     from tracklmm.tracking.run import run_tracking
 

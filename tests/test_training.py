@@ -1,4 +1,5 @@
-"""Training on Ray Train (tiny preset, CPU, 2 workers): checkpoints, resume, phases, MLflow, registry."""
+"""Training on Ray Train (tiny preset, CPU, 2 workers): checkpoints, phases, MLflow on and off, registry.
+(A worker crash, kill -9 and resume: test_cluster.py.)"""
 
 from __future__ import annotations
 
@@ -12,7 +13,6 @@ from safetensors.torch import load_file
 
 from tracklmm.inputs.collate import uses_tracker
 from tracklmm.model.checkpoint import lineage, load_model, read_checkpoint
-from tracklmm.training.stages import run_base
 
 
 @pytest.fixture(scope="module")
@@ -20,7 +20,7 @@ def base_run(micro_trained):
     return micro_trained["base"]
 
 
-def test_base_survives_a_worker_crash_and_reports(base_run, micro_params, capfd):
+def test_base_trains_with_ddp_and_reports(base_run, micro_params):
     out = micro_params.training.base.out_dir
     metrics = json.loads(open(f"{micro_params.training.metrics_dir}/base.json").read())
     assert metrics["steps"] == 96 // (8 * 2) and metrics["synthetic_world"] is True
@@ -30,7 +30,6 @@ def test_base_survives_a_worker_crash_and_reports(base_run, micro_params, capfd)
     assert micro_params.training.base.inputs == "tracks" and meta["model"]["variant"] == "image"
     assert not any(n.startswith(("object_encoder.", "ego_encoder.", "query_former.traj_proj")) for n in tensors)
     rows = open(f"{micro_params.training.metrics_dir}/base_loss.csv").read().splitlines()
-    # every optimiser step, the crashed-and-resumed ones included (metrics are written in batches)
     assert rows[0] == "step,loss,lr" and [int(r.split(",")[0]) for r in rows[1:]] == list(
         range(1, metrics["steps"] + 1)
     )
@@ -43,65 +42,6 @@ def test_a_local_fit_leaves_out_what_only_a_cluster_uses(base_run):
     from tracklmm.env import LOCAL_RAY_TRAIN
 
     assert LOCAL_RAY_TRAIN and all(os.environ.get(key) == value for key, value in LOCAL_RAY_TRAIN.items())
-
-
-def test_resumed_run_ends_like_an_uninterrupted_one(base_run, micro_params, tmp_path):
-    """The fixture's run lost a worker after step 4 and resumed; this one runs straight through,
-    with MLflow off: no run is logged, and the loss curve still comes out (from the checkpoint)."""
-    metrics_dir = tmp_path / "metrics"
-    straight = micro_params.model_copy(
-        update={
-            "mlflow": micro_params.mlflow.model_copy(update={"enabled": False}),
-            "training": micro_params.training.model_copy(
-                update={
-                    "metrics_dir": str(metrics_dir),
-                    "base": micro_params.training.base.model_copy(update={"out_dir": str(tmp_path / "base")}),
-                }
-            ),
-        }
-    )
-    experiment = mlflow.get_experiment_by_name(micro_params.mlflow.experiment).experiment_id
-    logged = len(mlflow.search_runs([experiment]))
-    summary = run_base(straight)
-    assert summary["registered"] is None and len(mlflow.search_runs([experiment])) == logged
-    assert "mlflow_run_id" not in read_checkpoint(f"{tmp_path}/base/checkpoint")[0]
-    crashed = load_file(f"{micro_params.training.base.out_dir}/checkpoint/model.safetensors")
-    clean = load_file(f"{tmp_path}/base/checkpoint/model.safetensors")
-    assert crashed.keys() == clean.keys()
-    assert all(torch.equal(crashed[k], clean[k]) for k in clean)
-    # the same curve, step for step: the resumed run kept the steps before its crash, once each
-    curve = (metrics_dir / "base_loss.csv").read_text()
-    assert curve == open(f"{micro_params.training.metrics_dir}/base_loss.csv").read() and curve.count("\n") > 2
-
-
-def test_pretraining_the_object_encoder_alone_keeps_the_ego_encoder_it_ran_with(base_run, micro_params, tmp_path):
-    """``pretraining_objects`` (the paper's "trajectory encoder pretrained" ablation) trains the
-    object encoder and leaves the ego encoder at its initialisation: the checkpoint holds both, so
-    the registered bundle assembles (it failed on the missing ego tensors), and fine-tuning starts
-    the ego encoder from the tensors pretraining ran with."""
-    from tracklmm.training.stages import run_pretraining
-
-    train = micro_params.training
-    objects_only = micro_params.model_copy(
-        update={
-            "training": train.model_copy(
-                update={
-                    "metrics_dir": str(tmp_path / "metrics"),
-                    "max_examples": 16,
-                    "ray": train.ray.model_copy(update={"num_workers": 1}),
-                    "pretraining": train.pretraining.model_copy(
-                        update={"out_dir": str(tmp_path / "pretrained"), "phase": "pretraining_objects"}
-                    ),
-                }
-            ),
-        }
-    )
-    summary = run_pretraining(objects_only)
-    assert summary["registered"]["name"] == "tracklmm-pretrained"
-    meta, tensors = read_checkpoint(tmp_path / "pretrained" / "checkpoint")
-    assert meta["phase"] == "pretraining_objects"
-    assert any(n.startswith("ego_encoder.") for n in tensors) and any(n.startswith("object_encoder.") for n in tensors)
-    load_model(tmp_path / "pretrained" / "checkpoint")  # every tensor accounted for, or an InputError
 
 
 @pytest.fixture(scope="module")
