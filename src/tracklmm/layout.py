@@ -158,7 +158,10 @@ def _real(path: Path) -> Path:
 
 
 def _within(inner: Path, outer: Path) -> bool:
-    return inner == outer or outer in inner.parents
+    """Both resolved (``_real``), so a string prefix is the containment test: walking
+    ``inner.parents`` for the few thousand pairs a layout check compares took 15 of its 20 ms."""
+    inner_text, outer_text = str(inner), str(outer)
+    return inner_text == outer_text or inner_text.startswith(outer_text.rstrip("/") + "/")
 
 
 def check_layout(params: Params, *, source: str = "params", cwd: Path | None = None) -> None:

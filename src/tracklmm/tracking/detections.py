@@ -11,7 +11,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from nuscenes.eval.detection.utils import category_to_detection_name
 from pyquaternion import Quaternion
 
 from tracklmm.errors import InputError
@@ -169,6 +168,10 @@ def simulate_detections(nusc, sample_tokens: list[str], noise: DetectorNoise, se
     class confusion, false positives with low scores, and scores that fall with the error of
     the box, so that score-ranked association and AMOTA's threshold sweep see realistic data.
     """
+    # the devkit (matplotlib, cv2: ~1.5 s) only where its tables or evaluations are used: `ask` and
+    # the registry's model import this module for load_results
+    from nuscenes.eval.detection.utils import category_to_detection_name
+
     out = {}
     for number, token in enumerate(sample_tokens):
         rng = np.random.default_rng([seed, 7, number])
