@@ -1,5 +1,5 @@
-"""Training on Ray Train (tiny preset, CPU, 2 workers): checkpoints, phases, MLflow on and off, registry.
-(A worker crash, kill -9 and resume: test_cluster.py.)"""
+"""Training on Ray Train (tiny preset, CPU, 2 workers): checkpoints, phases, MLflow, registry.
+(A worker crash, kill -9 and resume: test_cluster.py; a stage with MLflow off: test_rehearsal.py.)"""
 
 from __future__ import annotations
 
