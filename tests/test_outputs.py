@@ -360,6 +360,20 @@ def test_overlapping_outputs_are_refused_naming_both_keys(tmp_path, capsys):
         assert "drivelm.out_dir" in line
 
 
+def test_a_path_that_only_shares_a_name_prefix_is_not_inside(tmp_path, capsys):
+    """Containment is by whole path components: data/drivelm-extra is beside data/drivelm, not in it."""
+    params = tmp_path / "p.yaml"
+    params.write_text(
+        yaml.safe_dump(
+            deep_update(
+                yaml.safe_load((REPO / "params.yaml").read_text()),
+                {"tracking": {"metrics": "data/drivelm-extra/tracking.json"}},
+            )
+        )
+    )
+    assert stage_main("tracking", lambda p, a: None, argv=["--params", str(params)]) == 0, capsys.readouterr().err
+
+
 # ------------------------------------------------------------------------- kill -9 in the swap
 KILLER = """
 import os, signal, sys
