@@ -6,6 +6,7 @@ import copy
 import json
 import os
 import shutil
+import socket
 import sys
 import tempfile
 import time
@@ -45,6 +46,13 @@ def deep_update(base: dict, changes: dict) -> dict:
         else:
             out[key] = value
     return out
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing holds now (for the servers the tests start)."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
 
 
 def default_params_dict() -> dict:
@@ -223,7 +231,8 @@ def pytest_configure(config):
 # Tests that run last: the cluster test's two-worker fits can use both cores once the other xdist
 # worker is done (the tests of its group before it run one process each); the whole pipeline's test
 # waits for its `dvc repro`.
-LAST = ("test_a_crashed_and_killed_stage_resumes_as_a_job_on_the_head", "test_whole_pipeline_end_to_end")
+WHOLE_PIPELINE_TEST = "test_whole_pipeline_end_to_end"
+LAST = ("test_a_crashed_and_killed_stage_resumes_as_a_job_on_the_head", WHOLE_PIPELINE_TEST)
 
 
 @pytest.hookimpl(trylast=True)  # after -k / -m deselection
@@ -237,7 +246,7 @@ def pytest_collection_modifyitems(session, config, items):
             item.add_marker(pytest.mark.xdist_group("micro_trained"))
     last = [item for name in LAST for item in items if item.originalname == name]
     items[:] = [item for item in items if item not in last] + last
-    if config.option.collectonly or not any(item.originalname == LAST[-1] for item in items):
+    if config.option.collectonly or not any(item.originalname == WHOLE_PIPELINE_TEST for item in items):
         return
     if not _xdist_worker(config):
         _start_pipeline(config)
@@ -246,7 +255,7 @@ def pytest_collection_modifyitems(session, config, items):
 @pytest.hookimpl(optionalhook=True)
 def pytest_xdist_node_collection_finished(node, ids):
     """The xdist controller: a worker's collection holds the whole-pipeline test."""
-    if not node.config.option.collectonly and any(n.endswith("::test_whole_pipeline_end_to_end") for n in ids):
+    if not node.config.option.collectonly and any(n.endswith(f"::{WHOLE_PIPELINE_TEST}") for n in ids):
         _start_pipeline(node.config)
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from conftest import REPO, deep_update
+from conftest import REPO, deep_update, write_params
 
 from tracklmm.cli import stage_main
 from tracklmm.config import parse_params
@@ -338,15 +338,7 @@ def test_real_mode_output_around_the_users_data_is_refused_before_any_work(tmp_p
 
 
 def test_overlapping_outputs_are_refused_naming_both_keys(tmp_path, capsys):
-    params = tmp_path / "p.yaml"
-    params.write_text(
-        yaml.safe_dump(
-            deep_update(
-                yaml.safe_load((REPO / "params.yaml").read_text()),
-                {"tracking": {"metrics": "data/drivelm/tracking.json"}},
-            )
-        )
-    )
+    params = write_params(tmp_path / "p.yaml", {"tracking": {"metrics": "data/drivelm/tracking.json"}})
     code = stage_main("tracking", lambda p, a: None, argv=["--params", str(params)])
     line = one_line(code, capsys.readouterr().err)
     assert "tracking.metrics" in line and "drivelm.out_dir" in line
@@ -362,15 +354,7 @@ def test_overlapping_outputs_are_refused_naming_both_keys(tmp_path, capsys):
 
 def test_a_path_that_only_shares_a_name_prefix_is_not_inside(tmp_path, capsys):
     """Containment is by whole path components: data/drivelm-extra is beside data/drivelm, not in it."""
-    params = tmp_path / "p.yaml"
-    params.write_text(
-        yaml.safe_dump(
-            deep_update(
-                yaml.safe_load((REPO / "params.yaml").read_text()),
-                {"tracking": {"metrics": "data/drivelm-extra/tracking.json"}},
-            )
-        )
-    )
+    params = write_params(tmp_path / "p.yaml", {"tracking": {"metrics": "data/drivelm-extra/tracking.json"}})
     assert stage_main("tracking", lambda p, a: None, argv=["--params", str(params)]) == 0, capsys.readouterr().err
 
 
