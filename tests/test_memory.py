@@ -4,6 +4,8 @@ activation estimate that follows our forward, checked against what autograd real
 
 from __future__ import annotations
 
+import sys
+
 import pytest
 import torch
 
@@ -109,34 +111,20 @@ def test_frozen_bf16_trainable_fp32_and_a_step_moves_only_the_trained():
     assert memory["grads_and_adamw"] == 12 * sum(p.numel() for n, p in model.named_parameters() if n in trained)
 
 
-def test_the_gpu_check_runs_its_whole_path_small_on_the_cpu():
-    """bench/gpu_check.py (run on a GPU at the paper preset) keeps working: same code, tiny, CPU."""
+def test_the_gpu_check_runs_its_whole_path_small_on_the_cpu(monkeypatch, capsys):
+    """bench/gpu_check.py (run on a GPU at the paper preset) keeps working: same code, tiny, CPU.
+    Run as its own __main__ in this process (the interpreter start and torch import saved)."""
     import json
-    import subprocess
-    import sys
+    import runpy
 
     from conftest import REPO
 
-    done = subprocess.run(
-        [
-            sys.executable,
-            str(REPO / "bench" / "gpu_check.py"),
-            "--device",
-            "cpu",
-            "--preset",
-            "tiny",
-            "--images",
-            "4",
-            "--repeats",
-            "1",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=REPO,
-    )
-    assert done.returncode == 0, done.stderr[-2000:]
-    result = json.loads(done.stdout.strip().splitlines()[-1])
+    script = str(REPO / "bench" / "gpu_check.py")
+    argv = [script, "--device", "cpu", "--preset", "tiny", "--images", "4", "--repeats", "1"]
+    monkeypatch.setattr("sys.argv", argv)
+    monkeypatch.setattr("sys.path", list(sys.path))  # the script puts src/ first
+    runpy.run_path(script, run_name="__main__")
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert {f"{v}_batch{b}_s_per_prompt" for v in ("image", "video", "tracks") for b in (1, 8)} <= set(
         result["generation"]
     )

@@ -36,7 +36,8 @@ def test_base_trains_with_ddp_and_reports(base_run, micro_params):
 
 
 def test_a_local_fit_leaves_out_what_only_a_cluster_uses(base_run):
-    """No preemption watcher and no Train metrics on a local Ray (the fixture's runs are local)."""
+    """No preemption watcher, no Train metrics and no prestarted idle workers on a local Ray (the
+    fixture's runs are local)."""
     import os
 
     from tracklmm.env import LOCAL_RAY_TRAIN

@@ -46,9 +46,16 @@ OFFLINE_AND_QUIET = {
 RAY_TRAIN_TUNING = {"RAY_TRAIN_HEALTH_CHECK_INTERVAL_S": "0.25"}
 
 # A local Ray (no address) is this machine alone: no preemptible node for Ray Train's preemption
-# watcher (an actor process per fit) and no dashboard to show its metrics. Set by the launcher for
-# local runs only, unless the user chose a value; a cluster keeps Ray's defaults.
-LOCAL_RAY_TRAIN = {"RAY_TRAIN_ENABLE_PREEMPTION_WATCHER": "0", "RAY_TRAIN_METRICS_ENABLED": "0"}
+# watcher (an actor process per fit) and no dashboard to show its metrics; and the raylet's idle
+# workers, prestarted when the driver connects, have Ray's default runtime env, not the run's (its
+# worker set-up hook), so no actor of the fit can use them: two processes started for nothing.
+# Set by the launcher for local runs only, unless the user chose a value; a cluster keeps Ray's
+# defaults.
+LOCAL_RAY_TRAIN = {
+    "RAY_TRAIN_ENABLE_PREEMPTION_WATCHER": "0",
+    "RAY_TRAIN_METRICS_ENABLED": "0",
+    "RAY_prestart_worker_first_driver": "0",
+}
 
 
 def cache_dirs(root: Path) -> dict[str, str]:
