@@ -192,7 +192,7 @@ def micro_nusc(micro_world, micro_index):
 
 @pytest.fixture(scope="session")
 def micro_trained(micro_params, micro_pipeline):
-    """base (two workers, DDP, uninterrupted: test_cluster's crashed, killed and resumed run must
+    """base (two workers, DDP, uninterrupted: test_cluster's killed and resumed run must
     end as it does), then pretraining and the tracks fine-tuning on Ray Train with one worker (the
     embedded default's layout; a worker start less each)."""
     import ray
@@ -232,7 +232,7 @@ def pytest_configure(config):
 # worker is done (the tests of its group before it run one process each); the whole pipeline's test
 # waits for its `dvc repro`.
 WHOLE_PIPELINE_TEST = "test_whole_pipeline_end_to_end"
-LAST = ("test_a_crashed_and_killed_stage_resumes_as_a_job_on_the_head", WHOLE_PIPELINE_TEST)
+LAST = ("test_a_killed_stage_resumes_as_a_job_on_the_head", WHOLE_PIPELINE_TEST)
 
 
 @pytest.hookimpl(trylast=True)  # after -k / -m deselection

@@ -1,5 +1,5 @@
 """`ray job submit` of a training stage to a Ray head on 127.0.0.1 (the README's "Scaling out"),
-resuming a local run of it that lost its workers once and was then killed with kill -9."""
+resuming a local run of it that was killed with kill -9."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -20,16 +21,18 @@ import pytest
 import torch
 import yaml
 from conftest import REPO, free_port
+from fault_worker import attempts
 from safetensors.torch import load_file
 
 RAY = str(Path(sys.executable).parent / "ray")
 
 
 class RayHead:
-    """`ray start --head` on 127.0.0.1 with its own ports, temp dir and dashboard (the job API);
-    ``env``: the head's environment, which its workers inherit. A failed start raises RuntimeError
-    with Ray's output. Ray 2.61 heads require an auth token (~/.ray/auth_token): made first where
-    HOME has none."""
+    """`ray start --head` on 127.0.0.1 with its own ports, temp dir and dashboard (the job API),
+    started in a thread of its own so that it comes up beside the test's local run; ``ready()``
+    waits for it and raises RuntimeError with Ray's output if it failed. ``env``: the head's
+    environment, which its workers inherit. Ray 2.61 heads require an auth token
+    (~/.ray/auth_token): made first where HOME has none."""
 
     def __init__(self, env: dict):
         self.temp_dir = tempfile.mkdtemp(prefix="rh", dir="/tmp")  # short: Ray's unix sockets live under it
@@ -37,6 +40,11 @@ class RayHead:
         # The head's job agent starts processes by name: the venv's bin must be on PATH.
         self.env = {**env, "RAY_USAGE_STATS_ENABLED": "0", "PATH": f"{Path(sys.executable).parent}:{env['PATH']}"}
         self.env.pop("RAY_TMPDIR", None)  # this head has its own --temp-dir
+        self._failure: str | None = None
+        self._starting = threading.Thread(target=self._start, daemon=True)
+        self._starting.start()
+
+    def _start(self) -> None:
         command = [RAY, "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(free_port())]
         command += ["--dashboard-host", "127.0.0.1", "--dashboard-port", str(self.dashboard_port)]
         # Own ports throughout: another Ray on this machine may hold the default agent port (52365).
@@ -44,11 +52,17 @@ class RayHead:
         command += ["--disable-usage-stats", "--temp-dir", self.temp_dir]
         token = subprocess.run([RAY, "get-auth-token", "--generate"], env=self.env, capture_output=True, timeout=60)
         if token.returncode != 0:
-            raise RuntimeError(f"ray get-auth-token --generate failed: {token.stderr.decode()[-1500:]}")
+            self._failure = f"ray get-auth-token --generate failed: {token.stderr.decode()[-1500:]}"
+            return
         started = subprocess.run(command, env=self.env, capture_output=True, text=True, timeout=120)
         if started.returncode != 0:
-            self.stop()
-            raise RuntimeError(f"ray start failed: {started.stdout[-1500:]} {started.stderr[-1500:]}")
+            self._failure = f"ray start failed: {started.stdout[-1500:]} {started.stderr[-1500:]}"
+
+    def ready(self) -> RayHead:
+        self._starting.join()
+        if self._failure:
+            raise RuntimeError(self._failure)
+        return self
 
     @property
     def job_address(self) -> str:
@@ -60,6 +74,7 @@ class RayHead:
         on the machine). The agents rename themselves (``ray::DashboardAgent``), so their command
         lines do not name the temp dir; an agent left behind spins a core for a minute. The whole
         tree is listed before any kill: an orphan's parent is no longer its head's."""
+        self._starting.join()
         doomed = set()
         for proc in psutil.process_iter(["cmdline"]):
             if self.temp_dir in " ".join(proc.info["cmdline"] or []):
@@ -73,10 +88,8 @@ class RayHead:
 
 @pytest.fixture(scope="module")
 def head():
-    try:
-        head = RayHead(dict(os.environ))
-    except RuntimeError as err:
-        pytest.fail(str(err))
+    """A head coming up: the test waits for it (``ready()``) where it first needs it."""
+    head = RayHead(dict(os.environ))
     try:
         yield head
     finally:
@@ -98,17 +111,16 @@ def _registered_step(runs: Path) -> int:
 
 @pytest.mark.slow
 @pytest.mark.timeout(400)
-def test_a_crashed_and_killed_stage_resumes_as_a_job_on_the_head(head, micro_trained, micro_params, tmp_path):
-    """A local base stage whose two workers die after step 1 (Ray Train restarts them from the last
-    checkpoint it registered), killed with kill -9 as a whole (driver, its Ray, its workers) once
-    the restarted workers have checkpointed step 2 (where they wait); then the same stage as a Ray
-    job on the head (the README's "Scaling out"): it joins the head (address auto), resumes from
-    step 2 and says so, and ends with the tensors and the loss curve of the fixture's
-    uninterrupted base run, every step once; it logs its MLflow run where the params say, and the
-    killed run (MLflow off) logged none."""
+def test_a_killed_stage_resumes_as_a_job_on_the_head(head, micro_trained, micro_params, tmp_path):
+    """A local base stage (two workers, DDP) killed with kill -9 as a whole (driver, its Ray, its
+    workers) once its workers have checkpointed step 2 (where they wait); then the same stage as a
+    Ray job on the head (the README's "Scaling out"): it joins the head (address auto), resumes
+    from step 2 with both ranks and says so, and ends with the tensors and the loss curve of the
+    fixture's uninterrupted base run, every step once; it logs its MLflow run where the params say,
+    and the killed run (MLflow off) logged none. A worker that dies inside a fit: test_faults."""
     out = tmp_path / "base"
     raw = micro_params.model_dump(mode="json")
-    raw["training"]["base"].update(out_dir=str(out), checkpoint_every=1)
+    raw["training"]["base"].update(out_dir=str(out))
     raw["training"]["metrics_dir"] = str(tmp_path / "metrics")
     raw["mlflow"].update(enabled=False)  # a killed run would stay RUNNING in the store
     local = tmp_path / "local.yaml"
@@ -117,39 +129,42 @@ def test_a_crashed_and_killed_stage_resumes_as_a_job_on_the_head(head, micro_tra
     raw["training"]["ray"]["address"] = "auto"  # neither is part of the run's name: the job resumes it
     on_head = tmp_path / "params.yaml"
     on_head.write_text(yaml.safe_dump(raw))
+    held_at = micro_params.training.base.checkpoint_every
 
     from mlflow.tracking import MlflowClient
 
     client = MlflowClient()
     experiment = client.get_experiment_by_name(micro_params.mlflow.experiment)
     logged = len(client.search_runs([experiment.experiment_id]))
-    local_log = tmp_path / "local.log"
-    crashing = [sys.executable, str(REPO / "tests" / "fault_worker.py"), "--params", str(local)]
-    crashing += ["--crash-after", "1", "--crash-mark", str(tmp_path / "crashed"), "--hold-at", "2"]
+    local_log, mark = tmp_path / "local.log", tmp_path / "held"
+    holding = [sys.executable, str(REPO / "tests" / "fault_worker.py"), "--params", str(local)]
+    holding += ["--mark", str(mark), "--hold-at", str(held_at)]
     with open(local_log, "w") as log:
         first = subprocess.Popen(
-            crashing,
+            holding,
             cwd=tmp_path,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},  # its log survives the kill
             stdout=log,
             stderr=subprocess.STDOUT,
             start_new_session=True,
         )
-        # The first workers exit right after reporting step 1: a checkpoint of step 2 is the restarted
-        # workers', who wait there.
         deadline = time.monotonic() + 240
-        while time.monotonic() < deadline and _registered_step(Path(micro_params.training.runs_dir)) < 2:
-            assert first.poll() is None, f"the local stage ended before step 2: {local_log.read_text()[-3000:]}"
+        while time.monotonic() < deadline and _registered_step(Path(micro_params.training.runs_dir)) < held_at:
+            assert first.poll() is None, f"the local stage ended before step {held_at}: {local_log.read_text()[-3000:]}"
             time.sleep(0.05)
         os.killpg(first.pid, signal.SIGKILL)
         first.wait(timeout=30)
     assert first.returncode == -signal.SIGKILL and not out.exists()
-    assert sorted(p.name for p in tmp_path.glob("crashed.*")) == ["crashed.rank0", "crashed.rank1"]
+    assert attempts(mark, rank=0) == attempts(mark, rank=1) == [held_at]  # no restart: killed while held
     assert len(client.search_runs([experiment.experiment_id])) == logged
     # Train's placement-group cleaner asks a state API that a local Ray does without: muted (ray_hooks.py)
     assert "Started training worker group" in local_log.read_text()
     assert "State API may be temporarily unavailable" not in local_log.read_text()
 
+    try:
+        head.ready()
+    except RuntimeError as err:
+        pytest.fail(str(err))
     runtime = {"env_vars": {"MLFLOW_TRACKING_URI": os.environ["MLFLOW_TRACKING_URI"]}}
     submit = [RAY, "job", "submit", "--address", head.job_address, "--working-dir", str(REPO)]
     submit += ["--runtime-env-json", json.dumps(runtime), "--", "python", "stages/base.py", "--params", str(on_head)]
@@ -162,13 +177,13 @@ def test_a_crashed_and_killed_stage_resumes_as_a_job_on_the_head(head, micro_tra
     log = job.stdout + job.stderr
     assert job.returncode == 0 and "succeeded" in job.stdout.lower(), log[-6000:]
     resumed_at = re.search(r"resuming from the checkpoint at optimiser step (\d+)", log)
-    assert resumed_at and resumed_at.group(1) == "2", log[-3000:]
+    assert resumed_at and resumed_at.group(1) == str(held_at), log[-3000:]
     resumed = load_file(str(out / "checkpoint" / "model.safetensors"))
     clean = load_file(str(Path(micro_params.training.base.out_dir) / "checkpoint" / "model.safetensors"))
     assert resumed.keys() == clean.keys() and all(torch.equal(resumed[k], clean[k]) for k in clean)
     summary = json.loads((tmp_path / "metrics" / "base.json").read_text())
     assert summary["steps"] == json.loads((Path(micro_params.training.metrics_dir) / "base.json").read_text())["steps"]
-    # the same curve, step for step: the steps before the crash and the kill, once each
+    # the same curve, step for step: the steps before the kill, once each
     curve = (tmp_path / "metrics" / "base_loss.csv").read_text()
     assert curve == (Path(micro_params.training.metrics_dir) / "base_loss.csv").read_text() and curve.count("\n") > 2
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 import yaml
 from conftest import REPO, deep_update, default_params_dict
-from fault_worker import crash_once
+from fault_worker import attempts, faulty
 from test_evaluation import FakeChat, fake_endpoint  # noqa: F401  (the fixture)
 
 from tracklmm.cli import stage_main
@@ -87,28 +87,34 @@ def test_unreachable_mlflow_store_fails_before_training(micro_params, micro_pipe
     assert not base_out.exists() and not (tmp_path / "cache").exists()  # failed before any CLIP or training work
 
 
-def test_training_out_of_restarts_fails_clearly_and_keeps_the_checkpoint(
+def test_a_dead_worker_is_restarted_then_out_of_restarts_the_stage_fails_clearly(
     micro_params, micro_pipeline, tmp_path, capsys
 ):
+    """``max_failures: 1``: the worker dies at its step-2 report, Ray Train restarts it and it
+    resumes there (its first report is step 4, not 2 again); it dies at step 4 too, and the stage
+    fails with one line that names the checkpoint kept, step 4's, and writes no output. Resuming
+    with two ranks: test_cluster (a kill -9, then a job on a head)."""
     from tracklmm.training.stages import run_base
 
-    runs = tmp_path / "ray"
+    runs, mark = tmp_path / "ray", tmp_path / "died"
     params = _params_file(
         tmp_path,
         micro_params,
         training={
             "runs_dir": str(runs),
-            "ray": {"max_failures": 0, "num_workers": 1},  # restarts with two workers: test_cluster
-            "base": {"out_dir": str(tmp_path / "base")},
+            "ray": {"max_failures": 1, "num_workers": 1},
+            "base": {"out_dir": str(tmp_path / "base"), "checkpoint_every": 2},
         },
     )
-    dies = crash_once(after_steps=4, mark=tmp_path / "crashed")
+    dies = faulty(mark, crash_after=(2, 4))
     code = stage_main("base", lambda p, a: run_base(p, worker=dies), argv=["--params", str(params)])
     err = capsys.readouterr().err.strip().splitlines()
     ours = [line for line in err if line.startswith("base: ")]  # the rest is Ray's forwarded worker log
-    assert code == 1 and len(ours) == 1 and err[-1] == ours[0] and "max_failures" in ours[0], err[-5:]
+    assert code == 1 and len(ours) == 1 and err[-1] == ours[0] and "max_failures=1" in ours[0], err[-5:]
+    assert attempts(mark, rank=0) == [2, 4]
     kept = re.search(r"last checkpoint kept at (\S+?)[;)]", ours[0])
     assert kept and (Path(kept.group(1)) / "trainable.safetensors").is_file()
+    assert json.loads((Path(kept.group(1)) / "state.json").read_text())["step"] == 4
     assert not (tmp_path / "base").exists()
 
 

@@ -73,6 +73,20 @@ def check_gpus(*, use_gpu: bool, num_workers: int, address: str | None) -> None:
         )
 
 
+def registered_checkpoint(run_dir: Path) -> str | None:
+    """The checkpoint a rerun resumes from: the last one Ray Train registered (its checkpoint
+    manager's snapshot), not the newest folder there (a report its controller had not yet taken in
+    when the workers died, or the snapshot file itself)."""
+    # Ray only where training launches
+    from ray.train import Result
+
+    try:
+        checkpoint = Result.from_path(run_dir).checkpoint
+    except RuntimeError:  # no run folder, or nothing registered in it yet
+        return None
+    return checkpoint.path if checkpoint else None
+
+
 def fit(
     stage: str,
     config: dict,
@@ -114,12 +128,10 @@ def fit(
     try:
         result = trainer.fit()
     except Exception as err:  # Ray's TrainingFailedError and its V2 counterpart: out of restarts
-        checkpoints = sorted((storage / name).glob("checkpoint_*"), key=lambda p: p.stat().st_mtime)
-        kept = (
-            f"last checkpoint kept at {checkpoints[-1]}; rerunning the stage resumes there"
-            if checkpoints
-            else "no checkpoint yet"
-        )
+        checkpoint = registered_checkpoint(storage / name)
+        kept = "no checkpoint yet"
+        if checkpoint:
+            kept = f"last checkpoint kept at {checkpoint}; rerunning the stage resumes there"
         cause = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise StageFailure(f"training run {name} failed beyond max_failures={max_failures} ({cause}); {kept}") from err
     if result.checkpoint is None:
