@@ -238,18 +238,30 @@ LAST = ("test_a_killed_stage_resumes_as_a_job_on_the_head", WHOLE_PIPELINE_TEST)
 @pytest.hookimpl(trylast=True)  # after -k / -m deselection
 def pytest_collection_modifyitems(session, config, items):
     """The tests that read the session's trained micro models run in one xdist worker (they are
-    trained once, with their Ray session); ``LAST`` moves last. The whole pipeline's `dvc repro`
+    trained once, with their Ray session), and so do a module's tests that share a module-scoped
+    fixture; ``LAST`` moves last. The whole pipeline's `dvc repro`
     starts now, in the background (by the xdist controller when there is one): the pipeline mostly
     waits on process starts, so it overlaps the rest of the suite."""
     for item in items:
         if "micro_trained" in item.fixturenames:
             item.add_marker(pytest.mark.xdist_group("micro_trained"))
+        elif _uses_a_module_fixture(item):
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
     last = [item for name in LAST for item in items if item.originalname == name]
     items[:] = [item for item in items if item not in last] + last
     if config.option.collectonly or not any(item.originalname == WHOLE_PIPELINE_TEST for item in items):
         return
     if not _xdist_worker(config):
         _start_pipeline(config)
+
+
+def _uses_a_module_fixture(item) -> bool:
+    """A module's tests that share a module-scoped fixture run in one xdist worker: split, each
+    worker would build it (the rehearsal's route, two fits, ran twice)."""
+    info = getattr(item, "_fixtureinfo", None)
+    return info is not None and any(
+        definition.scope == "module" for definitions in info.name2fixturedefs.values() for definition in definitions
+    )
 
 
 @pytest.hookimpl(optionalhook=True)
