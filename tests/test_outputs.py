@@ -445,8 +445,15 @@ def test_kill_9_anywhere_in_the_swap_leaves_old_or_new_never_a_mix(micro_params,
 
 
 # ------------------------------------------------------------------------- signals and faults
-def _small_world_params(tmp_path: Path, out: Path, seed: int) -> Path:
+def _small_world_params(tmp_path: Path, out: Path, seed: int, *, quick: bool = False) -> Path:
+    """A world whose prepare takes seconds (full-size JPEGs: a run to catch mid-write), or with
+    ``quick`` a few small frames (an old output, or a run stopped before any work)."""
     path = tmp_path / f"params-{seed}.yaml"
+    size = (
+        {"scenes": {"train": 1, "val": 1, "test": 1, "base": 0}, "samples_per_scene": 6}
+        if quick
+        else {"scenes": {"train": 3, "val": 1, "test": 1, "base": 0}, "samples_per_scene": 20}
+    )
     path.write_text(
         yaml.safe_dump(
             deep_update(
@@ -458,10 +465,9 @@ def _small_world_params(tmp_path: Path, out: Path, seed: int) -> Path:
                         "out_dir": str(out),
                         "synthetic": {
                             **SMALL,
-                            "scenes": {"train": 3, "val": 1, "test": 1, "base": 0},
-                            "samples_per_scene": 20,
-                            "image_width": 1600,
-                            "image_height": 900,
+                            **size,
+                            "image_width": 480 if quick else 1600,
+                            "image_height": 270 if quick else 900,
                         },
                     },
                 },
@@ -481,10 +487,8 @@ def _wait_for(condition, process, timeout=120) -> None:
 @pytest.mark.parametrize("signum, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_interrupted_stage_one_line_old_outputs_intact(signum, code, tmp_path):
     out = tmp_path / "prepared"
-    assert (
-        stage_main("prepare", lambda p, a: PREPARE(p), argv=["--params", str(_small_world_params(tmp_path, out, 0))])
-        == 0
-    )
+    old = _small_world_params(tmp_path, out, 0, quick=True)
+    assert stage_main("prepare", lambda p, a: PREPARE(p), argv=["--params", str(old)]) == 0
     before = digest(out)
     process = subprocess.Popen(
         [sys.executable, str(REPO / "stages" / "prepare.py"), "--params", str(_small_world_params(tmp_path, out, 1))],
@@ -556,11 +560,11 @@ def test_an_immutable_old_output_stops_the_stage_before_any_work(tmp_path, capsy
     def run(params, args):
         PREPARE(params)
 
-    assert stage_main("prepare", run, argv=["--params", str(_small_world_params(tmp_path, out, 0))]) == 0
+    assert stage_main("prepare", run, argv=["--params", str(_small_world_params(tmp_path, out, 0, quick=True))]) == 0
     before = digest(out)
     subprocess.run(["chattr", "+i", str(out / "drivelm")], check=True)
     try:
-        code = stage_main("prepare", run, argv=["--params", str(_small_world_params(tmp_path, out, 1))])
+        code = stage_main("prepare", run, argv=["--params", str(_small_world_params(tmp_path, out, 1, quick=True))])
         line = one_line(code, capsys.readouterr().err, 1)
         assert (
             line
