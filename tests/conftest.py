@@ -200,7 +200,7 @@ def micro_trained(micro_params, micro_pipeline):
 
     from tracklmm.training.stages import run_base, run_finetuning, run_pretraining
 
-    _first_call_on_the_cores()
+    _others_yield_the_cores()
     with recording("base", micro_params):
         base = run_base(micro_params)
     train = micro_params.training
@@ -221,7 +221,7 @@ def micro_trained(micro_params, micro_pipeline):
 OTHERS_NICENESS = 5
 
 
-def _first_call_on_the_cores() -> None:
+def _others_yield_the_cores() -> None:
     """Under xdist: every process the controller started, the other workers and the background
     pipeline, and what they start later, yields to this worker and its processes."""
     if "PYTEST_XDIST_WORKER" not in os.environ:
@@ -262,9 +262,9 @@ LAST = ("test_a_killed_stage_resumes_as_a_job_on_the_head", WHOLE_PIPELINE_TEST)
 def pytest_collection_modifyitems(session, config, items):
     """The tests that read the session's trained micro models run in one xdist worker (they are
     trained once, with their Ray session), and so do a module's tests that share a module-scoped
-    fixture; ``LAST`` moves last. The whole pipeline's `dvc repro`
-    starts now, in the background (by the xdist controller when there is one): the pipeline mostly
-    waits on process starts, so it overlaps the rest of the suite."""
+    fixture; ``LAST`` moves last. The whole pipeline's `dvc repro` starts now, in the background
+    (by the xdist controller when there is one): the pipeline mostly waits on process starts, so
+    it overlaps the rest of the suite."""
     for item in items:
         if "micro_trained" in item.fixturenames:
             item.add_marker(pytest.mark.xdist_group("micro_trained"))
