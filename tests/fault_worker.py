@@ -28,6 +28,17 @@ from tracklmm.training.loop import train_worker
 ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
 
 
+def registered_step(snapshot: Path) -> int:
+    """The optimiser step of the newest checkpoint Ray Train has registered, from its checkpoint
+    manager's snapshot file (0: none yet); a restart or rerun resumes from it, not from the newest
+    checkpoint folder on disk."""
+    try:
+        latest = json.loads(snapshot.read_text()).get("latest_checkpoint_result") or {}
+    except (OSError, ValueError):  # not written yet, or being written
+        return 0
+    return int(latest.get("metrics", {}).get("step", 0))
+
+
 def attempts(mark: str | Path, rank: int) -> list[int]:
     """The first step each attempt of ``rank`` reported (one entry per attempt that reported)."""
     path = Path(f"{mark}.rank{rank}")
@@ -63,13 +74,7 @@ class _Faulty:
     def _wait_until_registered(self, step: int, timeout_s: float = 120) -> None:
         snapshot = Path(self._session.get_context().get_storage().checkpoint_manager_snapshot_path)
         deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            try:
-                latest = json.loads(snapshot.read_text()).get("latest_checkpoint_result") or {}
-            except (OSError, ValueError):  # not written yet, or being written
-                latest = {}
-            if latest.get("metrics", {}).get("step", 0) >= step:
-                return
+        while time.monotonic() < deadline and registered_step(snapshot) < step:
             time.sleep(0.05)
 
     def _save(self) -> None:

@@ -21,7 +21,7 @@ import pytest
 import torch
 import yaml
 from conftest import REPO, free_port
-from fault_worker import attempts
+from fault_worker import attempts, registered_step
 from safetensors.torch import load_file
 
 RAY = str(Path(sys.executable).parent / "ray")
@@ -58,11 +58,10 @@ class RayHead:
         if started.returncode != 0:
             self._failure = f"ray start failed: {started.stdout[-1500:]} {started.stderr[-1500:]}"
 
-    def ready(self) -> RayHead:
+    def ready(self) -> None:
         self._starting.join()
         if self._failure:
             raise RuntimeError(self._failure)
-        return self
 
     @property
     def job_address(self) -> str:
@@ -97,16 +96,8 @@ def head():
 
 
 def _registered_step(runs: Path) -> int:
-    """The optimiser step of the newest checkpoint Ray Train has registered (0: none yet): it resumes
-    from what its manager snapshot lists, not from any checkpoint dir on disk."""
-    steps = [0]
-    for snapshot in runs.glob("base-image-*/checkpoint_manager_snapshot.json"):
-        try:
-            latest = json.loads(snapshot.read_text()).get("latest_checkpoint_result") or {}
-        except (OSError, ValueError):  # being written
-            continue
-        steps.append(int(latest.get("metrics", {}).get("step", 0)))
-    return max(steps)
+    """The step the base stage's run under ``runs`` would resume from (0: none registered yet)."""
+    return max([0] + [registered_step(p) for p in runs.glob("base-image-*/checkpoint_manager_snapshot.json")])
 
 
 @pytest.mark.slow

@@ -449,32 +449,21 @@ def _small_world_params(tmp_path: Path, out: Path, seed: int, *, quick: bool = F
     """A world whose prepare takes seconds (full-size JPEGs: a run to catch mid-write), or with
     ``quick`` a few small frames (an old output, or a run stopped before any work)."""
     path = tmp_path / f"params-{seed}.yaml"
-    size = (
-        {"scenes": {"train": 1, "val": 1, "test": 1, "base": 0}, "samples_per_scene": 6}
-        if quick
-        else {"scenes": {"train": 3, "val": 1, "test": 1, "base": 0}, "samples_per_scene": 20}
+    train, samples, width, height = (1, 6, 480, 270) if quick else (3, 20, 1600, 900)
+    size = {
+        "scenes": {"train": train, "val": 1, "test": 1, "base": 0},
+        "samples_per_scene": samples,
+        "image_width": width,
+        "image_height": height,
+    }
+    return write_params(
+        path,
+        {
+            "seed": seed,
+            "annotation": {"splits": ["train"]},
+            "prepare": {"out_dir": str(out), "synthetic": {**SMALL, **size}},
+        },
     )
-    path.write_text(
-        yaml.safe_dump(
-            deep_update(
-                yaml.safe_load((REPO / "params.yaml").read_text()),
-                {
-                    "seed": seed,
-                    "annotation": {"splits": ["train"]},
-                    "prepare": {
-                        "out_dir": str(out),
-                        "synthetic": {
-                            **SMALL,
-                            **size,
-                            "image_width": 480 if quick else 1600,
-                            "image_height": 270 if quick else 900,
-                        },
-                    },
-                },
-            )
-        )
-    )
-    return path
 
 
 def _wait_for(condition, process, timeout=120) -> None:
