@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import json
 import os
@@ -200,7 +199,6 @@ def micro_trained(micro_params, micro_pipeline):
 
     from tracklmm.training.stages import run_base, run_finetuning, run_pretraining
 
-    _others_yield_the_cores()
     with recording("base", micro_params):
         base = run_base(micro_params)
     train = micro_params.training
@@ -213,27 +211,6 @@ def micro_trained(micro_params, micro_pipeline):
         tracks = run_finetuning(one_worker, "tracks")
     yield {"base": base, "pretraining": pretrained, "tracks": tracks}
     ray.shutdown()
-
-
-# The xdist worker that trains the micro models then runs their tests and the cluster test, one
-# after another: the suite's longest chain, and the last to end when it shares the cores evenly
-# (~20 s of a core idle at the end). The suite's other processes step back to this niceness.
-OTHERS_NICENESS = 5
-
-
-def _others_yield_the_cores() -> None:
-    """Under xdist: every process the controller started, the other workers and the background
-    pipeline, and what they start later, yields to this worker and its processes."""
-    if "PYTEST_XDIST_WORKER" not in os.environ:
-        return
-    import psutil
-
-    me = psutil.Process()
-    mine = {me.pid} | {p.pid for p in me.children(recursive=True)}
-    for process in psutil.Process(os.getppid()).children(recursive=True):
-        if process.pid not in mine:
-            with contextlib.suppress(psutil.Error):  # ended meanwhile
-                process.nice(max(process.nice(), OTHERS_NICENESS))
 
 
 def pytest_sessionstart(session):

@@ -24,6 +24,8 @@ from conftest import REPO, free_port
 from fault_worker import attempts, registered_step
 from safetensors.torch import load_file
 
+from tracklmm.env import LOCAL_RAY_TRAIN
+
 RAY = str(Path(sys.executable).parent / "ray")
 
 
@@ -39,6 +41,8 @@ class RayHead:
         self.dashboard_port = free_port()
         # The head's job agent starts processes by name: the venv's bin must be on PATH.
         self.env = {**env, "RAY_USAGE_STATS_ENABLED": "0", "PATH": f"{Path(sys.executable).parent}:{env['PATH']}"}
+        # Its raylet waits for its agents as long as a local session's does: the suite loads the cores.
+        self.env["RAY_agent_register_timeout_ms"] = LOCAL_RAY_TRAIN["RAY_agent_register_timeout_ms"]
         self.env.pop("RAY_TMPDIR", None)  # this head has its own --temp-dir
         self._failure: str | None = None
         self._starting = threading.Thread(target=self._start, daemon=True)

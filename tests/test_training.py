@@ -36,13 +36,18 @@ def test_base_trains_with_ddp_and_reports(base_run, micro_params):
 
 
 def test_a_local_fit_leaves_out_what_only_a_cluster_uses(base_run):
-    """No preemption watcher, no Train metrics and no prestarted idle workers on a local Ray (the
-    fixture's runs are local)."""
+    """No preemption watcher, no Train metrics, no prestarted idle workers and a longer wait for the
+    raylet's agents on a local Ray (the fixture's runs are local): set before the session starts,
+    so that its raylet has them too."""
     import os
+
+    import psutil
 
     from tracklmm.env import LOCAL_RAY_TRAIN
 
     assert LOCAL_RAY_TRAIN and all(os.environ.get(key) == value for key, value in LOCAL_RAY_TRAIN.items())
+    raylets = [p for p in psutil.Process().children(recursive=True) if p.name() == "raylet"]
+    assert raylets and all(p.environ().get(key) == value for p in raylets for key, value in LOCAL_RAY_TRAIN.items())
 
 
 @pytest.fixture(scope="module")

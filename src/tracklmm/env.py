@@ -49,12 +49,16 @@ RAY_TRAIN_TUNING = {"RAY_TRAIN_HEALTH_CHECK_INTERVAL_S": "0.25"}
 # watcher (an actor process per fit) and no dashboard to show its metrics; and the raylet's idle
 # workers, prestarted when the driver connects, have Ray's default runtime env, not the run's (its
 # worker set-up hook), so no actor of the fit can use them: two processes started for nothing.
+# A local session's raylet dies when its Python agents have not written their ports within Ray's
+# agent wait (seen at ~15 s, on 2 loaded cores: the agents are Python processes that import half
+# of Ray); a busy laptop gets two minutes.
 # Set by the launcher for local runs only, unless the user chose a value; a cluster keeps Ray's
 # defaults.
 LOCAL_RAY_TRAIN = {
     "RAY_TRAIN_ENABLE_PREEMPTION_WATCHER": "0",
     "RAY_TRAIN_METRICS_ENABLED": "0",
     "RAY_prestart_worker_first_driver": "0",
+    "RAY_agent_register_timeout_ms": "120000",
 }
 
 
