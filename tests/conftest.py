@@ -28,10 +28,7 @@ env.configure()
 REPO = Path(__file__).resolve().parents[1]
 _STARTED = pytest.StashKey[float]()
 WHOLE_PIPELINE = pytest.StashKey[object]()  # test_dvc.WholePipeline, in the process that started it
-KILLED_THEN_RESUMED = pytest.StashKey[object]()  # test_cluster.KilledThenResumed, started by micro_trained
 PIPELINE_DIR = "TRACKLMM_TEST_PIPELINE_DIR"  # the environment carries its place to xdist's workers
-
-CLUSTER_TEST = "test_a_killed_stage_resumes_as_a_job_on_the_head"
 
 MICRO_WORLD = {
     # Six scenes, one of each ego scenario (seed 0 cycles them in order), short but with a full window.
@@ -194,23 +191,16 @@ def micro_nusc(micro_world, micro_index):
 
 
 @pytest.fixture(scope="session")
-def micro_trained(request, micro_params, micro_pipeline, tmp_path_factory):
+def micro_trained(micro_params, micro_pipeline):
     """base (two workers, DDP, uninterrupted: test_cluster's killed and resumed run must
     end as it does), then pretraining and the tracks fine-tuning on Ray Train with one worker (the
-    embedded default's layout; a worker start less each). The cluster test's runs start after the
-    base, in the background (``test_cluster.KilledThenResumed``), when that test is in the session."""
+    embedded default's layout; a worker start less each)."""
     import ray
 
     from tracklmm.training.stages import run_base, run_finetuning, run_pretraining
 
     with recording("base", micro_params):
         base = run_base(micro_params)
-    cluster_runs = None
-    if any(item.originalname == CLUSTER_TEST for item in request.session.items):
-        from test_cluster import KilledThenResumed
-
-        cluster_runs = KilledThenResumed(micro_params, tmp_path_factory.mktemp("cluster"))
-        request.config.stash[KILLED_THEN_RESUMED] = cluster_runs
     train = micro_params.training
     one_worker = micro_params.model_copy(
         update={"training": train.model_copy(update={"ray": train.ray.model_copy(update={"num_workers": 1})})}
@@ -221,8 +211,6 @@ def micro_trained(request, micro_params, micro_pipeline, tmp_path_factory):
         tracks = run_finetuning(one_worker, "tracks")
     yield {"base": base, "pretraining": pretrained, "tracks": tracks}
     ray.shutdown()
-    if cluster_runs is not None:
-        cluster_runs.stop()
 
 
 def pytest_sessionstart(session):
@@ -240,9 +228,11 @@ def pytest_configure(config):
         os.environ[PIPELINE_DIR] = tempfile.mkdtemp(prefix="tracklmm-pipeline-")
 
 
-# Tests that run last: each waits for runs started in the background (the cluster test's, by the
-# micro models' fixture; the whole pipeline's `dvc repro`, at collection).
+# Tests that run last: the cluster test's two-worker fits can use both cores once the other xdist
+# worker is done (the tests of its group before it run one process each); the whole pipeline's test
+# waits for its `dvc repro`.
 WHOLE_PIPELINE_TEST = "test_whole_pipeline_end_to_end"
+CLUSTER_TEST = "test_a_killed_stage_resumes_as_a_job_on_the_head"
 LAST = (CLUSTER_TEST, WHOLE_PIPELINE_TEST)
 # xdist hands a worker one more unit of work (a group, or a test) each time a test of its ends with
 # two or fewer of its tests left: tests of the cluster test's own group kept behind it, so that no
