@@ -1,7 +1,8 @@
 """Faults survived and nothing let in (issue 10): full disk, an unreachable MLflow store, training
-out of restarts, a rate-limited judge, a malicious pickle, servers on 127.0.0.1, API keys kept out
-of the run store. (A worker crash within max_failures, then kill -9 and resume: test_cluster.py;
-judge timeouts / 500s / garbage and its cache: test_evaluation.py.)"""
+out of restarts, a local Ray that does not come up in time, a rate-limited judge, a malicious
+pickle, servers on 127.0.0.1, API keys kept out of the run store. (A worker crash within
+max_failures, then kill -9 and resume: test_cluster.py; judge timeouts / 500s / garbage and its
+cache: test_evaluation.py.)"""
 
 from __future__ import annotations
 
@@ -116,6 +117,22 @@ def test_a_dead_worker_is_restarted_then_out_of_restarts_the_stage_fails_clearly
     assert kept and (Path(kept.group(1)) / "trainable.safetensors").is_file()
     assert json.loads((Path(kept.group(1)) / "state.json").read_text())["step"] == 4
     assert not (tmp_path / "base").exists()
+
+
+def test_a_local_ray_that_does_not_come_up_in_time_is_one_line():
+    """Ray's own start-up raises a bare Exception after its fixed 30 s wait for the raylet (seen on
+    2 loaded cores): the stage says so in one line; any other error stays as it was."""
+    import inspect
+
+    from ray._private import node
+
+    from tracklmm.errors import StageFailure
+    from tracklmm.training.launcher import LOCAL_START_TIMED_OUT, local_start_failure
+
+    assert LOCAL_START_TIMED_OUT in inspect.getsource(node.Node.__init__)  # Ray still says it this way
+    failure = local_start_failure(Exception(f"The current node {LOCAL_START_TIMED_OUT}. This could happen ..."))
+    assert isinstance(failure, StageFailure) and "rerun the stage" in failure.render()
+    assert "\n" not in failure.render() and local_start_failure(ConnectionError("refused")) is None
 
 
 def test_judge_retries_a_rate_limit(fake_endpoint, tmp_path, monkeypatch):  # noqa: F811

@@ -29,6 +29,11 @@ def run_name(stage: str, config: dict) -> str:
     return f"{stage}-{digest}"
 
 
+# What Ray's bare Exception says when a local node's raylet has not registered within the fixed
+# 30 s that ray/_private/node.py waits (a loaded machine: the raylet waits for its Python agents).
+LOCAL_START_TIMED_OUT = "timed out during startup"
+
+
 def init_ray(address: str | None, num_cpus: int | None) -> None:
     # Ray only where training launches
     import ray
@@ -37,7 +42,8 @@ def init_ray(address: str | None, num_cpus: int | None) -> None:
         return
     if address:
         ray.init(address=address, log_to_driver=True)
-    else:
+        return
+    try:
         ray.init(
             num_cpus=num_cpus,
             include_dashboard=False,
@@ -47,6 +53,22 @@ def init_ray(address: str | None, num_cpus: int | None) -> None:
                 "worker_process_setup_hook": f"{quiet_local_workers.__module__}.{quiet_local_workers.__name__}"
             },
         )
+    except Exception as err:  # Ray raises a bare Exception for this one
+        failure = local_start_failure(err)
+        if failure is None:
+            raise
+        raise failure from err
+
+
+def local_start_failure(err: Exception) -> StageFailure | None:
+    """A local Ray that did not come up in time, as one line (nothing was trained yet); None for
+    any other error."""
+    if LOCAL_START_TIMED_OUT not in str(err):
+        return None
+    return StageFailure(
+        "the local Ray did not come up within Ray's 30 s start-up wait (its raylet and agents are "
+        "processes of their own: a loaded machine); nothing was trained; rerun the stage"
+    )
 
 
 def check_gpus(*, use_gpu: bool, num_workers: int, address: str | None) -> None:
