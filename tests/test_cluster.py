@@ -152,8 +152,8 @@ def test_a_killed_stage_resumes_as_a_job_on_the_head(head, micro_trained, micro_
     assert first.returncode == -signal.SIGKILL and not out.exists()
     assert attempts(mark, rank=0) == attempts(mark, rank=1) == [held_at]  # no restart: killed while held
     assert len(client.search_runs([experiment.experiment_id])) == logged
-    # Train's placement-group cleaner asks a state API that a local Ray does without: muted
-    # (ray_hooks.py), and so is its thread's death when it finds two local Rays (the fixture's
+    # A local fit starts no placement-group cleaner (launcher.local_trainer_class): nothing asks the
+    # state API that a local Ray does without, nor dies finding two local Rays (the fixture's
     # session lives on beside this run's)
     text = local_log.read_text()
     assert "Started training worker group" in text

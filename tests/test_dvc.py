@@ -156,7 +156,7 @@ def test_whole_pipeline_end_to_end():
     root, run, params = pipeline.root, pipeline.run, pipeline.params
     returncode, output = pipeline.wait(timeout=850)
     assert returncode == 0, output[-6000:]
-    assert "State API may be temporarily unavailable" not in output  # Ray's cleaner, muted (launcher.py)
+    assert "State API may be temporarily unavailable" not in output  # no placement-group cleaner (launcher.py)
     expected = {"base", "pretraining", "report"} | {f"{s}@{v}" for s in ("finetuning", "evaluation") for v in VARIANTS}
     assert expected <= _ran(output)
     report = (root / "reports" / "results.md").read_text()

@@ -47,8 +47,8 @@ RAY_TRAIN_TUNING = {"RAY_TRAIN_HEALTH_CHECK_INTERVAL_S": "0.25"}
 
 # A local Ray (no address) is this machine alone: no preemptible node for Ray Train's preemption
 # watcher (an actor process per fit) and no dashboard to show its metrics; and the raylet's idle
-# workers, prestarted when the driver connects, have Ray's default runtime env, not the run's (its
-# worker set-up hook), so no actor of the fit can use them: two processes started for nothing.
+# workers, prestarted when the driver connects, have Ray's default runtime env, not the one Train
+# gives its controller and what it starts (env vars of its own), so the fit's actors leave them idle.
 # A local session's raylet dies when its Python agents have not written their ports within Ray's
 # agent wait (seen at ~15 s, on 2 loaded cores: the agents are Python processes that import half
 # of Ray); a busy laptop gets two minutes.

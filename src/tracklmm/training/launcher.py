@@ -20,7 +20,6 @@ import torch
 from tracklmm.env import LOCAL_RAY_TRAIN, repo_root
 from tracklmm.errors import InputError, StageFailure
 from tracklmm.training.loop import train_worker
-from tracklmm.training.ray_hooks import quiet_local_workers
 
 
 def run_name(stage: str, config: dict) -> str:
@@ -44,15 +43,7 @@ def init_ray(address: str | None, num_cpus: int | None) -> None:
         ray.init(address=address, log_to_driver=True)
         return
     try:
-        ray.init(
-            num_cpus=num_cpus,
-            include_dashboard=False,
-            log_to_driver=True,
-            _temp_dir=os.environ.get("RAY_TMPDIR"),
-            runtime_env={
-                "worker_process_setup_hook": f"{quiet_local_workers.__module__}.{quiet_local_workers.__name__}"
-            },
-        )
+        ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=True, _temp_dir=os.environ.get("RAY_TMPDIR"))
     except Exception as err:  # Ray raises a bare Exception for this one
         failure = local_start_failure(err)
         if failure is None:
@@ -69,6 +60,26 @@ def local_start_failure(err: Exception) -> StageFailure | None:
         "the local Ray did not come up within Ray's 30 s start-up wait (its raylet and agents are "
         "processes of their own: a loaded machine); nothing was trained; rerun the stage"
     )
+
+
+def local_trainer_class():
+    """TorchTrainer less two of the actors that Train starts for each fit (~5 CPU s and ~2 s a fit
+    on a 2-core laptop), which a local fit has no use for: the placement-group cleaner, which frees
+    a dead driver's placement groups on a cluster (a local Ray ends with its driver; it also asks
+    the state API, which needs the dashboard a local run does without, and warns every second), and
+    the datasets manager (no Ray Datasets are passed). Ray 2.61 has no switch for either: its
+    default callbacks are filtered (a test checks that Ray still adds both)."""
+    # Ray only where training launches
+    from ray.train.torch import TorchTrainer
+    from ray.train.v2._internal.callbacks.datasets import DatasetsCallback
+    from ray.train.v2._internal.callbacks.placement_group_callback import PlacementGroupCleanerCallback
+
+    class LocalTorchTrainer(TorchTrainer):
+        def _create_default_callbacks(self):
+            unused = (PlacementGroupCleanerCallback, DatasetsCallback)
+            return [callback for callback in super()._create_default_callbacks() if not isinstance(callback, unused)]
+
+    return LocalTorchTrainer
 
 
 def check_gpus(*, use_gpu: bool, num_workers: int, address: str | None) -> None:
@@ -136,7 +147,7 @@ def fit(
             os.environ.setdefault(key, value)
     init_ray(address, None if address else max(2, int(num_workers * cpus_per_worker)))
     resources = {"CPU": cpus_per_worker} | ({"GPU": 1} if use_gpu else {})
-    trainer = TorchTrainer(
+    trainer = (TorchTrainer if address else local_trainer_class())(
         worker or train_worker,
         train_loop_config=config,
         scaling_config=ScalingConfig(num_workers=num_workers, use_gpu=use_gpu, resources_per_worker=resources),
