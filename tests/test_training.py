@@ -50,12 +50,12 @@ def test_a_local_fit_leaves_out_what_only_a_cluster_uses(base_run):
     assert raylets and all(p.environ().get(key) == value for p in raylets for key, value in LOCAL_RAY_TRAIN.items())
 
 
-def test_a_local_fit_starts_no_placement_group_cleaner_and_no_datasets_manager(base_run):
+def test_a_local_fit_starts_no_placement_group_cleaner_and_no_datasets_manager(base_run, tmp_path):
     """Ray Train still adds both callbacks by default (else the local trainer's filter is moot);
     the local trainer leaves out exactly those, and none of the session's fits (the fixture's
     three) started either actor."""
     import ray._private.state
-    from ray.train import ScalingConfig
+    from ray.train import RunConfig, ScalingConfig
     from ray.train.torch import TorchTrainer
     from ray.train.v2._internal.callbacks.datasets import DatasetsCallback
     from ray.train.v2._internal.callbacks.placement_group_callback import PlacementGroupCleanerCallback
@@ -63,7 +63,9 @@ def test_a_local_fit_starts_no_placement_group_cleaner_and_no_datasets_manager(b
     from tracklmm.training.launcher import local_trainer_class
 
     def callbacks(trainer_class) -> set[type]:
-        trainer = trainer_class(lambda: None, scaling_config=ScalingConfig(num_workers=1))
+        # a trainer checks its storage when built: here, not ~/ray_results
+        run_config = RunConfig(storage_path=str(tmp_path / trainer_class.__name__))
+        trainer = trainer_class(lambda: None, scaling_config=ScalingConfig(num_workers=1), run_config=run_config)
         return {type(callback) for callback in trainer._create_default_callbacks()}
 
     default = callbacks(TorchTrainer)
