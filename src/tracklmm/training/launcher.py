@@ -9,6 +9,7 @@ as the stage's output checkpoint.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -62,6 +63,7 @@ def local_start_failure(err: Exception) -> StageFailure | None:
     )
 
 
+@functools.cache
 def local_trainer_class():
     """TorchTrainer less two of the actors that Train starts for each fit (~5 CPU s and ~2 s a fit
     on a 2-core laptop), which a local fit has no use for: the placement-group cleaner, which frees
