@@ -140,6 +140,8 @@ def figures(quick: bool) -> dict:
     out["test_suite"] = json.loads(test_file.read_text()) if test_file.exists() else {"error": "run `make test` first"}
     # 7. memory at the paper preset
     out["memory"] = run("model_memory.py", "--preset", "paper")
+    # 8. what a process that imports the model stack spends before its work and after it
+    out["process_start"] = run("process_start.py", "--repeats", 3 if quick else 5)
     return out
 
 
@@ -326,7 +328,23 @@ def markdown(result: dict) -> str:
             "Method: bench/model_memory.py (frozen weights bf16, trainable fp32 + grads + AdamW moments, "
             "LLM activations after Korthikanti et al. 2022 without recomputation).",
         ]
+    lines += _process_start(f.get("process_start", {"error": "not measured"}))
     return "\n".join(lines) + "\n"
+
+
+def _process_start(ps: dict) -> list[str]:
+    lines = ["", "## 8. A process's start-up and exit with the model stack (CPU s, median of fresh interpreters)", ""]
+    if "error" in ps:
+        return lines + [ps["error"]]
+    lines += ["| collector | imports | exit (atexit + teardown) | total |", "|---|---|---|---|"]
+    for mode, label in (("default", "CPython's default"), ("tuned", "`env.tune_gc`")):
+        row = ps[mode]
+        lines.append(f"| {label} | {row['imports_cpu_s']} | {row['exit_cpu_s']} | {row['total_cpu_s']} |")
+    return lines + [
+        "",
+        f"`{ps['stack']}` ({ps['default']['modules']:,} modules), {ps['repeats']} runs each, interleaved: "
+        f"{ps['saved_cpu_s']} CPU s saved a process (bench/process_start.py).",
+    ]
 
 
 def main() -> None:

@@ -24,6 +24,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 # Test runs never write into the repository's MLflow store.
 os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{tempfile.mkdtemp(prefix='tracklmm-mlflow-')}/mlflow.db"
 env.configure()
+env.tune_gc()  # the suite imports the whole stack too, in each xdist worker
 
 REPO = Path(__file__).resolve().parents[1]
 _STARTED = pytest.StashKey[float]()

@@ -75,6 +75,22 @@ def test_a_local_fit_starts_no_placement_group_cleaner_and_no_datasets_manager(b
     assert not started & {"PlacementGroupCleaner", "DatasetManager"}
 
 
+def test_a_local_sessions_workers_run_with_the_tuned_collector(base_run):
+    """The local session's worker set-up hook (training.launcher) sets env.tune_gc's thresholds in
+    each worker process it starts: Train's workers and controllers import the whole stack there."""
+    import gc
+
+    import ray
+
+    from tracklmm.env import GC_THRESHOLDS
+
+    @ray.remote(num_cpus=0)
+    def thresholds():
+        return gc.get_threshold()
+
+    assert GC_THRESHOLDS != (700, 10, 10) and ray.get(thresholds.remote()) == GC_THRESHOLDS
+
+
 @pytest.fixture(scope="module")
 def pretrain_run(micro_trained):
     return micro_trained["pretraining"]

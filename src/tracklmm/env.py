@@ -6,6 +6,9 @@ the same variables so that tools started outside Python (dvc, ray, mlflow) see t
 
 from __future__ import annotations
 
+import atexit
+import functools
+import gc
 import hashlib
 import os
 import tempfile
@@ -60,6 +63,29 @@ LOCAL_RAY_TRAIN = {
     "RAY_prestart_worker_first_driver": "0",
     "RAY_agent_register_timeout_ms": "120000",
 }
+
+
+# CPython collects its youngest generation every 700 new container objects. Importing torch,
+# transformers, Ray and MLflow (~5,400 modules, ~1M objects) runs ~1,400 collections there, 8 of
+# them full, and the interpreter's teardown walks the whole heap once more: 7.2 + 1.8 CPU s a
+# process, 6.3 + 0.4 tuned (bench/results.md, figure 8). Every 100,000 still collects each cycle,
+# 140 times less often; the older generations keep Python's ratios.
+GC_THRESHOLDS = (100_000, 10, 10)
+
+
+def tune_gc() -> None:
+    """The collector for a process that imports the whole model stack: a stage, `ask`, the
+    evaluation command, a local Ray session's workers (its set-up hook, training.launcher), the
+    test suite. Also freezes the heap at exit, so that the interpreter's teardown does not walk it
+    once more (~1.5 CPU s for a training stage): every atexit handler (Ray's shutdown, MLflow's)
+    still runs, cycles left at exit are freed by the OS. Set by entry points, never on import."""
+    gc.set_threshold(*GC_THRESHOLDS)
+    _freeze_at_exit()
+
+
+@functools.cache
+def _freeze_at_exit() -> None:
+    atexit.register(gc.freeze)
 
 
 def cache_dirs(root: Path) -> dict[str, str]:

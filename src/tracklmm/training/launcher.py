@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from tracklmm.env import LOCAL_RAY_TRAIN, repo_root
+from tracklmm.env import LOCAL_RAY_TRAIN, repo_root, tune_gc
 from tracklmm.errors import InputError, StageFailure
 from tracklmm.training.loop import train_worker
 
@@ -44,7 +44,15 @@ def init_ray(address: str | None, num_cpus: int | None) -> None:
         ray.init(address=address, log_to_driver=True)
         return
     try:
-        ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=True, _temp_dir=os.environ.get("RAY_TMPDIR"))
+        ray.init(
+            num_cpus=num_cpus,
+            include_dashboard=False,
+            log_to_driver=True,
+            _temp_dir=os.environ.get("RAY_TMPDIR"),
+            # each worker process (Train's controller, workers, synchronisation actor) imports the
+            # model stack: ~1 CPU s less each (env.tune_gc); a cluster keeps its own
+            runtime_env={"worker_process_setup_hook": f"{tune_gc.__module__}.{tune_gc.__name__}"},
+        )
     except Exception as err:  # Ray raises a bare Exception for this one
         failure = local_start_failure(err)
         if failure is None:
