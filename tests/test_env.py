@@ -8,6 +8,8 @@ import sys
 
 from conftest import REPO
 
+from tracklmm.env import GC_THRESHOLDS
+
 
 def test_configure_sets_offline_quiet_and_local_caches():
     code = (
@@ -75,6 +77,4 @@ def test_a_stage_process_tunes_its_collector_and_freezes_its_heap_before_teardow
     )
     done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
-    from tracklmm.env import GC_THRESHOLDS
-
     assert done.stdout.split("\n")[:2] == [f"thresholds {' '.join(map(str, GC_THRESHOLDS))}", "frozen True"]

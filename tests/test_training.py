@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import gc
 import json
 import random
 
@@ -11,6 +12,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from tracklmm.env import GC_THRESHOLDS
 from tracklmm.inputs.collate import uses_tracker
 from tracklmm.model.checkpoint import lineage, load_model, read_checkpoint
 
@@ -78,11 +80,7 @@ def test_a_local_fit_starts_no_placement_group_cleaner_and_no_datasets_manager(b
 def test_a_local_sessions_workers_run_with_the_tuned_collector(base_run):
     """The local session's worker set-up hook (training.launcher) sets env.tune_gc's thresholds in
     each worker process it starts: Train's workers and controllers import the whole stack there."""
-    import gc
-
     import ray
-
-    from tracklmm.env import GC_THRESHOLDS
 
     @ray.remote(num_cpus=0)
     def thresholds():

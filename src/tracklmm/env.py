@@ -85,6 +85,7 @@ def tune_gc() -> None:
 
 @functools.cache
 def _freeze_at_exit() -> None:
+    """Registered once per process, however many entry points it runs (the suite runs many)."""
     atexit.register(gc.freeze)
 
 
