@@ -21,10 +21,10 @@ import pytest
 import torch
 import yaml
 from conftest import REPO, free_port
-from fault_worker import attempts, registered_step
+from fault_worker import attempts, gc_thresholds, registered_step
 from safetensors.torch import load_file
 
-from tracklmm.env import LOCAL_RAY_TRAIN
+from tracklmm.env import GC_THRESHOLDS, LOCAL_RAY_TRAIN
 
 RAY = str(Path(sys.executable).parent / "ray")
 
@@ -151,6 +151,8 @@ def test_a_killed_stage_resumes_as_a_job_on_the_head(head, micro_trained, micro_
         first.wait(timeout=30)
     assert first.returncode == -signal.SIGKILL and not out.exists()
     assert attempts(mark, rank=0) == attempts(mark, rank=1) == [held_at]  # no restart: killed while held
+    # the local session's worker set-up hook ran in both Train workers (env.tune_gc)
+    assert gc_thresholds(mark, rank=0) == gc_thresholds(mark, rank=1) == list(GC_THRESHOLDS)
     assert len(client.search_runs([experiment.experiment_id])) == logged
     # A local fit starts no placement-group cleaner (launcher.local_trainer_class): nothing asks the
     # state API that a local Ray does without, nor dies finding two local Rays (the fixture's

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import gc
 import json
 import random
 
@@ -12,7 +11,6 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from tracklmm.env import GC_THRESHOLDS
 from tracklmm.inputs.collate import uses_tracker
 from tracklmm.model.checkpoint import lineage, load_model, read_checkpoint
 
@@ -75,18 +73,6 @@ def test_a_local_fit_starts_no_placement_group_cleaner_and_no_datasets_manager(b
     started = {actor["ActorClassName"] for actor in ray._private.state.actors().values()}
     assert "TrainController" in started and "RayTrainWorker" in started
     assert not started & {"PlacementGroupCleaner", "DatasetManager"}
-
-
-def test_a_local_sessions_workers_run_with_the_tuned_collector(base_run):
-    """The local session's worker set-up hook (training.launcher) sets env.tune_gc's thresholds in
-    each worker process it starts: Train's workers and controllers import the whole stack there."""
-    import ray
-
-    @ray.remote(num_cpus=0)
-    def thresholds():
-        return gc.get_threshold()
-
-    assert GC_THRESHOLDS != (700, 10, 10) and ray.get(thresholds.remote()) == GC_THRESHOLDS
 
 
 @pytest.fixture(scope="module")
