@@ -41,23 +41,31 @@ def registered_step(snapshot: Path) -> int:
     return int(latest.get("metrics", {}).get("step", 0))
 
 
+def _rank_file(mark: str | Path, rank: int) -> Path:
+    return Path(f"{mark}.rank{rank}")
+
+
+def _rank_state(mark: str | Path, rank: int) -> dict:
+    """What ``rank``'s workers recorded so far (nothing yet: no deaths, no attempts)."""
+    path = _rank_file(mark, rank)
+    return json.loads(path.read_text()) if path.exists() else {"deaths": 0, "first_steps": []}
+
+
 def attempts(mark: str | Path, rank: int) -> list[int]:
     """The first step each attempt of ``rank`` reported (one entry per attempt that reported)."""
-    path = Path(f"{mark}.rank{rank}")
-    return json.loads(path.read_text())["first_steps"] if path.exists() else []
+    return _rank_state(mark, rank)["first_steps"]
 
 
 def gc_thresholds(mark: str | Path, rank: int) -> list[int] | None:
     """The collector thresholds of ``rank``'s worker process when it first reported (None: never)."""
-    path = Path(f"{mark}.rank{rank}")
-    return json.loads(path.read_text()).get("gc_thresholds") if path.exists() else None
+    return _rank_state(mark, rank).get("gc_thresholds")
 
 
 class _Faulty:
     def __init__(self, session, mark: str, crash_after: tuple[int, ...], hold_at: int | None):
         self._session, self._crash_after, self._hold_at = session, crash_after, hold_at
-        self._mark = Path(f"{mark}.rank{session.get_context().get_world_rank()}")
-        self._state = json.loads(self._mark.read_text()) if self._mark.exists() else {"deaths": 0, "first_steps": []}
+        rank = session.get_context().get_world_rank()
+        self._mark, self._state = _rank_file(mark, rank), _rank_state(mark, rank)
         self._reported = False
 
     def __getattr__(self, name):
