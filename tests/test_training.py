@@ -50,15 +50,21 @@ def test_a_local_fit_leaves_out_what_only_a_cluster_uses(base_run):
     assert raylets and all(p.environ().get(key) == value for p in raylets for key, value in LOCAL_RAY_TRAIN.items())
 
 
-def test_a_local_fit_starts_no_placement_group_cleaner_and_no_datasets_manager(base_run, tmp_path):
-    """Ray Train still adds both callbacks by default (else the local trainer's filter is moot);
-    the local trainer leaves out exactly those, and none of the session's fits (the fixture's
-    three) started either actor."""
+def test_a_local_fit_starts_no_placement_group_cleaner_datasets_manager_or_autoscaling_coordinator(base_run, tmp_path):
+    """Ray Train still adds both callbacks by default and its fixed scaling policy still needs the
+    autoscaling coordinator (else the local trainer's changes are moot); the local trainer leaves
+    out exactly those callbacks, its policy decides as Ray's does without a coordinator, and none
+    of the session's fits (the fixture's three) started any of the three actors."""
     import ray._private.state
     from ray.train import RunConfig, ScalingConfig
     from ray.train.torch import TorchTrainer
     from ray.train.v2._internal.callbacks.datasets import DatasetsCallback
     from ray.train.v2._internal.callbacks.placement_group_callback import PlacementGroupCleanerCallback
+    from ray.train.v2._internal.execution.scaling_policy import (
+        FixedScalingPolicy,
+        ResizeDecision,
+        create_scaling_policy,
+    )
 
     from tracklmm.training.launcher import local_trainer_class
 
@@ -70,9 +76,18 @@ def test_a_local_fit_starts_no_placement_group_cleaner_and_no_datasets_manager(b
 
     default = callbacks(TorchTrainer)
     assert default - callbacks(local_trainer_class()) == {PlacementGroupCleanerCallback, DatasetsCallback}
+
+    scaling = ScalingConfig(num_workers=2, resources_per_worker={"CPU": 1})
+    ray_policy, local_policy = create_scaling_policy(scaling), local_trainer_class().scaling_policy_class(scaling)
+    assert type(ray_policy) is FixedScalingPolicy and isinstance(local_policy, FixedScalingPolicy)
+    with pytest.raises(AssertionError):  # Ray's decides only once its coordinator client exists
+        ray_policy.make_decision_for_non_running_worker_group()
+    local_policy.after_controller_start(None)
+    assert local_policy.make_decision_for_non_running_worker_group() == ResizeDecision(2, {"CPU": 1})
+
     started = {actor["ActorClassName"] for actor in ray._private.state.actors().values()}
     assert "TrainController" in started and "RayTrainWorker" in started
-    assert not started & {"PlacementGroupCleaner", "DatasetManager"}
+    assert not started & {"PlacementGroupCleaner", "DatasetManager", "_AutoscalingCoordinatorActor"}
 
 
 @pytest.fixture(scope="module")
