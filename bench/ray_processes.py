@@ -35,11 +35,17 @@ def cpu_seconds() -> dict[int, tuple[str, float]]:
         if not proc.name.isdigit():
             continue
         try:
-            fields = (proc / "stat").read_text().rsplit(")", 1)[1].split()
+            stat = (proc / "stat").read_text()
             name = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
         except OSError:
             continue
-        out[int(proc.name)] = (name[:70], (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK"))
+        comm, fields = stat.split("(", 1)[1].rsplit(")", 1)
+        fields = fields.split()
+        # an exiting process has no command line left: its kernel name, as ps shows it
+        out[int(proc.name)] = (
+            (name or f"[{comm}]")[:70],
+            (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK"),
+        )
     return out
 
 
@@ -51,9 +57,11 @@ def main() -> None:
     init_ray(None, 2)
     before, last, done = cpu_seconds(), {}, threading.Event()
 
-    def sample() -> None:  # a process that exits mid-fit keeps its last reading
+    def sample() -> None:  # a process that exits mid-fit keeps its last reading and the name it had
         while not done.is_set():
-            last.update(cpu_seconds())
+            for pid, (name, cpu) in cpu_seconds().items():
+                named = name if pid not in last or not name.startswith("[") else last[pid][0]
+                last[pid] = (named, cpu)
             time.sleep(0.5)
 
     sampler = threading.Thread(target=sample)
