@@ -41,7 +41,7 @@ def cpu_seconds() -> dict[int, tuple[str, float]]:
             continue
         comm, fields = stat.split("(", 1)[1].rsplit(")", 1)
         fields = fields.split()
-        # an exiting process has no command line left: its kernel name, as ps shows it
+        # a kernel thread, or a process that is exiting, has no command line: its name in brackets, as ps shows it
         out[int(proc.name)] = (
             (name or f"[{comm}]")[:70],
             (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK"),

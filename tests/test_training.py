@@ -50,7 +50,7 @@ def test_a_local_fit_leaves_out_what_only_a_cluster_uses(base_run):
     assert raylets and all(p.environ().get(key) == value for p in raylets for key, value in LOCAL_RAY_TRAIN.items())
 
 
-def test_a_local_fit_starts_no_placement_group_cleaner_datasets_manager_or_autoscaling_coordinator(base_run, tmp_path):
+def test_a_local_fit_starts_none_of_the_actors_only_a_cluster_uses(base_run, tmp_path):
     """Ray Train still adds both callbacks by default and its fixed scaling policy still needs the
     autoscaling coordinator (else the local trainer's changes are moot); the local trainer leaves
     out exactly those callbacks, its policy decides as Ray's does without a coordinator, and none

@@ -73,15 +73,16 @@ def local_start_failure(err: Exception) -> StageFailure | None:
 
 @functools.cache
 def local_trainer_class():
-    """TorchTrainer less what Train starts for each fit that a local fit has no use for (~5 CPU s
-    and ~2 s a fit on a 2-core laptop, ~2 CPU s more a session): the placement-group cleaner, which
-    frees a dead driver's placement groups on a cluster (a local Ray ends with its driver; it also
-    asks the state API, which needs the dashboard a local run does without, and warns every
-    second), the datasets manager (no Ray Datasets are passed), and the scaling policy's resource
-    requests, which start a detached autoscaling coordinator actor and wait up to 5 s on it for an
-    autoscaler that a local Ray does not have. Ray 2.61 has no switch for any of them: its default
-    callbacks are filtered and its fixed scaling policy is kept less its requests (a test checks
-    that Ray still adds the callbacks and that its policy needs the coordinator)."""
+    """TorchTrainer less what Train starts that a local fit has no use for: the placement-group
+    cleaner, which frees a dead driver's placement groups on a cluster (a local Ray ends with its
+    driver; it also asks the state API, which needs the dashboard a local run does without, and
+    warns every second), and the datasets manager (no Ray Datasets are passed), ~5 CPU s and ~2 s a
+    fit on a 2-core laptop; and the scaling policy's resource requests, which start a detached
+    autoscaling coordinator actor in a session's first fit and wait on it, for an autoscaler that a
+    local Ray does not have (~6 CPU s and ~5 s that fit, bench/README.md). Ray 2.61 has no switch
+    for any of them: its default callbacks are filtered and its fixed scaling policy is kept less its
+    requests (a test checks that Ray still adds the callbacks and that its policy needs the
+    coordinator)."""
     # Ray only where training launches
     from ray.train.torch import TorchTrainer
     from ray.train.v2._internal.callbacks.datasets import DatasetsCallback
@@ -109,7 +110,7 @@ def local_trainer_class():
 
         def _initialize_and_run_controller(self, **controller_init_kwargs):
             if type(controller_init_kwargs["scaling_policy"]) is FixedScalingPolicy:  # elastic ones stay Ray's
-                controller_init_kwargs["scaling_policy"] = LocalScalingPolicy(self.scaling_config)
+                controller_init_kwargs["scaling_policy"] = self.scaling_policy_class(self.scaling_config)
             return super()._initialize_and_run_controller(**controller_init_kwargs)
 
     return LocalTorchTrainer
