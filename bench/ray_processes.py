@@ -28,24 +28,20 @@ from training_rate import bench_run  # noqa: E402
 from tracklmm.training.launcher import fit, init_ray  # noqa: E402
 
 
-def cpu_seconds() -> dict[int, tuple[str, float]]:
-    """pid -> (command line, user + system CPU seconds so far)."""
+def cpu_seconds() -> dict[int, tuple[str, str, float]]:
+    """pid -> (command line, kernel name, user + system CPU seconds so far)."""
     out = {}
     for proc in Path("/proc").iterdir():
         if not proc.name.isdigit():
             continue
         try:
             stat = (proc / "stat").read_text()
-            name = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+            cmdline = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
         except OSError:
             continue
         comm, fields = stat.split("(", 1)[1].rsplit(")", 1)
         fields = fields.split()
-        # a kernel thread, or a process that is exiting, has no command line: its name in brackets, as ps shows it
-        out[int(proc.name)] = (
-            (name or f"[{comm}]")[:70],
-            (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK"),
-        )
+        out[int(proc.name)] = (cmdline[:70], comm, (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK"))
     return out
 
 
@@ -57,11 +53,10 @@ def main() -> None:
     init_ray(None, 2)
     before, last, done = cpu_seconds(), {}, threading.Event()
 
-    def sample() -> None:  # a process that exits mid-fit keeps its last reading and the name it had
+    def sample() -> None:  # a process that exits mid-fit keeps its last reading and command line
         while not done.is_set():
-            for pid, (name, cpu) in cpu_seconds().items():
-                named = name if pid not in last or not name.startswith("[") else last[pid][0]
-                last[pid] = (named, cpu)
+            for pid, (cmdline, comm, cpu) in cpu_seconds().items():
+                last[pid] = (cmdline or last.get(pid, ("",))[0], comm, cpu)
             time.sleep(0.5)
 
     sampler = threading.Thread(target=sample)
@@ -79,7 +74,14 @@ def main() -> None:
     wall = time.perf_counter() - start
     done.set()
     sampler.join()
-    used = sorted(((cpu - before.get(pid, (name, 0.0))[1], name) for pid, (name, cpu) in last.items()), reverse=True)
+    # a kernel thread has no command line: its kernel name in brackets, as ps shows it
+    used = sorted(
+        (
+            (cpu - before.get(pid, ("", "", 0.0))[2], cmdline or f"[{comm}]")
+            for pid, (cmdline, comm, cpu) in last.items()
+        ),
+        reverse=True,
+    )
     print(
         json.dumps(
             {
