@@ -306,6 +306,16 @@ def markdown(result: dict) -> str:
         if "wall_s" in ts
         else f"`make test`: {ts.get('error')}",
     ]
+    host = ts.get("host")
+    if host:
+        lines += [
+            "",
+            f"Meanwhile the host's {host['cores']} cores were {_fmt(host['busy_cores'], 2)} busy on average: "
+            f"{_fmt(host['processes_core_s'])} core-s in processes (the suite's, on a machine of its own), "
+            f"{_fmt(host['kernel_core_s'])} in the kernel (busiest threads: "
+            f"{', '.join(host['busiest_kernel_threads']) or 'none'}), {_fmt(host['steal_core_s'])} stolen by the "
+            "hypervisor. A CPU-bound suite's wall time is about its core-seconds over the cores.",
+        ]
     if ts.get("slowest"):
         lines += ["", "Its slowest phases (the profile of the suite's time):", "", "```", *ts["slowest"], "```"]
     mem = f["memory"]

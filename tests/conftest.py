@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from host_load import snapshot, usage
 from params_reads import recording
 
 from tracklmm import env
@@ -28,6 +29,7 @@ env.tune_gc()  # the suite imports the whole stack too, in each xdist worker
 
 REPO = Path(__file__).resolve().parents[1]
 _STARTED = pytest.StashKey[float]()
+_HOST_AT_START = pytest.StashKey[object]()  # host_load.snapshot(), in the process that reports
 WHOLE_PIPELINE = pytest.StashKey[object]()  # test_dvc.WholePipeline, in the process that started it
 PIPELINE_DIR = "TRACKLMM_TEST_PIPELINE_DIR"  # the environment carries its place to xdist's workers
 
@@ -216,6 +218,8 @@ def micro_trained(micro_params, micro_pipeline):
 
 def pytest_sessionstart(session):
     session.config.stash[_STARTED] = time.perf_counter()
+    if not _xdist_worker(session.config):
+        session.config.stash[_HOST_AT_START] = snapshot()
 
 
 def _xdist_worker(config) -> bool:
@@ -300,7 +304,8 @@ def _start_pipeline(config) -> None:
 
 def pytest_sessionfinish(session, exitstatus):
     """Stop this process's Ray, and the background pipeline if its test did not wait for it; record
-    the suite's wall time for bench/ (figure 6): .cache/test_runtime.json, full runs only."""
+    the suite's wall time and how busy the host was meanwhile, and with what (host_load), for
+    bench/ (figure 6): .cache/test_runtime.json, full runs only."""
     ray = sys.modules.get("ray")  # imported by the tests that ran Ray, if any
     if ray is not None and ray.is_initialized():
         ray.shutdown()  # now: an xdist worker (and its Ray) lives on, idle, until the last one is done
@@ -326,6 +331,7 @@ def pytest_sessionfinish(session, exitstatus):
             "exit_status": int(exitstatus),
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
             "slowest": [f"{r.duration:.1f} s {r.when} {r.nodeid}" for r in slowest],
+            "host": usage(session.config.stash[_HOST_AT_START], snapshot()),
         },
         indent=1,
     )
