@@ -302,7 +302,8 @@ def markdown(result: dict) -> str:
     lines += [
         "",
         f"`make test` suite: {_fmt(ts.get('wall_s'))} s for {_fmt(ts.get('tests'))} tests "
-        f"({_goal(ts['wall_s'] <= 300) if 'wall_s' in ts else 'n/a'}: <= 5 min; install not included)"
+        f"({_goal(ts['wall_s'] <= 300) if 'wall_s' in ts else 'n/a'}: <= 5 min; install not included), "
+        f"finished {ts.get('finished', 'n/a')}"
         if "wall_s" in ts
         else f"`make test`: {ts.get('error')}",
     ]
