@@ -1,3 +1,6 @@
+# Every out is persist: true: DVC leaves what is at an out path to the stage, which replaces only
+# what its own record says it wrote (src/tracklmm/outputs.py) and refuses anything else; without
+# it DVC deletes whatever is there, a user's file included, before the stage can look.
 stages:
   prepare:
     cmd: python stages/prepare.py --params params.yaml
@@ -18,7 +21,8 @@ stages:
       - seed
       - prepare
     outs:
-      - ${prepare.out_dir}
+      - ${prepare.out_dir}:
+          persist: true
 
   annotation:
     cmd: python stages/annotation.py --params params.yaml
@@ -42,10 +46,12 @@ stages:
     params:
       - annotation
     outs:
-      - ${annotation.out}
+      - ${annotation.out}:
+          persist: true
     metrics:
       - ${annotation.stats}:
           cache: false
+          persist: true
 
   drivelm:
     cmd: python stages/drivelm.py --params params.yaml
@@ -67,10 +73,12 @@ stages:
       - seed
       - drivelm
     outs:
-      - ${drivelm.out_dir}
+      - ${drivelm.out_dir}:
+          persist: true
     metrics:
       - ${drivelm.stats}:
           cache: false
+          persist: true
 
   tracking:
     cmd: python stages/tracking.py --params params.yaml
@@ -99,10 +107,12 @@ stages:
       - mlflow.enabled
       - tracking
     outs:
-      - ${tracking.out_dir}
+      - ${tracking.out_dir}:
+          persist: true
     metrics:
       - ${tracking.metrics}:
           cache: false
+          persist: true
 
   base:
     cmd: python stages/base.py --params params.yaml
@@ -141,15 +151,18 @@ stages:
       - training.ray
       - training.base
     outs:
-      - ${training.base.out_dir}
+      - ${training.base.out_dir}:
+          persist: true
     metrics:
       - ${training.metrics_dir}/base.json:
           cache: false
+          persist: true
     plots:
       - ${training.metrics_dir}/base_loss.csv:
           x: step
           y: loss
           cache: false
+          persist: true
 
   pretraining:
     cmd: python stages/pretraining.py --params params.yaml
@@ -189,15 +202,18 @@ stages:
       - training.ray
       - training.pretraining
     outs:
-      - ${training.pretraining.out_dir}
+      - ${training.pretraining.out_dir}:
+          persist: true
     metrics:
       - ${training.metrics_dir}/pretraining.json:
           cache: false
+          persist: true
     plots:
       - ${training.metrics_dir}/pretraining_loss.csv:
           x: step
           y: loss
           cache: false
+          persist: true
 
   finetuning:
     matrix:
@@ -254,15 +270,18 @@ stages:
       - training.annotation
       - training.pretraining.phase
     outs:
-      - ${training.finetuning.out_dir}/${item.variant}
+      - ${training.finetuning.out_dir}/${item.variant}:
+          persist: true
     metrics:
       - ${training.metrics_dir}/finetuning-${item.variant}.json:
           cache: false
+          persist: true
     plots:
       - ${training.metrics_dir}/finetuning-${item.variant}_loss.csv:
           x: step
           y: loss
           cache: false
+          persist: true
 
   evaluation:
     matrix:
@@ -299,10 +318,12 @@ stages:
       - training.windows
       - training.finetuning.max_length
     outs:
-      - ${evaluation.out_dir}/${item.variant}
+      - ${evaluation.out_dir}/${item.variant}:
+          persist: true
     metrics:
       - ${evaluation.metrics_dir}/${item.variant}.json:
           cache: false
+          persist: true
 
   report:
     cmd: python stages/report.py --params params.yaml
@@ -334,8 +355,11 @@ stages:
     outs:
       - ${report.markdown}:
           cache: false
+          persist: true
       - ${report.plot}:
           cache: false
+          persist: true
     metrics:
       - ${report.summary}:
           cache: false
+          persist: true

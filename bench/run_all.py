@@ -21,7 +21,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from tracklmm.outputs import Output, StageOutputs, json_object_with, markdown_titled
+from tracklmm.outputs import Output, StageOutputs
 
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "bench"
@@ -366,15 +366,14 @@ def main() -> None:
     result = {"machine": machine(), "quick": args.quick, "figures": figures(args.quick)}
     result["bench_wall_s"] = round(time.perf_counter() - start, 1)
     name = "results_quick" if args.quick else "results"
-    # Owned outputs like a stage's: replaced only if they are bench results, both or neither.
-    outputs = [
-        Output("bench results", BENCH / f"{name}.json", json_object_with("machine", "figures")),
-        Output("bench results", BENCH / f"{name}.md", markdown_titled("# Benchmarks (")),
-    ]
+    # Owned outputs like a stage's: replaced only if bench wrote them (their records are committed), both or neither.
+    outputs = {
+        "json": Output("bench results", BENCH / f"{name}.json"),
+        "markdown": Output("bench results", BENCH / f"{name}.md"),
+    }
     with StageOutputs("bench", outputs) as outs:
-        json_path, markdown_path = outs.paths()
-        json_path.write_text(json.dumps(result, indent=1, default=str) + "\n")
-        markdown_path.write_text(markdown(result))
+        outs["json"].write_text(json.dumps(result, indent=1, default=str) + "\n")
+        outs["markdown"].write_text(markdown(result))
     print(markdown(result))
     print(f"bench: {result['bench_wall_s']:.0f} s; wrote bench/{name}.json and bench/{name}.md")
 

@@ -3,6 +3,7 @@ all together or not at all, keeps two runs apart, and survives kill -9, SIGINT a
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import importlib
 import json
@@ -16,13 +17,16 @@ from pathlib import Path
 
 import pytest
 import yaml
-from conftest import REPO, deep_update, write_params
+from conftest import REPO, deep_update, default_params_dict, write_params
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
+from tracklmm import outputs as outputs_module
 from tracklmm.cli import stage_main
 from tracklmm.config import parse_params
 from tracklmm.errors import InputError, StageFailure
-from tracklmm.layout import stage_outputs
-from tracklmm.outputs import DIRECTORY, MARKER, METRICS, TAG, Output, StageOutputs, recover
+from tracklmm.layout import stage_name, stage_outputs
+from tracklmm.outputs import MARKER, TAG, Output, StageOutputs, check_owned, record_path
 
 SMALL = {
     "scenes": {"train": 1, "val": 1, "test": 1, "base": 0},
@@ -45,7 +49,14 @@ def digest(path: Path, *, skip_marker: bool = False) -> str:
 
 
 def leftovers(*directories: Path) -> list[str]:
-    return sorted(str(p) for d in directories if d.is_dir() for p in d.iterdir() if TAG in p.name[1:])
+    """A run's siblings other than the records it leaves beside its file outputs."""
+    return sorted(
+        str(p)
+        for d in directories
+        if d.is_dir()
+        for p in d.iterdir()
+        if TAG in p.name[1:] and not p.name.endswith(f"{TAG}record")
+    )
 
 
 def foreign_directory(path: Path) -> Path:
@@ -62,68 +73,215 @@ def one_line(code: int, err: str, expected_code: int = 2) -> str:
 
 
 # ------------------------------------------------------------------------------ the mechanism
-def test_replaces_its_own_output_and_refuses_anything_else(tmp_path):
-    out = tmp_path / "out"
-    for n in range(2):  # the second run replaces the first's output: it carries the stage's marker
-        with StageOutputs(
-            "s", [Output("s.out_dir", out, DIRECTORY), Output("s.stats", tmp_path / "m.json", METRICS)]
-        ) as outs:
-            directory, stats = outs.paths()
-            (directory / "data.txt").write_text(f"run {n}")
-            stats.write_text(json.dumps({"synthetic_world": True, "run": n}))
-    assert (out / "data.txt").read_text() == "run 1" and json.loads((out / MARKER).read_text())["stage"] == "s"
-    assert leftovers(tmp_path) == []
-
-    cases = {  # what is in the way -> words of the refusal
-        "another stage's output": (
-            lambda p: (p.mkdir(), (p / MARKER).write_text('{"stage": "t"}'), (p / "x").write_text("x")),
-            DIRECTORY,
-            "output of stage 't'",
-        ),
-        "a foreign directory": (foreign_directory, DIRECTORY, "not written by tracklmm"),
-        "a file where a directory goes": (lambda p: p.write_text("notes"), DIRECTORY, "a file is in the way"),
-        "a directory where a file goes": (foreign_directory, METRICS, "a directory is in the way"),
-        "a foreign JSON file": (lambda p: p.write_text('{"name": "my package"}'), METRICS, "is not metrics JSON"),
-        "a symbolic link": (
-            lambda p: p.symlink_to(foreign_directory(tmp_path / "elsewhere")),
-            DIRECTORY,
-            "symbolic link",
-        ),
+def _outputs(tmp_path: Path) -> dict[str, Output]:
+    return {
+        "out_dir": Output("s.out_dir", tmp_path / "out", directory=True),
+        "stats": Output("s.stats", tmp_path / "m.json"),
     }
-    for n, (case, (make, kind, words)) in enumerate(cases.items()):
+
+
+def _write(outputs: dict[str, Output], n: int, writer: str = "s") -> None:
+    with StageOutputs(writer, outputs) as outs:
+        (outs["out_dir"] / "data.txt").write_text(f"run {n}")
+        outs["stats"].write_text(json.dumps({"synthetic_world": True, "run": n}))
+
+
+def test_replaces_its_own_output_and_refuses_anything_else(tmp_path):
+    outputs = _outputs(tmp_path)
+    for n in range(2):  # the second run replaces the first's output: its records name the writer
+        _write(outputs, n)
+    assert (tmp_path / "out" / "data.txt").read_text() == "run 1" and leftovers(tmp_path) == []
+    assert json.loads((tmp_path / "out" / MARKER).read_text()) == {
+        "writer": "s",
+        "files": {"data.txt": hashlib.sha256(b"run 1").hexdigest()},
+    }
+    assert json.loads(record_path(tmp_path / "m.json").read_text())["writer"] == "s"
+
+    cases = {  # what is in the way -> (directory output?, words of the refusal)
+        "another writer's directory": (
+            lambda p: (
+                p.mkdir(),
+                (p / MARKER).write_text('{"writer": "t", "files": {"x": ""}}'),
+                (p / "x").write_text("x"),
+            ),
+            True,
+            "the output of 't'",
+        ),
+        "a foreign directory": (foreign_directory, True, "not an output of s"),
+        "a file where a directory goes": (lambda p: p.write_text("notes"), True, "a file is in the way"),
+        "a directory where a file goes": (foreign_directory, False, "a directory is in the way"),
+        "a file shaped like ours": (lambda p: p.write_text('{"synthetic_world": true}'), False, "no record of it"),
+        "a symbolic link": (lambda p: p.symlink_to(foreign_directory(tmp_path / "elsewhere")), True, "symbolic link"),
+    }
+    for n, (case, (make, directory, words)) in enumerate(cases.items()):
         target = tmp_path / f"case{n}"
         make(target)
         before = digest(tmp_path)
         with pytest.raises(InputError) as err:
-            with StageOutputs("s", [Output("s.key", target, kind)]):
+            with StageOutputs("s", {"x": Output("s.key", target, directory=directory)}):
                 raise AssertionError("the work must never start")
         assert words in str(err.value) and err.value.field == "s.key" and err.value.file == str(target), case
         assert digest(tmp_path) == before and leftovers(tmp_path) == [], case
 
 
+def test_what_changed_in_our_output_since_we_wrote_it_is_refused(tmp_path):
+    """The records hold every file's sha256: a file added to or changed in our directory, a changed
+    output file, or our output claimed by another writer stops the run naming the file."""
+    outputs = _outputs(tmp_path)
+    changes = {  # change -> (the file the refusal names, words)
+        "a file added to our directory": (
+            lambda: (tmp_path / "out" / "notes.txt").write_text("mine"),
+            "out/notes.txt",
+            "does not list it",
+        ),
+        "a file of ours rewritten": (
+            lambda: (tmp_path / "out" / "data.txt").write_text("edited"),
+            "out/data.txt",
+            "changed since s wrote it",
+        ),
+        "our output file rewritten": (
+            lambda: (tmp_path / "m.json").write_text('{"synthetic_world": 1}'),
+            "m.json",
+            "changed since s wrote it",
+        ),
+    }
+    for case, (change, named, words) in changes.items():
+        _write(outputs, 0)
+        change()
+        before = digest(tmp_path)
+        with pytest.raises(InputError) as err:
+            _write(outputs, 1)
+        assert err.value.file == str(tmp_path / named) and words in err.value.message, case
+        assert digest(tmp_path) == before and leftovers(tmp_path) == [], case
+        shutil.rmtree(tmp_path / "out")
+        (tmp_path / "m.json").unlink()
+        record_path(tmp_path / "m.json").unlink()
+    _write(outputs, 0)
+    with pytest.raises(InputError, match="the output of 's', not of other"):
+        _write(outputs, 1, writer="other")
+
+
+def test_a_file_dvc_restored_is_ours_by_dvc_lock(tmp_path):
+    """dvc pull / checkout bring a file without our record: dvc.lock naming it as the writer's out,
+    with its md5, is the record."""
+    (tmp_path / "m.json").write_text('{"run": 0}')
+    md5 = hashlib.md5(b'{"run": 0}').hexdigest()
+    lock = {"schema": "2.0", "stages": {"s": {"cmd": "x", "outs": [{"path": "m.json", "md5": md5, "size": 10}]}}}
+    (tmp_path / "dvc.lock").write_text(yaml.safe_dump(lock))
+    check_owned(Output("s.stats", tmp_path / "m.json"), "s", root=tmp_path)
+    with pytest.raises(InputError, match="no record of it"):
+        check_owned(Output("s.stats", tmp_path / "m.json"), "another", root=tmp_path)
+    (tmp_path / "m.json").write_text('{"run": 1}')
+    with pytest.raises(InputError, match="md5 differs from dvc.lock"):
+        check_owned(Output("s.stats", tmp_path / "m.json"), "s", root=tmp_path)
+
+
+# Contents that once made a file look like one of ours (first bytes, keys), beside arbitrary bytes.
+SHAPED_LIKE_OURS = [
+    b'[{"id": "mine", "answer": "A"}]',
+    b"\x89PNG\r\n\x1a\n" + bytes(32),
+    b'{"synthetic_world": true, "final": 1, "accuracy": 1}',
+    b"<!-- written by the tracklmm report stage; every run replaces this file -->\n| my table |",
+    b"step,loss,lr\n1,2,3\n",
+    b"| ablation |\n",
+]
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(content=st.one_of(st.sampled_from(SHAPED_LIKE_OURS), st.binary(min_size=0, max_size=256)))
+def test_property_any_file_a_stage_did_not_record_is_refused_unchanged(content, tmp_path):
+    """For random contents at each file output path of every stage (and the other writers), with no
+    record of it: the run refuses and the bytes stay as they were."""
+    params = parse_params(json.loads(json.dumps(_params_with_outputs_under(tmp_path / "p"))))
+    writers = [(stage_name(stage, variant), stage_outputs(params, stage, variant)) for stage, variant in STAGES]
+    writers += [("evaluation command", {"out": Output("--out", tmp_path / "p" / "m.json")})]
+    for writer, outputs in writers:
+        for output in outputs.values():
+            if output.directory:
+                continue
+            output.path.parent.mkdir(parents=True, exist_ok=True)
+            output.path.write_bytes(content)
+            with pytest.raises(InputError) as err:
+                with StageOutputs(writer, outputs):
+                    raise AssertionError("the work must never start")
+            assert err.value.file == str(output.path) and err.value.field == output.key
+            assert output.path.read_bytes() == content and leftovers(output.path.parent) == []
+            output.path.unlink()
+
+
+STAGES = [(s, None) for s in ("prepare", "annotation", "drivelm", "tracking", "base", "pretraining", "report")]
+STAGES += [("finetuning", "tracks"), ("evaluation", "tracks")]
+
+
+def _params_with_outputs_under(root: Path) -> dict:
+    """The default params with every output moved under ``root``."""
+    raw = default_params_dict()
+    for stage, _ in STAGES:
+        for key in _output_keys(stage):
+            section = raw
+            for part in key[:-1]:
+                section = section[part]
+            section[key[-1]] = str(root / "_".join(key))
+    raw["training"]["metrics_dir"] = str(root / "training_metrics")
+    raw["evaluation"]["metrics_dir"] = str(root / "evaluation_metrics")
+    return raw
+
+
+def _output_keys(stage: str) -> list[list[str]]:
+    return {
+        "prepare": [["prepare", "out_dir"]],
+        "annotation": [["annotation", "out"], ["annotation", "stats"]],
+        "drivelm": [["drivelm", "out_dir"], ["drivelm", "stats"]],
+        "tracking": [["tracking", "out_dir"], ["tracking", "metrics"]],
+        "base": [["training", "base", "out_dir"]],
+        "pretraining": [["training", "pretraining", "out_dir"]],
+        "finetuning": [["training", "finetuning", "out_dir"]],
+        "evaluation": [["evaluation", "out_dir"]],
+        "report": [["report", "markdown"], ["report", "plot"], ["report", "summary"]],
+    }[stage]
+
+
 def test_a_failure_in_the_work_leaves_the_old_output(tmp_path):
-    out = tmp_path / "out"
-    with StageOutputs("s", [Output("k", out, DIRECTORY)]) as outs:
+    out = {"k": Output("k", tmp_path / "out", directory=True)}
+    with StageOutputs("s", out) as outs:
         (outs["k"] / "a").write_text("old")
-    before = digest(out)
+    before = digest(tmp_path / "out")
     with pytest.raises(ZeroDivisionError):
-        with StageOutputs("s", [Output("k", out, DIRECTORY)]) as outs:
+        with StageOutputs("s", out) as outs:
             (outs["k"] / "a").write_text("new")
             raise ZeroDivisionError
-    assert digest(out) == before and leftovers(tmp_path) == []
+    assert digest(tmp_path / "out") == before and leftovers(tmp_path) == []
     with pytest.raises(RuntimeError, match="nothing was written for k"):
-        with StageOutputs("s", [Output("k", out, DIRECTORY)]):
+        with StageOutputs("s", out):
             pass
-    assert digest(out) == before and leftovers(tmp_path) == []
+    assert digest(tmp_path / "out") == before and leftovers(tmp_path) == []
+
+
+def test_a_failing_rename_in_the_swap_is_undone(tmp_path, monkeypatch):
+    outputs = _outputs(tmp_path)
+    _write(outputs, 0)
+    before = digest(tmp_path)
+    real, calls = outputs_module._rename, []
+
+    def rename(source, target):
+        calls.append(target)
+        if len(calls) == 3:  # the directory is swapped in, the stats file's old one moved aside
+            raise OSError(errno.EIO, "simulated", str(target))
+        real(source, target)
+
+    monkeypatch.setattr(outputs_module, "_rename", rename)
+    with pytest.raises(OSError, match="simulated"):
+        _write(outputs, 1)
+    assert digest(tmp_path) == before and leftovers(tmp_path) == []
 
 
 def test_a_second_run_on_the_same_outputs_fails_at_once(tmp_path):
-    out = tmp_path / "out"
-    with StageOutputs("s", [Output("k", out, DIRECTORY)]) as first:
-        with pytest.raises(StageFailure, match=rf"k: {out} is being written by process {os.getpid()} \(s\)"):
-            StageOutputs("s", [Output("k", out, DIRECTORY)]).__enter__()
+    out = {"k": Output("k", tmp_path / "out", directory=True)}
+    with StageOutputs("s", out) as first:
+        with pytest.raises(StageFailure, match=rf"k: {tmp_path / 'out'} is being written by another run"):
+            StageOutputs("s", out).__enter__()
         (first["k"] / "a").write_text("first")
-    assert (out / "a").read_text() == "first" and leftovers(tmp_path) == []
+    assert (tmp_path / "out" / "a").read_text() == "first" and leftovers(tmp_path) == []
 
 
 # ------------------------------------------------------------------ every stage, at a forbidden path
@@ -234,7 +392,7 @@ def _stage_params(micro_params, tmp_path: Path, stage: str, extra: dict | None =
 def test_every_stage_refuses_a_foreign_directory_at_any_output(stage, n, micro_trained, micro_params, tmp_path, capsys):
     run, variant, _ = STAGE_OUTPUTS[stage]
     params_path = _stage_params(micro_params, tmp_path, stage)
-    outputs = stage_outputs(parse_params(yaml.safe_load(params_path.read_text())), stage, variant)
+    outputs = list(stage_outputs(parse_params(yaml.safe_load(params_path.read_text())), stage, variant).values())
     target = foreign_directory(outputs[n].path)
     before = digest(tmp_path / "o")
     code = stage_main(stage, lambda params, args: run(params), argv=["--params", str(params_path)])
@@ -364,16 +522,21 @@ import os, signal, sys
 from tracklmm import outputs
 point, n = sys.argv[1], int(sys.argv[2])
 renames = []
+def die():
+    os.kill(os.getpid(), signal.SIGKILL)
 if point == "rename":
     real = outputs._rename
     def rename(source, target):
         if len(renames) == n:
-            os.kill(os.getpid(), signal.SIGKILL)
+            die()
         renames.append(target)
         real(source, target)
     outputs._rename = rename
-else:  # committed: the old outputs not deleted yet
-    outputs._finish = lambda record: os.kill(os.getpid(), signal.SIGKILL)
+elif point == "journal":  # the work done, the journal not yet written
+    outputs._write_journal = lambda path, journal: die()
+else:  # swapped: the old outputs not deleted yet
+    real_remove = outputs._remove
+    outputs._remove = lambda path: die() if path.name.endswith(".old") else real_remove(path)
 from tracklmm.cli import stage_main
 from tracklmm.data.qa_sets import run_drivelm
 sys.exit(stage_main("drivelm", lambda p, a: run_drivelm(p), argv=sys.argv[3:]))
@@ -381,7 +544,9 @@ sys.exit(stage_main("drivelm", lambda p, a: run_drivelm(p), argv=sys.argv[3:]))
 
 
 def test_kill_9_anywhere_in_the_swap_leaves_old_or_new_never_a_mix(micro_params, micro_world, tmp_path):
+    from tracklmm.config import load_params
     from tracklmm.data.qa_sets import run_drivelm
+    from tracklmm.outputs import recover
 
     def params_for(copies: int, out: Path) -> Path:
         path = tmp_path / f"params-{copies}-{out.name}.yaml"
@@ -402,21 +567,22 @@ def test_kill_9_anywhere_in_the_swap_leaves_old_or_new_never_a_mix(micro_params,
         return path
 
     def state(out: Path) -> tuple[str, str]:
-        return digest(out / "drivelm", skip_marker=True), digest(out / "stats.json")
-
-    from tracklmm.config import load_params
+        return digest(out / "drivelm"), digest(out / "stats.json")
 
     for copies in (1, 2):  # references: what the old and the new run write
         run_drivelm(load_params(params_for(copies, tmp_path / f"ref{copies}")))
     old, new = state(tmp_path / "ref1"), state(tmp_path / "ref2")
     assert old[0] != new[0] and old[1] != new[1]
     out = tmp_path / "out"
+    outputs = list(stage_outputs(load_params(params_for(2, out)), "drivelm").values())
     run_drivelm(load_params(params_for(1, out)))
     assert state(out) == old
     killer = tmp_path / "killer.py"
     killer.write_text(KILLER)
-    # The swap renames: 0 dir aside, 1 new dir in, 2 stats aside, 3 new stats in; then the commit.
-    points = [("rename", 0, old), ("rename", 1, old), ("rename", 2, old), ("rename", 3, old), ("finish", 0, new)]
+    # Before the journal: the old outputs stand. The swap's renames: 0 dir aside, 1 new dir in,
+    # 2 stats aside, 3 new stats in, 4 its record aside, 5 the new record in; then the old ones go.
+    # From the journal on, the next run finishes the swap: the new outputs stand.
+    points = [("journal", 0, old)] + [("rename", n, new) for n in range(6)] + [("cleanup", 0, new)]
     for point, n, expected in points:
         done = subprocess.run(
             [sys.executable, str(killer), point, str(n), "--params", str(params_for(2, out))],
@@ -427,9 +593,11 @@ def test_kill_9_anywhere_in_the_swap_leaves_old_or_new_never_a_mix(micro_params,
         )
         assert done.returncode == -signal.SIGKILL, done.stderr
         assert leftovers(out), "the killed run left its siblings (so the recovery below has work to do)"
-        assert recover("drivelm", [out], set()) == 1
+        assert recover(outputs) == (point != "journal")
         assert state(out) == expected, (point, n)  # all old or all new
         assert leftovers(out) == []
+        for output in outputs:  # the records match what stands
+            check_owned(output, "drivelm")
         if expected == new:  # back to the old state for the next point
             run_drivelm(load_params(params_for(1, out)))
     done = subprocess.run(
@@ -440,8 +608,8 @@ def test_kill_9_anywhere_in_the_swap_leaves_old_or_new_never_a_mix(micro_params,
         timeout=300,
     )
     assert done.returncode == -signal.SIGKILL and not (out / "drivelm").exists()  # between the two renames
-    run_drivelm(load_params(params_for(2, out)))  # the next run repairs, then writes
-    assert state(out) == new and leftovers(out) == []
+    run_drivelm(load_params(params_for(1, out)))  # the next run finishes the killed swap, then writes its own
+    assert state(out) == old and leftovers(out) == []
 
 
 # ------------------------------------------------------------------------- signals and faults
@@ -504,14 +672,13 @@ def test_two_runs_at_once_the_second_fails_at_once(tmp_path, capsys):
         text=True,
     )
     _wait_for(lambda: list(tmp_path.glob(f".prepared{TAG}*.new")), first)
-    started = time.perf_counter()
-    code = stage_main("prepare", lambda p, a: PREPARE(p), argv=["--params", str(params)])
+    code = stage_main("prepare", lambda p, a: PREPARE(p), argv=["--params", str(params)])  # the lock never waits
     line = one_line(code, capsys.readouterr().err, 1)
-    assert time.perf_counter() - started < 10 and f"is being written by process {first.pid} (prepare)" in line
+    assert first.poll() is None and f"prepare.out_dir: {out} is being written by another run" in line
     assert first.wait(timeout=300) == 0, first.communicate()
     index = json.loads((out / "index.json").read_text())
     assert (
-        index["splits"]["train"]["samples"] == 3 * 20 and json.loads((out / MARKER).read_text())["stage"] == "prepare"
+        index["splits"]["train"]["samples"] == 3 * 20 and json.loads((out / MARKER).read_text())["writer"] == "prepare"
     )
     assert leftovers(tmp_path) == []
 

@@ -9,8 +9,7 @@ import re
 
 from conftest import REPO
 
-from tracklmm.outputs import REPORT_HEADER
-from tracklmm.report.table import _slim, render
+from tracklmm.report.table import REPORT_HEADER, _slim, render
 
 README = (REPO / "README.md").read_text()
 

@@ -9,8 +9,7 @@ from conftest import deep_update, default_params_dict
 
 from tracklmm.config import parse_params
 from tracklmm.errors import InputError
-from tracklmm.outputs import REPORT_HEADER
-from tracklmm.report.table import write_report
+from tracklmm.report.table import REPORT_HEADER, write_report
 
 
 def _params(tmp_path, variants, name):

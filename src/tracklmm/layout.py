@@ -2,14 +2,15 @@
 
 ``stage_outputs`` is what a stage opens as its owned outputs (tracklmm.outputs); ``check_layout``
 runs with the params, before any work, and refuses a layout in which an output would replace
-something it must not: an output that equals or contains an input of any stage (the user's
-dataroot and DriveLM files, detections, weights), the working directory, the repository, the
-home directory or ``/``, an output inside the project's own code, or two outputs that overlap.
+something it must not: an output that equals, contains or lies inside the user's input (the
+dataroot and DriveLM files, detections, weights), that equals or contains an input of another
+stage, the working directory, the repository, the home directory or ``/``, an output inside the
+project's own code, or two outputs that overlap. Paths are compared resolved (``..`` and
+symbolic links followed).
 """
 
 from __future__ import annotations
 
-import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,9 +18,8 @@ from pathlib import Path
 from tracklmm.config import Params
 from tracklmm.env import repo_root
 from tracklmm.errors import InputError
-from tracklmm.outputs import DIRECTORY, MARKDOWN_REPORT, METRICS, PNG, RECORDS, Output, StageOutputs, csv_with_header
+from tracklmm.outputs import Output, StageOutputs
 
-LOSS_CSV = csv_with_header(["step", "loss", "lr"])
 TRAINING_STAGES = {"base": "base", "pretraining": "pretraining", "finetuning": "finetuning"}
 PROJECT_DIRS = (".git", ".dvc", "src", "stages", "tests", "params", "bench", "notebooks", "mlruns_config")
 
@@ -33,48 +33,49 @@ def training_run_label(stage: str, variant: str | None) -> str:
     return f"finetuning-{variant}" if stage == "finetuning" else stage
 
 
-def stage_outputs(params: Params, stage: str, variant: str | None = None) -> list[Output]:
-    """Every path ``stage`` (one matrix entry for finetuning / evaluation) writes and replaces."""
+def stage_outputs(params: Params, stage: str, variant: str | None = None) -> dict[str, Output]:
+    """Every path ``stage`` (one matrix entry for finetuning / evaluation) writes and replaces, by
+    the name the stage writes it under."""
     if stage == "prepare":
-        return [Output("prepare.out_dir", Path(params.prepare.out_dir), DIRECTORY)]
+        return {"out_dir": Output("prepare.out_dir", Path(params.prepare.out_dir), directory=True)}
     if stage == "annotation":
         cfg = params.annotation
-        return [Output("annotation.out", Path(cfg.out), RECORDS), Output("annotation.stats", Path(cfg.stats), METRICS)]
+        return {"out": Output("annotation.out", Path(cfg.out)), "stats": Output("annotation.stats", Path(cfg.stats))}
     if stage == "drivelm":
         cfg = params.drivelm
-        return [
-            Output("drivelm.out_dir", Path(cfg.out_dir), DIRECTORY),
-            Output("drivelm.stats", Path(cfg.stats), METRICS),
-        ]
+        return {
+            "out_dir": Output("drivelm.out_dir", Path(cfg.out_dir), directory=True),
+            "stats": Output("drivelm.stats", Path(cfg.stats)),
+        }
     if stage == "tracking":
         cfg = params.tracking
-        return [
-            Output("tracking.out_dir", Path(cfg.out_dir), DIRECTORY),
-            Output("tracking.metrics", Path(cfg.metrics), METRICS),
-        ]
+        return {
+            "out_dir": Output("tracking.out_dir", Path(cfg.out_dir), directory=True),
+            "metrics": Output("tracking.metrics", Path(cfg.metrics)),
+        }
     if stage in TRAINING_STAGES:
         settings = getattr(params.training, stage)
         out = Path(settings.out_dir) / (variant if stage == "finetuning" else "")
         label = training_run_label(stage, variant)
         metrics = Path(params.training.metrics_dir)
-        return [
-            Output(f"training.{stage}.out_dir", out, DIRECTORY),
-            Output(f"training.metrics_dir ({label}.json)", metrics / f"{label}.json", METRICS),
-            Output(f"training.metrics_dir ({label}_loss.csv)", metrics / f"{label}_loss.csv", LOSS_CSV),
-        ]
+        return {
+            "out_dir": Output(f"training.{stage}.out_dir", out, directory=True),
+            "metrics": Output(f"training.metrics_dir ({label}.json)", metrics / f"{label}.json"),
+            "loss": Output(f"training.metrics_dir ({label}_loss.csv)", metrics / f"{label}_loss.csv"),
+        }
     if stage == "evaluation":
         cfg = params.evaluation
-        return [
-            Output("evaluation.out_dir", Path(cfg.out_dir) / variant, DIRECTORY),
-            Output(f"evaluation.metrics_dir ({variant}.json)", Path(cfg.metrics_dir) / f"{variant}.json", METRICS),
-        ]
+        return {
+            "out_dir": Output("evaluation.out_dir", Path(cfg.out_dir) / variant, directory=True),
+            "metrics": Output(f"evaluation.metrics_dir ({variant}.json)", Path(cfg.metrics_dir) / f"{variant}.json"),
+        }
     if stage == "report":
         cfg = params.report
-        return [
-            Output("report.markdown", Path(cfg.markdown), MARKDOWN_REPORT),
-            Output("report.plot", Path(cfg.plot), PNG),
-            Output("report.summary", Path(cfg.summary), METRICS),
-        ]
+        return {
+            "markdown": Output("report.markdown", Path(cfg.markdown)),
+            "plot": Output("report.plot", Path(cfg.plot)),
+            "summary": Output("report.summary", Path(cfg.summary)),
+        }
     raise ValueError(f"unknown stage {stage!r}")
 
 
@@ -86,7 +87,7 @@ def all_outputs(params: Params) -> list[tuple[str, Output]]:
     return [
         (stage_name(stage, variant), output)
         for stage, variant in entries
-        for output in stage_outputs(params, stage, variant)
+        for output in stage_outputs(params, stage, variant).values()
     ]
 
 
@@ -193,6 +194,8 @@ def check_layout(params: Params, *, source: str = "params", cwd: Path | None = N
                 )
         for read in reads:
             place = _real(read.path)
+            if read.producer is None and _within(path, place) and path != place:
+                refuse(key, f"{path} lies inside {read.key} ({place}), the user's input; an output never goes there")
             if _within(place, path) and (read.producer is None or not stage.startswith(read.producer)):
                 whose = (
                     "the user's input"
@@ -212,5 +215,4 @@ def check_layout(params: Params, *, source: str = "params", cwd: Path | None = N
 
 def open_outputs(params: Params, stage: str, variant: str | None = None) -> StageOutputs:
     """The owned outputs of one stage run (enter it before the work, write into the staged paths)."""
-    digest = hashlib.sha256(params.model_dump_json().encode()).hexdigest()[:16]
-    return StageOutputs(stage_name(stage, variant), stage_outputs(params, stage, variant), digest=digest)
+    return StageOutputs(stage_name(stage, variant), stage_outputs(params, stage, variant))

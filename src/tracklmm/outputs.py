@@ -1,117 +1,62 @@
-"""Owned outputs: a stage replaces only what it wrote itself, and never leaves half an output.
+"""Owned outputs: a writer replaces only what its own record says it wrote, and never half of it.
 
-Every writer (stages, the evaluation command, the report, bench) opens its outputs as one
-transaction::
+Every writer (the stages, the evaluation command, the report, bench) opens its outputs as one
+transaction, addressed by name::
 
-    with StageOutputs("tracking", [Output("tracking.out_dir", path, DIRECTORY), ...]) as outs:
-        write_json(outs["tracking.out_dir"] / "tracks.json", ...)   # staged siblings
+    with StageOutputs("tracking", {"out_dir": Output("tracking.out_dir", path, directory=True)}) as outs:
+        write_json(outs["out_dir"] / "tracks.json", ...)   # a staged sibling of the final path
     # here every output has been swapped in, or none has
 
-On entry (before any work): a lock beside each output (a second run fails at once, naming the
-holder), leftovers of a killed run of the same stage repaired, everything already at an output
-path checked to be this stage's own (a directory carries our marker naming the stage; a file is
-of the kind the stage writes) and the old output checked removable, staged siblings created
-(the probe that the place is writable). On a clean exit the swap: per output, the old one is
-renamed aside and the new one renamed in; a transaction record beside the outputs says how far
-the swap got, so a run killed at any point is rolled back (or, once committed, forward) by the
-next run of the stage; only then are the old ones deleted. On an exception nothing at an output
-path changes and the staged siblings go.
+The guarantees, and the piece that serves each:
 
-Siblings are named ``.<name>.tracklmm-<what>`` (ignored by git and DVC): ``-lock``, and per
-transaction ``-<txn>.new`` (staged), ``-<txn>.old`` (moved aside) and ``-<txn>.txn`` (the record).
+- *Never replace what the writer did not write* (``check_owned``): a directory output holds a
+  record, ``.tracklmm-output.json``, naming its writer and every file with its sha256; a file
+  output has a record beside it, ``.<name>.tracklmm-record``, with the writer and the file's
+  sha256. Whatever is at an output path is replaced only if such a record names this writer and
+  every byte still matches it; a file DVC restored (``dvc pull`` / ``checkout`` bring no record
+  beside it) counts when dvc.lock lists it as this writer's out with the same md5. Anything else
+  (a foreign file, whatever its first bytes; a file added to or changed in our directory; a
+  symbolic link) stops the run before any work, naming the file.
+- *One run at a time* (``filelock``): a lock per output path (in the temporary directory); a
+  second run fails at once.
+- *All old or all new* (the journal): new outputs are written to staged siblings; at the end a
+  journal listing every rename is written, then old outputs are renamed aside and new ones in.
+  A run killed before the journal leaves only staged siblings (dropped by the next run); one
+  killed after it is rolled forward by the next run. A failure inside the swap undoes it.
+- *Checks first*: locks, ownership, write permission on every directory the swap touches and
+  the staged siblings are all made before the work starts.
+
+Siblings are named ``.<name>.tracklmm-<what>`` (ignored by git and DVC).
 """
 
 from __future__ import annotations
 
 import contextlib
 import errno
-import fcntl
+import functools
+import hashlib
 import json
 import os
 import secrets
 import shutil
-import signal
-import threading
-import time
-from collections.abc import Callable, Iterator
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+
+import filelock
+import yaml
 
 from tracklmm.errors import InputError, StageFailure
 
 MARKER = ".tracklmm-output.json"
 TAG = ".tracklmm-"
-REPORT_HEADER = "<!-- written by the tracklmm report stage; every run replaces this file -->"
-
-
-@dataclass(frozen=True)
-class Kind:
-    """What a stage writes at an output path, and how to recognise one it wrote before."""
-
-    name: str
-    suffix: str | None  # a file output's suffix; None for a directory
-    recognise: Callable[[Path], bool] | None = None
-
-    @property
-    def is_directory(self) -> bool:
-        return self.suffix is None
-
-
-def _json(path: Path):
-    try:
-        with open(path, encoding="utf-8") as handle:
-            return json.load(handle)
-    except (OSError, ValueError):
-        return None
-
-
-def _first_line(path: Path, size: int = 4096) -> bytes:
-    try:
-        with open(path, "rb") as handle:
-            return handle.read(size).split(b"\n", 1)[0]
-    except OSError:
-        return b""
-
-
-DIRECTORY = Kind("output directory", None)
-# Every metrics file the stages write is a JSON object labelled with its data (synthetic or not).
-METRICS = Kind(
-    "metrics JSON (an object with 'synthetic_world')",
-    ".json",
-    lambda p: isinstance(data := _json(p), dict) and "synthetic_world" in data,
-)
-# A records file can be large: recognised by how our writer starts it (a list of objects, id first).
-RECORDS = Kind(
-    "JSON list of records", ".json", lambda p: _first_line(p, 64).replace(b" ", b"")[:7] in (b"[]", b'[{"id":')
-)
-MARKDOWN_REPORT = Kind("tracklmm Markdown report", ".md", lambda p: _first_line(p) == REPORT_HEADER.encode())
-PNG = Kind("PNG image", ".png", lambda p: _first_line(p, 8) == b"\x89PNG\r")
-
-
-def csv_with_header(header: list[str]) -> Kind:
-    line = ",".join(header).encode()
-    return Kind(f"CSV with header {line.decode()}", ".csv", lambda p: _first_line(p).rstrip(b"\r") == line)
-
-
-def markdown_titled(title_prefix: str) -> Kind:
-    return Kind(
-        f"Markdown starting {title_prefix!r}", ".md", lambda p: _first_line(p).startswith(title_prefix.encode())
-    )
-
-
-def json_object_with(*keys: str) -> Kind:
-    return Kind(
-        f"JSON object with {', '.join(map(repr, keys))}",
-        ".json",
-        lambda p: isinstance(data := _json(p), dict) and all(k in data for k in keys),
-    )
 
 
 @dataclass(frozen=True)
 class Output:
     key: str  # the params key (or option) that names the path: every message names it
     path: Path
-    kind: Kind
+    directory: bool = False
 
 
 class Interrupted(BaseException):
@@ -126,8 +71,30 @@ def sibling(path: Path, what: str) -> Path:
     return path.parent / f".{path.name}{TAG}{what}"
 
 
-def _absolute(path: Path) -> Path:
-    return Path(os.path.abspath(path))
+def record_path(path: Path) -> Path:
+    """Where a file output's ownership record lives."""
+    return sibling(path, "record")
+
+
+def lock_path(path: Path) -> Path:
+    """The lock of an output path: in the temporary directory, by the resolved path, so that a run
+    refused before any work leaves nothing beside what it refused."""
+    locks = Path(tempfile.gettempdir()) / f"tracklmm-locks-{os.getuid()}"
+    locks.mkdir(mode=0o700, exist_ok=True)
+    return locks / (hashlib.sha256(os.path.realpath(path).encode()).hexdigest()[:32] + ".lock")
+
+
+def sha256(path: Path) -> str:
+    with open(path, "rb") as handle:
+        return hashlib.file_digest(handle, "sha256").hexdigest()
+
+
+def _read_json(path: Path):
+    try:
+        with open(path, encoding="utf-8") as handle:
+            return json.load(handle)
+    except (OSError, ValueError):
+        return None
 
 
 def _remove(path: Path) -> None:
@@ -137,197 +104,113 @@ def _remove(path: Path) -> None:
         path.unlink()
 
 
-# ----------------------------------------------------------------------------------- locking
-class _Lock:
-    """An exclusive ``flock`` on ``.<name>.tracklmm-lock`` holding the owner's pid; removed on release."""
-
-    def __init__(self, output: Output, stage: str):
-        self.path = sibling(_absolute(output.path), "lock")
-        while True:
-            fd = _try_lock(self.path, create_error=True)
-            if fd is None:
-                try:
-                    holder = self.path.read_text(errors="replace").strip() or "another process"
-                except FileNotFoundError:
-                    continue  # released meanwhile: try again
-                raise StageFailure(
-                    f"{output.key}: {output.path} is being written by {holder}; wait for it "
-                    "to finish (two runs of a stage never share outputs)"
-                )
-            try:  # the file we locked may have been removed by the holder that just released it
-                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
-            except FileNotFoundError:
-                same = False
-            if same:
-                break
-            os.close(fd)
-        os.ftruncate(fd, 0)
-        os.write(fd, f"process {os.getpid()} ({stage})".encode())
-        self.fd = fd
-
-    def release(self) -> None:
-        with contextlib.suppress(FileNotFoundError):
-            self.path.unlink()
-        os.close(self.fd)
-
-
-def _try_lock(path: Path, *, create_error: bool = False) -> int | None:
-    """A non-blocking exclusive lock on a lock file, as an open descriptor; None: a live process
-    holds it (or, unless ``create_error``, the file cannot be created)."""
-    try:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-    except OSError:
-        if create_error:
-            raise
-        return None
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        os.close(fd)
-        return None
-    return fd
-
-
-# ----------------------------------------------------------------------------------- signals
-_deferred: list[int] | None = None
-
-
-@contextlib.contextmanager
-def signals_deferred() -> Iterator[None]:
-    """SIGINT / SIGTERM wait until the block is done (the swap is never cut in half by Ctrl-C);
-    a signal that came meanwhile is delivered after it. Only the main thread can set handlers."""
-    global _deferred
-    if threading.current_thread() is not threading.main_thread() or _deferred is not None:
-        yield
-        return
-    pending: list[int] = []
-    _deferred = pending
-    previous = {
-        s: signal.signal(s, lambda signum, frame: pending.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)
-    }
-    try:
-        yield
-    finally:
-        _deferred = None
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-        for s in dict.fromkeys(pending):
-            signal.raise_signal(s)
-
-
-# ------------------------------------------------------------------------------ transactions
-def _write_record(path: Path, record: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as handle:
-        json.dump(record, handle, indent=1)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
-
-
-def _roll_back(record: dict) -> None:
-    """Undo a transaction: every output back to what it was before it began."""
-    for entry in record["outputs"]:
-        final, staged, aside = Path(entry["final"]), Path(entry["staged"]), Path(entry["aside"])
-        if record["state"] == "swapping":
-            moved_in = not staged.exists() and not staged.is_symlink()
-            if aside.exists():
-                if moved_in and final.exists():
-                    _remove(final)  # the new one, swapped in before the run stopped
-                if not final.exists():
-                    os.rename(aside, final)
-            elif moved_in and entry["had_old"] is False and final.exists():
-                _remove(final)  # there was nothing before: the new one goes
-        if staged.exists() or staged.is_symlink():
-            _remove(staged)
-
-
-def _finish(record: dict) -> None:
-    """A committed transaction: the new outputs stand, the old ones go."""
-    for entry in record["outputs"]:
-        for leftover in (Path(entry["aside"]), Path(entry["staged"])):
-            if leftover.exists() or leftover.is_symlink():
-                _remove(leftover)
-
-
-def recover(stage: str, directories: list[Path], held: set[Path]) -> int:
-    """Repair what killed runs of ``stage`` left in ``directories``; returns how many transactions.
-
-    A record is touched only when no live process holds any of its outputs' locks (``held`` are
-    the lock files this run holds itself)."""
-    repaired = 0
-    for directory in dict.fromkeys(directories):
-        if not directory.is_dir():
-            continue
-        for record_path in sorted(directory.glob(f".*{TAG}*.txn")):
-            record = _json(record_path)
-            if not isinstance(record, dict) or record.get("stage") != stage:
-                continue
-            locks = [Path(e["lock"]) for e in record.get("outputs", [])]
-            fds = []
-            try:
-                for lock in locks:
-                    if lock in held:
-                        continue
-                    fd = _try_lock(lock)
-                    if fd is None:
-                        break
-                    fds.append((lock, fd))
-                else:
-                    (_finish if record["state"] == "committed" else _roll_back)(record)
-                    record_path.unlink()
-                    repaired += 1
-            finally:
-                for lock, fd in fds:
-                    with contextlib.suppress(FileNotFoundError):
-                        lock.unlink()
-                    os.close(fd)
-    return repaired
+def _files(directory: Path) -> list[Path]:
+    """Every entry under ``directory`` that is not a directory (symbolic links included), sorted."""
+    found = []
+    for root, dirs, names in os.walk(directory):
+        found += [Path(root) / name for name in names]
+        found += [Path(root) / name for name in dirs if (Path(root) / name).is_symlink()]
+    return sorted(found)
 
 
 # ------------------------------------------------------------------------------- ownership
-def refuse_unless_replaceable(output: Output, stage: str) -> None:
-    """Refuse (InputError: exit 2, nothing touched) anything at the path this stage did not write."""
+def _fingerprint(path: Path) -> str:
+    """A file's sha256; a symbolic link's target (never followed: it may point anywhere)."""
+    return f"link:{os.readlink(path)}" if path.is_symlink() else sha256(path)
+
+
+def directory_record(writer: str, directory: Path) -> dict:
+    """The record a directory output carries: its writer and every file's fingerprint."""
+    files = {str(p.relative_to(directory)): _fingerprint(p) for p in _files(directory) if p != directory / MARKER}
+    return {"writer": writer, "files": files}
+
+
+def _dvc_lock_md5(writer: str, path: Path, root: Path) -> str | None:
+    """The md5 dvc.lock records for ``path`` as an out of stage ``writer`` (None: not there)."""
+    lock = root / "dvc.lock"
+    try:
+        stat = lock.stat()
+    except OSError:
+        return None
+    outs = _dvc_lock_outs(str(lock), stat.st_mtime_ns, stat.st_size).get(writer, {})
+    return outs.get(os.path.realpath(path))
+
+
+@functools.lru_cache(maxsize=4)
+def _dvc_lock_outs(lock: str, mtime_ns: int, size: int) -> dict[str, dict[str, str]]:
+    """{stage: {resolved out path: md5}} of a dvc.lock (read once per version of the file)."""
+    try:
+        with open(lock, encoding="utf-8") as handle:
+            raw = yaml.load(handle, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+    except (OSError, ValueError, yaml.YAMLError):
+        return {}
+    stages = raw.get("stages") if isinstance(raw, dict) else None
+    found: dict[str, dict[str, str]] = {}
+    for name, stage in (stages or {}).items() if isinstance(stages, dict) else ():
+        for entry in stage.get("outs", []) if isinstance(stage, dict) else ():
+            if isinstance(entry, dict) and isinstance(entry.get("path"), str) and isinstance(entry.get("md5"), str):
+                where = os.path.realpath(Path(lock).parent / entry["path"])
+                found.setdefault(name, {})[where] = entry["md5"]
+    return found
+
+
+def check_owned(output: Output, writer: str, *, root: Path | None = None) -> None:
+    """Refuse (InputError: exit 2, nothing touched) anything at the path ``writer`` has no record of."""
     path = output.path
-    where = {"file": path, "field": output.key}
-    if path.is_symlink():
+
+    def refuse(message: str, file: Path = path) -> None:
         raise InputError(
-            f"{stage} writes {output.kind.name} here, but the path is a symbolic link; refusing to replace it", **where
+            f"{message}; {writer} replaces only what it wrote: choose another path for {output.key} or move it away",
+            file=file,
+            field=output.key,
         )
+
+    if path.is_symlink():
+        refuse("a symbolic link is at this output path")
     if not path.exists():
         return
-    if output.kind.is_directory:
-        if not path.is_dir():
-            raise InputError(
-                f"{stage} writes a directory here, but a file is in the way; refusing to replace it", **where
-            )
-        marker = _json(path / MARKER)
-        if isinstance(marker, dict) and marker.get("stage") == stage:
-            return
-        if not any(path.iterdir()):
+    if output.directory != path.is_dir():
+        refuse(
+            f"{writer} writes a {'directory' if output.directory else 'file'} here, but a "
+            f"{'file' if output.directory else 'directory'} is in the way"
+        )
+    if output.directory:
+        present = _files(path)
+        if not present:
             return  # an empty directory holds nothing to lose
-        owner = (
-            f"the output of stage {marker.get('stage')!r}" if isinstance(marker, dict) else "not written by tracklmm"
-        )
-        raise InputError(
-            f"this directory is {owner} (no {MARKER} naming {stage!r}); {stage} replaces only its own "
-            "output: choose another path or move it away",
-            **where,
-        )
-    if path.is_dir():
-        raise InputError(
-            f"{stage} writes a file ({output.kind.name}) here, but a directory is in the way; refusing to replace it",
-            **where,
-        )
-    if output.kind.recognise is not None and not output.kind.recognise(path):
-        raise InputError(
-            f"this file is not {output.kind.name} as {stage} writes it; {stage} replaces only its own "
-            "output: choose another path or move it away",
-            **where,
-        )
+        record = _read_json(path / MARKER)
+        if not isinstance(record, dict) or not isinstance(record.get("files"), dict):
+            refuse(f"not an output of {writer} (no {MARKER} record listing its files)")
+        if record.get("writer") != writer:
+            refuse(f"the output of {record.get('writer')!r}, not of {writer}")
+        for file in present:
+            name = str(file.relative_to(path))
+            if name == MARKER:
+                continue
+            if name not in record["files"]:
+                refuse(f"not written by {writer} (its record {path / MARKER} does not list it)", file)
+            if _fingerprint(file) != record["files"][name]:
+                refuse(f"changed since {writer} wrote it (its sha256 differs from the record's)", file)
+        return
+    record = _read_json(record_path(path))
+    if isinstance(record, dict) and "sha256" in record:
+        if record.get("writer") != writer:
+            refuse(f"the output of {record.get('writer')!r}, not of {writer}")
+        if record["sha256"] != sha256(path):
+            refuse(f"changed since {writer} wrote it (its sha256 differs from {record_path(path).name})")
+        return
+    from tracklmm.env import repo_root
+
+    md5 = _dvc_lock_md5(writer, path, repo_root() if root is None else root)
+    if md5 is not None:
+        with open(path, "rb") as handle:
+            if hashlib.file_digest(handle, "md5").hexdigest() == md5:
+                return
+        refuse(f"changed since {writer} wrote it (its md5 differs from dvc.lock's)")
+    refuse(f"not written by {writer} (no record of it: {record_path(path).name} or dvc.lock)")
 
 
-def _refuse_unless_removable(output: Output) -> None:
+def _check_removable(output: Output) -> None:
     """The old output can be moved aside and deleted (an immutable or read-only part would stop
     the swap half way): OS error, exit 1, before any work."""
     path = output.path
@@ -339,32 +222,98 @@ def _refuse_unless_removable(output: Output) -> None:
             raise OSError(errno.EACCES, "not writable, so the old output could not be replaced", str(directory))
 
 
-# ------------------------------------------------------------------------------- the stage
+# ------------------------------------------------------------------------------- the journal
+def _write_journal(path: Path, journal: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", encoding="utf-8") as handle:
+        json.dump(journal, handle, indent=1)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+
+
+def _rename(source: Path, target: Path) -> None:
+    """One step of the swap (a seam for the kill -9 tests)."""
+    os.rename(source, target)
+
+
+def _roll_forward(journal: dict) -> None:
+    """Finish a swap the journal decided: every staged path in place, every old one gone. Each
+    step is idempotent, so a run killed in here is finished by the next one."""
+    for final, staged, aside in journal["renames"]:
+        final, staged, aside = Path(final), Path(staged), Path(aside)
+        if staged.exists() or staged.is_symlink():
+            if (final.exists() or final.is_symlink()) and not aside.exists():
+                _rename(final, aside)
+            _rename(staged, final)
+    for _, _, aside in journal["renames"]:
+        _remove(Path(aside))
+
+
+def recover(outputs: list[Output]) -> int:
+    """Repair what killed runs left beside ``outputs`` (whose locks the caller holds, so no live
+    run owns those leftovers): journals are rolled forward, staged siblings without one are
+    dropped. Returns how many journals were finished."""
+    finished = 0
+    finals = {str(o.path) for o in outputs}
+    for directory in dict.fromkeys(o.path.parent for o in outputs):
+        for journal_path in sorted(directory.glob(f".*{TAG}*.txn")):
+            journal = _read_json(journal_path)
+            if isinstance(journal, dict) and finals & {final for final, _, _ in journal.get("renames", [])}:
+                _roll_forward(journal)
+                journal_path.unlink()
+                finished += 1
+    for output in outputs:
+        for leftover in output.path.parent.glob(f".{output.path.name}{TAG}*.new"):
+            _remove(leftover)
+    return finished
+
+
+# ------------------------------------------------------------------------------- the writer
 class StageOutputs:
-    """The outputs of one stage run, staged beside their final paths and swapped in together."""
+    """The outputs of one run, staged beside their final paths and swapped in together."""
 
-    def __init__(self, stage: str, outputs: list[Output], *, digest: str = ""):
-        self.stage, self.digest = stage, digest
-        self.outputs = [Output(o.key, _absolute(o.path), o.kind) for o in outputs]
-        self.txn = f"{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}-{secrets.token_hex(3)}"
-        self._locks: list[_Lock] = []
-        self._record_path: Path | None = None
-        self._record: dict | None = None
-        self._committed = False
+    def __init__(self, writer: str, outputs: dict[str, Output]):
+        self.writer = writer
+        self.outputs = {name: Output(o.key, Path(os.path.abspath(o.path)), o.directory) for name, o in outputs.items()}
+        self.txn = secrets.token_hex(4)
+        self._locks: list[filelock.FileLock] = []
         self._made: list[Path] = []  # parent directories this run created (removed again if it fails)
+        self._committed = False
 
-    # -- entry: everything that can fail before the work
+    def _staged(self, output: Output) -> Path:
+        return sibling(output.path, f"{self.txn}.new")
+
+    def __getitem__(self, name: str) -> Path:
+        """The staged path of output ``name``: write it here."""
+        return self._staged(self.outputs[name])
+
+    def final(self, name: str) -> Path:
+        """Where output ``name`` lands after the swap (for paths recorded relative to it)."""
+        return self.outputs[name].path
+
+    # -- entry: everything that can fail, before the work
     def __enter__(self) -> StageOutputs:
         try:
-            for output in self.outputs:
+            outputs = sorted(self.outputs.values(), key=lambda o: str(o.path))
+            for output in outputs:
                 self._make_parents(output.path.parent)
-            for output in sorted(self.outputs, key=lambda o: str(o.path)):
-                self._locks.append(_Lock(output, self.stage))
-            recover(self.stage, [o.path.parent for o in self.outputs], {lock.path for lock in self._locks})
-            for output in self.outputs:
-                refuse_unless_replaceable(output, self.stage)
-                _refuse_unless_removable(output)
-            self._stage_siblings()
+                lock = filelock.FileLock(lock_path(output.path), timeout=0)
+                try:
+                    lock.acquire()
+                except filelock.Timeout:
+                    raise StageFailure(
+                        f"{output.key}: {output.path} is being written by another run; wait for it to finish "
+                        "(two runs never share outputs)"
+                    ) from None
+                self._locks.append(lock)
+            recover(outputs)
+            for output in outputs:
+                check_owned(output, self.writer)
+                _check_removable(output)
+            for output in outputs:
+                staged = self._staged(output)
+                staged.mkdir() if output.directory else staged.write_bytes(b"")  # the place takes it
         except BaseException:
             self._discard()
             raise
@@ -379,109 +328,65 @@ class StageOutputs:
             path.mkdir()
             self._made.append(path)
 
-    def _stage_siblings(self) -> None:
-        entries = []
-        for output in self.outputs:
-            entries.append(
-                {
-                    "key": output.key,
-                    "final": str(output.path),
-                    "staged": str(sibling(output.path, f"{self.txn}.new")),
-                    "aside": str(sibling(output.path, f"{self.txn}.old")),
-                    "lock": str(sibling(output.path, "lock")),
-                    "had_old": None,
-                }
-            )
-        first = self.outputs[0].path
-        self._record = {
-            "stage": self.stage,
-            "txn": self.txn,
-            "pid": os.getpid(),
-            "state": "staging",
-            "outputs": entries,
-        }
-        self._record_path = sibling(first, f"{self.txn}.txn")
-        _write_record(self._record_path, self._record)  # the record first: a kill from here on is cleaned up
-        for output, entry in zip(self.outputs, entries):
-            staged = Path(entry["staged"])
-            if output.kind.is_directory:
-                staged.mkdir()
-                (staged / MARKER).write_text(
-                    json.dumps(
-                        {
-                            "stage": self.stage,
-                            "output": output.key,
-                            "params_digest": self.digest,
-                            "txn": self.txn,
-                            "written": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                        },
-                        indent=1,
-                    )
-                    + "\n"
-                )
-            else:  # a probe: the place takes a file (the stage's own write replaces it)
-                staged.write_bytes(b"")
-
-    def paths(self) -> list[Path]:
-        """The staged paths, in the order the outputs were given: write the outputs here."""
-        return [Path(entry["staged"]) for entry in self._record["outputs"]]
-
-    def __getitem__(self, key: str) -> Path:
-        for output, entry in zip(self.outputs, self._record["outputs"]):
-            if output.key == key:
-                return Path(entry["staged"])
-        raise KeyError(key)
-
     # -- exit: the swap, or nothing
     def __exit__(self, exc_type, exc, tb) -> None:
         try:
-            if self._committed:
-                return
-            if exc_type is None:
-                self.commit()
-            else:
-                self._discard()
+            if not self._committed:
+                self.commit() if exc_type is None else self._discard()
         finally:
             self._release()
 
     def commit(self) -> None:
-        """Swap every staged output in now (on a clean exit this happens by itself); what follows
-        in the block (MLflow logging of what was written) no longer touches the outputs."""
-        self._commit()
+        """Record and swap every staged output in now (on a clean exit this happens by itself);
+        what follows in the block (MLflow logging of what was written) no longer touches them."""
+        renames: list[tuple[Path, Path, Path]] = []  # (final, staged, aside)
+        try:
+            for output in self.outputs.values():
+                staged = self._staged(output)
+                renames.append((output.path, staged, sibling(output.path, f"{self.txn}.old")))
+                if output.directory:
+                    record = directory_record(self.writer, staged)
+                    if not record["files"]:
+                        raise RuntimeError(f"{self.writer}: nothing was written for {output.key} ({output.path})")
+                    (staged / MARKER).write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
+                else:
+                    if staged.stat().st_size == 0:
+                        raise RuntimeError(f"{self.writer}: nothing was written for {output.key} ({output.path})")
+                    staged_record = sibling(output.path, f"{self.txn}.record.new")
+                    staged_record.write_text(json.dumps({"writer": self.writer, "sha256": sha256(staged)}) + "\n")
+                    renames.append(
+                        (record_path(output.path), staged_record, sibling(output.path, f"{self.txn}.record.old"))
+                    )
+        except BaseException:
+            self._discard()
+            raise
+        journal_path = sibling(next(iter(self.outputs.values())).path, f"{self.txn}.txn")
+        _write_journal(journal_path, {"writer": self.writer, "renames": [[str(p) for p in r] for r in renames]})
+        undo = []  # from here on the new outputs are decided: a kill is rolled forward by the next run
+        try:
+            for final, staged, aside in renames:
+                if final.exists() or final.is_symlink():
+                    _rename(final, aside)
+                    undo.append((aside, final))
+                _rename(staged, final)
+                undo.append((final, staged))
+        except BaseException:  # failed in this process (not killed): every rename made is reversed
+            for source, target in reversed(undo):
+                _rename(source, target)
+            journal_path.unlink()
+            self._discard()
+            raise
+        for _, _, aside in renames:
+            _remove(aside)
+        journal_path.unlink()
         self._committed = True
 
-    def _commit(self) -> None:
-        for output, entry in zip(self.outputs, self._record["outputs"]):
-            staged = Path(entry["staged"])
-            empty = not any(staged.iterdir()) if output.kind.is_directory else staged.stat().st_size == 0
-            if empty or (output.kind.is_directory and [p.name for p in staged.iterdir()] == [MARKER]):
-                self._discard()
-                raise RuntimeError(f"{self.stage}: nothing was written for {output.key} ({output.path})")
-        with signals_deferred():
-            for entry in self._record["outputs"]:
-                entry["had_old"] = Path(entry["final"]).exists()
-            self._record["state"] = "swapping"
-            _write_record(self._record_path, self._record)
-            try:
-                for entry in self._record["outputs"]:
-                    final = Path(entry["final"])
-                    if entry["had_old"]:
-                        _rename(final, Path(entry["aside"]))
-                    _rename(Path(entry["staged"]), final)
-            except BaseException:
-                _roll_back(self._record)
-                self._record_path.unlink()
-                raise
-            self._record["state"] = "committed"
-            _write_record(self._record_path, self._record)
-            _finish(self._record)
-            self._record_path.unlink()
-
     def _discard(self) -> None:
-        if self._record is not None:
-            with contextlib.suppress(OSError):
-                _roll_back(self._record)
-                self._record_path.unlink()
+        """This run's staged siblings go, its locks are released, the parents it made removed."""
+        with contextlib.suppress(OSError):
+            for output in self.outputs.values():
+                for leftover in output.path.parent.glob(f".{output.path.name}{TAG}{self.txn}.*"):
+                    _remove(leftover)
         self._release()
         for path in reversed(self._made):
             with contextlib.suppress(OSError):
@@ -492,14 +397,3 @@ class StageOutputs:
         for lock in self._locks:
             lock.release()
         self._locks = []
-
-
-def _rename(source: Path, target: Path) -> None:
-    """One step of the swap (a seam for the kill -9 tests)."""
-    os.rename(source, target)
-
-
-def owned_directory(path: Path) -> dict | None:
-    """The marker of an output directory (None: not one of ours)."""
-    marker = _json(Path(path) / MARKER)
-    return marker if isinstance(marker, dict) else None

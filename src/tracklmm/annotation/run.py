@@ -45,6 +45,6 @@ def run_annotation(params: Params, progress: bool = True) -> dict:
                 stats.setdefault(group, {})[name] = counts[key]
             else:
                 stats[key] = counts[key]
-        write_json(outs["annotation.out"], records)
-        write_json(outs["annotation.stats"], stats, indent=1)
+        write_json(outs["out"], records)
+        write_json(outs["stats"], stats, indent=1)
     return stats

@@ -227,7 +227,7 @@ def run_prepare(params: Params, no_images: bool = False, progress: bool = True) 
     if cfg.source == "synthetic":
         world = cfg.synthetic.model_copy(update={"write_images": False}) if no_images else cfg.synthetic
         with open_outputs(params, "prepare") as outs:
-            staged = outs["prepare.out_dir"]
+            staged = outs["out_dir"]
             generate_world(world, params.seed, staged, progress=progress)
             names = _synthetic_split_names(staged / "nuscenes" / world.version / "splits.json", SPLIT_NAMES)
             index = build_index(
@@ -267,7 +267,7 @@ def run_prepare(params: Params, no_images: bool = False, progress: bool = True) 
     )
     index["truth"] = None
     with open_outputs(params, "prepare") as outs:
-        write_json(outs["prepare.out_dir"] / INDEX_NAME, index, indent=1)
+        write_json(outs["out_dir"] / INDEX_NAME, index, indent=1)
     return index
 
 

@@ -113,6 +113,6 @@ def run_drivelm(params: Params) -> dict:
 
     with open_outputs(params, "drivelm") as outs:
         for name, content in outputs.items():
-            write_json(outs["drivelm.out_dir"] / name, content)
-        write_json(outs["drivelm.stats"], stats, indent=1)
+            write_json(outs["out_dir"] / name, content)
+        write_json(outs["stats"], stats, indent=1)
     return stats

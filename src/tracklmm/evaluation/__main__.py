@@ -12,7 +12,7 @@ from tracklmm.evaluation.files import has_answers, load_predictions, load_questi
 from tracklmm.evaluation.judges import EmbeddingJudge, NoJudge, OpenAIJudge
 from tracklmm.evaluation.metric import evaluate
 from tracklmm.io import write_json
-from tracklmm.outputs import Output, StageOutputs, json_object_with
+from tracklmm.outputs import Output, StageOutputs
 
 
 def main(argv=None) -> int:
@@ -51,16 +51,14 @@ def main(argv=None) -> int:
                 base_url=args.judge_url, model=args.judge_model, api_key_env=args.judge_key_env, cache=args.judge_cache
             )
         )
-        with StageOutputs(
-            "evaluation command", [Output("--out", Path(args.out), json_object_with("final", "accuracy"))]
-        ) as outs:
+        with StageOutputs("evaluation command", {"out": Output("--out", Path(args.out))}) as outs:
             try:
                 result.update(
                     evaluate(questions, predictions, judge=judge, mode=args.mode, preset=args.preset), **counts
                 )
             except InputError as err:  # a ground-truth problem found while scoring: the questions file's
                 raise InputError(err.message, file=err.file or args.questions, field=err.field) from None
-            write_json(outs["--out"], result, indent=1)
+            write_json(outs["out"], result, indent=1)
 
     code = guarded("evaluation", body, debug=args.debug)
     if code == 0:

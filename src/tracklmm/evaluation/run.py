@@ -113,7 +113,7 @@ def run_evaluation(params: Params, variant: str) -> dict:
             and bool(windows)
             and cfg.split in windows.content.get("gt_only_splits", []),
         )
-        out_dir, metrics_path = outs.paths()
+        out_dir, metrics_path = outs["out_dir"], outs["metrics"]
         write_json(out_dir / "predictions.json", predictions, indent=1)
         wrapper = cfg.submission.model_dump()
         write_json(

@@ -28,7 +28,7 @@ from tracklmm import env
 from tracklmm.env import PACKAGE_CHECKOUT
 from tracklmm.model.checkpoint import load_model
 from tracklmm.model.sources import clip_state, read_adapter
-from tracklmm.outputs import DIRECTORY, MARKER, Output, refuse_unless_replaceable
+from tracklmm.outputs import MARKER, Output, check_owned, directory_record
 from tracklmm.rehearsal.standins import ALLOWED_CHANGES, changed_keys, write_standins
 from tracklmm.rehearsal.weights import expected_base_tensors
 
@@ -99,12 +99,18 @@ def rehearse(work: Path, *, log=print) -> dict:
 
     started = time.perf_counter()
     work = Path(work).resolve()
-    # The scratch folder is replaced only if a rehearsal made it (its marker), else refused.
-    refuse_unless_replaceable(Output("--work", work, DIRECTORY), "rehearsal")
+    # The scratch folder is replaced only if a rehearsal wrote every file in it (its record), else refused.
+    check_owned(Output("--work", work, directory=True), "rehearsal")
     if work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True)
-    (work / MARKER).write_text(json.dumps({"stage": "rehearsal", "written": time.strftime("%Y-%m-%dT%H:%M:%S")}))
+    try:
+        return _rehearse(work, started, log)
+    finally:  # what this run wrote, so that the next run may replace it
+        (work / MARKER).write_text(json.dumps(directory_record("rehearsal", work), indent=1) + "\n")
+
+
+def _rehearse(work: Path, started: float, log) -> dict:
     real = PACKAGE_CHECKOUT / "params" / "real-nuscenes.yaml"
     made = write_standins(work / "standins", real)
     extra = [k for k in changed_keys(yaml.safe_load(real.read_text()), made["params"]) if k not in ALLOWED_CHANGES]

@@ -15,7 +15,7 @@ from pathlib import Path
 from tracklmm import env
 from tracklmm.cli import guarded
 from tracklmm.config import load_params
-from tracklmm.outputs import Output, StageOutputs, markdown_titled
+from tracklmm.outputs import Output, StageOutputs
 from tracklmm.runs.mlflow_runs import data_digest
 
 METRICS = (
@@ -153,14 +153,13 @@ def main(argv=None) -> int:
         )
         rows = latest_per_ablation(found)
         ablations = [r for r in rows if not r["ablation"].startswith(SEED_PREFIX)]
-        outputs = [
-            Output("--ablations", Path(args.ablations), markdown_titled("| ablation |")),
-            Output("--seeds", Path(args.seeds), markdown_titled("| seed |")),
-        ]
+        outputs = {
+            "ablations": Output("--ablations", Path(args.ablations)),
+            "seeds": Output("--seeds", Path(args.seeds)),
+        }
         with StageOutputs("report ablations", outputs) as outs:
-            ablation_path, seeds_path = outs.paths()
-            ablation_path.write_text(markdown_table(ablations))
-            seeds_path.write_text(seeds_table(rows))
+            outs["ablations"].write_text(markdown_table(ablations))
+            outs["seeds"].write_text(seeds_table(rows))
 
     return guarded("ablations", body)
 

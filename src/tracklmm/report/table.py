@@ -14,7 +14,9 @@ from tracklmm.evaluation.breakdown import RESAMPLES, accuracy_items
 from tracklmm.evaluation.files import load_questions
 from tracklmm.io import read_json, write_json
 from tracklmm.layout import open_outputs
-from tracklmm.outputs import REPORT_HEADER
+
+# The report's first line: a reader of reports/results.md learns where it comes from.
+REPORT_HEADER = "<!-- written by the tracklmm report stage; every run replaces this file -->"
 
 
 def _ci(entry) -> str:
@@ -280,7 +282,7 @@ def write_report(params: Params) -> dict:
     import matplotlib.pyplot as plt
 
     with open_outputs(params, "report") as outs:
-        markdown_path, plot_path, summary_path = outs.paths()
+        markdown_path, plot_path, summary_path = outs["markdown"], outs["plot"], outs["summary"]
         Path(markdown_path).write_text(REPORT_HEADER + "\n" + text)
         write_json(summary_path, summary, indent=1)
         metrics = ["Accuracy", "Moving status, all*", "Ego behaviour, all*", "Final"]

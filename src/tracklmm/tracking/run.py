@@ -306,7 +306,7 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
         windows, window_stats = build_windows(nusc, tracks, drivelm, annotation, key_cfg, gt_only)
         windows["gt_only_splits"] = sorted(cfg.gt_only_splits)
         outputs["windows.json"] = windows
-        staged = outs["tracking.out_dir"]
+        staged = outs["out_dir"]
         for name, content in outputs.items():
             write_json(staged / name, content)
         with tempfile.TemporaryDirectory() as scratch:  # the devkit's own output carries timestamps: not an out
@@ -327,7 +327,7 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
         }
         if not cfg.external_tracks:
             summary["tracker_ms_per_frame"] = 1000 * timing["tracker_s"] / max(timing["frames"], 1)
-        write_json(outs["tracking.metrics"], summary, indent=1)
+        write_json(outs["metrics"], summary, indent=1)
     if params.mlflow.enabled:  # what was written, after the swap
         log_stage_run(
             "tracking",

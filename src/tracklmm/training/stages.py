@@ -26,7 +26,7 @@ from tracklmm.data.index import load_index
 from tracklmm.errors import InputError
 from tracklmm.inputs import examples as ex
 from tracklmm.io import write_json
-from tracklmm.layout import open_outputs, stage_outputs
+from tracklmm.layout import open_outputs
 from tracklmm.model.checkpoint import EVERYTHING, TRACK_PARTS, checkpoint_config, save_checkpoint
 from tracklmm.model.config import ModelConfig, flatten_overrides, load_preset
 from tracklmm.model.convert import convert_base
@@ -150,7 +150,7 @@ def _run(
     train = params.training
     check_gpus(use_gpu=train.ray.use_gpu, num_workers=train.ray.num_workers, address=train.ray.address)
     examples = examples[: train.max_examples] if train.max_examples else examples
-    final_checkpoint = (stage_outputs(params, stage, variant)[0].path / CHECKPOINT).resolve()
+    final_checkpoint = (outs.final("out_dir") / CHECKPOINT).resolve()
     saved_cfg = saved_cfg or cfg
     tags = {**tags, "seed": str(stage_seed(params, settings))}  # a seeds sweep sets the fine-tuning one
     # An unreachable MLflow store fails the stage before any CLIP or training work.
@@ -168,7 +168,7 @@ def _run(
             "samples_per_s": metrics.get("samples_per_s"),
             "examples": len(examples),
         }
-        staged, metrics_path, loss_path = outs.paths()
+        staged, metrics_path, loss_path = outs["out_dir"], outs["metrics"], outs["loss"]
         if ship_tokenizer:
             shutil.copytree(tokenizer_dir, staged / BASE_TOKENIZER)
             tokenizer_dir = final_checkpoint.parent / BASE_TOKENIZER
@@ -337,8 +337,8 @@ def _convert_base(params: Params, source: str) -> dict:
     settings = params.training.base
     cfg = model_config(params, "image")
     tokenizer = load_tokenizer(settings.tokenizer_path or settings.llm_path)
-    final_checkpoint = (stage_outputs(params, "base")[0].path / CHECKPOINT).resolve()
     with open_outputs(params, "base") as outs:
+        final_checkpoint = (outs.final("out_dir") / CHECKPOINT).resolve()
         with start_stage_run(
             params,
             "base",
@@ -357,7 +357,7 @@ def _convert_base(params: Params, source: str) -> dict:
                     file=settings.tokenizer_path or settings.llm_path,
                     field="training.base.tokenizer_path",
                 )
-            staged, metrics_path, loss_path = outs.paths()
+            staged, metrics_path, loss_path = outs["out_dir"], outs["metrics"], outs["loss"]
             tokenizer.save_pretrained(str(staged / BASE_TOKENIZER))
             save_checkpoint(
                 staged / CHECKPOINT,
