@@ -23,7 +23,7 @@ from tracklmm.inputs import examples as ex
 from tracklmm.io import write_json
 from tracklmm.layout import open_outputs
 from tracklmm.model.checkpoint import inference_device, load_model
-from tracklmm.runs.mlflow_runs import use_experiment
+from tracklmm.runs.mlflow_runs import logging_after_the_swap, use_experiment
 from tracklmm.runs.registry import registered_name
 from tracklmm.tracking.keyobjects import TrackWindows
 
@@ -123,7 +123,8 @@ def run_evaluation(params: Params, variant: str) -> dict:
         )
         write_json(metrics_path, result, indent=1)
     if params.mlflow.enabled:
-        _log(params, checkpoint, variant, result)
+        with logging_after_the_swap():
+            _log(params, checkpoint, variant, result)
     return result
 
 

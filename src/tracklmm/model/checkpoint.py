@@ -19,13 +19,13 @@ import re
 from pathlib import Path
 
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
 from tracklmm.errors import InputError
 from tracklmm.io import atomic_path, read_json
 from tracklmm.model.config import ModelConfig
 from tracklmm.model.sources import hf_llama_tensors, verify
+from tracklmm.model.tensorfiles import load_safetensors, require_finite
 
 WEIGHTS = "model.safetensors"
 CONFIG = "config.json"
@@ -59,10 +59,8 @@ def read_checkpoint(directory: str | Path) -> tuple[dict, dict[str, torch.Tensor
     if not config_path.is_file() or not weights_path.is_file():
         raise InputError(f"a checkpoint directory holds {CONFIG} and {WEIGHTS}", file=directory)
     meta = _meta(config_path)
-    try:
-        tensors = load_file(str(weights_path))
-    except (SafetensorError, OSError, ValueError) as err:
-        raise InputError(f"not a safetensors file (pickles are refused): {err}", file=weights_path) from None
+    tensors = load_safetensors(weights_path)
+    require_finite(tensors, file=weights_path)
     declared = meta.get("tensors", sorted(tensors))
     absent = sorted(set(declared) - set(tensors))
     if absent:  # config.json lists tensors the weights file lacks: never load random weights silently

@@ -15,12 +15,13 @@ from pathlib import Path
 
 import torch
 from PIL import Image
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
 
 from tracklmm.errors import InputError
 from tracklmm.model.config import PRESET_DIR, ClipConfig
 from tracklmm.model.sources import clip_tensors, open_clip_sidecar
+from tracklmm.model.tensorfiles import load_safetensors
 
 # Part of every cache key: how an image becomes tokens (open_clip's eval transform, its forward).
 TOKEN_RECIPE = "open_clip.image_transform+output_tokens"
@@ -182,6 +183,18 @@ def cache_key(path: str | Path, cfg: ClipConfig) -> str:
     return digest.hexdigest()
 
 
+DAMAGED_ENTRY = "; a damaged CLIP feature cache entry: delete it and the next run computes it again"
+
+
+def read_cache_entry(file: Path) -> torch.Tensor:
+    """One image's cached tokens; a damaged entry (cut short, foreign, not finite) names its file."""
+    entry = load_safetensors(file, field="training.feature_cache", hint=DAMAGED_ENTRY)
+    tokens = entry.get("tokens")
+    if not isinstance(tokens, torch.Tensor) or tokens.ndim != 2 or not torch.isfinite(tokens).all():
+        raise InputError("no finite 2-D 'tokens' tensor" + DAMAGED_ENTRY, file=file, field="training.feature_cache")
+    return tokens
+
+
 class CachedFeatures(Mapping):
     """Cached CLIP tokens by key, read from disk on each access (safetensors, memory-mapped): a
     worker holds the tokens of the batch it is building, whatever the size of the data set."""
@@ -190,7 +203,7 @@ class CachedFeatures(Mapping):
         self.files = files
 
     def __getitem__(self, key: str) -> torch.Tensor:
-        return load_file(str(self.files[key]))["tokens"]
+        return read_cache_entry(self.files[key])
 
     def __iter__(self):
         return iter(self.files)

@@ -31,6 +31,7 @@ from tracklmm.model.sources import (
     read_adapter,
     read_hf_config,
 )
+from tracklmm.model.tensorfiles import require_finite
 
 
 @dataclass
@@ -135,6 +136,7 @@ def convert_base(
     expected = {name: tuple(p.shape) for name, p in model.named_parameters()}
     provided = _check_against_model(expected, [hf, adapter])
     tensors = {name: load().to(torch.float32).contiguous() for name, load in adapter.tensors.items()}
+    require_finite(tensors, file=adapter_path, field="training.base.adapter_checkpoint")
     sources = {
         "llm": {
             "kind": "hf_llama",

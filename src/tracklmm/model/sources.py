@@ -18,10 +18,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from safetensors import safe_open
-from safetensors.torch import load_file
 
 from tracklmm.errors import InputError
+from tracklmm.io import read_json
+from tracklmm.model.tensorfiles import load_safetensors, open_safetensors, read_tensor, require_finite
 
 # ------------------------------------------------------------------------------ fingerprints
 
@@ -142,8 +142,17 @@ def read_hf_config(directory: Path) -> dict:
     return values
 
 
+SHARD_INDEX = "model.safetensors.index.json"
+
+
 def hf_weight_files(directory: Path) -> list[Path]:
+    """The files that hold the model: the shards ``model.safetensors.index.json`` names, or the one
+    ``*.safetensors`` file of an unsharded directory. Other safetensors files beside an index (a
+    stray copy, another export) are never read."""
     directory = Path(directory)
+    index = directory / SHARD_INDEX
+    if index.is_file():
+        return sorted({directory / shard for shard in shard_map(directory).values()})
     files = sorted(directory.glob("*.safetensors"))
     if not files:
         pickled = sorted(p.name for p in directory.glob("*.bin")) + sorted(p.name for p in directory.glob("*.pth"))
@@ -151,17 +160,52 @@ def hf_weight_files(directory: Path) -> list[Path]:
             f" (only {pickled[:2]}: pickles are never loaded; save it with safe_serialization=True)" if pickled else ""
         )
         raise InputError(f"no *.safetensors weights{why}", file=directory, field="training.base.llm_path")
+    if len(files) > 1:
+        raise InputError(
+            f"{len(files)} safetensors files ({', '.join(p.name for p in files[:4])}) and no {SHARD_INDEX} "
+            "saying which hold the model: keep the model's own files only, or add its shard index",
+            file=directory,
+            field="training.base.llm_path",
+        )
     return files
+
+
+def shard_map(directory: Path) -> dict[str, str]:
+    """{tensor name: shard file name} from a sharded directory's index, checked: every shard a
+    plain file name present in the directory."""
+    index = Path(directory) / SHARD_INDEX
+    raw = read_json(index, what="shard index")
+    weight_map = raw.get("weight_map") if isinstance(raw, dict) else None
+    if not isinstance(weight_map, dict) or not weight_map:
+        raise InputError("needs a non-empty 'weight_map' {tensor name: shard file}", file=index, field="weight_map")
+    for name, shard in weight_map.items():
+        if not isinstance(shard, str) or Path(shard).name != shard or not (Path(directory) / shard).is_file():
+            raise InputError(
+                f"names {shard!r}, which is not a file in {directory}", file=index, field=f"weight_map.{name}"
+            )
+    return weight_map
 
 
 def hf_llama_tensors(directory: Path) -> Mapped:
     """HF names -> ours (``llm.`` + name); the rotary ``inv_freq`` buffers some files carry are
-    recomputed from the config, so they are ignored by rule."""
+    recomputed from the config, so they are ignored by rule. In a sharded directory each tensor is
+    read from the shard its index names, and a shard tensor the index does not list is an error."""
 
+    directory = Path(directory)
     mapped = Mapped(str(directory))
+    index = shard_map(directory) if (directory / SHARD_INDEX).is_file() else None
+    for stray in sorted(set(directory.glob("*.safetensors")) - set(hf_weight_files(directory))):
+        mapped.ignored[stray.name] = f"not a shard of {SHARD_INDEX}: never read"
+    found: set[str] = set()
     for file in hf_weight_files(directory):
-        with safe_open(str(file), framework="pt") as handle:
+        with open_safetensors(file, field="training.base.llm_path") as handle:
             for name in handle.keys():
+                found.add(name)
+                if index is not None and index.get(name) != file.name:
+                    raise InputError(
+                        f"tensor {name!r} is in this shard, but {SHARD_INDEX} puts it in {index.get(name)!r}",
+                        file=file,
+                    )
                 if name.endswith("rotary_emb.inv_freq"):
                     mapped.ignored[name] = "rotary frequencies: recomputed from config.json"
                 elif re.fullmatch(r"model\.(embed_tokens|norm|layers\.\d+\.[\w.]+)\.weight|lm_head\.weight", name):
@@ -169,13 +213,22 @@ def hf_llama_tensors(directory: Path) -> Mapped:
                     mapped.tensors[f"llm.{name}"] = _lazy_safetensor(file, name)
                 else:
                     mapped.unknown.append(name)
+    absent = sorted(set(index or ()) - found)
+    if absent:
+        raise InputError(
+            f"{len(absent)} tensor(s) the index lists are in none of its shards: {', '.join(absent[:5])}",
+            file=directory / SHARD_INDEX,
+            field="weight_map",
+        )
     return mapped
 
 
 def _lazy_safetensor(file: Path, name: str) -> Callable[[], torch.Tensor]:
     def load() -> torch.Tensor:
-        with safe_open(str(file), framework="pt") as handle:
-            return handle.get_tensor(name)
+        with open_safetensors(file) as handle:
+            tensor = read_tensor(handle, name, file=file)
+        require_finite({name: tensor}, file=file)
+        return tensor
 
     return load
 
@@ -307,7 +360,7 @@ def clip_state(path: str | Path, prefix: str = "") -> dict[str, torch.Tensor]:
     if not path.is_file():
         raise InputError("CLIP checkpoint not found", file=path, field="model.clip.checkpoint")
     if path.suffix == ".safetensors":
-        state = load_file(str(path))
+        state = load_safetensors(path, field="model.clip.checkpoint")
     else:
         raw = read_torch_checkpoint(path)
         state = raw.get("model", raw) if prefix else raw.get("state_dict", raw)
@@ -321,7 +374,11 @@ def clip_tensors(path: str | Path, prefix: str, visual_names: dict[str, tuple]) 
     """CLIP file tensors onto ``visual.*`` (open_clip and OpenAI use the same visual names); the
     text tower is ignored by rule, anything else is unknown."""
     mapped = Mapped(str(path))
-    for name, tensor in clip_state(path, prefix).items():
+    state = clip_state(path, prefix)
+    require_finite(
+        {k: v for k, v in state.items() if k.startswith("visual.")}, file=path, field="model.clip.checkpoint"
+    )
+    for name, tensor in state.items():
         if name.startswith("visual."):
             ours = name
             if ours.removeprefix("visual.") in visual_names:

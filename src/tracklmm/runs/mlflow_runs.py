@@ -11,7 +11,7 @@ import warnings
 from pathlib import Path
 
 from tracklmm.env import repo_root
-from tracklmm.errors import InputError
+from tracklmm.errors import InputError, StageFailure
 
 
 def flatten(prefix: str, value) -> dict[str, object]:
@@ -50,26 +50,79 @@ EXPERIMENT_KIND, MODEL_TRAINING = "mlflow.experimentKind", "custom_model_develop
 
 
 def use_experiment(name: str) -> None:
-    """Point MLflow at the configured store and experiment, creating it with our artifact root."""
+    """Point MLflow at the configured store and experiment (created with our artifact root), and
+    prove the store takes writes: a stage calls this before any work, so that a store that is
+    unreachable, locked or read-only stops it with its old outputs untouched."""
     # mlflow (~1.3 s to import) only where a run is logged or read
     import mlflow
 
     uri = os.environ["MLFLOW_TRACKING_URI"]
     mlflow.set_tracking_uri(uri)
     try:
-        with warnings.catch_warnings():  # MLflow's own store setup trips a SQLAlchemy deprecation notice
+        with warnings.catch_warnings(), _quick_requests():  # MLflow's store setup trips a SQLAlchemy notice
             warnings.simplefilter("ignore", DeprecationWarning)
             if mlflow.get_experiment_by_name(name) is None:
                 mlflow.create_experiment(
                     name, artifact_location=artifact_root(uri), tags={EXPERIMENT_KIND: MODEL_TRAINING}
                 )
             experiment = mlflow.set_experiment(name)
-            if experiment.tags.get(EXPERIMENT_KIND) != MODEL_TRAINING:  # a store made before the tag
-                mlflow.set_experiment_tag(EXPERIMENT_KIND, MODEL_TRAINING)
-    except Exception as err:  # MlflowException, sqlalchemy's OperationalError, OSError: unreachable or locked
-        first = (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
+            mlflow.set_experiment_tag(EXPERIMENT_KIND, MODEL_TRAINING)  # a write (also marks a store made before it)
+    except Exception as err:  # MlflowException, sqlalchemy's OperationalError, OSError: unreachable, locked, read-only
         raise InputError(
-            f"the MLflow store cannot be opened (unreachable or locked): {first}", file=uri, field="MLFLOW_TRACKING_URI"
+            f"the MLflow store cannot be opened for writing (unreachable, locked or read-only): {first_line(err)}",
+            file=uri,
+            field="MLFLOW_TRACKING_URI",
+        ) from None
+    _check_artifacts_writable(experiment.artifact_location, uri)
+
+
+# A tracking server that does not answer: MLflow's defaults (7 retries, 120 s each) are made to
+# outlast a server's rate limits; the stage's first contact wants an answer within seconds.
+QUICK_REQUESTS = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "1", "MLFLOW_HTTP_REQUEST_TIMEOUT": "5"}
+
+
+@contextlib.contextmanager
+def _quick_requests():
+    """MLflow's HTTP bounds for the stage's first contact with the store (the user's own values win)."""
+    chosen = {key: value for key, value in QUICK_REQUESTS.items() if key not in os.environ}
+    os.environ.update(chosen)
+    try:
+        yield
+    finally:
+        for key in chosen:
+            os.environ.pop(key, None)
+
+
+def _check_artifacts_writable(location: str | None, uri: str) -> None:
+    """A local artifact store must take files (a remote one is the server's to check)."""
+    if not location or not location.startswith(("file:", "/")):
+        return
+    directory = Path(location.removeprefix("file://").removeprefix("file:"))
+    existing = next((p for p in (directory, *directory.parents) if p.exists()), None)
+    if existing is None or not os.access(existing, os.W_OK | os.X_OK):
+        raise InputError(
+            f"the MLflow artifact store is not writable ({existing or directory})",
+            file=uri,
+            field="MLFLOW_TRACKING_URI",
+        )
+
+
+def first_line(err: BaseException) -> str:
+    return (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
+
+
+@contextlib.contextmanager
+def logging_after_the_swap():
+    """Logging what a stage already swapped in: a store that fails now (it took writes when the
+    stage began) is one line that says the outputs stand, never a traceback."""
+    try:
+        yield
+    except (InputError, StageFailure):
+        raise
+    except Exception as err:
+        raise StageFailure(
+            f"the outputs are written, but logging them to MLflow failed "
+            f"({os.environ.get('MLFLOW_TRACKING_URI')}): {first_line(err)}"
         ) from None
 
 

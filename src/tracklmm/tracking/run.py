@@ -22,7 +22,7 @@ from tracklmm.data.index import DataIndex, load_index
 from tracklmm.errors import InputError
 from tracklmm.io import read_json, write_json
 from tracklmm.layout import open_outputs
-from tracklmm.runs.mlflow_runs import log_stage_run, use_experiment
+from tracklmm.runs.mlflow_runs import log_stage_run, logging_after_the_swap, use_experiment
 from tracklmm.tracking.boxes import TRACKING_CLASSES, FrameBoxes
 from tracklmm.tracking.detections import DetectorNoise, load_results, read_results, results_file, simulate_detections
 from tracklmm.tracking.keyobjects import KeyObjectConfig, build_frame, match_ctags, select
@@ -329,16 +329,17 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
             summary["tracker_ms_per_frame"] = 1000 * timing["tracker_s"] / max(timing["frames"], 1)
         write_json(outs["metrics"], summary, indent=1)
     if params.mlflow.enabled:  # what was written, after the swap
-        log_stage_run(
-            "tracking",
-            experiment=params.mlflow.experiment,
-            params=cfg.model_dump(),
-            metrics={k: v for k, v in metrics.items() if isinstance(v, float)},
-            tags={
-                "data_source": "synthetic" if index.synthetic else "nuscenes",
-                "tracks": source,
-                "gt_only_splits": ",".join(sorted(cfg.gt_only_splits)) or "none",
-            },
-            artifacts=[Path(cfg.metrics)],
-        )
+        with logging_after_the_swap():
+            log_stage_run(
+                "tracking",
+                experiment=params.mlflow.experiment,
+                params=cfg.model_dump(),
+                metrics={k: v for k, v in metrics.items() if isinstance(v, float)},
+                tags={
+                    "data_source": "synthetic" if index.synthetic else "nuscenes",
+                    "tracks": source,
+                    "gt_only_splits": ",".join(sorted(cfg.gt_only_splits)) or "none",
+                },
+                artifacts=[Path(cfg.metrics)],
+            )
     return summary

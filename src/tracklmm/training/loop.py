@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch.utils.data import DataLoader, DistributedSampler
 
 from tracklmm import env
@@ -28,6 +28,7 @@ from tracklmm.inputs.examples import Example
 from tracklmm.model.checkpoint import assemble, lineage
 from tracklmm.model.clip_encoder import FeatureCache
 from tracklmm.model.config import ModelConfig
+from tracklmm.model.tensorfiles import load_safetensors
 from tracklmm.model.tokenizer import load_tokenizer
 from tracklmm.tracking.keyobjects import TrackWindows
 
@@ -118,7 +119,7 @@ def _save_state(
 def _load_state(directory: Path, model, optimizer, scheduler) -> dict:
     params = dict(model.named_parameters())
     with torch.no_grad():
-        for name, value in load_file(str(directory / "trainable.safetensors")).items():
+        for name, value in load_safetensors(directory / "trainable.safetensors").items():
             params[name].copy_(value)
     state = torch.load(directory / "optimizer.pt", map_location="cpu", weights_only=True)
     optimizer.load_state_dict(state["optimizer"])

@@ -19,7 +19,6 @@ import tempfile
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file
 
 from tracklmm.config import Params, TrainPhase
 from tracklmm.data.index import load_index
@@ -31,9 +30,10 @@ from tracklmm.model.checkpoint import EVERYTHING, TRACK_PARTS, checkpoint_config
 from tracklmm.model.config import ModelConfig, flatten_overrides, load_preset
 from tracklmm.model.convert import convert_base
 from tracklmm.model.lmm import TrackLMM
+from tracklmm.model.tensorfiles import load_safetensors
 from tracklmm.model.tokenizer import load_tokenizer, train_bpe
 from tracklmm.outputs import StageOutputs
-from tracklmm.runs.mlflow_runs import start_stage_run, use_experiment
+from tracklmm.runs.mlflow_runs import logging_after_the_swap, start_stage_run, use_experiment
 from tracklmm.runs.registry import asker_settings, export_bundle, log_bundle_model, registered_name
 from tracklmm.training.launcher import check_gpus, fit
 from tracklmm.training.loop import read_history
@@ -189,11 +189,12 @@ def _run(
         _write_loss_csv(loss_path, read_history(final_dir))
         outs.commit()
         shutil.rmtree(final_dir, ignore_errors=True)  # Ray's copy of what is now the stage's checkpoint
-        summary["registered"] = (
-            _log_and_register(params, summary, final_checkpoint, registered_name(stage, tags["variant"]))
-            if run
-            else None
-        )
+        with logging_after_the_swap():
+            summary["registered"] = (
+                _log_and_register(params, summary, final_checkpoint, registered_name(stage, tags["variant"]))
+                if run
+                else None
+            )
     return summary
 
 
@@ -219,7 +220,7 @@ def _trained_tensors(final_dir: Path, saved_cfg: ModelConfig) -> dict[str, torch
         names = {name for name, _ in TrackLMM(saved_cfg, with_clip=False).named_parameters()}
     return {
         name: value.float()
-        for name, value in load_file(str(final_dir / "trainable.safetensors")).items()
+        for name, value in load_safetensors(final_dir / "trainable.safetensors").items()
         if name in names
     }
 
@@ -384,8 +385,9 @@ def _convert_base(params: Params, source: str) -> dict:
             outs.commit()
             summary["registered"] = None
             if run:
-                mlflow.log_metrics({"converted_tensors": float(len(converted.tensors))})
-                version = register_bundle(params, final_checkpoint, registered_name("base", "image"))
+                with logging_after_the_swap():
+                    mlflow.log_metrics({"converted_tensors": float(len(converted.tensors))})
+                    version = register_bundle(params, final_checkpoint, registered_name("base", "image"))
                 summary["registered"] = {"name": registered_name("base", "image"), "version": version}
     return summary
 
