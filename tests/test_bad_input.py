@@ -242,6 +242,26 @@ def _camera_without_intrinsic(c):
     )
 
 
+def _negate_focal_lengths(c):
+    sensors = {s["token"]: s["modality"] for s in json.loads(c.table("sensor").read_text())}
+
+    def negate(records):
+        camera = next(r for r in records if sensors[r["sensor_token"]] == "camera")
+        camera["camera_intrinsic"][0][0] *= -1
+        camera["camera_intrinsic"][1][1] *= -1
+
+    c.edit_json(c.table("calibrated_sensor"), negate)
+
+
+def _teleport_ego(c):
+    """One key frame's ego pose moved 1e9 m (its neighbours stay): a corrupt record, not a drive."""
+    frame = next(r for r in json.loads(c.table("sample_data").read_text()) if r["is_key_frame"] and r["prev"])
+    c.edit_json(
+        c.table("ego_pose"),
+        lambda poses: next(p for p in poses if p["token"] == frame["ego_pose_token"])["translation"].__setitem__(0, 1e9),
+    )
+
+
 NUSCENES_ROWS = {  # rule 2: every token unique, references resolve, numbers finite, quaternions unit, chains in time
     "duplicate_token": (_duplicate_token, "sample_annotation.json", ".token"),
     "dangling_instance": (
@@ -302,6 +322,8 @@ NUSCENES_ROWS = {  # rule 2: every token unique, references resolve, numbers fin
     ),
     "unknown_modality": (_edit_record("sensor", 0, "modality", "sonar"), "sensor.json", ".modality"),
     "camera_without_intrinsic": (_camera_without_intrinsic, "calibrated_sensor.json", ".camera_intrinsic"),
+    "camera_negated_focal_lengths": (_negate_focal_lengths, "calibrated_sensor.json", ".camera_intrinsic"),
+    "ego_pose_moved_1e9_m": (_teleport_ego, "ego_pose.json", ".translation"),
     "log_in_no_map": (_log_in_no_map, "log.json", ".token"),
     "first_sample_of_another_scene": (_scene_first_sample_of_another, "scene.json", ".first_sample_token"),
     "table_not_a_list": (lambda c: c.table("visibility").write_text('{"token": "1"}'), "visibility.json", None),

@@ -88,18 +88,25 @@ class Asker:
             self._tracks = load_results(tracks_path, samples, tracking=True)
         return self._tracks
 
-    def key_objects(self, sample_token: str, question: str, source: str) -> tuple[dict, list[str]]:
+    def ctags(self, sample_token: str, question: str) -> list:
+        """The question's c-tags, each inside its camera's image at this frame (else an error)."""
+        sample = self.nusc.get("sample", sample_token)
+        sizes = {
+            camera: (record["width"], record["height"])
+            for camera in CAMERAS
+            if camera in sample["data"]
+            for record in [self.nusc.get("sample_data", sample["data"][camera])]
+        }
+        return parse_ctags(question, field="--question", image_size=sizes)
+
+    def key_objects(self, sample_token: str, tags: list, source: str) -> tuple[dict, list[str]]:
         """The model's track inputs for this question and the ids of the objects they hold."""
 
         entry, pools = build_frame(
             self.nusc, sample_token, self.tracker_tracks() if source == "tracker" else None, self.key_cfg
         )
         pool = pools[source]
-        chosen = select(
-            pool,
-            match_ctags(self.nusc, sample_token, pool, parse_ctags(question, field="--question")),
-            self.key_cfg.max_objects,
-        )
+        chosen = select(pool, match_ctags(self.nusc, sample_token, pool, tags), self.key_cfg.max_objects)
         windows = TrackWindows(
             {
                 "window": self.key_cfg.window,
@@ -113,6 +120,7 @@ class Asker:
     def answer(
         self, sample_token: str, question: str, *, track_source: str = "tracker", max_new_tokens: int = 48
     ) -> dict:
+        tags = self.ctags(sample_token, question)
         sample = self.nusc.get("sample", sample_token)
         images = tuple(self.nusc.get("sample_data", sample["data"][camera])["filename"] for camera in CAMERAS)
         example = Example(ASK_ID, sample_token, "<image>\n" + question, "", images)
@@ -125,7 +133,7 @@ class Asker:
         batch = {"input_ids": input_ids, "attention_mask": attention_mask, "clip_tokens": tokens[None]}
         used: list[dict] = []
         if cfg.variant == "tracks":
-            arrays, ids = self.key_objects(sample_token, question, track_source)
+            arrays, ids = self.key_objects(sample_token, tags, track_source)
             batch.update({key: torch.from_numpy(value[None]) for key, value in arrays.items()})
             for slot, object_id in enumerate(ids):
                 last = arrays["objects"][slot][arrays["object_mask"][slot]][-1]
@@ -179,6 +187,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     def body():
+        try:
+            args.question.encode("utf-8")
+        except UnicodeEncodeError:  # bytes the shell passed that are no UTF-8 text
+            raise InputError("not UTF-8 text", field="--question") from None
         params = load_params(args.params)
         check_layout(params, source=args.params)  # ask adds to the feature cache: never in a forbidden place
         asker = Asker(*load_for_asking(args.checkpoint), asker_settings(params))

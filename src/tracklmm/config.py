@@ -6,6 +6,7 @@ wrong types and impossible values are refused before any work starts.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -333,7 +334,11 @@ class Evaluation(Section):
     judge: Literal["none", "embedding", "openai"]
     judge_url: str
     judge_model: str
-    judge_key_env: str = Field(..., description="name of the environment variable holding the key (never the key)")
+    judge_key_env: str | None = Field(
+        ...,
+        description="name of the environment variable holding the key (never the key); null: an endpoint that "
+        "takes no key (a local server)",
+    )
     judge_temperature: float = Field(..., ge=0, le=2)
     judge_cache: str
     mode: Literal["reference", "fixed"]
@@ -440,6 +445,11 @@ def check_consistency(params: Params, *, source: str = "params") -> None:
         refuse(
             "tracking.eval_split", f"{params.tracking.eval_split!r} has no scenes: {empty[params.tracking.eval_split]}"
         )
+    evaluation = params.evaluation
+    if evaluation.split == "val" and evaluation.judge == "openai":  # a val split is always scored
+        missing = judge_key_missing(evaluation.judge_key_env)
+        if missing:
+            refuse("evaluation.judge_key_env", missing)
     extra = [v for v in params.report.variants if v not in params.training.finetuning.variants]
     if extra:
         refuse(
@@ -447,6 +457,16 @@ def check_consistency(params: Params, *, source: str = "params") -> None:
             f"{extra} are not fine-tuned: training.finetuning.variants is {params.training.finetuning.variants}",
         )
     _check_model_against_data(params, refuse)
+
+
+def judge_key_missing(key_env: str | None) -> str | None:
+    """Why the OpenAI-compatible judge cannot be asked (its key's variable unset), else None."""
+    if key_env and not os.environ.get(key_env):
+        return (
+            f"names ${key_env}, which is not set: the judge would fail every call. Export the key there, "
+            "set judge_key_env: null for an endpoint that takes none, or choose judge: embedding | none"
+        )
+    return None
 
 
 def _check_model_against_data(params: Params, refuse) -> None:
@@ -485,8 +505,12 @@ class _UniqueKeyLoader(yaml.SafeLoader):
 
 
 def _unique_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
+    """Keys written twice are refused; a merge key (``<<: *anchor``) is YAML's own and keeps its
+    meaning (what it brings in may be overridden by the mapping's own keys)."""
     seen = set()
     for key_node, _ in node.value:
+        if key_node.tag == "tag:yaml.org,2002:merge":
+            continue
         key = loader.construct_object(key_node, deep=deep)
         if key in seen:
             raise yaml.constructor.ConstructorError(None, None, f"duplicate key {key!r}", key_node.start_mark)
@@ -497,10 +521,17 @@ def _unique_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool
 _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_mapping)
 
 
+# params.yaml is ~11 KB; a file far beyond that is not a params file, and YAML parses slowly.
+MAX_PARAMS_BYTES = 1 << 20
+
+
 def load_params(path: str | Path = "params.yaml") -> Params:
     path = Path(path)
     if not path.is_file():
         raise InputError("params file not found", file=path)
+    size = path.stat().st_size
+    if size > MAX_PARAMS_BYTES:
+        raise InputError(f"{size:,} bytes: a params file is a few KB (at most {MAX_PARAMS_BYTES:,} bytes)", file=path)
     try:
         raw = yaml.load(path.read_text(encoding="utf-8"), Loader=_UniqueKeyLoader)
     except UnicodeDecodeError as err:
@@ -510,6 +541,13 @@ def load_params(path: str | Path = "params.yaml") -> Params:
         where = f" (line {mark.line + 1})" if mark is not None else ""
         problem = getattr(err, "problem", None)
         raise InputError(f"not valid YAML{where}" + (f": {problem}" if problem else ""), file=path) from None
-    params = parse_params(raw or {}, source=str(path))
+    except RecursionError:
+        raise InputError("nested too deeply to be a params file", file=path) from None
+    except ValueError as err:  # a number of more than 4,300 digits (Python's limit on reading one)
+        raise InputError(f"a value cannot be read: {str(err).split(';')[0]}", file=path) from None
+    try:
+        params = parse_params(raw or {}, source=str(path))
+    except RecursionError:
+        raise InputError("nested too deeply to be a params file", file=path) from None
     check_consistency(params, source=str(path))
     return params

@@ -47,11 +47,19 @@ def write_json(path: str | Path, obj: Any, *, indent: int | None = None) -> None
             handle.write("\n")
 
 
-def read_json(path: str | Path, *, what: str = "JSON file") -> Any:
-    """Read JSON, turning a missing or malformed file into one clear InputError."""
+# The largest JSON a stage reads (nuScenes trainval's sample_data.json is ~1 GB): beyond it, a
+# file is refused by its size before any parsing (memory grows ~10x the text while parsing).
+MAX_JSON_BYTES = 4 << 30
+
+
+def read_json(path: str | Path, *, what: str = "JSON file", max_bytes: int = MAX_JSON_BYTES) -> Any:
+    """Read JSON, turning a missing, oversized or malformed file into one clear InputError."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{what} not found", file=path)
+    size = path.stat().st_size
+    if size > max_bytes:
+        raise InputError(f"{size:,} bytes, more than a {what} can be ({max_bytes:,})", file=path)
     try:
         with open(path, encoding="utf-8") as handle:
             return json.load(handle, object_pairs_hook=_unique_keys)

@@ -19,7 +19,6 @@ from dataclasses import dataclass
 import numpy as np
 from nuscenes.eval.detection.utils import category_to_detection_name
 from nuscenes.utils.geometry_utils import BoxVisibility
-from PIL import Image
 from tqdm import tqdm
 
 from tracklmm.annotation import colour as colour_mod
@@ -37,6 +36,7 @@ from tracklmm.data.geometry import (
     polygon_area,
     project_box_silhouette,
 )
+from tracklmm.data.images import open_image
 from tracklmm.errors import InputError, StageFailure
 from tracklmm.tracking.windows import EgoFrame, annotation_window, ego_window, instance_history, sample_history
 
@@ -121,7 +121,7 @@ def _silhouettes(nusc, sample: dict, ann_tokens: set[str]) -> dict[str, dict[str
 
 def _load_scaled(path, scale: int) -> tuple[np.ndarray, float]:
     """Decode a JPEG at 1/scale through libjpeg's DCT scaling (much faster than a full decode)."""
-    with Image.open(path) as image:
+    with open_image(path) as image:
         full_width = image.size[0]
         image.draft("RGB", (max(1, image.size[0] // scale), max(1, image.size[1] // scale)))
         rgb = np.asarray(image.convert("RGB"))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 from tracklmm.data.geometry import CAMERAS
@@ -30,10 +31,14 @@ def format_ctag(object_id: int, camera: str, u: float, v: float) -> str:
 
 
 def parse_ctags(
-    text: str, *, file: str | None = None, field: str | None = None, image_size: tuple[int, int] | None = None
+    text: str,
+    *,
+    file: str | None = None,
+    field: str | None = None,
+    image_size: tuple[int, int] | Mapping[str, tuple[int, int]] | None = None,
 ) -> list[CTag]:
-    """All c-tags in text, in order. Unknown cameras and (if image_size is given) coordinates
-    outside the image are errors naming the file and field."""
+    """All c-tags in text, in order. Unknown cameras and (if image_size is given: one size, or one
+    per camera) coordinates outside the image are errors naming the file and field."""
     tags = []
     for candidate in CANDIDATE.finditer(text):
         match = TAG_PATTERN.fullmatch(candidate.group(0))
@@ -46,9 +51,10 @@ def parse_ctags(
         object_id, camera, u, v = int(match.group(1)), match.group(2), float(match.group(3)), float(match.group(4))
         if camera not in CAMERAS:
             raise InputError(f"c-tag {match.group(0)} names unknown camera {camera!r}", file=file, field=field)
-        if image_size is not None and not (0 <= u <= image_size[0] and 0 <= v <= image_size[1]):
+        size = image_size.get(camera) if isinstance(image_size, Mapping) else image_size
+        if size is not None and not (0 <= u <= size[0] and 0 <= v <= size[1]):
             raise InputError(
-                f"c-tag {match.group(0)} lies outside the {image_size[0]}x{image_size[1]} image", file=file, field=field
+                f"c-tag {match.group(0)} lies outside the {size[0]}x{size[1]} image", file=file, field=field
             )
         tags.append(CTag(object_id, camera, u, v))
     return tags

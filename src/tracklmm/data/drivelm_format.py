@@ -203,6 +203,40 @@ def frame_questions(content: dict) -> list[dict]:
     return [qa for category in QA_CATEGORIES for qa in content["QA"].get(category, [])]
 
 
+def check_test_format(data: dict, *, file) -> bool:
+    """A test-format file as the challenge gives it: every QA tagged with a list of 0 (accuracy),
+    1 (judge), 2 (language) or 3 (match), and answers either on every QA (a scored split) or on
+    none (questions only). Returns whether it carries answers; anything else names the first QA."""
+    empty, answered = [], 0
+    for scene, entry in data.items():
+        for frame, content in entry["key_frames"].items():
+            for i, qa in enumerate(frame_questions(content)):
+                tag = qa.get("tag")
+                if not isinstance(tag, list) or not tag:
+                    raise InputError(
+                        "question without 'tag': not a test-format file (each QA needs the tag list the "
+                        "challenge's files carry)",
+                        file=file,
+                        field=f"{scene}_{frame}_{i}.tag",
+                    )
+                if any(isinstance(t, bool) or t not in (0, 1, 2, 3) for t in tag):
+                    raise InputError(
+                        f"tag {tag} is not a list of 0 / 1 / 2 / 3", file=file, field=f"{scene}_{frame}_{i}.tag"
+                    )
+                if qa.get("A"):
+                    answered += 1
+                else:
+                    empty.append(f"{scene}_{frame}_{i}")
+    if answered and empty:
+        raise InputError(
+            f"{len(empty)} question(s) without an answer among {answered} with one: either every answer "
+            "(scoring) or none (a questions-only file)",
+            file=file,
+            field=f"{empty[0]}.A",
+        )
+    return not empty
+
+
 def to_llama(data: dict, *, image_base, dataroot, file: str | None = None) -> list[dict]:
     """DriveLM (or test-format) file -> LLaMA-format records ``<scene>_<frame>_<i>``.
 

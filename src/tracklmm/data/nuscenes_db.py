@@ -24,11 +24,16 @@ from tracklmm.io import read_json
 
 QUATERNION_TOLERANCE = 1e-3
 MODALITIES = ("camera", "lidar", "radar")
+# Plausibility of the ego's motion, far beyond what a road car does (nuScenes' ego stays below
+# ~20 m/s and ~5 m/s^2): a pose that breaks these is a corrupt record, not a fast drive.
+MAX_EGO_SPEED = 70.0  # m/s (252 km/h), between consecutive records of one sensor
+MAX_EGO_ACCELERATION = 20.0  # m/s^2 (2 g), between consecutive key samples of a scene
 
 # Field kinds: "token" (the record's own, unique), "ref:<table>" (a token of that table),
 # "ref?:<table>" (or "" where a chain ends), "refs:<table>" (a list of them), "str", "count"
 # (an integer >= 0), "time" (integer microseconds > 0), "bool", "vec3", "size3" (> 0),
-# "quat", "intrinsic" (3 x 3, or [] for a sensor that is no camera), "path" (inside the dataroot).
+# "quat", "intrinsic" (3 x 3, or [] for a sensor that is no camera: a camera's is a pinhole matrix,
+# focal lengths and principal point > 0, last row 0 0 1), "path" (inside the dataroot).
 SCHEMA: dict[str, dict[str, str]] = {
     "category": {"token": "token", "name": "str", "description": "str"},
     "attribute": {"token": "token", "name": "str"},
@@ -223,9 +228,24 @@ def _check_semantics(tables: dict[str, list[dict]], tokens: dict[str, dict[str, 
     modality = {s["token"]: s["modality"] for s in tables["sensor"]}
     for n, calibration in enumerate(tables["calibrated_sensor"]):
         camera = modality[calibration["sensor_token"]] == "camera"
-        if camera == (calibration["camera_intrinsic"] == []):
+        intrinsic = calibration["camera_intrinsic"]
+        if camera == (intrinsic == []):
             raise InputError(
                 "a camera needs its 3 x 3 intrinsic, any other sensor []",
+                file=path["calibrated_sensor"],
+                field=_where(calibration, n, "camera_intrinsic"),
+            )
+        if camera and not (
+            intrinsic[0][0] > 0
+            and intrinsic[1][1] > 0
+            and intrinsic[0][2] > 0
+            and intrinsic[1][2] > 0
+            and intrinsic[1][0] == 0
+            and intrinsic[2] == [0, 0, 1]
+        ):
+            raise InputError(
+                f"not a camera matrix {intrinsic}: focal lengths fx, fy and principal point cx, cy must be "
+                "> 0 and the last row 0 0 1 (a negated or degenerate matrix mirrors or breaks every projection)",
                 file=path["calibrated_sensor"],
                 field=_where(calibration, n, "camera_intrinsic"),
             )
@@ -272,6 +292,60 @@ def _check_semantics(tables: dict[str, list[dict]], tokens: dict[str, dict[str, 
                 field=_where(log, n, "token"),
             )
     _check_key_frame_sensors(tables, path["sample_data"])
+    _check_ego_motion(tables, tokens, path["ego_pose"])
+
+
+def _check_ego_motion(tables: dict[str, list[dict]], tokens: dict[str, dict[str, dict]], path: Path) -> None:
+    """The ego moves like a car: speed between consecutive records of every sensor within
+    MAX_EGO_SPEED, acceleration between consecutive key samples of every scene within
+    MAX_EGO_ACCELERATION (a pose moved by a corrupt record would otherwise turn into absurd speeds
+    in every question about the ego)."""
+    poses = tokens["ego_pose"]
+    data = tokens["sample_data"]
+
+    def refuse(token: str, message: str) -> None:
+        raise InputError(message, file=path, field=f"{token}.translation")
+
+    def velocity(earlier: dict, later: dict) -> tuple[float, float, float]:
+        dt = (later["timestamp"] - earlier["timestamp"]) / 1e6
+        if dt <= 0:
+            refuse(later["token"], f"timestamp {later['timestamp']} is not after the previous pose's")
+        a, b = earlier["translation"], later["translation"]
+        return (b[0] - a[0]) / dt, (b[1] - a[1]) / dt, dt
+
+    for record in tables["sample_data"]:
+        if record["prev"]:
+            earlier, later = poses[data[record["prev"]]["ego_pose_token"]], poses[record["ego_pose_token"]]
+            vx, vy, dt = velocity(earlier, later) if earlier is not later else (0.0, 0.0, 1.0)
+            speed = math.hypot(vx, vy)
+            if speed > MAX_EGO_SPEED:
+                refuse(
+                    later["token"],
+                    f"the ego moves {speed * dt:.1f} m in {dt:.3f} s from the previous pose of its sensor "
+                    f"({speed:.1f} m/s, beyond {MAX_EGO_SPEED:g} m/s)",
+                )
+    key_pose: dict[str, dict] = {}
+    for record in tables["sample_data"]:
+        if record["is_key_frame"] and record["sample_token"] not in key_pose:
+            key_pose[record["sample_token"]] = poses[record["ego_pose_token"]]
+    samples = tokens["sample"]
+    for sample in tables["sample"]:
+        middle = samples.get(sample["prev"])
+        first = samples.get(middle["prev"]) if middle else None
+        if first is None or not all(s["token"] in key_pose for s in (first, middle, sample)):
+            continue
+        before, after = (
+            velocity(key_pose[first["token"]], key_pose[middle["token"]]),
+            velocity(key_pose[middle["token"]], key_pose[sample["token"]]),
+        )
+        dt = (before[2] + after[2]) / 2
+        acceleration = math.hypot(after[0] - before[0], after[1] - before[1]) / dt
+        if acceleration > MAX_EGO_ACCELERATION:
+            refuse(
+                key_pose[sample["token"]]["token"],
+                f"the ego's speed changes by {acceleration * dt:.1f} m/s in {dt:.2f} s between key samples "
+                f"({acceleration:.1f} m/s^2, beyond {MAX_EGO_ACCELERATION:g} m/s^2)",
+            )
 
 
 def _check_chain(records: list[dict], by_token: dict[str, dict], path: Path, *, group, time) -> None:

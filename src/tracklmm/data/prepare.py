@@ -10,12 +10,12 @@ import json
 import os
 from pathlib import Path
 
-from PIL import Image, UnidentifiedImageError
-
 from tracklmm.config import Params
 from tracklmm.data.ctag import parse_ctags
 from tracklmm.data.drivelm import QA_CATEGORIES, has_answers, load_drivelm, resolve_image_path
+from tracklmm.data.drivelm_format import check_test_format
 from tracklmm.data.geometry import CAMERAS
+from tracklmm.data.images import open_image
 from tracklmm.data.nuscenes_db import open_nuscenes, tables_fingerprint
 from tracklmm.data.synthetic.world import SPLIT_NAMES, generate_world
 from tracklmm.errors import InputError
@@ -59,6 +59,8 @@ def build_index(
     drivelm = {
         role: load_drivelm(path, questions_only=role == "test") for role, path in files.items() if path is not None
     }
+    if "test" in drivelm:  # the challenge's own file: refused now, not when evaluation starts after training
+        check_test_format(drivelm["test"], file=drivelm_test)
     dropped: dict[str, list[str]] = {}
     for role, data in drivelm.items():
         dropped[role] = _check_drivelm_against_nuscenes(
@@ -191,11 +193,8 @@ def _check_image(path: Path, size: tuple[int, int], *, file: Path, field: str) -
 
     if not path.is_file():
         raise InputError(f"image {path} does not exist", file=file, field=field)
-    try:
-        with Image.open(path) as image:
-            found = image.size
-    except (UnidentifiedImageError, OSError) as err:
-        raise InputError(f"{path} is not a readable image ({type(err).__name__})", file=file, field=field) from None
+    with open_image(path, file=file, field=field) as image:
+        found = image.size
     if found != tuple(size):
         raise InputError(
             f"{path} has image size {found[0]}x{found[1]}, its sample_data says {size[0]}x{size[1]}",

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from tracklmm import env
 from tracklmm.cli import guarded
+from tracklmm.config import judge_key_missing
 from tracklmm.errors import InputError
 from tracklmm.evaluation.files import has_answers, load_predictions, load_questions
 from tracklmm.evaluation.judges import EmbeddingJudge, NoJudge, OpenAIJudge
@@ -27,7 +28,7 @@ def main(argv=None) -> int:
     parser.add_argument("--mode", choices=["reference", "fixed"], default="reference")
     parser.add_argument("--judge-url", default="https://api.openai.com/v1")
     parser.add_argument("--judge-model", default="gpt-3.5-turbo")
-    parser.add_argument("--judge-key-env", default="OPENAI_API_KEY")
+    parser.add_argument("--judge-key-env", default="OPENAI_API_KEY", help="'' for an endpoint that takes no key")
     parser.add_argument("--judge-cache", default=".cache/judge.sqlite")
     parser.add_argument("--debug", action="store_true")
     args = parser.parse_args(argv)
@@ -41,6 +42,8 @@ def main(argv=None) -> int:
                 file=args.questions,
                 field="A",
             )
+        if args.judge == "openai" and (missing := judge_key_missing(args.judge_key_env)):
+            raise InputError(missing.replace("judge_key_env: null", "--judge-key-env ''"), field="--judge-key-env")
         counts: dict = {}
         predictions = load_predictions(args.predictions, questions, counts=counts)
         judge = {"none": NoJudge, "embedding": EmbeddingJudge}.get(args.judge)

@@ -5,54 +5,25 @@ from __future__ import annotations
 from pathlib import Path
 
 from tracklmm.data.drivelm import load_drivelm
-from tracklmm.data.drivelm_format import frame_questions
+from tracklmm.data.drivelm_format import check_test_format, frame_questions
 from tracklmm.errors import InputError
 from tracklmm.io import read_json
 
 
 def load_questions(path: str | Path) -> dict:
-    """A test-format questions file (every QA tagged 0 accuracy / 1 judge / 2 language / 3 match);
-    answers may be absent (the test set)."""
+    """A test-format questions file (every QA tagged 0 accuracy / 1 judge / 2 language / 3 match;
+    answers on every QA or on none: the test set)."""
     path = Path(path)
     if path.is_file() and path.stat().st_size > MAX_FILE_BYTES:
         raise InputError(f"{path.stat().st_size} bytes: a questions file is at most {MAX_FILE_BYTES}", file=path)
     data = load_drivelm(path, questions_only=True)
-    for scene, entry in data.items():
-        for frame, content in entry["key_frames"].items():
-            for i, qa in enumerate(frame_questions(content)):
-                tag = qa.get("tag")
-                if not isinstance(tag, list) or not tag:
-                    raise InputError(
-                        "question without 'tag': not a test-format file (run the drivelm stage)",
-                        file=path,
-                        field=f"{scene}_{frame}_{i}.tag",
-                    )
-                if any(isinstance(t, bool) or t not in (0, 1, 2, 3) for t in tag):
-                    raise InputError(
-                        f"tag {tag} is not a list of 0 / 1 / 2 / 3", file=path, field=f"{scene}_{frame}_{i}.tag"
-                    )
+    check_test_format(data, file=path)
     return data
 
 
 def has_answers(questions: dict, *, file: str | Path) -> bool:
-    """True if every question has its ground-truth answer, False for a questions-only file;
-    a file with some answers and not others is an error naming the first QA without one."""
-    empty, answered = [], 0
-    for scene, entry in questions.items():
-        for frame, content in entry["key_frames"].items():
-            for i, qa in enumerate(frame_questions(content)):
-                if qa.get("A"):
-                    answered += 1
-                else:
-                    empty.append(f"{scene}_{frame}_{i}")
-    if answered and empty:
-        raise InputError(
-            f"{len(empty)} question(s) without an answer among {answered} with one: either every answer "
-            "(scoring) or none (a questions-only file)",
-            file=file,
-            field=f"{empty[0]}.A",
-        )
-    return not empty
+    """True if every question has its ground-truth answer, False for a questions-only file."""
+    return check_test_format(questions, file=file)
 
 
 def question_tags(questions: dict) -> dict[str, int]:

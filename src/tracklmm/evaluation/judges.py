@@ -110,7 +110,7 @@ class OpenAIJudge:
         *,
         base_url: str,
         model: str,
-        api_key_env: str,
+        api_key_env: str | None,
         cache: str | Path,
         temperature: float = 0.0,
         timeout_s: float = 30.0,
@@ -135,7 +135,7 @@ class OpenAIJudge:
             }
         )
         headers = {"Content-Type": "application/json"}
-        key = os.environ.get(self.api_key_env)
+        key = os.environ.get(self.api_key_env) if self.api_key_env else None
         if key:
             headers["Authorization"] = f"Bearer {key}"
         request = urllib.request.Request(f"{self.base_url}/chat/completions", data=body.encode(), headers=headers)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from tracklmm.config import Params
+from tracklmm.config import Params, judge_key_missing
 from tracklmm.data.index import load_index
 from tracklmm.errors import InputError
 from tracklmm.evaluation.files import has_answers, load_questions, question_tags
@@ -53,6 +53,8 @@ def run_evaluation(params: Params, variant: str) -> dict:
     questions_path = Path(cfg.questions_dir) / f"{cfg.split}_questions.json"
     questions = load_questions(questions_path)
     scored = has_answers(questions, file=questions_path)
+    if scored and cfg.judge == "openai" and (missing := judge_key_missing(cfg.judge_key_env)):
+        raise InputError(missing, file=questions_path, field="evaluation.judge_key_env")
     examples = ex.drivelm_examples(Path(cfg.questions_dir) / f"{cfg.split}_llama.json")
     device, dtype = inference_device()
     model = load_model(checkpoint, device=device, dtype=dtype)

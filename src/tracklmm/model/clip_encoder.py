@@ -14,10 +14,10 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import torch
-from PIL import Image
 from safetensors.torch import save_file
 from torch import nn
 
+from tracklmm.data.images import open_image
 from tracklmm.errors import InputError
 from tracklmm.model.config import PRESET_DIR, ClipConfig
 from tracklmm.model.sources import clip_tensors, open_clip_sidecar
@@ -164,11 +164,8 @@ def image_transform(cfg: ClipConfig):
 
 def load_image(path: str | Path, transform) -> torch.Tensor:
     """One image file through ``transform``; an unreadable file is an input error naming it."""
-    try:
-        with Image.open(path) as image:
-            return transform(image.convert("RGB"))
-    except (OSError, ValueError) as err:
-        raise InputError(f"not a readable image ({err})", file=path) from None
+    with open_image(path) as image:
+        return transform(image.convert("RGB"))
 
 
 def cache_key(path: str | Path, cfg: ClipConfig) -> str:

@@ -11,7 +11,7 @@ Pickles are never loaded: safetensors, or ``torch.load(weights_only=True)`` for 
 from __future__ import annotations
 
 import hashlib
-import json
+import math
 import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -22,6 +22,9 @@ import torch
 from tracklmm.errors import InputError
 from tracklmm.io import read_json
 from tracklmm.model.tensorfiles import load_safetensors, open_safetensors, read_tensor, require_finite
+
+# A model's config files are a few KB: anything far larger is not one (and is refused unparsed).
+SMALL_JSON_BYTES = 16 << 20
 
 # ------------------------------------------------------------------------------ fingerprints
 
@@ -104,10 +107,9 @@ def read_hf_config(directory: Path) -> dict:
         raise InputError(
             "not a Hugging Face model directory (no config.json)", file=directory, field="training.base.llm_path"
         )
-    try:
-        raw = json.loads(path.read_text(encoding="utf-8"))
-    except (ValueError, UnicodeDecodeError) as err:
-        raise InputError(f"not valid JSON ({err})", file=path) from None
+    raw = read_json(path, what="model config", max_bytes=SMALL_JSON_BYTES)
+    if not isinstance(raw, dict):
+        raise InputError("must be a JSON object (a Hugging Face model config)", file=path)
     if raw.get("model_type") != "llama":
         raise InputError(
             f"model_type {raw.get('model_type')!r}: only Llama checkpoints are supported", file=path, field="model_type"
@@ -135,6 +137,14 @@ def read_hf_config(directory: Path) -> dict:
             if key not in raw:
                 raise InputError("missing", file=path, field=key)
             values[key] = raw[key]
+    for key, value in values.items():
+        whole = key not in ("rms_norm_eps", "rope_theta")
+        kind = int if whole else (int, float)
+        if isinstance(value, bool) or not isinstance(value, kind) or not math.isfinite(value) or value <= 0:
+            raise InputError(f"{value!r} must be a {'whole number' if whole else 'number'} > 0", file=path, field=key)
+    for heads, divides in (("num_attention_heads", "hidden_size"), ("num_key_value_heads", "num_attention_heads")):
+        if values[divides] % values[heads]:
+            raise InputError(f"{values[heads]} does not divide {divides} {values[divides]}", file=path, field=heads)
     if raw.get("head_dim") not in (None, values["hidden_size"] // values["num_attention_heads"]):
         raise InputError(
             "head_dim other than hidden_size / num_attention_heads is not supported", file=path, field="head_dim"
@@ -402,7 +412,7 @@ def open_clip_sidecar(path: str | Path) -> dict | None:
     sidecar = Path(path).parent / "open_clip_config.json"
     if not sidecar.is_file():
         return None
-    try:
-        return json.loads(sidecar.read_text(encoding="utf-8")).get("model_cfg")
-    except (ValueError, UnicodeDecodeError, AttributeError) as err:
-        raise InputError(f"not a valid open_clip config ({err})", file=sidecar) from None
+    raw = read_json(sidecar, what="open_clip config", max_bytes=SMALL_JSON_BYTES)
+    if not isinstance(raw, dict) or not isinstance(raw.get("model_cfg", {}), dict):
+        raise InputError("must be an object with a 'model_cfg' object", file=sidecar, field="model_cfg")
+    return raw.get("model_cfg")

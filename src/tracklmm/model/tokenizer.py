@@ -50,18 +50,19 @@ def load_tokenizer(directory: str | Path):
     directory = Path(directory)
     if not directory.is_dir():
         raise InputError("tokenizer directory not found", file=directory)
-    if (directory / "tokenizer.json").is_file() and not (directory / "tokenizer_config.json").is_file():
-        return PreTrainedTokenizerFast(
-            tokenizer_file=str(directory / "tokenizer.json"),
-            pad_token="<pad>",
-            bos_token="<s>",
-            eos_token="</s>",
-            unk_token="<unk>",
-        )
     try:
+        if (directory / "tokenizer.json").is_file() and not (directory / "tokenizer_config.json").is_file():
+            return PreTrainedTokenizerFast(
+                tokenizer_file=str(directory / "tokenizer.json"),
+                pad_token="<pad>",
+                bos_token="<s>",
+                eos_token="</s>",
+                unk_token="<unk>",
+            )
         tokenizer = AutoTokenizer.from_pretrained(str(directory), local_files_only=True)
-    except (OSError, ValueError) as err:
-        raise InputError(f"cannot load a tokenizer from this directory ({err})", file=directory) from None
+    except Exception as err:  # tokenizers raises a bare Exception for a corrupt tokenizer.json
+        reason = (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
+        raise InputError(f"cannot load a tokenizer from this directory ({reason})", file=directory) from None
     if tokenizer.pad_token_id is None:
         tokenizer.pad_token = tokenizer.unk_token  # Llama-2 ships without a pad token
     return tokenizer

@@ -7,11 +7,11 @@ Projection is the devkit's (Box.translate / rotate / render with the camera intr
 from __future__ import annotations
 
 import numpy as np
-from PIL import Image
 from pyquaternion import Quaternion
 
 from tracklmm.data.ctag import parse_ctags
 from tracklmm.data.geometry import CAMERAS
+from tracklmm.data.images import open_image
 
 
 def _to_camera(nusc, sample_data: dict, box):
@@ -52,9 +52,9 @@ def camera_figure(nusc, sample_token: str, tracks=None, questions: list[str] = (
     fig, axes = plt.subplots(2, 3, figsize=(15, 6))
     for ax, camera in zip(axes.flat, CAMERAS):
         sd = nusc.get("sample_data", sample["data"][camera])
-        image = Image.open(f"{dataroot or nusc.dataroot}/{sd['filename']}")
-        ax.imshow(image)
-        size = (image.width, image.height)
+        with open_image(f"{dataroot or nusc.dataroot}/{sd['filename']}") as image:
+            ax.imshow(image.convert("RGB"))
+            size = (image.width, image.height)
         for ann in sample["anns"]:
             box, K = _to_camera(nusc, sd, nusc.get_box(ann))
             if box_in_image(box, K, size, vis_level=BoxVisibility.ANY):
