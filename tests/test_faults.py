@@ -10,9 +10,12 @@ import json
 import os
 import re
 import resource
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
+import time
 from pathlib import Path
 
 import pytest
@@ -22,6 +25,7 @@ from fault_worker import attempts, faulty
 from test_evaluation import FakeChat, fake_endpoint  # noqa: F401  (the fixture)
 
 from tracklmm.cli import stage_main
+from tracklmm.outputs import TAG
 
 
 def _limit_file_size():
@@ -62,7 +66,8 @@ def test_full_disk_is_one_line_and_leaves_nothing(tmp_path):
     )
     lines = done.stderr.strip().splitlines()
     assert done.returncode == 1 and len(lines) == 1 and "Traceback" not in done.stderr, done.stderr
-    assert lines[0].startswith("prepare: failed: cannot write") and "File too large" in lines[0]
+    assert lines[0].startswith(f"prepare: failed: cannot write {out}") and "File too large" in lines[0]  # named
+    assert TAG not in lines[0]  # by the output's own path, never its staged sibling
     assert sorted(p.name for p in tmp_path.iterdir()) == ["params.yaml"]  # no output, no staged temp dir
 
 
@@ -117,6 +122,65 @@ def test_a_dead_worker_is_restarted_then_out_of_restarts_the_stage_fails_clearly
     assert kept and (Path(kept.group(1)) / "trainable.safetensors").is_file()
     assert json.loads((Path(kept.group(1)) / "state.json").read_text())["step"] == 4
     assert not (tmp_path / "base").exists()
+
+
+def _processes_with(marker: str) -> list[str]:
+    """Live processes whose environment carries ``marker`` (what a stage started inherits it)."""
+    import psutil
+
+    found = []
+    for process in psutil.process_iter(["pid", "name"]):
+        try:
+            if process.environ().get("TRACKLMM_TEST_MARK") == marker:
+                found.append(f"{process.info['pid']} {process.info['name']}")
+        except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
+            continue
+    return found
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("signum, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_a_training_stage_interrupted_is_one_line_and_leaves_no_process(
+    signum, code, micro_params, micro_pipeline, tmp_path
+):
+    """Mid-fit, SIGTERM / SIGINT end the stage as any stage ends: its last line ``base: interrupted``,
+    exit 143 / 130, no traceback and none of Ray's abort messages, no output; and no process it
+    started (Ray's daemons, Train's controller and workers) outlives it."""
+    import uuid
+
+    runs = tmp_path / "ray"
+    params = _params_file(
+        tmp_path,
+        micro_params,
+        mlflow={"enabled": False},
+        training={"runs_dir": str(runs), "ray": {"num_workers": 1}, "base": {"out_dir": str(tmp_path / "base")}},
+    )
+    marker = uuid.uuid4().hex
+    ray_tmp = tempfile.mkdtemp(prefix="tlr-")  # Ray's unix socket paths must stay under 108 bytes
+    env = {**os.environ, "TRACKLMM_TEST_MARK": marker, "RAY_TMPDIR": ray_tmp}
+    process = subprocess.Popen(
+        [sys.executable, str(REPO / "stages" / "base.py"), "--params", str(params)],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.time() + 240
+    while not list(runs.glob("*/checkpoint_*")):  # a checkpoint: the fit is well under way
+        assert process.poll() is None and time.time() < deadline, process.communicate()
+        time.sleep(0.2)
+    process.send_signal(signum)
+    _, err = process.communicate(timeout=120)
+    ours = [line for line in err.strip().splitlines() if not line.startswith("\x1b[36m(")]  # Ray's forwarded log
+    assert process.returncode == code and ours[-1] == "base: interrupted", err[-2000:]
+    assert "Traceback" not in err and "SIGTERM received" not in err and "Gracefully aborting" not in err
+    assert not (tmp_path / "base").exists()
+    deadline = time.time() + 30
+    while (left := _processes_with(marker)) and time.time() < deadline:
+        time.sleep(0.5)
+    shutil.rmtree(ray_tmp, ignore_errors=True)
+    assert not left
 
 
 def test_a_local_ray_that_does_not_come_up_in_time_is_one_line():

@@ -333,8 +333,31 @@ class StageOutputs:
         try:
             if not self._committed:
                 self.commit() if exc_type is None else self._discard()
+        except OSError as err:
+            raise self._named(err) from None
         finally:
             self._release()
+        if exc is not None and (named := self._named(exc)) is not exc:
+            raise named from None
+
+    def _named(self, err: BaseException) -> BaseException:
+        """A write error that names no file (a full disk inside a library's write, ``json.dump``'s
+        ENOSPC) names the output it was writing; a staged path is named by its final one."""
+        if isinstance(err, OSError) and err.filename is not None:
+            for output in self.outputs.values():
+                staged = str(self._staged(output))
+                if str(err.filename).startswith(staged):
+                    final = str(output.path) + str(err.filename)[len(staged) :]
+                    return OSError(err.errno, err.strerror, final)
+            return err
+        place = next(iter(self.outputs.values())).path
+        if isinstance(err, OSError):
+            return OSError(err.errno, err.strerror or str(err), str(place))
+        if isinstance(err, Exception) and not isinstance(err, (InputError, StageFailure)):
+            with contextlib.suppress(OSError):
+                if shutil.disk_usage(place.parent).free < 1 << 20:  # what failed ran out of disk
+                    return OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(place))
+        return err
 
     def commit(self) -> None:
         """Record and swap every staged output in now (on a clean exit this happens by itself);

@@ -14,6 +14,8 @@ import hashlib
 import json
 import os
 import shutil
+import signal
+import threading
 from pathlib import Path
 
 import torch
@@ -40,6 +42,17 @@ def init_ray(address: str | None, num_cpus: int | None) -> None:
 
     if ray.is_initialized():
         return
+    # ray.init installs Ray's C++ failure-signal handler for SIGTERM, which prints a stack dump and
+    # kills the process: the stage's own handler goes back in place (one line, exit 143, cleanup).
+    on_sigterm = signal.getsignal(signal.SIGTERM)
+    try:
+        _start_ray(ray, address, num_cpus)
+    finally:
+        if callable(on_sigterm) and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, on_sigterm)
+
+
+def _start_ray(ray, address: str | None, num_cpus: int | None) -> None:
     if address:
         ray.init(address=address, log_to_driver=True)
         return
@@ -140,6 +153,37 @@ def check_gpus(*, use_gpu: bool, num_workers: int, address: str | None) -> None:
         )
 
 
+def _interruptible(fit):
+    """``fit()`` in a thread of its own while this, the main thread, waits: Ray Train sets its own
+    SIGINT handler when fit runs in the main thread (an abort that exits 0 or 1 and prints Ray's
+    lines), so the stage keeps its own handlers (one line, exit 130 / 143). A signal ends the fit
+    with the Ray session: every actor and worker the fit started is owned by this driver and ends
+    with it; the checkpoints stay, and a rerun resumes from the last one."""
+    # Ray only where training launches
+    import ray
+
+    outcome: dict = {}
+
+    def run() -> None:
+        try:
+            outcome["result"] = fit()
+        except BaseException as err:  # handed to the main thread
+            outcome["error"] = err
+
+    thread = threading.Thread(target=run, name="tracklmm-fit", daemon=True)
+    thread.start()
+    try:
+        while thread.is_alive():
+            thread.join(0.25)
+    except BaseException:  # KeyboardInterrupt, Interrupted (SIGTERM)
+        ray.shutdown()
+        thread.join(30)
+        raise
+    if "error" in outcome:
+        raise outcome["error"]
+    return outcome["result"]
+
+
 def registered_checkpoint(run_dir: Path) -> str | None:
     """The checkpoint a rerun resumes from: the last one Ray Train registered (its checkpoint
     manager's snapshot), not the newest folder there (a report its controller had not yet taken in
@@ -193,7 +237,7 @@ def fit(
         ),
     )
     try:
-        result = trainer.fit()
+        result = _interruptible(trainer.fit)
     except Exception as err:  # Ray's TrainingFailedError and its V2 counterpart: out of restarts
         checkpoint = registered_checkpoint(storage / name)
         kept = "no checkpoint yet"
