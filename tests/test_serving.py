@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import time
+import urllib.error
 import urllib.request
 from pathlib import Path
 
@@ -104,6 +105,36 @@ def test_ask_bad_scene_is_one_line(micro_trained, micro_params, params_file, cap
     assert err[0].startswith("ask: error: ") and "scene.json" in err[0] and "no-such-scene" in err[0]
 
 
+def _post(port: int, body: dict) -> tuple[int, dict]:
+    request = urllib.request.Request(
+        f"http://127.0.0.1:{port}/invocations",
+        data=json.dumps(body).encode(),
+        headers={"Content-Type": "application/json"},
+    )
+    try:
+        with urllib.request.urlopen(request, timeout=60) as reply:
+            return reply.status, json.loads(reply.read())
+    except urllib.error.HTTPError as err:
+        return err.code, json.loads(err.read())
+
+
+def test_served_rows_are_checked_before_any_work():
+    from tracklmm.serving.pyfunc_model import MAX_ROWS, check_rows
+
+    good = {"scene": "scene-0001", "frame": 3, "question": "Is it moving?"}
+    assert check_rows([good]) == [{**good, "tracks": "tracker"}]
+    for rows, words in (
+        ([], "no rows"),
+        ([good] * (MAX_ROWS + 1), f"at most {MAX_ROWS}"),
+        ([{**good, "frame": True}], "row 0: frame must be"),
+        ([{**good, "colour": "red"}], "unknown column"),
+        ([good, {**good, "question": " "}], "row 1: question must be"),
+        (["a string"], "row 0: not a record"),
+    ):
+        with pytest.raises(Exception, match=words):
+            check_rows(rows)
+
+
 def _env_with_venv() -> dict:
     """The server execs `uvicorn` by name: the venv's bin must be on PATH (make test puts it there)."""
     return {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ.get('PATH', '')}"}
@@ -149,6 +180,15 @@ def test_mlflow_models_serve_answers_like_ask(micro_trained, micro_params, tagge
         )
         with urllib.request.urlopen(request, timeout=60) as reply:
             served = json.loads(reply.read())["predictions"][0]
+        for rows, words in (  # bad requests: 400, the row and the field named, no stack trace
+            ([{"scene": scene, "frame": str(frame)}], "row 0: question is missing"),
+            ([{"scene": scene, "frame": str(frame), "question": "x" * 7_600_000}], "row 0: question must be"),
+            ([{"scene": scene, "frame": str(frame), "question": question}] * 500, "500 rows: at most"),
+            ([{"scene": "no-such-scene", "frame": "0", "question": question}], "row 0: "),
+            ([{"scene": scene, "frame": str(frame), "question": question, "tracks": "lidar"}], "row 0: tracks"),
+        ):
+            status, reply = _post(port, {"dataframe_records": rows})
+            assert status == 400 and words in reply["message"] and "stack_trace" not in reply, (status, reply)
     finally:
         os.killpg(server.pid, 15)
         server.wait(timeout=30)

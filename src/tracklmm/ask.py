@@ -118,7 +118,13 @@ class Asker:
         return windows.example(ASK_ID, source), [pool.ids[i] for i in chosen]
 
     def answer(
-        self, sample_token: str, question: str, *, track_source: str = "tracker", max_new_tokens: int = 48
+        self,
+        sample_token: str,
+        question: str,
+        *,
+        track_source: str = "tracker",
+        max_new_tokens: int = 48,
+        max_time: float | None = None,
     ) -> dict:
         tags = self.ctags(sample_token, question)
         sample = self.nusc.get("sample", sample_token)
@@ -152,6 +158,7 @@ class Asker:
             max_new_tokens=max_new_tokens,
             eos_token_id=self.tokenizer.eos_token_id,
             pad_token_id=self.tokenizer.pad_token_id,
+            max_time=max_time,
         )[0]
         text = self.tokenizer.decode(
             [t for t in new.tolist() if t != self.tokenizer.pad_token_id], skip_special_tokens=True

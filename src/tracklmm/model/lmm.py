@@ -127,13 +127,16 @@ class TrackLMM(nn.Module):
         temperature: float = 1.0,
         eos_token_id: int | None = None,
         pad_token_id: int | None = None,
+        max_time: float | None = None,
     ) -> torch.Tensor:
-        """Batched generation with the KV cache; prompts left-padded. Returns only the new tokens."""
+        """Batched generation with the KV cache; prompts left-padded. Returns only the new tokens.
+        ``max_time``: seconds after which generation stops (a served request's time limit)."""
         options = {
             "do_sample": do_sample,
             "max_new_tokens": max_new_tokens,
             "eos_token_id": eos_token_id,
             "pad_token_id": pad_token_id,
+            "max_time": max_time,
         }
         if do_sample:
             options.update(top_p=top_p, temperature=temperature)
