@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from conftest import deep_update, default_params_dict
+from conftest import deep_update, default_params_dict, png_header
 
 from tracklmm.cli import stage_main
 
@@ -134,7 +134,30 @@ def _write_small_jpeg(path: Path, size=(100, 100)) -> None:
     Image.new("RGB", size).save(path, format="JPEG")
 
 
+def _with_test_file(edit):
+    """The user's last scene moved from the train file into a test-format file (tags, MCQs), then
+    ``edit`` applied to that file's first QA."""
+
+    def breakage(c):
+        from tracklmm.data.drivelm_format import extract_test_format
+
+        data = json.loads(c.drivelm.read_text())
+        scene = list(data)[-1]
+        test = extract_test_format({scene: data.pop(scene)}, mode="fixed", seed=0)
+        c.drivelm.write_text(json.dumps(data))
+        first = next(iter(test[scene]["key_frames"].values()))["QA"]
+        edit(next(qa for items in first.values() for qa in items))
+        path = c.drivelm.parent / "test.json"
+        path.write_text(json.dumps(test))
+        c.params["prepare"]["nuscenes"]["drivelm_test"] = str(path)
+
+    return breakage
+
+
 PREPARE_ROWS = {
+    "test_file_without_tags": (_with_test_file(lambda qa: qa.pop("tag")), "test.json", ".tag"),
+    "test_file_part_answered": (_with_test_file(lambda qa: qa.__setitem__("A", "")), "test.json", ".A"),
+    "image_decompression_bomb": (lambda c: _image(c).write_bytes(png_header(30000, 30000)), "decompression-bomb", None),
     "table_truncated": (lambda c: c.table("scene").write_text(c.table("scene").read_text()[:60]), "scene.json", None),
     "table_not_json": (lambda c: c.table("sample").write_bytes(b"\x00\x01 not json"), "sample.json", None),
     "table_missing": (lambda c: c.table("sample_annotation").unlink(), "sample_annotation.json", None),
@@ -256,10 +279,11 @@ def _negate_focal_lengths(c):
 def _teleport_ego(c):
     """One key frame's ego pose moved 1e9 m (its neighbours stay): a corrupt record, not a drive."""
     frame = next(r for r in json.loads(c.table("sample_data").read_text()) if r["is_key_frame"] and r["prev"])
-    c.edit_json(
-        c.table("ego_pose"),
-        lambda poses: next(p for p in poses if p["token"] == frame["ego_pose_token"])["translation"].__setitem__(0, 1e9),
-    )
+
+    def move(poses):
+        next(p for p in poses if p["token"] == frame["ego_pose_token"])["translation"][0] = 1e9
+
+    c.edit_json(c.table("ego_pose"), move)
 
 
 NUSCENES_ROWS = {  # rule 2: every token unique, references resolve, numbers finite, quaternions unit, chains in time

@@ -234,3 +234,82 @@ def test_a_changed_user_file_is_noticed(standins, tmp_path):
     save_file(tensors, str(llama / "model.safetensors"), metadata={"format": "pt"})
     with pytest.raises(InputError, match="changed since the model was converted"):
         load_model(base)
+
+
+def _sharded(standins, tmp_path):
+    """The stand-in Llama as the hub ships a large one: two shards and their index."""
+    import json
+    import shutil
+
+    from safetensors.torch import save_file
+
+    llama = tmp_path / "llama-sharded"
+    shutil.copytree(standins["llama"], llama)
+    tensors = load_file(str(llama / "model.safetensors"))
+    (llama / "model.safetensors").unlink()
+    names = sorted(tensors)
+    shards = {"model-00001-of-00002.safetensors": names[::2], "model-00002-of-00002.safetensors": names[1::2]}
+    for shard, chosen in shards.items():
+        save_file({n: tensors[n] for n in chosen}, str(llama / shard), metadata={"format": "pt"})
+    weight_map = {n: shard for shard, chosen in shards.items() for n in chosen}
+    (llama / "model.safetensors.index.json").write_text(json.dumps({"metadata": {}, "weight_map": weight_map}))
+    return llama, tensors
+
+
+def test_a_sharded_llama_is_read_through_its_index_and_a_stray_file_is_never_read(standins, tmp_path):
+    from safetensors.torch import save_file
+
+    llama, tensors = _sharded(standins, tmp_path)
+    stray = {n: torch.zeros_like(t) for n, t in tensors.items()}  # e.g. a leftover export beside the shards
+    save_file(stray, str(llama / "model.safetensors"), metadata={"format": "pt"})
+    converted = convert_base(PRESET, llm_path=llama, adapter_path=standins["adapter"], clip_path=standins["open_clip"])
+    assert converted.report["ignored"][str(llama)] == {"not a shard of model.safetensors.index.json: never read": 1}
+    assert sorted(converted.sources["llm"]["files"]) == sorted(
+        str(llama / n) for n in ("config.json", "model-00001-of-00002.safetensors", "model-00002-of-00002.safetensors")
+    )
+    base = save_checkpoint(
+        tmp_path / "base",
+        converted.cfg,
+        converted.tensors,
+        phase="converted",
+        extra={"parents": [], "sources": converted.sources},
+    )
+    q_proj = "llm.model.layers.0.self_attn.q_proj.weight"
+    assert torch.equal(dict(load_model(base).named_parameters())[q_proj], tensors[q_proj.removeprefix("llm.")])
+    (llama / "model.safetensors.index.json").unlink()  # two files and no index: which is the model?
+    with pytest.raises(InputError, match="no model.safetensors.index.json saying which hold the model"):
+        convert_base(PRESET, llm_path=llama, adapter_path=standins["adapter"], clip_path=standins["open_clip"])
+
+
+def test_weights_that_are_not_finite_are_refused(standins, tmp_path):
+    state = dict(standins["state"])
+    name = next(n for n in state if n.endswith("attention.wq.bias"))
+    state[name] = torch.full_like(state[name], float("nan"))
+    path = _write_state(tmp_path / "BIAS-7B.pth", state)
+    with pytest.raises(InputError, match=r"1 tensor\(s\) hold NaN or infinite values"):
+        convert_base(PRESET, llm_path=standins["llama"], adapter_path=path, clip_path=standins["open_clip"])
+
+
+@pytest.mark.parametrize(
+    "field, value, words",
+    [
+        ("hidden_size", "4096", "must be a whole number > 0"),
+        ("num_attention_heads", 0, "must be a whole number > 0"),
+        ("rms_norm_eps", -1e-5, "must be a number > 0"),
+        ("num_attention_heads", 7, "does not divide hidden_size"),
+        ("vocab_size", True, "must be a whole number > 0"),
+    ],
+)
+def test_a_llama_config_with_bad_values_is_one_error_naming_the_field(field, value, words, standins, tmp_path):
+    import json
+    import shutil
+
+    from tracklmm.model.sources import read_hf_config
+
+    llama = tmp_path / "llama"
+    shutil.copytree(standins["llama"], llama)
+    config = json.loads((llama / "config.json").read_text())
+    (llama / "config.json").write_text(json.dumps({**config, field: value}))
+    with pytest.raises(InputError) as err:
+        read_hf_config(llama)
+    assert err.value.field == field and words in err.value.message, err.value.render()

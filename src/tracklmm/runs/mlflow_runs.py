@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import logging
 import os
 import subprocess
 import warnings
@@ -83,12 +84,17 @@ QUICK_REQUESTS = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "1", "MLFLOW_HTTP_REQUEST_T
 
 @contextlib.contextmanager
 def _quick_requests():
-    """MLflow's HTTP bounds for the stage's first contact with the store (the user's own values win)."""
+    """MLflow's HTTP bounds for the stage's first contact with the store (the user's own values
+    win), and its store's own error log quiet meanwhile: a store that fails here is one line."""
     chosen = {key: value for key, value in QUICK_REQUESTS.items() if key not in os.environ}
     os.environ.update(chosen)
+    store_log = logging.getLogger("mlflow.store.db.utils")
+    level = store_log.level
+    store_log.setLevel(logging.CRITICAL)
     try:
         yield
     finally:
+        store_log.setLevel(level)
         for key in chosen:
             os.environ.pop(key, None)
 
