@@ -105,6 +105,21 @@ def test_ask_bad_scene_is_one_line(micro_trained, micro_params, params_file, cap
     assert err[0].startswith("ask: error: ") and "scene.json" in err[0] and "no-such-scene" in err[0]
 
 
+def test_ask_refuses_a_ctag_outside_its_image_and_a_question_that_is_no_text(
+    micro_trained, micro_params, params_file, tagged_question, capsys
+):
+    scene, frame, _, _ = tagged_question
+    checkpoint = str(Path(micro_params.training.finetuning.out_dir) / "tracks" / "checkpoint")
+    argv = ["--checkpoint", checkpoint, "--scene", scene, "--frame", str(frame), "--params", str(params_file)]
+    for question, words in (
+        ("What is <c1,CAM_FRONT,5000.0,5000.0> doing?", "lies outside the 1600x900 image"),
+        ("Is it moving?\udcff", "--question: not UTF-8 text"),  # bytes the shell passed undecoded
+    ):
+        code = main([*argv, "--question", question])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and words in err[0], err
+
+
 def _post(port: int, body: dict) -> tuple[int, dict]:
     request = urllib.request.Request(
         f"http://127.0.0.1:{port}/invocations",
