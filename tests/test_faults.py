@@ -139,13 +139,12 @@ def _processes_with(marker: str) -> list[str]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("signum, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
-def test_a_training_stage_interrupted_is_one_line_and_leaves_no_process(
-    signum, code, micro_params, micro_pipeline, tmp_path
-):
-    """Mid-fit, SIGTERM / SIGINT end the stage as any stage ends: its last line ``base: interrupted``,
-    exit 143 / 130, no traceback and none of Ray's abort messages, no output; and no process it
-    started (Ray's daemons, Train's controller and workers) outlives it."""
+def test_a_training_stage_interrupted_is_one_line_and_leaves_no_process(micro_params, micro_pipeline, tmp_path):
+    """Mid-fit, SIGTERM ends the stage as any stage ends: its last line ``base: interrupted``, exit
+    143, no traceback and none of Ray's signal dump, no output; and no process it started (Ray's
+    daemons, Train's controller and workers) outlives it. (SIGINT takes the same way out: the
+    main thread's KeyboardInterrupt, as test_outputs checks on prepare.)"""
+    signum, code = signal.SIGTERM, 143
     import uuid
 
     runs = tmp_path / "ray"
@@ -167,7 +166,7 @@ def test_a_training_stage_interrupted_is_one_line_and_leaves_no_process(
         text=True,
     )
     deadline = time.time() + 240
-    while not list(runs.glob("*/checkpoint_*")):  # a checkpoint: the fit is well under way
+    while not any("RayTrainWorker" in name for name in _processes_with(marker)):  # the fit is under way
         assert process.poll() is None and time.time() < deadline, process.communicate()
         time.sleep(0.2)
     process.send_signal(signum)

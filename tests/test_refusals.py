@@ -290,7 +290,7 @@ def test_an_image_that_would_decode_into_gigabytes_is_refused_even_after_the_dev
     from nuscenes.nuscenes import NuScenes  # noqa: F401  (imports the devkit's map code, which lifts the limit)
     from PIL import Image
 
-    from tracklmm.data.images import PIXEL_LIMIT, open_image
+    from tracklmm.images import PIXEL_LIMIT, open_image
 
     assert Image.MAX_IMAGE_PIXELS is None or Image.MAX_IMAGE_PIXELS > PIXEL_LIMIT  # what the devkit does
     bomb = tmp_path / "bomb.png"

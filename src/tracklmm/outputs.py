@@ -46,6 +46,7 @@ from pathlib import Path
 import filelock
 import yaml
 
+from tracklmm.env import repo_root
 from tracklmm.errors import InputError, StageFailure
 
 MARKER = ".tracklmm-output.json"
@@ -199,8 +200,6 @@ def check_owned(output: Output, writer: str, *, root: Path | None = None) -> Non
         if record["sha256"] != sha256(path):
             refuse(f"changed since {writer} wrote it (its sha256 differs from {record_path(path).name})")
         return
-    from tracklmm.env import repo_root
-
     md5 = _dvc_lock_md5(writer, path, repo_root() if root is None else root)
     if md5 is not None:
         with open(path, "rb") as handle:

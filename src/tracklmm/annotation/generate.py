@@ -36,8 +36,8 @@ from tracklmm.data.geometry import (
     polygon_area,
     project_box_silhouette,
 )
-from tracklmm.data.images import open_image
 from tracklmm.errors import InputError, StageFailure
+from tracklmm.images import open_image
 from tracklmm.tracking.windows import EgoFrame, annotation_window, ego_window, instance_history, sample_history
 
 CLASS_WORDS = {

@@ -15,10 +15,10 @@ from tracklmm.data.ctag import parse_ctags
 from tracklmm.data.drivelm import QA_CATEGORIES, has_answers, load_drivelm, resolve_image_path
 from tracklmm.data.drivelm_format import check_test_format
 from tracklmm.data.geometry import CAMERAS
-from tracklmm.data.images import open_image
 from tracklmm.data.nuscenes_db import open_nuscenes, tables_fingerprint
 from tracklmm.data.synthetic.world import SPLIT_NAMES, generate_world
 from tracklmm.errors import InputError
+from tracklmm.images import open_image
 from tracklmm.io import write_json
 from tracklmm.layout import open_outputs
 
@@ -59,8 +59,6 @@ def build_index(
     drivelm = {
         role: load_drivelm(path, questions_only=role == "test") for role, path in files.items() if path is not None
     }
-    if "test" in drivelm:  # the challenge's own file: refused now, not when evaluation starts after training
-        check_test_format(drivelm["test"], file=drivelm_test)
     dropped: dict[str, list[str]] = {}
     for role, data in drivelm.items():
         dropped[role] = _check_drivelm_against_nuscenes(
@@ -75,6 +73,8 @@ def build_index(
                 file=drivelm_test,
                 field=shared[0],
             )
+        # the challenge's own file: refused now, not when evaluation starts after all the training
+        check_test_format(drivelm["test"], file=drivelm_test)
 
     if split_scenes is None:
         held_out = set()

@@ -17,8 +17,8 @@ import torch
 from safetensors.torch import save_file
 from torch import nn
 
-from tracklmm.data.images import open_image
 from tracklmm.errors import InputError
+from tracklmm.images import open_image
 from tracklmm.model.config import PRESET_DIR, ClipConfig
 from tracklmm.model.sources import clip_tensors, open_clip_sidecar
 from tracklmm.model.tensorfiles import load_safetensors

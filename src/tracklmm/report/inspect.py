@@ -11,7 +11,7 @@ from pyquaternion import Quaternion
 
 from tracklmm.data.ctag import parse_ctags
 from tracklmm.data.geometry import CAMERAS
-from tracklmm.data.images import open_image
+from tracklmm.images import open_image
 
 
 def _to_camera(nusc, sample_data: dict, box):

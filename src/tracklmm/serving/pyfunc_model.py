@@ -68,7 +68,7 @@ def check_rows(rows: list) -> list[dict]:
 
 
 def request_time_limit() -> float:
-    """The server's own limit on a request (``mlflow models serve --timeout``, default 60 s)."""
+    """The server's own limit on a request (the serve command's ``--timeout`` option, default 60 s)."""
     try:
         return max(1.0, float(os.environ.get("MLFLOW_SCORING_SERVER_REQUEST_TIMEOUT", "60")))
     except ValueError:
