@@ -11,6 +11,7 @@ stages:
       - src/tracklmm/config.py
       - src/tracklmm/env.py
       - src/tracklmm/errors.py
+      - src/tracklmm/images.py
       - src/tracklmm/io.py
       - src/tracklmm/layout.py
       - src/tracklmm/outputs.py
@@ -33,6 +34,7 @@ stages:
       - src/tracklmm/config.py
       - src/tracklmm/env.py
       - src/tracklmm/errors.py
+      - src/tracklmm/images.py
       - src/tracklmm/io.py
       - src/tracklmm/layout.py
       - src/tracklmm/outputs.py
@@ -123,6 +125,7 @@ stages:
       - src/tracklmm/config.py
       - src/tracklmm/env.py
       - src/tracklmm/errors.py
+      - src/tracklmm/images.py
       - src/tracklmm/io.py
       - src/tracklmm/layout.py
       - src/tracklmm/outputs.py
@@ -173,6 +176,7 @@ stages:
       - src/tracklmm/config.py
       - src/tracklmm/env.py
       - src/tracklmm/errors.py
+      - src/tracklmm/images.py
       - src/tracklmm/io.py
       - src/tracklmm/layout.py
       - src/tracklmm/outputs.py
@@ -226,6 +230,7 @@ stages:
       - src/tracklmm/config.py
       - src/tracklmm/env.py
       - src/tracklmm/errors.py
+      - src/tracklmm/images.py
       - src/tracklmm/io.py
       - src/tracklmm/layout.py
       - src/tracklmm/outputs.py
@@ -294,6 +299,7 @@ stages:
       - src/tracklmm/config.py
       - src/tracklmm/env.py
       - src/tracklmm/errors.py
+      - src/tracklmm/images.py
       - src/tracklmm/io.py
       - src/tracklmm/layout.py
       - src/tracklmm/outputs.py
