@@ -32,7 +32,7 @@ prepare:
     image_base: null         # DriveLM image_paths are relative to this dir (default: the file's dir)
     val_scenes: []
     check_images: true
-    ctags_outside_image: error   # or drop_qa: drop the QA (key-object entry) holding it, counted in the index and metrics
+    ctags_outside_image: error   # or drop_qa: leave the QA (key-object entry) holding it out of training, counted; question files keep every QA
 
 annotation:                  # pretraining QAs (paper Algorithm 1); rules: src/tracklmm/annotation/kinematics.py
   index: data/prepared/index.json
@@ -178,6 +178,7 @@ evaluation:                  # generate answers for the test-format questions, s
   judge_key_env: OPENAI_API_KEY          # the key is read from this environment variable only
   judge_temperature: 0.0     # the reference used 0.6; 0 for reproducible scores
   judge_cache: .cache/judge.sqlite
+  judge_failures: fail         # or missing: the judge term marked missing (no Match, no final, not comparable)
   mode: fixed
   preset: nuscenes
   batch_size: 32

@@ -31,7 +31,7 @@ prepare:
     image_base: null         # DriveLM's "../nuscenes/samples/..." paths resolve against the file's dir
     val_scenes: []           # DriveLM train scenes to hold out for validation (names or tokens)
     check_images: true
-    ctags_outside_image: error   # or drop_qa: drop the QA (key-object entry) holding it, counted in the index and metrics
+    ctags_outside_image: error   # or drop_qa: leave the QA (key-object entry) holding it out of training, counted; question files keep every QA
 
 annotation:                  # pretraining QAs (paper Algorithm 1); rules: src/tracklmm/annotation/kinematics.py
   index: data/prepared/index.json
@@ -173,6 +173,7 @@ evaluation:                  # generate answers for the test-format questions, s
   judge_key_env: OPENAI_API_KEY          # the key is read from this environment variable only
   judge_temperature: 0.0     # the reference used 0.6; 0 for reproducible scores
   judge_cache: .cache/judge.sqlite
+  judge_failures: fail         # or missing: the judge term marked missing (no Match, no final, not comparable)
   mode: reference
   preset: nuscenes
   batch_size: 8

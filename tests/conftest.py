@@ -14,6 +14,7 @@ import time
 import zlib
 from pathlib import Path
 
+import hypothesis
 import pytest
 import yaml
 from host_load import snapshot, usage
@@ -28,6 +29,10 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{tempfile.mkdtemp(prefix='tracklmm-mlflow-')}/mlflow.db"
 env.configure()
 env.tune_gc()  # the suite imports the whole stack too, in each xdist worker
+
+# Property tests keep no example database in the checkout (each run draws afresh, seeded per test).
+hypothesis.settings.register_profile("tracklmm", database=None)
+hypothesis.settings.load_profile("tracklmm")
 
 REPO = Path(__file__).resolve().parents[1]
 _STARTED = pytest.StashKey[float]()

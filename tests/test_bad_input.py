@@ -939,3 +939,26 @@ def test_the_table_has_rows_for_every_rule():
     rows = len(PARAMS_ROWS) + len(PREPARE_TABLE) + len(TRACKING_ROWS) + len(EVALUATION_ROWS) + len(CHECKPOINT_ROWS) + 3
     assert rows >= 100, rows
     assert os.environ.get("MLFLOW_TRACKING_URI", "").startswith("sqlite:///")  # never the repository's store
+
+
+def test_a_test_question_left_out_of_training_keeps_every_id_of_the_challenges_file(user_world, tmp_path, capsys):
+    """ctags_outside_image: drop_qa with a c-tag outside its image in one test question: the test
+    file's LLaMA records still carry every id of the file, each with its own question (nothing
+    renumbered), and the drivelm stage counts the QA it left out of training."""
+    from tracklmm.data.prepare import run_prepare
+    from tracklmm.data.qa_sets import run_drivelm
+    from tracklmm.evaluation.files import question_ids
+
+    case = _prepare_case(user_world, tmp_path)
+    _with_test_file(lambda qa: qa.__setitem__("Q", qa["Q"] + " <c7,CAM_FRONT,9000.0,10.0>"))(case)
+    case.params["prepare"]["nuscenes"]["ctags_outside_image"] = "drop_qa"
+    case.params["drivelm"] = {"out_dir": str(tmp_path / "drivelm"), "stats": str(tmp_path / "drivelm.json")}
+    case.params["drivelm"]["index"] = str(case.out / "index.json")
+    code, err = _run("prepare", lambda params, args: run_prepare(params, progress=False), case, capsys)
+    assert code == 0, err
+    code, err = _run("drivelm", lambda params, args: run_drivelm(params), case, capsys)
+    assert code == 0, err
+    test_file = json.loads(Path(case.params["prepare"]["nuscenes"]["drivelm_test"]).read_text())
+    records = json.loads((tmp_path / "drivelm" / "test_llama.json").read_text())
+    assert {r["id"]: r["conversations"][0]["value"] for r in records} == question_ids(test_file)
+    assert json.loads((tmp_path / "drivelm.json").read_text())["dropped_ctag_outside_image"]["test"] == 1

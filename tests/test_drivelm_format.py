@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import re
 from collections import Counter
+from pathlib import Path
 
 import pytest
 
@@ -272,3 +273,78 @@ def test_carla_reader(tmp_path):
     with pytest.raises(InputError, match="image path must be a string") as err:
         load_carla(tmp_path)
     assert err.value.file.endswith("0002.json") and err.value.field.endswith("CAM_FRONT")
+
+
+# ---------------------------------------------------------- against DriveLM's own scripts' outputs
+REFERENCE = Path(__file__).parent / "data" / "drivelm_reference"
+
+
+def _unmcq(item: dict) -> tuple[str, str]:
+    """(question, answer) as they were before the multiple-choice conversion."""
+    found = MCQ.match(item["Q"])
+    return (found["q"], found[item["A"]]) if found else (item["Q"], item["A"])
+
+
+def test_reference_mode_keeps_what_the_reference_extraction_keeps():
+    """extract_data.py's output on the same file, QA for QA: the same kept QAs in the same order
+    with the same tags (a QA two rules take appears twice, with the second rule's tag, and each
+    copy becomes a multiple-choice question of its own)."""
+    reference = json.loads((REFERENCE / "extract_data_test.json").read_text())
+    ours = extract_test_format(json.loads((REFERENCE / "train.json").read_text()), mode="reference", seed=0)
+    assert list(ours) == list(reference)
+    doubled = 0
+    for scene, entry in reference.items():
+        assert list(ours[scene]["key_frames"]) == list(entry["key_frames"])
+        for frame, content in entry["key_frames"].items():
+            for category, items in content["QA"].items():
+                mine = ours[scene]["key_frames"][frame]["QA"][category]
+                assert [_unmcq(item) for item in mine] == [(item["Q"], item["A"]) for item in items], category
+                assert [item["tag"] for item in mine] == [item["tag"] for item in items], category
+                doubled += len(items) - len({(item["Q"], item["A"]) for item in items})
+    assert doubled >= 3  # the double-picked moving-status QA, the aliased prediction, a planning QA
+
+
+def test_the_submission_is_the_one_drivelm_s_route_writes(tmp_path):
+    """Our route (extraction, LLaMA format, predictions, the wrapper) on the file the reference
+    route ran on: the same top-level keys, the same ids in the same order, each question the
+    reference's up to its options (which the reference shuffles unseeded) with "<image>\\n" kept,
+    the same keys in each entry, the correct option among ours."""
+    from tracklmm.data.drivelm import load_drivelm
+    from tracklmm.evaluation.files import check_predictions_cover, predictions_of, submission
+    from tracklmm.inputs.examples import drivelm_examples
+
+    reference = json.loads((REFERENCE / "prepare_submission.json").read_text())
+    (tmp_path / "drivelm").mkdir()
+    train = tmp_path / "drivelm" / "train.json"
+    train.write_text((REFERENCE / "train.json").read_text())
+    questions = extract_test_format(load_drivelm(train), mode="reference", seed=0)
+    records = to_llama(questions, image_base=tmp_path / "drivelm", dataroot=tmp_path / "nuscenes", file=str(train))
+    (tmp_path / "llama.json").write_text(json.dumps(records))
+    examples = drivelm_examples(tmp_path / "llama.json")  # what the evaluation stage answers
+    predictions = predictions_of(examples, ["ANSWER-" + e.qa_id for e in examples])
+    check_predictions_cover(questions, predictions, file=train)
+    wrapper = {"method": "", "team": "", "authors": [""], "email": "", "institution": "", "country": ""}
+    ours = submission(wrapper, "", predictions)
+    assert list(ours) == list(reference)
+    assert {k: v for k, v in ours.items() if k != "results"} == {k: v for k, v in reference.items() if k != "results"}
+    assert [e["id"] for e in ours["results"]] == [e["id"] for e in reference["results"]]
+    assert all(list(e) == ["id", "question", "answer"] for e in ours["results"])
+    for mine, theirs in zip(ours["results"], reference["results"]):
+        assert mine["question"].startswith("<image>\n") and mine["answer"] == theirs["answer"]
+        head = theirs["question"].split(" Please select the correct answer")[0]
+        assert mine["question"].split(" Please select the correct answer")[0] == head, mine["id"]
+
+
+def test_fixed_mode_never_scores_a_multiple_choice_letter_as_language():
+    """The frame without key objects: the class-word rule would take its first perception QA, the
+    moving-status one; in fixed mode that QA is the moving-status rule's alone (an MCQ, tag 0)."""
+    ours = extract_test_format(json.loads((REFERENCE / "train.json").read_text()), mode="fixed", seed=0)
+    items = [
+        item
+        for entry in ours.values()
+        for frame in entry["key_frames"].values()
+        for kept in frame["QA"].values()
+        for item in kept
+    ]
+    assert items and all(item["tag"] == [0] for item in items if MCQ.match(item["Q"]))
+    assert len({id(item) for item in items}) == len(items) and sum(item["tag"] == [2] for item in items) >= 1

@@ -7,6 +7,8 @@ import threading
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import pytest
+from hypothesis import Phase, given, settings
+from hypothesis import strategies as st
 
 from tracklmm.errors import InputError
 from tracklmm.evaluation.judges import EmbeddingJudge, NoJudge, OpenAIJudge, parse_score, reference_prompt
@@ -287,3 +289,62 @@ def test_cli_writes_metrics(tmp_path):
     result = json.loads((tmp_path / "m.json").read_text())
     assert result["accuracy"] == 1.0 and result["mode"] == "fixed" and result["final"]["partial"]
     assert result["language"]["n"] == 1 and result["accuracy_mcq_tolerant"] == 1.0
+
+
+# ----------------------------------------------------------------- line separators in the answers
+SEPARATORS = ["\r", "\n", "\r\n", "\x0b", "\x0c", "\x85", "\u2028", "\u2029", "\x1c", "\x1d", "\x1e"]
+
+
+def _reference_language(answers: list[str], references: list[str]) -> dict:
+    """The challenge evaluator's way: the PTB tokenizer over the references and over the answers in
+    two separate calls (language_evaluation's eval.py), then pycocoevalcap's scorers."""
+    from pycocoevalcap.bleu.bleu import Bleu
+    from pycocoevalcap.cider.cider import Cider
+    from pycocoevalcap.rouge.rouge import Rouge
+    from pycocoevalcap.tokenizer.ptbtokenizer import PTBTokenizer
+
+    tokenizer = PTBTokenizer()
+    gts = tokenizer.tokenize({str(i): [{"caption": r}] for i, r in enumerate(references)})
+    res = tokenizer.tokenize({str(i): [{"caption": a}] for i, a in enumerate(answers)})
+    bleu, _ = Bleu(4).compute_score(gts, res, verbose=0)
+    rouge, _ = Rouge().compute_score(gts, res)
+    cider, _ = Cider().compute_score(gts, res)
+    return {"Bleu_1": bleu[0], "Bleu_4": bleu[3], "ROUGE_L": float(rouge), "CIDEr": float(cider)}
+
+
+JAVA = pytest.mark.skipif(__import__("shutil").which("java") is None, reason="the PTB tokenizer needs Java")
+
+
+@JAVA
+def test_a_line_separator_inside_an_answer_shifts_nothing():
+    """One CR inside one otherwise correct answer of an all-correct file scores as a space would."""
+    references = ["There is a white car.", "The car is moving.", "Two pedestrians wait.", "It is stopped."]
+    with_cr = language_scores(["There is a\rwhite car.", *references[1:]], references)
+    with_space = language_scores(["There is a white car.", *references[1:]], references)
+    assert with_cr["CIDEr"] == pytest.approx(with_space["CIDEr"]) and with_cr["CIDEr"] > 5
+
+
+@JAVA
+@settings(max_examples=4, deadline=None, phases=[Phase.explicit, Phase.generate])  # a Java call each
+@given(
+    st.lists(
+        st.tuples(
+            st.text(st.characters(codec="utf-8", exclude_categories=["Cs"]), min_size=1, max_size=30),
+            st.sampled_from(SEPARATORS),
+            st.text(st.characters(codec="utf-8", exclude_categories=["Cs"]), min_size=0, max_size=30),
+        ),
+        min_size=3,
+        max_size=12,
+    )
+)
+def test_property_our_language_scores_are_the_references_on_one_line_text(items):
+    """Random unicode answers with line separators inside: our scores equal the reference's way of
+    computing them on the same text with every separator made a space."""
+    from tracklmm.evaluation.language import one_line
+
+    answers = [f"{head}{sep}{tail} car" for head, sep, tail in items]  # " car": never empty once tokenized
+    references = [f"the car {tail}{sep}{head}" for head, sep, tail in items]
+    ours = language_scores(answers, references)
+    reference = _reference_language([one_line(a) for a in answers], [one_line(r) for r in references])
+    for key, value in reference.items():
+        assert ours[key] == pytest.approx(value, abs=1e-9), key

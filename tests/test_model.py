@@ -329,11 +329,41 @@ def test_rotary_permutation_is_hfs_layout(layout):
     assert same is (layout == "ours")
 
 
+def test_one_record_is_encoded_as_the_released_training_code_encodes_it(tmp_path):
+    """LLaMA-Adapter V2's dataset (which DriveLM fine-tunes with): the template byte for byte with
+    the human turn as given ("<image>\n" kept), ``encode(prompt + answer)`` with BOS and EOS, the
+    labels masked over ``len(encode(prompt))`` (BOS included)."""
+    from tracklmm.model.prompt import IGNORE, encode_for_training
+    from tracklmm.model.tokenizer import train_bpe
+
+    record = {
+        "id": "s_f_0",
+        "conversations": [
+            {"from": "human", "value": "<image>\nWhat is the moving status of object <c1,CAM_FRONT,1088.3,497.5>?"},
+            {"from": "gpt", "value": "Going ahead."},
+        ],
+    }
+    question, answer = (turn["value"] for turn in record["conversations"])
+    released = (
+        "Below is an instruction that describes a task. Write a response that appropriately completes the request."
+        "\n\n### Instruction:\n" + question + "\n\n### Response:"
+    )
+    assert released.startswith("Below is") and "<image>\nWhat is" in released
+    tokenizer = train_bpe([released + answer] * 30, vocab_size=320, directory=tmp_path / "tok")
+    ids, labels = encode_for_training(tokenizer, question, answer, max_length=512)
+    expected = [tokenizer.bos_token_id, *tokenizer.encode(released + answer, add_special_tokens=False)]
+    expected.append(tokenizer.eos_token_id)
+    prompt_length = 1 + len(tokenizer.encode(released, add_special_tokens=False))
+    assert ids == expected
+    assert labels == [IGNORE] * prompt_length + expected[prompt_length:]
+    assert tokenizer.decode(ids[prompt_length:-1]) == "Going ahead."  # no separator before the answer
+
+
 def test_tokenizer_training_and_answer_only_labels(tmp_path):
     from tracklmm.model.prompt import IGNORE, encode_for_training, encode_prompts, format_prompt
     from tracklmm.model.tokenizer import load_tokenizer, train_bpe
 
-    corpus = [format_prompt("What is the moving status of object <c1,CAM_FRONT,800.0,450.0>?") + " Going ahead."] * 50
+    corpus = [format_prompt("What is the moving status of object <c1,CAM_FRONT,800.0,450.0>?") + "Going ahead."] * 50
     tokenizer = train_bpe(corpus, vocab_size=300, directory=tmp_path / "tok")
     assert (tokenizer.pad_token_id, tokenizer.bos_token_id, tokenizer.eos_token_id) == (0, 1, 2)
     ids, labels = encode_for_training(tokenizer, "<image>\nWhat is the moving status?", "Going ahead.", max_length=64)
@@ -377,11 +407,43 @@ def test_feature_cache_hits_and_keys(tmp_path):
         cache.tokens([tmp_path / "bad.jpg"])
 
 
+def _drivelm_transform(size: int):
+    """DriveLM's training and demo transform (dataset.py, demo.py), written with torchvision."""
+    from torchvision import transforms
+
+    return transforms.Compose(
+        [
+            transforms.Resize((size, size), interpolation=transforms.InterpolationMode.BICUBIC),
+            transforms.ToTensor(),
+            transforms.Normalize((0.48145466, 0.4578275, 0.40821073), (0.26862954, 0.26130258, 0.27577711)),
+        ]
+    )
+
+
+def test_the_whole_camera_frame_reaches_clip(tmp_path):
+    """A 1600 x 900 frame whose only object is near its left edge: the object is in what CLIP sees
+    (a centre crop of the short side would keep x ~ 345-1248 only)."""
+    import numpy as np
+    from PIL import Image
+
+    from tracklmm.model.clip_encoder import image_transform, load_image
+
+    frame = np.zeros((900, 1600, 3), dtype=np.uint8)
+    frame[400:500, 20:120] = 255  # the object: x 20-120
+    path = tmp_path / "CAM_FRONT.png"
+    Image.fromarray(frame).save(path)
+    cfg = load_preset("paper").clip
+    image = load_image(path, image_transform(cfg))
+    assert image.shape == (3, cfg.image_size, cfg.image_size)
+    column = int(70 / 1600 * cfg.image_size)  # the object's centre, squashed to the square input
+    row = int(450 / 900 * cfg.image_size)
+    assert image[:, row, column].min() > 1.5 and image[:, 0, column].max() < -1.0  # white there, black above
+
+
 def test_clip_tokens_are_open_clips_own(tmp_path):
     """The tokens are the tower's own outputs on open_clip's own transform: the class token is
     open_clip's image embedding, the patches its last block's output through ln_post and proj."""
     import numpy as np
-    import open_clip
     from PIL import Image
 
     from tracklmm.model.clip_encoder import encode_tokens, image_transform, load_image
@@ -390,8 +452,8 @@ def test_clip_tokens_are_open_clips_own(tmp_path):
     path = tmp_path / "view.jpg"
     Image.fromarray(np.random.default_rng(0).integers(0, 255, (90, 160, 3), dtype=np.uint8)).save(path)
     image = load_image(path, image_transform(make("image").cfg.clip))
-    reference = open_clip.image_transform(64, is_train=False, mean=open_clip.OPENAI_DATASET_MEAN)
-    assert torch.equal(image, reference(Image.open(path).convert("RGB")))
+    reference = _drivelm_transform(64)  # DriveLM's baseline: the whole frame resized, no crop
+    torch.testing.assert_close(image, reference(Image.open(path).convert("RGB")), atol=1e-5, rtol=0)
     with torch.no_grad():
         tokens = encode_tokens(visual, image[None])
         parts = visual.forward_intermediates(image[None], indices=1, output_fmt="NLC", output_extra_tokens=True)

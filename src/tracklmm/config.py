@@ -77,7 +77,9 @@ class RealNuScenes(Section):
     val_scenes: list[str] = Field(..., description="DriveLM train scenes held out for validation")
     check_images: bool
     ctags_outside_image: Literal["error", "drop_qa"] = Field(
-        ..., description="a c-tag outside its image: an error, or its QA (key-object entry) dropped and counted"
+        ...,
+        description="a c-tag outside its image: an error, or its QA (key-object entry) left out of training and "
+        "counted; the question files keep every QA as the challenge numbers them (the tag then matches no track)",
     )
 
 
@@ -315,9 +317,10 @@ class Training(Section):
 
 
 class Submission(Section):
-    """The challenge's wrapper fields (challenge/prepare_submission.py)."""
+    """The challenge's wrapper fields (challenge/prepare_submission.py); the challenge requires them
+    for a real test-split submission (checked at params load)."""
 
-    method: str
+    method: str = Field(..., description="the method's name; each variant's submission appends -<variant>")
     team: str
     authors: list[str]
     email: str
@@ -341,6 +344,11 @@ class Evaluation(Section):
     )
     judge_temperature: float = Field(..., ge=0, le=2)
     judge_cache: str
+    judge_failures: Literal["fail", "missing"] = Field(
+        ...,
+        description="judge calls still failing after the retries: fail the stage naming the judge and the error, "
+        "or mark the judge term missing (Match and the final then not computed, not comparable, no alias moved)",
+    )
     mode: Literal["reference", "fixed"]
     preset: Literal["nuscenes", "carla"]
     batch_size: int = Field(..., ge=1, le=4096)
@@ -446,6 +454,13 @@ def check_consistency(params: Params, *, source: str = "params") -> None:
             "tracking.eval_split", f"{params.tracking.eval_split!r} has no scenes: {empty[params.tracking.eval_split]}"
         )
     evaluation = params.evaluation
+    if evaluation.split == "test" and params.prepare.source == "nuscenes":  # a submission to the challenge
+        wrapper = evaluation.submission
+        for key in ("method", "team", "email", "institution", "country"):
+            if not getattr(wrapper, key).strip():
+                refuse(f"evaluation.submission.{key}", "empty: the challenge requires it of a test-split submission")
+        if not wrapper.authors or not all(author.strip() for author in wrapper.authors):
+            refuse("evaluation.submission.authors", "needs every author's name: the challenge requires them")
     if evaluation.split == "val" and evaluation.judge == "openai":  # a val split is always scored
         missing = judge_key_missing(evaluation.judge_key_env)
         if missing:

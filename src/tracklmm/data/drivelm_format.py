@@ -5,11 +5,14 @@ per key frame, which QAs are kept, with which tag (0 accuracy, 1 judge, 2 langua
 and how the moving-status and behaviour questions become 4-option multiple choice. Two modes:
 
 - ``reference``: the reference's behaviour, its defects included: the yes/no test is a substring
-  test ("no" matches "None" and "notice"), a QA picked by two rules is one object whose tag the
-  second rule overwrites, and an answer missing from the option list is an error (the reference
-  crashes there).
-- ``fixed`` (default): a word test for yes/no, a QA is picked once, an answer missing from the
-  option list still gets 3 distractors (counted in the stats).
+  test ("no" matches "None" and "notice"); a QA picked by two rules is one object appended twice,
+  whose tag the second rule overwrites, so after the reference's JSON round trip it is two QAs with
+  the last rule's tag (a moving-status QA the class-word rule also took: two MCQs tagged [0], each
+  shuffled on its own); an answer missing from the option list is an error (the reference crashes
+  there).
+- ``fixed`` (default): a word test for yes/no, a QA is picked once, the class-word rule never takes
+  the moving-status QA (an MCQ is never a language item), an answer missing from the option list
+  still gets 3 distractors (counted in the stats).
 
 The shuffling is seeded per question (the reference's is unseeded), so a rerun gives the same file.
 """
@@ -95,6 +98,8 @@ def _frame_selection(content: dict, mode: str) -> dict[str, list[dict]]:
 
     perception, prediction = qa.get("perception", []), qa.get("prediction", [])
     for item in perception:
+        if mode == "fixed" and MOVING_STATUS_QUESTION.lower() in item["Q"].lower():
+            continue  # the moving-status rule's: an MCQ, never a language item
         if all(cls.lower() in item["A"].lower() for cls in classes):
             keep("perception", item, 2)
             break
@@ -120,6 +125,8 @@ def _frame_selection(content: dict, mode: str) -> dict[str, list[dict]]:
             break
     for item in qa.get("behavior", []):
         keep("behavior", item, 0)
+    if mode == "reference":  # the reference writes this file and reads it back: aliases become copies
+        kept = {category: [copy.deepcopy(item) for item in items] for category, items in kept.items()}
     return kept
 
 

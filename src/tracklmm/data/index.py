@@ -23,7 +23,7 @@ class DataIndex:
     image_base: Path | None  # None: DriveLM image paths are relative to each DriveLM file's directory
     splits: dict
     truth: Path | None
-    dropped: dict  # QAs / key-object entries a c-tag outside its image put out, per DriveLM file role
+    dropped: dict  # QAs / key-object entries a c-tag outside its image keeps out of training, per file role
     answers: dict  # per DriveLM file role: whether it has answers (the challenge test file has none)
     tables_checked: list | None  # the tables' fingerprint when prepare checked them
 
@@ -32,11 +32,14 @@ class DataIndex:
             raise InputError(f"unknown split {split!r}; the index has {sorted(self.splits)}", file=self.path)
         return list(self.splits[split]["scene_tokens"])
 
-    def drivelm_file(self, role: str) -> dict:
-        """The DriveLM file of ``role`` (train / test), with the QAs prepare decided to drop dropped."""
+    def drivelm_file(self, role: str, *, for_training: bool = False) -> dict:
+        """The DriveLM file of ``role`` (train / test) as given: question files are numbered as the
+        challenge numbers them, every QA kept. ``for_training``: without the QAs and key-object
+        entries prepare left out of training (``ctags_outside_image: drop_qa``)."""
 
         path = self.drivelm_train if role == "train" else self.drivelm_test
-        return drop_items(load_drivelm(path, questions_only=role == "test"), self.dropped.get(role, []))
+        data = load_drivelm(path, questions_only=role == "test")
+        return drop_items(data, self.dropped.get(role, [])) if for_training else data
 
     def image_base_for(self, drivelm_file: Path) -> Path:
         return self.image_base or drivelm_file.parent

@@ -32,7 +32,8 @@ from tracklmm.layout import open_outputs
 def run_drivelm(params: Params) -> dict:
     cfg = params.drivelm
     index = load_index(cfg.index)
-    train_file = index.drivelm_file("train")
+    train_file = index.drivelm_file("train", for_training=True)
+    questions_file = index.drivelm_file("train")  # the scored splits' questions: every QA, as numbered
     base = index.image_base_for(index.drivelm_train)
     outputs: dict[str, object] = {}
     stats: dict = {
@@ -83,7 +84,7 @@ def run_drivelm(params: Params) -> dict:
                 if qa.get("tag")
             )
         else:
-            subset = scenes_of(split, train_file)
+            subset = scenes_of(split, questions_file)
             if not subset:
                 continue
             counts = Counter()

@@ -30,6 +30,12 @@ def main(argv=None) -> int:
     parser.add_argument("--judge-model", default="gpt-3.5-turbo")
     parser.add_argument("--judge-key-env", default="OPENAI_API_KEY", help="'' for an endpoint that takes no key")
     parser.add_argument("--judge-cache", default=".cache/judge.sqlite")
+    parser.add_argument(
+        "--judge-failures",
+        choices=["fail", "missing"],
+        default="fail",
+        help="judge calls failing after their retries: fail (default), or mark the judge term missing",
+    )
     parser.add_argument("--debug", action="store_true")
     args = parser.parse_args(argv)
     result: dict = {}
@@ -57,7 +63,15 @@ def main(argv=None) -> int:
         with StageOutputs("evaluation command", {"out": Output("--out", Path(args.out))}) as outs:
             try:
                 result.update(
-                    evaluate(questions, predictions, judge=judge, mode=args.mode, preset=args.preset), **counts
+                    evaluate(
+                        questions,
+                        predictions,
+                        judge=judge,
+                        mode=args.mode,
+                        preset=args.preset,
+                        judge_failures=args.judge_failures,
+                    ),
+                    **counts,
                 )
             except InputError as err:  # a ground-truth problem found while scoring: the questions file's
                 raise InputError(err.message, file=err.file or args.questions, field=err.field) from None
@@ -65,9 +79,11 @@ def main(argv=None) -> int:
 
     code = guarded("evaluation", body, debug=args.debug)
     if code == 0:
+        final = result["final"]
+        score = "not computed" if final["score"] is None else f"{final['score']:.4f}"
         print(
-            f"final {result['final']['score']:.4f} ({result['final']['preset']}, judge {result['judge']['backend']}"
-            f"{', partial' if result['final']['partial'] else ''})"
+            f"final {score} ({final['preset']}, judge {result['judge']['backend']}"
+            f"{', partial' if final['partial'] else ''}{', ' + final['reason'] if final.get('reason') else ''})"
         )
     return code
 

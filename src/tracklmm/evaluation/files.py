@@ -6,7 +6,7 @@ from pathlib import Path
 
 from tracklmm.data.drivelm import load_drivelm
 from tracklmm.data.drivelm_format import check_test_format, frame_questions
-from tracklmm.errors import InputError
+from tracklmm.errors import InputError, StageFailure
 from tracklmm.io import read_json
 
 
@@ -83,3 +83,43 @@ def load_predictions(path: str | Path, questions: dict, *, counts: dict | None =
     if counts is not None:
         counts["truncated_answers"] = truncated
     return answers
+
+
+def question_ids(questions: dict) -> dict[str, str]:
+    """{id: question as DriveLM's route writes it ("<image>\\n" + Q)} of a test-format file, ids
+    ``<scene>_<frame>_<i>`` numbered as the challenge numbers them."""
+    return {
+        f"{scene}_{frame}_{i}": "<image>\n" + qa["Q"]
+        for scene, entry in questions.items()
+        for frame, content in entry["key_frames"].items()
+        for i, qa in enumerate(frame_questions(content))
+    }
+
+
+def predictions_of(examples, answers: list[str]) -> list[dict]:
+    """DriveLM's prediction records (its demo.py): id, the question as the LLaMA record's human
+    turn words it ("<image>\\n" kept), the answer."""
+    return [{"id": e.qa_id, "question": e.question, "answer": a} for e, a in zip(examples, answers)]
+
+
+def submission(wrapper: dict, method: str, predictions: list[dict]) -> dict:
+    """The challenge's file (challenge/prepare_submission.py): the wrapper's fields, then results."""
+    return {**wrapper, "method": method, "results": predictions}
+
+
+def check_predictions_cover(questions: dict, predictions: list[dict], *, file) -> None:
+    """The predictions are a function of the questions file: the same ids, each question as the
+    file words it. A mismatch is our bug (a filter that renumbered), never the user's input."""
+    expected = question_ids(questions)
+    given = {p["id"]: p["question"] for p in predictions}
+    if len(given) != len(predictions) or set(given) != set(expected):
+        missing, extra = sorted(set(expected) - set(given)), sorted(set(given) - set(expected))
+        raise StageFailure(
+            f"the predictions do not answer {file} id for id ({len(missing)} missing, e.g. {missing[:1]}; "
+            f"{len(extra)} not in it, e.g. {extra[:1]}); nothing was written"
+        )
+    changed = [qa_id for qa_id, question in expected.items() if given[qa_id] != question]
+    if changed:
+        raise StageFailure(
+            f"{len(changed)} prediction(s) carry another question than {file} (e.g. {changed[0]}); nothing was written"
+        )

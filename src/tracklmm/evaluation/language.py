@@ -30,8 +30,17 @@ def tokenize(items: dict[str, list[str]]) -> tuple[dict[str, list[str]], str]:
     return PTBTokenizer().tokenize(wrapped), PTB
 
 
+def one_line(text: str) -> str:
+    """Every line separator (LF, CR, CR LF, VT, FF, NEL, U+2028, U+2029, the file / group / record
+    separators) as one space: the PTB tokenizer reads one caption per line, so a separator inside
+    an answer would split it and shift every later answer against its reference."""
+    return " ".join(text.splitlines())
+
+
 def language_scores(answers: list[str], references: list[str]) -> dict:
-    """Corpus-level scores for aligned answer / reference lists (one reference per item)."""
+    """Corpus-level scores for aligned answer / reference lists (one reference per item), both
+    normalised to one line each (``one_line``)."""
+    answers, references = [one_line(a) for a in answers], [one_line(r) for r in references]
     # pycocoevalcap (and its Java tokenizer) only where language metrics are computed
     from pycocoevalcap.bleu.bleu import Bleu
     from pycocoevalcap.cider.cider import Cider

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tracklmm.data.drivelm_format import frame_questions
-from tracklmm.errors import InputError
+from tracklmm.errors import InputError, StageFailure
 from tracklmm.evaluation.breakdown import accuracy_items, bootstrap_final, interval, per_kind
 from tracklmm.evaluation.language import NUMBER, PTB, language_scores, language_term
 
@@ -32,12 +32,12 @@ PRESETS = {
 LEADERBOARD_JUDGE = "gpt-3.5-turbo"
 
 
-def _pairs(text: str, *, trim: bool, where: str) -> np.ndarray:
+def _pairs(text: str, *, trim: bool, where: str, what: str = "ground truth") -> np.ndarray:
     numbers = [float(x) for x in NUMBER.findall(text)]
     if len(numbers) % 2:
         if not trim:
             raise InputError(
-                "odd count of coordinates in the ground truth (the reference crashes here); use mode 'fixed'",
+                f"odd count of coordinates in the {what} (the reference crashes here); use mode 'fixed'",
                 field=where,
             )
         numbers = numbers[:-1]
@@ -68,7 +68,7 @@ def match_result(answer: str, gt: str, *, trim_gt: bool = False, where: str = ""
 
 
 def question_in_graph(question: str, graph: list[list[float]], *, trim: bool, where: str) -> bool:
-    return all(list(pair) in graph for pair in _pairs(question, trim=trim, where=where).tolist())
+    return all(list(pair) in graph for pair in _pairs(question, trim=trim, where=where, what="question").tolist())
 
 
 MCQ_LETTER = re.compile(r"^\s*\(?([A-D])[\).:]?(\s|$)")
@@ -132,31 +132,45 @@ def final_score(components: dict, preset: str) -> dict:
 
 
 def evaluate(
-    questions: dict, predictions: dict[str, str], *, judge, mode: str = "reference", preset: str = "nuscenes"
+    questions: dict,
+    predictions: dict[str, str],
+    *,
+    judge,
+    mode: str = "reference",
+    preset: str = "nuscenes",
+    judge_failures: str = "fail",
 ) -> dict:
+    """The metric. A judge call that still fails after its retries never counts as a 0:
+    ``judge_failures: fail`` raises StageFailure naming the judge and the error; ``missing`` marks
+    the judge term (and Match, which needs it) missing and computes no final score."""
     routed = route(questions, predictions, mode=mode)
     accuracy = float(np.mean([a == g for a, g in routed.accuracy])) if routed.accuracy else None
     judge_scores = judge.score_many(routed.judge) if routed.judge else []
+    match_judge = judge.score_many(routed.match) if routed.match else []
+    calls = len(judge_scores) + len(match_judge)
+    failed = sum(s is None for s in judge_scores + match_judge) if judge.available else 0
+    if failed and judge_failures == "fail":
+        raise StageFailure(
+            f"the {judge.backend} judge ({judge.model}) failed {failed} of {calls} calls after its retries "
+            f"({judge.last_error}); fix the endpoint or key and rerun, or set evaluation.judge_failures: missing"
+        )
+    judged = judge.available and not failed
     judge_mean = _mean_valid(judge_scores)
     language = language_scores([a for a, _ in routed.language], [g for _, g in routed.language])
     language_items = language.pop("_per_item", [])
     f1 = [match_result(a, g, trim_gt=mode == "fixed")[1] * 100 for a, g in routed.match]
-    match_judge = judge.score_many(routed.match) if routed.match else []
     match_judge_mean = _mean_valid(match_judge)
     f1_mean = float(np.mean(f1)) if f1 else None
-    if f1_mean is None:
-        match_score = None
-    elif judge.available:
-        match_score = (f1_mean + (match_judge_mean or 0.0)) / 2
-    else:
-        match_score = None
+    match_score = (f1_mean + match_judge_mean) / 2 if f1_mean is not None and judged and match_judge else None
     components = {
-        "judge": judge_mean if judge.available else None,
+        "judge": judge_mean if judged else None,
         "language": language_term(language) if language["n"] else None,
         "match": match_score,
         "accuracy": accuracy,
     }
     final = final_score(components, preset)
+    if failed:  # a judge that was asked and did not answer: the final is not a number
+        final.update(score=None, reason=f"the judge failed {failed} of {calls} calls: {judge.last_error}")
     # Per-item values of each present component, scaled as the final scales them: its interval.
     items = {
         "accuracy": [float(a == g) for a, g in routed.accuracy],
@@ -164,8 +178,10 @@ def evaluate(
         "language": language_items if components["language"] is not None else [],
         "match": ([(f + (j or 0.0)) / 200 for f, j in zip(f1, match_judge)] if match_score is not None else []),
     }
-    final["ci95"] = bootstrap_final(
-        items, {k: w for k, w in final["weights"].items() if k not in final["missing"]}, final["score"]
+    final["ci95"] = (
+        bootstrap_final(items, {k: w for k, w in final["weights"].items() if k not in final["missing"]}, final["score"])
+        if final["score"] is not None
+        else None
     )
     rows = accuracy_items(questions, predictions, routed.dropped_ids)
     result = {
@@ -176,7 +192,8 @@ def evaluate(
             "backend": judge.backend,
             "model": judge.model,
             "n": len(routed.judge),
-            "failures": sum(s is None for s in judge_scores + match_judge),
+            "calls": calls if judge.available else 0,
+            "failures": failed,
             "stand_in": judge.stand_in,
         },
         "language": language,
@@ -194,6 +211,7 @@ def evaluate(
         "mode": mode,
         "comparable_to_leaderboard": judge.model == LEADERBOARD_JUDGE
         and not judge.stand_in
+        and not failed
         and language["tokenizer"] in (PTB, None)
         and mode == "reference",
     }

@@ -15,7 +15,14 @@ from pathlib import Path
 from tracklmm.config import Params, judge_key_missing
 from tracklmm.data.index import load_index
 from tracklmm.errors import InputError
-from tracklmm.evaluation.files import has_answers, load_questions, question_tags
+from tracklmm.evaluation.files import (
+    check_predictions_cover,
+    has_answers,
+    load_questions,
+    predictions_of,
+    question_tags,
+    submission,
+)
 from tracklmm.evaluation.inference import cached_features, generate_answers, load_bundle_tokenizer
 from tracklmm.evaluation.judges import EmbeddingJudge, NoJudge, OpenAIJudge
 from tracklmm.evaluation.metric import evaluate
@@ -79,10 +86,8 @@ def run_evaluation(params: Params, variant: str) -> dict:
             track_source=cfg.track_source,
             mcq=cfg.mcq_answer,
         )
-        predictions = [
-            {"id": e.qa_id, "question": e.question.removeprefix("<image>\n"), "answer": a}
-            for e, a in zip(examples, answers)
-        ]
+        predictions = predictions_of(examples, answers)
+        check_predictions_cover(questions, predictions, file=questions_path)
         data = "synthetic world" if index.synthetic else "nuScenes"
         if scored:
             judge = make_judge(cfg)
@@ -93,6 +98,7 @@ def run_evaluation(params: Params, variant: str) -> dict:
                     judge=judge,
                     mode=cfg.mode,
                     preset=cfg.preset,
+                    judge_failures=cfg.judge_failures,
                 )
             except InputError as err:  # a ground-truth problem found while scoring: the questions file's
                 raise InputError(err.message, file=err.file or questions_path, field=err.field) from None
@@ -118,11 +124,8 @@ def run_evaluation(params: Params, variant: str) -> dict:
         out_dir, metrics_path = outs["out_dir"], outs["metrics"]
         write_json(out_dir / "predictions.json", predictions, indent=1)
         wrapper = cfg.submission.model_dump()
-        write_json(
-            out_dir / "submission.json",
-            {**wrapper, "method": f"{wrapper['method']}-{variant}", "results": predictions},
-            indent=1,
-        )
+        method = f"{wrapper['method']}-{variant}"
+        write_json(out_dir / "submission.json", submission(wrapper, method, predictions), indent=1)
         write_json(metrics_path, result, indent=1)
     if params.mlflow.enabled:
         with logging_after_the_swap():
@@ -173,6 +176,8 @@ def _log(params: Params, checkpoint: Path, variant: str, result: dict) -> None:
         return
     version = max(versions, key=lambda v: int(v.version))
     client.set_model_version_tag(name, version.version, "final_score", str(final))
+    if final is None or result["final"]["partial"]:  # a score with a term missing never crowns a model
+        return
     try:
         champion = client.get_model_version_by_alias(name, "champion")
         best = float(champion.tags.get("final_score", "-inf"))

@@ -23,8 +23,8 @@ from tracklmm.model.config import PRESET_DIR, ClipConfig
 from tracklmm.model.sources import clip_tensors, open_clip_sidecar
 from tracklmm.model.tensorfiles import load_safetensors
 
-# Part of every cache key: how an image becomes tokens (open_clip's eval transform, its forward).
-TOKEN_RECIPE = "open_clip.image_transform+output_tokens"
+# Part of every cache key: how an image becomes tokens (the whole frame squashed, open_clip's forward).
+TOKEN_RECIPE = "open_clip.image_transform(squash)+output_tokens"
 
 
 def build_visual(cfg: ClipConfig) -> nn.Module:
@@ -155,11 +155,14 @@ def encode_tokens(visual: nn.Module, images: torch.Tensor) -> torch.Tensor:
 
 
 def image_transform(cfg: ClipConfig):
-    """open_clip's evaluation transform: bicubic resize of the short side, centre crop, OpenAI mean / std."""
+    """The whole frame, resized to the square input (bicubic, aspect ratio not kept), OpenAI mean /
+    std: DriveLM's baseline (its training and demo transform ``Resize((224, 224))``) and the paper.
+    open_clip's default would resize the short side and centre-crop, dropping 44 % of a 1600 x 900
+    camera (x outside ~345-1248), where a quarter of DriveLM's key objects lie."""
     # open_clip (timm, torchvision: ~2.6 s) only where a CLIP tower is built
     import open_clip
 
-    return open_clip.image_transform(cfg.image_size, is_train=False)
+    return open_clip.image_transform(cfg.image_size, is_train=False, resize_mode="squash")
 
 
 def load_image(path: str | Path, transform) -> torch.Tensor:

@@ -1,4 +1,7 @@
-"""The paper's prompt template and the tokenisation that puts the loss on answer tokens only."""
+"""The prompt as LLaMA-Adapter V2 (and DriveLM's baseline, which fine-tunes it) trains and asks:
+its template byte for byte, the question as the human turn gives it (``"<image>\n"`` kept), and
+the answer appended to the prompt with no separator and tokenised with it as one string; the
+loss falls on the answer tokens only (the prompt's own encoding gives its length)."""
 
 from __future__ import annotations
 
@@ -12,21 +15,24 @@ IGNORE = -100
 
 
 def format_prompt(question: str) -> str:
-    return PROMPT.format(question=question.removeprefix("<image>\n"))
+    return PROMPT.format(question=question)
 
 
 def encode_for_training(tokenizer, question: str, answer: str, max_length: int) -> tuple[list[int], list[int]]:
-    """(input ids, labels): BOS + prompt + answer + EOS, labels IGNORE over the prompt. Too long:
-    the prompt is cut from the left, so the answer is never lost."""
-    prompt = tokenizer.encode(format_prompt(question), add_special_tokens=False)
-    answer_ids = tokenizer.encode(" " + answer, add_special_tokens=False) + [tokenizer.eos_token_id]
+    """(input ids, labels): BOS + encode(prompt + answer) + EOS, labels IGNORE over BOS and the
+    prompt's tokens. Too long: the prompt is cut from the left, so the answer is never lost (the
+    released code cuts the end, EOS included)."""
+    prompt = format_prompt(question)
+    whole = tokenizer.encode(prompt + answer, add_special_tokens=False)
+    in_prompt = min(len(tokenizer.encode(prompt, add_special_tokens=False)), len(whole))
+    prompt_ids, answer_ids = whole[:in_prompt], whole[in_prompt:] + [tokenizer.eos_token_id]
     room = max_length - 1 - len(answer_ids)
     if room < 1:
         answer_ids = answer_ids[: max_length - 2]
         room = 1
-    prompt = prompt[-room:]
-    ids = [tokenizer.bos_token_id] + prompt + answer_ids
-    labels = [IGNORE] * (1 + len(prompt)) + answer_ids
+    prompt_ids = prompt_ids[-room:]
+    ids = [tokenizer.bos_token_id] + prompt_ids + answer_ids
+    labels = [IGNORE] * (1 + len(prompt_ids)) + answer_ids
     return ids, labels
 
 
