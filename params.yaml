@@ -95,6 +95,7 @@ tracking:                    # detections -> tracks -> AMOTA -> per-question key
     min_score: 0.3           # the paper's confidence filter, applied after tracking
     nms_iou: 0.1             # class-agnostic bird's-eye-view NMS
     max_range_m: 60.0
+    ctag_max_px: 64.0        # a c-tag names the object projecting nearest to it only this close (px; README, Tracking)
 
 training:                    # base -> pretraining -> finetuning, each inside Ray Train (src/tracklmm/training/)
   model_preset: tiny            # src/tracklmm/model/presets/<name>.json

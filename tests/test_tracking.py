@@ -187,7 +187,32 @@ def test_ctag_matching_prefers_the_image_over_3d(micro_nusc):
         CTag(1, "CAM_FRONT", float(uv[1, 0]) + 2.0, float(uv[1, 1]) - 1.0),
         CTag(2, "CAM_FRONT", *map(float, uv[0])),
     ]
-    assert match_ctags(micro_nusc, sample, pool, tags) == [1, 0]
+    assert match_ctags(micro_nusc, sample, pool, tags, 64.0) == [1, 0]
+
+
+def test_a_ctag_far_from_every_object_or_off_its_camera_names_none(micro_nusc):
+    """A tag on a traffic light (nothing of the pool near its pixel) or an object that projects
+    outside the tag's image names no object, not the nearest one however far."""
+    sample = micro_nusc.sample[0]["token"]
+    ego = micro_nusc.get(
+        "ego_pose", micro_nusc.get("sample_data", micro_nusc.sample[0]["data"]["CAM_FRONT"])["ego_pose_token"]
+    )
+    from pyquaternion import Quaternion
+
+    rot = Quaternion(ego["rotation"]).rotation_matrix
+    local = np.array([[20.0, 0.0, 1.0], [8.0, 30.0, 1.0]])  # ahead; far to the left, out of CAM_FRONT's view
+    centers = local @ rot.T + np.array(ego["translation"])
+    pool = Pool(["car", "aside"], np.zeros((2, 5, 5)), np.ones((2, 5), bool), centers)
+    uv, front = project_to_camera(micro_nusc, sample, "CAM_FRONT", centers)
+    assert front[0] and not 0 <= uv[1, 0] < 1600  # the second lies in front of the plane, outside the image
+    near = CTag(1, "CAM_FRONT", float(uv[0, 0]) + 40.0, float(uv[0, 1]))
+    light = CTag(2, "CAM_FRONT", float(uv[0, 0]) + 450.0, max(0.0, float(uv[0, 1]) - 300.0))
+    assert match_ctags(micro_nusc, sample, pool, [near, light], 64.0) == [0, None]
+    assert match_ctags(micro_nusc, sample, pool, [light], 4096.0) == [0]  # the limit is what refuses it
+    off_image = CTag(3, "CAM_FRONT", 1599.0, float(uv[0, 1]))
+    assert match_ctags(
+        micro_nusc, sample, Pool(["aside"], pool.tracks[1:], pool.mask[1:], centers[1:]), [off_image], 4096.0
+    ) == [None]
 
 
 @pytest.fixture(scope="module")
@@ -200,6 +225,9 @@ def test_amota_on_simulated_detections(tracked, micro_params):
     assert on_disk["amota"] == tracked["amota"] > 0.8
     assert on_disk["synthetic_world"] is True and on_disk["eval_split"] == "synthetic_val"
     assert tracked["motar"] > 0.9 and tracked["ids"] < 10
+    keys = on_disk["key_objects"]  # the synthetic tags are projected GT centres: every one names its object
+    assert keys["ctags_unmatched_gt"] == 0 and keys["ctags_unmatched_by_kind"]["gt"] == {}
+    assert sum(keys["ctags_unmatched_by_kind"]["tracker"].values()) == keys["ctags_unmatched_tracker"]
 
 
 def test_hungarian_matching_works_too(tracked, micro_params, tmp_path):

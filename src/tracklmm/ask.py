@@ -106,7 +106,8 @@ class Asker:
             self.nusc, sample_token, self.tracker_tracks() if source == "tracker" else None, self.key_cfg
         )
         pool = pools[source]
-        chosen = select(pool, match_ctags(self.nusc, sample_token, pool, tags), self.key_cfg.max_objects)
+        forced = match_ctags(self.nusc, sample_token, pool, tags, self.key_cfg.ctag_max_px)
+        chosen = select(pool, forced, self.key_cfg.max_objects)
         windows = TrackWindows(
             {
                 "window": self.key_cfg.window,

@@ -186,6 +186,13 @@ class KeyObjects(Section):
     min_score: float = Field(..., ge=0, le=1)
     nms_iou: float = Field(..., gt=0, le=1)
     max_range_m: float = Field(..., gt=0, le=500)
+    ctag_max_px: float = Field(
+        ...,
+        gt=0,
+        le=4096,
+        description="a c-tag names the object whose centre projects nearest to its pixel only within this many "
+        "pixels (inside that camera's image); farther, it names none",
+    )
 
 
 class Tracking(Section):

@@ -4,7 +4,8 @@ For a question at key frame s: the candidate pool of a source is every object of
 (tracker tracks: score >= ``min_score``, then class-agnostic bird's-eye-view NMS at ``nms_iou``)
 with its window of ``window`` frames ending at s. A question keeps up to ``max_objects`` of them:
 those its c-tags name, first and in the order named (a tag's camera and pixel are matched to the pool
-object whose 3-D centre projects nearest to it in that camera), then, to fill up, the nearest to the ego.
+object whose 3-D centre projects nearest to it inside that camera's image, within ``ctag_max_px``:
+a tag on an object no tracker tracks names none), then, to fill up, the nearest to the ego.
 
 The file stores each frame's pools once and, per QA id, the chosen pool indices for GT and for
 the tracker, so training can mix the two per sample without rerunning this stage.
@@ -39,6 +40,7 @@ class KeyObjectConfig:
     min_score: float
     nms_iou: float
     max_range_m: float
+    ctag_max_px: float = 64.0  # tracking.key_objects.ctag_max_px (a model registered before it had none)
 
 
 @dataclass
@@ -133,18 +135,21 @@ def project_to_camera(nusc, sample_token: str, camera: str, centers: np.ndarray)
     return uv, depth > 0.1
 
 
-def match_ctags(nusc, sample_token: str, pool: Pool, tags: list[CTag]) -> list[int | None]:
-    """For each tag, the pool object whose centre projects nearest to the tag's pixel (None if
-    nothing of the pool lies in front of that camera)."""
+def match_ctags(nusc, sample_token: str, pool: Pool, tags: list[CTag], max_px: float) -> list[int | None]:
+    """For each tag, the pool object whose centre projects nearest to the tag's pixel, if it lies in
+    front of that camera, inside its image, and within ``max_px`` of the tag; else None: a tag on
+    something no tracker tracks (a traffic light, a sign) names no object rather than a far one."""
     matches: list[int | None] = []
     for tag in tags:
         if len(pool.ids) == 0:
             matches.append(None)
             continue
         uv, in_front = project_to_camera(nusc, sample_token, tag.camera, pool.centers)
-        distance = np.where(in_front, np.hypot(uv[:, 0] - tag.u, uv[:, 1] - tag.v), np.inf)
+        sd = nusc.get("sample_data", nusc.get("sample", sample_token)["data"][tag.camera])
+        inside = in_front & (uv[:, 0] >= 0) & (uv[:, 0] < sd["width"]) & (uv[:, 1] >= 0) & (uv[:, 1] < sd["height"])
+        distance = np.where(inside, np.hypot(uv[:, 0] - tag.u, uv[:, 1] - tag.v), np.inf)
         best = int(distance.argmin())
-        matches.append(best if np.isfinite(distance[best]) else None)
+        matches.append(best if distance[best] <= max_px else None)
     return matches
 
 

@@ -12,6 +12,7 @@ import contextlib
 import io
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -103,6 +104,20 @@ def _questions(drivelm_dir: Path, annotation_path: Path) -> tuple[list[dict], li
     return drivelm, annotation
 
 
+def ctag_kinds(index: DataIndex) -> dict[tuple[str, str], str]:
+    """(sample token, c-tag) -> Category of every key object the DriveLM files describe."""
+    kinds = {}
+    for role in ("train", "test"):
+        if role == "test" and index.drivelm_test is None:
+            continue
+        for entry in index.drivelm_file(role).values():
+            for frame, content in entry["key_frames"].items():
+                for text, info in content.get("key_object_infos", {}).items():
+                    for tag in parse_ctags(text):
+                        kinds[(frame, str(tag))] = str(info.get("Category") or "unknown")
+    return kinds
+
+
 def build_windows(
     nusc,
     tracks: dict[str, FrameBoxes],
@@ -110,15 +125,21 @@ def build_windows(
     annotation: list[dict],
     cfg: KeyObjectConfig,
     gt_only: set[str] = frozenset(),
+    categories: dict[tuple[str, str], str] | None = None,
 ) -> tuple[dict, dict]:
     """Key-object windows per question; the samples in ``gt_only`` (of tracking.gt_only_splits)
-    have no tracker tracks: their "tracker" windows are their GT ones, by name."""
+    have no tracker tracks: their "tracker" windows are their GT ones, by name. ``categories``:
+    (sample token, c-tag) -> the DriveLM key object's Category, to count unmatched c-tags by kind
+    (traffic elements are expected there: no tracker tracks them)."""
     frames, pools, questions = {}, {}, {}
+    categories = categories or {}
     stats = {
         "questions": 0,
         "ctags": 0,
         "ctags_unmatched_gt": 0,
         "ctags_unmatched_tracker": 0,
+        "ctags_unmatched_by_kind": {"gt": Counter(), "tracker": Counter()},
+        "ctag_max_px": cfg.ctag_max_px,
         "targets_unmatched_tracker": 0,
         "frames_gt_only": 0,
     }
@@ -140,8 +161,11 @@ def build_windows(
         tags = parse_ctags(record["conversations"][0]["value"], field=f"{record['id']}.question")
         entry = {"sample_token": sample}
         for source in ("gt", "tracker"):
-            forced = match_ctags(nusc, sample, pool[source], tags)
+            forced = match_ctags(nusc, sample, pool[source], tags, cfg.ctag_max_px)
             stats[f"ctags_unmatched_{source}"] += sum(m is None for m in forced)
+            for tag, match in zip(tags, forced):
+                if match is None:
+                    stats["ctags_unmatched_by_kind"][source][categories.get((sample, str(tag)), "not listed")] += 1
             entry[source] = select(pool[source], forced, cfg.max_objects)
         stats["ctags"] += len(tags)
         questions[record["id"]] = entry
@@ -168,6 +192,7 @@ def build_windows(
             }
     stats["questions"] = len(questions)
     stats["frames"] = len(frames)
+    stats["ctags_unmatched_by_kind"] = {k: dict(sorted(v.items())) for k, v in stats["ctags_unmatched_by_kind"].items()}
     return {"window": cfg.window, "max_objects": cfg.max_objects, "frames": frames, "questions": questions}, stats
 
 
@@ -303,7 +328,7 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
             )
             source = f"{cfg.detections} detections, {tracker.matching} {tracker.motion} tracker"
         outputs["tracks.json"] = results_file(tracks, tracking=True)
-        windows, window_stats = build_windows(nusc, tracks, drivelm, annotation, key_cfg, gt_only)
+        windows, window_stats = build_windows(nusc, tracks, drivelm, annotation, key_cfg, gt_only, ctag_kinds(index))
         windows["gt_only_splits"] = sorted(cfg.gt_only_splits)
         outputs["windows.json"] = windows
         staged = outs["out_dir"]
