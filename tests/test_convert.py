@@ -313,3 +313,27 @@ def test_a_llama_config_with_bad_values_is_one_error_naming_the_field(field, val
     with pytest.raises(InputError) as err:
         read_hf_config(llama)
     assert err.value.field == field and words in err.value.message, err.value.render()
+
+
+def test_clip_loaded_with_its_weights_logs_no_random_init_and_a_misfit_names_the_settings(standins, caplog):
+    import logging
+
+    from tracklmm.model.clip_encoder import build_visual
+
+    cfg = dataclasses.replace(
+        PRESET.clip, checkpoint=str(standins["open_clip"]), checkpoint_format="open_clip", random_init=False
+    )
+    with caplog.at_level(logging.INFO):
+        build_visual(cfg)
+    assert not [r for r in caplog.records if "initialized randomly" in r.getMessage()]  # the weights follow
+    from safetensors.torch import save_file
+
+    misfit = {name: tensor for name, tensor in standins["clip"].items()}
+    misfit["visual.proj"] = torch.zeros(3, 5)  # another width than the tower's
+    path = standins["root"] / "misfit" / "clip.safetensors"
+    path.parent.mkdir()
+    save_file(misfit, str(path))
+    with pytest.raises(InputError) as err:
+        build_visual(dataclasses.replace(cfg, checkpoint=str(path)))
+    assert "wrong shape" in err.value.message
+    assert all(key in err.value.message for key in ("clip.model_name", "clip.config_file", "clip.token_dim"))

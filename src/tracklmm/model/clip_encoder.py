@@ -8,7 +8,9 @@ architecture is an open_clip config JSON in this repository); nothing is fetched
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import logging
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -23,6 +25,12 @@ from tracklmm.model.config import PRESET_DIR, ClipConfig
 from tracklmm.model.sources import clip_tensors, open_clip_sidecar
 from tracklmm.model.tensorfiles import load_safetensors
 
+# What a CLIP that does not fit its weights is fixed by.
+ARCHITECTURE_SETTINGS = (
+    "name the architecture the weights were trained with in training.model_overrides: clip.model_name (an "
+    "open_clip model), clip.config_file (a bare open_clip model config JSON under src/tracklmm/model/presets, not "
+    "the open_clip_config.json sidecar) and clip.token_dim (its output width)"
+)
 # Part of every cache key: how an image becomes tokens (the whole frame squashed, open_clip's forward).
 TOKEN_RECIPE = "open_clip.image_transform(squash)+output_tokens"
 
@@ -40,7 +48,7 @@ def build_visual(cfg: ClipConfig) -> nn.Module:
     device = torch.get_default_device()  # "meta" when counting FLOPs without weights
     # Without a checkpoint (tiny) the frozen encoder is random: seed it so every stage and every
     # process builds the very same one, and the feature cache stays valid.
-    with torch.random.fork_rng(devices=[]):
+    with torch.random.fork_rng(devices=[]), _quiet("open_clip", when=bool(cfg.checkpoint)):
         torch.manual_seed(0)
         model = open_clip.create_model(cfg.model_name, device=device)
     visual = model.visual
@@ -63,6 +71,20 @@ def build_visual(cfg: ClipConfig) -> nn.Module:
             )
     visual.requires_grad_(False)
     return visual.eval()
+
+
+@contextlib.contextmanager
+def _quiet(logger: str, *, when: bool):
+    """A library's logger at ERROR meanwhile: open_clip says "No pretrained weights loaded ...
+    initialized randomly" when it builds a tower whose weights we load right after (``when``)."""
+    log = logging.getLogger(logger)
+    level = log.level
+    if when:
+        log.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        log.setLevel(level)
 
 
 def tokens_per_image(cfg: ClipConfig) -> int:
@@ -106,7 +128,8 @@ def load_clip_weights(visual: nn.Module, cfg: ClipConfig) -> None:
             if theirs != mine:
                 raise InputError(
                     f"open_clip_config.json beside the weights says {key}={sidecar.get(key)!r}, "
-                    f"{cfg.model_name} has {ours.get(key)!r}: the architecture must be the weights'",
+                    f"{cfg.model_name} has {ours.get(key)!r}: the architecture must be the weights' "
+                    f"({ARCHITECTURE_SETTINGS})",
                     **where,
                 )
         for key, value in (sidecar.get("vision_cfg") or {}).items():
@@ -116,7 +139,7 @@ def load_clip_weights(visual: nn.Module, cfg: ClipConfig) -> None:
             ):
                 raise InputError(
                     f"open_clip_config.json beside the weights says vision_cfg.{key}={value!r}, "
-                    f"{cfg.model_name} has {(ours.get('vision_cfg') or {}).get(key)!r}",
+                    f"{cfg.model_name} has {(ours.get('vision_cfg') or {}).get(key)!r} ({ARCHITECTURE_SETTINGS})",
                     **where,
                 )
     state = visual.state_dict()
@@ -138,7 +161,10 @@ def load_clip_weights(visual: nn.Module, cfg: ClipConfig) -> None:
             for label, items in (("missing", missing), ("wrong shape", wrong))
             if items
         ]
-        raise InputError(f"the CLIP weights do not fit {cfg.model_name} (" + "; ".join(parts) + ")", **where)
+        raise InputError(
+            f"the CLIP weights do not fit {cfg.model_name} (" + "; ".join(parts) + f"): {ARCHITECTURE_SETTINGS}",
+            **where,
+        )
     with torch.no_grad():
         for name, tensor in state.items():
             tensor.copy_(mapped.tensors[f"visual.{name}"]())
