@@ -6,16 +6,26 @@ import subprocess
 import sys
 
 import pytest
+import yaml
 from conftest import REPO, deep_update, default_params_dict, write_params
 
 from tracklmm.config import load_params, parse_params
 from tracklmm.errors import InputError
+from tracklmm.rehearsal.standins import SUBMISSION
 
 
 def test_presets_validate():
     default = load_params(REPO / "params.yaml")
     assert default.prepare.source == "synthetic"
-    real = load_params(REPO / "params" / "real-nuscenes.yaml")
+    with pytest.raises(InputError, match="evaluation.submission.team: empty: the challenge requires it"):
+        load_params(REPO / "params" / "real-nuscenes.yaml")  # a submission names its team before any work
+    from tracklmm.config import check_consistency
+
+    raw = deep_update(
+        yaml.safe_load((REPO / "params" / "real-nuscenes.yaml").read_text()), {"evaluation": {"submission": SUBMISSION}}
+    )
+    real = parse_params(raw)
+    check_consistency(real)
     assert real.prepare.source == "nuscenes" and real.prepare.nuscenes.version == "v1.0-trainval"
 
 
@@ -76,6 +86,7 @@ def test_stage_missing_dataroot(tmp_path):
         tmp_path / "real.yaml",
         {
             "annotation": {"splits": ["train"]},
+            "evaluation": {"submission": SUBMISSION},
             "prepare": {
                 "source": "nuscenes",
                 "out_dir": str(out),

@@ -15,8 +15,9 @@ from tracklmm.model.checkpoint import assemble, load_model, model_tensors, save_
 from tracklmm.model.config import PRESET_DIR, load_preset
 from tracklmm.model.convert import convert_base
 from tracklmm.rehearsal import weights
+from tracklmm.rehearsal.standins import rehearsal_model
 
-PRESET = load_preset("rehearsal")
+PRESET = rehearsal_model()
 LLM, QF = PRESET.llm, PRESET.query_former
 CLIP_CFG = PRESET_DIR / PRESET.clip.config_file
 

@@ -27,6 +27,7 @@ from tracklmm.config import parse_params
 from tracklmm.errors import InputError, StageFailure
 from tracklmm.layout import stage_name, stage_outputs
 from tracklmm.outputs import MARKER, TAG, Output, StageOutputs, check_owned, record_path
+from tracklmm.rehearsal.standins import SUBMISSION
 
 SMALL = {
     "scenes": {"train": 1, "val": 1, "test": 1, "base": 0},
@@ -476,6 +477,7 @@ def test_real_mode_output_around_the_users_data_is_refused_before_any_work(tmp_p
                 yaml.safe_load((REPO / "params.yaml").read_text()),
                 {
                     "annotation": {"splits": ["train"]},
+                    "evaluation": {"submission": SUBMISSION},
                     "prepare": {
                         "source": "nuscenes",
                         "out_dir": str(user),

@@ -15,7 +15,7 @@ from conftest import REPO, deep_update
 from tracklmm.cli import stage_main
 from tracklmm.config import parse_params
 from tracklmm.errors import InputError
-from tracklmm.rehearsal.standins import ALLOWED_CHANGES, changed_keys, write_standins
+from tracklmm.rehearsal.standins import allowed_change, changed_keys, write_standins
 
 REAL = REPO / "params" / "real-nuscenes.yaml"
 
@@ -119,7 +119,7 @@ def test_the_rehearsal_params_are_the_real_preset_but_for_paths_and_sizes():
         )
     }
     changed = changed_keys(made, rehearsal_params(made, files, max_examples=None))
-    assert changed and [key for key in changed if key not in ALLOWED_CHANGES] == []
+    assert changed and [key for key in changed if not allowed_change(key)] == []
 
 
 def test_the_real_route_runs_on_the_standins(route):
@@ -139,9 +139,15 @@ def test_the_real_route_runs_on_the_standins(route):
         == tracking["key_objects"]["frames_gt_only"]
         > 0
     )
+    assert tracking["key_objects"]["ctags_unmatched_by_kind"]["tracker"]["Traffic element"] > 0  # no track for them
     questions = json.loads((out / "drivelm" / "test_llama.json").read_text())
     submission = json.loads((out / "ev" / "image" / "submission.json").read_text())
     assert [r["id"] for r in submission["results"]] == [q["id"] for q in questions] and questions
+    assert [r["question"] for r in submission["results"]] == [q["conversations"][0]["value"] for q in questions]
+    assert "<image>\n" in {r["question"] for r in submission["results"]}  # the empty test question, answered
+    assert all(submission[key] for key in ("team", "authors", "email", "institution", "country"))
+    llama = Path(params.training.base.llm_path)  # as the hub ships one: shards, their index, .bin beside
+    assert (llama / "model.safetensors.index.json").is_file() and list(llama.glob("pytorch_model-*.bin"))
     metrics = json.loads((out / "em" / "image.json").read_text())
     assert metrics["scored"] is False and "accuracy" not in metrics and metrics["counts"]["questions"] == len(questions)
     report = (out / "r.md").read_text()
@@ -251,8 +257,9 @@ def test_devkit_splits_follow_the_version():
 
 def test_params_that_cannot_evaluate_are_refused_naming_both_keys():
     from tracklmm.config import check_consistency
+    from tracklmm.rehearsal.standins import SUBMISSION
 
-    raw = yaml.safe_load(REAL.read_text())
+    raw = deep_update(yaml.safe_load(REAL.read_text()), {"evaluation": {"submission": SUBMISSION}})
     check_consistency(parse_params(raw))  # the real preset: the test file, predictions only
     for changes, words in (
         ({"evaluation": {"split": "val"}}, "prepare.nuscenes.val_scenes is empty"),

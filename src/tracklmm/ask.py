@@ -29,7 +29,7 @@ from tracklmm.model.checkpoint import inference_device, load_model
 from tracklmm.model.clip_encoder import FeatureCache
 from tracklmm.model.prompt import encode_prompts
 from tracklmm.runs.registry import asker_settings, load_registered
-from tracklmm.tracking.detections import load_results
+from tracklmm.tracking.detections import load_results, read_results
 from tracklmm.tracking.keyobjects import KeyObjectConfig, TrackWindows, build_frame, match_ctags, select
 
 ASK_ID = "ask"
@@ -57,7 +57,7 @@ class Asker:
         self.device = next(model.parameters()).device
         self.cache = FeatureCache(settings["feature_cache"], model.cfg.clip, device=self.device)
         self.key_cfg = KeyObjectConfig(**settings["key_objects"])
-        self._tracks = None
+        self._tracks: dict[str, dict] = {}  # per scene token
 
     def sample_token(self, scene: str, frame: str) -> str:
         """A scene (name or token) and a frame (0-based key-frame number or sample token)."""
@@ -79,14 +79,30 @@ class Asker:
             field="--frame",
         )
 
-    def tracker_tracks(self):
-        if self._tracks is None:
-            tracks_path = Path(self.settings["tracks"])
-            if not tracks_path.is_file():
-                raise InputError("no tracker tracks (run the tracking stage first)", file=tracks_path)
-            samples = [s["token"] for s in self.nusc.sample]
-            self._tracks = load_results(tracks_path, samples, tracking=True)
-        return self._tracks
+    def tracker_tracks(self, sample_token: str):
+        """The tracker's tracks of the scene asked about (the tracking stage tracks the splits it
+        was asked to, e.g. val only on the paper route)."""
+        tracks_path = Path(self.settings["tracks"])
+        if not tracks_path.is_file():
+            raise InputError(
+                "no tracker tracks (run the tracking stage first, or ask with --tracks gt)", file=tracks_path
+            )
+        scene = self.nusc.get("scene", self.nusc.get("sample", sample_token)["scene_token"])
+        if scene["token"] not in self._tracks:
+            samples, token = [], scene["first_sample_token"]
+            while token:
+                samples.append(token)
+                token = self.nusc.get("sample", token)["next"]
+            raw = read_results(tracks_path, tracking=True)
+            if not all(token in raw["results"] for token in samples):
+                raise InputError(
+                    f"the tracker tracked no sample of scene {scene['name']} (the tracking stage tracks the "
+                    "splits it evaluates); ask with --tracks gt, or track that scene's split",
+                    file=tracks_path,
+                    field=scene["name"],
+                )
+            self._tracks[scene["token"]] = load_results(tracks_path, samples, tracking=True, raw=raw)
+        return self._tracks[scene["token"]]
 
     def ctags(self, sample_token: str, question: str) -> list:
         """The question's c-tags, each inside its camera's image at this frame (else an error)."""
@@ -103,7 +119,7 @@ class Asker:
         """The model's track inputs for this question and the ids of the objects they hold."""
 
         entry, pools = build_frame(
-            self.nusc, sample_token, self.tracker_tracks() if source == "tracker" else None, self.key_cfg
+            self.nusc, sample_token, self.tracker_tracks(sample_token) if source == "tracker" else None, self.key_cfg
         )
         pool = pools[source]
         forced = match_ctags(self.nusc, sample_token, pool, tags, self.key_cfg.ctag_max_px)

@@ -29,7 +29,7 @@ from tracklmm.env import PACKAGE_CHECKOUT
 from tracklmm.model.checkpoint import load_model
 from tracklmm.model.sources import clip_state, read_adapter
 from tracklmm.outputs import MARKER, Output, check_owned, directory_record
-from tracklmm.rehearsal.standins import ALLOWED_CHANGES, changed_keys, write_standins
+from tracklmm.rehearsal.standins import allowed_change, changed_keys, write_standins
 from tracklmm.rehearsal.weights import expected_base_tensors
 
 
@@ -85,13 +85,34 @@ def check(repo: Path, standins: Path, params: dict) -> dict:
         assert metrics["scored"] is False and "accuracy" not in metrics, variant
     tracking = json.loads((repo / "metrics" / "tracking.json").read_text())
     assert tracking["eval_split"] == "val" and tracking["amota"] is not None and tracking["gt_only_samples"] > 0
+    unmatched = tracking["key_objects"]["ctags_unmatched_by_kind"]["tracker"]
+    assert unmatched.get("Traffic element", 0) > 0, unmatched  # traffic lights and signs name no track
+    answer = ask(repo, params, variants[-1], questions[0])
     return {
         "converted_tensors_equal": len(expected),
         "submissions": variants,
         "test_questions": len(questions),
         "amota_official_val": round(tracking["amota"], 3),
         "gt_only_samples": tracking["gt_only_samples"],
+        "ctags_unmatched_by_kind": unmatched,
+        "ask": answer,
     }
+
+
+def ask(repo: Path, params: dict, variant: str, record: dict) -> str:
+    """``python -m tracklmm.ask`` in the rehearsal's checkout, about the first test question."""
+    checkpoint = repo / params["training"]["finetuning"]["out_dir"] / variant / "checkpoint"
+    question = record["conversations"][0]["value"].removeprefix("<image>\n")
+    done = subprocess.run(
+        [sys.executable, "-m", "tracklmm.ask", "--checkpoint", str(checkpoint), "--scene", record["scene_token"]]
+        + ["--frame", record["sample_token"], "--question", question, "--params", "params.yaml"],
+        cwd=repo,
+        env=clean_env(repo, repo.parent),
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    return done.stdout.splitlines()[0] if done.stdout.strip() else ""
 
 
 def rehearse(work: Path, *, log=print) -> dict:
@@ -113,7 +134,7 @@ def rehearse(work: Path, *, log=print) -> dict:
 def _rehearse(work: Path, started: float, log) -> dict:
     real = PACKAGE_CHECKOUT / "params" / "real-nuscenes.yaml"
     made = write_standins(work / "standins", real)
-    extra = [k for k in changed_keys(yaml.safe_load(real.read_text()), made["params"]) if k not in ALLOWED_CHANGES]
+    extra = [k for k in changed_keys(yaml.safe_load(real.read_text()), made["params"]) if not allowed_change(k)]
     assert not extra, f"the rehearsal params differ from params/real-nuscenes.yaml beyond paths and sizes: {extra}"
     log(f"rehearsal: stand-ins in {work / 'standins'} ({time.perf_counter() - started:.0f} s)")
     repo = clone_checkout(PACKAGE_CHECKOUT, work / "repo")

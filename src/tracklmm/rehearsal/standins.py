@@ -7,9 +7,13 @@
   ``v1_1_val_nus_q_only.json`` (test format, tags kept, every answer empty);
 - a detector's nuScenes detection-results JSON for the official val scenes only (as published
   detections are), so the train split runs GT-only by ``tracking.gt_only_splits``;
-- a Hugging Face Llama directory, a BIAS-7B-layout LLaMA-Adapter checkpoint and an open_clip
-  file of matching widths (rehearsal/weights.py);
-- ``params.yaml``: params/real-nuscenes.yaml with paths and sizes changed, nothing else.
+- a Hugging Face Llama directory as the hub ships one (sharded fp16 safetensors with their index,
+  the pickled ``.bin`` shards beside them, a tokenizer without a pad token), a BIAS-7B-layout
+  LLaMA-Adapter checkpoint and an open_clip file of matching widths (rehearsal/weights.py);
+- the world at nuScenes' 1600 x 900 with its calibration; DriveLM c-tags on traffic lights and
+  signs (no tracker tracks them); an empty question in the test file;
+- ``params.yaml``: params/real-nuscenes.yaml with paths, sizes (the paper preset's
+  ``model_overrides``) and the submission's wrapper changed, nothing else.
 """
 
 from __future__ import annotations
@@ -23,20 +27,50 @@ from tracklmm.config import SyntheticWorld
 from tracklmm.data.drivelm_format import extract_test_format
 from tracklmm.data.nuscenes_db import open_nuscenes
 from tracklmm.data.synthetic.world import generate_world
-from tracklmm.model.config import PRESET_DIR, load_preset
+from tracklmm.model.config import PRESET_DIR, flatten_overrides, load_preset
 from tracklmm.rehearsal import weights
 from tracklmm.tracking.detections import DetectorNoise, results_file, simulate_detections
 from tracklmm.tracking.run import scene_samples
 
-PRESET = "rehearsal"  # model/presets/rehearsal.json: the paper preset's shape at tiny widths
-# What the rehearsal may change in params/real-nuscenes.yaml: where the files are, and sizes
-# (world, model, steps, batches, workers; the CPU instead of GPUs). Tested.
+# The paper preset at widths a CPU trains in seconds: sizes only (every other knob is the paper's),
+# given as the real preset's training.model_overrides, as a user shrinks a model.
+SIZES = {
+    "clip": {
+        "model_name": "openclip-tiny-vit-quickgelu",
+        "config_file": "openclip-tiny-vit-quickgelu.json",
+        "image_size": 64,
+        "token_dim": 64,
+    },
+    "llm": {
+        "vocab_size": 1024,
+        "hidden_size": 128,
+        "intermediate_size": 344,
+        "num_hidden_layers": 4,
+        "num_attention_heads": 4,
+        "num_key_value_heads": 4,
+        "max_position_embeddings": 512,
+        "adapter_layers": 3,
+        "adapter_len": 4,
+    },
+    "query_former": {"dim": 64, "depth": 2, "heads": 4, "n_query": 4},
+    "trajectory": {"dim": 64, "depth": 2, "heads": 4, "out_dim": 128},
+}
+# The challenge requires a submission's wrapper fields (evaluation.submission); the rehearsal's own.
+SUBMISSION = {
+    "team": "tracklmm rehearsal",
+    "authors": ["tracklmm rehearsal"],
+    "email": "rehearsal@localhost",
+    "institution": "tracklmm",
+    "country": "none",
+}
+# What the rehearsal may change in params/real-nuscenes.yaml: where the files are, sizes (world,
+# model, steps, batches, workers; the CPU instead of GPUs) and the submission's wrapper. Tested.
 ALLOWED_CHANGES = (
     "prepare.nuscenes.dataroot",
     "prepare.nuscenes.drivelm_train",
     "prepare.nuscenes.drivelm_test",
     "tracking.detections",
-    "training.model_preset",
+    "training.model_overrides",
     "training.max_examples",
     "training.base.llm_path",
     "training.base.adapter_checkpoint",
@@ -47,12 +81,23 @@ ALLOWED_CHANGES = (
     "annotation.workers",
     "evaluation.batch_size",
     "evaluation.max_new_tokens",
+    *(f"evaluation.submission.{key}" for key in SUBMISSION),
     *(
         f"training.{stage}.{knob}"
         for stage in ("pretraining", "finetuning")
         for knob in ("epochs", "warmup_epochs", "batch_size", "max_length", "checkpoint_every")
     ),
 )
+
+
+def allowed_change(key: str) -> bool:
+    """A changed params key the rehearsal may change (one of ALLOWED_CHANGES or inside one)."""
+    return any(key == allowed or key.startswith(allowed + ".") for allowed in ALLOWED_CHANGES)
+
+
+def rehearsal_model():
+    """The paper preset with the rehearsal's sizes: what the base stage converts the stand-ins to."""
+    return load_preset("paper").with_changes(**flatten_overrides(SIZES))
 
 
 def _official_names(train: int, test: int) -> tuple[list[str], list[str]]:
@@ -75,8 +120,8 @@ def write_world(root: Path, *, train: int, test: int, samples: int, seed: int) -
         samples_per_scene=samples,
         sweeps_per_sample=1,
         objects_per_scene={"min": 5, "max": 8},
-        image_width=480,
-        image_height=270,
+        image_width=1600,  # nuScenes' cameras: its resolution and calibration
+        image_height=900,
         jpeg_quality=85,
         write_images=True,
         write_lidar=True,
@@ -84,6 +129,8 @@ def write_world(root: Path, *, train: int, test: int, samples: int, seed: int) -
     )
     generate_world(cfg, seed, root, progress=False, scene_names=train_names + test_names, splits_file=False)
     drivelm = json.loads((root / "drivelm" / "drivelm_nus.json").read_text())
+    for entry in drivelm.values():
+        add_traffic_elements(entry)
     scenes = {
         scene["token"]: scene["name"]
         for scene in json.loads((root / "nuscenes" / cfg.version / "scene.json").read_text())
@@ -97,6 +144,8 @@ def write_world(root: Path, *, train: int, test: int, samples: int, seed: int) -
             for items in frame["QA"].values():
                 for qa in items:
                     qa["A"] = ""
+    first = next(iter(next(iter(test_file.values()))["key_frames"].values()))
+    first["QA"]["planning"].append({"Q": "", "A": "", "tag": [1]})  # an empty question is still answered
     paths = {
         "dataroot": root / "nuscenes",
         "drivelm_train": root / "drivelm" / "v1_1_train_nus.json",
@@ -116,6 +165,35 @@ def write_world(root: Path, *, train: int, test: int, samples: int, seed: int) -
             for qa in items
         ],
     }
+
+
+TRAFFIC_LIGHT, SIGN = "<c9,CAM_FRONT,812.0,95.0>", "<c8,CAM_FRONT_LEFT,1410.0,180.0>"
+
+
+def add_traffic_elements(entry: dict) -> None:
+    """DriveLM asks about traffic lights and signs, which no tracker tracks: each frame's first
+    perception QA gets one of each (a key object with Category "Traffic element"), high in the
+    image where the world has no object."""
+    for frame in entry["key_frames"].values():
+        for tag, description in ((TRAFFIC_LIGHT, "Green traffic light."), (SIGN, "Speed limit sign.")):
+            frame.setdefault("key_object_infos", {})[tag] = {
+                "Category": "Traffic element",
+                "Status": None,
+                "Visual_description": description,
+                "2d_bbox": [0.0, 0.0, 0.0, 0.0],
+            }
+        frame["QA"]["perception"].insert(
+            0,
+            {
+                "Q": f"What is the status of {TRAFFIC_LIGHT} and {SIGN}?",
+                "A": "The light is green and the sign limits the speed.",
+                "C": None,
+                "con_up": None,
+                "con_down": None,
+                "cluster": None,
+                "layer": None,
+            },
+        )
 
 
 def write_detections(root: Path, dataroot: Path, scene_names: list[str], seed: int) -> Path:
@@ -143,7 +221,7 @@ def write_detections(root: Path, dataroot: Path, scene_names: list[str], seed: i
 
 
 def write_weights(root: Path, corpus: list[str], seed: int) -> dict[str, Path]:
-    preset = load_preset(PRESET)
+    preset = rehearsal_model()
     llm, qf = preset.llm, preset.query_former
     llama = weights.write_hf_llama(
         root / "llama-2-7b-hf",
@@ -157,6 +235,7 @@ def write_weights(root: Path, corpus: list[str], seed: int) -> dict[str, Path]:
         rope_theta=llm.rope_theta,
         tokenizer_corpus=corpus,
         seed=seed,
+        hub_layout=True,
     )
     state = weights.adapter_state(
         hidden_size=llm.hidden_size,
@@ -193,7 +272,7 @@ def rehearsal_params(real: dict, files: dict[str, Path], *, max_examples: int | 
     params["tracking"]["detections"] = str(files["detections"])
     params["annotation"]["workers"] = 1
     training = params["training"]
-    training.update(model_preset=PRESET, max_examples=max_examples)
+    training.update(model_overrides=SIZES, max_examples=max_examples)
     training["ray"].update(num_workers=1, use_gpu=False, cpus_per_worker=2)
     training["base"].update(
         llm_path=str(files["llm_path"]),
@@ -203,6 +282,7 @@ def rehearsal_params(real: dict, files: dict[str, Path], *, max_examples: int | 
     for stage in ("pretraining", "finetuning"):
         training[stage].update(epochs=1, warmup_epochs=0.2, batch_size=8, max_length=192, checkpoint_every=100)
     params["evaluation"].update(batch_size=16, max_new_tokens=16)
+    params["evaluation"]["submission"].update(SUBMISSION)
     return params
 
 

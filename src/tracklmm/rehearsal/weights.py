@@ -1,7 +1,8 @@
 """Stand-ins for the user's weight files, in their exact public layouts, at any width.
 
-- ``write_hf_llama``: a Hugging Face Llama directory (config.json, model.safetensors, tokenizer
-  files) saved by transformers itself, as Llama-2-7b-hf ships;
+- ``write_hf_llama``: a Hugging Face Llama directory (config.json, safetensors, tokenizer files)
+  saved by transformers itself; with ``hub_layout`` as Llama-2-7b-hf ships (fp16 shards and their
+  index, pickled .bin shards beside them, a Llama tokenizer without a pad token);
 - ``write_adapter_checkpoint``: a LLaMA-Adapter-V2 ``BIAS-7B.pth`` ({"config", "model"}, Meta
   names, one gate per layer, the wq bias in Meta's interleaved rotary layout), optionally with
   OpenAI CLIP's tensors under ``clip.`` or LoRA tensors (a LORA-BIAS file);
@@ -38,8 +39,12 @@ def write_hf_llama(
     rope_theta: float = 10000.0,
     tokenizer_corpus: list[str],
     seed: int = 0,
+    hub_layout: bool = False,
 ) -> Path:
-    """A tiny Llama saved by transformers (safetensors) with a byte-level BPE tokenizer beside it."""
+    """A tiny Llama saved by transformers (safetensors) with a byte-level BPE tokenizer beside it.
+    ``hub_layout``: as meta-llama/Llama-2-7b-hf ships: fp16 safetensors shards with their index,
+    the pickled ``pytorch_model-*.bin`` shards and their index beside them (never to be read), and
+    a Llama tokenizer (byte-fallback BPE on "▁"-joined words, <unk> 0 <s> 1 </s> 2, no pad token)."""
     # transformers only where a tokenizer, model or scheduler is built
     from transformers import LlamaConfig, LlamaForCausalLM
 
@@ -65,13 +70,58 @@ def write_hf_llama(
             for name, param in model.named_parameters():
                 if "norm" in name:
                     param.uniform_(0.5, 1.5)
-    model.save_pretrained(directory, safe_serialization=True)
-    tokenizer = train_bpe(tokenizer_corpus, vocab_size, directory / "bpe")
-    tokenizer.save_pretrained(directory)
-    for leftover in (directory / "bpe").iterdir():
-        leftover.unlink()
-    (directory / "bpe").rmdir()
+    if not hub_layout:
+        model.save_pretrained(directory)
+        tokenizer = train_bpe(tokenizer_corpus, vocab_size, directory / "bpe")
+        tokenizer.save_pretrained(directory)
+        for leftover in (directory / "bpe").iterdir():
+            leftover.unlink()
+        (directory / "bpe").rmdir()
+        return directory
+    model.half().save_pretrained(directory, max_shard_size="1MB")
+    shards = json.loads((directory / "model.safetensors.index.json").read_text())["weight_map"]
+    pickled = {
+        name: f"pytorch_model-{shard.split('-', 1)[1].removesuffix('.safetensors')}.bin"
+        for name, shard in shards.items()
+    }
+    state = model.state_dict()
+    for shard in sorted(set(pickled.values())):
+        torch.save({n: state[n] for n, s in pickled.items() if s == shard}, directory / shard)
+    (directory / "pytorch_model.bin.index.json").write_text(json.dumps({"metadata": {}, "weight_map": pickled}))
+    write_llama_tokenizer(directory, tokenizer_corpus, vocab_size)
     return directory
+
+
+def write_llama_tokenizer(directory: Path, corpus: list[str], vocab_size: int) -> None:
+    """tokenizer.json, tokenizer_config.json and special_tokens_map.json as Llama-2's hub folder
+    has them: byte-fallback BPE over "▁"-joined words, <unk> 0, <s> 1, </s> 2, no pad token."""
+    from tokenizers import Tokenizer, decoders, models, normalizers, trainers
+
+    tokenizer = Tokenizer(models.BPE(unk_token="<unk>", byte_fallback=True, fuse_unk=True))
+    tokenizer.normalizer = normalizers.Sequence([normalizers.Prepend("▁"), normalizers.Replace(" ", "▁")])
+    tokenizer.decoder = decoders.Sequence(
+        [decoders.Replace("▁", " "), decoders.ByteFallback(), decoders.Fuse(), decoders.Strip(" ", 1, 0)]
+    )
+    byte_tokens = [f"<0x{b:02X}>" for b in range(256)]
+    trainer = trainers.BpeTrainer(
+        vocab_size=vocab_size, special_tokens=["<unk>", "<s>", "</s>", *byte_tokens], show_progress=False
+    )
+    tokenizer.train_from_iterator(corpus, trainer=trainer)
+    tokenizer.save(str(directory / "tokenizer.json"))
+    specials = {"bos_token": "<s>", "eos_token": "</s>", "unk_token": "<unk>"}
+    (directory / "special_tokens_map.json").write_text(json.dumps(specials))
+    (directory / "tokenizer_config.json").write_text(
+        json.dumps(
+            {
+                "tokenizer_class": "LlamaTokenizer",
+                "add_bos_token": True,
+                "add_eos_token": False,
+                "legacy": False,
+                "model_max_length": 1_000_000_000_000_000_019_884_624_838_656,
+                **specials,
+            }
+        )
+    )
 
 
 def adapter_state(
@@ -190,7 +240,13 @@ def expected_base_tensors(llama_dir: Path, adapter: dict, clip: dict, llm) -> di
     by hand (w1 the gate, w3 the up projection, the wq bias re-ordered for HF's rotary layout, the
     adapter's trained norms over the Llama's), CLIP's visual tower."""
 
-    out = {f"llm.{name}": tensor for name, tensor in load_file(str(Path(llama_dir) / "model.safetensors")).items()}
+    index = Path(llama_dir) / "model.safetensors.index.json"
+    files = (
+        sorted({Path(llama_dir) / f for f in json.loads(index.read_text())["weight_map"].values()})
+        if index.is_file()
+        else [Path(llama_dir) / "model.safetensors"]
+    )
+    out = {f"llm.{name}": tensor for file in files for name, tensor in load_file(str(file)).items()}
     head = llm.hidden_size // llm.num_attention_heads
     rows = torch.tensor([h * head + r for h in range(llm.num_attention_heads) for r in meta_to_hf_rows(head)])
     first_adapter = llm.num_hidden_layers - llm.adapter_layers
