@@ -348,3 +348,61 @@ def test_property_our_language_scores_are_the_references_on_one_line_text(items)
     reference = _reference_language([one_line(a) for a in answers], [one_line(r) for r in references])
     for key, value in reference.items():
         assert ours[key] == pytest.approx(value, abs=1e-9), key
+
+
+# ------------------------------------------------------------------------ a judge that failed
+class FailingJudge(FixedJudge):
+    """Answers some calls, fails the rest (None after its retries), as a broken endpoint does."""
+
+    backend, model, stand_in = "openai", "gpt-3.5-turbo", False
+    last_error = "URLError: <urlopen error [Errno 111] Connection refused>"
+
+    def __init__(self, answered: int = 0):
+        super().__init__(100.0)
+        self.answered = answered
+
+    def score_many(self, pairs):
+        scores = [100.0 if n < self.answered else None for n in range(len(pairs))]
+        self.answered = max(0, self.answered - len(pairs))
+        return scores
+
+
+def _judged_questions():
+    return questions_file(
+        {
+            "f": [
+                qa("What are the important objects?", f"There is {T1}.", 3),
+                qa("What actions could the ego vehicle take?", "Keep going.", 1),
+            ]
+        }
+    )
+
+
+def test_a_failing_judge_fails_the_evaluation_naming_it():
+    from tracklmm.errors import StageFailure
+
+    predictions = {"scene_f_0": f"There is {T1}.", "scene_f_1": "Keep going."}
+    with pytest.raises(
+        StageFailure, match=r"the openai judge \(gpt-3.5-turbo\) failed 2 of 2 calls .*Connection refused"
+    ):
+        evaluate(_judged_questions(), predictions, judge=FailingJudge())
+
+
+def test_a_failing_judge_marked_missing_is_never_a_zero():
+    """Match F1 100 with every judge call failed: not Match (100 + 0) / 2, no final score, not
+    comparable; one call of two failing is just as missing."""
+    predictions = {"scene_f_0": f"There is {T1}.", "scene_f_1": "Keep going."}
+    for answered in (0, 1):
+        result = evaluate(_judged_questions(), predictions, judge=FailingJudge(answered), judge_failures="missing")
+        assert result["match"]["f1_mean"] == pytest.approx(100.0) and result["match"]["score"] is None
+        assert result["judge"]["score"] is None and result["judge"]["failures"] == 2 - answered
+        assert result["judge"]["calls"] == 2 and result["final"]["score"] is None and result["final"]["ci95"] is None
+        assert result["comparable_to_leaderboard"] is False and "failed" in result["final"]["reason"]
+
+
+def test_an_odd_coordinate_count_in_a_question_is_named_as_the_questions():
+    questions = questions_file(
+        {"f": [qa("What are the important objects?", f"There is {T1}.", 3), qa("Is 1.0, 2.0, 3.0 free?", "Yes.", 0)]}
+    )
+    with pytest.raises(InputError, match="odd count of coordinates in the question"):
+        evaluate(questions, {"scene_f_0": f"There is {T1}.", "scene_f_1": "Yes."}, judge=NoJudge(), mode="reference")
