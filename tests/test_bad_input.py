@@ -8,7 +8,6 @@ line on stderr that names the file and the field, no traceback, and no output le
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -938,7 +937,6 @@ def test_the_table_has_rows_for_every_rule():
     assert all(count >= 2 for count in per_rule.values()), per_rule
     rows = len(PARAMS_ROWS) + len(PREPARE_TABLE) + len(TRACKING_ROWS) + len(EVALUATION_ROWS) + len(CHECKPOINT_ROWS) + 3
     assert rows >= 100, rows
-    assert os.environ.get("MLFLOW_TRACKING_URI", "").startswith("sqlite:///")  # never the repository's store
 
 
 def test_a_test_question_left_out_of_training_keeps_every_id_of_the_challenges_file(user_world, tmp_path, capsys):

@@ -19,7 +19,6 @@ from tracklmm.cli import stage_main
 
 CASES = int(__import__("os").environ.get("TRACKLMM_CORRUPTION_CASES", "16"))
 KINDS = ("drop", "wrong_type", "nan", "duplicate", "dangling")
-OUTCOMES: list[tuple[str, str, str]] = []  # (input, corruption, error | same), for the last test
 
 
 def _outcome(code: int, err: str, file_name: str, out: Path, produced, expected) -> str:
@@ -66,8 +65,7 @@ def _at(tree, path):
 
 
 # ------------------------------------------------------------------------------------- params
-@pytest.mark.parametrize("seed", range(CASES))
-def test_corrupted_params(seed, tmp_path, capsys):
+def _corrupt_params(seed, tmp_path, capsys) -> str:
     rng = random.Random(seed)
     raw = default_params_dict()
     kind = KINDS[seed % len(KINDS)]
@@ -101,19 +99,13 @@ def test_corrupted_params(seed, tmp_path, capsys):
     from tracklmm.config import load_params, parse_params
 
     expected = parse_params(default_params_dict()).model_dump()
-    OUTCOMES.append(
-        (
-            "params",
-            kind,
-            _outcome(
-                code,
-                capsys.readouterr().err,
-                "params.yaml",
-                tmp_path / "prepared",
-                lambda: load_params(params).model_dump(),
-                expected,
-            ),
-        )
+    return _outcome(
+        code,
+        capsys.readouterr().err,
+        "params.yaml",
+        tmp_path / "prepared",
+        lambda: load_params(params).model_dump(),
+        expected,
     )
 
 
@@ -177,8 +169,7 @@ def _real_prepare(world: Path, tmp: Path, capsys):
     return user, out, run, index
 
 
-@pytest.mark.parametrize("seed", range(CASES))
-def test_corrupted_nuscenes_tables(seed, world, tmp_path, capsys):
+def _corrupt_nuscenes_tables(seed, world, tmp_path, capsys) -> str:
     from tracklmm.data.nuscenes_db import SCHEMA
 
     user, out, run, index = _real_prepare(world, tmp_path, capsys)
@@ -218,12 +209,11 @@ def test_corrupted_nuscenes_tables(seed, world, tmp_path, capsys):
             record["token"] = "f" * 31  # nothing refers to it any more... unless something does: then dangling
     path.write_text(text if text is not None else json.dumps(records))
     code, err = run()
-    OUTCOMES.append(("tables", kind, _outcome(code, err, f"{table}.json" if code else "", out, index, expected)))
+    return _outcome(code, err, f"{table}.json" if code else "", out, index, expected)
 
 
 # ------------------------------------------------------------------------------ DriveLM files
-@pytest.mark.parametrize("seed", range(CASES))
-def test_corrupted_drivelm_file(seed, world, tmp_path, capsys):
+def _corrupt_drivelm_file(seed, world, tmp_path, capsys) -> str:
     user, out, run, index = _real_prepare(world, tmp_path, capsys)
     assert run()[0] == 0
     expected = index()
@@ -265,13 +255,11 @@ def test_corrupted_drivelm_file(seed, world, tmp_path, capsys):
             content["image_paths"]["CAM_BACK"] = "../nuscenes/samples/CAM_BACK/none.jpg"
     path.write_text(text if text is not None else json.dumps(data))
     code, err = run()
-    OUTCOMES.append(("drivelm", kind, _outcome(code, err, "drivelm_nus.json", out, index, expected)))
+    return _outcome(code, err, "drivelm_nus.json", out, index, expected)
 
 
 # ---------------------------------------------------------------------- detections and tracks
-@pytest.mark.parametrize("seed", range(CASES))
-@pytest.mark.parametrize("tracking", [False, True], ids=["detections", "tracks"])
-def test_corrupted_results_file(seed, tracking, micro_params, micro_pipeline, micro_nusc, tmp_path):
+def _corrupt_results_file(seed, tracking, micro_params, micro_nusc, tmp_path) -> str:
     import numpy as np
 
     from tracklmm.errors import InputError
@@ -308,20 +296,18 @@ def test_corrupted_results_file(seed, tracking, micro_params, micro_pipeline, mi
         loaded = load_results(path, samples, tracking=tracking, known=known)
     except InputError as err:
         assert err.file == str(path) and err.field, err
-        OUTCOMES.append(("results", kind, "error"))
-        return
-    OUTCOMES.append(("results", kind, "same"))
+        return "error"
     same = all(
         np.array_equal(getattr(loaded[t], f), getattr(valid[t], f))
         for t in samples
         for f in ("translation", "size", "yaw", "velocity", "score")
     )
     assert same, f"accepted, but the boxes changed ({kind} {field})"
+    return "same"
 
 
 # ------------------------------------------------------------------ predictions and questions
-@pytest.mark.parametrize("seed", range(CASES))
-def test_corrupted_predictions(seed, tmp_path, capsys):
+def _corrupt_predictions(seed, tmp_path, capsys) -> str:
     from test_bad_input import _questions
 
     from tracklmm.evaluation.__main__ import main
@@ -355,21 +341,37 @@ def test_corrupted_predictions(seed, tmp_path, capsys):
         entry["id"] = "scene_g_9"
     predictions.write_text(text if text is not None else json.dumps(entries))
     code = main(args)
-    OUTCOMES.append(
-        (
-            "predictions",
-            kind,
-            _outcome(code, capsys.readouterr().err, "p.json", out, lambda: json.loads(out.read_text()), expected),
-        )
-    )
+    return _outcome(code, capsys.readouterr().err, "p.json", out, lambda: json.loads(out.read_text()), expected)
 
 
-def test_most_corruptions_are_caught_not_passed_over():
-    """The properties above are not vacuous: most corruptions end in an error (the rest change
-    nothing the stages read)."""
-    by_input: dict[str, list[str]] = {}
-    for name, _, outcome in OUTCOMES:
-        by_input.setdefault(name, []).append(outcome)
-    print({name: {o: outcomes.count(o) for o in set(outcomes)} for name, outcomes in by_input.items()})
-    for name, outcomes in by_input.items():
-        assert outcomes.count("error") >= len(outcomes) // 2, (name, outcomes)
+def _seeds(corrupt, tmp_path: Path) -> list[str]:
+    """``corrupt(seed, folder)`` for every seed, each in a folder of its own: each ends in one clean
+    error or no change, and most end in an error (the checks are not vacuous: the rest change
+    nothing a stage reads)."""
+    outcomes = []
+    for seed in range(CASES):
+        (tmp_path / f"seed{seed}").mkdir()
+        outcomes.append(corrupt(seed, tmp_path / f"seed{seed}"))
+    assert outcomes.count("error") >= len(outcomes) // 2, outcomes
+    return outcomes
+
+
+def test_corrupted_params(tmp_path, capsys):
+    _seeds(lambda seed, where: _corrupt_params(seed, where, capsys), tmp_path)
+
+
+def test_corrupted_nuscenes_tables(world, tmp_path, capsys):
+    _seeds(lambda seed, where: _corrupt_nuscenes_tables(seed, world, where, capsys), tmp_path)
+
+
+def test_corrupted_drivelm_file(world, tmp_path, capsys):
+    _seeds(lambda seed, where: _corrupt_drivelm_file(seed, world, where, capsys), tmp_path)
+
+
+@pytest.mark.parametrize("tracking", [False, True], ids=["detections", "tracks"])
+def test_corrupted_results_file(tracking, micro_params, micro_pipeline, micro_nusc, tmp_path):
+    _seeds(lambda seed, where: _corrupt_results_file(seed, tracking, micro_params, micro_nusc, where), tmp_path)
+
+
+def test_corrupted_predictions(tmp_path, capsys):
+    _seeds(lambda seed, where: _corrupt_predictions(seed, where, capsys), tmp_path)

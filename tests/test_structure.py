@@ -3,6 +3,7 @@ which hide a cycle from Python but not from a reader (issue 21)."""
 
 from __future__ import annotations
 
+import re
 from collections import defaultdict
 
 from conftest import REPO
@@ -115,3 +116,21 @@ def test_function_level_imports_are_heavy_dependencies_with_a_reason():
             if above < 0 or not lines[above].strip().startswith("#"):
                 wrong.append(f"{where}: no comment above saying why it is deferred")
     assert not wrong, "\n".join(wrong)
+
+
+PRIVATE = re.compile(r"\b[A-Za-z_]\w*(?:\.\w+)*\._(?:internal|private)\b")
+TUNING = re.compile(
+    r"\bgc\.(?:set_threshold|freeze|disable)\b|\btune_gc\b|RAY_TRAIN_HEALTH_CHECK|agent_register_timeout"
+)
+
+
+def test_the_product_uses_its_dependencies_public_api_and_leaves_the_interpreter_alone():
+    """Nothing under src/ imports or names a dependency's private modules (ray.train.v2._internal,
+    ray._private, ...), tunes Python's garbage collector, or sets Ray internals for the suite's
+    speed: those tie the product to one release and one machine's timings."""
+    offenders = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        for number, text in enumerate(path.read_text().splitlines(), 1):
+            if PRIVATE.search(text) or TUNING.search(text):
+                offenders.append(f"{path.relative_to(REPO)}:{number}: {text.strip()}")
+    assert not offenders, "\n".join(offenders)
