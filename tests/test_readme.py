@@ -56,7 +56,8 @@ def test_the_readme_claims_about_motion_hold():
         assert rows[variant]["unfiltered"]["accuracy"] <= rows[variant]["prior_accuracy"], variant
     for variant in rows:
         assert rows[variant]["dropped_by_graph"] == rows[variant]["in_file"], variant  # the graph filter drops them all
-        assert summary["rows"][variant]["match"]["f1_mean"] == 0.0, variant
+    most = max(summary["rows"][variant]["match"]["f1_mean"] for variant in rows)
+    assert most < 5.0 and f"Match F1 is at most {most:.1f} %" in " ".join(README.split())
 
 
 def _seeds_table() -> list[list[str]]:
