@@ -19,7 +19,7 @@ export HF_HOME := $(CURDIR)/.cache/huggingface
 export TORCH_HOME := $(CURDIR)/.cache/torch
 export PATH := $(BIN):$(PATH)
 
-.PHONY: install repro test rehearsal bench notebooks mlflow-ui mlflow-ui-stop clean-venv
+.PHONY: install repro test test-fast rehearsal bench notebooks mlflow-ui mlflow-ui-stop clean-venv
 
 $(STAMP): requirements.lock pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -37,6 +37,12 @@ test: install
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest -n 2 --dist loadgroup -rs --durations=15
+
+# The inner loop: every test but the `slow` ones (the trained micro models, whole pipelines, the
+# Ray cluster); `make test` is the whole suite.
+test-fast: install
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -n 2 --dist loadgroup -rs -m "not slow"
 
 # The paper route end to end on stand-ins in the real formats (tiny widths): dvc repro of the
 # real preset in a fresh copy of this checkout under .cache/rehearsal, then its checks.

@@ -139,6 +139,7 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
     max_length: 256
     mix_p: 0.0
     checkpoint_every: 200
+    grad_clip: null           # global gradient-norm clipping; null: none, as the released code
   pretraining:               # trajectory encoders on the annotation QAs, base frozen
     out_dir: models/pretrained
     phase: pretraining
@@ -151,6 +152,7 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
     max_length: 256
     mix_p: 0.25
     checkpoint_every: 200
+    grad_clip: null           # global gradient-norm clipping; null: none, as the released code
   finetuning:                # DriveLM fine-tuning, one run per variant (a DVC matrix)
     out_dir: models/finetuned
     seed: null                 # null: the top-level seed; a seeds sweep sets it (dvc exp run -S training.finetuning.seed=1)
@@ -166,6 +168,7 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
     max_length: 256
     mix_p: 0.25              # the paper's best GT / tracker mix
     checkpoint_every: 200
+    grad_clip: null           # global gradient-norm clipping; null: none, as the released code
 
 evaluation:                  # generate answers for the test-format questions, score with the DriveLM metric
   questions_dir: data/drivelm

@@ -1,6 +1,5 @@
-"""CPU seconds a process spends importing the model stack and exiting, under CPython's default
-collector and under env.tune_gc (what stages, `ask`, the suite and a local Ray session's workers
-run with): interleaved runs, medians. Prints one JSON line.
+"""CPU seconds a process spends importing the model stack and exiting: what every stage, `ask`
+and each Ray Train worker pays at its start. Medians of fresh interpreters; prints one JSON line.
 
     python bench/process_start.py [--repeats 5]
 
@@ -21,17 +20,15 @@ import sys
 STACK = "import tracklmm.training.loop, tracklmm.model.lmm, ray.train.torch, mlflow"
 PROGRAM = """
 import sys, time
-{setup}
 {stack}
 print(time.process_time(), len(sys.modules))
 """
-SETUPS = {"default": "", "tuned": "from tracklmm import env; env.tune_gc()"}
 
 
-def one_run(mode: str) -> dict:
+def one_run() -> dict:
     before = os.times()
     done = subprocess.run(
-        [sys.executable, "-c", PROGRAM.format(setup=SETUPS[mode], stack=STACK)],
+        [sys.executable, "-c", PROGRAM.format(stack=STACK)],
         capture_output=True,
         text=True,
         check=True,
@@ -47,20 +44,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
-    runs: dict[str, list[dict]] = {mode: [] for mode in SETUPS}
-    for _ in range(args.repeats):
-        for mode in SETUPS:  # interleaved: a host's speed drifts within minutes
-            runs[mode].append(one_run(mode))
-    out: dict = {"repeats": args.repeats, "stack": STACK}
-    for mode, results in runs.items():
-        out[mode] = {
-            "imports_cpu_s": round(statistics.median(r["imports"] for r in results), 2),
-            "exit_cpu_s": round(statistics.median(r["total"] - r["imports"] for r in results), 2),
-            "total_cpu_s": round(statistics.median(r["total"] for r in results), 2),
-            "modules": results[0]["modules"],
-        }
-    out["saved_cpu_s"] = round(out["default"]["total_cpu_s"] - out["tuned"]["total_cpu_s"], 2)
-    print(json.dumps(out))
+    results = [one_run() for _ in range(args.repeats)]
+    print(
+        json.dumps(
+            {
+                "repeats": args.repeats,
+                "stack": STACK,
+                "imports_cpu_s": round(statistics.median(r["imports"] for r in results), 2),
+                "exit_cpu_s": round(statistics.median(r["total"] - r["imports"] for r in results), 2),
+                "total_cpu_s": round(statistics.median(r["total"] for r in results), 2),
+                "modules": results[0]["modules"],
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

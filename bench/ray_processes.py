@@ -10,6 +10,7 @@ The fine-tuning training_rate.py times (`bench_run`), one 2-thread worker;
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -64,7 +65,7 @@ def main() -> None:
     start = time.perf_counter()
     _, metrics, _ = fit(
         "ray-processes",
-        dict(config, probe=time.time(), cpus_per_worker=2),
+        dataclasses.replace(config, tag=f"probe-{time.time()}", cpus_per_worker=2),
         num_workers=1,
         use_gpu=False,
         cpus_per_worker=2,

@@ -3,9 +3,9 @@
     python bench/run_all.py [--quick]
 
 Needs the data stages' outputs (`make bench` runs `dvc repro tracking` first). Figure 6 reads
-what the last `dvc repro` and full `make test` of this checkout recorded (.cache/stage_runtime/,
-.cache/test_runtime.json): rerunning a 13-minute pipeline inside a 20-minute benchmark would
-leave no time for the rest. Where a goal is missed, the profile that shows why is kept beside it.
+what the last `dvc repro` of this checkout recorded (.cache/stage_runtime/), rerunning a
+13-minute pipeline inside a benchmark would leave no time for the rest, and times `make
+test-fast` itself. Where a goal is missed, the profile that shows why is kept beside it.
 Benchmarks never fail the build: a figure that cannot run records its error.
 """
 
@@ -88,6 +88,32 @@ def machine() -> dict:
     }
 
 
+def fast_tier() -> dict:
+    """`make test-fast` (the suite less its `slow` tests, two xdist workers), timed here."""
+    started = time.perf_counter()
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            "-n",
+            "2",
+            "--dist",
+            "loadgroup",
+            "-q",
+            "-m",
+            "not slow",
+            "-p",
+            "no:cacheprovider",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
+    summary = (done.stdout.strip().splitlines() or [""])[-1]
+    return {"wall_s": round(time.perf_counter() - started, 1), "exit_status": done.returncode, "summary": summary}
+
+
 def figures(quick: bool) -> dict:
     out: dict = {}
     # 1. tracker: raw rate at exact detection counts, and devkit AMOTA on worlds of that density
@@ -136,8 +162,7 @@ def figures(quick: bool) -> dict:
         if records
         else {"error": "no stage has recorded a runtime yet: run `make repro`"}
     )
-    test_file = ROOT / ".cache" / "test_runtime.json"
-    out["test_suite"] = json.loads(test_file.read_text()) if test_file.exists() else {"error": "run `make test` first"}
+    out["test_fast"] = fast_tier()
     # 7. memory at the paper preset
     out["memory"] = run("model_memory.py", "--preset", "paper")
     # 8. what a process that imports the model stack spends before its work and after it
@@ -288,7 +313,7 @@ def markdown(result: dict) -> str:
             ]
     else:
         lines += ["", "## 5. Training", "", f"not measured: {tr.get('error')}"]
-    rp, ts = f["repro"], f["test_suite"]
+    rp, ts = f["repro"], f.get("test_fast", {"error": "not measured"})
     lines += ["", "## 6. The embedded pipeline and the suite (as last recorded in this checkout)", ""]
     if "stages" in rp:
         lines += ["| stage | wall s | peak RSS GB |", "|---|---|---|"]
@@ -301,24 +326,10 @@ def markdown(result: dict) -> str:
         lines.append(rp["error"])
     lines += [
         "",
-        f"`make test` suite: {_fmt(ts.get('wall_s'))} s for {_fmt(ts.get('tests'))} tests "
-        f"({_goal(ts['wall_s'] <= 300) if 'wall_s' in ts else 'n/a'}: <= 5 min; install not included), "
-        f"finished {ts.get('finished', 'n/a')}"
+        f"`make test-fast` (every test but the `slow` ones): {_fmt(ts['wall_s'])} s ({ts['summary']})"
         if "wall_s" in ts
-        else f"`make test`: {ts.get('error')}",
+        else f"`make test-fast`: {ts.get('error')}",
     ]
-    host = ts.get("host")
-    if host:
-        lines += [
-            "",
-            f"Meanwhile the host's {host['cores']} cores were {_fmt(host['busy_cores'], 2)} busy on average: "
-            f"{_fmt(host['processes_core_s'])} core-s in processes (the suite's, on a machine of its own), "
-            f"{_fmt(host['kernel_core_s'])} in the kernel (busiest threads: "
-            f"{', '.join(host['busiest_kernel_threads']) or 'none'}), {_fmt(host['steal_core_s'])} stolen by the "
-            "hypervisor. A CPU-bound suite's wall time is about its core-seconds over the cores.",
-        ]
-    if ts.get("slowest"):
-        lines += ["", "Its slowest phases (the profile of the suite's time):", "", "```", *ts["slowest"], "```"]
     mem = f["memory"]
     if "phases" in mem:
         lines += [
@@ -347,14 +358,12 @@ def _process_start(ps: dict) -> list[str]:
     lines = ["", "## 8. A process's start-up and exit with the model stack (CPU s, median of fresh interpreters)", ""]
     if "error" in ps:
         return lines + [ps["error"]]
-    lines += ["| collector | imports | exit (atexit + teardown) | total |", "|---|---|---|---|"]
-    for mode, label in (("default", "CPython's default"), ("tuned", "`env.tune_gc`")):
-        row = ps[mode]
-        lines.append(f"| {label} | {row['imports_cpu_s']} | {row['exit_cpu_s']} | {row['total_cpu_s']} |")
     return lines + [
+        "| imports | exit (atexit + teardown) | total |",
+        "|---|---|---|",
+        f"| {ps['imports_cpu_s']} | {ps['exit_cpu_s']} | {ps['total_cpu_s']} |",
         "",
-        f"`{ps['stack']}` ({ps['default']['modules']:,} modules), {ps['repeats']} runs each, interleaved: "
-        f"{ps['saved_cpu_s']} CPU s saved a process (bench/process_start.py).",
+        f"`{ps['stack']}` ({ps['modules']:,} modules), {ps['repeats']} runs (bench/process_start.py).",
     ]
 
 

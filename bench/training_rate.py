@@ -13,6 +13,7 @@ compares the measured step with what a sample costs without the cache: decoding 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import sys
@@ -71,7 +72,7 @@ def main() -> None:
         start = time.perf_counter()
         _, metrics, _ = fit(
             f"bench-{workers}-{repeat}",
-            dict(config, bench=(workers, repeat), cpus_per_worker=cpus),
+            dataclasses.replace(config, tag=f"bench-{workers}-{repeat}", cpus_per_worker=cpus),
             num_workers=workers,
             use_gpu=False,
             cpus_per_worker=cpus,

@@ -10,14 +10,12 @@ import socket
 import struct
 import sys
 import tempfile
-import time
 import zlib
 from pathlib import Path
 
 import hypothesis
 import pytest
 import yaml
-from host_load import snapshot, usage
 from params_reads import recording
 
 from tracklmm import env
@@ -28,15 +26,12 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 # Test runs never write into the repository's MLflow store.
 os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{tempfile.mkdtemp(prefix='tracklmm-mlflow-')}/mlflow.db"
 env.configure()
-env.tune_gc()  # the suite imports the whole stack too, in each xdist worker
 
 # Property tests keep no example database in the checkout (each run draws afresh, seeded per test).
 hypothesis.settings.register_profile("tracklmm", database=None)
 hypothesis.settings.load_profile("tracklmm")
 
 REPO = Path(__file__).resolve().parents[1]
-_STARTED = pytest.StashKey[float]()
-_HOST_AT_START = pytest.StashKey[object]()  # host_load.snapshot(), in the process that reports
 WHOLE_PIPELINE = pytest.StashKey[object]()  # test_dvc.WholePipeline, in the process that started it
 PIPELINE_DIR = "TRACKLMM_TEST_PIPELINE_DIR"  # the environment carries its place to xdist's workers
 
@@ -234,12 +229,6 @@ def micro_trained(micro_params, micro_pipeline):
     ray.shutdown()
 
 
-def pytest_sessionstart(session):
-    session.config.stash[_STARTED] = time.perf_counter()
-    if not _xdist_worker(session.config):
-        session.config.stash[_HOST_AT_START] = snapshot()
-
-
 def _xdist_worker(config) -> bool:
     return hasattr(config, "workerinput")
 
@@ -261,6 +250,17 @@ LAST = (CLUSTER_TEST, WHOLE_PIPELINE_TEST)
 # two or fewer of its tests left: tests of the cluster test's own group kept behind it, so that no
 # other unit waits on that worker behind the group's longest test while the other worker runs dry.
 KEPT_BEHIND = 2
+
+
+# A test that needs one of these is slow (`make test-fast` leaves it out): the trained micro models
+# (three fits), the rehearsal's route (conversion, two fits).
+SLOW_FIXTURES = {"micro_trained", "route"}
+
+
+def pytest_itemcollected(item):
+    """As each test is collected (before ``-m`` selects): one that needs a slow fixture is slow."""
+    if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+        item.add_marker(pytest.mark.slow)
 
 
 @pytest.hookimpl(trylast=True)  # after -k / -m deselection
@@ -321,9 +321,7 @@ def _start_pipeline(config) -> None:
 
 
 def pytest_sessionfinish(session, exitstatus):
-    """Stop this process's Ray, and the background pipeline if its test did not wait for it; record
-    the suite's wall time and how busy the host was meanwhile, and with what (host_load), for
-    bench/ (figure 6): .cache/test_runtime.json, full runs only."""
+    """Stop this process's Ray, and the background pipeline if its test did not wait for it."""
     ray = sys.modules.get("ray")  # imported by the tests that ran Ray, if any
     if ray is not None and ray.is_initialized():
         ray.shutdown()  # now: an xdist worker (and its Ray) lives on, idle, until the last one is done
@@ -331,25 +329,3 @@ def pytest_sessionfinish(session, exitstatus):
         session.config.stash[WHOLE_PIPELINE].stop()
     elif not _xdist_worker(session.config):  # its place, named but not used
         shutil.rmtree(os.environ[PIPELINE_DIR], ignore_errors=True)
-    if _xdist_worker(session.config):
-        return
-    if session.config.args not in ([], [str(REPO)], ["tests"], [str(REPO / "tests")]) or not session.testscollected:
-        return
-    from tracklmm.io import write_json
-
-    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
-    phases = [r for reports in (reporter.stats.values() if reporter else []) for r in reports if hasattr(r, "duration")]
-    slowest = sorted(phases, key=lambda r: -r.duration)[:8]
-    write_json(
-        REPO / ".cache" / "test_runtime.json",
-        {
-            "wall_s": round(time.perf_counter() - session.config.stash[_STARTED], 1),
-            "tests": session.testscollected,
-            "failed": session.testsfailed,
-            "exit_status": int(exitstatus),
-            "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
-            "slowest": [f"{r.duration:.1f} s {r.when} {r.nodeid}" for r in slowest],
-            "host": usage(session.config.stash[_HOST_AT_START], snapshot()),
-        },
-        indent=1,
-    )

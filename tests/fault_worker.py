@@ -6,8 +6,7 @@ turn, once Ray Train has registered that checkpoint (a restart resumes from the 
 one, and the controller takes a report in a poll later: a worker that died at once was restarted
 from the one before). A file beside ``mark`` counts the rank's deaths, so the restarted workers go
 on to the next step, and lists the first step each of its attempts reported, so a test can tell a
-resumed attempt from one that started over; it also keeps the collector thresholds the worker
-process ran with (env.tune_gc, set by a local session's worker set-up hook).
+resumed attempt from one that started over.
 ``hold_at``: once every crash is behind it, the worker stops at that step's report and waits
 there, so that a test kills the stage at a known step (on an idle machine a run was three steps
 past the registered one by the time a poll saw it). Pickled by value, so Ray's worker processes
@@ -16,7 +15,6 @@ need not import the tests. Run as a script, it is the base stage with such worke
 
 from __future__ import annotations
 
-import gc
 import json
 import os
 import sys
@@ -56,11 +54,6 @@ def attempts(mark: str | Path, rank: int) -> list[int]:
     return _rank_state(mark, rank)["first_steps"]
 
 
-def gc_thresholds(mark: str | Path, rank: int) -> list[int] | None:
-    """The collector thresholds of ``rank``'s worker process when it first reported (None: never)."""
-    return _rank_state(mark, rank).get("gc_thresholds")
-
-
 class _Faulty:
     def __init__(self, session, mark: str, crash_after: tuple[int, ...], hold_at: int | None):
         self._session, self._crash_after, self._hold_at = session, crash_after, hold_at
@@ -77,7 +70,6 @@ class _Faulty:
         if not self._reported:
             self._reported = True
             self._state["first_steps"].append(step)
-            self._state["gc_thresholds"] = list(gc.get_threshold())
             self._save()
         if deaths < len(self._crash_after) and step >= self._crash_after[deaths]:
             self._state["deaths"] = deaths + 1
@@ -101,10 +93,10 @@ class _Faulty:
 
 
 def faulty(mark: str | Path, crash_after: tuple[int, ...] = (), hold_at: int | None = None):
-    def worker(config: dict) -> None:
+    def worker(run) -> None:
         import ray.train
 
-        train_worker(config, session=_Faulty(ray.train, str(mark), tuple(crash_after), hold_at))
+        train_worker(run, session=_Faulty(ray.train, str(mark), tuple(crash_after), hold_at))
 
     return worker
 

@@ -21,10 +21,8 @@ import pytest
 import torch
 import yaml
 from conftest import REPO, free_port
-from fault_worker import attempts, gc_thresholds, registered_step
+from fault_worker import attempts, registered_step
 from safetensors.torch import load_file
-
-from tracklmm.env import GC_THRESHOLDS, LOCAL_RAY_TRAIN
 
 RAY = str(Path(sys.executable).parent / "ray")
 
@@ -41,8 +39,8 @@ class RayHead:
         self.dashboard_port = free_port()
         # The head's job agent starts processes by name: the venv's bin must be on PATH.
         self.env = {**env, "RAY_USAGE_STATS_ENABLED": "0", "PATH": f"{Path(sys.executable).parent}:{env['PATH']}"}
-        # Its raylet waits for its agents as long as a local session's does: the suite loads the cores.
-        self.env["RAY_agent_register_timeout_ms"] = LOCAL_RAY_TRAIN["RAY_agent_register_timeout_ms"]
+        # Its raylet waits two minutes for its agents (Ray's default ~15 s runs out on 2 loaded cores).
+        self.env["RAY_agent_register_timeout_ms"] = "120000"
         self.env.pop("RAY_TMPDIR", None)  # this head has its own --temp-dir
         self._failure: str | None = None
         self._starting = threading.Thread(target=self._start, daemon=True)
@@ -151,15 +149,8 @@ def test_a_killed_stage_resumes_as_a_job_on_the_head(head, micro_trained, micro_
         first.wait(timeout=30)
     assert first.returncode == -signal.SIGKILL and not out.exists()
     assert attempts(mark, rank=0) == attempts(mark, rank=1) == [held_at]  # no restart: killed while held
-    # the local session's worker set-up hook ran in both Train workers (env.tune_gc)
-    assert gc_thresholds(mark, rank=0) == gc_thresholds(mark, rank=1) == list(GC_THRESHOLDS)
     assert len(client.search_runs([experiment.experiment_id])) == logged
-    # A local fit starts no placement-group cleaner (launcher.local_trainer_class): nothing asks the
-    # state API that a local Ray does without, nor dies finding two local Rays (the fixture's
-    # session lives on beside this run's)
-    text = local_log.read_text()
-    assert "Started training worker group" in text
-    assert "State API may be temporarily unavailable" not in text and "multiple active Ray" not in text
+    assert "Started training worker group" in local_log.read_text()
 
     try:
         head.ready()

@@ -8,8 +8,6 @@ import sys
 
 from conftest import REPO
 
-from tracklmm.env import GC_THRESHOLDS
-
 
 def test_configure_sets_offline_quiet_and_local_caches():
     code = (
@@ -61,20 +59,3 @@ def test_the_experiment_is_marked_as_model_training(tmp_path, monkeypatch):
     assert EXPERIMENT_KIND not in client.get_experiment_by_name("older").tags
     use_experiment("older")
     assert client.get_experiment_by_name("older").tags[EXPERIMENT_KIND] == MODEL_TRAINING
-
-
-def test_a_stage_process_tunes_its_collector_and_freezes_its_heap_before_teardown(tmp_path):
-    """A stage's process collects its young generation less often while it imports and runs, and
-    its heap is frozen once its atexit handlers run (the interpreter's teardown then skips it): an
-    atexit handler registered before the stage runs after the freeze (atexit is last in, first out)."""
-    params = tmp_path / "params.yaml"
-    params.write_text((REPO / "params.yaml").read_text())
-    code = (
-        "import atexit, gc; from tracklmm.cli import stage_main; "
-        "atexit.register(lambda: print('frozen', gc.get_freeze_count() > 0)); "
-        "stage_main('report', lambda params, args: print('thresholds', *gc.get_threshold()), "
-        f"argv=['--params', {str(params)!r}])"
-    )
-    done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr[-2000:]
-    assert done.stdout.split("\n")[:2] == [f"thresholds {' '.join(map(str, GC_THRESHOLDS))}", "frozen True"]

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import random
 
@@ -33,61 +34,6 @@ def test_base_trains_with_ddp_and_reports(base_run, micro_params):
     assert rows[0] == "step,loss,lr" and [int(r.split(",")[0]) for r in rows[1:]] == list(
         range(1, metrics["steps"] + 1)
     )
-
-
-def test_a_local_fit_leaves_out_what_only_a_cluster_uses(base_run):
-    """No preemption watcher, no Train metrics, no prestarted idle workers and a longer wait for the
-    raylet's agents on a local Ray (the fixture's runs are local): set before the session starts,
-    so that its raylet has them too."""
-    import os
-
-    import psutil
-
-    from tracklmm.env import LOCAL_RAY_TRAIN
-
-    assert LOCAL_RAY_TRAIN and all(os.environ.get(key) == value for key, value in LOCAL_RAY_TRAIN.items())
-    raylets = [p for p in psutil.Process().children(recursive=True) if p.name() == "raylet"]
-    assert raylets and all(p.environ().get(key) == value for p in raylets for key, value in LOCAL_RAY_TRAIN.items())
-
-
-def test_a_local_fit_starts_none_of_the_actors_only_a_cluster_uses(base_run, tmp_path):
-    """Ray Train still adds both callbacks by default and its fixed scaling policy still needs the
-    autoscaling coordinator (else the local trainer's changes are moot); the local trainer leaves
-    out exactly those callbacks, its policy decides as Ray's does without a coordinator, and none
-    of the session's fits (the fixture's three) started any of the three actors."""
-    import ray._private.state
-    from ray.train import RunConfig, ScalingConfig
-    from ray.train.torch import TorchTrainer
-    from ray.train.v2._internal.callbacks.datasets import DatasetsCallback
-    from ray.train.v2._internal.callbacks.placement_group_callback import PlacementGroupCleanerCallback
-    from ray.train.v2._internal.execution.scaling_policy import (
-        FixedScalingPolicy,
-        ResizeDecision,
-        create_scaling_policy,
-    )
-
-    from tracklmm.training.launcher import local_trainer_class
-
-    def callbacks(trainer_class) -> set[type]:
-        # a trainer checks its storage when built: here, not ~/ray_results
-        run_config = RunConfig(storage_path=str(tmp_path / trainer_class.__name__))
-        trainer = trainer_class(lambda: None, scaling_config=ScalingConfig(num_workers=1), run_config=run_config)
-        return {type(callback) for callback in trainer._create_default_callbacks()}
-
-    default = callbacks(TorchTrainer)
-    assert default - callbacks(local_trainer_class()) == {PlacementGroupCleanerCallback, DatasetsCallback}
-
-    scaling = ScalingConfig(num_workers=2, resources_per_worker={"CPU": 1})
-    ray_policy, local_policy = create_scaling_policy(scaling), local_trainer_class().scaling_policy_class(scaling)
-    assert type(ray_policy) is FixedScalingPolicy and isinstance(local_policy, FixedScalingPolicy)
-    with pytest.raises(AssertionError):  # Ray's decides only once its coordinator client exists
-        ray_policy.make_decision_for_non_running_worker_group()
-    local_policy.after_controller_start(None)
-    assert local_policy.make_decision_for_non_running_worker_group() == ResizeDecision(2, {"CPU": 1})
-
-    started = {actor["ActorClassName"] for actor in ray._private.state.actors().values()}
-    assert "TrainController" in started and "RayTrainWorker" in started
-    assert not started & {"PlacementGroupCleaner", "DatasetManager", "_AutoscalingCoordinatorActor"}
 
 
 @pytest.fixture(scope="module")
@@ -181,7 +127,7 @@ def test_bare_loop_without_ray(micro_trained, micro_params):
     train_worker(config, again)
     assert [r["loss"] for r in again.reports] == [r["loss"] for r in session.reports]
     other = PlainSession()
-    train_worker({**config, "seed": config["seed"] + 1}, other)
+    train_worker(dataclasses.replace(config, seed=config.seed + 1), other)
     assert [r["loss"] for r in other.reports] != [r["loss"] for r in session.reports]
 
 
@@ -224,3 +170,47 @@ def test_rehearsal_draws_the_train_scenes_pretraining_qas(micro_params, micro_pi
     assert sorted(rehearsal_examples(with_share(1.0), index), key=lambda e: e.qa_id) == sorted(
         pool, key=lambda e: e.qa_id
     )
+
+
+@pytest.mark.parametrize(
+    "variant, phase",
+    [
+        ("image", "base"),
+        ("image", "finetuning"),
+        ("video", "finetuning"),
+        ("tracks", "base"),
+        ("tracks", "pretraining"),
+        ("tracks", "pretraining_objects"),
+        ("tracks", "finetuning"),
+        ("tracks", "all"),
+    ],
+)
+def test_every_trainable_parameter_of_a_phase_reaches_the_loss(variant, phase):
+    """Why DDP runs with find_unused_parameters=False (the released code searches every step):
+    every phase's trainable tensors get a gradient, at the tiny preset and with params.yaml's
+    model overrides."""
+    import yaml
+    from conftest import REPO
+    from test_model import batch_for, make
+
+    from tracklmm.model.config import flatten_overrides
+
+    overrides = flatten_overrides(yaml.safe_load((REPO / "params.yaml").read_text())["training"]["model_overrides"])
+    for changes in ({}, overrides):
+        model = make(variant, **changes)
+        model.set_phase(phase)
+        model.train()
+        model(batch_for(model))["loss"].backward()
+        unused = [name for name, p in model.named_parameters() if p.requires_grad and p.grad is None]
+        assert not unused, unused
+
+
+def test_progress_lines_at_most_every_ten_seconds_and_at_the_last_step():
+    from tracklmm.training.loop import Progress
+
+    clock = iter([0.0, 1.0, 5.0, 12.0, 13.0])
+    progress = Progress(total=4, epochs=2, clock=lambda: next(clock))
+    lines = [progress.step({"step": n, "epoch": n // 3, "loss": 1.0 / n, "samples_per_s": 8.0}) for n in (1, 2, 3, 4)]
+    assert lines[0] is None and lines[1] is None  # within 10 s of the start
+    assert lines[2] == "epoch 2/2 step 3/4 loss 0.3333 8.0 samples/s ETA 0:04"  # 12 s for 3 steps: 4 s left
+    assert lines[3].startswith("epoch 2/2 step 4/4")  # the last step always says so

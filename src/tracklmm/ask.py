@@ -199,7 +199,6 @@ def _print(result: dict) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     env.configure()
-    env.tune_gc()
     parser = argparse.ArgumentParser(prog="python -m tracklmm.ask", description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", required=True, help="checkpoint folder or models:/<name>@<alias>")
     parser.add_argument("--scene", required=True, help="scene name (scene-0003) or token")

@@ -80,7 +80,6 @@ def stage_main(
 ) -> int:
     """Run one stage: parse ``--params``, check the params and where the stage would write, run."""
     env.configure()
-    env.tune_gc()
     parser = argparse.ArgumentParser(prog=f"stages/{name}.py", description=f"tracklmm {name} stage")
     parser.add_argument("--params", default="params.yaml", help="params file (default: params.yaml)")
     parser.add_argument("--debug", action="store_true", help="show the traceback of an error")

@@ -239,6 +239,12 @@ class TrainPhase(Section):
     max_length: int = Field(..., ge=16, le=131_072)
     mix_p: float = Field(..., ge=0, le=1, description="probability of tracker (not GT) tracks per sample")
     checkpoint_every: int = Field(..., ge=1, le=10**8, description="optimiser steps between Ray Train checkpoints")
+    grad_clip: float | None = Field(
+        ...,
+        gt=0,
+        le=1e6,
+        description="clip the gradients' global norm to this; null: no clipping (the released code's)",
+    )
 
     @model_validator(mode="after")
     def _warmup_inside(self) -> TrainPhase:

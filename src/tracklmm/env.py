@@ -6,9 +6,6 @@ the same variables so that tools started outside Python (dvc, ray, mlflow) see t
 
 from __future__ import annotations
 
-import atexit
-import functools
-import gc
 import hashlib
 import os
 import tempfile
@@ -44,50 +41,6 @@ OFFLINE_AND_QUIET = {
     "TOKENIZERS_PARALLELISM": "false",
 }
 
-# Ray Train's controller polls its workers every 2 s by default: each fit waits ~3.5 s of that at
-# start and end (measured, bench/README.md). A local run polls often; a cluster may set its own.
-RAY_TRAIN_TUNING = {"RAY_TRAIN_HEALTH_CHECK_INTERVAL_S": "0.25"}
-
-# A local Ray (no address) is this machine alone: no preemptible node for Ray Train's preemption
-# watcher (an actor process per fit) and no dashboard to show its metrics; and the raylet's idle
-# workers, prestarted when the driver connects, have Ray's default runtime env, not the one Train
-# gives its controller and what it starts (env vars of its own), so the fit's actors leave them idle.
-# A local session's raylet dies when its Python agents have not written their ports within Ray's
-# agent wait (seen at ~15 s, on 2 loaded cores: the agents are Python processes that import half
-# of Ray); a busy laptop gets two minutes.
-# Set by the launcher for local runs only, unless the user chose a value; a cluster keeps Ray's
-# defaults.
-LOCAL_RAY_TRAIN = {
-    "RAY_TRAIN_ENABLE_PREEMPTION_WATCHER": "0",
-    "RAY_TRAIN_METRICS_ENABLED": "0",
-    "RAY_prestart_worker_first_driver": "0",
-    "RAY_agent_register_timeout_ms": "120000",
-}
-
-
-# CPython collects its youngest generation every 700 new container objects. Importing torch,
-# transformers, Ray and MLflow (~5,400 modules, ~1M objects) runs ~1,400 collections there, 8 of
-# them full, and the interpreter's teardown walks the whole heap once more: 7.2 + 1.8 CPU s a
-# process, 6.3 + 0.4 tuned (bench/results.md, figure 8). Every 100,000 still collects each cycle,
-# 140 times less often; the older generations keep Python's ratios.
-GC_THRESHOLDS = (100_000, 10, 10)
-
-
-def tune_gc() -> None:
-    """The collector for a process that imports the whole model stack: a stage, `ask`, the
-    evaluation command, a local Ray session's workers (its set-up hook, training.launcher), the
-    test suite. Also freezes the heap at exit, so that the interpreter's teardown does not walk it
-    once more (~1.5 CPU s for a training stage): every atexit handler (Ray's shutdown, MLflow's)
-    still runs, cycles left at exit are freed by the OS. Set by entry points, never on import."""
-    gc.set_threshold(*GC_THRESHOLDS)
-    _freeze_at_exit()
-
-
-@functools.cache
-def _freeze_at_exit() -> None:
-    """Registered once per process, however many entry points it runs (the suite runs many)."""
-    atexit.register(gc.freeze)
-
 
 def cache_dirs(root: Path) -> dict[str, str]:
     """Caches that libraries would otherwise put under ~ (never ~/.cache); Ray's results go to
@@ -117,7 +70,6 @@ def configure(root: Path | None = None) -> None:
     (root / "mlruns").mkdir(exist_ok=True)
     defaults = {
         **OFFLINE_AND_QUIET,
-        **RAY_TRAIN_TUNING,
         **cache_dirs(root),
         "MLFLOW_TRACKING_URI": mlflow_tracking_uri(root),
         "TRACKLMM_ROOT": str(root),

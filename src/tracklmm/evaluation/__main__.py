@@ -18,7 +18,6 @@ from tracklmm.outputs import Output, StageOutputs
 
 def main(argv=None) -> int:
     env.configure()
-    env.tune_gc()
     parser = argparse.ArgumentParser(prog="python -m tracklmm.evaluation", description="DriveLM challenge metric")
     parser.add_argument("--predictions", required=True)
     parser.add_argument("--questions", required=True)

@@ -10,9 +10,6 @@ as the stage's output checkpoint.
 from __future__ import annotations
 
 import functools
-import hashlib
-import json
-import os
 import shutil
 import signal
 import threading
@@ -20,15 +17,13 @@ from pathlib import Path
 
 import torch
 
-from tracklmm.env import LOCAL_RAY_TRAIN, repo_root, tune_gc
+from tracklmm.env import repo_root
 from tracklmm.errors import InputError, StageFailure
-from tracklmm.training.loop import train_worker
+from tracklmm.training.loop import WorkerConfig, train_worker
 
 
-def run_name(stage: str, config: dict) -> str:
-    stable = {k: v for k, v in config.items() if k != "mlflow_run_id"}
-    digest = hashlib.sha256(json.dumps(stable, sort_keys=True, default=str).encode()).hexdigest()[:12]
-    return f"{stage}-{digest}"
+def run_name(stage: str, config: WorkerConfig) -> str:
+    return f"{stage}-{config.digest()}"
 
 
 # What Ray's bare Exception says when a local node's raylet has not registered within the fixed
@@ -61,11 +56,7 @@ def _start_ray(ray, address: str | None, num_cpus: int | None) -> None:
             num_cpus=num_cpus,
             include_dashboard=False,
             log_to_driver=True,
-            _temp_dir=os.environ.get("RAY_TMPDIR"),
-            # each worker process (Train's controller, workers, synchronisation actor) imports the
-            # model stack: ~1 CPU s less each (env.tune_gc); a cluster keeps its own
-            runtime_env={"worker_process_setup_hook": f"{tune_gc.__module__}.{tune_gc.__name__}"},
-        )
+        )  # its session folder under $RAY_TMPDIR, which env.configure sets (Ray reads it itself)
     except Exception as err:  # Ray raises a bare Exception for this one
         failure = local_start_failure(err)
         if failure is None:
@@ -82,51 +73,6 @@ def local_start_failure(err: Exception) -> StageFailure | None:
         "the local Ray did not come up within Ray's 30 s start-up wait (its raylet and agents are "
         "processes of their own: a loaded machine); nothing was trained; rerun the stage"
     )
-
-
-@functools.cache
-def local_trainer_class():
-    """TorchTrainer less what Train starts that a local fit has no use for: the placement-group
-    cleaner, which frees a dead driver's placement groups on a cluster (a local Ray ends with its
-    driver; it also asks the state API, which needs the dashboard a local run does without, and
-    warns every second), and the datasets manager (no Ray Datasets are passed), ~5 CPU s and ~2 s a
-    fit on a 2-core laptop; and the scaling policy's resource requests, which start a detached
-    autoscaling coordinator actor in a session's first fit and wait on it, for an autoscaler that a
-    local Ray does not have (~6 CPU s and ~5 s that fit, bench/README.md). Ray 2.61 has no switch
-    for any of them: its default callbacks are filtered and its fixed scaling policy is kept less its
-    requests (a test checks that Ray still adds the callbacks and that its policy needs the
-    coordinator)."""
-    # Ray only where training launches
-    from ray.train.torch import TorchTrainer
-    from ray.train.v2._internal.callbacks.datasets import DatasetsCallback
-    from ray.train.v2._internal.callbacks.placement_group_callback import PlacementGroupCleanerCallback
-    from ray.train.v2._internal.execution.scaling_policy import FixedScalingPolicy
-
-    class LocalScalingPolicy(FixedScalingPolicy):
-        """Ray's fixed-size decisions (this many workers, these resources), no resource requests."""
-
-        def after_controller_start(self, train_run_context) -> None:
-            pass
-
-        def _send_resource_request(self) -> None:
-            pass
-
-        def _maybe_send_resource_request(self) -> None:
-            pass
-
-    class LocalTorchTrainer(TorchTrainer):
-        scaling_policy_class = LocalScalingPolicy
-
-        def _create_default_callbacks(self):
-            unused = (PlacementGroupCleanerCallback, DatasetsCallback)
-            return [callback for callback in super()._create_default_callbacks() if not isinstance(callback, unused)]
-
-        def _initialize_and_run_controller(self, **controller_init_kwargs):
-            if type(controller_init_kwargs["scaling_policy"]) is FixedScalingPolicy:  # elastic ones stay Ray's
-                controller_init_kwargs["scaling_policy"] = self.scaling_policy_class(self.scaling_config)
-            return super()._initialize_and_run_controller(**controller_init_kwargs)
-
-    return LocalTorchTrainer
 
 
 def check_gpus(*, use_gpu: bool, num_workers: int, address: str | None) -> None:
@@ -200,7 +146,7 @@ def registered_checkpoint(run_dir: Path) -> str | None:
 
 def fit(
     stage: str,
-    config: dict,
+    config: WorkerConfig,
     *,
     num_workers: int,
     use_gpu: bool,
@@ -220,14 +166,10 @@ def fit(
     storage = storage if storage.is_absolute() else (repo_root() / storage)
     storage.mkdir(parents=True, exist_ok=True)
     name = run_name(stage, config)
-    if not address:
-        for key, value in LOCAL_RAY_TRAIN.items():
-            os.environ.setdefault(key, value)
     init_ray(address, None if address else max(2, int(num_workers * cpus_per_worker)))
     resources = {"CPU": cpus_per_worker} | ({"GPU": 1} if use_gpu else {})
-    trainer = (TorchTrainer if address else local_trainer_class())(
-        worker or train_worker,
-        train_loop_config=config,
+    trainer = TorchTrainer(
+        functools.partial(worker or train_worker, config),  # the worker's typed config, pickled by Ray
         scaling_config=ScalingConfig(num_workers=num_workers, use_gpu=use_gpu, resources_per_worker=resources),
         run_config=RunConfig(
             name=name,

@@ -11,11 +11,14 @@ ends where an uninterrupted run ends.
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 import math
 import random
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -23,6 +26,7 @@ from safetensors.torch import save_file
 from torch.utils.data import DataLoader, DistributedSampler
 
 from tracklmm import env
+from tracklmm.config import TrainPhase
 from tracklmm.inputs.collate import Collator
 from tracklmm.inputs.examples import Example
 from tracklmm.model.checkpoint import assemble, lineage
@@ -33,6 +37,40 @@ from tracklmm.model.tokenizer import load_tokenizer
 from tracklmm.tracking.keyobjects import TrackWindows
 
 HISTORY = "history.json"
+# At most one progress line per this many seconds from rank 0 (a person watching a long stage).
+PROGRESS_EVERY_S = 10.0
+
+
+@dataclass(frozen=True)
+class WorkerConfig:
+    """Everything a Train worker needs, typed and frozen: Ray pickles it to each worker, and its
+    digest names the run (a rerun with the same config resumes from its checkpoints). ``tag``
+    sets runs apart that would otherwise share a name (benchmarks' repeats)."""
+
+    seed: int
+    model: ModelConfig
+    parents: tuple[str, ...]
+    new: tuple[str, ...]  # the tensors this stage starts afresh (everything else from the parents)
+    examples: tuple[Example, ...]
+    tokenizer: str
+    feature_cache: str
+    dataroot: str
+    windows: str
+    settings: TrainPhase  # the phase's knobs: epochs, lr, batch, mixing, clipping, checkpoints
+    cpus_per_worker: float
+    log_every: int = 20
+    mlflow_run_id: str | None = None
+    mlflow_uri: str | None = None
+    tag: str = ""
+
+    def digest(self) -> str:
+        stable = {
+            **{f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "mlflow_run_id"},
+            "model": self.model.to_dict(),
+            "settings": self.settings.model_dump(),
+            "examples": [list(e.__dict__.values()) for e in self.examples],
+        }
+        return hashlib.sha256(json.dumps(stable, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
 class LengthGroupedBatches:
@@ -80,16 +118,16 @@ def effective_lr(base_lr: float, global_batch: int) -> float:
     return base_lr * global_batch / 256
 
 
-def worker_features(config: dict, cfg, examples: list[Example], device, rank: int, world: int):
+def worker_features(run: WorkerConfig, examples: tuple[Example, ...], device, rank: int, world: int):
     """The CLIP tokens of every image the examples use: this worker computes its share of those
     the cache lacks (where the GPUs are), waits for the others, then reads them lazily."""
 
     paths = sorted({p for e in examples for p in e.images})
-    cache = FeatureCache(config["feature_cache"], cfg.clip, device=device)
-    cache.fill([Path(config["dataroot"]) / p for p in paths], rank=rank, world=world)
+    cache = FeatureCache(run.feature_cache, run.model.clip, device=device)
+    cache.fill([Path(run.dataroot) / p for p in paths], rank=rank, world=world)
     if world > 1:
         torch.distributed.barrier()
-    return cache.features({p: Path(config["dataroot"]) / p for p in paths})
+    return cache.features({p: Path(run.dataroot) / p for p in paths})
 
 
 def _save_state(
@@ -167,9 +205,8 @@ class PlainSession:
         self.reports.append(dict(metrics))
 
 
-def train_worker(config: dict, session=None) -> None:
-    """One worker's training; ``config`` is plain data so Ray can ship it. ``session`` replaces
-    ray.train (PlainSession for the bare loop)."""
+def train_worker(run: WorkerConfig, session=None) -> None:
+    """One worker's training. ``session`` replaces ray.train (PlainSession for the bare loop)."""
     # transformers only where a tokenizer, model or scheduler is built
     from transformers import get_cosine_schedule_with_warmup
 
@@ -178,57 +215,59 @@ def train_worker(config: dict, session=None) -> None:
         # Ray only where training launches
         import ray.train as session
     ray_train = session
+    settings = run.settings
     # Ray gives each worker OMP_NUM_THREADS=1 whatever its CPU share: use the CPUs it was granted.
-    torch.set_num_threads(max(1, int(config.get("cpus_per_worker", 1))))
+    torch.set_num_threads(max(1, int(run.cpus_per_worker)))
     context = ray_train.get_context()
     rank, world = context.get_world_rank(), context.get_world_size()
-    torch.manual_seed(config["seed"])
-    cfg = ModelConfig.from_dict(config["model"])
+    torch.manual_seed(run.seed)
+    cfg = run.model
     device = ray_train.torch.get_device()
     # On a GPU the frozen weights live in bf16 (half the memory of a 7B model), the trained ones
     # in fp32 for AdamW; on the CPU everything is fp32.
     frozen_dtype = torch.bfloat16 if device.type == "cuda" else None
-    model, provided = assemble(
-        cfg, lineage(*config["parents"]), device=device, dtype=frozen_dtype, new=tuple(config["new"])
-    )
+    model, provided = assemble(cfg, lineage(*run.parents), device=device, dtype=frozen_dtype, new=run.new)
     initialised = {name for name, _ in model.named_parameters() if name not in provided}
-    model.set_phase(config["phase"])
+    model.set_phase(settings.phase)
     keep_trainable_fp32(model)
-    torch.manual_seed(config["seed"] + rank)
+    torch.manual_seed(run.seed + rank)
 
-    examples = [Example(*e) for e in config["examples"]]
-    tokenizer = load_tokenizer(config["tokenizer"])
-    features = worker_features(config, cfg, examples, device, rank, world)
-    windows = TrackWindows.load(config["windows"]) if cfg.variant == "tracks" else None
+    examples = run.examples
+    tokenizer = load_tokenizer(run.tokenizer)
+    features = worker_features(run, examples, device, rank, world)
+    windows = TrackWindows.load(run.windows) if cfg.variant == "tracks" else None
     collate = Collator(
         tokenizer,
         features,
         windows,
-        max_length=config["max_length"],
-        mix_p=config["mix_p"],
-        seed=config["seed"],
+        max_length=settings.max_length,
+        mix_p=settings.mix_p,
+        seed=run.seed,
         with_tracks=cfg.variant == "tracks",
     )
-    sampler = DistributedSampler(examples, num_replicas=world, rank=rank, shuffle=True, seed=config["seed"])
+    sampler = DistributedSampler(examples, num_replicas=world, rank=rank, shuffle=True, seed=run.seed)
     batches = LengthGroupedBatches(
-        sampler, [len(e.question) + len(e.answer) for e in examples], config["batch_size"], config["seed"]
+        sampler, [len(e.question) + len(e.answer) for e in examples], settings.batch_size, run.seed
     )
     loader = DataLoader(examples, batch_sampler=batches, collate_fn=collate)
 
     model.to(device)
     wrapped = model
     if world > 1:
+        # Every phase's trainable parameters all reach the loss (tests/test_training.py checks each
+        # phase and variant), so DDP need not search the graph for unused ones every step.
         wrapped = ray_train.torch.prepare_model(
-            model, move_to_device=False, parallel_strategy_kwargs={"find_unused_parameters": True}
+            model, move_to_device=False, parallel_strategy_kwargs={"find_unused_parameters": False}
         )
-    accumulation = config["grad_accum"]
-    global_batch = config["batch_size"] * world * accumulation
+    accumulation = settings.grad_accum
+    global_batch = settings.batch_size * world * accumulation
     optimizer = torch.optim.AdamW(
-        param_groups(model, config["weight_decay"]), lr=effective_lr(config["base_lr"], global_batch), betas=(0.9, 0.95)
+        param_groups(model, settings.weight_decay), lr=effective_lr(settings.base_lr, global_batch), betas=(0.9, 0.95)
     )
     steps_per_epoch = max(1, math.ceil(len(loader) / accumulation))
-    total = steps_per_epoch * config["epochs"]
-    scheduler = get_cosine_schedule_with_warmup(optimizer, round(steps_per_epoch * config["warmup_epochs"]), total)
+    total = steps_per_epoch * settings.epochs
+    scheduler = get_cosine_schedule_with_warmup(optimizer, round(steps_per_epoch * settings.warmup_epochs), total)
+    trainable = [p for p in model.parameters() if p.requires_grad]
 
     step, start_epoch, skip, history = 0, 0, 0, []
     checkpoint = ray_train.get_checkpoint()
@@ -244,9 +283,10 @@ def train_worker(config: dict, session=None) -> None:
     autocast = (
         torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else torch.autocast("cpu", enabled=False)
     )
-    metric_log = _MetricLog(config) if rank == 0 and config.get("mlflow_run_id") else None
+    metric_log = _MetricLog(run) if rank == 0 and run.mlflow_run_id else None
+    progress = Progress(total, settings.epochs, first_step=step) if rank == 0 else None
     seen, started = 0, time.perf_counter()
-    for epoch in range(start_epoch, config["epochs"]):
+    for epoch in range(start_epoch, settings.epochs):
         batches.set_epoch(epoch)
         collate.epoch = epoch
         wrapped.train()
@@ -254,7 +294,7 @@ def train_worker(config: dict, session=None) -> None:
             if epoch == start_epoch and batch_index < skip:
                 continue
             # Dropout draws from a stream fixed by (seed, rank, step): nothing to restore on resume.
-            torch.manual_seed(config["seed"] * 1_000_003 + rank * 10_007 + step)
+            torch.manual_seed(run.seed * 1_000_003 + rank * 10_007 + step)
             batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
             with autocast:
                 loss = wrapped(batch)["loss"] / accumulation
@@ -262,6 +302,8 @@ def train_worker(config: dict, session=None) -> None:
             seen += len(batch["qa_ids"])
             if (batch_index + 1) % accumulation and batch_index + 1 != len(loader):
                 continue
+            if settings.grad_clip is not None:
+                torch.nn.utils.clip_grad_norm_(trainable, settings.grad_clip)
             optimizer.step()
             scheduler.step()
             optimizer.zero_grad(set_to_none=True)
@@ -274,8 +316,10 @@ def train_worker(config: dict, session=None) -> None:
                 "samples_per_s": seen * world / max(time.perf_counter() - started, 1e-9),
             }
             history.append([step, metrics["loss"], metrics["lr"]])
-            final = epoch == config["epochs"] - 1 and batch_index + 1 == len(loader)
-            checkpointing = step % config["checkpoint_every"] == 0 or final
+            if progress:
+                progress.step(metrics)
+            final = epoch == settings.epochs - 1 and batch_index + 1 == len(loader)
+            checkpointing = step % settings.checkpoint_every == 0 or final
             if metric_log:
                 metric_log.add(metrics, step, flush=checkpointing)
             if checkpointing:
@@ -300,16 +344,41 @@ def train_worker(config: dict, session=None) -> None:
                     ray_train.report(metrics, checkpoint=saved)
 
 
+class Progress:
+    """Rank 0's progress lines for a person watching: epoch, step of all, loss, rate and the time
+    left, at most every PROGRESS_EVERY_S seconds and once at the last step."""
+
+    def __init__(
+        self, total: int, epochs: int, *, first_step: int = 0, every_s: float = PROGRESS_EVERY_S, clock=time.monotonic
+    ):
+        self.total, self.epochs, self.first_step, self.every_s, self.clock = total, epochs, first_step, every_s, clock
+        self.started = self.last = clock()
+
+    def step(self, metrics: dict) -> str | None:
+        now, step = self.clock(), metrics["step"]
+        if now - self.last < self.every_s and step < self.total:
+            return None
+        self.last = now
+        done = max(step - self.first_step, 1)
+        left = (now - self.started) / done * (self.total - step)
+        line = (
+            f"epoch {metrics['epoch'] + 1}/{self.epochs} step {step}/{self.total} loss {metrics['loss']:.4f} "
+            f"{metrics['samples_per_s']:.1f} samples/s ETA {int(left // 60)}:{int(left % 60):02d}"
+        )
+        print(line, flush=True)
+        return line
+
+
 class _MetricLog:
     """Every step's loss, lr and rate, written to MLflow in batches: one store write per
     ``log_every`` steps and at each checkpoint (a resumed run then has no gap in its history)."""
 
-    def __init__(self, config: dict):
+    def __init__(self, run: WorkerConfig):
         # mlflow (~1.3 s to import) only where a run is logged or read
         from mlflow.tracking import MlflowClient
 
-        self.client, self.run_id = MlflowClient(tracking_uri=config["mlflow_uri"]), config["mlflow_run_id"]
-        self.every, self.pending = config["log_every"], []
+        self.client, self.run_id = MlflowClient(tracking_uri=run.mlflow_uri), run.mlflow_run_id
+        self.every, self.pending = run.log_every, []
 
     def add(self, metrics: dict, step: int, *, flush: bool) -> None:
         # mlflow (~1.3 s to import) only where a run is logged or read

@@ -36,7 +36,7 @@ from tracklmm.outputs import StageOutputs
 from tracklmm.runs.mlflow_runs import logging_after_the_swap, start_stage_run, use_experiment
 from tracklmm.runs.registry import asker_settings, export_bundle, log_bundle_model, registered_name
 from tracklmm.training.launcher import check_gpus, fit
-from tracklmm.training.loop import read_history
+from tracklmm.training.loop import WorkerConfig, read_history
 
 BASE_TOKENIZER = "tokenizer"
 CHECKPOINT = "checkpoint"
@@ -91,33 +91,23 @@ def train_config(
     tokenizer_dir: Path,
     dataroot: Path,
     new: tuple[str, ...],
-) -> dict:
-    """Everything a worker needs, as plain data (Ray ships it; its digest names the run). ``new``:
-    the tensors this stage starts afresh (everything else must come from the parents)."""
+) -> WorkerConfig:
+    """Everything a worker needs (Ray ships it; its digest names the run). ``new``: the tensors
+    this stage starts afresh (everything else must come from the parents)."""
     train = params.training
-    return {
-        "seed": stage_seed(params, settings),
-        "model": cfg.to_dict(),
-        "parents": [str(p) for p in parents],
-        "phase": settings.phase,
-        "new": list(new),
-        "examples": [list(e.__dict__.values()) for e in examples],
-        "tokenizer": str(tokenizer_dir),
-        "feature_cache": str(Path(train.feature_cache).resolve()),
-        "dataroot": str(Path(dataroot).resolve()),
-        "windows": str(Path(train.windows).resolve()),
-        "max_length": settings.max_length,
-        "mix_p": settings.mix_p,
-        "batch_size": settings.batch_size,
-        "grad_accum": settings.grad_accum,
-        "epochs": settings.epochs,
-        "warmup_epochs": settings.warmup_epochs,
-        "base_lr": settings.base_lr,
-        "weight_decay": settings.weight_decay,
-        "checkpoint_every": settings.checkpoint_every,
-        "log_every": 20,
-        "cpus_per_worker": train.ray.cpus_per_worker,
-    }
+    return WorkerConfig(
+        seed=stage_seed(params, settings),
+        model=cfg,
+        parents=tuple(str(p) for p in parents),
+        new=tuple(new),
+        examples=tuple(examples),
+        tokenizer=str(tokenizer_dir),
+        feature_cache=str(Path(train.feature_cache).resolve()),
+        dataroot=str(Path(dataroot).resolve()),
+        windows=str(Path(train.windows).resolve()),
+        settings=settings,
+        cpus_per_worker=train.ray.cpus_per_worker,
+    )
 
 
 def _run(
@@ -156,8 +146,11 @@ def _run(
     # An unreachable MLflow store fails the stage before any CLIP or training work.
     with start_stage_run(params, stage, settings.model_dump() | {"model": cfg.to_dict()}, tags) as run:
         run_id = run.info.run_id if run else None
-        config = train_config(params, settings, cfg, examples, parents, tokenizer_dir, dataroot, new)
-        config.update(mlflow_run_id=run_id, mlflow_uri=os.environ["MLFLOW_TRACKING_URI"])
+        config = dataclasses.replace(
+            train_config(params, settings, cfg, examples, parents, tokenizer_dir, dataroot, new),
+            mlflow_run_id=run_id,
+            mlflow_uri=os.environ["MLFLOW_TRACKING_URI"],
+        )
         final_dir, metrics = _fit(f"{stage}-{tags['variant']}", config, train.ray, train.runs_dir, worker)
         summary = {
             "synthetic_world": tags["data_source"] == "synthetic",
@@ -198,7 +191,7 @@ def _run(
     return summary
 
 
-def _fit(name: str, config: dict, ray_settings, runs_dir: str, worker=None) -> tuple[Path, dict]:
+def _fit(name: str, config: WorkerConfig, ray_settings, runs_dir: str, worker=None) -> tuple[Path, dict]:
     """The Ray Train fit: its final trainable tensors' folder and last reported metrics."""
     final_dir, metrics, _ = fit(
         name,
