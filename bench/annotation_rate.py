@@ -11,7 +11,6 @@ the devkit load time apart, and the whole-trainval estimate (850 x 40 key sample
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -24,7 +23,6 @@ from tracklmm import env
 env.configure()
 
 from tracklmm.annotation.generate import annotate  # noqa: E402
-from tracklmm.annotation.run import settings_from  # noqa: E402
 from tracklmm.config import load_params  # noqa: E402
 from tracklmm.data.nuscenes_db import open_nuscenes  # noqa: E402
 
@@ -48,8 +46,8 @@ def main() -> None:
         "key_samples": len(nusc.sample),
         "devkit_load_s": round(time.perf_counter() - start, 1),
     }
-    settings = settings_from(params)
-    settings = dataclasses.replace(settings, colour=args.colour)
+    annotation = params.annotation
+    settings = annotation.model_copy(update={"colour": annotation.colour.model_copy(update={"enabled": args.colour})})
     for workers in args.workers:
         start = time.perf_counter()
         annotate(nusc, [s["token"] for s in nusc.scene], settings, workers, progress=False)

@@ -29,9 +29,8 @@ from tracklmm.config import load_params  # noqa: E402
 from tracklmm.data.index import load_index  # noqa: E402
 from tracklmm.data.prepare import run_prepare  # noqa: E402
 from tracklmm.io import write_json  # noqa: E402
-from tracklmm.tracking.detections import DetectorNoise, results_file, simulate_detections  # noqa: E402
+from tracklmm.tracking.detections import results_file, simulate_detections  # noqa: E402
 from tracklmm.tracking.run import evaluate_tracks, run_tracker, scene_samples  # noqa: E402
-from tracklmm.tracking.tracker import TrackerConfig  # noqa: E402
 
 
 def main() -> None:
@@ -67,9 +66,7 @@ def main() -> None:
         nusc = index.open_nuscenes()
         scenes = index.scene_tokens("val")
         samples = [token for scene in scenes for token in scene_samples(nusc, scene)]
-        detections = simulate_detections(
-            nusc, samples, DetectorNoise(**params.tracking.simulated_detector.model_dump()), params.seed
-        )
+        detections = simulate_detections(nusc, samples, params.tracking.simulated_detector, params.seed)
         result = {
             "objects_per_scene": args.objects,
             "frames": len(samples),
@@ -77,7 +74,7 @@ def main() -> None:
         }
         tracker = params.tracking.tracker
         for matching in ("greedy", "hungarian"):
-            config = TrackerConfig(dict(tracker.gates), tracker.max_age, matching, tracker.motion)
+            config = tracker.model_copy(update={"matching": matching})
             rates = []
             for _ in range(3):
                 timing: dict = {}

@@ -19,8 +19,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
+from tracklmm.config import TrackerSettings
 from tracklmm.tracking.boxes import TRACKING_CLASSES, FrameBoxes
-from tracklmm.tracking.tracker import TrackerConfig, track_scene
+from tracklmm.tracking.tracker import track_scene
 
 GATES = {"car": 4.0, "truck": 4.0, "bus": 5.5, "trailer": 3.0, "pedestrian": 1.0, "motorcycle": 13.0, "bicycle": 3.0}
 
@@ -59,7 +60,7 @@ def main() -> None:
     result = {"detections_per_frame": args.detections, "frames": args.frames}
     for matching in ("greedy", "hungarian"):
         for motion in ("centerpoint", "kalman"):
-            config = TrackerConfig(GATES, 3, matching, motion)
+            config = TrackerSettings(gates=GATES, max_age=3, matching=matching, motion=motion)
             times = []
             for _ in range(3):
                 start = time.perf_counter()

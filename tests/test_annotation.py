@@ -8,9 +8,11 @@ import shutil
 
 import numpy as np
 import pytest
+from conftest import default_params_dict
 
 from tracklmm.annotation import kinematics
-from tracklmm.annotation.run import run_annotation, settings_from
+from tracklmm.annotation.run import run_annotation
+from tracklmm.config import parse_params
 from tracklmm.data.synthetic.motion import GRID_DT
 from tracklmm.data.synthetic.world import token
 from tracklmm.errors import InputError
@@ -75,7 +77,7 @@ def _answers(records, truth_lookup, rules):
 
 def test_average_speed_within_0_1(annotated, truth_lookup, micro_params):
     records, _ = annotated
-    rules = settings_from(micro_params).rules
+    rules = micro_params.annotation
     errors = []
     for template, answer, (_grid, state, _, _, _), _, _, _ in _answers(records, truth_lookup, rules):
         if template.endswith("_speed"):
@@ -85,7 +87,7 @@ def test_average_speed_within_0_1(annotated, truth_lookup, micro_params):
 
 def test_acceleration_status_matches_truth(annotated, truth_lookup, micro_params, micro_truth):
     records, _ = annotated
-    rules = settings_from(micro_params).rules
+    rules = micro_params.annotation
     wrong, ambiguous, total = 0, 0, 0
     by_scenario: dict[str, set] = {}
     for template, answer, (grid, state, _, _, _), _, sim, _k in _answers(records, truth_lookup, rules):
@@ -119,7 +121,7 @@ def test_acceleration_status_matches_truth(annotated, truth_lookup, micro_params
 
 def test_direction_matches_truth(annotated, truth_lookup, micro_params):
     records, _ = annotated
-    rules = settings_from(micro_params).rules
+    rules = micro_params.annotation
     answers = {
         "Going left.": "left",
         "Going right.": "right",
@@ -143,7 +145,7 @@ def test_direction_matches_truth(annotated, truth_lookup, micro_params):
 
 def test_predicted_position_within_stated_error(annotated, truth_lookup, micro_params):
     records, _ = annotated
-    rules = settings_from(micro_params).rules
+    rules = micro_params.annotation
     errors, excess = [], []
     for template, answer, (grid, _state, _, origin, rot), traj, sim, k in _answers(records, truth_lookup, rules):
         if not template.endswith("_prediction"):
@@ -271,7 +273,10 @@ def test_malformed_table_names_file_and_field(micro_params, micro_world, tmp_pat
 
 
 def test_kinematics_units():
-    rules = kinematics.KinematicsRules(0.3, 0.3, 30.0, "constant_acceleration", 0.5)
+    rules = parse_params(default_params_dict()).annotation.model_copy(
+        update={"accel_threshold": 0.3, "moving_speed": 0.3, "straight_deg": 30.0, "horizon_s": 0.5}
+    )
+    assert rules.prediction == "constant_acceleration"
     t = np.arange(5) * 0.5
     x = 2.0 * t + 0.5 * 1.0 * t**2  # v0 = 2 m/s, a = 1 m/s^2, straight along +x
     xy = np.stack([x, np.zeros_like(x)], 1)
@@ -279,7 +284,7 @@ def test_kinematics_units():
     assert kinematics.acceleration_status(t, xy, rules) == "accelerating"
     assert kinematics.acceleration_status(t, xy[::-1].copy() * 0 + xy[:1], rules) == "steady"
     assert np.allclose(kinematics.predict_position(t, xy, rules), [2.0 * 2.5 + 0.5 * 2.5**2, 0.0])
-    cv = kinematics.KinematicsRules(0.3, 0.3, 30.0, "constant_velocity", 0.5)
+    cv = rules.model_copy(update={"prediction": "constant_velocity"})
     assert np.allclose(kinematics.predict_position(t, xy, cv), [x[-1] + (x[-1] - x[-2]), 0.0])
     crossing = np.stack([np.full(5, 10.0), 1.5 * t], 1)
     assert kinematics.relative_direction(t, crossing, rules) == "left"

@@ -8,13 +8,14 @@ import math
 import numpy as np
 import pytest
 
+from tracklmm.config import TrackerSettings
 from tracklmm.data.ctag import CTag
 from tracklmm.errors import InputError
 from tracklmm.tracking.boxes import FrameBoxes, bev_iou, nms_bev
 from tracklmm.tracking.detections import load_results
 from tracklmm.tracking.keyobjects import Pool, TrackWindows, match_ctags, project_to_camera, select
 from tracklmm.tracking.run import run_tracking
-from tracklmm.tracking.tracker import NEIGHBOURS, Tracker, TrackerConfig, greedy_match
+from tracklmm.tracking.tracker import NEIGHBOURS, Tracker, greedy_match
 
 GATES = {"car": 4.0, "truck": 4.0, "bus": 5.5, "trailer": 3.0, "pedestrian": 1.0, "motorcycle": 13.0, "bicycle": 3.0}
 
@@ -34,7 +35,7 @@ def boxes(*items) -> FrameBoxes:
 
 
 def tracker(matching="greedy", motion="centerpoint", max_age=3) -> Tracker:
-    return Tracker(TrackerConfig(GATES, max_age, matching, motion))
+    return Tracker(TrackerSettings(gates=GATES, max_age=max_age, matching=matching, motion=motion))
 
 
 def test_velocity_compensation_keeps_a_fast_car():

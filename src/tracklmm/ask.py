@@ -17,7 +17,7 @@ import torch
 
 from tracklmm import env
 from tracklmm.cli import guarded
-from tracklmm.config import load_params
+from tracklmm.config import KeyObjects, load_params
 from tracklmm.data.ctag import parse_ctags
 from tracklmm.data.geometry import CAMERAS
 from tracklmm.data.index import load_index
@@ -30,7 +30,7 @@ from tracklmm.model.clip_encoder import FeatureCache
 from tracklmm.model.prompt import encode_prompts
 from tracklmm.runs.registry import asker_settings, load_registered
 from tracklmm.tracking.detections import load_results, read_results
-from tracklmm.tracking.keyobjects import KeyObjectConfig, TrackWindows, build_frame, match_ctags, select
+from tracklmm.tracking.keyobjects import TrackWindows, build_frame, match_ctags, select
 
 ASK_ID = "ask"
 
@@ -56,7 +56,7 @@ class Asker:
         self.nusc = self.index.open_nuscenes()
         self.device = next(model.parameters()).device
         self.cache = FeatureCache(settings["feature_cache"], model.cfg.clip, device=self.device)
-        self.key_cfg = KeyObjectConfig(**settings["key_objects"])
+        self.key_cfg = KeyObjects.model_validate(settings["key_objects"])
         self._tracks: dict[str, dict] = {}  # per scene token
 
     def sample_token(self, scene: str, frame: str) -> str:

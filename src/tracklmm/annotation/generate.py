@@ -14,7 +14,6 @@ import multiprocessing
 from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass
 
 import numpy as np
 from nuscenes.eval.detection.utils import category_to_detection_name
@@ -23,12 +22,12 @@ from tqdm import tqdm
 
 from tracklmm.annotation import colour as colour_mod
 from tracklmm.annotation.kinematics import (
-    KinematicsRules,
     acceleration_status,
     average_speed,
     predict_position,
     relative_direction,
 )
+from tracklmm.config import Annotation
 from tracklmm.data.geometry import (
     CAMERAS,
     ego_sector,
@@ -77,20 +76,6 @@ DIRECTION_ANSWERS = {
 }
 
 
-@dataclass(frozen=True)
-class AnnotationSettings:
-    window: int
-    min_track_frames: int
-    max_objects: int
-    max_range_m: float
-    min_visibility: int
-    rules: KinematicsRules
-    colour: bool
-    decode_scale: int
-    shrink: float
-    min_pixels: int
-
-
 def _speed_answer(value: float) -> str:
     return f"{value:.1f} m/s."
 
@@ -128,7 +113,7 @@ def _load_scaled(path, scale: int) -> tuple[np.ndarray, float]:
     return rgb, rgb.shape[1] / full_width
 
 
-def _object_colours(nusc, sample: dict, tokens: list[str], settings: AnnotationSettings) -> dict[str, tuple]:
+def _object_colours(nusc, sample: dict, tokens: list[str], settings: Annotation) -> dict[str, tuple]:
     """annotation token -> (colour name or None, camera, horizontal region) in its best camera."""
     polygons = _silhouettes(nusc, sample, set(sample["anns"]))
     images: dict[str, tuple[np.ndarray, float]] = {}
@@ -143,14 +128,16 @@ def _object_colours(nusc, sample: dict, tokens: list[str], settings: AnnotationS
         if camera not in images:
             sd = nusc.get("sample_data", sample["data"][camera])
             try:
-                images[camera] = _load_scaled(nusc.get_sample_data_path(sd["token"]), settings.decode_scale)
+                images[camera] = _load_scaled(nusc.get_sample_data_path(sd["token"]), settings.colour.decode_scale)
             except OSError as err:
                 raise InputError(
                     f"camera image cannot be read ({err})", file=sd["filename"], field=f"sample_data {sd['token']}"
                 ) from None
         rgb, scale = images[camera]
         nearer = [p * scale for other, (p, d) in polygons[camera].items() if other != token and d < depth]
-        name, _ = colour_mod.dominant_colour(rgb, polygon * scale, nearer, settings.shrink, settings.min_pixels)
+        name, _ = colour_mod.dominant_colour(
+            rgb, polygon * scale, nearer, settings.colour.shrink, settings.colour.min_pixels
+        )
         width = nusc.get("sample_data", sample["data"][camera])["width"]
         u = float(polygon[:, 0].mean())
         region = "left" if u < width / 3 else "right" if u > 2 * width / 3 else "centre"
@@ -158,7 +145,7 @@ def _object_colours(nusc, sample: dict, tokens: list[str], settings: AnnotationS
     return out
 
 
-def annotate_sample(nusc, sample_token: str, settings: AnnotationSettings, stats: Counter) -> dict | None:
+def annotate_sample(nusc, sample_token: str, settings: Annotation, stats: Counter) -> dict | None:
     sample = nusc.get("sample", sample_token)
     history = sample_history(nusc, sample_token, settings.window)
     frame = EgoFrame(nusc, sample_token)
@@ -190,12 +177,12 @@ def annotate_sample(nusc, sample_token: str, settings: AnnotationSettings, stats
         chosen.append((token, word))
         if len(chosen) == settings.max_objects:
             break
-    if settings.colour:
+    if settings.colour.enabled:
         colours = _object_colours(nusc, sample, [t for t, _ in chosen], settings)
     else:
         colours = {token: (None, None, None) for token, _ in chosen}
 
-    rules = settings.rules
+    rules = settings  # the kinematics thresholds are the section's own fields
     turns, qa = [], []
 
     def ask(template: str, question: str, answer: str, target) -> None:
@@ -280,7 +267,7 @@ def annotate_sample(nusc, sample_token: str, settings: AnnotationSettings, stats
     }
 
 
-def annotate_scene(nusc, scene_token: str, settings: AnnotationSettings) -> tuple[list[dict], Counter]:
+def annotate_scene(nusc, scene_token: str, settings: Annotation) -> tuple[list[dict], Counter]:
     stats: Counter = Counter()
     records = []
     token = nusc.get("scene", scene_token)["first_sample_token"]
@@ -300,7 +287,7 @@ def _scene_job(scene_token: str):
 
 
 def annotate(
-    nusc, scene_tokens: list[str], settings: AnnotationSettings, workers: int, progress: bool = True
+    nusc, scene_tokens: list[str], settings: Annotation, workers: int, progress: bool = True
 ) -> tuple[list[dict], Counter]:
     """All scenes, in order. workers > 1 forks a process pool that shares the devkit's tables."""
     results = []

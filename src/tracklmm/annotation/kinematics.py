@@ -14,18 +14,9 @@ The paper names these quantities but publishes no rule; ours, each with its thre
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-
-@dataclass(frozen=True)
-class KinematicsRules:
-    accel_threshold: float  # m/s^2
-    moving_speed: float  # m/s
-    straight_deg: float
-    prediction: str  # constant_acceleration | constant_velocity
-    horizon_s: float
+from tracklmm.config import Annotation  # its accel_threshold, moving_speed, straight_deg, prediction, horizon_s
 
 
 def average_speed(t: np.ndarray, xy: np.ndarray) -> float:
@@ -46,7 +37,7 @@ def mean_acceleration(t: np.ndarray, xy: np.ndarray) -> float:
     return float(np.polyfit(mid, speed, 1)[0])
 
 
-def acceleration_status(t: np.ndarray, xy: np.ndarray, rules: KinematicsRules) -> str:
+def acceleration_status(t: np.ndarray, xy: np.ndarray, rules: Annotation) -> str:
     accel = mean_acceleration(t, xy)
     if accel > rules.accel_threshold:
         return "accelerating"
@@ -55,7 +46,7 @@ def acceleration_status(t: np.ndarray, xy: np.ndarray, rules: KinematicsRules) -
     return "steady"
 
 
-def relative_direction(t: np.ndarray, xy_ego: np.ndarray, rules: KinematicsRules) -> str:
+def relative_direction(t: np.ndarray, xy_ego: np.ndarray, rules: Annotation) -> str:
     """left / right / straight / stationary, from the mean velocity in the current ego frame."""
     velocity = (xy_ego[-1] - xy_ego[0]) / (t[-1] - t[0])
     if np.linalg.norm(velocity) < rules.moving_speed:
@@ -66,7 +57,7 @@ def relative_direction(t: np.ndarray, xy_ego: np.ndarray, rules: KinematicsRules
     return "left" if angle > 0 else "right"
 
 
-def predict_position(t: np.ndarray, xy: np.ndarray, rules: KinematicsRules) -> np.ndarray:
+def predict_position(t: np.ndarray, xy: np.ndarray, rules: Annotation) -> np.ndarray:
     target = t[-1] + rules.horizon_s
     if rules.prediction == "constant_velocity" or len(t) < 3:
         velocity = (xy[-1] - xy[-2]) / (t[-1] - t[-2])

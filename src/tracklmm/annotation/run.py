@@ -2,28 +2,11 @@
 
 from __future__ import annotations
 
-from tracklmm.annotation.generate import AnnotationSettings, annotate
-from tracklmm.annotation.kinematics import KinematicsRules
+from tracklmm.annotation.generate import annotate
 from tracklmm.config import Params
 from tracklmm.data.index import load_index
 from tracklmm.io import write_json
 from tracklmm.layout import open_outputs
-
-
-def settings_from(params: Params) -> AnnotationSettings:
-    cfg = params.annotation
-    return AnnotationSettings(
-        window=cfg.window,
-        min_track_frames=cfg.min_track_frames,
-        max_objects=cfg.max_objects,
-        max_range_m=cfg.max_range_m,
-        min_visibility=cfg.min_visibility,
-        rules=KinematicsRules(cfg.accel_threshold, cfg.moving_speed, cfg.straight_deg, cfg.prediction, cfg.horizon_s),
-        colour=cfg.colour.enabled,
-        decode_scale=cfg.colour.decode_scale,
-        shrink=cfg.colour.shrink,
-        min_pixels=cfg.colour.min_pixels,
-    )
 
 
 def run_annotation(params: Params, progress: bool = True) -> dict:
@@ -32,7 +15,7 @@ def run_annotation(params: Params, progress: bool = True) -> dict:
     nusc = index.open_nuscenes()
     scenes = [token for split in cfg.splits for token in index.scene_tokens(split)]
     with open_outputs(params, "annotation") as outs:
-        records, counts = annotate(nusc, scenes, settings_from(params), cfg.workers, progress)
+        records, counts = annotate(nusc, scenes, cfg, cfg.workers, progress)
         stats = {
             "synthetic_world": index.synthetic,
             "samples": counts.pop("samples", 0),

@@ -23,13 +23,13 @@ from pathlib import Path
 
 import yaml
 
-from tracklmm.config import SyntheticWorld
+from tracklmm.config import SimulatedDetector, SyntheticWorld
 from tracklmm.data.drivelm_format import extract_test_format
 from tracklmm.data.nuscenes_db import open_nuscenes
 from tracklmm.data.synthetic.world import generate_world
 from tracklmm.model.config import PRESET_DIR, flatten_overrides, load_preset
 from tracklmm.rehearsal import weights
-from tracklmm.tracking.detections import DetectorNoise, results_file, simulate_detections
+from tracklmm.tracking.detections import results_file, simulate_detections
 from tracklmm.tracking.run import scene_samples
 
 # The paper preset at widths a CPU trains in seconds: sizes only (every other knob is the paper's),
@@ -201,7 +201,7 @@ def write_detections(root: Path, dataroot: Path, scene_names: list[str], seed: i
 
     nusc = open_nuscenes(dataroot, "v1.0-trainval")
     samples = [t for scene in nusc.scene if scene["name"] in scene_names for t in scene_samples(nusc, scene["token"])]
-    noise = DetectorNoise(
+    noise = SimulatedDetector(
         detect_prob=[0.55, 0.8, 0.92, 0.97],
         no_points_factor=0.2,
         position_sigma=0.08,

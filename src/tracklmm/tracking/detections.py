@@ -7,12 +7,12 @@ boxes, every sample of the split present) and any problem names the sample token
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from pyquaternion import Quaternion
 
+from tracklmm.config import SimulatedDetector
 from tracklmm.errors import InputError
 from tracklmm.io import read_json
 from tracklmm.tracking.boxes import DETECTION_CLASSES, MAX_BOXES_PER_SAMPLE, TRACKING_CLASSES, FrameBoxes
@@ -141,27 +141,10 @@ def results_file(per_sample: dict[str, FrameBoxes], *, tracking: bool, meta: dic
     return {"meta": meta, "results": {token: boxes.records(token, tracking) for token, boxes in per_sample.items()}}
 
 
-@dataclass(frozen=True)
-class DetectorNoise:
-    """The simulated detector's error model (all from params; see README for the defaults)."""
-
-    detect_prob: tuple[float, float, float, float]  # by nuScenes visibility token 1..4
-    no_points_factor: float  # detection probability multiplier for boxes without lidar points
-    position_sigma: float  # m
-    position_sigma_per_m: float  # m per m of range
-    size_sigma: float  # relative
-    yaw_sigma: float  # rad
-    velocity_sigma: float  # m/s
-    velocity_sigma_per_m: float
-    class_confusion: float  # probability of swapping car <-> truck
-    false_positives_per_sample: float
-    score_noise: float
-
-
 _CONFUSION = {"car": "truck", "truck": "car"}
 
 
-def simulate_detections(nusc, sample_tokens: list[str], noise: DetectorNoise, seed: int) -> dict[str, FrameBoxes]:
+def simulate_detections(nusc, sample_tokens: list[str], noise: SimulatedDetector, seed: int) -> dict[str, FrameBoxes]:
     """GT boxes turned into imperfect detections; each sample's noise comes from its own stream.
 
     Misses by visibility, position / size / yaw / velocity noise growing with range, a small

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from pyquaternion import Quaternion
 
+from tracklmm.config import KeyObjects
 from tracklmm.data.ctag import CTag
 from tracklmm.errors import InputError
 from tracklmm.io import read_json
@@ -31,16 +32,6 @@ from tracklmm.tracking.windows import (
     instance_history,
     sample_history,
 )
-
-
-@dataclass(frozen=True)
-class KeyObjectConfig:
-    window: int
-    max_objects: int
-    min_score: float
-    nms_iou: float
-    max_range_m: float
-    ctag_max_px: float = 64.0  # tracking.key_objects.ctag_max_px (a model registered before it had none)
 
 
 @dataclass
@@ -67,7 +58,7 @@ def _empty_pool(window: int) -> Pool:
     return Pool([], np.zeros((0, window, FEATURES)), np.zeros((0, window), dtype=bool), np.zeros((0, 3)))
 
 
-def gt_pool(nusc, sample_token: str, history: list, frame: EgoFrame, cfg: KeyObjectConfig) -> Pool:
+def gt_pool(nusc, sample_token: str, history: list, frame: EgoFrame, cfg: KeyObjects) -> Pool:
     # the devkit (matplotlib, cv2: ~1.5 s) only where its tables or evaluations are used
     from nuscenes.eval.detection.utils import category_to_detection_name
 
@@ -92,7 +83,7 @@ def gt_pool(nusc, sample_token: str, history: list, frame: EgoFrame, cfg: KeyObj
 
 
 def tracker_pool(
-    tracks_by_sample: dict[str, FrameBoxes], sample_token: str, history: list, frame: EgoFrame, cfg: KeyObjectConfig
+    tracks_by_sample: dict[str, FrameBoxes], sample_token: str, history: list, frame: EgoFrame, cfg: KeyObjects
 ) -> Pool:
     current = tracks_by_sample[sample_token]
     current = current.subset(current.score >= cfg.min_score)
@@ -224,7 +215,7 @@ class TrackWindows:
 
 
 def build_frame(
-    nusc, sample_token: str, tracks_by_sample: dict[str, FrameBoxes] | None, cfg: KeyObjectConfig
+    nusc, sample_token: str, tracks_by_sample: dict[str, FrameBoxes] | None, cfg: KeyObjects
 ) -> tuple[dict, dict[str, Pool]]:
     history = sample_history(nusc, sample_token, cfg.window)
     frame = EgoFrame(nusc, sample_token)

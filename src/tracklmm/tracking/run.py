@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tracklmm.config import Params
+from tracklmm.config import KeyObjects, Params, TrackerSettings
 from tracklmm.data.ctag import parse_ctags
 from tracklmm.data.index import DataIndex, load_index
 from tracklmm.errors import InputError
@@ -25,9 +25,9 @@ from tracklmm.io import read_json, write_json
 from tracklmm.layout import open_outputs
 from tracklmm.runs.mlflow_runs import log_stage_run, logging_after_the_swap, use_experiment
 from tracklmm.tracking.boxes import TRACKING_CLASSES, FrameBoxes
-from tracklmm.tracking.detections import DetectorNoise, load_results, read_results, results_file, simulate_detections
-from tracklmm.tracking.keyobjects import KeyObjectConfig, build_frame, match_ctags, select
-from tracklmm.tracking.tracker import TrackerConfig, track_scene
+from tracklmm.tracking.detections import load_results, read_results, results_file, simulate_detections
+from tracklmm.tracking.keyobjects import build_frame, match_ctags, select
+from tracklmm.tracking.tracker import track_scene
 
 TARGET_MATCH_M = 2.0  # a tracker track this close to a GT target stands for it
 
@@ -41,7 +41,7 @@ def scene_samples(nusc, scene_token: str) -> list[str]:
 
 
 def run_tracker(
-    nusc, scenes: list[str], detections: dict[str, FrameBoxes], config: TrackerConfig, timing: dict | None = None
+    nusc, scenes: list[str], detections: dict[str, FrameBoxes], config: TrackerSettings, timing: dict | None = None
 ) -> dict[str, FrameBoxes]:
     """Track every scene; ``timing`` (if given) receives the tracker's own seconds and frames."""
 
@@ -123,7 +123,7 @@ def build_windows(
     tracks: dict[str, FrameBoxes],
     drivelm: list[dict],
     annotation: list[dict],
-    cfg: KeyObjectConfig,
+    cfg: KeyObjects,
     gt_only: set[str] = frozenset(),
     categories: dict[tuple[str, str], str] | None = None,
 ) -> tuple[dict, dict]:
@@ -305,14 +305,13 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
         source = f"external:{Path(cfg.external_tracks).name}"
     else:
         if cfg.detections == "simulated":
-            noise = DetectorNoise(**cfg.simulated_detector.model_dump())
-            detections = simulate_detections(nusc, samples, noise, params.seed)
+            detections = simulate_detections(nusc, samples, cfg.simulated_detector, params.seed)
             outputs["detections.json"] = results_file(detections, tracking=False)
         else:
             raw = read_results(cfg.detections, tracking=False)
             _check_coverage(raw, cfg.detections, needed, split_name)
             detections = load_results(cfg.detections, samples, tracking=False, raw=raw, known=known)
-    key_cfg = KeyObjectConfig(**cfg.key_objects.model_dump())
+    key_cfg = cfg.key_objects
     drivelm, annotation = _questions(Path(cfg.drivelm_dir), Path(cfg.annotation))
 
     with open_outputs(params, "tracking") as outs:
@@ -323,7 +322,7 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
                 nusc,
                 tracked,
                 detections,
-                TrackerConfig(dict(tracker.gates), tracker.max_age, tracker.matching, tracker.motion),
+                tracker,
                 timing,
             )
             source = f"{cfg.detections} detections, {tracker.matching} {tracker.motion} tracker"

@@ -14,27 +14,20 @@ the prediction replaces the back-moved detection, the update blends the detectio
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
+from tracklmm.config import TrackerSettings
 from tracklmm.tracking.boxes import FrameBoxes
 
 INVALID = 1e9
 
 
-@dataclass(frozen=True)
-class TrackerConfig:
-    gates: dict[str, float]  # metres, per class
-    max_age: int
-    matching: str  # greedy | hungarian
-    motion: str  # centerpoint | kalman
-    process_noise: float = 1.0  # kalman: acceleration noise (m/s^2)
-    position_noise: float = 0.3  # kalman: detection position noise (m)
-    velocity_noise: float = 0.8  # kalman: detection velocity noise (m/s)
-
+# The Kalman filter's noise (motion: kalman): fixed, not knobs.
+PROCESS_NOISE = 1.0  # acceleration noise (m/s^2)
+POSITION_NOISE = 0.3  # detection position noise (m)
+VELOCITY_NOISE = 0.8  # detection velocity noise (m/s)
 
 NEIGHBOURS = 4  # candidate tracks per detection from the k-d tree; a detection that needs more scans its class
 CLASS_SEPARATION = 1e4  # metres between classes in the k-d tree's third coordinate (>> any gate)
@@ -109,7 +102,7 @@ def hungarian_match(cost: np.ndarray) -> list[tuple[int, int]]:
 class Tracker:
     """Tracks one scene; call ``step`` once per sample in time order."""
 
-    def __init__(self, config: TrackerConfig):
+    def __init__(self, config: TrackerSettings):
         self.cfg = config
         # Classes as integer codes: comparing object arrays of strings dominated the frame time.
         self.codes = {name: code for code, name in enumerate(sorted(config.gates))}
@@ -125,7 +118,7 @@ class Tracker:
     def _predict(self, dt: float) -> np.ndarray:
         """Kalman: propagate state and covariance; returns predicted positions."""
         F = np.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=float)
-        q = self.cfg.process_noise**2
+        q = PROCESS_NOISE**2
         Q = q * np.array(
             [
                 [dt**4 / 4, 0, dt**3 / 2, 0],
@@ -140,7 +133,7 @@ class Tracker:
         return self.xy
 
     def _kalman_update(self, tracks: np.ndarray, detections: FrameBoxes, dets: np.ndarray) -> None:
-        R = np.diag([self.cfg.position_noise**2] * 2 + [self.cfg.velocity_noise**2] * 2)
+        R = np.diag([POSITION_NOISE**2] * 2 + [VELOCITY_NOISE**2] * 2)
         z = np.concatenate([detections.translation[dets, :2], detections.velocity[dets]], 1)
         x = np.concatenate([self.xy[tracks], self.velocity[tracks]], 1)
         P = self.cov[tracks]
@@ -201,7 +194,7 @@ class Tracker:
             self.name = np.concatenate([self.name, det_codes[born]])
             self.age = np.concatenate([self.age, np.zeros(len(born), dtype=int)])
             self.ids = np.concatenate([self.ids, new_ids])
-            init = np.diag([self.cfg.position_noise**2] * 2 + [self.cfg.velocity_noise**2] * 2)
+            init = np.diag([POSITION_NOISE**2] * 2 + [VELOCITY_NOISE**2] * 2)
             self.cov = np.concatenate([self.cov, np.repeat(init[None], len(born), 0)])
         out = detections.subset(np.arange(len(detections)))
         out.track_id = track_id
@@ -212,7 +205,7 @@ class Tracker:
         self.age, self.ids, self.cov = self.age[keep], self.ids[keep], self.cov[keep]
 
 
-def track_scene(frames: list[tuple[float, FrameBoxes]], config: TrackerConfig) -> list[FrameBoxes]:
+def track_scene(frames: list[tuple[float, FrameBoxes]], config: TrackerSettings) -> list[FrameBoxes]:
     """frames: (timestamp in seconds, detections of the tracking classes) in time order."""
     tracker = Tracker(config)
     out, previous = [], None
