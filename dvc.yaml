@@ -15,6 +15,7 @@ stages:
       - src/tracklmm/io.py
       - src/tracklmm/layout.py
       - src/tracklmm/outputs.py
+      - src/tracklmm/pipeline.py
       - src/tracklmm/data
       - src/tracklmm/model/__init__.py
       - src/tracklmm/model/config.py
@@ -38,6 +39,7 @@ stages:
       - src/tracklmm/io.py
       - src/tracklmm/layout.py
       - src/tracklmm/outputs.py
+      - src/tracklmm/pipeline.py
       - src/tracklmm/data
       - src/tracklmm/annotation
       - src/tracklmm/tracking/__init__.py
@@ -67,6 +69,7 @@ stages:
       - src/tracklmm/io.py
       - src/tracklmm/layout.py
       - src/tracklmm/outputs.py
+      - src/tracklmm/pipeline.py
       - src/tracklmm/data
       - src/tracklmm/model/__init__.py
       - src/tracklmm/model/config.py
@@ -94,6 +97,7 @@ stages:
       - src/tracklmm/io.py
       - src/tracklmm/layout.py
       - src/tracklmm/outputs.py
+      - src/tracklmm/pipeline.py
       - src/tracklmm/data
       - src/tracklmm/tracking
       - src/tracklmm/runs/__init__.py
@@ -129,6 +133,7 @@ stages:
       - src/tracklmm/io.py
       - src/tracklmm/layout.py
       - src/tracklmm/outputs.py
+      - src/tracklmm/pipeline.py
       - src/tracklmm/data
       - src/tracklmm/model
       - src/tracklmm/inputs
@@ -153,6 +158,7 @@ stages:
       - training.metrics_dir
       - training.ray
       - training.base
+      - tracking.key_objects
     outs:
       - ${training.base.out_dir}:
           persist: true
@@ -180,6 +186,7 @@ stages:
       - src/tracklmm/io.py
       - src/tracklmm/layout.py
       - src/tracklmm/outputs.py
+      - src/tracklmm/pipeline.py
       - src/tracklmm/data
       - src/tracklmm/model
       - src/tracklmm/inputs
@@ -205,6 +212,7 @@ stages:
       - training.metrics_dir
       - training.ray
       - training.pretraining
+      - tracking.key_objects
     outs:
       - ${training.pretraining.out_dir}:
           persist: true
@@ -221,7 +229,7 @@ stages:
 
   finetuning:
     matrix:
-      variant: ${training.finetuning.variants}
+      variant: ${training.variants}
     cmd: python stages/finetuning.py --params params.yaml --variant ${item.variant}
     deps:
       - stages/finetuning.py
@@ -234,6 +242,7 @@ stages:
       - src/tracklmm/io.py
       - src/tracklmm/layout.py
       - src/tracklmm/outputs.py
+      - src/tracklmm/pipeline.py
       - src/tracklmm/data
       - src/tracklmm/model
       - src/tracklmm/inputs
@@ -249,7 +258,7 @@ stages:
       - ${training.pretraining.out_dir}
       - ${drivelm.out_dir}
       - ${tracking.out_dir}
-      - ${training.annotation}
+      - ${annotation.out}
     params:
       - seed
       - mlflow
@@ -259,21 +268,9 @@ stages:
       - training.max_examples
       - training.metrics_dir
       - training.ray
-      - training.finetuning.out_dir
-      - training.finetuning.phase
-      - training.finetuning.epochs
-      - training.finetuning.warmup_epochs
-      - training.finetuning.base_lr
-      - training.finetuning.weight_decay
-      - training.finetuning.batch_size
-      - training.finetuning.grad_accum
-      - training.finetuning.max_length
-      - training.finetuning.mix_p
-      - training.finetuning.checkpoint_every
-      - training.finetuning.seed
-      - training.finetuning.annotation_share
-      - training.annotation
+      - training.finetuning
       - training.pretraining.phase
+      - tracking.key_objects
     outs:
       - ${training.finetuning.out_dir}/${item.variant}:
           persist: true
@@ -290,7 +287,7 @@ stages:
 
   evaluation:
     matrix:
-      variant: ${training.finetuning.variants}
+      variant: ${training.variants}
     cmd: python stages/evaluation.py --params params.yaml --variant ${item.variant}
     deps:
       - stages/evaluation.py
@@ -303,6 +300,7 @@ stages:
       - src/tracklmm/io.py
       - src/tracklmm/layout.py
       - src/tracklmm/outputs.py
+      - src/tracklmm/pipeline.py
       - src/tracklmm/data
       - src/tracklmm/model
       - src/tracklmm/inputs
@@ -316,12 +314,8 @@ stages:
       - ${drivelm.out_dir}
       - ${tracking.out_dir}
     params:
-      - seed
       - mlflow
       - evaluation
-      - training.index
-      - training.feature_cache
-      - training.windows
       - training.finetuning.max_length
     outs:
       - ${evaluation.out_dir}/${item.variant}:
@@ -343,6 +337,7 @@ stages:
       - src/tracklmm/io.py
       - src/tracklmm/layout.py
       - src/tracklmm/outputs.py
+      - src/tracklmm/pipeline.py
       - src/tracklmm/data
       - src/tracklmm/evaluation/__init__.py
       - src/tracklmm/evaluation/breakdown.py
@@ -355,9 +350,7 @@ stages:
       - ${drivelm.out_dir}
     params:
       - report
-      - evaluation.out_dir
-      - evaluation.questions_dir
-      - evaluation.split
+      - training.variants
     outs:
       - ${report.markdown}:
           cache: false

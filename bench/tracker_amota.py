@@ -54,14 +54,8 @@ def main() -> None:
                 "write_lidar": False,
             }
         )
-        run_params = params.model_copy(
-            update={
-                "prepare": params.prepare.model_copy(
-                    update={"out_dir": str(Path(tmp) / "prepared"), "synthetic": world}
-                )
-            }
-        )
-        run_prepare(run_params, no_images=True, progress=False)
+        prepare = params.prepare.model_copy(update={"out_dir": str(Path(tmp) / "prepared"), "synthetic": world})
+        run_prepare(prepare, params.seed, no_images=True, progress=False)
         index = load_index(Path(tmp) / "prepared" / "index.json")
         nusc = index.open_nuscenes()
         scenes = index.scene_tokens("val")

@@ -36,20 +36,21 @@ from tracklmm.model.checkpoint import EVERYTHING  # noqa: E402
 from tracklmm.model.tokenizer import train_bpe  # noqa: E402
 from tracklmm.training.launcher import fit  # noqa: E402
 from tracklmm.training.loop import PlainSession, train_worker  # noqa: E402
-from tracklmm.training.stages import model_config, train_config  # noqa: E402
+from tracklmm.training.stages import Inputs, model_config, train_config  # noqa: E402
 
 
 def bench_run(n_examples: int):
     """The benchmarked fine-tuning: a from-scratch `tracks` model, one epoch, no checkpoints, on
     the first N train examples; returns (worker config, examples, model config, settings, index)."""
     params = load_params("params.yaml")
-    index = load_index(params.training.index)
-    examples = ex.drivelm_examples(Path(params.training.drivelm_dir) / "train_llama.json")[:n_examples]
+    inputs = Inputs.of(params)
+    index = load_index(inputs.upstream.index)
+    examples = ex.drivelm_examples(inputs.upstream.drivelm_dir / "train_llama.json")[:n_examples]
     tokenizer = Path(tempfile.mkdtemp(prefix="bench_tokenizer_"))
     vocab = len(train_bpe([e.question + " " + e.answer for e in examples], params.training.base.vocab_size, tokenizer))
-    cfg = model_config(params, "tracks").with_changes(**{"llm.vocab_size": vocab})
+    cfg = model_config(params.training, "tracks").with_changes(**{"llm.vocab_size": vocab})
     settings = params.training.finetuning.model_copy(update={"epochs": 1, "checkpoint_every": 10**6})
-    config = train_config(params, settings, cfg, examples, [], tokenizer, index.dataroot, new=EVERYTHING)
+    config = train_config(inputs, settings, cfg, examples, [], tokenizer, index.dataroot, new=EVERYTHING)
     return config, examples, cfg, settings, index
 
 

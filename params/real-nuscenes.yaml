@@ -34,7 +34,6 @@ prepare:
     ctags_outside_image: error   # or drop_qa: leave the QA (key-object entry) holding it out of training, counted; question files keep every QA
 
 annotation:                  # pretraining QAs (paper Algorithm 1); rules: src/tracklmm/annotation/kinematics.py
-  index: data/prepared/index.json
   out: data/annotation/pretrain_qa.json
   stats: metrics/annotation_stats.json
   splits: [train]
@@ -52,7 +51,6 @@ annotation:                  # pretraining QAs (paper Algorithm 1); rules: src/t
   workers: 2                 # processes; scenes are independent
 
 drivelm:                     # fine-tuning set (train) and test-format sets (val, test) from DriveLM files
-  index: data/prepared/index.json
   out_dir: data/drivelm
   stats: metrics/drivelm_stats.json
   mode: fixed                # or reference: the challenge scripts' behaviour, defects included
@@ -61,9 +59,6 @@ drivelm:                     # fine-tuning set (train) and test-format sets (val
   train_direct_copies: 0     # copies of each train moving-status / behaviour QA as DriveLM asks it (answer text; for mcq_answer: likelihood)
 
 tracking:                    # detections -> tracks -> AMOTA -> per-question key-object windows
-  index: data/prepared/index.json
-  drivelm_dir: data/drivelm
-  annotation: data/annotation/pretrain_qa.json
   out_dir: data/tracking
   metrics: metrics/tracking.json
   detections: /data/detections/centerpoint_val.json        # or the path of any detector's nuScenes detection-results JSON
@@ -98,12 +93,9 @@ tracking:                    # detections -> tracks -> AMOTA -> per-question key
 
 training:                    # base -> pretraining -> finetuning, each inside Ray Train (src/tracklmm/training/)
   model_preset: paper            # src/tracklmm/model/presets/<name>.json
+  variants: [image, video, tracks, tracks_nopretrain]
   model_overrides: {}        # 'part.field': value on the preset, every model, e.g. {trajectory.depth: 4}
   track_overrides: {}        # the same for the tracks model only, e.g. {query_former.fusion: tokens, share_encoders: true}
-  index: data/prepared/index.json
-  drivelm_dir: data/drivelm
-  annotation: data/annotation/pretrain_qa.json
-  windows: data/tracking/windows.json
   feature_cache: .cache/clip_features   # frozen CLIP tokens per image, shared by every stage
   runs_dir: runs/ray         # Ray Train storage (absolute at run time, inside the repo)
   metrics_dir: metrics/training   # <run>.json (dvc metrics) and <run>_loss.csv (dvc plots)
@@ -152,7 +144,6 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
     out_dir: models/finetuned
     seed: null                 # null: the top-level seed; a seeds sweep sets it (dvc exp run -S training.finetuning.seed=1)
     annotation_share: 0.0      # fraction of the train scenes' pretraining QAs rehearsed in every variant's fine-tuning (ours)
-    variants: [image, video, tracks, tracks_nopretrain]
     phase: finetuning
     epochs: 4
     warmup_epochs: 1
@@ -166,9 +157,7 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
     grad_clip: null           # global gradient-norm clipping; null: none, as the released code
 
 evaluation:                  # generate answers for the test-format questions, score with the DriveLM metric
-  questions_dir: data/drivelm
   split: test                # the challenge test file (questions only): predictions + submission.json, no scores; for scores set val_scenes and split val
-  models_dir: models/finetuned
   out_dir: data/evaluation   # <variant>/predictions.json, submission.json
   metrics_dir: metrics/evaluation
   judge: openai
@@ -193,8 +182,6 @@ evaluation:                  # generate answers for the test-format questions, s
     country: ""
 
 report:                      # one table across variants (the paper's Table 1 on our data)
-  metrics_dir: metrics/evaluation
-  variants: [image, video, tracks, tracks_nopretrain]
   markdown: reports/results.md
   plot: reports/results.png
   summary: metrics/report.json

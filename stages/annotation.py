@@ -1,7 +1,6 @@
 """DVC stage `annotation`: pretraining QAs generated from nuScenes (paper Algorithm 1)."""
 
-from tracklmm.annotation.run import run_annotation
 from tracklmm.cli import stage_main
 
 if __name__ == "__main__":
-    raise SystemExit(stage_main("annotation", lambda params, args: run_annotation(params)))
+    raise SystemExit(stage_main("annotation"))

@@ -1,7 +1,6 @@
 """DVC stage `evaluation@<variant>`: answers for the test-format questions and the DriveLM metric."""
 
 from tracklmm.cli import stage_main
-from tracklmm.evaluation.run import run_evaluation
 
 
 def _arguments(parser):
@@ -9,6 +8,4 @@ def _arguments(parser):
 
 
 if __name__ == "__main__":
-    raise SystemExit(
-        stage_main("evaluation", lambda params, args: run_evaluation(params, args.variant), add_arguments=_arguments)
-    )
+    raise SystemExit(stage_main("evaluation", add_arguments=_arguments, options=lambda args: {"variant": args.variant}))

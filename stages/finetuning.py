@@ -1,7 +1,6 @@
 """DVC stage `finetuning@<variant>`: DriveLM fine-tuning of one variant (image, video, tracks, ...)."""
 
 from tracklmm.cli import stage_main
-from tracklmm.training.stages import run_finetuning
 
 
 def _arguments(parser):
@@ -9,6 +8,4 @@ def _arguments(parser):
 
 
 if __name__ == "__main__":
-    raise SystemExit(
-        stage_main("finetuning", lambda params, args: run_finetuning(params, args.variant), add_arguments=_arguments)
-    )
+    raise SystemExit(stage_main("finetuning", add_arguments=_arguments, options=lambda args: {"variant": args.variant}))

@@ -1,7 +1,6 @@
 """DVC stage `prepare`: the synthetic world (embedded default) or a check of the user's real data."""
 
 from tracklmm.cli import stage_main
-from tracklmm.data.prepare import run_prepare
 
 
 def _arguments(parser):
@@ -10,7 +9,5 @@ def _arguments(parser):
 
 if __name__ == "__main__":
     raise SystemExit(
-        stage_main(
-            "prepare", lambda params, args: run_prepare(params, no_images=args.no_images), add_arguments=_arguments
-        )
+        stage_main("prepare", add_arguments=_arguments, options=lambda args: {"no_images": args.no_images})
     )

@@ -1,13 +1,7 @@
 """DVC stage `report`: the comparison table across variants, as Markdown and a plot."""
 
 from tracklmm.cli import stage_main
-from tracklmm.report.table import write_report
-
-
-def _run(params, args):
-    write_report(params)
-    print(open(params.report.markdown).read())
-
+from tracklmm.report.table import render
 
 if __name__ == "__main__":
-    raise SystemExit(stage_main("report", _run))
+    raise SystemExit(stage_main("report", show=lambda summary: print(render(summary))))

@@ -1,7 +1,6 @@
 """DVC stage `tracking`: detections -> 3-D tracks -> AMOTA -> per-question key-object windows."""
 
 from tracklmm.cli import stage_main
-from tracklmm.tracking.run import run_tracking
 
 if __name__ == "__main__":
-    raise SystemExit(stage_main("tracking", lambda params, args: run_tracking(params)))
+    raise SystemExit(stage_main("tracking"))

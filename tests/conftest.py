@@ -16,9 +16,8 @@ from pathlib import Path
 import hypothesis
 import pytest
 import yaml
-from params_reads import recording
 
-from tracklmm import env
+from tracklmm import env, pipeline
 
 # Two xdist workers and the background pipeline share this machine's cores: one intra-op thread
 # per process (Ray's training workers set their CPU share), else idle torch threads spin for a core.
@@ -80,6 +79,16 @@ def write_params(path: Path, changes: dict) -> Path:
     return path
 
 
+def check_params(stage: str, path: Path) -> int:
+    """What a stage does before any work (load and check the params and where it would write),
+    and nothing else: the exit code, the one line on stderr."""
+    from tracklmm.cli import guarded
+    from tracklmm.config import load_params
+    from tracklmm.layout import check_layout
+
+    return guarded(stage, lambda: check_layout(load_params(path), source=str(path)))
+
+
 @pytest.fixture(scope="session")
 def micro_params(tmp_path_factory):
     """Default params with the micro world, every output under one temporary directory."""
@@ -92,28 +101,19 @@ def micro_params(tmp_path_factory):
             {
                 "prepare": {"out_dir": str(root / "prepared"), "synthetic": MICRO_WORLD},
                 "annotation": {
-                    "index": str(root / "prepared" / "index.json"),
                     "out": str(root / "annotation" / "qa.json"),
                     "stats": str(root / "metrics" / "annotation_stats.json"),
                     "splits": ["train", "val", "test"],
                 },
                 "drivelm": {
-                    "index": str(root / "prepared" / "index.json"),
                     "out_dir": str(root / "drivelm"),
                     "stats": str(root / "metrics" / "drivelm_stats.json"),
                 },
                 "tracking": {
-                    "index": str(root / "prepared" / "index.json"),
-                    "drivelm_dir": str(root / "drivelm"),
-                    "annotation": str(root / "annotation" / "qa.json"),
                     "out_dir": str(root / "tracking"),
                     "metrics": str(root / "metrics" / "tracking.json"),
                 },
                 "training": {
-                    "index": str(root / "prepared" / "index.json"),
-                    "drivelm_dir": str(root / "drivelm"),
-                    "annotation": str(root / "annotation" / "qa.json"),
-                    "windows": str(root / "tracking" / "windows.json"),
                     "feature_cache": str(root / "clip_cache"),
                     "runs_dir": str(root / "ray"),
                     "max_examples": 96,
@@ -150,26 +150,16 @@ def micro_params(tmp_path_factory):
 @pytest.fixture(scope="session")
 def micro_pipeline(micro_params, micro_world):
     """annotation, drivelm and tracking stages run on the micro world (their outputs in tmp)."""
-    from tracklmm.annotation.run import run_annotation
-    from tracklmm.data.qa_sets import run_drivelm
-    from tracklmm.tracking.run import run_tracking
-
-    with recording("annotation", micro_params):
-        annotation = run_annotation(micro_params, progress=False)
-    with recording("drivelm", micro_params):
-        drivelm = run_drivelm(micro_params)
-    with recording("tracking", micro_params):
-        tracking = run_tracking(micro_params, progress=False)
+    annotation = pipeline.call("annotation", micro_params, progress=False)
+    drivelm = pipeline.call("drivelm", micro_params)
+    tracking = pipeline.call("tracking", micro_params, progress=False)
     return {"annotation": annotation, "drivelm": drivelm, "tracking": tracking}
 
 
 @pytest.fixture(scope="session")
 def micro_world(micro_params) -> Path:
     """The prepare stage's output for a micro world; returns its directory (index.json inside)."""
-    from tracklmm.data.prepare import run_prepare
-
-    with recording("prepare", micro_params):
-        run_prepare(micro_params, progress=False)
+    pipeline.call("prepare", micro_params, progress=False)
     return Path(micro_params.prepare.out_dir)
 
 
@@ -213,18 +203,13 @@ def micro_trained(micro_params, micro_pipeline):
     embedded default's layout; a worker start less each)."""
     import ray
 
-    from tracklmm.training.stages import run_base, run_finetuning, run_pretraining
-
-    with recording("base", micro_params):
-        base = run_base(micro_params)
+    base = pipeline.call("base", micro_params)
     train = micro_params.training
     one_worker = micro_params.model_copy(
         update={"training": train.model_copy(update={"ray": train.ray.model_copy(update={"num_workers": 1})})}
     )
-    with recording("pretraining", one_worker):
-        pretrained = run_pretraining(one_worker)
-    with recording("finetuning", one_worker):
-        tracks = run_finetuning(one_worker, "tracks")
+    pretrained = pipeline.call("pretraining", one_worker)
+    tracks = pipeline.call("finetuning", one_worker, variant="tracks")
     yield {"base": base, "pretraining": pretrained, "tracks": tracks}
     ray.shutdown()
 

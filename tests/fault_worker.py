@@ -111,12 +111,11 @@ if __name__ == "__main__":
     from fault_worker import faulty as importable  # this module by name: Ray pickles it by value
 
     from tracklmm.cli import stage_main
-    from tracklmm.training.stages import run_base
 
     raise SystemExit(
         stage_main(
             "base",
-            lambda params, args: run_base(params, worker=importable(args.mark, args.crash_after, args.hold_at)),
             add_arguments=_arguments,
+            options=lambda args: {"worker": importable(args.mark, args.crash_after, args.hold_at)},
         )
     )

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from conftest import default_params_dict
 
+from tracklmm import pipeline
 from tracklmm.annotation import kinematics
-from tracklmm.annotation.run import run_annotation
 from tracklmm.config import parse_params
 from tracklmm.data.synthetic.motion import GRID_DT
 from tracklmm.data.synthetic.world import token
@@ -22,7 +22,7 @@ NUMBER = r"-?\d+\.\d"
 
 @pytest.fixture(scope="module")
 def annotated(micro_params, micro_world):
-    stats = run_annotation(micro_params, progress=False)
+    stats = pipeline.call("annotation", micro_params, progress=False)
     records = json.loads(open(micro_params.annotation.out).read())
     return records, stats
 
@@ -227,7 +227,7 @@ def test_stats_and_determinism(annotated, micro_params, tmp_path):
             )
         }
     )
-    run_annotation(again, progress=False)
+    pipeline.call("annotation", again, progress=False)
     assert (tmp_path / "qa.json").read_bytes() == open(micro_params.annotation.out, "rb").read()
 
 
@@ -236,14 +236,14 @@ def _broken_copy(micro_params, micro_world, tmp_path):
     shutil.copytree(micro_world, copy)
     params = micro_params.model_copy(
         update={
+            "prepare": micro_params.prepare.model_copy(update={"out_dir": str(copy)}),
             "annotation": micro_params.annotation.model_copy(
                 update={
-                    "index": str(copy / "index.json"),
                     "out": str(tmp_path / "out" / "qa.json"),
                     "stats": str(tmp_path / "out" / "stats.json"),
                     "workers": 1,
                 }
-            )
+            ),
         }
     )
     return copy, params
@@ -255,7 +255,7 @@ def test_missing_image_names_the_file(micro_params, micro_world, tmp_path):
     for victim in victims:
         victim.unlink()
     with pytest.raises(InputError) as err:
-        run_annotation(params, progress=False)
+        pipeline.call("annotation", params, progress=False)
     assert any(victim.name in err.value.render() for victim in victims)
     assert not (tmp_path / "out").exists()
 
@@ -267,7 +267,7 @@ def test_malformed_table_names_file_and_field(micro_params, micro_world, tmp_pat
     del records[7]["size"]
     path.write_text(json.dumps(records))
     with pytest.raises(InputError) as err:
-        run_annotation(params, progress=False)
+        pipeline.call("annotation", params, progress=False)
     assert err.value.file.endswith("sample_annotation.json") and err.value.field == f"{records[7]['token']}.size"
     assert not (tmp_path / "out").exists()
 
@@ -304,6 +304,6 @@ def test_a_worker_that_dies_fails_the_stage_at_once(micro_params, micro_world, t
     params = params.model_copy(update={"annotation": params.annotation.model_copy(update={"workers": 2})})
     monkeypatch.setattr(generate, "annotate_scene", lambda *args: os._exit(9))  # the forked workers inherit it
     with pytest.raises(StageFailure) as err:
-        run_annotation(params, progress=False)
+        pipeline.call("annotation", params, progress=False)
     assert "annotation worker process died" in str(err.value) and "annotation.workers: 1" in str(err.value)
     assert not (tmp_path / "out").exists()

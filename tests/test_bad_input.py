@@ -15,8 +15,9 @@ from pathlib import Path
 
 import pytest
 import yaml
-from conftest import deep_update, default_params_dict, png_header
+from conftest import check_params, deep_update, default_params_dict, png_header
 
+from tracklmm import pipeline
 from tracklmm.cli import stage_main
 
 SMALL_USER_WORLD = {
@@ -33,13 +34,12 @@ TABLES = Path("nuscenes") / "v1.0-synthetic"
 def user_world(tmp_path_factory):
     """A small synthetic world written in the nuScenes + DriveLM formats: the user's data to break."""
     from tracklmm.config import parse_params
-    from tracklmm.data.prepare import run_prepare
 
     root = tmp_path_factory.mktemp("user_world")
     params = parse_params(
         deep_update(default_params_dict(), {"prepare": {"out_dir": str(root / "w"), "synthetic": SMALL_USER_WORLD}})
     )
-    run_prepare(params, progress=False)
+    pipeline.call("prepare", params, progress=False)
     return root / "w"
 
 
@@ -439,10 +439,10 @@ DRIVELM_ROWS = {  # rule 3: c-tags parse exactly, keys unique, key-object infos 
 }
 
 
-def _run(stage: str, run, case: Case, capsys) -> tuple[int, str]:
+def _run(stage: str, case: Case, capsys, **options) -> tuple[int, str]:
     path = case.tmp / "params.yaml"
     path.write_text(yaml.safe_dump(deep_update(default_params_dict(), case.params)))
-    code = stage_main(stage, run, argv=["--params", str(path)])
+    code = stage_main(stage, options=lambda args: options, argv=["--params", str(path)])
     return code, capsys.readouterr().err
 
 
@@ -464,12 +464,10 @@ PREPARE_TABLE = {
 
 @pytest.mark.parametrize("row", sorted(PREPARE_TABLE))
 def test_prepare_bad_input(row, user_world, tmp_path, capsys):
-    from tracklmm.data.prepare import run_prepare
-
     breakage, file, field = PREPARE_TABLE[row]
     case = _prepare_case(user_world, tmp_path)
     breakage(case)
-    code, err = _run("prepare", lambda params, args: run_prepare(params, progress=False), case, capsys)
+    code, err = _run("prepare", case, capsys, progress=False)
     _assert_one_clear_line(code, err, file, field, case.out)
 
 
@@ -482,14 +480,10 @@ def _tracking_case(micro_params, tmp: Path, source: str) -> tuple[Case, Path]:
     out = tmp / "tracking"
     key = "detections" if source == "detections.json" else "external_tracks"
     params = {
-        "tracking": {
-            "index": cfg.index,
-            "drivelm_dir": cfg.drivelm_dir,
-            "annotation": cfg.annotation,
-            "out_dir": str(out),
-            "metrics": str(tmp / "tracking.json"),
-            key: str(path),
-        },
+        "prepare": {"out_dir": micro_params.prepare.out_dir},  # what the micro world's stages wrote
+        "annotation": {"out": micro_params.annotation.out},
+        "drivelm": {"out_dir": micro_params.drivelm.out_dir},
+        "tracking": {"out_dir": str(out), "metrics": str(tmp / "tracking.json"), key: str(path)},
         "mlflow": {"enabled": False},
     }
     return Case(tmp, tmp, params, out), path
@@ -593,12 +587,10 @@ def _edit_box(path: Path, key: str, value) -> None:
 
 @pytest.mark.parametrize("row", sorted(TRACKING_ROWS))
 def test_tracking_bad_input(row, micro_params, micro_pipeline, tmp_path, capsys):
-    from tracklmm.tracking.run import run_tracking
-
     source, breakage, field = TRACKING_ROWS[row]
     case, path = _tracking_case(micro_params, tmp_path, source)
     breakage(path)
-    code, err = _run("tracking", lambda params, args: run_tracking(params, progress=False), case, capsys)
+    code, err = _run("tracking", case, capsys, progress=False)
     _assert_one_clear_line(code, err, path.name, field, case.out)
     assert not (tmp_path / "tracking.json").exists()
 
@@ -790,10 +782,6 @@ PARAMS_ROWS = {
         _params_dict({"prepare": {"synthetic": {"scenes": {"base": 0}}}}),
         "annotation.splits",
     ),
-    "report_of_an_untrained_variant": (
-        _params_dict({"report": {"variants": ["image", "tracks_nopretrain"]}}),
-        "report.variants",
-    ),
     "windows_that_do_not_fit_the_model": (
         _params_dict({"tracking": {"key_objects": {"window": 4}}}),
         "tracking.key_objects.window",
@@ -822,10 +810,8 @@ def test_params_bad_input(row, tmp_path, capsys):
     write, field = PARAMS_ROWS[row]
     path = tmp_path / "params.yaml"
     write(path)
-    ran = []
-    code = stage_main("prepare", lambda params, args: ran.append(1), argv=["--params", str(path)])
+    code = check_params("prepare", path)
     _assert_one_clear_line(code, capsys.readouterr().err, "params.yaml", field, tmp_path / "prepared")
-    assert not ran  # refused before any stage work
 
 
 # ------------------------------------------------------------------------------ OS errors (rule 6)
@@ -843,13 +829,7 @@ def test_os_errors_are_one_line_exit_1(row, tmp_path, capsys):
     changes, where = _os_error_cases(tmp_path)[row]
     path = tmp_path / "params.yaml"
     path.write_text(yaml.safe_dump(deep_update(default_params_dict(), changes)))
-    code = stage_main(
-        "prepare",
-        lambda params, args: __import__("tracklmm.data.prepare", fromlist=["run_prepare"]).run_prepare(
-            params, progress=False
-        ),
-        argv=["--params", str(path)],
-    )
+    code = stage_main("prepare", options=lambda args: {"progress": False}, argv=["--params", str(path)])
     lines = capsys.readouterr().err.strip().splitlines()
     assert code == 1 and len(lines) == 1 and lines[0].startswith("prepare: failed: ") and where in lines[0], lines
 
@@ -877,7 +857,6 @@ def test_evaluation_stage_bad_checkpoint(row, micro_params, micro_pipeline, tmp_
     import torch
     from safetensors.torch import load_file, save_file
 
-    from tracklmm.evaluation.run import run_evaluation
     from tracklmm.model.checkpoint import model_tensors, save_checkpoint
     from tracklmm.model.config import load_preset
     from tracklmm.model.lmm import TrackLMM
@@ -903,23 +882,16 @@ def test_evaluation_stage_bad_checkpoint(row, micro_params, micro_pipeline, tmp_
         tmp_path,
         tmp_path,
         {
-            "training": {
-                "index": micro_params.training.index,
-                "feature_cache": str(tmp_path / "cache"),
-                "windows": micro_params.training.windows,
-            },
-            "evaluation": {
-                "questions_dir": micro_params.drivelm.out_dir,
-                "models_dir": str(tmp_path / "models"),
-                "out_dir": str(out),
-                "metrics_dir": str(tmp_path / "metrics"),
-                "judge": "none",
-            },
+            "prepare": {"out_dir": micro_params.prepare.out_dir},
+            "drivelm": {"out_dir": micro_params.drivelm.out_dir},
+            "tracking": {"out_dir": micro_params.tracking.out_dir},
+            "training": {"feature_cache": str(tmp_path / "cache"), "finetuning": {"out_dir": str(tmp_path / "models")}},
+            "evaluation": {"out_dir": str(out), "metrics_dir": str(tmp_path / "metrics"), "judge": "none"},
             "mlflow": {"enabled": False},
         },
         out,
     )
-    code, err = _run("evaluation", lambda params, args: run_evaluation(params, "image"), case, capsys)
+    code, err = _run("evaluation", case, capsys, variant="image")
     _assert_one_clear_line(code, err, "model.safetensors", None, out)
     assert words in err
     assert not (tmp_path / "metrics").exists()
@@ -943,18 +915,15 @@ def test_a_test_question_left_out_of_training_keeps_every_id_of_the_challenges_f
     """ctags_outside_image: drop_qa with a c-tag outside its image in one test question: the test
     file's LLaMA records still carry every id of the file, each with its own question (nothing
     renumbered), and the drivelm stage counts the QA it left out of training."""
-    from tracklmm.data.prepare import run_prepare
-    from tracklmm.data.qa_sets import run_drivelm
     from tracklmm.evaluation.files import question_ids
 
     case = _prepare_case(user_world, tmp_path)
     _with_test_file(lambda qa: qa.__setitem__("Q", qa["Q"] + " <c7,CAM_FRONT,9000.0,10.0>"))(case)
     case.params["prepare"]["nuscenes"]["ctags_outside_image"] = "drop_qa"
     case.params["drivelm"] = {"out_dir": str(tmp_path / "drivelm"), "stats": str(tmp_path / "drivelm.json")}
-    case.params["drivelm"]["index"] = str(case.out / "index.json")
-    code, err = _run("prepare", lambda params, args: run_prepare(params, progress=False), case, capsys)
+    code, err = _run("prepare", case, capsys, progress=False)
     assert code == 0, err
-    code, err = _run("drivelm", lambda params, args: run_drivelm(params), case, capsys)
+    code, err = _run("drivelm", case, capsys)
     assert code == 0, err
     test_file = json.loads(Path(case.params["prepare"]["nuscenes"]["drivelm_test"]).read_text())
     records = json.loads((tmp_path / "drivelm" / "test_llama.json").read_text())

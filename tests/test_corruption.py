@@ -15,7 +15,8 @@ import pytest
 import yaml
 from conftest import deep_update, default_params_dict
 
-from tracklmm.cli import stage_main
+from tracklmm import pipeline
+from tracklmm.cli import guarded, stage_main
 
 CASES = int(__import__("os").environ.get("TRACKLMM_CORRUPTION_CASES", "16"))
 KINDS = ("drop", "wrong_type", "nan", "duplicate", "dangling")
@@ -88,15 +89,17 @@ def _corrupt_params(seed, tmp_path, capsys) -> str:
         dangling = [
             ("training", "model_overrides", {"llm.hidden_sizes": 64}),
             ("training", "track_overrides", {"encoder.dim": 8}),
-            ("report", "variants", ["image", "tracks_nopretrain"]),
+            ("training", "variants", ["image", "tracks_v2"]),
             ("annotation", "splits", ["train", "test", "base2"]),
         ]
         section, key, value = rng.choice(dangling)
         raw[section][key] = value
     params = tmp_path / "params.yaml"
     params.write_text(text if text is not None else yaml.safe_dump(raw))
-    code = stage_main("prepare", lambda p, a: None, argv=["--params", str(params)])
     from tracklmm.config import load_params, parse_params
+    from tracklmm.layout import check_layout
+
+    code = guarded("prepare", lambda: check_layout(load_params(params), source=str(params)))
 
     expected = parse_params(default_params_dict()).model_dump()
     return _outcome(
@@ -115,10 +118,10 @@ def world(tmp_path_factory):
     from test_bad_input import SMALL_USER_WORLD
 
     from tracklmm.config import parse_params
-    from tracklmm.data.prepare import run_prepare
 
     root = tmp_path_factory.mktemp("world")
-    run_prepare(
+    pipeline.call(
+        "prepare",
         parse_params(
             deep_update(default_params_dict(), {"prepare": {"out_dir": str(root / "w"), "synthetic": SMALL_USER_WORLD}})
         ),
@@ -156,9 +159,7 @@ def _real_prepare(world: Path, tmp: Path, capsys):
     )
 
     def run() -> tuple[int, str]:
-        from tracklmm.data.prepare import run_prepare
-
-        code = stage_main("prepare", lambda p, a: run_prepare(p, progress=False), argv=["--params", str(params)])
+        code = stage_main("prepare", options=lambda a: {"progress": False}, argv=["--params", str(params)])
         return code, capsys.readouterr().err
 
     def index():

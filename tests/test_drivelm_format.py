@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from tracklmm import pipeline
 from tracklmm.data.carla import load_carla, split_by_town
 from tracklmm.data.drivelm_format import (
     BEHAVIOUR_OPTIONS,
@@ -19,7 +20,6 @@ from tracklmm.data.drivelm_format import (
     to_llama,
     training_copies,
 )
-from tracklmm.data.qa_sets import run_drivelm
 from tracklmm.errors import InputError
 
 T1, T2 = "<c1,CAM_BACK,1088.3,497.5>", "<c2,CAM_FRONT,864.2,468.3>"
@@ -202,7 +202,6 @@ def test_drivelm_stage_on_the_micro_world(micro_params, micro_world, micro_index
         update={
             "drivelm": micro_params.drivelm.model_copy(
                 update={
-                    "index": str(micro_world / "index.json"),
                     "out_dir": str(tmp_path / "drivelm"),
                     "stats": str(tmp_path / "drivelm_stats.json"),
                     "train_mcq_copies": 2,
@@ -211,7 +210,7 @@ def test_drivelm_stage_on_the_micro_world(micro_params, micro_world, micro_index
             )
         }
     )
-    stats = run_drivelm(params)
+    stats = pipeline.call("drivelm", params)
     assert json.loads((tmp_path / "drivelm_stats.json").read_text()) == stats
     out = tmp_path / "drivelm"
     train = json.loads((out / "train_llama.json").read_text())
@@ -243,7 +242,9 @@ def test_drivelm_stage_on_the_micro_world(micro_params, micro_world, micro_index
         for frame in (f for s in questions.values() for f in s["key_frames"].values()):
             assert len(frame["QA"]["behavior"]) == 1 and frame["QA"]["behavior"][0]["A"] in "ABCD"
     again = tmp_path / "again"
-    run_drivelm(params.model_copy(update={"drivelm": params.drivelm.model_copy(update={"out_dir": str(again)})}))
+    pipeline.call(
+        "drivelm", params.model_copy(update={"drivelm": params.drivelm.model_copy(update={"out_dir": str(again)})})
+    )
     assert (again / "val_questions.json").read_bytes() == (out / "val_questions.json").read_bytes()
 
 

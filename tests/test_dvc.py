@@ -116,7 +116,7 @@ class WholePipeline:
         training["pretraining"].update(TINY_TRAINING)
         training["finetuning"].update(TINY_TRAINING)
         params["evaluation"]["max_new_tokens"] = 8
-        training["finetuning"]["variants"] = params["report"]["variants"] = list(VARIANTS)
+        training["variants"] = list(VARIANTS)
         (root / "params.yaml").write_text(yaml.safe_dump(params))
         log, status = pipeline.log, pipeline.status
         script = f"dvc repro > {log} 2>&1; echo $? > {status}.part && mv {status}.part {status}"
@@ -195,6 +195,8 @@ def test_whole_pipeline_end_to_end():
     stages = {(r.data.tags.get("stage"), r.data.tags.get("variant")) for r in runs}
     assert {("base", "image"), ("pretraining", "tracks"), ("tracking", None)} <= stages
     assert {("finetuning", v) for v in VARIANTS} <= stages
+    promoted = run("python", "-m", "tracklmm.promote")  # the champion alias: an explicit step after the repro
+    assert promoted.returncode == 0, promoted.stderr
     for variant in VARIANTS:
         champion = client.get_model_version_by_alias(f"tracklmm-{variant}", "champion")
         assert float(champion.tags["final_score"]) >= 0.0

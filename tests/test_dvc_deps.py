@@ -1,7 +1,8 @@
-"""dvc.yaml cannot drift from the code (issue 21): every module a stage's script imports, directly
-or through other modules (imports inside functions included), is among the stage's deps, and
-every path that params.yaml also names is written once, as ``${key}``; every params key a stage
-reads while it runs (on the micro world) is among the stage's ``params``."""
+"""dvc.yaml cannot drift from the code (issue 21): every module a stage runs (its script's imports
+and its entry point's, directly or through other modules, imports inside functions included) is
+among the stage's deps, every path that params.yaml also names is written once, as ``${key}``, and
+the params sections a stage's function takes (tracklmm.pipeline) are what its ``params`` declare:
+all of each, but for the parts named below as not read, each with its reason."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ from pathlib import Path
 import yaml
 from conftest import REPO
 from imports import import_statements
-from params_reads import READS
+
+from tracklmm import pipeline
 
 SOURCE = REPO / "src"
 
@@ -59,21 +61,27 @@ def covered(path: Path, deps: list[str]) -> bool:
     return any(relative == Path(dep) or Path(dep) in relative.parents for dep in deps)
 
 
+def runs(name: str, script: Path) -> set[Path]:
+    """What a stage runs: its script's imports and its entry point's (pipeline imports it by name)."""
+    entry = module_file(pipeline.STAGES[name].partition(":")[0])
+    return closure(script) | {entry} | closure(entry)
+
+
 def test_closure_follows_imports_inside_functions():
-    files = {p.relative_to(SOURCE).as_posix() for p in closure(REPO / "stages" / "evaluation.py")}
-    assert (
-        "tracklmm/evaluation/run.py" in files and "tracklmm/runs/registry.py" in files
-    )  # the latter imported in a function
+    files = {p.relative_to(SOURCE).as_posix() for p in runs("evaluation", REPO / "stages" / "evaluation.py")}
+    assert "tracklmm/evaluation/run.py" in files  # the entry point pipeline imports by name
+    assert "tracklmm/model/lmm.py" in files  # imported inside a function of model/checkpoint.py
     assert "tracklmm/__init__.py" in files and "tracklmm/annotation/generate.py" not in files
 
 
 def test_every_stage_depends_on_every_module_it_runs():
+    assert set(stages()) == set(pipeline.STAGES)
     missing = {}
     for name, stage in stages().items():
         script = script_of(stage)
         deps = [dep for dep in stage["deps"] if "${" not in dep]
         assert covered(script, deps), f"{name}: its script {script.relative_to(REPO)} is not a dep"
-        lost = sorted(str(p.relative_to(REPO)) for p in closure(script) if not covered(p, deps))
+        lost = sorted(str(p.relative_to(REPO)) for p in runs(name, script) if not covered(p, deps))
         if lost:
             missing[name] = lost
     assert not missing, "dvc.yaml deps miss modules the stage runs: " + yaml.safe_dump(missing)
@@ -105,39 +113,47 @@ def test_paths_named_in_params_are_templated_in_dvc_yaml():
     assert not written_twice, "\n".join(written_twice)
 
 
-# Read to check a request, not to make an output: fine-tuning checks that its variant is listed.
-CHECKS_ONLY = {"finetuning": {"training.finetuning.variants"}}
-# Content-addressed caches and Ray's scratch space: where they are changes no output.
-CACHES = {"training.feature_cache", "training.runs_dir"}
+# Sections a stage takes but declares in part, and why the rest is not a dependency. Caches
+# (training.feature_cache) and Ray's scratch space (training.runs_dir) change no output wherever
+# they are; mlflow.ablation tags runs and makes no output.
+PARTIAL = {
+    "tracking": {"mlflow": "the store it logs to, not the ablation tag"},
+    "base": {
+        "training": "the shared model and Ray settings and its own phase, not the other phases or the variants",
+        "mlflow": "the store it logs to, not the ablation tag",
+        "tracking": "key_objects only: the registered model's question-to-track settings",
+    },
+    "pretraining": {
+        "training": "the shared model and Ray settings and its own phase (the base's is in the base checkpoint)",
+        "mlflow": "the store it logs to, not the ablation tag",
+        "tracking": "key_objects only: the registered model's question-to-track settings",
+    },
+    "finetuning": {
+        "training": "the shared model and Ray settings, its own phase and the pretraining phase's name; the list "
+        "of variants only to check this one is in it (adding a variant retrains no other)",
+        "tracking": "key_objects only: the registered model's question-to-track settings",
+    },
+    "evaluation": {"training": "fine-tuning's prompt length (and the feature cache)"},
+    "report": {"training": "the variants to tabulate"},
+}
 
 
-def stage_paths(stage: dict, params: dict) -> list[Path]:
-    """The stage's deps and outputs with ``${key}`` resolved from params.yaml."""
-
-    known = _string_params(params)  # a matrix's ${item.*} stays as written
-
-    def resolve(text: str) -> str:
-        return re.sub(r"\$\{([^}]+)\}", lambda m: known.get(m.group(1), m.group(0)), text)
-
-    entries = [e for section in ("deps", "outs", "metrics", "plots") for e in stage.get(section, [])]
-    return [Path(resolve(next(iter(e)) if isinstance(e, dict) else e)) for e in entries]
-
-
-def test_every_stage_declares_the_params_it_reads(micro_trained):
-    """The keys each stage read while the fixtures ran it (tests/params_reads.py) against dvc.yaml:
-    a key is covered by its own or a parent section's entry in the stage's ``params``, or, for a
-    path, by a dep or output that holds it."""
-    params = yaml.safe_load((REPO / "params.yaml").read_text())
-    paths = _string_params(params)
-    assert {"prepare", "annotation", "drivelm", "tracking", "base", "pretraining", "finetuning"} <= READS.keys()
-    declared_stages, missing = stages(), []
-    for name, keys in sorted(READS.items()):
-        stage = declared_stages[name]
-        declared, held = stage["params"], stage_paths(stage, params)
-        for key in sorted(keys - CHECKS_ONLY.get(name, set()) - CACHES):
-            if any(key == p or key.startswith(f"{p}.") for p in declared):
-                continue
-            if key in paths and any(Path(paths[key]) == d or d in Path(paths[key]).parents for d in held):
-                continue
-            missing.append(f"{name}: {key}")
-    assert all(READS.values()) and not missing, "\n".join(missing)
+def test_every_stage_declares_the_params_sections_it_takes():
+    """Each stage's ``params`` in dvc.yaml against the sections its function takes (its parameters
+    named after one): nothing declared outside them; each declared whole, or in part with a reason."""
+    problems = []
+    for name, stage in stages().items():
+        taken, declared = pipeline.sections(name), stage["params"]
+        partial = PARTIAL.get(name, {})
+        for key in declared:
+            if key.split(".")[0] not in taken:
+                problems.append(f"{name}: declares {key}, but its function takes no {key.split('.')[0]}")
+        for section in taken:
+            whole, parts = section in declared, [key for key in declared if key.startswith(f"{section}.")]
+            if not whole and not parts:
+                problems.append(f"{name}: takes {section}, which dvc.yaml does not declare")
+            elif (section in partial) == whole:
+                problems.append(
+                    f"{name}: {section} is declared {'whole' if whole else 'in part'}; PARTIAL says otherwise"
+                )
+    assert not problems, "\n".join(problems)

@@ -1,13 +1,15 @@
-"""The evaluation stage on the micro world: predictions, metrics, MLflow, champion alias."""
+"""The evaluation stage on the micro world: predictions, metrics, MLflow tags; the champion
+alias moved by ``python -m tracklmm.promote`` alone."""
 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import mlflow
 
+from tracklmm import pipeline
 from tracklmm.evaluation.breakdown import kind_of, options
-from tracklmm.evaluation.run import run_evaluation
 
 
 def test_evaluation_stage(micro_trained, micro_params, tmp_path):
@@ -15,8 +17,6 @@ def test_evaluation_stage(micro_trained, micro_params, tmp_path):
         update={
             "evaluation": micro_params.evaluation.model_copy(
                 update={
-                    "questions_dir": micro_params.drivelm.out_dir,
-                    "models_dir": micro_params.training.finetuning.out_dir,
                     "out_dir": str(tmp_path / "eval"),
                     "metrics_dir": str(tmp_path / "metrics"),
                     "judge": "embedding",
@@ -26,7 +26,7 @@ def test_evaluation_stage(micro_trained, micro_params, tmp_path):
             )
         }
     )
-    result = run_evaluation(params, "tracks")
+    result = pipeline.call("evaluation", params, variant="tracks")
     predictions = json.loads((tmp_path / "eval" / "tracks" / "predictions.json").read_text())
     llama = json.loads(open(f"{micro_params.drivelm.out_dir}/test_llama.json").read())
     assert [p["id"] for p in predictions] == [r["id"] for r in llama]
@@ -46,8 +46,13 @@ def test_evaluation_stage(micro_trained, micro_params, tmp_path):
     assert low <= moving["unfiltered"]["accuracy"] <= high
     assert on_disk["final"]["ci95"][0] <= on_disk["final"]["score"] <= on_disk["final"]["ci95"][1]
     client = mlflow.tracking.MlflowClient()
-    champion = client.get_model_version_by_alias("tracklmm-tracks", "champion")
-    assert float(champion.tags["final_score"]) == result["final"]["score"]
+    run_id = json.loads((Path(micro_params.training.finetuning.out_dir) / "tracks/checkpoint/config.json").read_text())[
+        "mlflow_run_id"
+    ]
+    (version,) = [v for v in client.search_model_versions("name='tracklmm-tracks'") if v.run_id == run_id]
+    assert version.tags["eval_split"] == "test" and version.tags["final_partial"] == "false"
+    assert float(version.tags["final_score"]) == result["final"]["score"]
+    assert "champion" not in client.get_registered_model("tracklmm-tracks").aliases  # promote's to move, not ours
     again = params.model_copy(
         update={
             "evaluation": params.evaluation.model_copy(
@@ -55,7 +60,8 @@ def test_evaluation_stage(micro_trained, micro_params, tmp_path):
             )
         }
     )
-    repeat = run_evaluation(again, "tracks")  # same machine, same model: the same numbers, intervals included
+    # same machine, same model: the same numbers, intervals included
+    repeat = pipeline.call("evaluation", again, variant="tracks")
     assert {k: v for k, v in repeat.items() if k != "runtime"} == {k: v for k, v in result.items() if k != "runtime"}
 
 
@@ -104,3 +110,38 @@ def test_prior_and_intervals():
     assert entry["unfiltered"]["accuracy"] == 0.6 and entry["accuracy"] == 1.0
     low, high = interval([1.0] * 30 + [0.0] * 30)
     assert low < 0.5 < high and high - low < 0.3 and interval([1.0] * 5) == [1.0, 1.0]
+
+
+def test_promote_points_champion_at_the_best_full_score_on_the_split(tmp_path, monkeypatch, capsys):
+    """Only versions scored on the params' split with every term count; the best of them wins
+    (equal scores: the newer); a variant with none keeps its alias as it was."""
+    from conftest import write_params
+    from mlflow.tracking import MlflowClient
+
+    from tracklmm.promote import main
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'registry.db'}")
+    client = MlflowClient()
+    client.create_registered_model("tracklmm-tracks")
+    tags = [
+        {"final_score": "0.5", "eval_split": "test", "final_partial": "false"},
+        {"final_score": "0.9", "eval_split": "test", "final_partial": "true"},  # a judge term missing
+        {"final_score": "0.6", "eval_split": "test", "final_partial": "false"},
+        {"final_score": "0.95", "eval_split": "val", "final_partial": "false"},  # another split
+        {"final_score": "None", "eval_split": "test", "final_partial": "false"},  # never scored
+        {"final_score": "0.6", "eval_split": "test", "final_partial": "false"},  # ties the third: newer
+    ]
+    for tag in tags:
+        client.create_model_version("tracklmm-tracks", source=str(tmp_path), tags=tag)
+    client.create_registered_model("tracklmm-image")
+    client.create_model_version("tracklmm-image", source=str(tmp_path))
+    client.set_registered_model_alias("tracklmm-image", "champion", "1")
+    params = write_params(
+        tmp_path / "params.yaml", {"training": {"variants": ["image", "tracks"]}, "evaluation": {"split": "test"}}
+    )
+    assert main(["--params", str(params)]) == 0
+    assert client.get_model_version_by_alias("tracklmm-tracks", "champion").version == 6
+    assert client.get_model_version_by_alias("tracklmm-image", "champion").version == 1  # unchanged
+    out = capsys.readouterr().out
+    assert "tracklmm-tracks@champion -> version 6 (final 0.6000 on test)" in out
+    assert "tracklmm-image: no version scored on test; champion unchanged" in out

@@ -24,6 +24,7 @@ from conftest import REPO, deep_update, default_params_dict
 from fault_worker import attempts, faulty
 from test_evaluation import FakeChat, fake_endpoint  # noqa: F401  (the fixture)
 
+from tracklmm import pipeline
 from tracklmm.cli import stage_main
 from tracklmm.outputs import TAG
 
@@ -78,8 +79,6 @@ def _params_file(tmp_path: Path, micro_params, **changes) -> Path:
 
 
 def test_unreachable_mlflow_store_fails_before_training(micro_params, micro_pipeline, tmp_path, monkeypatch, capsys):
-    from tracklmm.training.stages import run_base
-
     (tmp_path / "a_file").write_text("not a directory")
     store = f"sqlite:///{tmp_path}/a_file/mlflow.db"  # no database can live there
     monkeypatch.setenv("MLFLOW_TRACKING_URI", store)
@@ -87,7 +86,7 @@ def test_unreachable_mlflow_store_fails_before_training(micro_params, micro_pipe
     params = _params_file(
         tmp_path, micro_params, training={"base": {"out_dir": str(base_out)}, "feature_cache": str(tmp_path / "cache")}
     )
-    code = stage_main("base", lambda p, a: run_base(p), argv=["--params", str(params)])
+    code = stage_main("base", argv=["--params", str(params)])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and store in err[0] and "MLflow" in err[0], err
     assert not base_out.exists() and not (tmp_path / "cache").exists()  # failed before any CLIP or training work
@@ -100,7 +99,6 @@ def test_a_dead_worker_is_restarted_then_out_of_restarts_the_stage_fails_clearly
     resumes there (its first report is step 4, not 2 again); it dies at step 4 too, and the stage
     fails with one line that names the checkpoint kept, step 4's, and writes no output. Resuming
     with two ranks: test_cluster (a kill -9, then a job on a head)."""
-    from tracklmm.training.stages import run_base
 
     runs, mark = tmp_path / "ray", tmp_path / "died"
     params = _params_file(
@@ -113,7 +111,7 @@ def test_a_dead_worker_is_restarted_then_out_of_restarts_the_stage_fails_clearly
         },
     )
     dies = faulty(mark, crash_after=(2, 4))
-    code = stage_main("base", lambda p, a: run_base(p, worker=dies), argv=["--params", str(params)])
+    code = stage_main("base", options=lambda a: {"worker": dies}, argv=["--params", str(params)])
     err = capsys.readouterr().err.strip().splitlines()
     ours = [line for line in err if line.startswith("base: ")]  # the rest is Ray's forwarded worker log
     assert code == 1 and len(ours) == 1 and err[-1] == ours[0] and "max_failures=1" in ours[0], err[-5:]
@@ -264,16 +262,12 @@ def test_servers_bind_localhost_only():
 def test_api_key_never_reaches_the_run_store(micro_trained, micro_params, fake_endpoint, tmp_path, monkeypatch):  # noqa: F811
     import mlflow
 
-    from tracklmm.evaluation.run import run_evaluation
-
     secret = "sk-fake-4f1c9e0d-never-store-me"
     monkeypatch.setenv("TRACKLMM_TEST_KEY", secret)
     params = micro_params.model_copy(
         update={
             "evaluation": micro_params.evaluation.model_copy(
                 update={
-                    "questions_dir": micro_params.drivelm.out_dir,
-                    "models_dir": micro_params.training.finetuning.out_dir,
                     "out_dir": str(tmp_path / "eval"),
                     "metrics_dir": str(tmp_path / "metrics"),
                     "judge": "openai",
@@ -285,7 +279,7 @@ def test_api_key_never_reaches_the_run_store(micro_trained, micro_params, fake_e
             )
         }
     )
-    result = run_evaluation(params, "tracks")
+    result = pipeline.call("evaluation", params, variant="tracks")
     assert result["judge"]["backend"] == "openai" and FakeChat.calls  # the endpoint was really asked
     store = Path(mlflow.get_tracking_uri().removeprefix("sqlite:///")).parent
     places = [p for p in [*store.rglob("*"), *(tmp_path).rglob("*")] if p.is_file()]

@@ -10,17 +10,15 @@ import yaml
 from conftest import REPO
 from nbclient import NotebookClient
 
+from tracklmm import pipeline
+
 
 @pytest.fixture(scope="module")
 def evaluated(micro_trained, micro_params, tmp_path_factory):
     """The tracks variant evaluated into a temp folder (its scores logged to its MLflow run)."""
-    from tracklmm.evaluation.run import run_evaluation
-
     root = tmp_path_factory.mktemp("nb")
     evaluation = micro_params.evaluation.model_copy(
         update={
-            "models_dir": micro_params.training.finetuning.out_dir,
-            "questions_dir": micro_params.drivelm.out_dir,
             "out_dir": str(root / "evaluation"),
             "metrics_dir": str(root / "metrics"),
             "split": "val",
@@ -29,7 +27,7 @@ def evaluated(micro_trained, micro_params, tmp_path_factory):
         }
     )
     params = micro_params.model_copy(update={"evaluation": evaluation})
-    result = run_evaluation(params, "tracks")
+    result = pipeline.call("evaluation", params, variant="tracks")
     path = root / "params.yaml"
     path.write_text(yaml.safe_dump(params.model_dump(mode="json")))
     return path, result

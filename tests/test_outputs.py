@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import errno
 import hashlib
-import importlib
 import json
 import os
 import shutil
@@ -17,11 +16,12 @@ from pathlib import Path
 
 import pytest
 import yaml
-from conftest import REPO, deep_update, default_params_dict, write_params
+from conftest import REPO, check_params, deep_update, default_params_dict, write_params
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from tracklmm import outputs as outputs_module
+from tracklmm import pipeline
 from tracklmm.cli import stage_main
 from tracklmm.config import parse_params
 from tracklmm.errors import InputError, StageFailure
@@ -286,76 +286,46 @@ def test_a_second_run_on_the_same_outputs_fails_at_once(tmp_path):
 
 
 # ------------------------------------------------------------------ every stage, at a forbidden path
-def _entry(target: str, *args, **kwargs):
-    """A stage's library entry point, ``module:function``, called with the params and ``args``."""
-    module, _, function = target.partition(":")
-    return lambda params: getattr(importlib.import_module(module), function)(params, *args, **kwargs)
-
-
-STAGE_OUTPUTS = {  # stage -> (run, variant, params changes giving every output of the stage a fresh path)
-    "prepare": (
-        _entry("tracklmm.data.prepare:run_prepare", progress=False),
-        None,
-        lambda o, m: {"prepare": {"out_dir": str(o / "prepared")}},
-    ),
+QUIET = {"progress": False}
+STAGE_OUTPUTS = {  # stage -> (options, variant, params changes giving every output of the stage a fresh path)
+    "prepare": (QUIET, None, lambda o, m: {"prepare": {"out_dir": str(o / "prepared")}}),
     "annotation": (
-        _entry("tracklmm.annotation.run:run_annotation", progress=False),
+        QUIET,
         None,
         lambda o, m: {"annotation": {"out": str(o / "qa.json"), "stats": str(o / "stats.json")}},
     ),
-    "drivelm": (
-        _entry("tracklmm.data.qa_sets:run_drivelm"),
-        None,
-        lambda o, m: {"drivelm": {"out_dir": str(o / "drivelm"), "stats": str(o / "stats.json")}},
-    ),
+    "drivelm": ({}, None, lambda o, m: {"drivelm": {"out_dir": str(o / "drivelm"), "stats": str(o / "stats.json")}}),
     "tracking": (
-        _entry("tracklmm.tracking.run:run_tracking", progress=False),
+        QUIET,
         None,
         lambda o, m: {"tracking": {"out_dir": str(o / "tracking"), "metrics": str(o / "t.json")}},
     ),
-    "base": (
-        _entry("tracklmm.training.stages:run_base"),
-        None,
-        lambda o, m: {"training": {"base": {"out_dir": str(o / "base")}, "metrics_dir": str(o / "m")}},
-    ),
+    "base": ({}, None, lambda o, m: {"training": {"base": {"out_dir": str(o / "base")}, "metrics_dir": str(o / "m")}}),
     "pretraining": (
-        _entry("tracklmm.training.stages:run_pretraining"),
+        {},
         None,
         lambda o, m: {"training": {"pretraining": {"out_dir": str(o / "pre")}, "metrics_dir": str(o / "m")}},
     ),
     "finetuning": (
-        _entry("tracklmm.training.stages:run_finetuning", "tracks"),
+        {"variant": "tracks"},
         "tracks",
         lambda o, m: {"training": {"finetuning": {"out_dir": str(o / "ft")}, "metrics_dir": str(o / "m")}},
     ),
     "evaluation": (
-        _entry("tracklmm.evaluation.run:run_evaluation", "tracks"),
+        {"variant": "tracks"},
         "tracks",
-        lambda o, m: {
-            "evaluation": {
-                "out_dir": str(o / "ev"),
-                "metrics_dir": str(o / "m"),
-                "judge": "none",
-                "questions_dir": m.drivelm.out_dir,
-                "models_dir": m.training.finetuning.out_dir,
-            }
-        },
+        lambda o, m: {"evaluation": {"out_dir": str(o / "ev"), "metrics_dir": str(o / "m"), "judge": "none"}},
     ),
     "report": (
-        _entry("tracklmm.report.table:write_report"),
+        {},
         None,
         lambda o, m: {
-            "report": {
-                "metrics_dir": str(o / "evaluated"),
-                "variants": ["tracks"],
-                "markdown": str(o / "r.md"),
-                "plot": str(o / "r.png"),
-                "summary": str(o / "r.json"),
-            }
+            "training": {"variants": ["tracks"]},
+            "evaluation": {"metrics_dir": str(o / "evaluated")},
+            "report": {"markdown": str(o / "r.md"), "plot": str(o / "r.png"), "summary": str(o / "r.json")},
         },
     ),
 }
-PREPARE = STAGE_OUTPUTS["prepare"][0]
 CASES = [
     (stage, n)
     for stage, (_, variant, _) in STAGE_OUTPUTS.items()
@@ -391,12 +361,12 @@ def _stage_params(micro_params, tmp_path: Path, stage: str, extra: dict | None =
 
 @pytest.mark.parametrize("stage, n", CASES, ids=[f"{s}-{n}" for s, n in CASES])
 def test_every_stage_refuses_a_foreign_directory_at_any_output(stage, n, micro_trained, micro_params, tmp_path, capsys):
-    run, variant, _ = STAGE_OUTPUTS[stage]
+    options, variant, _ = STAGE_OUTPUTS[stage]
     params_path = _stage_params(micro_params, tmp_path, stage)
     outputs = list(stage_outputs(parse_params(yaml.safe_load(params_path.read_text())), stage, variant).values())
     target = foreign_directory(outputs[n].path)
     before = digest(tmp_path / "o")
-    code = stage_main(stage, lambda params, args: run(params), argv=["--params", str(params_path)])
+    code = stage_main(stage, options=lambda args: options, argv=["--params", str(params_path)])
     line = one_line(code, capsys.readouterr().err)
     assert line.startswith(f"{stage}: error: {target}: {outputs[n].key}: ") and (
         "refusing" in line or "replaces only" in line
@@ -427,7 +397,7 @@ def _nested(keys: list[str], value) -> dict:
 def test_every_stage_refuses_the_dataroot_and_the_working_directory(
     stage, micro_params, micro_world, tmp_path, capsys, monkeypatch
 ):
-    run, _, _ = STAGE_OUTPUTS[stage]
+    options, _, _ = STAGE_OUTPUTS[stage]
     keys = _first_output_key(stage)
     dataroot = micro_world / "nuscenes"
     work = foreign_directory(tmp_path / "work")
@@ -436,7 +406,7 @@ def test_every_stage_refuses_the_dataroot_and_the_working_directory(
     for what, target in targets.items():  # (finetuning / evaluation write <out_dir>/<variant>: "." is not refused)
         before = digest(dataroot), digest(work)
         params_path = _stage_params(micro_params, tmp_path, stage, _nested(keys, target))
-        code = stage_main(stage, lambda params, args: run(params), argv=["--params", str(params_path)])
+        code = stage_main(stage, options=lambda args: options, argv=["--params", str(params_path)])
         line = one_line(code, capsys.readouterr().err)
         assert ".".join(keys) in line and (what != "the dataroot" or "prepare.out_dir" in line), line
         assert (digest(dataroot), digest(work)) == before and leftovers(dataroot.parent, work) == []
@@ -492,30 +462,28 @@ def test_real_mode_output_around_the_users_data_is_refused_before_any_work(tmp_p
         )
     )
     before = digest(user)
-    code = stage_main("prepare", lambda p, a: None, argv=["--params", str(params)])
+    code = check_params("prepare", params)
     line = one_line(code, capsys.readouterr().err)
     assert "prepare.out_dir" in line and "prepare.nuscenes.dataroot" in line and digest(user) == before
 
 
 def test_overlapping_outputs_are_refused_naming_both_keys(tmp_path, capsys):
     params = write_params(tmp_path / "p.yaml", {"tracking": {"metrics": "data/drivelm/tracking.json"}})
-    code = stage_main("tracking", lambda p, a: None, argv=["--params", str(params)])
+    code = check_params("tracking", params)
     line = one_line(code, capsys.readouterr().err)
     assert "tracking.metrics" in line and "drivelm.out_dir" in line
     for key, value in (("out_dir", "src/tracklmm"), ("out_dir", str(Path.home()))):
         params.write_text(
             yaml.safe_dump(deep_update(yaml.safe_load((REPO / "params.yaml").read_text()), {"drivelm": {key: value}}))
         )
-        line = one_line(
-            stage_main("drivelm", lambda p, a: None, argv=["--params", str(params)]), capsys.readouterr().err
-        )
+        line = one_line(check_params("drivelm", params), capsys.readouterr().err)
         assert "drivelm.out_dir" in line
 
 
 def test_a_path_that_only_shares_a_name_prefix_is_not_inside(tmp_path, capsys):
     """Containment is by whole path components: data/drivelm-extra is beside data/drivelm, not in it."""
     params = write_params(tmp_path / "p.yaml", {"tracking": {"metrics": "data/drivelm-extra/tracking.json"}})
-    assert stage_main("tracking", lambda p, a: None, argv=["--params", str(params)]) == 0, capsys.readouterr().err
+    assert check_params("tracking", params) == 0, capsys.readouterr().err
 
 
 # ------------------------------------------------------------------------- kill -9 in the swap
@@ -540,14 +508,12 @@ else:  # swapped: the old outputs not deleted yet
     real_remove = outputs._remove
     outputs._remove = lambda path: die() if path.name.endswith(".old") else real_remove(path)
 from tracklmm.cli import stage_main
-from tracklmm.data.qa_sets import run_drivelm
-sys.exit(stage_main("drivelm", lambda p, a: run_drivelm(p), argv=sys.argv[3:]))
+sys.exit(stage_main("drivelm", argv=sys.argv[3:]))
 """
 
 
 def test_kill_9_anywhere_in_the_swap_leaves_old_or_new_never_a_mix(micro_params, micro_world, tmp_path):
     from tracklmm.config import load_params
-    from tracklmm.data.qa_sets import run_drivelm
     from tracklmm.outputs import recover
 
     def params_for(copies: int, out: Path) -> Path:
@@ -572,12 +538,12 @@ def test_kill_9_anywhere_in_the_swap_leaves_old_or_new_never_a_mix(micro_params,
         return digest(out / "drivelm"), digest(out / "stats.json")
 
     for copies in (1, 2):  # references: what the old and the new run write
-        run_drivelm(load_params(params_for(copies, tmp_path / f"ref{copies}")))
+        pipeline.call("drivelm", load_params(params_for(copies, tmp_path / f"ref{copies}")))
     old, new = state(tmp_path / "ref1"), state(tmp_path / "ref2")
     assert old[0] != new[0] and old[1] != new[1]
     out = tmp_path / "out"
     outputs = list(stage_outputs(load_params(params_for(2, out)), "drivelm").values())
-    run_drivelm(load_params(params_for(1, out)))
+    pipeline.call("drivelm", load_params(params_for(1, out)))
     assert state(out) == old
     killer = tmp_path / "killer.py"
     killer.write_text(KILLER)
@@ -601,7 +567,7 @@ def test_kill_9_anywhere_in_the_swap_leaves_old_or_new_never_a_mix(micro_params,
         for output in outputs:  # the records match what stands
             check_owned(output, "drivelm")
         if expected == new:  # back to the old state for the next point
-            run_drivelm(load_params(params_for(1, out)))
+            pipeline.call("drivelm", load_params(params_for(1, out)))
     done = subprocess.run(
         [sys.executable, str(killer), "rename", "1", "--params", str(params_for(2, out))],
         cwd=REPO,
@@ -610,7 +576,8 @@ def test_kill_9_anywhere_in_the_swap_leaves_old_or_new_never_a_mix(micro_params,
         timeout=300,
     )
     assert done.returncode == -signal.SIGKILL and not (out / "drivelm").exists()  # between the two renames
-    run_drivelm(load_params(params_for(1, out)))  # the next run finishes the killed swap, then writes its own
+    # the next run finishes the killed swap, then writes its own
+    pipeline.call("drivelm", load_params(params_for(1, out)))
     assert state(out) == old and leftovers(out) == []
 
 
@@ -647,7 +614,7 @@ def _wait_for(condition, process, timeout=120) -> None:
 def test_interrupted_stage_one_line_old_outputs_intact(signum, code, tmp_path):
     out = tmp_path / "prepared"
     old = _small_world_params(tmp_path, out, 0, quick=True)
-    assert stage_main("prepare", lambda p, a: PREPARE(p), argv=["--params", str(old)]) == 0
+    assert stage_main("prepare", options=lambda a: QUIET, argv=["--params", str(old)]) == 0
     before = digest(out)
     process = subprocess.Popen(
         [sys.executable, str(REPO / "stages" / "prepare.py"), "--params", str(_small_world_params(tmp_path, out, 1))],
@@ -674,7 +641,7 @@ def test_two_runs_at_once_the_second_fails_at_once(tmp_path, capsys):
         text=True,
     )
     _wait_for(lambda: list(tmp_path.glob(f".prepared{TAG}*.new")), first)
-    code = stage_main("prepare", lambda p, a: PREPARE(p), argv=["--params", str(params)])  # the lock never waits
+    code = stage_main("prepare", options=lambda a: QUIET, argv=["--params", str(params)])  # the lock never waits
     line = one_line(code, capsys.readouterr().err, 1)
     assert first.poll() is None and f"prepare.out_dir: {out} is being written by another run" in line
     assert first.wait(timeout=300) == 0, first.communicate()
@@ -686,15 +653,13 @@ def test_two_runs_at_once_the_second_fails_at_once(tmp_path, capsys):
 
 
 def test_broken_mlflow_store_leaves_the_old_outputs(micro_params, micro_pipeline, tmp_path, monkeypatch, capsys):
-    from tracklmm.tracking.run import run_tracking
-
     raw = deep_update(
         json.loads(micro_params.model_dump_json()),
         {"tracking": {"out_dir": str(tmp_path / "tracking"), "metrics": str(tmp_path / "tracking.json")}},
     )
     params = tmp_path / "p.yaml"
     params.write_text(yaml.safe_dump(raw))
-    assert stage_main("tracking", lambda p, a: run_tracking(p, progress=False), argv=["--params", str(params)]) == 0
+    assert stage_main("tracking", options=lambda a: {"progress": False}, argv=["--params", str(params)]) == 0
     capsys.readouterr()
     before = digest(tmp_path / "tracking"), digest(tmp_path / "tracking.json")
     (tmp_path / "a_file").write_text("not a directory")
@@ -704,7 +669,7 @@ def test_broken_mlflow_store_leaves_the_old_outputs(micro_params, micro_pipeline
 
     working = mlflow.get_tracking_uri()
     try:
-        code = stage_main("tracking", lambda p, a: run_tracking(p, progress=False), argv=["--params", str(params)])
+        code = stage_main("tracking", options=lambda a: {"progress": False}, argv=["--params", str(params)])
     finally:
         mlflow.set_tracking_uri(working)  # MLflow keeps the broken URI process-wide: later tests need the store
     assert "MLflow" in one_line(code, capsys.readouterr().err)
@@ -714,15 +679,22 @@ def test_broken_mlflow_store_leaves_the_old_outputs(micro_params, micro_pipeline
 @pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("chattr"), reason="chattr +i needs root and chattr")
 def test_an_immutable_old_output_stops_the_stage_before_any_work(tmp_path, capsys):
     out = tmp_path / "prepared"
-
-    def run(params, args):
-        PREPARE(params)
-
-    assert stage_main("prepare", run, argv=["--params", str(_small_world_params(tmp_path, out, 0, quick=True))]) == 0
+    assert (
+        stage_main(
+            "prepare",
+            options=lambda a: QUIET,
+            argv=["--params", str(_small_world_params(tmp_path, out, 0, quick=True))],
+        )
+        == 0
+    )
     before = digest(out)
     subprocess.run(["chattr", "+i", str(out / "drivelm")], check=True)
     try:
-        code = stage_main("prepare", run, argv=["--params", str(_small_world_params(tmp_path, out, 1, quick=True))])
+        code = stage_main(
+            "prepare",
+            options=lambda a: QUIET,
+            argv=["--params", str(_small_world_params(tmp_path, out, 1, quick=True))],
+        )
         line = one_line(code, capsys.readouterr().err, 1)
         assert (
             line

@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 from conftest import REPO, deep_update, default_params_dict, write_params
 
+from tracklmm import pipeline
 from tracklmm.config import parse_params
-from tracklmm.data.prepare import run_prepare
 from tracklmm.errors import InputError
 from tracklmm.outputs import MARKER
 
@@ -43,7 +43,7 @@ def _synthetic(out: Path, seed: int = 0, **world) -> dict:
             {"seed": seed, "prepare": {"out_dir": str(out), "synthetic": deep_update(SMALL, world)}},
         )
     )
-    return run_prepare(params, progress=False)
+    return pipeline.call("prepare", params, progress=False)
 
 
 def _synthetic_in_subprocess(out: Path, seed: int, hash_seed: str) -> None:
@@ -82,7 +82,7 @@ def test_no_images_writes_metadata_only(tmp_path):
     params = parse_params(
         deep_update(default_params_dict(), {"prepare": {"out_dir": str(tmp_path / "p"), "synthetic": SMALL}})
     )
-    index = run_prepare(params, no_images=True, progress=False)
+    index = pipeline.call("prepare", params, no_images=True, progress=False)
     assert not list((tmp_path / "p").rglob("*.jpg")) and index["counts"]["samples"] == 18
 
 
@@ -112,7 +112,7 @@ def real_copy(micro_world, tmp_path):
 def test_real_mode_writes_the_same_index_shape(real_copy, micro_index, tmp_path):
     world, index = real_copy
     out = tmp_path / "prepared"
-    written = run_prepare(_real_params(world, index, out))
+    written = pipeline.call("prepare", _real_params(world, index, out))
     on_disk = json.loads((out / "index.json").read_text())
     assert on_disk == written and set(on_disk) == set(micro_index)
     assert on_disk["source"] == "nuscenes" and not on_disk["synthetic"]
@@ -177,7 +177,7 @@ def test_real_mode_bad_input_names_file_and_field(real_copy, tmp_path, breakage,
     drivelm_path.write_text(json.dumps(drivelm))
     out = tmp_path / "prepared"
     with pytest.raises(InputError) as err:
-        run_prepare(_real_params(world, index, out, **changes))
+        pipeline.call("prepare", _real_params(world, index, out, **changes))
     if expect_file:
         assert err.value.file and err.value.file.endswith(expect_file), err.value.render()
     if expect_field:

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
-from conftest import REPO, deep_update, png_header, write_params
+from conftest import REPO, check_params, deep_update, png_header, write_params
 from test_outputs import STAGE_OUTPUTS, _stage_params, digest, leftovers, one_line
 
 from tracklmm.cli import stage_main
@@ -41,13 +41,13 @@ USERS_FILES = {  # a file output -> what a user's file there may look like (once
 def test_a_users_file_at_an_output_is_refused_whatever_it_starts_with(
     stage, name, micro_trained, micro_params, tmp_path, capsys
 ):
-    run, variant, _ = STAGE_OUTPUTS[stage]
+    options, variant, _ = STAGE_OUTPUTS[stage]
     params_path = _stage_params(micro_params, tmp_path, stage)
     output = stage_outputs(parse_params(yaml.safe_load(params_path.read_text())), stage, variant)[name]
     output.path.parent.mkdir(parents=True, exist_ok=True)
     output.path.write_bytes(USERS_FILES[stage, name])
     before = digest(tmp_path / "o")
-    code = stage_main(stage, lambda params, args: run(params), argv=["--params", str(params_path)])
+    code = stage_main(stage, options=lambda args: options, argv=["--params", str(params_path)])
     line = one_line(code, capsys.readouterr().err)
     assert line.startswith(f"{stage}: error: {output.path}: {output.key}: ") and "no record of it" in line
     assert digest(tmp_path / "o") == before and leftovers(output.path.parent) == []
@@ -56,15 +56,12 @@ def test_a_users_file_at_an_output_is_refused_whatever_it_starts_with(
 def test_a_users_file_put_inside_our_output_directory_stops_the_next_run(
     micro_params, micro_pipeline, tmp_path, capsys
 ):
-    run, _, _ = STAGE_OUTPUTS["drivelm"]
     params_path = _stage_params(micro_params, tmp_path, "drivelm")
-    assert stage_main("drivelm", lambda params, args: run(params), argv=["--params", str(params_path)]) == 0
+    assert stage_main("drivelm", argv=["--params", str(params_path)]) == 0
     notes = tmp_path / "o" / "drivelm" / "my_notes.txt"
     notes.write_text("mine")
     before = digest(tmp_path / "o")
-    line = one_line(
-        stage_main("drivelm", lambda p, a: run(p), argv=["--params", str(params_path)]), capsys.readouterr().err
-    )
+    line = one_line(stage_main("drivelm", argv=["--params", str(params_path)]), capsys.readouterr().err)
     assert line.startswith(f"drivelm: error: {notes}: drivelm.out_dir: not written by drivelm")
     assert digest(tmp_path / "o") == before
 
@@ -92,9 +89,7 @@ def test_an_output_inside_the_users_input_is_refused_also_through_dotdot_and_a_l
             tmp_path / "p.yaml",
             {"prepare": real, "annotation": {"out": str(inside), "splits": ["train"]}, "evaluation": {"split": "val"}},
         )
-        line = one_line(
-            stage_main("annotation", lambda p, a: None, argv=["--params", str(params)]), capsys.readouterr().err
-        )
+        line = one_line(check_params("annotation", params), capsys.readouterr().err)
         assert "annotation.out" in line and "lies inside prepare.nuscenes.dataroot" in line, line
 
 
@@ -118,7 +113,6 @@ def test_the_evaluation_command_never_replaces_another_writers_output(tmp_path, 
 def test_a_read_only_mlflow_store_stops_the_stage_before_its_outputs_are_touched(
     micro_params, micro_pipeline, tmp_path, monkeypatch, capsys
 ):
-    from tracklmm.tracking.run import run_tracking
 
     raw = deep_update(
         json.loads(micro_params.model_dump_json()),
@@ -133,13 +127,13 @@ def test_a_read_only_mlflow_store_stops_the_stage_before_its_outputs_are_touched
 
     working = mlflow.get_tracking_uri()
     try:
-        assert stage_main("tracking", lambda p, a: run_tracking(p, progress=False), argv=["--params", str(params)]) == 0
+        assert stage_main("tracking", options=lambda a: {"progress": False}, argv=["--params", str(params)]) == 0
         capsys.readouterr()
         before = digest(tmp_path / "tracking"), digest(tmp_path / "tracking.json")
         params.write_text(yaml.safe_dump(deep_update(raw, {"tracking": {"tracker": {"max_age": 1}}})))
         subprocess.run(["chattr", "+i", str(store)], check=True)
         try:
-            code = stage_main("tracking", lambda p, a: run_tracking(p, progress=False), argv=["--params", str(params)])
+            code = stage_main("tracking", options=lambda a: {"progress": False}, argv=["--params", str(params)])
         finally:
             subprocess.run(["chattr", "-i", str(store)], check=True)
     finally:
@@ -185,7 +179,7 @@ PARAMS_TEXT = (REPO / "params.yaml").read_text()
 def test_params_the_yaml_loader_chokes_on_are_one_line(case, text, words, tmp_path, capsys):
     path = tmp_path / "params.yaml"
     path.write_text(text)
-    line = one_line(stage_main("prepare", lambda p, a: None, argv=["--params", str(path)]), capsys.readouterr().err)
+    line = one_line(check_params("prepare", path), capsys.readouterr().err)
     assert line.startswith(f"prepare: error: {path}: ") and words in line
 
 
@@ -207,12 +201,12 @@ def test_a_scored_split_with_the_openai_judge_and_no_key_is_refused_at_params_lo
     monkeypatch.delenv("TRACKLMM_NO_SUCH_KEY", raising=False)
     judged = {"evaluation": {"judge": "openai", "judge_key_env": "TRACKLMM_NO_SUCH_KEY", "split": "val"}}
     path = write_params(tmp_path / "p.yaml", judged)
-    line = one_line(stage_main("prepare", lambda p, a: None, argv=["--params", str(path)]), capsys.readouterr().err)
+    line = one_line(check_params("prepare", path), capsys.readouterr().err)
     assert "evaluation.judge_key_env" in line and "$TRACKLMM_NO_SUCH_KEY, which is not set" in line
     keyless = write_params(tmp_path / "q.yaml", deep_update(judged, {"evaluation": {"judge_key_env": None}}))
-    assert stage_main("prepare", lambda p, a: None, argv=["--params", str(keyless)]) == 0  # a local endpoint
+    assert check_params("prepare", keyless) == 0  # a local endpoint
     monkeypatch.setenv("TRACKLMM_NO_SUCH_KEY", "sk-test")
-    assert stage_main("prepare", lambda p, a: None, argv=["--params", str(path)]) == 0
+    assert check_params("prepare", path) == 0
 
 
 def test_the_evaluation_command_with_the_openai_judge_and_no_key_fails_at_once(tmp_path, monkeypatch, capsys):

@@ -12,6 +12,7 @@ import torch
 import yaml
 from conftest import REPO, deep_update
 
+from tracklmm import pipeline
 from tracklmm.cli import stage_main
 from tracklmm.config import parse_params
 from tracklmm.errors import InputError
@@ -31,44 +32,20 @@ def route(tmp_path_factory):
         {
             "mlflow": {"enabled": True, "experiment": "tracklmm-rehearsal"},  # apart from the other tests' runs
             "prepare": {"out_dir": str(out / "prepared")},
-            "annotation": {
-                "index": str(out / "prepared/index.json"),
-                "out": str(out / "qa.json"),
-                "stats": str(out / "a.json"),
-            },
-            "drivelm": {
-                "index": str(out / "prepared/index.json"),
-                "out_dir": str(out / "drivelm"),
-                "stats": str(out / "d.json"),
-            },
-            "tracking": {
-                "index": str(out / "prepared/index.json"),
-                "drivelm_dir": str(out / "drivelm"),
-                "annotation": str(out / "qa.json"),
-                "out_dir": str(out / "tracking"),
-                "metrics": str(out / "t.json"),
-            },
+            "annotation": {"out": str(out / "qa.json"), "stats": str(out / "a.json")},
+            "drivelm": {"out_dir": str(out / "drivelm"), "stats": str(out / "d.json")},
+            "tracking": {"out_dir": str(out / "tracking"), "metrics": str(out / "t.json")},
             "training": {
-                "index": str(out / "prepared/index.json"),
-                "drivelm_dir": str(out / "drivelm"),
-                "annotation": str(out / "qa.json"),
-                "windows": str(out / "tracking/windows.json"),
+                "variants": ["image"],
                 "feature_cache": str(out / "cache"),
                 "runs_dir": str(out / "ray"),
                 "metrics_dir": str(out / "m"),
                 "base": {"out_dir": str(out / "base")},
                 "pretraining": {"out_dir": str(out / "pre")},
-                "finetuning": {"out_dir": str(out / "ft"), "variants": ["image"]},
+                "finetuning": {"out_dir": str(out / "ft")},
             },
-            "evaluation": {
-                "questions_dir": str(out / "drivelm"),
-                "models_dir": str(out / "ft"),
-                "out_dir": str(out / "ev"),
-                "metrics_dir": str(out / "em"),
-            },
+            "evaluation": {"out_dir": str(out / "ev"), "metrics_dir": str(out / "em")},
             "report": {
-                "metrics_dir": str(out / "em"),
-                "variants": ["image"],
                 "markdown": str(out / "r.md"),
                 "plot": str(out / "r.png"),
                 "summary": str(out / "r.json"),
@@ -77,28 +54,12 @@ def route(tmp_path_factory):
     )
     params_path = root / "params.yaml"
     params_path.write_text(yaml.safe_dump(raw))
-    from tracklmm.annotation.run import run_annotation
-    from tracklmm.data.prepare import run_prepare
-    from tracklmm.data.qa_sets import run_drivelm
-    from tracklmm.evaluation.run import run_evaluation
-    from tracklmm.report.table import write_report
-    from tracklmm.tracking.run import run_tracking
-    from tracklmm.training.stages import run_base, run_finetuning
 
-    runs = [
-        ("prepare", lambda p: run_prepare(p, progress=False)),
-        ("annotation", lambda p: run_annotation(p, progress=False)),
-        ("drivelm", run_drivelm),
-        ("tracking", lambda p: run_tracking(p, progress=False)),
-        ("base", run_base),
-        ("finetuning", lambda p: run_finetuning(p, "image")),
-        ("evaluation", lambda p: run_evaluation(p, "image")),
-        ("report", write_report),
-    ]
-    for stage, run in runs:
-        assert stage_main(stage, lambda params, args, run=run: run(params), argv=["--params", str(params_path)]) == 0, (
-            stage
-        )
+    options = {"prepare": {"progress": False}, "annotation": {"progress": False}, "tracking": {"progress": False}}
+    for stage in ("prepare", "annotation", "drivelm", "tracking", "base", "finetuning", "evaluation", "report"):
+        extra = {"variant": "image"} if stage in ("finetuning", "evaluation") else options.get(stage, {})
+        code = stage_main(stage, options=lambda args, extra=extra: extra, argv=["--params", str(params_path)])
+        assert code == 0, stage
     return {"root": root, "out": out, "params": parse_params(raw), "params_path": params_path, "made": made}
 
 
@@ -195,7 +156,6 @@ def test_pretraining_the_object_encoder_alone_keeps_the_ego_encoder_it_ran_with(
 
     from tracklmm.model.checkpoint import read_checkpoint
     from tracklmm.runs.registry import export_bundle
-    from tracklmm.training.stages import run_pretraining
 
     params = route["params"]
     train = params.training
@@ -214,7 +174,7 @@ def test_pretraining_the_object_encoder_alone_keeps_the_ego_encoder_it_ran_with(
     )
     experiment = mlflow.get_experiment_by_name(params.mlflow.experiment).experiment_id
     logged = len(mlflow.search_runs([experiment]))
-    summary = run_pretraining(objects_only)
+    summary = pipeline.call("pretraining", objects_only)
     assert summary["registered"] is None and len(mlflow.search_runs([experiment])) == logged
     meta, tensors = read_checkpoint(tmp_path / "pretrained" / "checkpoint")
     assert meta["phase"] == "pretraining_objects" and "mlflow_run_id" not in meta
@@ -227,13 +187,11 @@ def test_pretraining_the_object_encoder_alone_keeps_the_ego_encoder_it_ran_with(
 
 
 def test_without_train_detections_the_stage_names_the_split_and_the_knob(route, tmp_path, capsys):
-    from tracklmm.tracking.run import run_tracking
-
     raw = yaml.safe_load(route["params_path"].read_text())
     raw["tracking"].update(gt_only_splits=[], out_dir=str(tmp_path / "t"), metrics=str(tmp_path / "t.json"))
     path = tmp_path / "p.yaml"
     path.write_text(yaml.safe_dump(raw))
-    code = stage_main("tracking", lambda p, a: run_tracking(p, progress=False), argv=["--params", str(path)])
+    code = stage_main("tracking", options=lambda a: {"progress": False}, argv=["--params", str(path)])
     line = capsys.readouterr().err.strip().splitlines()[-1]
     assert code == 2 and "samples of split 'train'" in line and "tracking.gt_only_splits" in line, line
     assert "centerpoint_val.json" in line and not (tmp_path / "t").exists()
@@ -272,7 +230,6 @@ def test_params_that_cannot_evaluate_are_refused_naming_both_keys():
 
 def test_a_test_scene_in_the_train_file_and_answerless_questions(route, tmp_path, capsys):
     from tracklmm.data.drivelm import load_drivelm
-    from tracklmm.data.prepare import run_prepare
 
     files = route["made"]["files"]
     test = json.loads(Path(files["drivelm_test"]).read_text())
@@ -300,7 +257,7 @@ def test_a_test_scene_in_the_train_file_and_answerless_questions(route, tmp_path
     raw["prepare"]["nuscenes"].update(drivelm_test=str(shared), check_images=False)
     path = tmp_path / "p.yaml"
     path.write_text(yaml.safe_dump(raw))
-    code = stage_main("prepare", lambda p, a: run_prepare(p, progress=False), argv=["--params", str(path)])
+    code = stage_main("prepare", options=lambda a: {"progress": False}, argv=["--params", str(path)])
     shared.unlink()
     line = capsys.readouterr().err.strip()
     assert code == 2 and "in both the train and the test file" in line and "drivelm_train and drivelm_test" in line

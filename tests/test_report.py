@@ -7,9 +7,10 @@ import json
 import pytest
 from conftest import deep_update, default_params_dict
 
+from tracklmm import pipeline
 from tracklmm.config import parse_params
 from tracklmm.errors import InputError
-from tracklmm.report.table import REPORT_HEADER, write_report
+from tracklmm.report.table import REPORT_HEADER
 
 
 def _params(tmp_path, variants, name):
@@ -17,13 +18,13 @@ def _params(tmp_path, variants, name):
         deep_update(
             default_params_dict(),
             {
+                "training": {"variants": variants},
+                "evaluation": {"metrics_dir": str(tmp_path / "m")},
                 "report": {
-                    "metrics_dir": str(tmp_path / "m"),
-                    "variants": variants,
                     "markdown": str(tmp_path / f"{name}.md"),
                     "plot": str(tmp_path / f"{name}.png"),
                     "summary": str(tmp_path / f"{name}.json"),
-                }
+                },
             },
         )
     )
@@ -64,7 +65,7 @@ def test_report_table_and_plot(tmp_path):
     (tmp_path / "m").mkdir()
     (tmp_path / "m" / "image.json").write_text(json.dumps(_metrics(0.41, 0.30)))
     (tmp_path / "m" / "tracks.json").write_text(json.dumps(_metrics(0.52, 0.70)))
-    summary = write_report(_params(tmp_path, ["image", "tracks"], "r"))
+    summary = pipeline.call("report", _params(tmp_path, ["image", "tracks"], "r"))
     header, text = (tmp_path / "r.md").read_text().split("\n", 1)
     assert header == REPORT_HEADER  # the mark that lets the next run replace it
     assert text.startswith("# Results (synthetic world, embedding judge (stand-in); test split)")
@@ -75,7 +76,7 @@ def test_report_table_and_plot(tmp_path):
     )
     assert json.loads((tmp_path / "r.json").read_text())["synthetic_world"] is True
     with pytest.raises(InputError, match="no evaluation metrics"):
-        write_report(_params(tmp_path, ["video"], "x"))
+        pipeline.call("report", _params(tmp_path, ["video"], "x"))
     assert not list(tmp_path.glob("x.*"))
 
 
@@ -87,7 +88,7 @@ def test_report_refuses_a_metrics_file_that_lacks_a_field(tmp_path, drop):
     del (metrics[parent] if parent else metrics)[key]
     (tmp_path / "m" / "image.json").write_text(json.dumps(metrics))
     with pytest.raises(InputError) as err:
-        write_report(_params(tmp_path, ["image"], "r"))
+        pipeline.call("report", _params(tmp_path, ["image"], "r"))
     assert err.value.field == drop and err.value.file.endswith("image.json")
     assert not (tmp_path / "r.md").exists()
 
@@ -104,10 +105,13 @@ def test_ablation_and_seed_tables_hold_only_runs_on_the_current_data(tmp_path, m
 
     uri = f"sqlite:///{tmp_path / 'm.db'}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
-    index = tmp_path / "index.json"
+    index = tmp_path / "prepared" / "index.json"
+    index.parent.mkdir()
     index.write_text('{"world": 1}')
     params = tmp_path / "params.yaml"
-    raw = deep_update(default_params_dict(), {"mlflow": {"experiment": "abl"}, "training": {"index": str(index)}})
+    raw = deep_update(
+        default_params_dict(), {"mlflow": {"experiment": "abl"}, "prepare": {"out_dir": str(index.parent)}}
+    )
     params.write_text(__import__("yaml").safe_dump(raw))
     client = MlflowClient(tracking_uri=uri)
     experiment = client.create_experiment("abl")

@@ -16,9 +16,15 @@ import pytest
 import yaml
 from conftest import free_port
 
-from tracklmm.ask import Asker, asker_settings, load_for_asking, main
+from tracklmm.ask import Asker, load_for_asking, main
 from tracklmm.data.ctag import format_ctag
+from tracklmm.layout import upstream
+from tracklmm.runs.registry import asker_settings
 from tracklmm.tracking.keyobjects import project_to_camera
+
+
+def _settings(params) -> dict:
+    return asker_settings(upstream(params), params.training, params.tracking.key_objects)
 
 
 @pytest.fixture(scope="module")
@@ -77,9 +83,9 @@ def test_ask_from_the_registry_matches_the_folder(micro_trained, micro_params, t
     scene, frame, question, _ = tagged_question
     folder = Asker(
         *load_for_asking(str(Path(micro_params.training.finetuning.out_dir) / "tracks" / "checkpoint")),
-        asker_settings(micro_params),
+        _settings(micro_params),
     )
-    registry = Asker(*load_for_asking("models:/tracklmm-tracks@candidate"), asker_settings(micro_params))
+    registry = Asker(*load_for_asking("models:/tracklmm-tracks@candidate"), _settings(micro_params))
     sample = folder.sample_token(scene, str(frame))
     assert folder.answer(sample, question) == registry.answer(sample, question)
 
@@ -207,7 +213,7 @@ def test_mlflow_models_serve_answers_like_ask(micro_trained, micro_params, tagge
     finally:
         os.killpg(server.pid, 15)
         server.wait(timeout=30)
-    asker = Asker(*load_for_asking("models:/tracklmm-tracks@candidate"), asker_settings(micro_params))
+    asker = Asker(*load_for_asking("models:/tracklmm-tracks@candidate"), _settings(micro_params))
     expected = asker.answer(asker.sample_token(scene, str(frame)), question)
     assert served["answer"] == expected["answer"]
     assert json.loads(served["tracks"]) == expected["tracks"]

@@ -8,13 +8,13 @@ import math
 import numpy as np
 import pytest
 
+from tracklmm import pipeline
 from tracklmm.config import TrackerSettings
 from tracklmm.data.ctag import CTag
 from tracklmm.errors import InputError
 from tracklmm.tracking.boxes import FrameBoxes, bev_iou, nms_bev
 from tracklmm.tracking.detections import load_results
 from tracklmm.tracking.keyobjects import Pool, TrackWindows, match_ctags, project_to_camera, select
-from tracklmm.tracking.run import run_tracking
 from tracklmm.tracking.tracker import NEIGHBOURS, Tracker, greedy_match
 
 GATES = {"car": 4.0, "truck": 4.0, "bus": 5.5, "trailer": 3.0, "pedestrian": 1.0, "motorcycle": 13.0, "bicycle": 3.0}
@@ -245,7 +245,7 @@ def test_hungarian_matching_works_too(tracked, micro_params, tmp_path):
             ),
         }
     )
-    assert run_tracking(params, progress=False)["amota"] > 0.8
+    assert pipeline.call("tracking", params, progress=False)["amota"] > 0.8
 
 
 def test_tracking_run_logged_to_mlflow(tracked):
@@ -301,7 +301,7 @@ def test_external_tracks_are_accepted(tracked, micro_params, tmp_path):
             ),
         }
     )
-    summary = run_tracking(params, progress=False)
+    summary = pipeline.call("tracking", params, progress=False)
     assert summary["amota"] == pytest.approx(tracked["amota"]) and summary["source"].startswith("external:")
     ours = json.loads(open(f"{cfg.out_dir}/windows.json").read())
     theirs = json.loads((tmp_path / "tracking" / "windows.json").read_text())
@@ -355,7 +355,7 @@ def test_bad_detection_files(tracked, micro_params, tmp_path, breakage, field):
         }
     )
     with pytest.raises(InputError) as err:
-        run_tracking(params, progress=False)
+        pipeline.call("tracking", params, progress=False)
     assert err.value.file == str(path) and err.value.field == field.format(token=token)
     assert not (tmp_path / "out").exists() and not (tmp_path / "m.json").exists()
 

@@ -105,19 +105,19 @@ def test_mixing_rate_matches_p():
 
 def test_bare_loop_without_ray(micro_trained, micro_params):
     """The same loop runs outside Ray (benchmarks compare the two)."""
-    from pathlib import Path
 
     from tracklmm.data.index import load_index
     from tracklmm.inputs import examples as ex
     from tracklmm.training.loop import PlainSession, train_worker
-    from tracklmm.training.stages import _base_checkpoint, model_config, train_config
+    from tracklmm.training.stages import Inputs, _base_checkpoint, model_config, train_config
 
-    base, tokenizer, base_cfg = _base_checkpoint(micro_params)
-    cfg = model_config(micro_params, "image", base_cfg)
-    examples = ex.drivelm_examples(Path(micro_params.training.drivelm_dir) / "train_llama.json")[:32]
-    index = load_index(micro_params.training.index)
+    inputs = Inputs.of(micro_params)
+    base, tokenizer, base_cfg = _base_checkpoint(inputs.upstream)
+    cfg = model_config(micro_params.training, "image", base_cfg)
+    examples = ex.drivelm_examples(inputs.upstream.drivelm_dir / "train_llama.json")[:32]
+    index = load_index(inputs.upstream.index)
     config = train_config(
-        micro_params, micro_params.training.finetuning, cfg, examples, [base], tokenizer, index.dataroot, new=()
+        inputs, micro_params.training.finetuning, cfg, examples, [base], tokenizer, index.dataroot, new=()
     )
     session = PlainSession()
     train_worker(config, session)
@@ -148,20 +148,20 @@ def test_a_fixed_track_source_overrides_mixing():
 def test_rehearsal_draws_the_train_scenes_pretraining_qas(micro_params, micro_pipeline, micro_index):
     from tracklmm.data.index import load_index
     from tracklmm.inputs.examples import annotation_examples
-    from tracklmm.training.stages import rehearsal_examples
+    from tracklmm.training.stages import Inputs, rehearsal_examples
 
-    index = load_index(micro_params.training.index)
-    assert rehearsal_examples(micro_params, index) == []  # the default share is 0
+    inputs = Inputs.of(micro_params)
+    index = load_index(inputs.upstream.index)
+    assert rehearsal_examples(inputs, index) == []  # the default share is 0
 
     def with_share(share, seed=None):
         finetuning = micro_params.training.finetuning.model_copy(update={"annotation_share": share, "seed": seed})
-        return micro_params.model_copy(
-            update={"training": micro_params.training.model_copy(update={"finetuning": finetuning})}
-        )
+        training = micro_params.training.model_copy(update={"finetuning": finetuning})
+        return dataclasses.replace(inputs, training=training)
 
     train_scenes = set(micro_index["splits"]["train"]["scene_tokens"])
-    pool = annotation_examples(micro_params.training.annotation, scenes=train_scenes)
-    everything = annotation_examples(micro_params.training.annotation)
+    pool = annotation_examples(inputs.upstream.annotation, scenes=train_scenes)
+    everything = annotation_examples(inputs.upstream.annotation)
     assert len(everything) > len(pool) > 0  # the annotation file also holds other splits' QAs here
     half = rehearsal_examples(with_share(0.5), index)
     assert len(half) == round(len(pool) / 2) and set(half) <= set(pool)

@@ -24,7 +24,7 @@ from tracklmm.data.index import load_index
 from tracklmm.errors import InputError
 from tracklmm.evaluation.inference import load_bundle_tokenizer, to_device
 from tracklmm.inputs.examples import Example, with_video_frames
-from tracklmm.layout import check_layout
+from tracklmm.layout import check_layout, upstream
 from tracklmm.model.checkpoint import inference_device, load_model
 from tracklmm.model.clip_encoder import FeatureCache
 from tracklmm.model.prompt import encode_prompts
@@ -216,7 +216,10 @@ def main(argv: list[str] | None = None) -> int:
             raise InputError("not UTF-8 text", field="--question") from None
         params = load_params(args.params)
         check_layout(params, source=args.params)  # ask adds to the feature cache: never in a forbidden place
-        asker = Asker(*load_for_asking(args.checkpoint), asker_settings(params))
+        asker = Asker(
+            *load_for_asking(args.checkpoint),
+            asker_settings(upstream(params), params.training, params.tracking.key_objects),
+        )
         _print(asker.answer(asker.sample_token(args.scene, args.frame), args.question, track_source=args.tracks))
 
     return guarded("ask", body, debug=args.debug)

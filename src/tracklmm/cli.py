@@ -13,8 +13,8 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from tracklmm import env
-from tracklmm.config import Params, load_params
+from tracklmm import env, pipeline
+from tracklmm.config import load_params
 from tracklmm.errors import InputError, StageFailure
 from tracklmm.io import write_json
 from tracklmm.layout import check_layout
@@ -73,12 +73,14 @@ def _raise_on_sigterm():
 
 def stage_main(
     name: str,
-    run: Callable[[Params, argparse.Namespace], None],
     *,
     add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+    options: Callable[[argparse.Namespace], dict] | None = None,
+    show: Callable[[object], None] | None = None,
     argv: Sequence[str] | None = None,
 ) -> int:
-    """Run one stage: parse ``--params``, check the params and where the stage would write, run."""
+    """Run one stage: parse ``--params``, check the params and where the stage would write, then
+    ``pipeline.call(name, params, **options(args))``; ``show`` prints its result."""
     env.configure()
     parser = argparse.ArgumentParser(prog=f"stages/{name}.py", description=f"tracklmm {name} stage")
     parser.add_argument("--params", default="params.yaml", help="params file (default: params.yaml)")
@@ -91,7 +93,9 @@ def stage_main(
     def body():
         params = load_params(args.params)
         check_layout(params, source=args.params)
-        run(params, args)
+        result = pipeline.call(name, params, **(options(args) if options else {}))
+        if show is not None:
+            show(result)
 
     code = guarded(name, body, debug=args.debug)
     if code == 0:

@@ -100,7 +100,6 @@ class ColourSettings(Section):
 class Annotation(Section):
     """Pretraining QAs (paper Algorithm 1); thresholds documented in tracklmm/annotation/kinematics.py."""
 
-    index: str
     out: str
     stats: str
     splits: list[Literal["train", "val", "test", "base"]] = Field(..., min_length=1)
@@ -127,7 +126,6 @@ class Annotation(Section):
 class DriveLMSets(Section):
     """DriveLM fine-tuning and test sets (reference extraction rules, see data/drivelm_format.py)."""
 
-    index: str
     out_dir: str
     stats: str
     mode: Literal["fixed", "reference"]
@@ -196,9 +194,6 @@ class KeyObjects(Section):
 
 
 class Tracking(Section):
-    index: str
-    drivelm_dir: str
-    annotation: str
     out_dir: str
     metrics: str
     detections: str = Field(..., description="'simulated' or the path of a nuScenes detection-results JSON")
@@ -287,7 +282,6 @@ class BaseStage(TrainPhase):
 
 
 class FinetuneStage(TrainPhase):
-    variants: list[Literal["image", "video", "tracks", "tracks_nopretrain"]] = Field(..., min_length=1)
     seed: int | None = Field(
         ...,
         ge=0,
@@ -305,6 +299,9 @@ class FinetuneStage(TrainPhase):
 
 class Training(Section):
     model_preset: str
+    variants: list[Literal["image", "video", "tracks", "tracks_nopretrain"]] = Field(
+        ..., min_length=1, description="what fine-tuning and evaluation run: one stage of each per variant"
+    )
     model_overrides: dict[str, Scalar | dict[str, Scalar]] = Field(
         ..., description="'part.field': value (or part: {field: value}) on the preset"
     )
@@ -313,10 +310,6 @@ class Training(Section):
         description="the same, for the tracks model only (pretraining, tracks fine-tuning): ablations that "
         "leave the base and the baselines as they are",
     )
-    index: str
-    drivelm_dir: str
-    annotation: str
-    windows: str
     feature_cache: str
     runs_dir: str
     metrics_dir: str = Field(..., description="per-run metrics JSON and loss CSV (dvc metrics / plots)")
@@ -342,9 +335,7 @@ class Submission(Section):
 
 
 class Evaluation(Section):
-    questions_dir: str = Field(..., description="the drivelm stage's output: <split>_questions.json / _llama.json")
     split: Literal["val", "test"]
-    models_dir: str = Field(..., description="fine-tuned variants: <models_dir>/<variant>/checkpoint")
     out_dir: str
     metrics_dir: str
     judge: Literal["none", "embedding", "openai"]
@@ -374,8 +365,6 @@ class Evaluation(Section):
 
 
 class Report(Section):
-    metrics_dir: str
-    variants: list[Literal["image", "video", "tracks", "tracks_nopretrain"]] = Field(..., min_length=1)
     markdown: str
     plot: str
     summary: str
@@ -478,12 +467,6 @@ def check_consistency(params: Params, *, source: str = "params") -> None:
         missing = judge_key_missing(evaluation.judge_key_env)
         if missing:
             refuse("evaluation.judge_key_env", missing)
-    extra = [v for v in params.report.variants if v not in params.training.finetuning.variants]
-    if extra:
-        refuse(
-            "report.variants",
-            f"{extra} are not fine-tuned: training.finetuning.variants is {params.training.finetuning.variants}",
-        )
     _check_model_against_data(params, refuse)
 
 

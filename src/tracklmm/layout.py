@@ -3,9 +3,9 @@
 ``stage_outputs`` is what a stage opens as its owned outputs (tracklmm.outputs); ``check_layout``
 runs with the params, before any work, and refuses a layout in which an output would replace
 something it must not: an output that equals, contains or lies inside the user's input (the
-dataroot and DriveLM files, detections, weights), that equals or contains an input of another
-stage, the working directory, the repository, the home directory or ``/``, an output inside the
-project's own code, or two outputs that overlap. Paths are compared resolved (``..`` and
+dataroot and DriveLM files, detections, weights), the working directory, the repository, the
+home directory or ``/``, an output inside the project's own code, or two outputs that overlap
+(what a stage reads of an earlier one is that stage's output, ``Upstream``). Paths are compared resolved (``..`` and
 symbolic links followed).
 """
 
@@ -24,6 +24,48 @@ TRAINING_STAGES = {"base": "base", "pretraining": "pretraining", "finetuning": "
 PROJECT_DIRS = (".git", ".dvc", "src", "stages", "tests", "params", "bench", "notebooks", "mlruns_config")
 
 
+@dataclass(frozen=True)
+class Upstream:
+    """Where a stage reads what an earlier stage wrote: each path is its producer's key in params
+    (written once there), derived here, so no consumer names it again."""
+
+    index: Path  # prepare.out_dir / index.json
+    drivelm_dir: Path  # drivelm.out_dir: the fine-tuning sets and the question files
+    annotation: Path  # annotation.out: the pretraining QAs
+    tracking_dir: Path  # tracking.out_dir: tracks.json, windows.json
+    base: Path  # training.base.out_dir
+    pretrained: Path  # training.pretraining.out_dir
+    finetuned: Path  # training.finetuning.out_dir: <variant>/checkpoint
+    evaluation_dir: Path  # evaluation.out_dir: <variant>/predictions.json
+    evaluation_metrics: Path  # evaluation.metrics_dir: <variant>.json
+
+    @property
+    def windows(self) -> Path:
+        return self.tracking_dir / "windows.json"
+
+    @property
+    def tracks(self) -> Path:
+        return self.tracking_dir / "tracks.json"
+
+
+INDEX_NAME = "index.json"
+
+
+def upstream(params: Params) -> Upstream:
+    training, evaluation = params.training, params.evaluation
+    return Upstream(
+        index=Path(params.prepare.out_dir) / INDEX_NAME,
+        drivelm_dir=Path(params.drivelm.out_dir),
+        annotation=Path(params.annotation.out),
+        tracking_dir=Path(params.tracking.out_dir),
+        base=Path(training.base.out_dir),
+        pretrained=Path(training.pretraining.out_dir),
+        finetuned=Path(training.finetuning.out_dir),
+        evaluation_dir=Path(evaluation.out_dir),
+        evaluation_metrics=Path(evaluation.metrics_dir),
+    )
+
+
 def stage_name(stage: str, variant: str | None = None) -> str:
     """The name DVC gives the stage (``finetuning@image``): the owner written into its outputs."""
     return f"{stage}@{variant}" if variant else stage
@@ -33,55 +75,73 @@ def training_run_label(stage: str, variant: str | None) -> str:
     return f"finetuning-{variant}" if stage == "finetuning" else stage
 
 
-def stage_outputs(params: Params, stage: str, variant: str | None = None) -> dict[str, Output]:
+# The params section each stage writes its outputs under.
+SECTION_OF = {
+    "prepare": "prepare",
+    "annotation": "annotation",
+    "drivelm": "drivelm",
+    "tracking": "tracking",
+    "base": "training",
+    "pretraining": "training",
+    "finetuning": "training",
+    "evaluation": "evaluation",
+    "report": "report",
+}
+
+
+def outputs_of(stage: str, section, variant: str | None = None) -> dict[str, Output]:
     """Every path ``stage`` (one matrix entry for finetuning / evaluation) writes and replaces, by
-    the name the stage writes it under."""
+    the name the stage writes it under; ``section``: the stage's params section (SECTION_OF)."""
     if stage == "prepare":
-        return {"out_dir": Output("prepare.out_dir", Path(params.prepare.out_dir), directory=True)}
+        return {"out_dir": Output("prepare.out_dir", Path(section.out_dir), directory=True)}
     if stage == "annotation":
-        cfg = params.annotation
-        return {"out": Output("annotation.out", Path(cfg.out)), "stats": Output("annotation.stats", Path(cfg.stats))}
-    if stage == "drivelm":
-        cfg = params.drivelm
         return {
-            "out_dir": Output("drivelm.out_dir", Path(cfg.out_dir), directory=True),
-            "stats": Output("drivelm.stats", Path(cfg.stats)),
+            "out": Output("annotation.out", Path(section.out)),
+            "stats": Output("annotation.stats", Path(section.stats)),
+        }
+    if stage == "drivelm":
+        return {
+            "out_dir": Output("drivelm.out_dir", Path(section.out_dir), directory=True),
+            "stats": Output("drivelm.stats", Path(section.stats)),
         }
     if stage == "tracking":
-        cfg = params.tracking
         return {
-            "out_dir": Output("tracking.out_dir", Path(cfg.out_dir), directory=True),
-            "metrics": Output("tracking.metrics", Path(cfg.metrics)),
+            "out_dir": Output("tracking.out_dir", Path(section.out_dir), directory=True),
+            "metrics": Output("tracking.metrics", Path(section.metrics)),
         }
     if stage in TRAINING_STAGES:
-        settings = getattr(params.training, stage)
+        settings = getattr(section, stage)
         out = Path(settings.out_dir) / (variant if stage == "finetuning" else "")
         label = training_run_label(stage, variant)
-        metrics = Path(params.training.metrics_dir)
+        metrics = Path(section.metrics_dir)
         return {
             "out_dir": Output(f"training.{stage}.out_dir", out, directory=True),
             "metrics": Output(f"training.metrics_dir ({label}.json)", metrics / f"{label}.json"),
             "loss": Output(f"training.metrics_dir ({label}_loss.csv)", metrics / f"{label}_loss.csv"),
         }
     if stage == "evaluation":
-        cfg = params.evaluation
         return {
-            "out_dir": Output("evaluation.out_dir", Path(cfg.out_dir) / variant, directory=True),
-            "metrics": Output(f"evaluation.metrics_dir ({variant}.json)", Path(cfg.metrics_dir) / f"{variant}.json"),
+            "out_dir": Output("evaluation.out_dir", Path(section.out_dir) / variant, directory=True),
+            "metrics": Output(
+                f"evaluation.metrics_dir ({variant}.json)", Path(section.metrics_dir) / f"{variant}.json"
+            ),
         }
     if stage == "report":
-        cfg = params.report
         return {
-            "markdown": Output("report.markdown", Path(cfg.markdown)),
-            "plot": Output("report.plot", Path(cfg.plot)),
-            "summary": Output("report.summary", Path(cfg.summary)),
+            "markdown": Output("report.markdown", Path(section.markdown)),
+            "plot": Output("report.plot", Path(section.plot)),
+            "summary": Output("report.summary", Path(section.summary)),
         }
     raise ValueError(f"unknown stage {stage!r}")
 
 
+def stage_outputs(params: Params, stage: str, variant: str | None = None) -> dict[str, Output]:
+    return outputs_of(stage, getattr(params, SECTION_OF[stage]), variant)
+
+
 def all_outputs(params: Params) -> list[tuple[str, Output]]:
     """(stage name, output) for every stage of the pipeline these params describe."""
-    variants = params.training.finetuning.variants
+    variants = params.training.variants
     entries = [(stage, None) for stage in ("prepare", "annotation", "drivelm", "tracking", "base", "pretraining")]
     entries += [(stage, v) for stage in ("finetuning", "evaluation") for v in variants] + [("report", None)]
     return [
@@ -95,33 +155,33 @@ def all_outputs(params: Params) -> list[tuple[str, Output]]:
 class Read:
     key: str
     path: Path
-    producer: str | None  # the stage whose output holds it; None: the user's own file
 
 
 def inputs(params: Params) -> list[Read]:
-    """Every path a stage reads; the user's files (producer None) are never written or replaced."""
+    """The user's files every stage reads: never written, replaced or written into. (What a stage
+    reads of another's outputs is that output: the overlap check keeps outputs apart.)"""
     reads = []
     prep = params.prepare
     if prep.source == "nuscenes":
         real = prep.nuscenes
         reads += [
-            Read("prepare.nuscenes.dataroot", Path(real.dataroot), None),
-            Read("prepare.nuscenes.drivelm_train", Path(real.drivelm_train), None),
+            Read("prepare.nuscenes.dataroot", Path(real.dataroot)),
+            Read("prepare.nuscenes.drivelm_train", Path(real.drivelm_train)),
         ]
         reads += [
-            Read(f"prepare.nuscenes.{key}", Path(value), None)
+            Read(f"prepare.nuscenes.{key}", Path(value))
             for key, value in (("drivelm_test", real.drivelm_test), ("image_base", real.image_base))
             if value
         ]
     track = params.tracking
     if track.detections != "simulated":
-        reads.append(Read("tracking.detections", Path(track.detections), None))
+        reads.append(Read("tracking.detections", Path(track.detections)))
     if track.external_tracks:
-        reads.append(Read("tracking.external_tracks", Path(track.external_tracks), None))
+        reads.append(Read("tracking.external_tracks", Path(track.external_tracks)))
     base = params.training.base
     if base.source == "convert":
         reads += [
-            Read(f"training.base.{key}", Path(value), None)
+            Read(f"training.base.{key}", Path(value))
             for key, value in (
                 ("llm_path", base.llm_path),
                 ("adapter_checkpoint", base.adapter_checkpoint),
@@ -130,18 +190,6 @@ def inputs(params: Params) -> list[Read]:
             )
             if value
         ]
-    produced = {
-        "prepare": ["annotation.index", "drivelm.index", "tracking.index", "training.index"],
-        "drivelm": ["tracking.drivelm_dir", "training.drivelm_dir", "evaluation.questions_dir"],
-        "annotation": ["tracking.annotation", "training.annotation"],
-        "tracking": ["training.windows"],
-        "finetuning": ["evaluation.models_dir"],
-        "evaluation": ["report.metrics_dir"],
-    }
-    for producer, keys in produced.items():
-        for key in keys:
-            section, field = key.split(".")
-            reads.append(Read(key, Path(getattr(getattr(params, section), field)), producer))
     return reads
 
 
@@ -183,7 +231,7 @@ def check_layout(params: Params, *, source: str = "params", cwd: Path | None = N
     def refuse(key: str, message: str) -> None:
         raise InputError(message + "; nothing was written", file=source, field=key)
 
-    for stage, key, path in written:
+    for _stage, key, path in written:
         for what, place in protected + project:
             if _within(place, path):
                 refuse(key, f"{path} would {'be' if place == path else 'contain'} {what} ({place})")
@@ -194,17 +242,12 @@ def check_layout(params: Params, *, source: str = "params", cwd: Path | None = N
                 )
         for read in reads:
             place = _real(read.path)
-            if read.producer is None and _within(path, place) and path != place:
+            if _within(path, place) and path != place:
                 refuse(key, f"{path} lies inside {read.key} ({place}), the user's input; an output never goes there")
-            if _within(place, path) and (read.producer is None or not stage.startswith(read.producer)):
-                whose = (
-                    "the user's input"
-                    if read.producer is None
-                    else f"an input of a later stage (made by {read.producer})"
-                )
+            if _within(place, path):
                 refuse(
                     key,
-                    f"{path} would {'be' if place == path else 'contain'} {read.key} ({place}), {whose}; "
+                    f"{path} would {'be' if place == path else 'contain'} {read.key} ({place}), the user's input; "
                     "an output never replaces an input",
                 )
     for n, (_stage, key, path) in enumerate(written):
@@ -213,6 +256,7 @@ def check_layout(params: Params, *, source: str = "params", cwd: Path | None = N
                 refuse(key, f"{path} overlaps {other_key} ({other}): two outputs (or caches) may not share a path")
 
 
-def open_outputs(params: Params, stage: str, variant: str | None = None) -> StageOutputs:
-    """The owned outputs of one stage run (enter it before the work, write into the staged paths)."""
-    return StageOutputs(stage_name(stage, variant), stage_outputs(params, stage, variant))
+def open_outputs(stage: str, section, variant: str | None = None) -> StageOutputs:
+    """The owned outputs of one stage run (enter it before the work, write into the staged paths);
+    ``section``: the stage's params section (SECTION_OF)."""
+    return StageOutputs(stage_name(stage, variant), outputs_of(stage, section, variant))

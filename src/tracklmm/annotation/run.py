@@ -3,18 +3,18 @@
 from __future__ import annotations
 
 from tracklmm.annotation.generate import annotate
-from tracklmm.config import Params
+from tracklmm.config import Annotation
 from tracklmm.data.index import load_index
 from tracklmm.io import write_json
-from tracklmm.layout import open_outputs
+from tracklmm.layout import Upstream, open_outputs
 
 
-def run_annotation(params: Params, progress: bool = True) -> dict:
-    cfg = params.annotation
-    index = load_index(cfg.index)
+def run_annotation(annotation: Annotation, upstream: Upstream, *, progress: bool = True) -> dict:
+    cfg = annotation
+    index = load_index(upstream.index)
     nusc = index.open_nuscenes()
     scenes = [token for split in cfg.splits for token in index.scene_tokens(split)]
-    with open_outputs(params, "annotation") as outs:
+    with open_outputs("annotation", annotation) as outs:
         records, counts = annotate(nusc, scenes, cfg, cfg.workers, progress)
         stats = {
             "synthetic_world": index.synthetic,

@@ -10,7 +10,7 @@ import json
 import os
 from pathlib import Path
 
-from tracklmm.config import Params
+from tracklmm.config import Prepare
 from tracklmm.data.ctag import parse_ctags
 from tracklmm.data.drivelm import QA_CATEGORIES, has_answers, load_drivelm, resolve_image_path
 from tracklmm.data.drivelm_format import check_test_format
@@ -20,9 +20,7 @@ from tracklmm.data.synthetic.world import SPLIT_NAMES, generate_world
 from tracklmm.errors import InputError
 from tracklmm.images import open_image
 from tracklmm.io import write_json
-from tracklmm.layout import open_outputs
-
-INDEX_NAME = "index.json"
+from tracklmm.layout import INDEX_NAME, open_outputs
 
 
 def _relative_to(path: Path, base: Path) -> str:
@@ -219,15 +217,15 @@ def _check_camera_files(nusc, dataroot: Path, scene_tokens: list[str]) -> None:
             )
 
 
-def run_prepare(params: Params, no_images: bool = False, progress: bool = True) -> dict:
+def run_prepare(prepare: Prepare, seed: int, *, no_images: bool = False, progress: bool = True) -> dict:
     """Write ``<out_dir>/index.json`` (and, for the synthetic source, the world itself) as the
     stage's owned output: the previous one is replaced only if this stage wrote it."""
-    cfg = params.prepare
+    cfg = prepare
     if cfg.source == "synthetic":
         world = cfg.synthetic.model_copy(update={"write_images": False}) if no_images else cfg.synthetic
-        with open_outputs(params, "prepare") as outs:
+        with open_outputs("prepare", prepare) as outs:
             staged = outs["out_dir"]
-            generate_world(world, params.seed, staged, progress=progress)
+            generate_world(world, seed, staged, progress=progress)
             names = _synthetic_split_names(staged / "nuscenes" / world.version / "splits.json", SPLIT_NAMES)
             index = build_index(
                 source="synthetic",
@@ -265,7 +263,7 @@ def run_prepare(params: Params, no_images: bool = False, progress: bool = True) 
         ctags_outside_image=real.ctags_outside_image,
     )
     index["truth"] = None
-    with open_outputs(params, "prepare") as outs:
+    with open_outputs("prepare", prepare) as outs:
         write_json(outs["out_dir"] / INDEX_NAME, index, indent=1)
     return index
 

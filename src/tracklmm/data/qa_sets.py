@@ -20,18 +20,18 @@ from __future__ import annotations
 
 from collections import Counter
 
-from tracklmm.config import Params
+from tracklmm.config import DriveLMSets
 from tracklmm.data.drivelm import has_answers
 from tracklmm.data.drivelm_format import extract_test_format, to_llama, training_copies
 from tracklmm.data.index import load_index
 from tracklmm.errors import InputError
 from tracklmm.io import write_json
-from tracklmm.layout import open_outputs
+from tracklmm.layout import Upstream, open_outputs
 
 
-def run_drivelm(params: Params) -> dict:
-    cfg = params.drivelm
-    index = load_index(cfg.index)
+def run_drivelm(drivelm: DriveLMSets, seed: int, upstream: Upstream) -> dict:
+    cfg = drivelm
+    index = load_index(upstream.index)
     train_file = index.drivelm_file("train", for_training=True)
     questions_file = index.drivelm_file("train")  # the scored splits' questions: every QA, as numbered
     base = index.image_base_for(index.drivelm_train)
@@ -54,12 +54,10 @@ def run_drivelm(params: Params) -> dict:
         records = to_llama(scenes, image_base=base, dataroot=index.dataroot, file=str(index.drivelm_train))
         images = {f"{r['scene_token']}_{r['sample_token']}": r["image"] for r in records}
         if split == "train" and cfg.train_set == "test_format":
-            extracted = extract_test_format(scenes, mode=cfg.mode, seed=params.seed)
+            extracted = extract_test_format(scenes, mode=cfg.mode, seed=seed)
             records = to_llama(extracted, image_base=base, dataroot=index.dataroot, file=str(index.drivelm_train))
-        mcq = training_copies(scenes, copies=cfg.train_mcq_copies, seed=params.seed, image_records=images)
-        direct = training_copies(
-            scenes, copies=cfg.train_direct_copies, seed=params.seed, image_records=images, direct=True
-        )
+        mcq = training_copies(scenes, copies=cfg.train_mcq_copies, seed=seed, image_records=images)
+        direct = training_copies(scenes, copies=cfg.train_direct_copies, seed=seed, image_records=images, direct=True)
         if not records + mcq + direct:
             raise InputError(
                 f"the {split} split's DriveLM scenes leave no QA to train on",
@@ -88,7 +86,7 @@ def run_drivelm(params: Params) -> dict:
             if not subset:
                 continue
             counts = Counter()
-            questions = extract_test_format(subset, mode=cfg.mode, seed=params.seed, stats=counts)
+            questions = extract_test_format(subset, mode=cfg.mode, seed=seed, stats=counts)
             split_base, source = base, index.drivelm_train
         if not any(
             items
@@ -112,7 +110,7 @@ def run_drivelm(params: Params) -> dict:
             **dict(sorted(counts.items())),
         }
 
-    with open_outputs(params, "drivelm") as outs:
+    with open_outputs("drivelm", drivelm) as outs:
         for name, content in outputs.items():
             write_json(outs["out_dir"] / name, content)
         write_json(outs["stats"], stats, indent=1)

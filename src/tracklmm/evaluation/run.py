@@ -1,10 +1,11 @@
-"""The evaluation stage: answers for one fine-tuned variant, the DriveLM metric, MLflow, champion.
+"""The evaluation stage: answers for one fine-tuned variant, the DriveLM metric, MLflow.
 
 Writes ``<out_dir>/<variant>/predictions.json`` (DriveLM prediction format), ``submission.json``
 (the challenge's wrapper around it) and
 ``<metrics_dir>/<variant>.json`` (dvc metrics; labelled synthetic / stand-in judge where so), logs
-the scores to the variant's fine-tuning MLflow run, and moves the registered model's ``champion``
-alias to this version when its final score beats the current champion's.
+the scores to the variant's fine-tuning MLflow run and tags its registered version with the final
+score. Moving the ``champion`` alias is ``python -m tracklmm.promote``'s, an explicit step: a stage
+DVC may skip as cached has no side effects beyond its outputs.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from tracklmm.config import Params, judge_key_missing
+from tracklmm.config import Evaluation, MLflowSettings, Training, judge_key_missing
 from tracklmm.data.index import load_index
 from tracklmm.errors import InputError
 from tracklmm.evaluation.files import (
@@ -28,7 +29,7 @@ from tracklmm.evaluation.judges import EmbeddingJudge, NoJudge, OpenAIJudge
 from tracklmm.evaluation.metric import evaluate
 from tracklmm.inputs import examples as ex
 from tracklmm.io import write_json
-from tracklmm.layout import open_outputs
+from tracklmm.layout import Upstream, open_outputs
 from tracklmm.model.checkpoint import inference_device, load_model
 from tracklmm.runs.mlflow_runs import logging_after_the_swap, use_experiment
 from tracklmm.runs.registry import registered_name
@@ -49,31 +50,31 @@ def make_judge(cfg):
     )
 
 
-def run_evaluation(params: Params, variant: str) -> dict:
-    cfg = params.evaluation
-    if params.mlflow.enabled:  # an unreachable store fails the stage before any work or output
-        use_experiment(params.mlflow.experiment)
-    index = load_index(params.training.index)
-    checkpoint = Path(cfg.models_dir) / variant / "checkpoint"
+def run_evaluation(
+    evaluation: Evaluation, training: Training, mlflow: MLflowSettings, upstream: Upstream, *, variant: str
+) -> dict:
+    cfg = evaluation
+    if mlflow.enabled:  # an unreachable store fails the stage before any work or output
+        use_experiment(mlflow.experiment)
+    index = load_index(upstream.index)
+    checkpoint = upstream.finetuned / variant / "checkpoint"
     if not (checkpoint / "config.json").is_file():
         raise InputError("no fine-tuned checkpoint for this variant (run finetuning first)", file=checkpoint)
-    questions_path = Path(cfg.questions_dir) / f"{cfg.split}_questions.json"
+    questions_path = upstream.drivelm_dir / f"{cfg.split}_questions.json"
     questions = load_questions(questions_path)
     scored = has_answers(questions, file=questions_path)
     if scored and cfg.judge == "openai" and (missing := judge_key_missing(cfg.judge_key_env)):
         raise InputError(missing, file=questions_path, field="evaluation.judge_key_env")
-    examples = ex.drivelm_examples(Path(cfg.questions_dir) / f"{cfg.split}_llama.json")
+    examples = ex.drivelm_examples(upstream.drivelm_dir / f"{cfg.split}_llama.json")
     device, dtype = inference_device()
     model = load_model(checkpoint, device=device, dtype=dtype)
     tokenizer = load_bundle_tokenizer(checkpoint)
     if model.cfg.variant == "video":
         examples = ex.with_video_frames(examples, index.open_nuscenes(), model.cfg.video_frames)
 
-    windows = TrackWindows.load(params.training.windows) if model.cfg.variant == "tracks" else None
-    with open_outputs(params, "evaluation", variant) as outs:
-        features = cached_features(
-            params.training.feature_cache, index.dataroot, model.cfg.clip, examples, device=device
-        )
+    windows = TrackWindows.load(upstream.windows) if model.cfg.variant == "tracks" else None
+    with open_outputs("evaluation", evaluation, variant) as outs:
+        features = cached_features(training.feature_cache, index.dataroot, model.cfg.clip, examples, device=device)
         answers, timing = generate_answers(
             model,
             tokenizer,
@@ -82,7 +83,7 @@ def run_evaluation(params: Params, variant: str) -> dict:
             windows=windows,
             batch_size=cfg.batch_size,
             max_new_tokens=cfg.max_new_tokens,
-            max_length=params.training.finetuning.max_length,
+            max_length=training.finetuning.max_length,
             track_source=cfg.track_source,
             mcq=cfg.mcq_answer,
         )
@@ -127,18 +128,17 @@ def run_evaluation(params: Params, variant: str) -> dict:
         method = f"{wrapper['method']}-{variant}"
         write_json(out_dir / "submission.json", submission(wrapper, method, predictions), indent=1)
         write_json(metrics_path, result, indent=1)
-    if params.mlflow.enabled:
+    if mlflow.enabled:
         with logging_after_the_swap():
-            _log(params, checkpoint, variant, result)
+            _log(mlflow.experiment, checkpoint, variant, result)
     return result
 
 
-def _log(params: Params, checkpoint: Path, variant: str, result: dict) -> None:
+def _log(experiment: str, checkpoint: Path, variant: str, result: dict) -> None:
     # mlflow (~1.3 s to import) only where a run is logged or read
-    import mlflow
     from mlflow.tracking import MlflowClient
 
-    use_experiment(params.mlflow.experiment)
+    use_experiment(experiment)
     meta = json.loads((checkpoint / "config.json").read_text())
     run_id = meta.get("mlflow_run_id")
     client = MlflowClient()
@@ -176,12 +176,5 @@ def _log(params: Params, checkpoint: Path, variant: str, result: dict) -> None:
         return
     version = max(versions, key=lambda v: int(v.version))
     client.set_model_version_tag(name, version.version, "final_score", str(final))
-    if final is None or result["final"]["partial"]:  # a score with a term missing never crowns a model
-        return
-    try:
-        champion = client.get_model_version_by_alias(name, "champion")
-        best = float(champion.tags.get("final_score", "-inf"))
-    except mlflow.exceptions.MlflowException:
-        best = float("-inf")
-    if final > best:
-        client.set_registered_model_alias(name, "champion", version.version)
+    client.set_model_version_tag(name, version.version, "final_partial", str(bool(result["final"]["partial"])).lower())
+    client.set_model_version_tag(name, version.version, "eval_split", result["split"])

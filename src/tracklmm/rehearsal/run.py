@@ -77,7 +77,7 @@ def check(repo: Path, standins: Path, params: dict) -> dict:
     )
     assert not different, f"converted tensors differ from the stand-ins: {different[:5]}"
     questions = json.loads((repo / "data" / "drivelm" / "test_llama.json").read_text())
-    variants = params["training"]["finetuning"]["variants"]
+    variants = params["training"]["variants"]
     for variant in variants:
         submission = json.loads((repo / "data" / "evaluation" / variant / "submission.json").read_text())
         assert sorted(r["id"] for r in submission["results"]) == sorted(q["id"] for q in questions), variant

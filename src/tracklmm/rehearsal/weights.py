@@ -18,6 +18,7 @@ from pathlib import Path
 
 import torch
 from safetensors.torch import load_file, save_file
+from tokenizers import Tokenizer, decoders, models, normalizers, trainers
 
 from tracklmm.model.tokenizer import train_bpe
 
@@ -95,7 +96,6 @@ def write_hf_llama(
 def write_llama_tokenizer(directory: Path, corpus: list[str], vocab_size: int) -> None:
     """tokenizer.json, tokenizer_config.json and special_tokens_map.json as Llama-2's hub folder
     has them: byte-fallback BPE over "▁"-joined words, <unk> 0, <s> 1, </s> 2, no pad token."""
-    from tokenizers import Tokenizer, decoders, models, normalizers, trainers
 
     tokenizer = Tokenizer(models.BPE(unk_token="<unk>", byte_fallback=True, fuse_unk=True))
     tokenizer.normalizer = normalizers.Sequence([normalizers.Prepend("▁"), normalizers.Replace(" ", "▁")])

@@ -15,6 +15,7 @@ from pathlib import Path
 from tracklmm import env
 from tracklmm.cli import guarded
 from tracklmm.config import load_params
+from tracklmm.layout import upstream
 from tracklmm.outputs import Output, StageOutputs
 from tracklmm.runs.mlflow_runs import data_digest
 
@@ -149,7 +150,7 @@ def main(argv=None) -> int:
     def body():
         params = load_params(args.params)
         found = evaluated_runs(
-            params.mlflow.experiment, os.environ["MLFLOW_TRACKING_URI"], data_digest=data_digest(params.training.index)
+            params.mlflow.experiment, os.environ["MLFLOW_TRACKING_URI"], data_digest=data_digest(upstream(params).index)
         )
         rows = latest_per_ablation(found)
         ablations = [r for r in rows if not r["ablation"].startswith(SEED_PREFIX)]

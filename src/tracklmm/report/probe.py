@@ -26,6 +26,7 @@ from tracklmm.config import load_params
 from tracklmm.errors import InputError
 from tracklmm.evaluation.breakdown import kind_of, majority_guesses, options
 from tracklmm.inputs.examples import drivelm_examples
+from tracklmm.layout import upstream
 from tracklmm.model.checkpoint import load_model
 from tracklmm.tracking.keyobjects import TrackWindows
 
@@ -115,10 +116,10 @@ def main(argv=None) -> int:
         model = load_model(args.checkpoint).eval()
         if model.object_encoder is None:
             raise InputError("has no object encoder (an image or video model?)", file=args.checkpoint)
-        drivelm = Path(params.training.drivelm_dir)
+        drivelm = upstream(params).drivelm_dir
         train = moving_status_items(drivelm / "train_llama.json")
         test = moving_status_items(drivelm / f"{params.evaluation.split}_llama.json")
-        windows = TrackWindows.load(params.training.windows)
+        windows = TrackWindows.load(upstream(params).windows)
         torch.manual_seed(0)
         print(json.dumps(probe(model, windows, train, test, args.source), indent=1))
 

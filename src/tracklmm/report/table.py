@@ -8,12 +8,12 @@ from pathlib import Path
 
 import numpy as np
 
-from tracklmm.config import Params
+from tracklmm.config import Report, Training
 from tracklmm.errors import InputError
 from tracklmm.evaluation.breakdown import RESAMPLES, accuracy_items
 from tracklmm.evaluation.files import load_questions
 from tracklmm.io import read_json, write_json
-from tracklmm.layout import open_outputs
+from tracklmm.layout import Upstream, open_outputs
 
 # The report's first line: a reader of reports/results.md learns where it comes from.
 REPORT_HEADER = "<!-- written by the tracklmm report stage; every run replaces this file -->"
@@ -160,8 +160,10 @@ def build_summary(
     variants: list[str],
     *,
     predictions_dir: Path | None = None,
-    questions_path: Path | None = None,
+    questions_dir: Path | None = None,
 ) -> dict:
+    """The table's numbers per variant; with the predictions and the DriveLM question files (of
+    the one split every variant was evaluated on), the paired differences between variants."""
     rows = {}
     for variant in variants:
         path = Path(metrics_dir) / f"{variant}.json"
@@ -169,6 +171,10 @@ def build_summary(
             raise InputError("no evaluation metrics for this variant (run the evaluation stage)", file=path)
         rows[variant] = _checked_metrics(path)
     scored = [v for v, m in rows.items() if m.get("scored", True)]
+    splits = {m["split"] for m in rows.values()}
+    questions_path = None
+    if questions_dir is not None and len(splits) == 1:
+        questions_path = Path(questions_dir) / f"{next(iter(splits))}_questions.json"
     differences = {}
     if predictions_dir is not None and questions_path is not None and questions_path.is_file() and len(scored) > 1:
         questions = load_questions(questions_path)
@@ -263,15 +269,14 @@ def _value(m: dict, value):
         return None
 
 
-def write_report(params: Params) -> dict:
-    """The report stage: the table, its summary (dvc metrics) and the plot, as owned outputs."""
-    cfg = params.report
-    evaluation = params.evaluation
+def run_report(report: Report, training: Training, upstream: Upstream) -> dict:
+    """The report stage: the table, its summary (dvc metrics) and the plot, as owned outputs, for
+    every variant the pipeline fine-tunes and evaluates (``training.variants``)."""
     summary = build_summary(
-        cfg.metrics_dir,
-        cfg.variants,
-        predictions_dir=Path(evaluation.out_dir),
-        questions_path=Path(evaluation.questions_dir) / f"{evaluation.split}_questions.json",
+        upstream.evaluation_metrics,
+        training.variants,
+        predictions_dir=upstream.evaluation_dir,
+        questions_dir=upstream.drivelm_dir,
     )
     text = render(summary)
     # matplotlib only where a figure is drawn
@@ -281,7 +286,7 @@ def write_report(params: Params) -> dict:
     # matplotlib only where a figure is drawn
     import matplotlib.pyplot as plt
 
-    with open_outputs(params, "report") as outs:
+    with open_outputs("report", report) as outs:
         markdown_path, plot_path, summary_path = outs["markdown"], outs["plot"], outs["summary"]
         Path(markdown_path).write_text(REPORT_HEADER + "\n" + text)
         write_json(summary_path, summary, indent=1)

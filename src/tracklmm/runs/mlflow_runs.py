@@ -168,26 +168,26 @@ def log_stage_run(
 
 
 @contextlib.contextmanager
-def start_stage_run(params, stage: str, stage_params: dict, tags: dict[str, str]):
+def start_stage_run(mlflow_settings, seed: int, index: Path, stage: str, stage_params: dict, tags: dict[str, str]):
     """An active MLflow run for a training stage (None with ``mlflow.enabled: false``); fails fast
-    if the store cannot be opened."""
-    if not params.mlflow.enabled:
+    if the store cannot be opened. ``index``: the prepared data's index, digested into a tag."""
+    if not mlflow_settings.enabled:
         yield None
         return
     # mlflow (~1.3 s to import) only where a run is logged or read
     import mlflow
 
-    use_experiment(params.mlflow.experiment)
+    use_experiment(mlflow_settings.experiment)
     name = f"{stage}-{tags.get('variant', '')}".rstrip("-")
     with mlflow.start_run(run_name=name) as run:
         mlflow.set_tags(
             {
                 "stage": stage,
                 "git_commit": git_commit(),
-                "seed": str(params.seed),
-                "ablation": params.mlflow.ablation,
+                "seed": str(seed),
+                "ablation": mlflow_settings.ablation,
                 "params_hash": params_hash(stage_params),
-                "data_digest": data_digest(params.training.index),
+                "data_digest": data_digest(index),
                 **tags,
                 **({"dvc_experiment": os.environ["DVC_EXP_NAME"]} if os.environ.get("DVC_EXP_NAME") else {}),
             }

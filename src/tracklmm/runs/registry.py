@@ -16,8 +16,9 @@ import shutil
 from importlib.metadata import version
 from pathlib import Path
 
-from tracklmm.config import Params
+from tracklmm.config import KeyObjects, Training
 from tracklmm.errors import InputError
+from tracklmm.layout import Upstream
 from tracklmm.model.checkpoint import CONFIG, lineage, load_model, read_checkpoint
 from tracklmm.model.tokenizer import load_tokenizer
 
@@ -27,15 +28,15 @@ def registered_name(stage: str, variant: str) -> str:
     return {"base": "tracklmm-base", "pretraining": "tracklmm-pretrained"}.get(stage, f"tracklmm-{variant}")
 
 
-def asker_settings(params: Params) -> dict:
+def asker_settings(upstream: Upstream, training: Training, key_objects: KeyObjects) -> dict:
     """What answering needs besides the model, as plain data with absolute paths (the pyfunc
     model stores it as its model_config; ``ask`` reads it the same way)."""
     return {
-        "index": str(Path(params.training.index).resolve()),
-        "feature_cache": str(Path(params.training.feature_cache).resolve()),
-        "tracks": str((Path(params.tracking.out_dir) / "tracks.json").resolve()),
-        "key_objects": params.tracking.key_objects.model_dump(),
-        "max_length": params.training.finetuning.max_length,
+        "index": str(upstream.index.resolve()),
+        "feature_cache": str(Path(training.feature_cache).resolve()),
+        "tracks": str(upstream.tracks.resolve()),
+        "key_objects": key_objects.model_dump(),
+        "max_length": training.finetuning.max_length,
     }
 
 
@@ -104,3 +105,27 @@ def load_registered(uri: str, *, with_clip: bool = False, device=None, dtype=Non
         load_model(root / "checkpoint", with_clip=with_clip, device=device, dtype=dtype),
         load_tokenizer(root / "tokenizer"),
     )
+
+
+def promote(name: str, split: str, alias: str = "champion") -> dict | None:
+    """Point ``alias`` at the version of ``name`` with the best final score on ``split``, as the
+    evaluation stage tagged it; a partial score (a term missing) never counts. Returns the chosen
+    version's ``{"version", "final_score"}``, or None (and no change) when none is scored."""
+    # mlflow (~1.3 s to import) only where a run is logged or read
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient()
+    scored = []
+    for entry in client.search_model_versions(f"name='{name}'"):
+        tags = entry.tags
+        if tags.get("eval_split") != split or tags.get("final_partial") != "false":
+            continue
+        try:
+            scored.append((float(tags["final_score"]), int(entry.version)))
+        except (KeyError, ValueError):  # never scored ("None"), or tagged by hand
+            continue
+    if not scored:
+        return None
+    final, best = max(scored)  # equal scores: the newer version
+    client.set_registered_model_alias(name, alias, str(best))
+    return {"version": best, "final_score": final}

@@ -17,12 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
-from tracklmm.config import KeyObjects, Params, TrackerSettings
+from tracklmm.config import KeyObjects, MLflowSettings, TrackerSettings, Tracking
 from tracklmm.data.ctag import parse_ctags
 from tracklmm.data.index import DataIndex, load_index
 from tracklmm.errors import InputError
 from tracklmm.io import read_json, write_json
-from tracklmm.layout import open_outputs
+from tracklmm.layout import Upstream, open_outputs
 from tracklmm.runs.mlflow_runs import log_stage_run, logging_after_the_swap, use_experiment
 from tracklmm.tracking.boxes import TRACKING_CLASSES, FrameBoxes
 from tracklmm.tracking.detections import load_results, read_results, results_file, simulate_detections
@@ -274,11 +274,13 @@ def _check_coverage(raw: dict, file: str, splits: dict[str, list[str]], eval_nam
         )
 
 
-def run_tracking(params: Params, progress: bool = True) -> dict:
-    cfg = params.tracking
-    if params.mlflow.enabled:  # an unreachable store fails the stage before any work or output
-        use_experiment(params.mlflow.experiment)
-    index = load_index(cfg.index)
+def run_tracking(
+    tracking: Tracking, seed: int, mlflow: MLflowSettings, upstream: Upstream, *, progress: bool = True
+) -> dict:
+    cfg = tracking
+    if mlflow.enabled:  # an unreachable store fails the stage before any work or output
+        use_experiment(mlflow.experiment)
+    index = load_index(upstream.index)
     split_name = devkit_split(cfg, index)
     nusc = index.open_nuscenes()
     by_split = {split: index.scene_tokens(split) for split in ("train", "val", "test", "base") if split in index.splits}
@@ -305,16 +307,16 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
         source = f"external:{Path(cfg.external_tracks).name}"
     else:
         if cfg.detections == "simulated":
-            detections = simulate_detections(nusc, samples, cfg.simulated_detector, params.seed)
+            detections = simulate_detections(nusc, samples, cfg.simulated_detector, seed)
             outputs["detections.json"] = results_file(detections, tracking=False)
         else:
             raw = read_results(cfg.detections, tracking=False)
             _check_coverage(raw, cfg.detections, needed, split_name)
             detections = load_results(cfg.detections, samples, tracking=False, raw=raw, known=known)
     key_cfg = cfg.key_objects
-    drivelm, annotation = _questions(Path(cfg.drivelm_dir), Path(cfg.annotation))
+    drivelm, annotation = _questions(upstream.drivelm_dir, upstream.annotation)
 
-    with open_outputs(params, "tracking") as outs:
+    with open_outputs("tracking", tracking) as outs:
         if not cfg.external_tracks:
             tracker = cfg.tracker
             timing: dict = {}
@@ -352,11 +354,11 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
         if not cfg.external_tracks:
             summary["tracker_ms_per_frame"] = 1000 * timing["tracker_s"] / max(timing["frames"], 1)
         write_json(outs["metrics"], summary, indent=1)
-    if params.mlflow.enabled:  # what was written, after the swap
+    if mlflow.enabled:  # what was written, after the swap
         with logging_after_the_swap():
             log_stage_run(
                 "tracking",
-                experiment=params.mlflow.experiment,
+                experiment=mlflow.experiment,
                 params=cfg.model_dump(),
                 metrics={k: v for k, v in metrics.items() if isinstance(v, float)},
                 tags={

@@ -16,16 +16,17 @@ import os
 import random
 import shutil
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
-from tracklmm.config import Params, TrainPhase
+from tracklmm.config import KeyObjects, MLflowSettings, Params, Tracking, Training, TrainPhase
 from tracklmm.data.index import load_index
 from tracklmm.errors import InputError
 from tracklmm.inputs import examples as ex
 from tracklmm.io import write_json
-from tracklmm.layout import open_outputs
+from tracklmm.layout import Upstream, open_outputs, upstream
 from tracklmm.model.checkpoint import EVERYTHING, TRACK_PARTS, checkpoint_config, save_checkpoint
 from tracklmm.model.config import ModelConfig, flatten_overrides, load_preset
 from tracklmm.model.convert import convert_base
@@ -42,13 +43,29 @@ BASE_TOKENIZER = "tokenizer"
 CHECKPOINT = "checkpoint"
 
 
-def model_config(params: Params, variant: str, base: ModelConfig | None = None) -> ModelConfig:
+@dataclass(frozen=True)
+class Inputs:
+    """What a training stage reads: its params sections and the earlier stages' outputs."""
+
+    training: Training
+    seed: int
+    mlflow: MLflowSettings
+    key_objects: KeyObjects  # the registered model's question-to-track settings (ask, serving)
+    upstream: Upstream
+
+    @classmethod
+    def of(cls, params: Params) -> Inputs:
+        """The sections a training stage reads, taken from the whole params (benchmarks, tests)."""
+        return cls(params.training, params.seed, params.mlflow, params.tracking.key_objects, upstream(params))
+
+
+def model_config(training: Training, variant: str, base: ModelConfig | None = None) -> ModelConfig:
     """The preset with the params' overrides; after the base stage, aligned with the base."""
-    cfg = load_preset(params.training.model_preset)
-    overrides = flatten_overrides(params.training.model_overrides)
+    cfg = load_preset(training.model_preset)
+    overrides = flatten_overrides(training.model_overrides)
     explicit = {f"training.model_overrides.{key}": key for key in overrides}
     if variant == "tracks":
-        tracks = flatten_overrides(params.training.track_overrides)
+        tracks = flatten_overrides(training.track_overrides)
         overrides.update(tracks)
         explicit.update({f"training.track_overrides.{key}": key for key in tracks})
     cfg = cfg.with_changes(variant=variant, **overrides)
@@ -76,14 +93,14 @@ def align_with_base(cfg: ModelConfig, base: ModelConfig, explicit: dict[str, str
     return cfg.with_changes(**changes)
 
 
-def stage_seed(params: Params, settings: TrainPhase) -> int:
+def stage_seed(seed: int, settings: TrainPhase) -> int:
     """A phase's own seed (fine-tuning has one, for seeds sweeps) or the top-level one."""
-    seed = getattr(settings, "seed", None)
-    return params.seed if seed is None else seed
+    own = getattr(settings, "seed", None)
+    return seed if own is None else own
 
 
 def train_config(
-    params: Params,
+    inputs: Inputs,
     settings: TrainPhase,
     cfg,
     examples: list[ex.Example],
@@ -94,9 +111,9 @@ def train_config(
 ) -> WorkerConfig:
     """Everything a worker needs (Ray ships it; its digest names the run). ``new``: the tensors
     this stage starts afresh (everything else must come from the parents)."""
-    train = params.training
+    train = inputs.training
     return WorkerConfig(
-        seed=stage_seed(params, settings),
+        seed=stage_seed(inputs.seed, settings),
         model=cfg,
         parents=tuple(str(p) for p in parents),
         new=tuple(new),
@@ -104,14 +121,14 @@ def train_config(
         tokenizer=str(tokenizer_dir),
         feature_cache=str(Path(train.feature_cache).resolve()),
         dataroot=str(Path(dataroot).resolve()),
-        windows=str(Path(train.windows).resolve()),
+        windows=str(inputs.upstream.windows.resolve()),
         settings=settings,
         cpus_per_worker=train.ray.cpus_per_worker,
     )
 
 
 def _run(
-    params: Params,
+    inputs: Inputs,
     stage: str,
     settings: TrainPhase,
     cfg,
@@ -137,17 +154,18 @@ def _run(
     per-worker function (tests wrap it to inject faults). With ``mlflow.enabled: false`` nothing is
     logged or registered; the loss curve comes from the final checkpoint either way."""
 
-    train = params.training
+    train = inputs.training
     check_gpus(use_gpu=train.ray.use_gpu, num_workers=train.ray.num_workers, address=train.ray.address)
     examples = examples[: train.max_examples] if train.max_examples else examples
     final_checkpoint = (outs.final("out_dir") / CHECKPOINT).resolve()
     saved_cfg = saved_cfg or cfg
-    tags = {**tags, "seed": str(stage_seed(params, settings))}  # a seeds sweep sets the fine-tuning one
+    tags = {**tags, "seed": str(stage_seed(inputs.seed, settings))}  # a seeds sweep sets the fine-tuning one
     # An unreachable MLflow store fails the stage before any CLIP or training work.
-    with start_stage_run(params, stage, settings.model_dump() | {"model": cfg.to_dict()}, tags) as run:
+    stage_params = settings.model_dump() | {"model": cfg.to_dict()}
+    with start_stage_run(inputs.mlflow, inputs.seed, inputs.upstream.index, stage, stage_params, tags) as run:
         run_id = run.info.run_id if run else None
         config = dataclasses.replace(
-            train_config(params, settings, cfg, examples, parents, tokenizer_dir, dataroot, new),
+            train_config(inputs, settings, cfg, examples, parents, tokenizer_dir, dataroot, new),
             mlflow_run_id=run_id,
             mlflow_uri=os.environ["MLFLOW_TRACKING_URI"],
         )
@@ -184,7 +202,7 @@ def _run(
         shutil.rmtree(final_dir, ignore_errors=True)  # Ray's copy of what is now the stage's checkpoint
         with logging_after_the_swap():
             summary["registered"] = (
-                _log_and_register(params, summary, final_checkpoint, registered_name(stage, tags["variant"]))
+                _log_and_register(inputs, summary, final_checkpoint, registered_name(stage, tags["variant"]))
                 if run
                 else None
             )
@@ -225,7 +243,7 @@ def _write_loss_csv(path: Path, history: list[list[float]]) -> None:
         writer.writerows((int(step), loss, lr) for step, loss, lr in history)
 
 
-def _log_and_register(params: Params, summary: dict, checkpoint: Path, name: str) -> dict:
+def _log_and_register(inputs: Inputs, summary: dict, checkpoint: Path, name: str) -> dict:
     """After the swap: the summary's numbers on the MLflow run, the checkpoint as a new registry version."""
     # mlflow (~1.3 s to import) only where a run is logged or read
     import mlflow
@@ -233,10 +251,10 @@ def _log_and_register(params: Params, summary: dict, checkpoint: Path, name: str
     mlflow.log_metrics(
         {k: float(v) for k, v in summary.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
     )
-    return {"name": name, "version": register_bundle(params, checkpoint, name)}
+    return {"name": name, "version": register_bundle(inputs, checkpoint, name)}
 
 
-def register_bundle(params: Params, checkpoint: Path, name: str) -> str:
+def register_bundle(inputs: Inputs, checkpoint: Path, name: str) -> str:
     """Log the checkpoint as a bundle (its lineage's own tensors, the tokenizer beside it)
     as the run's pyfunc model ``model``, register it as a new version of ``name``, alias it
     ``candidate``. Returns the version."""
@@ -247,7 +265,7 @@ def register_bundle(params: Params, checkpoint: Path, name: str) -> str:
 
     with tempfile.TemporaryDirectory() as tmp:
         bundle = export_bundle(checkpoint, Path(tmp) / "bundle")
-        info = log_bundle_model(bundle, asker_settings(params))
+        info = log_bundle_model(bundle, asker_settings(inputs.upstream, inputs.training, inputs.key_objects))
     run = mlflow.active_run()
     client = MlflowClient()
     try:
@@ -263,23 +281,26 @@ def register_bundle(params: Params, checkpoint: Path, name: str) -> str:
     return str(version)
 
 
-def _data(params: Params):
-    index = load_index(params.training.index)
+def _data(inputs: Inputs):
+    index = load_index(inputs.upstream.index)
     return index, "synthetic" if index.synthetic else "nuscenes"
 
 
-def run_base(params: Params, worker=None) -> dict:
+def run_base(
+    training: Training, seed: int, mlflow: MLflowSettings, tracking: Tracking, upstream: Upstream, *, worker=None
+) -> dict:
     """The base LMM: converted from the user's Llama + LLaMA-Adapter + CLIP (``source: convert``,
     the paper route), or the tiny one trained here on scenes fine-tuning never sees. ``worker``:
     see ``_run``."""
-    train = params.training
+    inputs = Inputs(training, seed, mlflow, tracking.key_objects, upstream)
+    train = training
     settings = train.base
-    index, source = _data(params)
+    index, source = _data(inputs)
     if settings.source == "convert":
-        return _convert_base(params, source)
-    cfg = model_config(params, "image").with_changes(variant=settings.inputs)  # no track ablation reaches the base
-    finetuning_set = Path(train.drivelm_dir) / "train_llama.json"
-    base_set = Path(train.drivelm_dir) / "base_llama.json" if settings.source == "base" else finetuning_set
+        return _convert_base(inputs, source)
+    cfg = model_config(training, "image").with_changes(variant=settings.inputs)  # no track ablation reaches the base
+    finetuning_set = upstream.drivelm_dir / "train_llama.json"
+    base_set = upstream.drivelm_dir / "base_llama.json" if settings.source == "base" else finetuning_set
     if not base_set.is_file():
         raise InputError(
             "no base-split QAs: the world needs prepare.synthetic.scenes.base > 0 for base.source 'base'",
@@ -288,22 +309,22 @@ def run_base(params: Params, worker=None) -> dict:
         )
     drivelm = ex.drivelm_examples(base_set)
     if settings.source == "base":  # and the Algorithm-1 QAs of the base scenes: the language of pretraining
-        drivelm += ex.annotation_examples(train.annotation, scenes=set(index.scene_tokens("base")))
+        drivelm += ex.annotation_examples(upstream.annotation, scenes=set(index.scene_tokens("base")))
     # The tokenizer is fitted on all the QA text the model will meet (a real LLaMA's covers it all too).
     # Not on the prompt template, which it then spells in ~72 tokens instead of ~29: fitted on it, a
     # sequence is a quarter shorter, but the recipe's val effect went (issue 8's notes).
     corpus = [e.question + " " + e.answer for e in drivelm]
     if base_set != finetuning_set:
         corpus += [e.question + " " + e.answer for e in ex.drivelm_examples(finetuning_set)]
-    corpus += [e.question + " " + e.answer for e in ex.annotation_examples(train.annotation)]
-    with open_outputs(params, "base") as outs:
-        if params.mlflow.enabled:
-            use_experiment(params.mlflow.experiment)  # an unreachable store fails before the tokenizer is fitted
+    corpus += [e.question + " " + e.answer for e in ex.annotation_examples(upstream.annotation)]
+    with open_outputs("base", training) as outs:
+        if mlflow.enabled:
+            use_experiment(mlflow.experiment)  # an unreachable store fails before the tokenizer is fitted
         tokenizer_dir = Path(train.runs_dir) / "base-tokenizer"
         tokenizer = train_bpe(corpus, settings.vocab_size, tokenizer_dir, split_digits=settings.split_digits)
         cfg = cfg.with_changes(**{"llm.vocab_size": len(tokenizer)})
         return _run(
-            params,
+            inputs,
             "base",
             settings,
             cfg,
@@ -322,19 +343,21 @@ def run_base(params: Params, worker=None) -> dict:
         )
 
 
-def _convert_base(params: Params, source: str) -> dict:
+def _convert_base(inputs: Inputs, source: str) -> dict:
     """The paper route's base: nothing is trained; the checkpoint holds the adapter's converted
     tensors and names the user's files (path + content hash), which every later load reads."""
     # mlflow (~1.3 s to import) only where a run is logged or read
     import mlflow
 
-    settings = params.training.base
-    cfg = model_config(params, "image")
+    settings = inputs.training.base
+    cfg = model_config(inputs.training, "image")
     tokenizer = load_tokenizer(settings.tokenizer_path or settings.llm_path)
-    with open_outputs(params, "base") as outs:
+    with open_outputs("base", inputs.training) as outs:
         final_checkpoint = (outs.final("out_dir") / CHECKPOINT).resolve()
         with start_stage_run(
-            params,
+            inputs.mlflow,
+            inputs.seed,
+            inputs.upstream.index,
             "base",
             settings.model_dump() | {"model": cfg.to_dict()},
             {"variant": "image", "base_inputs": "converted", "data_source": source},
@@ -380,27 +403,30 @@ def _convert_base(params: Params, source: str) -> dict:
             if run:
                 with logging_after_the_swap():
                     mlflow.log_metrics({"converted_tensors": float(len(converted.tensors))})
-                    version = register_bundle(params, final_checkpoint, registered_name("base", "image"))
+                    version = register_bundle(inputs, final_checkpoint, registered_name("base", "image"))
                 summary["registered"] = {"name": registered_name("base", "image"), "version": version}
     return summary
 
 
-def _base_checkpoint(params: Params) -> tuple[Path, Path, ModelConfig]:
-    base = Path(params.training.base.out_dir) / CHECKPOINT
+def _base_checkpoint(upstream: Upstream) -> tuple[Path, Path, ModelConfig]:
+    base = upstream.base / CHECKPOINT
     if not (base / "config.json").is_file():
         raise InputError("no base checkpoint (run the base stage first)", file=base / "config.json")
     return base.resolve(), (base.parent / BASE_TOKENIZER).resolve(), checkpoint_config(base)
 
 
-def run_pretraining(params: Params) -> dict:
-    train = params.training
-    index, source = _data(params)
-    base, tokenizer, base_cfg = _base_checkpoint(params)
-    cfg = model_config(params, "tracks", base_cfg)
-    examples = ex.annotation_examples(train.annotation)
-    with open_outputs(params, "pretraining") as outs:
+def run_pretraining(
+    training: Training, seed: int, mlflow: MLflowSettings, tracking: Tracking, upstream: Upstream
+) -> dict:
+    inputs = Inputs(training, seed, mlflow, tracking.key_objects, upstream)
+    train = training
+    index, source = _data(inputs)
+    base, tokenizer, base_cfg = _base_checkpoint(upstream)
+    cfg = model_config(training, "tracks", base_cfg)
+    examples = ex.annotation_examples(upstream.annotation)
+    with open_outputs("pretraining", training) as outs:
         return _run(
-            params,
+            inputs,
             "pretraining",
             train.pretraining,
             cfg,
@@ -414,39 +440,40 @@ def run_pretraining(params: Params) -> dict:
         )
 
 
-def rehearsal_examples(params: Params, index) -> list[ex.Example]:
+def rehearsal_examples(inputs: Inputs, index) -> list[ex.Example]:
     """``finetuning.annotation_share`` of the train scenes' pretraining QAs, the same seeded draw for
     every variant (ours, not the paper's: without it the tiny model forgets the pretraining QAs)."""
-    share = params.training.finetuning.annotation_share
+    share = inputs.training.finetuning.annotation_share
     if not share:
         return []
-    pool = ex.annotation_examples(params.training.annotation, scenes=set(index.scene_tokens("train")))
-    rng = random.Random(f"{stage_seed(params, params.training.finetuning)}:annotation-share")
+    pool = ex.annotation_examples(inputs.upstream.annotation, scenes=set(index.scene_tokens("train")))
+    rng = random.Random(f"{stage_seed(inputs.seed, inputs.training.finetuning)}:annotation-share")
     return rng.sample(pool, round(share * len(pool)))
 
 
-def run_finetuning(params: Params, variant: str) -> dict:
-    train = params.training
-    if variant not in train.finetuning.variants:
-        raise InputError(
-            f"variant {variant!r} is not in training.finetuning.variants", field="training.finetuning.variants"
-        )
-    index, source = _data(params)
-    base, tokenizer, base_cfg = _base_checkpoint(params)
+def run_finetuning(
+    training: Training, seed: int, mlflow: MLflowSettings, tracking: Tracking, upstream: Upstream, *, variant: str
+) -> dict:
+    inputs = Inputs(training, seed, mlflow, tracking.key_objects, upstream)
+    train = training
+    if variant not in train.variants:
+        raise InputError(f"variant {variant!r} is not in training.variants", field="training.variants")
+    index, source = _data(inputs)
+    base, tokenizer, base_cfg = _base_checkpoint(upstream)
     model_variant = "tracks" if variant.startswith("tracks") else variant
-    cfg = model_config(params, model_variant, base_cfg)
+    cfg = model_config(training, model_variant, base_cfg)
     parents, new = [base], ()
     if variant == "tracks":
-        parents.append((Path(train.pretraining.out_dir) / CHECKPOINT).resolve())
+        parents.append((upstream.pretrained / CHECKPOINT).resolve())
     elif model_variant == "tracks":
         new = TRACK_PARTS  # no pretraining: the encoders start afresh
-    examples = ex.drivelm_examples(Path(train.drivelm_dir) / "train_llama.json")
-    examples += rehearsal_examples(params, index)
+    examples = ex.drivelm_examples(upstream.drivelm_dir / "train_llama.json")
+    examples += rehearsal_examples(inputs, index)
     if model_variant == "video":
         examples = ex.with_video_frames(examples, index.open_nuscenes(), cfg.video_frames)
-    with open_outputs(params, "finetuning", variant) as outs:
+    with open_outputs("finetuning", training, variant) as outs:
         return _run(
-            params,
+            inputs,
             "finetuning",
             train.finetuning,
             cfg,
