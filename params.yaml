@@ -1,7 +1,7 @@
 # Every knob of the pipeline, grouped by stage. Validated by src/tracklmm/config.py: unknown
 # keys, wrong types and impossible values stop the stage with a message naming the key.
-# This file is the embedded default (synthetic world, tiny models); params/real-nuscenes.yaml
-# is the real-data preset.
+# This file is the embedded default (synthetic world, tiny models). The paper route's values are
+# params/real-nuscenes.yaml: `python -m tracklmm.presets params/real-nuscenes.yaml` sets them here.
 seed: 0
 
 mlflow:                      # tracking URI: src/tracklmm/env.py (absolute sqlite under mlruns/)

@@ -16,16 +16,22 @@ from tracklmm import pipeline
 from tracklmm.cli import stage_main
 from tracklmm.config import parse_params
 from tracklmm.errors import InputError
+from tracklmm.presets import applied
 from tracklmm.rehearsal.standins import allowed_change, changed_keys, write_standins
 
 REAL = REPO / "params" / "real-nuscenes.yaml"
+
+
+def real_params() -> dict:
+    """params.yaml with the real preset applied, as ``python -m tracklmm.presets`` leaves it."""
+    return applied(REAL, REPO / "params.yaml")
 
 
 @pytest.fixture(scope="module")
 def route(tmp_path_factory):
     """The stand-ins, and the real preset's route run on them with every output in one place."""
     root = tmp_path_factory.mktemp("route")
-    made = write_standins(root / "standins", REAL, train=2, test=1, samples=6, max_examples=24)
+    made = write_standins(root / "standins", real_params(), train=2, test=1, samples=6, max_examples=24)
     out = root / "out"
     raw = deep_update(
         made["params"],
@@ -64,7 +70,7 @@ def route(tmp_path_factory):
 
 
 def test_the_rehearsal_params_are_the_real_preset_but_for_paths_and_sizes():
-    made = yaml.safe_load(REAL.read_text())
+    made = real_params()
     from tracklmm.rehearsal.standins import rehearsal_params
 
     files = {
@@ -217,7 +223,7 @@ def test_params_that_cannot_evaluate_are_refused_naming_both_keys():
     from tracklmm.config import check_consistency
     from tracklmm.rehearsal.standins import SUBMISSION
 
-    raw = deep_update(yaml.safe_load(REAL.read_text()), {"evaluation": {"submission": SUBMISSION}})
+    raw = deep_update(real_params(), {"evaluation": {"submission": SUBMISSION}})
     check_consistency(parse_params(raw))  # the real preset: the test file, predictions only
     for changes, words in (
         ({"evaluation": {"split": "val"}}, "prepare.nuscenes.val_scenes is empty"),

@@ -536,7 +536,9 @@ _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
 MAX_PARAMS_BYTES = 1 << 20
 
 
-def load_params(path: str | Path = "params.yaml") -> Params:
+def read_yaml(path: str | Path) -> object:
+    """A params-like YAML file as plain data (an empty file: {}); missing, oversized, not UTF-8,
+    not YAML or with a key written twice is one InputError naming the file."""
     path = Path(path)
     if not path.is_file():
         raise InputError("params file not found", file=path)
@@ -556,8 +558,13 @@ def load_params(path: str | Path = "params.yaml") -> Params:
         raise InputError("nested too deeply to be a params file", file=path) from None
     except ValueError as err:  # a number of more than 4,300 digits (Python's limit on reading one)
         raise InputError(f"a value cannot be read: {str(err).split(';')[0]}", file=path) from None
+    return raw or {}
+
+
+def load_params(path: str | Path = "params.yaml") -> Params:
+    raw = read_yaml(path)
     try:
-        params = parse_params(raw or {}, source=str(path))
+        params = parse_params(raw, source=str(path))
     except RecursionError:
         raise InputError("nested too deeply to be a params file", file=path) from None
     check_consistency(params, source=str(path))

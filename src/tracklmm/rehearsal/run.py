@@ -1,9 +1,9 @@
 """``make rehearsal``: the paper route end to end on stand-ins, as a user would run it.
 
 A fresh copy of this checkout (its tracked and untracked-but-not-ignored files, a git
-repository of its own) gets the rehearsal params (params/real-nuscenes.yaml with the stand-ins'
-paths and sizes) as its params.yaml, and ``dvc repro`` runs every stage there: prepare (real
-mode) -> annotation -> drivelm -> tracking (AMOTA on the devkit's official val) -> base by
+repository of its own) gets the rehearsal params (params.yaml with params/real-nuscenes.yaml
+applied, and the stand-ins' paths and sizes) as its params.yaml, and ``dvc repro`` runs every
+stage there: prepare (real mode) -> annotation -> drivelm -> tracking (AMOTA on the devkit's official val) -> base by
 conversion -> pretraining -> fine-tuning of every variant -> evaluation on the questions-only
 test file -> the report. Then the results are checked (``check``): the converted base equals the
 stand-ins tensor by tensor, every variant wrote a submission with one answer per question and
@@ -22,13 +22,13 @@ import time
 from pathlib import Path
 
 import torch
-import yaml
 
 from tracklmm import env
 from tracklmm.env import PACKAGE_CHECKOUT
 from tracklmm.model.checkpoint import load_model
 from tracklmm.model.sources import clip_state, read_adapter
 from tracklmm.outputs import MARKER, Output, check_owned, directory_record
+from tracklmm.presets import applied
 from tracklmm.rehearsal.standins import allowed_change, changed_keys, write_standins
 from tracklmm.rehearsal.weights import expected_base_tensors
 
@@ -132,10 +132,10 @@ def rehearse(work: Path, *, log=print) -> dict:
 
 
 def _rehearse(work: Path, started: float, log) -> dict:
-    real = PACKAGE_CHECKOUT / "params" / "real-nuscenes.yaml"
+    real = applied(PACKAGE_CHECKOUT / "params" / "real-nuscenes.yaml", PACKAGE_CHECKOUT / "params.yaml")
     made = write_standins(work / "standins", real)
-    extra = [k for k in changed_keys(yaml.safe_load(real.read_text()), made["params"]) if not allowed_change(k)]
-    assert not extra, f"the rehearsal params differ from params/real-nuscenes.yaml beyond paths and sizes: {extra}"
+    extra = [k for k in changed_keys(real, made["params"]) if not allowed_change(k)]
+    assert not extra, f"the rehearsal params differ from the real preset's beyond paths and sizes: {extra}"
     log(f"rehearsal: stand-ins in {work / 'standins'} ({time.perf_counter() - started:.0f} s)")
     repo = clone_checkout(PACKAGE_CHECKOUT, work / "repo")
     shutil.copy2(made["params_path"], repo / "params.yaml")

@@ -12,8 +12,8 @@
   LLaMA-Adapter checkpoint and an open_clip file of matching widths (rehearsal/weights.py);
 - the world at nuScenes' 1600 x 900 with its calibration; DriveLM c-tags on traffic lights and
   signs (no tracker tracks them); an empty question in the test file;
-- ``params.yaml``: params/real-nuscenes.yaml with paths, sizes (the paper preset's
-  ``model_overrides``) and the submission's wrapper changed, nothing else.
+- ``params.yaml``: params.yaml with params/real-nuscenes.yaml applied, and paths, sizes (the
+  paper preset's ``model_overrides``) and the submission's wrapper changed, nothing else.
 """
 
 from __future__ import annotations
@@ -63,7 +63,7 @@ SUBMISSION = {
     "institution": "tracklmm",
     "country": "none",
 }
-# What the rehearsal may change in params/real-nuscenes.yaml: where the files are, sizes (world,
+# What the rehearsal may change in the real preset's params: where the files are, sizes (world,
 # model, steps, batches, workers; the CPU instead of GPUs) and the submission's wrapper. Tested.
 ALLOWED_CHANGES = (
     "prepare.nuscenes.dataroot",
@@ -261,7 +261,7 @@ def write_weights(root: Path, corpus: list[str], seed: int) -> dict[str, Path]:
 
 
 def rehearsal_params(real: dict, files: dict[str, Path], *, max_examples: int | None) -> dict:
-    """params/real-nuscenes.yaml with the stand-ins' paths and sizes for 2 CPU cores."""
+    """The real preset's params with the stand-ins' paths and sizes for 2 CPU cores."""
     params = json.loads(json.dumps(real))
     nus = params["prepare"]["nuscenes"]
     nus.update(
@@ -300,7 +300,7 @@ def changed_keys(before: dict, after: dict, prefix: str = "") -> list[str]:
 
 def write_standins(
     root: Path,
-    real_params: Path,
+    real_params: dict,
     *,
     train: int = 3,
     test: int = 2,
@@ -314,6 +314,6 @@ def write_standins(
     files = {key: world[key] for key in ("dataroot", "drivelm_train", "drivelm_test")}
     files["detections"] = write_detections(root, world["dataroot"], world["test_scenes"], seed)
     files.update(write_weights(root, world["qa_text"], seed))
-    params = rehearsal_params(yaml.safe_load(Path(real_params).read_text()), files, max_examples=max_examples)
+    params = rehearsal_params(real_params, files, max_examples=max_examples)
     (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     return {"files": files, "params": params, "params_path": root / "params.yaml"}
