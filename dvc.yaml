@@ -16,7 +16,9 @@ stages:
       - src/tracklmm/layout.py
       - src/tracklmm/outputs.py
       - src/tracklmm/pipeline.py
+      - src/tracklmm/prepare.py
       - src/tracklmm/data
+      - src/tracklmm/synthetic
       - src/tracklmm/model/__init__.py
       - src/tracklmm/model/config.py
     params:

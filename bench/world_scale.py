@@ -24,7 +24,7 @@ env.configure()
 
 from tracklmm.config import load_params  # noqa: E402
 from tracklmm.data.nuscenes_db import open_nuscenes  # noqa: E402
-from tracklmm.data.synthetic.world import generate_world  # noqa: E402
+from tracklmm.synthetic.world import generate_world  # noqa: E402
 
 
 def main() -> None:

@@ -168,8 +168,8 @@ def micro_simulations(micro_params, micro_world) -> dict:
     """scene token -> SceneSimulation, rebuilt from the seed: the ground truth behind the files."""
     import numpy as np
 
-    from tracklmm.data.synthetic.simulation import SceneSimulation
-    from tracklmm.data.synthetic.world import token
+    from tracklmm.synthetic.simulation import SceneSimulation
+    from tracklmm.synthetic.world import token
 
     seed, world = micro_params.seed, micro_params.prepare.synthetic
     sims = {}

@@ -13,9 +13,9 @@ from conftest import default_params_dict
 from tracklmm import pipeline
 from tracklmm.annotation import kinematics
 from tracklmm.config import parse_params
-from tracklmm.data.synthetic.motion import GRID_DT
-from tracklmm.data.synthetic.world import token
 from tracklmm.errors import InputError
+from tracklmm.synthetic.motion import GRID_DT
+from tracklmm.synthetic.world import token
 
 NUMBER = r"-?\d+\.\d"
 

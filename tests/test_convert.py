@@ -145,7 +145,7 @@ def _write_state(path, state):
     [
         ("lora", "lora_wq_l1"),
         ("deeper_query_former", "visual_blocks.2."),
-        ("shallower_query_former", "no source provides"),
+        ("shallower_query_former", "missing: "),
         ("more_llm_layers", "llama.layers.4."),
         ("missing_tensor", "llm.adapter_query.weight"),
         ("wrong_width", "wrong shape"),

@@ -1,5 +1,5 @@
 """Test-format extraction and MCQ conversion against the reference rules, LLaMA format, the
-drivelm stage on the micro world, and the DriveLM-CARLA reader."""
+drivelm stage on the micro world."""
 
 from __future__ import annotations
 
@@ -11,7 +11,6 @@ from pathlib import Path
 import pytest
 
 from tracklmm import pipeline
-from tracklmm.data.carla import load_carla, split_by_town
 from tracklmm.data.drivelm_format import (
     BEHAVIOUR_OPTIONS,
     MOVING_STATUS_OPTIONS,
@@ -246,34 +245,6 @@ def test_drivelm_stage_on_the_micro_world(micro_params, micro_world, micro_index
         "drivelm", params.model_copy(update={"drivelm": params.drivelm.model_copy(update={"out_dir": str(again)})})
     )
     assert (again / "val_questions.json").read_bytes() == (out / "val_questions.json").read_bytes()
-
-
-def _carla_frame(front="images/0042.jpg"):
-    frame = hand_frame()
-    frame["image_paths"] = {c: None for c in frame["image_paths"]}
-    frame["image_paths"]["CAM_FRONT"] = front
-    return frame
-
-
-def test_carla_reader(tmp_path):
-    for town, scenario, route, number in [
-        ("Town12", "Accident", "1044_0", "0042"),
-        ("Town12", "Accident", "1044_0", "0043"),
-        ("Town13", "ParkingExit", "7_1", "0001"),
-    ]:
-        path = tmp_path / town / scenario / route / f"{number}.json"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(_carla_frame()))
-    data = load_carla(tmp_path)
-    assert set(data) == {"Town12/Accident/1044_0", "Town13/ParkingExit/7_1"}
-    assert list(data["Town12/Accident/1044_0"]["key_frames"]) == ["0042", "0043"]
-    assert set(split_by_town(data, ["Town13"])) == {"Town13/ParkingExit/7_1"}
-    kept = extract_test_format(split_by_town(data, ["Town12"]), mode="fixed", seed=0)
-    assert len(kept["Town12/Accident/1044_0"]["key_frames"]) == 2
-    (tmp_path / "Town13" / "ParkingExit" / "7_1" / "0002.json").write_text(json.dumps(_carla_frame(front=None)))
-    with pytest.raises(InputError, match="image path must be a string") as err:
-        load_carla(tmp_path)
-    assert err.value.file.endswith("0002.json") and err.value.field.endswith("CAM_FRONT")
 
 
 # ---------------------------------------------------------- against DriveLM's own scripts' outputs

@@ -193,7 +193,7 @@ def test_failed_synthetic_run_leaves_previous_output_untouched(tmp_path, monkeyp
     def explode(*args, **kwargs):
         raise InputError("simulated failure")
 
-    monkeypatch.setattr("tracklmm.data.prepare.build_index", explode)
+    monkeypatch.setattr("tracklmm.prepare.build_index", explode)
     with pytest.raises(InputError):
         _synthetic(out, seed=9)
     assert _tree_digest(out) == before

@@ -11,7 +11,7 @@ from PIL import Image
 from pyquaternion import Quaternion
 
 from tracklmm.data.geometry import CAMERAS, image_polygon, polygon_area
-from tracklmm.data.synthetic.scenarios import EGO_SCENARIOS
+from tracklmm.synthetic.scenarios import EGO_SCENARIOS
 
 
 def test_image_polygon_is_the_hull_clipped_to_the_image():
@@ -214,7 +214,7 @@ def test_detection_eval_on_gt_as_detections(micro_nusc, micro_index, tmp_path):
 
 
 def test_scenarios_cover_every_road_user_role(micro_nusc, micro_truth):
-    from tracklmm.data.synthetic.scenarios import ROLE_WEIGHTS, ROLES
+    from tracklmm.synthetic.scenarios import ROLE_WEIGHTS, ROLES
 
     seen = {i["role"] for i in micro_truth["instances"].values()}
     common = {role for role, weight in zip(ROLES, ROLE_WEIGHTS) if weight >= 1.0}  # rarer ones may miss a micro world
@@ -232,7 +232,7 @@ def test_scenarios_cover_every_road_user_role(micro_nusc, micro_truth):
 def test_background_jpeg_writer_writes_what_pil_writes_and_surfaces_errors(tmp_path):
     """The world's JPEGs are encoded on a thread: the bytes are PIL's own, and a failed write
     is raised to the generator (here: a missing directory), not lost in the thread."""
-    from tracklmm.data.synthetic.world import _JpegWriter
+    from tracklmm.synthetic.world import _JpegWriter
 
     image = Image.fromarray((np.arange(48 * 64 * 3) % 251).astype(np.uint8).reshape(48, 64, 3))
     writer = _JpegWriter(quality=90, backlog=1)

@@ -16,7 +16,7 @@ from tracklmm.config import Params
 from tracklmm.layout import upstream
 
 STAGES = {
-    "prepare": "tracklmm.data.prepare:run_prepare",
+    "prepare": "tracklmm.prepare:run_prepare",
     "annotation": "tracklmm.annotation.run:run_annotation",
     "drivelm": "tracklmm.data.qa_sets:run_drivelm",
     "tracking": "tracklmm.tracking.run:run_tracking",

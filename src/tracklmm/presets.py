@@ -15,6 +15,8 @@ import sys
 from pathlib import Path
 
 from pydantic import BaseModel
+from ruamel.yaml import YAML  # DVC's own YAML library: keeps the comments and layout PyYAML drops
+from ruamel.yaml.comments import CommentedMap, CommentedSeq
 
 from tracklmm import env
 from tracklmm.cli import guarded
@@ -74,10 +76,6 @@ def _plain(value):
 def apply_to_file(params_path: Path, preset_path: Path) -> list[str]:
     """Set the preset's values in the params file in place, keeping its comments; nothing is
     written unless the result validates. Returns the keys whose value changed."""
-    # ruamel.yaml (DVC's own YAML library) keeps the comments and layout PyYAML would drop
-    from ruamel.yaml import YAML
-    from ruamel.yaml.comments import CommentedMap, CommentedSeq
-
     preset = read_yaml(preset_path)
     before = read_yaml(params_path)
     values = preset_values(preset, source=str(preset_path))

@@ -110,11 +110,8 @@ def _check_object_info(info, *, file: str, where: str) -> None:
         raise InputError("must be 4 finite numbers [x1, y1, x2, y2]", file=file, field=f"{where}.2d_bbox")
 
 
-def check_key_frame(
-    content, *, file: str, where: str, front_camera_only: bool = False, questions_only: bool = False
-) -> None:
-    """One key frame's key_object_infos, QA lists and image_paths. DriveLM-CARLA frames carry the
-    front camera alone (the other five are null): ``front_camera_only``."""
+def check_key_frame(content, *, file: str, where: str, questions_only: bool = False) -> None:
+    """One key frame's key_object_infos, QA lists and image_paths (all six cameras)."""
     if not isinstance(content, dict):
         raise InputError("key frame must be an object", file=file, field=where)
     infos = content.get("key_object_infos", {})
@@ -147,6 +144,5 @@ def check_key_frame(
             f"image_paths must name exactly the six cameras {list(CAMERAS)}", file=file, field=f"{where}.image_paths"
         )
     for camera, value in images.items():
-        allowed_null = front_camera_only and camera != "CAM_FRONT"
-        if not (isinstance(value, str) or (value is None and allowed_null)):
+        if not isinstance(value, str):
             raise InputError("image path must be a string", file=file, field=f"{where}.image_paths.{camera}")

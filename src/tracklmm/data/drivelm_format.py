@@ -248,18 +248,19 @@ def to_llama(data: dict, *, image_base, dataroot, file: str | None = None) -> li
     """DriveLM (or test-format) file -> LLaMA-format records ``<scene>_<frame>_<i>``.
 
     Image paths are checked to lie inside the dataroot and written relative to it (the reference
-    rewrites ".." to its own "data" folder instead). Missing cameras (DriveLM-CARLA) are skipped.
+    rewrites ".." to its own "data" folder instead).
     """
     records = []
     for scene, entry in data.items():
         for frame, content in entry["key_frames"].items():
             images = []
             for camera in CAMERAS:
-                relative = content["image_paths"].get(camera)
-                if relative is None:
-                    continue
                 path = resolve_image_path(
-                    relative, image_base, dataroot, file=file, field=f"{scene}.key_frames.{frame}.image_paths.{camera}"
+                    content["image_paths"][camera],
+                    image_base,
+                    dataroot,
+                    file=file,
+                    field=f"{scene}.key_frames.{frame}.image_paths.{camera}",
                 )
                 images.append(str(path.relative_to(dataroot.resolve())))
             for i, qa in enumerate(frame_questions(content)):

@@ -25,12 +25,10 @@ from tracklmm.errors import InputError
 from tracklmm.io import atomic_path, read_json
 from tracklmm.model.config import ModelConfig
 from tracklmm.model.sources import hf_llama_tensors, verify
-from tracklmm.model.tensorfiles import load_safetensors, require_finite
+from tracklmm.model.tensorfiles import listed, load_safetensors, misfit, require_finite
 
 WEIGHTS = "model.safetensors"
 CONFIG = "config.json"
-# What a stage may start afresh on top of its parents (they are trained in that stage).
-TRACK_PARTS = (r"object_encoder\..*", r"ego_encoder\..*", r"query_former\.(traj|ego)_proj\..*")
 EVERYTHING = (r".*",)
 
 
@@ -65,7 +63,7 @@ def read_checkpoint(directory: str | Path) -> tuple[dict, dict[str, torch.Tensor
     absent = sorted(set(declared) - set(tensors))
     if absent:  # config.json lists tensors the weights file lacks: never load random weights silently
         raise InputError(
-            f"checkpoint does not fit its config (declared but absent: {_listed(absent)})", file=weights_path
+            f"checkpoint does not fit its config (declared but absent: {listed(absent)})", file=weights_path
         )
     return meta, tensors
 
@@ -122,10 +120,6 @@ def lineage(*directories: str | Path) -> list[Path]:
     return list(dict.fromkeys(chain))
 
 
-def _listed(names: list[str], limit: int = 8) -> str:
-    return ", ".join(names[:limit]) + (f" ... ({len(names)} in all)" if len(names) > limit else "")
-
-
 @contextlib.contextmanager
 def default_dtype(dtype: torch.dtype | None):
     """Build parameters directly in ``dtype`` (a 7B model never exists in fp32 first)."""
@@ -149,17 +143,9 @@ def _load_user_files(model, sources: dict, step: Path, params: dict, provided: d
             continue  # the adapter's tensors were converted into the base; CLIP: model.clip.checkpoint
         mapped = hf_llama_tensors(Path(record["path"]))
         mapped.refuse_unknown()
-        extra = sorted(set(mapped.tensors) - set(params))
-        wrong = [
-            f"{n} {mapped.shapes[n]} != {tuple(params[n].shape)}"
-            for n in sorted(mapped.tensors)
-            if n in params and mapped.shapes[n] != tuple(params[n].shape)
-        ]
-        if extra or wrong:
-            raise InputError(
-                f"the Llama weights do not fit the model (unexpected: {_listed(extra)}; wrong shape: {_listed(wrong)})",
-                file=record["path"],
-            )
+        shapes = {name: tuple(p.shape) for name, p in params.items()}
+        if problem := misfit(shapes, {n: mapped.shapes[n] for n in mapped.tensors}, complete=False):
+            raise InputError(f"the Llama weights do not fit the model ({problem})", file=record["path"])
         with torch.no_grad():
             for name, load in mapped.tensors.items():
                 params[name].copy_(load().to(params[name].dtype))
@@ -193,19 +179,9 @@ def assemble(
         meta, tensors = read_checkpoint(step)
         if meta.get("sources"):
             _load_user_files(model, meta["sources"], step, params, provided)
-        unexpected = sorted(set(tensors) - set(params))
-        wrong = sorted(
-            f"{n} {tuple(tensors[n].shape)} != {tuple(params[n].shape)}"
-            for n in set(tensors) & set(params)
-            if tensors[n].shape != params[n].shape
-        )
-        if unexpected or wrong:
-            parts = [
-                f"{label}: {_listed(items)}"
-                for label, items in (("unexpected", unexpected), ("wrong shape", wrong))
-                if items
-            ]
-            raise InputError("checkpoint does not fit the model (" + "; ".join(parts) + ")", file=step / WEIGHTS)
+        shapes = {name: tuple(p.shape) for name, p in params.items()}
+        if problem := misfit(shapes, {n: tuple(t.shape) for n, t in tensors.items()}, complete=False):
+            raise InputError(f"checkpoint does not fit the model ({problem})", file=step / WEIGHTS)
         with torch.no_grad():
             for name, value in tensors.items():
                 params[name].copy_(value.to(params[name].dtype))
@@ -214,7 +190,7 @@ def assemble(
     unset = sorted(n for n in params if n not in provided and not any(p.fullmatch(n) for p in patterns))
     if unset:
         raise InputError(
-            f"{len(unset)} tensor(s) of the model come from no checkpoint and would stay random: {_listed(unset)}",
+            f"{len(unset)} tensor(s) of the model come from no checkpoint and would stay random: {listed(unset)}",
             file=chain[-1] / WEIGHTS if chain else None,
         )
     return model, provided

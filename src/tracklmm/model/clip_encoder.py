@@ -23,7 +23,7 @@ from tracklmm.errors import InputError
 from tracklmm.images import open_image
 from tracklmm.model.config import PRESET_DIR, ClipConfig
 from tracklmm.model.sources import clip_tensors, open_clip_sidecar
-from tracklmm.model.tensorfiles import load_safetensors
+from tracklmm.model.tensorfiles import load_safetensors, misfit
 
 # What a CLIP that does not fit its weights is fixed by.
 ARCHITECTURE_SETTINGS = (
@@ -149,22 +149,9 @@ def load_clip_weights(visual: nn.Module, cfg: ClipConfig) -> None:
         {name: tuple(t.shape) for name, t in state.items()},
     )
     mapped.refuse_unknown()
-    missing = sorted(n for n in state if f"visual.{n}" not in mapped.tensors)
-    wrong = sorted(
-        f"{n} {mapped.shapes[f'visual.{n}']} != {tuple(t.shape)}"
-        for n, t in state.items()
-        if f"visual.{n}" in mapped.shapes and mapped.shapes[f"visual.{n}"] != tuple(t.shape)
-    )
-    if missing or wrong:
-        parts = [
-            f"{label}: {', '.join(items[:6])}{' ...' if len(items) > 6 else ''}"
-            for label, items in (("missing", missing), ("wrong shape", wrong))
-            if items
-        ]
-        raise InputError(
-            f"the CLIP weights do not fit {cfg.model_name} (" + "; ".join(parts) + f"): {ARCHITECTURE_SETTINGS}",
-            **where,
-        )
+    given = {name.removeprefix("visual."): mapped.shapes[name] for name in mapped.tensors}
+    if problem := misfit({name: tuple(t.shape) for name, t in state.items()}, given):
+        raise InputError(f"the CLIP weights do not fit {cfg.model_name} ({problem}): {ARCHITECTURE_SETTINGS}", **where)
     with torch.no_grad():
         for name, tensor in state.items():
             tensor.copy_(mapped.tensors[f"visual.{name}"]())

@@ -31,7 +31,7 @@ from tracklmm.model.sources import (
     read_adapter,
     read_hf_config,
 )
-from tracklmm.model.tensorfiles import require_finite
+from tracklmm.model.tensorfiles import misfit, require_finite
 
 
 @dataclass
@@ -60,25 +60,18 @@ def llm_config_from(cfg: ModelConfig, llm_path: Path) -> ModelConfig:
 
 
 def _check_against_model(expected: dict[str, tuple], mapped: list[Mapped]) -> dict[str, str]:
-    """Every model tensor from some source with its shape; every source tensor in the model."""
-    provided, wrong, extra = {}, [], []
+    """Every model tensor from some source with its shape; every source tensor in the model.
+    Returns where each tensor comes from."""
     for source in mapped:
-        for name, shape in source.shapes.items():
-            if name not in expected:
-                extra.append(f"{name} (from {Path(source.source).name})")
-            elif shape != expected[name]:
-                wrong.append(f"{name} {shape} != {expected[name]}")
-            else:
-                provided[name] = source.source
-    missing = sorted(set(expected) - set(provided))
-    if missing or wrong or extra:
-        parts = [
-            f"{label} ({len(items)}): {', '.join(sorted(items)[:6])}{' ...' if len(items) > 6 else ''}"
-            for label, items in (("no source provides", missing), ("wrong shape", wrong), ("not in the model", extra))
-            if items
-        ]
+        if problem := misfit(expected, source.shapes, complete=False):
+            raise InputError(
+                f"the weights do not fit the configured model ({problem})", file=source.source, field="training.base"
+            )
+    provided = {name: source.source for source in mapped for name in source.shapes}
+    if problem := misfit(expected, {name: expected[name] for name in provided}):
         raise InputError(
-            "the weights do not assemble into the configured model: " + "; ".join(parts), field="training.base"
+            f"the weights do not assemble into the configured model, no file gives them ({problem})",
+            field="training.base",
         )
     return provided
 

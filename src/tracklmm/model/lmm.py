@@ -26,14 +26,15 @@ _LLM_NORMS_AND_BIASES = (
     r"llm\.model\.norm\.weight",
     r"llm\.model\.layers\.\d+\.(self_attn\.(q|o)_proj|mlp\.\w+_proj)\.bias",
 )
-_TRACKS = (r"object_encoder\..*", r"ego_encoder\..*", r"query_former\.(traj|ego)_proj\..*")
+# The track parts: what a tracks model adds to the base (what a stage without pretraining starts afresh).
+TRACK_PARTS = (r"object_encoder\..*", r"ego_encoder\..*", r"query_former\.(traj|ego)_proj\..*")
 PHASES: dict[str, tuple[str, ...]] = {
     # trajectory encoders and their projections, everything else frozen (paper: pretraining)
-    "pretraining": _TRACKS,
+    "pretraining": TRACK_PARTS,
     # the object (trajectory) encoder alone: the paper's "trajectory encoder pretrained" ablation
     "pretraining_objects": (r"object_encoder\..*", r"query_former\.traj_proj\..*"),
     # the released fine-tuning set: trajectory encoders + LLM norms and biases
-    "finetuning": _TRACKS + _LLM_NORMS_AND_BIASES,
+    "finetuning": TRACK_PARTS + _LLM_NORMS_AND_BIASES,
     # LLaMA-Adapter V2's own trainable set (visual instruction tuning of the base LMM)
     "base": (
         r"query_former\.(clip_proj|clip_proj_norm|visual_query|blocks|visual_proj|visual_proj_norm)\..*",

@@ -70,3 +70,29 @@ def _unreadable(path: str | Path, err: BaseException) -> str:
 
 def _reason(err: BaseException) -> str:
     return (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
+
+
+def listed(names: list[str], limit: int = 8) -> str:
+    """The first ``limit`` names, and how many there are in all when that is more."""
+    return ", ".join(names[:limit]) + (f" ... ({len(names)} in all)" if len(names) > limit else "")
+
+
+def misfit(
+    expected: Mapping[str, tuple[int, ...]], given: Mapping[str, tuple[int, ...]], *, complete: bool = True
+) -> str | None:
+    """Why tensors of these shapes (name -> shape) do not fit a model whose tensors are
+    ``expected``: "missing: ...; unexpected: ...; wrong shape: ..." (``complete``: every expected
+    tensor must be given), or None where they fit. Every place weights enter a model asks this."""
+    missing = sorted(set(expected) - set(given)) if complete else []
+    unexpected = sorted(set(given) - set(expected))
+    wrong = [
+        f"{name} {tuple(given[name])} != {tuple(expected[name])}"
+        for name in sorted(set(given) & set(expected))
+        if tuple(given[name]) != tuple(expected[name])
+    ]
+    parts = [
+        f"{label}: {listed(items)}"
+        for label, items in (("missing", missing), ("unexpected", unexpected), ("wrong shape", wrong))
+        if items
+    ]
+    return "; ".join(parts) or None

@@ -26,9 +26,9 @@ import yaml
 from tracklmm.config import SimulatedDetector, SyntheticWorld
 from tracklmm.data.drivelm_format import extract_test_format
 from tracklmm.data.nuscenes_db import open_nuscenes
-from tracklmm.data.synthetic.world import generate_world
 from tracklmm.model.config import PRESET_DIR, flatten_overrides, load_preset
 from tracklmm.rehearsal import weights
+from tracklmm.synthetic.world import generate_world
 from tracklmm.tracking.detections import results_file, simulate_detections
 from tracklmm.tracking.run import scene_samples
 

@@ -27,10 +27,10 @@ from tracklmm.errors import InputError
 from tracklmm.inputs import examples as ex
 from tracklmm.io import write_json
 from tracklmm.layout import Upstream, open_outputs, upstream
-from tracklmm.model.checkpoint import EVERYTHING, TRACK_PARTS, checkpoint_config, save_checkpoint
+from tracklmm.model.checkpoint import EVERYTHING, checkpoint_config, save_checkpoint
 from tracklmm.model.config import ModelConfig, flatten_overrides, load_preset
 from tracklmm.model.convert import convert_base
-from tracklmm.model.lmm import TrackLMM
+from tracklmm.model.lmm import TRACK_PARTS, TrackLMM
 from tracklmm.model.tensorfiles import load_safetensors
 from tracklmm.model.tokenizer import load_tokenizer, train_bpe
 from tracklmm.outputs import StageOutputs

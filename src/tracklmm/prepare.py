@@ -16,11 +16,11 @@ from tracklmm.data.drivelm import QA_CATEGORIES, has_answers, load_drivelm, reso
 from tracklmm.data.drivelm_format import check_test_format
 from tracklmm.data.geometry import CAMERAS
 from tracklmm.data.nuscenes_db import open_nuscenes, tables_fingerprint
-from tracklmm.data.synthetic.world import SPLIT_NAMES, generate_world
 from tracklmm.errors import InputError
 from tracklmm.images import open_image
 from tracklmm.io import write_json
 from tracklmm.layout import INDEX_NAME, open_outputs
+from tracklmm.synthetic.world import SPLIT_NAMES, generate_world
 
 
 def _relative_to(path: Path, base: Path) -> str:

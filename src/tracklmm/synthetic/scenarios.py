@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tracklmm.data.synthetic.motion import MotionSpec, Phase
+from tracklmm.synthetic.motion import MotionSpec, Phase
 
 EGO_SCENARIOS = ("accelerating", "decelerating", "steady", "stopped", "turn_left", "turn_right")
 

@@ -12,7 +12,7 @@ import numpy as np
 
 from tracklmm.data.ctag import format_ctag
 from tracklmm.data.geometry import CAMERAS, SECTORS, ego_sector
-from tracklmm.data.synthetic.motion import MOVING_SPEED
+from tracklmm.synthetic.motion import MOVING_SPEED
 
 MIN_HISTORY = 4  # questions start at the 5th key frame, the first with a full 5-frame track window
 SCENE_RANGE_M = 40.0  # objects farther away are not talked about

@@ -34,11 +34,11 @@ from tracklmm.data.geometry import (
     intrinsic,
     yaw_quaternion,
 )
-from tracklmm.data.synthetic import drivelm_qa
-from tracklmm.data.synthetic.motion import MOVING_SPEED
-from tracklmm.data.synthetic.render import FrameRenderer, lidar_points, visibility_token
-from tracklmm.data.synthetic.scenarios import CLASSES, COLOURS, ObjectPlan
-from tracklmm.data.synthetic.simulation import FUTURE_STEPS, KEYFRAME_DT, SceneSimulation
+from tracklmm.synthetic import drivelm_qa
+from tracklmm.synthetic.motion import MOVING_SPEED
+from tracklmm.synthetic.render import FrameRenderer, lidar_points, visibility_token
+from tracklmm.synthetic.scenarios import CLASSES, COLOURS, ObjectPlan
+from tracklmm.synthetic.simulation import FUTURE_STEPS, KEYFRAME_DT, SceneSimulation
 
 BASE_TIMESTAMP_US = 1_533_151_603_547_590  # mid-2018, like nuScenes
 LOCATIONS = ("singapore-onenorth", "boston-seaport", "singapore-queenstown", "singapore-hollandvillage")

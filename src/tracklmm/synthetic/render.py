@@ -26,7 +26,7 @@ from tracklmm.data.geometry import (
     polygon_area,
     project_box_silhouette,
 )
-from tracklmm.data.synthetic.scenarios import GROUND_RGB, SKY_RGB
+from tracklmm.synthetic.scenarios import GROUND_RGB, SKY_RGB
 
 VISIBILITY_BUFFER_WIDTH = 200  # id-buffer width for visibility; independent of the image size
 LIDAR_RANGE = 70.0

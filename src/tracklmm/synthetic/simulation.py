@@ -12,8 +12,8 @@ import numpy as np
 
 from tracklmm.config import SyntheticWorld
 from tracklmm.data.geometry import Pose, yaw_quaternion
-from tracklmm.data.synthetic.motion import Trajectory, simulate
-from tracklmm.data.synthetic.scenarios import EGO_SCENARIOS, ObjectPlan, ego_motion, plan_objects
+from tracklmm.synthetic.motion import Trajectory, simulate
+from tracklmm.synthetic.scenarios import EGO_SCENARIOS, ObjectPlan, ego_motion, plan_objects
 
 KEYFRAME_DT = 0.5  # seconds between key frames (2 Hz)
 FUTURE_S = 4.0  # simulated past the last key frame, for the prediction questions
