@@ -79,6 +79,21 @@ def write_params(path: Path, changes: dict) -> Path:
     return path
 
 
+def processes_with(marker: str) -> list[str]:
+    """Live processes whose environment has TRACKLMM_TEST_MARK=marker (what a command started
+    inherits it, Ray's daemons and workers included): "pid name" each."""
+    import psutil
+
+    found = []
+    for process in psutil.process_iter(["pid", "name"]):
+        try:
+            if process.environ().get("TRACKLMM_TEST_MARK") == marker:
+                found.append(f"{process.info['pid']} {process.info['name']}")
+        except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
+            continue
+    return found
+
+
 def check_params(stage: str, path: Path) -> int:
     """What a stage does before any work (load and check the params and where it would write),
     and nothing else: the exit code, the one line on stderr."""

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from conftest import PIPELINE_DIR, REPO, write_params
+from conftest import PIPELINE_DIR, REPO, processes_with, write_params
 
 SMALL = {
     "scenes": {"train": 2, "val": 1, "test": 1, "base": 1},
@@ -48,6 +48,7 @@ def runner(root: Path, home: Path):
     env = {
         "PATH": f"{Path(sys.executable).parent}:/usr/bin:/bin",
         "HOME": str(home),
+        "TRACKLMM_TEST_MARK": str(root),  # what the commands start carries it: none may outlive them
         "DVC_NO_ANALYTICS": "1",
         "MLFLOW_TRACKING_URI": f"sqlite:///{root}/mlruns/mlflow.db",
         "GIT_AUTHOR_NAME": "t",
@@ -156,6 +157,10 @@ def test_whole_pipeline_end_to_end():
     root, run, params = pipeline.root, pipeline.run, pipeline.params
     returncode, output = pipeline.wait(timeout=850)
     assert returncode == 0, output[-6000:]
+    deadline = time.monotonic() + 30  # Ray's daemons, Train's controller and workers end with their stage
+    while (left := processes_with(str(root))) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    assert not left, left
     assert "State API may be temporarily unavailable" not in output  # no placement-group cleaner (launcher.py)
     expected = {"base", "pretraining", "report"} | {f"{s}@{v}" for s in ("finetuning", "evaluation") for v in VARIANTS}
     assert expected <= _ran(output)

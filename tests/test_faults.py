@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from conftest import REPO, deep_update, default_params_dict
+from conftest import REPO, deep_update, default_params_dict, processes_with
 from fault_worker import attempts, faulty
 from test_evaluation import FakeChat, fake_endpoint  # noqa: F401  (the fixture)
 
@@ -122,59 +122,54 @@ def test_a_dead_worker_is_restarted_then_out_of_restarts_the_stage_fails_clearly
     assert not (tmp_path / "base").exists()
 
 
-def _processes_with(marker: str) -> list[str]:
-    """Live processes whose environment carries ``marker`` (what a stage started inherits it)."""
-    import psutil
-
-    found = []
-    for process in psutil.process_iter(["pid", "name"]):
-        try:
-            if process.environ().get("TRACKLMM_TEST_MARK") == marker:
-                found.append(f"{process.info['pid']} {process.info['name']}")
-        except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
-            continue
-    return found
-
-
 @pytest.mark.slow
-def test_a_training_stage_interrupted_is_one_line_and_leaves_no_process(micro_params, micro_pipeline, tmp_path):
-    """Mid-fit, SIGTERM ends the stage as any stage ends: its last line ``base: interrupted``, exit
-    143, no traceback and none of Ray's signal dump, no output; and no process it started (Ray's
-    daemons, Train's controller and workers) outlives it. (SIGINT takes the same way out: the
-    main thread's KeyboardInterrupt, as test_outputs checks on prepare.)"""
-    signum, code = signal.SIGTERM, 143
+@pytest.mark.parametrize("ending", ["normal", "error", "sigterm"])
+def test_no_process_a_training_stage_started_outlives_it(ending, micro_params, micro_pipeline, tmp_path):
+    """However a training stage ends, no process it started (Ray's daemons, Train's controller and
+    workers) outlives it: after a normal end (exit 0), after a worker's death with no restarts
+    left (exit 1, one line), and on SIGTERM mid-fit (``base: interrupted``, exit 143, no
+    traceback and none of Ray's signal dump, no output; SIGINT takes the same way out: the main
+    thread's KeyboardInterrupt, as test_outputs checks on prepare)."""
     import uuid
 
-    runs = tmp_path / "ray"
     params = _params_file(
         tmp_path,
         micro_params,
         mlflow={"enabled": False},
-        training={"runs_dir": str(runs), "ray": {"num_workers": 1}, "base": {"out_dir": str(tmp_path / "base")}},
+        training={
+            "runs_dir": str(tmp_path / "ray"),
+            "ray": {"num_workers": 1, "max_failures": 0},
+            "base": {"out_dir": str(tmp_path / "base")},
+        },
     )
+    command = [sys.executable, str(REPO / "stages" / "base.py"), "--params", str(params)]
+    if ending == "error":  # the base stage whose worker dies at its first checkpoint
+        command = [sys.executable, str(REPO / "tests" / "fault_worker.py"), "--params", str(params)]
+        command += ["--mark", str(tmp_path / "died"), "--crash-after", "2"]
     marker = uuid.uuid4().hex
     ray_tmp = tempfile.mkdtemp(prefix="tlr-")  # Ray's unix socket paths must stay under 108 bytes
     env = {**os.environ, "TRACKLMM_TEST_MARK": marker, "RAY_TMPDIR": ray_tmp}
-    process = subprocess.Popen(
-        [sys.executable, str(REPO / "stages" / "base.py"), "--params", str(params)],
-        cwd=REPO,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    deadline = time.time() + 240
-    while not any("RayTrainWorker" in name for name in _processes_with(marker)):  # the fit is under way
-        assert process.poll() is None and time.time() < deadline, process.communicate()
-        time.sleep(0.2)
-    process.send_signal(signum)
-    _, err = process.communicate(timeout=120)
+    process = subprocess.Popen(command, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    if ending == "sigterm":
+        deadline = time.time() + 240
+        while not any("RayTrainWorker" in name for name in processes_with(marker)):  # the fit is under way
+            assert process.poll() is None and time.time() < deadline, process.communicate()
+            time.sleep(0.2)
+        process.send_signal(signal.SIGTERM)
+    _, err = process.communicate(timeout=600)
     ours = [line for line in err.strip().splitlines() if not line.startswith("\x1b[36m(")]  # Ray's forwarded log
-    assert process.returncode == code and ours[-1] == "base: interrupted", err[-2000:]
-    assert "Traceback" not in err and "SIGTERM received" not in err and "Gracefully aborting" not in err
-    assert not (tmp_path / "base").exists()
+    expected = {"normal": 0, "error": 1, "sigterm": 143}[ending]
+    assert process.returncode == expected, err[-2000:]
+    if ending == "normal":
+        assert (tmp_path / "base" / "checkpoint" / "config.json").is_file()
+    else:
+        assert ours[-1] == "base: interrupted" if ending == "sigterm" else ours[-1].startswith("base: failed: ")
+        # a dead worker's traceback may come in Ray's forwarded log; an interrupted stage shows none at all
+        shown = err if ending == "sigterm" else "\n".join(ours)
+        assert "Traceback" not in shown and "SIGTERM received" not in err and "Gracefully aborting" not in err
+        assert not (tmp_path / "base").exists()
     deadline = time.time() + 30
-    while (left := _processes_with(marker)) and time.time() < deadline:
+    while (left := processes_with(marker)) and time.time() < deadline:
         time.sleep(0.5)
     shutil.rmtree(ray_tmp, ignore_errors=True)
     assert not left
