@@ -10,17 +10,14 @@ import socket
 import struct
 import sys
 import tempfile
-import time
 import zlib
 from pathlib import Path
 
 import hypothesis
 import pytest
 import yaml
-from host_load import snapshot, usage
-from params_reads import recording
 
-from tracklmm import env
+from tracklmm import env, pipeline
 
 # Two xdist workers and the background pipeline share this machine's cores: one intra-op thread
 # per process (Ray's training workers set their CPU share), else idle torch threads spin for a core.
@@ -28,15 +25,12 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 # Test runs never write into the repository's MLflow store.
 os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{tempfile.mkdtemp(prefix='tracklmm-mlflow-')}/mlflow.db"
 env.configure()
-env.tune_gc()  # the suite imports the whole stack too, in each xdist worker
 
 # Property tests keep no example database in the checkout (each run draws afresh, seeded per test).
 hypothesis.settings.register_profile("tracklmm", database=None)
 hypothesis.settings.load_profile("tracklmm")
 
 REPO = Path(__file__).resolve().parents[1]
-_STARTED = pytest.StashKey[float]()
-_HOST_AT_START = pytest.StashKey[object]()  # host_load.snapshot(), in the process that reports
 WHOLE_PIPELINE = pytest.StashKey[object]()  # test_dvc.WholePipeline, in the process that started it
 PIPELINE_DIR = "TRACKLMM_TEST_PIPELINE_DIR"  # the environment carries its place to xdist's workers
 
@@ -85,6 +79,31 @@ def write_params(path: Path, changes: dict) -> Path:
     return path
 
 
+def processes_with(marker: str) -> list[str]:
+    """Live processes whose environment has TRACKLMM_TEST_MARK=marker (what a command started
+    inherits it, Ray's daemons and workers included): "pid name" each."""
+    import psutil
+
+    found = []
+    for process in psutil.process_iter(["pid", "name"]):
+        try:
+            if process.environ().get("TRACKLMM_TEST_MARK") == marker:
+                found.append(f"{process.info['pid']} {process.info['name']}")
+        except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
+            continue
+    return found
+
+
+def check_params(stage: str, path: Path) -> int:
+    """What a stage does before any work (load and check the params and where it would write),
+    and nothing else: the exit code, the one line on stderr."""
+    from tracklmm.cli import guarded
+    from tracklmm.config import load_params
+    from tracklmm.layout import check_layout
+
+    return guarded(stage, lambda: check_layout(load_params(path), source=str(path)))
+
+
 @pytest.fixture(scope="session")
 def micro_params(tmp_path_factory):
     """Default params with the micro world, every output under one temporary directory."""
@@ -97,28 +116,19 @@ def micro_params(tmp_path_factory):
             {
                 "prepare": {"out_dir": str(root / "prepared"), "synthetic": MICRO_WORLD},
                 "annotation": {
-                    "index": str(root / "prepared" / "index.json"),
                     "out": str(root / "annotation" / "qa.json"),
                     "stats": str(root / "metrics" / "annotation_stats.json"),
                     "splits": ["train", "val", "test"],
                 },
                 "drivelm": {
-                    "index": str(root / "prepared" / "index.json"),
                     "out_dir": str(root / "drivelm"),
                     "stats": str(root / "metrics" / "drivelm_stats.json"),
                 },
                 "tracking": {
-                    "index": str(root / "prepared" / "index.json"),
-                    "drivelm_dir": str(root / "drivelm"),
-                    "annotation": str(root / "annotation" / "qa.json"),
                     "out_dir": str(root / "tracking"),
                     "metrics": str(root / "metrics" / "tracking.json"),
                 },
                 "training": {
-                    "index": str(root / "prepared" / "index.json"),
-                    "drivelm_dir": str(root / "drivelm"),
-                    "annotation": str(root / "annotation" / "qa.json"),
-                    "windows": str(root / "tracking" / "windows.json"),
                     "feature_cache": str(root / "clip_cache"),
                     "runs_dir": str(root / "ray"),
                     "max_examples": 96,
@@ -155,26 +165,16 @@ def micro_params(tmp_path_factory):
 @pytest.fixture(scope="session")
 def micro_pipeline(micro_params, micro_world):
     """annotation, drivelm and tracking stages run on the micro world (their outputs in tmp)."""
-    from tracklmm.annotation.run import run_annotation
-    from tracklmm.data.qa_sets import run_drivelm
-    from tracklmm.tracking.run import run_tracking
-
-    with recording("annotation", micro_params):
-        annotation = run_annotation(micro_params, progress=False)
-    with recording("drivelm", micro_params):
-        drivelm = run_drivelm(micro_params)
-    with recording("tracking", micro_params):
-        tracking = run_tracking(micro_params, progress=False)
+    annotation = pipeline.call("annotation", micro_params, progress=False)
+    drivelm = pipeline.call("drivelm", micro_params)
+    tracking = pipeline.call("tracking", micro_params, progress=False)
     return {"annotation": annotation, "drivelm": drivelm, "tracking": tracking}
 
 
 @pytest.fixture(scope="session")
 def micro_world(micro_params) -> Path:
     """The prepare stage's output for a micro world; returns its directory (index.json inside)."""
-    from tracklmm.data.prepare import run_prepare
-
-    with recording("prepare", micro_params):
-        run_prepare(micro_params, progress=False)
+    pipeline.call("prepare", micro_params, progress=False)
     return Path(micro_params.prepare.out_dir)
 
 
@@ -183,8 +183,8 @@ def micro_simulations(micro_params, micro_world) -> dict:
     """scene token -> SceneSimulation, rebuilt from the seed: the ground truth behind the files."""
     import numpy as np
 
-    from tracklmm.data.synthetic.simulation import SceneSimulation
-    from tracklmm.data.synthetic.world import token
+    from tracklmm.synthetic.simulation import SceneSimulation
+    from tracklmm.synthetic.world import token
 
     seed, world = micro_params.seed, micro_params.prepare.synthetic
     sims = {}
@@ -218,26 +218,15 @@ def micro_trained(micro_params, micro_pipeline):
     embedded default's layout; a worker start less each)."""
     import ray
 
-    from tracklmm.training.stages import run_base, run_finetuning, run_pretraining
-
-    with recording("base", micro_params):
-        base = run_base(micro_params)
+    base = pipeline.call("base", micro_params)
     train = micro_params.training
     one_worker = micro_params.model_copy(
         update={"training": train.model_copy(update={"ray": train.ray.model_copy(update={"num_workers": 1})})}
     )
-    with recording("pretraining", one_worker):
-        pretrained = run_pretraining(one_worker)
-    with recording("finetuning", one_worker):
-        tracks = run_finetuning(one_worker, "tracks")
+    pretrained = pipeline.call("pretraining", one_worker)
+    tracks = pipeline.call("finetuning", one_worker, variant="tracks")
     yield {"base": base, "pretraining": pretrained, "tracks": tracks}
     ray.shutdown()
-
-
-def pytest_sessionstart(session):
-    session.config.stash[_STARTED] = time.perf_counter()
-    if not _xdist_worker(session.config):
-        session.config.stash[_HOST_AT_START] = snapshot()
 
 
 def _xdist_worker(config) -> bool:
@@ -261,6 +250,17 @@ LAST = (CLUSTER_TEST, WHOLE_PIPELINE_TEST)
 # two or fewer of its tests left: tests of the cluster test's own group kept behind it, so that no
 # other unit waits on that worker behind the group's longest test while the other worker runs dry.
 KEPT_BEHIND = 2
+
+
+# A test that needs one of these is slow (`make test-fast` leaves it out): the trained micro models
+# (three fits), the rehearsal's route (conversion, two fits).
+SLOW_FIXTURES = {"micro_trained", "route"}
+
+
+def pytest_itemcollected(item):
+    """As each test is collected (before ``-m`` selects): one that needs a slow fixture is slow."""
+    if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+        item.add_marker(pytest.mark.slow)
 
 
 @pytest.hookimpl(trylast=True)  # after -k / -m deselection
@@ -321,9 +321,7 @@ def _start_pipeline(config) -> None:
 
 
 def pytest_sessionfinish(session, exitstatus):
-    """Stop this process's Ray, and the background pipeline if its test did not wait for it; record
-    the suite's wall time and how busy the host was meanwhile, and with what (host_load), for
-    bench/ (figure 6): .cache/test_runtime.json, full runs only."""
+    """Stop this process's Ray, and the background pipeline if its test did not wait for it."""
     ray = sys.modules.get("ray")  # imported by the tests that ran Ray, if any
     if ray is not None and ray.is_initialized():
         ray.shutdown()  # now: an xdist worker (and its Ray) lives on, idle, until the last one is done
@@ -331,25 +329,3 @@ def pytest_sessionfinish(session, exitstatus):
         session.config.stash[WHOLE_PIPELINE].stop()
     elif not _xdist_worker(session.config):  # its place, named but not used
         shutil.rmtree(os.environ[PIPELINE_DIR], ignore_errors=True)
-    if _xdist_worker(session.config):
-        return
-    if session.config.args not in ([], [str(REPO)], ["tests"], [str(REPO / "tests")]) or not session.testscollected:
-        return
-    from tracklmm.io import write_json
-
-    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
-    phases = [r for reports in (reporter.stats.values() if reporter else []) for r in reports if hasattr(r, "duration")]
-    slowest = sorted(phases, key=lambda r: -r.duration)[:8]
-    write_json(
-        REPO / ".cache" / "test_runtime.json",
-        {
-            "wall_s": round(time.perf_counter() - session.config.stash[_STARTED], 1),
-            "tests": session.testscollected,
-            "failed": session.testsfailed,
-            "exit_status": int(exitstatus),
-            "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
-            "slowest": [f"{r.duration:.1f} s {r.when} {r.nodeid}" for r in slowest],
-            "host": usage(session.config.stash[_HOST_AT_START], snapshot()),
-        },
-        indent=1,
-    )

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from conftest import PIPELINE_DIR, REPO, write_params
+from conftest import PIPELINE_DIR, REPO, processes_with, write_params
 
 SMALL = {
     "scenes": {"train": 2, "val": 1, "test": 1, "base": 1},
@@ -48,6 +48,7 @@ def runner(root: Path, home: Path):
     env = {
         "PATH": f"{Path(sys.executable).parent}:/usr/bin:/bin",
         "HOME": str(home),
+        "TRACKLMM_TEST_MARK": str(root),  # what the commands start carries it: none may outlive them
         "DVC_NO_ANALYTICS": "1",
         "MLFLOW_TRACKING_URI": f"sqlite:///{root}/mlruns/mlflow.db",
         "GIT_AUTHOR_NAME": "t",
@@ -116,7 +117,7 @@ class WholePipeline:
         training["pretraining"].update(TINY_TRAINING)
         training["finetuning"].update(TINY_TRAINING)
         params["evaluation"]["max_new_tokens"] = 8
-        training["finetuning"]["variants"] = params["report"]["variants"] = list(VARIANTS)
+        training["variants"] = list(VARIANTS)
         (root / "params.yaml").write_text(yaml.safe_dump(params))
         log, status = pipeline.log, pipeline.status
         script = f"dvc repro > {log} 2>&1; echo $? > {status}.part && mv {status}.part {status}"
@@ -156,6 +157,10 @@ def test_whole_pipeline_end_to_end():
     root, run, params = pipeline.root, pipeline.run, pipeline.params
     returncode, output = pipeline.wait(timeout=850)
     assert returncode == 0, output[-6000:]
+    deadline = time.monotonic() + 30  # Ray's daemons, Train's controller and workers end with their stage
+    while (left := processes_with(str(root))) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    assert not left, left
     assert "State API may be temporarily unavailable" not in output  # no placement-group cleaner (launcher.py)
     expected = {"base", "pretraining", "report"} | {f"{s}@{v}" for s in ("finetuning", "evaluation") for v in VARIANTS}
     assert expected <= _ran(output)
@@ -195,6 +200,8 @@ def test_whole_pipeline_end_to_end():
     stages = {(r.data.tags.get("stage"), r.data.tags.get("variant")) for r in runs}
     assert {("base", "image"), ("pretraining", "tracks"), ("tracking", None)} <= stages
     assert {("finetuning", v) for v in VARIANTS} <= stages
+    promoted = run("python", "-m", "tracklmm.promote")  # the champion alias: an explicit step after the repro
+    assert promoted.returncode == 0, promoted.stderr
     for variant in VARIANTS:
         champion = client.get_model_version_by_alias(f"tracklmm-{variant}", "champion")
         assert float(champion.tags["final_score"]) >= 0.0

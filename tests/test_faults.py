@@ -20,10 +20,11 @@ from pathlib import Path
 
 import pytest
 import yaml
-from conftest import REPO, deep_update, default_params_dict
+from conftest import REPO, deep_update, default_params_dict, processes_with
 from fault_worker import attempts, faulty
 from test_evaluation import FakeChat, fake_endpoint  # noqa: F401  (the fixture)
 
+from tracklmm import pipeline
 from tracklmm.cli import stage_main
 from tracklmm.outputs import TAG
 
@@ -78,8 +79,6 @@ def _params_file(tmp_path: Path, micro_params, **changes) -> Path:
 
 
 def test_unreachable_mlflow_store_fails_before_training(micro_params, micro_pipeline, tmp_path, monkeypatch, capsys):
-    from tracklmm.training.stages import run_base
-
     (tmp_path / "a_file").write_text("not a directory")
     store = f"sqlite:///{tmp_path}/a_file/mlflow.db"  # no database can live there
     monkeypatch.setenv("MLFLOW_TRACKING_URI", store)
@@ -87,7 +86,7 @@ def test_unreachable_mlflow_store_fails_before_training(micro_params, micro_pipe
     params = _params_file(
         tmp_path, micro_params, training={"base": {"out_dir": str(base_out)}, "feature_cache": str(tmp_path / "cache")}
     )
-    code = stage_main("base", lambda p, a: run_base(p), argv=["--params", str(params)])
+    code = stage_main("base", argv=["--params", str(params)])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and store in err[0] and "MLflow" in err[0], err
     assert not base_out.exists() and not (tmp_path / "cache").exists()  # failed before any CLIP or training work
@@ -100,7 +99,6 @@ def test_a_dead_worker_is_restarted_then_out_of_restarts_the_stage_fails_clearly
     resumes there (its first report is step 4, not 2 again); it dies at step 4 too, and the stage
     fails with one line that names the checkpoint kept, step 4's, and writes no output. Resuming
     with two ranks: test_cluster (a kill -9, then a job on a head)."""
-    from tracklmm.training.stages import run_base
 
     runs, mark = tmp_path / "ray", tmp_path / "died"
     params = _params_file(
@@ -113,7 +111,7 @@ def test_a_dead_worker_is_restarted_then_out_of_restarts_the_stage_fails_clearly
         },
     )
     dies = faulty(mark, crash_after=(2, 4))
-    code = stage_main("base", lambda p, a: run_base(p, worker=dies), argv=["--params", str(params)])
+    code = stage_main("base", options=lambda a: {"worker": dies}, argv=["--params", str(params)])
     err = capsys.readouterr().err.strip().splitlines()
     ours = [line for line in err if line.startswith("base: ")]  # the rest is Ray's forwarded worker log
     assert code == 1 and len(ours) == 1 and err[-1] == ours[0] and "max_failures=1" in ours[0], err[-5:]
@@ -124,59 +122,54 @@ def test_a_dead_worker_is_restarted_then_out_of_restarts_the_stage_fails_clearly
     assert not (tmp_path / "base").exists()
 
 
-def _processes_with(marker: str) -> list[str]:
-    """Live processes whose environment carries ``marker`` (what a stage started inherits it)."""
-    import psutil
-
-    found = []
-    for process in psutil.process_iter(["pid", "name"]):
-        try:
-            if process.environ().get("TRACKLMM_TEST_MARK") == marker:
-                found.append(f"{process.info['pid']} {process.info['name']}")
-        except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
-            continue
-    return found
-
-
 @pytest.mark.slow
-def test_a_training_stage_interrupted_is_one_line_and_leaves_no_process(micro_params, micro_pipeline, tmp_path):
-    """Mid-fit, SIGTERM ends the stage as any stage ends: its last line ``base: interrupted``, exit
-    143, no traceback and none of Ray's signal dump, no output; and no process it started (Ray's
-    daemons, Train's controller and workers) outlives it. (SIGINT takes the same way out: the
-    main thread's KeyboardInterrupt, as test_outputs checks on prepare.)"""
-    signum, code = signal.SIGTERM, 143
+@pytest.mark.parametrize("ending", ["normal", "error", "sigterm"])
+def test_no_process_a_training_stage_started_outlives_it(ending, micro_params, micro_pipeline, tmp_path):
+    """However a training stage ends, no process it started (Ray's daemons, Train's controller and
+    workers) outlives it: after a normal end (exit 0), after a worker's death with no restarts
+    left (exit 1, one line), and on SIGTERM mid-fit (``base: interrupted``, exit 143, no
+    traceback and none of Ray's signal dump, no output; SIGINT takes the same way out: the main
+    thread's KeyboardInterrupt, as test_outputs checks on prepare)."""
     import uuid
 
-    runs = tmp_path / "ray"
     params = _params_file(
         tmp_path,
         micro_params,
         mlflow={"enabled": False},
-        training={"runs_dir": str(runs), "ray": {"num_workers": 1}, "base": {"out_dir": str(tmp_path / "base")}},
+        training={
+            "runs_dir": str(tmp_path / "ray"),
+            "ray": {"num_workers": 1, "max_failures": 0},
+            "base": {"out_dir": str(tmp_path / "base")},
+        },
     )
+    command = [sys.executable, str(REPO / "stages" / "base.py"), "--params", str(params)]
+    if ending == "error":  # the base stage whose worker dies at its first checkpoint
+        command = [sys.executable, str(REPO / "tests" / "fault_worker.py"), "--params", str(params)]
+        command += ["--mark", str(tmp_path / "died"), "--crash-after", "2"]
     marker = uuid.uuid4().hex
     ray_tmp = tempfile.mkdtemp(prefix="tlr-")  # Ray's unix socket paths must stay under 108 bytes
     env = {**os.environ, "TRACKLMM_TEST_MARK": marker, "RAY_TMPDIR": ray_tmp}
-    process = subprocess.Popen(
-        [sys.executable, str(REPO / "stages" / "base.py"), "--params", str(params)],
-        cwd=REPO,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    deadline = time.time() + 240
-    while not any("RayTrainWorker" in name for name in _processes_with(marker)):  # the fit is under way
-        assert process.poll() is None and time.time() < deadline, process.communicate()
-        time.sleep(0.2)
-    process.send_signal(signum)
-    _, err = process.communicate(timeout=120)
+    process = subprocess.Popen(command, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    if ending == "sigterm":
+        deadline = time.time() + 240
+        while not any("RayTrainWorker" in name for name in processes_with(marker)):  # the fit is under way
+            assert process.poll() is None and time.time() < deadline, process.communicate()
+            time.sleep(0.2)
+        process.send_signal(signal.SIGTERM)
+    _, err = process.communicate(timeout=600)
     ours = [line for line in err.strip().splitlines() if not line.startswith("\x1b[36m(")]  # Ray's forwarded log
-    assert process.returncode == code and ours[-1] == "base: interrupted", err[-2000:]
-    assert "Traceback" not in err and "SIGTERM received" not in err and "Gracefully aborting" not in err
-    assert not (tmp_path / "base").exists()
+    expected = {"normal": 0, "error": 1, "sigterm": 143}[ending]
+    assert process.returncode == expected, err[-2000:]
+    if ending == "normal":
+        assert (tmp_path / "base" / "checkpoint" / "config.json").is_file()
+    else:
+        assert ours[-1] == "base: interrupted" if ending == "sigterm" else ours[-1].startswith("base: failed: ")
+        # a dead worker's traceback may come in Ray's forwarded log; an interrupted stage shows none at all
+        shown = err if ending == "sigterm" else "\n".join(ours)
+        assert "Traceback" not in shown and "SIGTERM received" not in err and "Gracefully aborting" not in err
+        assert not (tmp_path / "base").exists()
     deadline = time.time() + 30
-    while (left := _processes_with(marker)) and time.time() < deadline:
+    while (left := processes_with(marker)) and time.time() < deadline:
         time.sleep(0.5)
     shutil.rmtree(ray_tmp, ignore_errors=True)
     assert not left
@@ -264,16 +257,12 @@ def test_servers_bind_localhost_only():
 def test_api_key_never_reaches_the_run_store(micro_trained, micro_params, fake_endpoint, tmp_path, monkeypatch):  # noqa: F811
     import mlflow
 
-    from tracklmm.evaluation.run import run_evaluation
-
     secret = "sk-fake-4f1c9e0d-never-store-me"
     monkeypatch.setenv("TRACKLMM_TEST_KEY", secret)
     params = micro_params.model_copy(
         update={
             "evaluation": micro_params.evaluation.model_copy(
                 update={
-                    "questions_dir": micro_params.drivelm.out_dir,
-                    "models_dir": micro_params.training.finetuning.out_dir,
                     "out_dir": str(tmp_path / "eval"),
                     "metrics_dir": str(tmp_path / "metrics"),
                     "judge": "openai",
@@ -285,7 +274,7 @@ def test_api_key_never_reaches_the_run_store(micro_trained, micro_params, fake_e
             )
         }
     )
-    result = run_evaluation(params, "tracks")
+    result = pipeline.call("evaluation", params, variant="tracks")
     assert result["judge"]["backend"] == "openai" and FakeChat.calls  # the endpoint was really asked
     store = Path(mlflow.get_tracking_uri().removeprefix("sqlite:///")).parent
     places = [p for p in [*store.rglob("*"), *(tmp_path).rglob("*")] if p.is_file()]

@@ -17,20 +17,20 @@ import torch
 
 from tracklmm import env
 from tracklmm.cli import guarded
-from tracklmm.config import load_params
+from tracklmm.config import KeyObjects, load_params
 from tracklmm.data.ctag import parse_ctags
 from tracklmm.data.geometry import CAMERAS
 from tracklmm.data.index import load_index
 from tracklmm.errors import InputError
 from tracklmm.evaluation.inference import load_bundle_tokenizer, to_device
 from tracklmm.inputs.examples import Example, with_video_frames
-from tracklmm.layout import check_layout
+from tracklmm.layout import check_layout, upstream
 from tracklmm.model.checkpoint import inference_device, load_model
 from tracklmm.model.clip_encoder import FeatureCache
 from tracklmm.model.prompt import encode_prompts
 from tracklmm.runs.registry import asker_settings, load_registered
 from tracklmm.tracking.detections import load_results, read_results
-from tracklmm.tracking.keyobjects import KeyObjectConfig, TrackWindows, build_frame, match_ctags, select
+from tracklmm.tracking.keyobjects import TrackWindows, build_frame, match_ctags, select
 
 ASK_ID = "ask"
 
@@ -56,7 +56,7 @@ class Asker:
         self.nusc = self.index.open_nuscenes()
         self.device = next(model.parameters()).device
         self.cache = FeatureCache(settings["feature_cache"], model.cfg.clip, device=self.device)
-        self.key_cfg = KeyObjectConfig(**settings["key_objects"])
+        self.key_cfg = KeyObjects.model_validate(settings["key_objects"])
         self._tracks: dict[str, dict] = {}  # per scene token
 
     def sample_token(self, scene: str, frame: str) -> str:
@@ -199,7 +199,6 @@ def _print(result: dict) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     env.configure()
-    env.tune_gc()
     parser = argparse.ArgumentParser(prog="python -m tracklmm.ask", description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", required=True, help="checkpoint folder or models:/<name>@<alias>")
     parser.add_argument("--scene", required=True, help="scene name (scene-0003) or token")
@@ -217,7 +216,10 @@ def main(argv: list[str] | None = None) -> int:
             raise InputError("not UTF-8 text", field="--question") from None
         params = load_params(args.params)
         check_layout(params, source=args.params)  # ask adds to the feature cache: never in a forbidden place
-        asker = Asker(*load_for_asking(args.checkpoint), asker_settings(params))
+        asker = Asker(
+            *load_for_asking(args.checkpoint),
+            asker_settings(upstream(params), params.training, params.tracking.key_objects),
+        )
         _print(asker.answer(asker.sample_token(args.scene, args.frame), args.question, track_source=args.tracks))
 
     return guarded("ask", body, debug=args.debug)

@@ -17,17 +17,17 @@ from pathlib import Path
 
 import numpy as np
 
-from tracklmm.config import Params
+from tracklmm.config import KeyObjects, MLflowSettings, TrackerSettings, Tracking
 from tracklmm.data.ctag import parse_ctags
 from tracklmm.data.index import DataIndex, load_index
 from tracklmm.errors import InputError
 from tracklmm.io import read_json, write_json
-from tracklmm.layout import open_outputs
+from tracklmm.layout import Upstream, open_outputs
 from tracklmm.runs.mlflow_runs import log_stage_run, logging_after_the_swap, use_experiment
 from tracklmm.tracking.boxes import TRACKING_CLASSES, FrameBoxes
-from tracklmm.tracking.detections import DetectorNoise, load_results, read_results, results_file, simulate_detections
-from tracklmm.tracking.keyobjects import KeyObjectConfig, build_frame, match_ctags, select
-from tracklmm.tracking.tracker import TrackerConfig, track_scene
+from tracklmm.tracking.detections import load_results, read_results, results_file, simulate_detections
+from tracklmm.tracking.keyobjects import build_frame, match_ctags, select
+from tracklmm.tracking.tracker import track_scene
 
 TARGET_MATCH_M = 2.0  # a tracker track this close to a GT target stands for it
 
@@ -41,7 +41,7 @@ def scene_samples(nusc, scene_token: str) -> list[str]:
 
 
 def run_tracker(
-    nusc, scenes: list[str], detections: dict[str, FrameBoxes], config: TrackerConfig, timing: dict | None = None
+    nusc, scenes: list[str], detections: dict[str, FrameBoxes], config: TrackerSettings, timing: dict | None = None
 ) -> dict[str, FrameBoxes]:
     """Track every scene; ``timing`` (if given) receives the tracker's own seconds and frames."""
 
@@ -123,7 +123,7 @@ def build_windows(
     tracks: dict[str, FrameBoxes],
     drivelm: list[dict],
     annotation: list[dict],
-    cfg: KeyObjectConfig,
+    cfg: KeyObjects,
     gt_only: set[str] = frozenset(),
     categories: dict[tuple[str, str], str] | None = None,
 ) -> tuple[dict, dict]:
@@ -274,11 +274,13 @@ def _check_coverage(raw: dict, file: str, splits: dict[str, list[str]], eval_nam
         )
 
 
-def run_tracking(params: Params, progress: bool = True) -> dict:
-    cfg = params.tracking
-    if params.mlflow.enabled:  # an unreachable store fails the stage before any work or output
-        use_experiment(params.mlflow.experiment)
-    index = load_index(cfg.index)
+def run_tracking(
+    tracking: Tracking, seed: int, mlflow: MLflowSettings, upstream: Upstream, *, progress: bool = True
+) -> dict:
+    cfg = tracking
+    if mlflow.enabled:  # an unreachable store fails the stage before any work or output
+        use_experiment(mlflow.experiment)
+    index = load_index(upstream.index)
     split_name = devkit_split(cfg, index)
     nusc = index.open_nuscenes()
     by_split = {split: index.scene_tokens(split) for split in ("train", "val", "test", "base") if split in index.splits}
@@ -305,17 +307,16 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
         source = f"external:{Path(cfg.external_tracks).name}"
     else:
         if cfg.detections == "simulated":
-            noise = DetectorNoise(**cfg.simulated_detector.model_dump())
-            detections = simulate_detections(nusc, samples, noise, params.seed)
+            detections = simulate_detections(nusc, samples, cfg.simulated_detector, seed)
             outputs["detections.json"] = results_file(detections, tracking=False)
         else:
             raw = read_results(cfg.detections, tracking=False)
             _check_coverage(raw, cfg.detections, needed, split_name)
             detections = load_results(cfg.detections, samples, tracking=False, raw=raw, known=known)
-    key_cfg = KeyObjectConfig(**cfg.key_objects.model_dump())
-    drivelm, annotation = _questions(Path(cfg.drivelm_dir), Path(cfg.annotation))
+    key_cfg = cfg.key_objects
+    drivelm, annotation = _questions(upstream.drivelm_dir, upstream.annotation)
 
-    with open_outputs(params, "tracking") as outs:
+    with open_outputs("tracking", tracking) as outs:
         if not cfg.external_tracks:
             tracker = cfg.tracker
             timing: dict = {}
@@ -323,7 +324,7 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
                 nusc,
                 tracked,
                 detections,
-                TrackerConfig(dict(tracker.gates), tracker.max_age, tracker.matching, tracker.motion),
+                tracker,
                 timing,
             )
             source = f"{cfg.detections} detections, {tracker.matching} {tracker.motion} tracker"
@@ -353,11 +354,11 @@ def run_tracking(params: Params, progress: bool = True) -> dict:
         if not cfg.external_tracks:
             summary["tracker_ms_per_frame"] = 1000 * timing["tracker_s"] / max(timing["frames"], 1)
         write_json(outs["metrics"], summary, indent=1)
-    if params.mlflow.enabled:  # what was written, after the swap
+    if mlflow.enabled:  # what was written, after the swap
         with logging_after_the_swap():
             log_stage_run(
                 "tracking",
-                experiment=params.mlflow.experiment,
+                experiment=mlflow.experiment,
                 params=cfg.model_dump(),
                 metrics={k: v for k, v in metrics.items() if isinstance(v, float)},
                 tags={
