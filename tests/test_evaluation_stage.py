@@ -120,8 +120,9 @@ def test_promote_points_champion_at_the_best_full_score_on_the_split(tmp_path, m
 
     from tracklmm.promote import main
 
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'registry.db'}")
-    client = MlflowClient()
+    uri = f"sqlite:///{tmp_path / 'registry.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)  # promote's store: this test's own
+    client = MlflowClient(tracking_uri=uri)
     client.create_registered_model("tracklmm-tracks")
     tags = [
         {"final_score": "0.5", "eval_split": "test", "final_partial": "false"},
@@ -139,7 +140,11 @@ def test_promote_points_champion_at_the_best_full_score_on_the_split(tmp_path, m
     params = write_params(
         tmp_path / "params.yaml", {"training": {"variants": ["image", "tracks"]}, "evaluation": {"split": "test"}}
     )
-    assert main(["--params", str(params)]) == 0
+    shared = mlflow.get_tracking_uri()
+    try:
+        assert main(["--params", str(params)]) == 0
+    finally:
+        mlflow.set_tracking_uri(shared)  # MLflow keeps the URI process-wide: later tests need the suite's store
     assert client.get_model_version_by_alias("tracklmm-tracks", "champion").version == 6
     assert client.get_model_version_by_alias("tracklmm-image", "champion").version == 1  # unchanged
     out = capsys.readouterr().out

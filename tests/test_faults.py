@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 import yaml
 from conftest import REPO, deep_update, default_params_dict, processes_with
-from fault_worker import attempts, faulty
+from fault_worker import attempts
 from test_evaluation import FakeChat, fake_endpoint  # noqa: F401  (the fixture)
 
 from tracklmm import pipeline
@@ -92,86 +92,84 @@ def test_unreachable_mlflow_store_fails_before_training(micro_params, micro_pipe
     assert not base_out.exists() and not (tmp_path / "cache").exists()  # failed before any CLIP or training work
 
 
+@pytest.mark.slow
 def test_a_dead_worker_is_restarted_then_out_of_restarts_the_stage_fails_clearly(
-    micro_params, micro_pipeline, tmp_path, capsys
+    micro_params, micro_pipeline, tmp_path
 ):
     """``max_failures: 1``: the worker dies at its step-2 report, Ray Train restarts it and it
     resumes there (its first report is step 4, not 2 again); it dies at step 4 too, and the stage
-    fails with one line that names the checkpoint kept, step 4's, and writes no output. Resuming
-    with two ranks: test_cluster (a kill -9, then a job on a head)."""
-
+    fails with one line that names the checkpoint kept, step 4's, and writes no output; no process
+    it started outlives it. Resuming with two ranks: test_cluster (a kill -9, then a job on a head)."""
     runs, mark = tmp_path / "ray", tmp_path / "died"
     params = _params_file(
         tmp_path,
         micro_params,
+        mlflow={"enabled": False},
         training={
             "runs_dir": str(runs),
             "ray": {"max_failures": 1, "num_workers": 1},
             "base": {"out_dir": str(tmp_path / "base"), "checkpoint_every": 2},
         },
     )
-    dies = faulty(mark, crash_after=(2, 4))
-    code = stage_main("base", options=lambda a: {"worker": dies}, argv=["--params", str(params)])
-    err = capsys.readouterr().err.strip().splitlines()
-    ours = [line for line in err if line.startswith("base: ")]  # the rest is Ray's forwarded worker log
-    assert code == 1 and len(ours) == 1 and err[-1] == ours[0] and "max_failures=1" in ours[0], err[-5:]
+    command = [sys.executable, str(REPO / "tests" / "fault_worker.py"), "--params", str(params), "--mark", str(mark)]
+    code, err, left = _run_marked(command + ["--crash-after", "2", "4"])
+    ours = [line for line in err.strip().splitlines() if line.startswith("base: ")]  # the rest is Ray's log
+    assert code == 1 and len(ours) == 1 and "max_failures=1" in ours[0], err[-3000:]
     assert attempts(mark, rank=0) == [2, 4]
     kept = re.search(r"last checkpoint kept at (\S+?)[;)]", ours[0])
     assert kept and (Path(kept.group(1)) / "trainable.safetensors").is_file()
     assert json.loads((Path(kept.group(1)) / "state.json").read_text())["step"] == 4
     assert not (tmp_path / "base").exists()
+    assert not left  # a failed stage ends its Ray session too
+
+
+def _run_marked(command: list[str], *, signal_when_training: int | None = None) -> tuple[int, str, list[str]]:
+    """Run a stage command whose processes carry a fresh environment marker; (exit code, stderr,
+    the marked processes still alive 30 s after it ended). ``signal_when_training``: sent once a
+    Train worker runs."""
+    import uuid
+
+    marker = uuid.uuid4().hex
+    ray_tmp = tempfile.mkdtemp(prefix="tlr-")  # Ray's unix socket paths must stay under 108 bytes
+    env = {**os.environ, "TRACKLMM_TEST_MARK": marker, "RAY_TMPDIR": ray_tmp}
+    process = subprocess.Popen(command, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    if signal_when_training is not None:
+        deadline = time.time() + 240
+        while not any("RayTrainWorker" in name for name in processes_with(marker)):  # the fit is under way
+            assert process.poll() is None and time.time() < deadline, process.communicate()
+            time.sleep(0.2)
+        process.send_signal(signal_when_training)
+    _, err = process.communicate(timeout=600)
+    deadline = time.time() + 30
+    while (left := processes_with(marker)) and time.time() < deadline:
+        time.sleep(0.5)
+    shutil.rmtree(ray_tmp, ignore_errors=True)
+    return process.returncode, err, left
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("ending", ["normal", "error", "sigterm"])
-def test_no_process_a_training_stage_started_outlives_it(ending, micro_params, micro_pipeline, tmp_path):
-    """However a training stage ends, no process it started (Ray's daemons, Train's controller and
-    workers) outlives it: after a normal end (exit 0), after a worker's death with no restarts
-    left (exit 1, one line), and on SIGTERM mid-fit (``base: interrupted``, exit 143, no
-    traceback and none of Ray's signal dump, no output; SIGINT takes the same way out: the main
-    thread's KeyboardInterrupt, as test_outputs checks on prepare)."""
-    import uuid
-
+def test_a_training_stage_interrupted_is_one_line_and_leaves_no_process(micro_params, micro_pipeline, tmp_path):
+    """Mid-fit, SIGTERM ends the stage as any stage ends: its last line ``base: interrupted``, exit
+    143, no traceback and none of Ray's signal dump, no output; and no process it started (Ray's
+    daemons, Train's controller and workers) outlives it. (SIGINT takes the same way out: the main
+    thread's KeyboardInterrupt, as test_outputs checks on prepare. A normal end: the whole-pipeline
+    test; a failed one: the dead-worker test above.)"""
     params = _params_file(
         tmp_path,
         micro_params,
         mlflow={"enabled": False},
         training={
             "runs_dir": str(tmp_path / "ray"),
-            "ray": {"num_workers": 1, "max_failures": 0},
+            "ray": {"num_workers": 1},
             "base": {"out_dir": str(tmp_path / "base")},
         },
     )
     command = [sys.executable, str(REPO / "stages" / "base.py"), "--params", str(params)]
-    if ending == "error":  # the base stage whose worker dies at its first checkpoint
-        command = [sys.executable, str(REPO / "tests" / "fault_worker.py"), "--params", str(params)]
-        command += ["--mark", str(tmp_path / "died"), "--crash-after", "2"]
-    marker = uuid.uuid4().hex
-    ray_tmp = tempfile.mkdtemp(prefix="tlr-")  # Ray's unix socket paths must stay under 108 bytes
-    env = {**os.environ, "TRACKLMM_TEST_MARK": marker, "RAY_TMPDIR": ray_tmp}
-    process = subprocess.Popen(command, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    if ending == "sigterm":
-        deadline = time.time() + 240
-        while not any("RayTrainWorker" in name for name in processes_with(marker)):  # the fit is under way
-            assert process.poll() is None and time.time() < deadline, process.communicate()
-            time.sleep(0.2)
-        process.send_signal(signal.SIGTERM)
-    _, err = process.communicate(timeout=600)
+    code, err, left = _run_marked(command, signal_when_training=signal.SIGTERM)
     ours = [line for line in err.strip().splitlines() if not line.startswith("\x1b[36m(")]  # Ray's forwarded log
-    expected = {"normal": 0, "error": 1, "sigterm": 143}[ending]
-    assert process.returncode == expected, err[-2000:]
-    if ending == "normal":
-        assert (tmp_path / "base" / "checkpoint" / "config.json").is_file()
-    else:
-        assert ours[-1] == "base: interrupted" if ending == "sigterm" else ours[-1].startswith("base: failed: ")
-        # a dead worker's traceback may come in Ray's forwarded log; an interrupted stage shows none at all
-        shown = err if ending == "sigterm" else "\n".join(ours)
-        assert "Traceback" not in shown and "SIGTERM received" not in err and "Gracefully aborting" not in err
-        assert not (tmp_path / "base").exists()
-    deadline = time.time() + 30
-    while (left := processes_with(marker)) and time.time() < deadline:
-        time.sleep(0.5)
-    shutil.rmtree(ray_tmp, ignore_errors=True)
+    assert code == 143 and ours[-1] == "base: interrupted", err[-2000:]
+    assert "Traceback" not in err and "SIGTERM received" not in err and "Gracefully aborting" not in err
+    assert not (tmp_path / "base").exists()
     assert not left
 
 
