@@ -512,6 +512,7 @@ sys.exit(stage_main("drivelm", argv=sys.argv[3:]))
 """
 
 
+@pytest.mark.slow
 def test_kill_9_anywhere_in_the_swap_leaves_old_or_new_never_a_mix(micro_params, micro_world, tmp_path):
     from tracklmm.config import load_params
     from tracklmm.outputs import recover
@@ -630,6 +631,7 @@ def test_interrupted_stage_one_line_old_outputs_intact(signum, code, tmp_path):
     assert digest(out) == before and leftovers(tmp_path) == []
 
 
+@pytest.mark.slow
 def test_two_runs_at_once_the_second_fails_at_once(tmp_path, capsys):
     out = tmp_path / "prepared"
     params = _small_world_params(tmp_path, out, 0)

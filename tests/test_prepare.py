@@ -69,6 +69,7 @@ def _synthetic_in_subprocess(out: Path, seed: int, hash_seed: str) -> None:
     )
 
 
+@pytest.mark.slow
 def test_same_seed_same_bytes_other_seed_other_world(tmp_path):
     _synthetic_in_subprocess(tmp_path / "a", 3, "1")
     _synthetic_in_subprocess(tmp_path / "b", 3, "2")

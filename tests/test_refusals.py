@@ -143,6 +143,7 @@ def test_a_read_only_mlflow_store_stops_the_stage_before_its_outputs_are_touched
     assert (digest(tmp_path / "tracking"), digest(tmp_path / "tracking.json")) == before
 
 
+@pytest.mark.slow
 def test_a_tracking_server_that_does_not_answer_is_one_line_within_its_bounded_retries(tmp_path, monkeypatch, capsys):
     """A server that accepts the connection and never replies: MLflow's own defaults retry for
     minutes; the stage's first contact is bounded (1 retry, 5 s each)."""
