@@ -21,10 +21,12 @@ export PATH := $(BIN):$(PATH)
 
 .PHONY: install repro test test-fast rehearsal bench notebooks mlflow-ui mlflow-ui-stop clean-venv
 
+# --no-compile: Python compiles a module when it is first imported (a third of the install's time
+# went to byte-compiling thousands of modules nothing here imports).
 $(STAMP): requirements.lock pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check -r requirements.lock
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-deps -e .
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-compile -r requirements.lock
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-compile --no-deps -e .
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -90,12 +90,12 @@ tracking:                    # detections -> tracks -> AMOTA -> per-question key
     min_score: 0.3           # the paper's confidence filter, applied after tracking
     nms_iou: 0.1             # class-agnostic bird's-eye-view NMS
     max_range_m: 60.0
-    ctag_max_px: 64.0        # a c-tag names the object projecting nearest to it only this close (px; README, Tracking)
+    ctag_max_px: 64.0        # a c-tag names the object projecting nearest to it only this close (px; docs/quickstart.md, Tracking)
 
 training:                    # base -> pretraining -> finetuning, each inside Ray Train (src/tracklmm/training/)
   model_preset: tiny            # src/tracklmm/model/presets/<name>.json
   variants: [image, video, tracks]   # one finetuning and one evaluation stage each; + tracks_nopretrain: the no-pretraining ablation
-  model_overrides:           # 'part.field': value on the preset, every model. The tiny default's (issue 20, README Results):
+  model_overrides:           # 'part.field': value on the preset, every model. The tiny default's (docs/method.md):
     query_former.fusion: late            # track vectors added after the query former, not averaged away by it
     query_former.zero_init_tracks: false
     trajectory.output_norm: rms          # unit-RMS track vectors, the scale of the visual queries
@@ -150,11 +150,11 @@ training:                    # base -> pretraining -> finetuning, each inside Ra
     seed: null                 # null: the top-level seed; a seeds sweep sets it (dvc exp run -S training.finetuning.seed=1)
     annotation_share: 0.0      # fraction of the train scenes' pretraining QAs rehearsed in every variant's fine-tuning (ours)
     phase: all                 # the tiny LLM must still learn what LLaMA-7B brings (MCQs): everything but CLIP
-    epochs: 3                  # 1 epoch: too few MCQ steps for any variant to leave the answer prior (issue 8)
+    epochs: 3                  # 1 epoch: too few MCQ steps for any variant to leave the answer prior
     warmup_epochs: 0.3
     base_lr: 0.02
     weight_decay: 0.02
-    batch_size: 16             # global 16: 672 steps; at 32 (336 steps) the tracks never took hold (issue 8)
+    batch_size: 16             # global 16: 672 steps; at 32 (336 steps) the tracks never took hold
     grad_accum: 1
     max_length: 256
     mix_p: 0.25              # the paper's best GT / tracker mix

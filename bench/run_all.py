@@ -22,11 +22,11 @@ import time
 from pathlib import Path
 
 from tracklmm.outputs import Output, StageOutputs
+from tracklmm.report.paper import SECONDS_PER_PROMPT as PAPER_S_PER_PROMPT
 
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "bench"
 CENTERPOINT_MS_PER_FRAME = 1.0  # CenterPoint's published tracker (reference/NUSCENES.md)
-PAPER_S_PER_PROMPT = {"image": 3.72, "video": 7.44, "tracks": 3.80}  # RTX A6000, LLaMA-2 7B (PAPER.md)
 
 
 def run(script: str, *args, timeout: int = 900) -> dict:

@@ -24,7 +24,7 @@ from conftest import REPO, deep_update, default_params_dict, processes_with
 from fault_worker import attempts
 from test_evaluation import FakeChat, fake_endpoint  # noqa: F401  (the fixture)
 
-from tracklmm import pipeline
+from tracklmm import docs, pipeline
 from tracklmm.cli import stage_main
 from tracklmm.outputs import TAG
 
@@ -236,7 +236,7 @@ def test_servers_bind_localhost_only():
         p: p.read_text()
         for p in [
             REPO / "Makefile",
-            REPO / "README.md",
+            *docs.pages(REPO),
             *REPO.glob("src/tracklmm/**/*.py"),
             *REPO.glob("tests/*.py"),
             *REPO.glob("notebooks/*.ipynb"),

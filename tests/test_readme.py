@@ -1,6 +1,7 @@
-"""README numbers come from the metrics (issue 20): its results block is the report rendered from
-metrics/report.json, which holds the evaluation metrics files' own numbers; its tables of seeds
-and ablations are the files the report tools wrote. No number in those blocks can drift."""
+"""The results the docs state come from the metrics: README's results block is the report rendered
+from metrics/report.json, which holds the evaluation metrics files' own numbers; the tables of
+seeds and ablations (docs/ablations.md) are the files the report tools wrote; the sentences
+around them are checked against those numbers."""
 
 from __future__ import annotations
 
@@ -12,11 +13,12 @@ from conftest import REPO
 from tracklmm.report.table import REPORT_HEADER, _slim, render
 
 README = (REPO / "README.md").read_text()
+ABLATIONS = (REPO / "docs" / "ablations.md").read_text()
 
 
-def block(name: str) -> str:
-    match = re.search(rf"<!-- {name}:begin -->\n(.*?)<!-- {name}:end -->", README, re.S)
-    assert match, f"README has no {name} block"
+def block(name: str, page: str = README) -> str:
+    match = re.search(rf"<!-- {name}:begin -->\n(.*?)<!-- {name}:end -->", page, re.S)
+    assert match, f"no {name} block"
     return match.group(1)
 
 
@@ -30,9 +32,9 @@ def test_the_readme_results_are_the_report_of_the_committed_metrics():
         assert row == _slim(metrics), variant
 
 
-def test_the_readme_tables_of_seeds_and_ablations_are_the_written_files():
+def test_the_tables_of_seeds_and_ablations_are_the_written_files():
     for name in ("seeds", "ablations"):
-        assert block(name) == (REPO / "reports" / f"{name}.md").read_text(), name
+        assert block(name, ABLATIONS) == (REPO / "reports" / f"{name}.md").read_text(), name
 
 
 def test_the_readme_claims_about_motion_hold():
@@ -48,7 +50,7 @@ def test_the_readme_claims_about_motion_hold():
         moving = summary["paired_differences"][f"tracks - {other}: moving status"]
         assert moving["ci95"][0] > 0, f"tracks do not beat {other} on moving status: rewrite the README's second claim"
     rows = {variant: summary["rows"][variant]["by_kind"]["moving status"] for variant in ("image", "video", "tracks")}
-    assert "by at least 0.15 (issue 20's bar)" in " ".join(README.split())
+    assert "the image model by at least 0.15" in " ".join(README.split())
     assert rows["tracks"]["unfiltered"]["accuracy"] >= rows["image"]["unfiltered"]["accuracy"] + 0.15
     assert rows["tracks"]["unfiltered"]["accuracy_ci95"][0] > rows["tracks"]["prior_accuracy"]
     assert "the image and the video model do not beat the majority-answer prior" in " ".join(README.split())
@@ -69,9 +71,9 @@ def _seeds_table() -> list[list[str]]:
     return rows
 
 
-def test_the_readme_claims_about_seeds_hold():
-    """The seeds sentences under the seeds table, read from that table."""
-    text = " ".join(README.split())
+def test_the_claims_about_seeds_hold():
+    """The seeds sentences under the seeds table (docs/ablations.md), read from that table."""
+    text = " ".join(ABLATIONS.split())
     assert "the tracks model's moving-status range lies above the ranges of both baselines" in text
     assert "the image and video ranges overlap" in text
     assert "On ego behaviour the tracks model is above both baselines in every seed" in text

@@ -27,17 +27,17 @@ class Section(BaseModel):
 
 
 class SceneCounts(Section):
-    train: int = Field(..., ge=1, le=1000)
-    val: int = Field(..., ge=1, le=1000)
-    test: int = Field(..., ge=0, le=1000)
+    train: int = Field(..., ge=1, le=1000, description="scenes of the train split (pretraining QAs, fine-tuning)")
+    val: int = Field(..., ge=1, le=1000, description="scenes of the val split (the tracker's AMOTA, validation)")
+    test: int = Field(..., ge=0, le=1000, description="scenes of the test split (evaluation's questions)")
     base: int = Field(
         ..., ge=0, le=1000, description="scenes only the tiny base LMM is trained on (written after the others)"
     )
 
 
 class ObjectCount(Section):
-    min: int = Field(..., ge=1, le=500)
-    max: int = Field(..., ge=1, le=500)
+    min: int = Field(..., ge=1, le=500, description="fewest annotated objects in a scene")
+    max: int = Field(..., ge=1, le=500, description="most annotated objects in a scene")
 
     @model_validator(mode="after")
     def _ordered(self) -> ObjectCount:
@@ -49,18 +49,22 @@ class ObjectCount(Section):
 class SyntheticWorld(Section):
     """The embedded default: a simulated world written in the nuScenes v1.0 layout."""
 
-    version: str = Field(..., pattern=r"^v1\.0-[A-Za-z0-9_-]+$")
+    version: str = Field(
+        ...,
+        pattern=r"^v1\.0-[A-Za-z0-9_-]+$",
+        description="the nuScenes version name the world is written as (the devkit opens it by this name)",
+    )
     scenes: SceneCounts
     samples_per_scene: int = Field(
         ..., ge=6, le=400, description="key frames per scene at 2 Hz (>= 6: a 5-frame window + one)"
     )
     sweeps_per_sample: int = Field(..., ge=0, le=9, description="LIDAR_TOP sweeps between two key frames")
     objects_per_scene: ObjectCount
-    image_width: int = Field(..., ge=64, le=4096)
-    image_height: int = Field(..., ge=36, le=4096)
-    jpeg_quality: int = Field(..., ge=30, le=100)
-    write_images: bool
-    write_lidar: bool
+    image_width: int = Field(..., ge=64, le=4096, description="camera image width in pixels")
+    image_height: int = Field(..., ge=36, le=4096, description="camera image height in pixels")
+    jpeg_quality: int = Field(..., ge=30, le=100, description="JPEG quality of the camera images")
+    write_images: bool = Field(..., description="false: no camera images (a metadata-only world, for scale runs)")
+    write_lidar: bool = Field(..., description="false: no LIDAR_TOP point files")
     annotation_range_m: float = Field(..., gt=0, le=500)
 
 
@@ -68,14 +72,16 @@ class RealNuScenes(Section):
     """Real mode: the user's nuScenes dataroot and DriveLM-nuScenes files."""
 
     version: str = Field(..., pattern=r"^v1\.0-[A-Za-z0-9_-]+$", description="v1.0-trainval, v1.0-mini, ...")
-    dataroot: str
-    drivelm_train: str
-    drivelm_test: str | None
+    dataroot: str = Field(..., description="the nuScenes dataroot (the version's tables, samples/, sweeps/)")
+    drivelm_train: str = Field(..., description="the DriveLM-nuScenes train file (v1_1_train_nus.json)")
+    drivelm_test: str | None = Field(..., description="the DriveLM-nuScenes test questions; null: no test split")
     image_base: str | None = Field(
         ..., description="directory DriveLM image_paths are relative to; default: the DriveLM file's directory"
     )
     val_scenes: list[str] = Field(..., description="DriveLM train scenes held out for validation")
-    check_images: bool
+    check_images: bool = Field(
+        ..., description="open every image the DriveLM files name before any work (a missing one fails at once)"
+    )
     ctags_outside_image: Literal["error", "drop_qa"] = Field(
         ...,
         description="a c-tag outside its image: an error, or its QA (key-object entry) left out of training and "
@@ -84,8 +90,10 @@ class RealNuScenes(Section):
 
 
 class Prepare(Section):
-    source: Literal["synthetic", "nuscenes"]
-    out_dir: str
+    source: Literal["synthetic", "nuscenes"] = Field(
+        ..., description="synthetic: generate the embedded world; nuscenes: check and index the user's real data"
+    )
+    out_dir: str = Field(..., description="index.json (and the synthetic world) go here")
     synthetic: SyntheticWorld
     nuscenes: RealNuScenes
 
@@ -94,19 +102,28 @@ class ColourSettings(Section):
     enabled: bool = Field(..., description="false: no image is read, descriptions carry no colour (scale runs)")
     decode_scale: int = Field(..., ge=1, le=8, description="decode camera JPEGs at 1/scale (libjpeg DCT scaling)")
     shrink: float = Field(..., gt=0.0, le=1.0, description="shrink the box silhouette about its centre")
-    min_pixels: int = Field(..., ge=1, le=10**6)
+    min_pixels: int = Field(
+        ...,
+        ge=1,
+        le=10**6,
+        description="fewest silhouette pixels a colour is read from; fewer: the object has no colour",
+    )
 
 
 class Annotation(Section):
     """Pretraining QAs (paper Algorithm 1); thresholds documented in tracklmm/annotation/kinematics.py."""
 
-    out: str
-    stats: str
-    splits: list[Literal["train", "val", "test", "base"]] = Field(..., min_length=1)
+    out: str = Field(..., description="the pretraining QAs this stage writes (JSON)")
+    stats: str = Field(..., description="its metrics file: QAs per kind and split")
+    splits: list[Literal["train", "val", "test", "base"]] = Field(
+        ..., min_length=1, description="the splits whose samples get pretraining QAs"
+    )
     window: int = Field(..., ge=2, le=20)
     min_track_frames: int = Field(..., ge=2, le=20)
     max_objects: int = Field(..., ge=0, le=50)
-    max_range_m: float = Field(..., gt=0, le=500)
+    max_range_m: float = Field(
+        ..., gt=0, le=500, description="objects farther than this from the ego (m) get no questions"
+    )
     min_visibility: int = Field(..., ge=1, le=4, description="nuScenes visibility token, 1 (0-40%) .. 4 (80-100%)")
     accel_threshold: float = Field(..., gt=0, le=50)
     moving_speed: float = Field(..., ge=0, le=50)
@@ -126,9 +143,13 @@ class Annotation(Section):
 class DriveLMSets(Section):
     """DriveLM fine-tuning and test sets (reference extraction rules, see data/drivelm_format.py)."""
 
-    out_dir: str
-    stats: str
-    mode: Literal["fixed", "reference"]
+    out_dir: str = Field(..., description="the fine-tuning set and the test-format question files go here")
+    stats: str = Field(..., description="its metrics file: QAs per kind, set and split, what was left out and why")
+    mode: Literal["fixed", "reference"] = Field(
+        ...,
+        description="fixed: the extraction rules with the challenge scripts' defects corrected; "
+        "reference: exactly their behaviour",
+    )
     train_set: Literal["all", "test_format"] = Field(
         ..., description="fine-tuning QAs: every QA of the train scenes, or their test-format extraction (tags, MCQs)"
     )
@@ -148,22 +169,34 @@ class SimulatedDetector(Section):
     detect_prob: list[Annotated[float, Field(ge=0, le=1)]] = Field(
         ..., min_length=4, max_length=4, description="by visibility token 1..4"
     )
-    no_points_factor: float = Field(..., ge=0, le=1)
-    position_sigma: float = Field(..., ge=0, le=10)  # m
-    position_sigma_per_m: float = Field(..., ge=0, le=1)
-    size_sigma: float = Field(..., ge=0, le=2)  # relative
-    yaw_sigma: float = Field(..., ge=0, le=3.15)  # rad
-    velocity_sigma: float = Field(..., ge=0, le=10)  # m/s
-    velocity_sigma_per_m: float = Field(..., ge=0, le=1)
-    class_confusion: float = Field(..., ge=0, le=1)
-    false_positives_per_sample: float = Field(..., ge=0, le=100)
-    score_noise: float = Field(..., ge=0, le=1)
+    no_points_factor: float = Field(
+        ..., ge=0, le=1, description="detection probability multiplied by this for an object with no lidar points"
+    )
+    position_sigma: float = Field(..., ge=0, le=10, description="centre noise (m, standard deviation) at the ego")
+    position_sigma_per_m: float = Field(..., ge=0, le=1, description="centre noise added per metre of range (m/m)")
+    size_sigma: float = Field(..., ge=0, le=2, description="size noise, relative to the true size")
+    yaw_sigma: float = Field(..., ge=0, le=3.15, description="heading noise (rad)")
+    velocity_sigma: float = Field(..., ge=0, le=10, description="velocity noise (m/s) at the ego")
+    velocity_sigma_per_m: float = Field(
+        ..., ge=0, le=1, description="velocity noise added per metre of range (m/s per m)"
+    )
+    class_confusion: float = Field(..., ge=0, le=1, description="probability that a detection carries another class")
+    false_positives_per_sample: float = Field(
+        ..., ge=0, le=100, description="mean false detections per key frame (Poisson)"
+    )
+    score_noise: float = Field(
+        ..., ge=0, le=1, description="noise (standard deviation) on a detection's confidence score"
+    )
 
 
 class TrackerSettings(Section):
-    matching: Literal["greedy", "hungarian"]
-    motion: Literal["centerpoint", "kalman"]
-    max_age: int = Field(..., ge=0, le=100)
+    matching: Literal["greedy", "hungarian"] = Field(
+        ..., description="greedy (CenterPoint's association, nearest first) or Hungarian assignment (scipy)"
+    )
+    motion: Literal["centerpoint", "kalman"] = Field(
+        ..., description="how a track is predicted into the next frame: CenterPoint's velocity step or a Kalman filter"
+    )
+    max_age: int = Field(..., ge=0, le=100, description="frames a track lives on unmatched before it ends")
     gates: dict[
         Literal["bicycle", "bus", "car", "motorcycle", "pedestrian", "trailer", "truck"],
         Annotated[float, Field(gt=0, le=50)],
@@ -179,11 +212,22 @@ class TrackerSettings(Section):
 
 
 class KeyObjects(Section):
-    window: int = Field(..., ge=1, le=20)
-    max_objects: int = Field(..., ge=1, le=50)
-    min_score: float = Field(..., ge=0, le=1)
-    nms_iou: float = Field(..., gt=0, le=1)
-    max_range_m: float = Field(..., gt=0, le=500)
+    window: int = Field(
+        ..., ge=1, le=20, description="key frames in each key-object trajectory (the current one included)"
+    )
+    max_objects: int = Field(
+        ...,
+        ge=1,
+        le=50,
+        description="tracks per question (the model's track slots), the named object first, then nearest",
+    )
+    min_score: float = Field(..., ge=0, le=1, description="tracker tracks below this confidence are not key objects")
+    nms_iou: float = Field(
+        ..., gt=0, le=1, description="overlapping tracks above this bird's-eye IoU: the lower-scored one is dropped"
+    )
+    max_range_m: float = Field(
+        ..., gt=0, le=500, description="tracks farther than this from the ego (m) are not key objects"
+    )
     ctag_max_px: float = Field(
         ...,
         gt=0,
@@ -194,11 +238,13 @@ class KeyObjects(Section):
 
 
 class Tracking(Section):
-    out_dir: str
-    metrics: str
+    out_dir: str = Field(..., description="tracks, the tracker's nuScenes results and the key-object windows go here")
+    metrics: str = Field(..., description="the devkit's tracking metrics (AMOTA, AMOTP, recall, ID switches) as JSON")
     detections: str = Field(..., description="'simulated' or the path of a nuScenes detection-results JSON")
     external_tracks: str | None = Field(..., description="a tracker's nuScenes tracking-results JSON; skips ours")
-    eval_split: Literal["train", "val", "test"]
+    eval_split: Literal["train", "val", "test"] = Field(
+        ..., description="the split whose tracker tracks the devkit scores against the GT"
+    )
     devkit_eval_split: str | None = Field(
         ...,
         description="devkit split for AMOTA; null: the version's official one "
@@ -213,25 +259,41 @@ class Tracking(Section):
 
 
 class RaySettings(Section):
-    num_workers: int = Field(..., ge=1, le=4096)
-    use_gpu: bool
-    cpus_per_worker: float = Field(..., gt=0, le=1024)
-    max_failures: int = Field(..., ge=-1, le=1000)
+    num_workers: int = Field(..., ge=1, le=4096, description="Ray Train workers (data parallel)")
+    use_gpu: bool = Field(..., description="one GPU per worker (false: CPU)")
+    cpus_per_worker: float = Field(..., gt=0, le=1024, description="CPUs Ray reserves for each worker")
+    max_failures: int = Field(
+        ...,
+        ge=-1,
+        le=1000,
+        description="worker failures a fit survives by restarting from its last checkpoint (-1: any number)",
+    )
     address: str | None = Field(..., description="null: a local Ray on this machine; 'auto' or ray://...: a cluster")
 
 
 class TrainPhase(Section):
     """One training stage's knobs (paper values in params/real-nuscenes.yaml)."""
 
-    out_dir: str
-    phase: Literal["pretraining", "pretraining_objects", "finetuning", "base", "all"]
-    epochs: int = Field(..., ge=1, le=10_000)
-    warmup_epochs: float = Field(..., ge=0, le=10_000)
-    base_lr: float = Field(..., gt=0, le=10)
-    weight_decay: float = Field(..., ge=0, le=10)
-    batch_size: int = Field(..., ge=1, le=65_536)
-    grad_accum: int = Field(..., ge=1, le=4096)
-    max_length: int = Field(..., ge=16, le=131_072)
+    out_dir: str = Field(..., description="the stage's checkpoint (and tokenizer) directory")
+    phase: Literal["pretraining", "pretraining_objects", "finetuning", "base", "all"] = Field(
+        ..., description="which parameters train: the trainable-parameter filter of model/lmm.py"
+    )
+    epochs: int = Field(..., ge=1, le=10_000, description="passes over the training set")
+    warmup_epochs: float = Field(
+        ..., ge=0, le=10_000, description="linear learning-rate warm-up (epochs, may be fractional), then cosine decay"
+    )
+    base_lr: float = Field(
+        ..., gt=0, le=10, description="learning rate per 256 examples: the optimiser's is base_lr x global batch / 256"
+    )
+    weight_decay: float = Field(..., ge=0, le=10, description="AdamW weight decay (not on biases, norms, gates)")
+    batch_size: int = Field(..., ge=1, le=65_536, description="examples per worker per micro-batch")
+    grad_accum: int = Field(..., ge=1, le=4096, description="micro-batches accumulated into one optimiser step")
+    max_length: int = Field(
+        ...,
+        ge=16,
+        le=131_072,
+        description="tokens per example at most; a longer prompt is cut from its start, the answer kept",
+    )
     mix_p: float = Field(..., ge=0, le=1, description="probability of tracker (not GT) tracks per sample")
     checkpoint_every: int = Field(..., ge=1, le=10**8, description="optimiser steps between Ray Train checkpoints")
     grad_clip: float | None = Field(
@@ -259,7 +321,9 @@ class BaseStage(TrainPhase):
         description="what the tiny base learns to read through its visual queries; 'tracks' trains a "
         "throwaway trajectory encoder that the base checkpoint leaves out",
     )
-    vocab_size: int = Field(..., ge=300, le=1_000_000)
+    vocab_size: int = Field(
+        ..., ge=300, le=1_000_000, description="BPE vocabulary size of the tokenizer the base stage trains"
+    )
     split_digits: bool = Field(
         ..., description="the trained tokenizer splits numbers into digits, as Llama's does (no token per coordinate)"
     )
@@ -298,7 +362,9 @@ class FinetuneStage(TrainPhase):
 
 
 class Training(Section):
-    model_preset: str
+    model_preset: str = Field(
+        ..., description="the model configuration (src/tracklmm/model/presets/<name>.json): tiny or paper"
+    )
     variants: list[Literal["image", "video", "tracks", "tracks_nopretrain"]] = Field(
         ..., min_length=1, description="what fine-tuning and evaluation run: one stage of each per variant"
     )
@@ -310,8 +376,8 @@ class Training(Section):
         description="the same, for the tracks model only (pretraining, tracks fine-tuning): ablations that "
         "leave the base and the baselines as they are",
     )
-    feature_cache: str
-    runs_dir: str
+    feature_cache: str = Field(..., description="CLIP image features, computed once per image and model and kept here")
+    runs_dir: str = Field(..., description="Ray Train's run directories (checkpoints a rerun resumes from)")
     metrics_dir: str = Field(..., description="per-run metrics JSON and loss CSV (dvc metrics / plots)")
     max_examples: int | None = Field(
         ..., ge=1, le=10**9, description="use only the first N examples (smoke runs, tests)"
@@ -327,37 +393,47 @@ class Submission(Section):
     for a real test-split submission (checked at params load)."""
 
     method: str = Field(..., description="the method's name; each variant's submission appends -<variant>")
-    team: str
-    authors: list[str]
-    email: str
-    institution: str
-    country: str
+    team: str = Field(..., description="the challenge wrapper's team name")
+    authors: list[str] = Field(..., description="the challenge wrapper's author list")
+    email: str = Field(..., description="the challenge wrapper's contact e-mail")
+    institution: str = Field(..., description="the challenge wrapper's institution")
+    country: str = Field(..., description="the challenge wrapper's country")
 
 
 class Evaluation(Section):
-    split: Literal["val", "test"]
-    out_dir: str
-    metrics_dir: str
-    judge: Literal["none", "embedding", "openai"]
-    judge_url: str
-    judge_model: str
+    split: Literal["val", "test"] = Field(..., description="the question file evaluated: val or test")
+    out_dir: str = Field(..., description="predictions per variant go here")
+    metrics_dir: str = Field(..., description="scores per variant (JSON) go here")
+    judge: Literal["none", "embedding", "openai"] = Field(
+        ..., description="the judge term: none, an offline embedding stand-in, or an OpenAI-compatible endpoint"
+    )
+    judge_url: str = Field(..., description="the OpenAI-compatible endpoint (judge: openai)")
+    judge_model: str = Field(..., description="the model the endpoint is asked for")
     judge_key_env: str | None = Field(
         ...,
         description="name of the environment variable holding the key (never the key); null: an endpoint that "
         "takes no key (a local server)",
     )
-    judge_temperature: float = Field(..., ge=0, le=2)
-    judge_cache: str
+    judge_temperature: float = Field(..., ge=0, le=2, description="sampling temperature of the judge's calls")
+    judge_cache: str = Field(..., description="judge answers are kept here by prompt: a rerun asks only what is new")
     judge_failures: Literal["fail", "missing"] = Field(
         ...,
         description="judge calls still failing after the retries: fail the stage naming the judge and the error, "
         "or mark the judge term missing (Match and the final then not computed, not comparable, no alias moved)",
     )
-    mode: Literal["reference", "fixed"]
-    preset: Literal["nuscenes", "carla"]
-    batch_size: int = Field(..., ge=1, le=4096)
-    max_new_tokens: int = Field(..., ge=1, le=4096)
-    track_source: Literal["tracker", "gt"]
+    mode: Literal["reference", "fixed"] = Field(
+        ...,
+        description="reference: the challenge's evaluation.py as it is, defects included; "
+        "fixed: those defects corrected",
+    )
+    preset: Literal["nuscenes", "carla"] = Field(
+        ..., description="the final score's weights: DriveLM-nuScenes or DriveLM-CARLA"
+    )
+    batch_size: int = Field(..., ge=1, le=4096, description="questions generated per batch")
+    max_new_tokens: int = Field(..., ge=1, le=4096, description="tokens generated per answer at most")
+    track_source: Literal["tracker", "gt"] = Field(
+        ..., description="the tracks the tracks model reads at evaluation: the tracker's or the GT's"
+    )
     mcq_answer: Literal["generate", "likelihood"] = Field(
         ..., description="generate: the model writes the letter (the challenge's way); likelihood: its likeliest option"
     )
@@ -365,13 +441,13 @@ class Evaluation(Section):
 
 
 class Report(Section):
-    markdown: str
-    plot: str
-    summary: str
+    markdown: str = Field(..., description="the comparison table across variants (Markdown)")
+    plot: str = Field(..., description="the same as a plot (PNG)")
+    summary: str = Field(..., description="the numbers behind both, each variant's own metrics (JSON)")
 
 
 class MLflowSettings(Section):
-    experiment: str = Field(..., min_length=1)
+    experiment: str = Field(..., min_length=1, description="the MLflow experiment every stage logs its runs in")
     enabled: bool
     ablation: str = Field(..., min_length=1)  # tag of the training runs: which ablation (dvc exp) they belong to
 
