@@ -31,8 +31,10 @@ $(STAMP): requirements.lock pyproject.toml
 
 install: $(STAMP)
 
+# The outputs go to the DVC remote (.dvc/config): another clone gets them with `dvc pull`.
 repro: install
 	$(BIN)/dvc repro
+	$(BIN)/dvc push
 	@cat reports/results.md
 
 test: install

@@ -24,9 +24,10 @@ SMALL = {
 }
 
 
-def make_clone(tmp: Path):
-    """A git repository holding this checkout's files (a fresh clone's view), with the SMALL world;
-    returns (root, run) where run(*cmd) runs a command there with a clean environment."""
+def make_clone(tmp: Path, world: dict | None = SMALL):
+    """A git repository holding this checkout's files (a fresh clone's view), with ``world`` as the
+    synthetic world (None: params.yaml as it is); returns (root, run) where run(*cmd) runs a
+    command there with a clean environment."""
     files = subprocess.run(
         ["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO, capture_output=True, text=True, check=True
     ).stdout.split()
@@ -35,7 +36,8 @@ def make_clone(tmp: Path):
         if (REPO / name).is_file():
             (root / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(REPO / name, root / name)
-    write_params(root / "params.yaml", {"prepare": {"synthetic": SMALL}})
+    if world is not None:
+        write_params(root / "params.yaml", {"prepare": {"synthetic": world}})
     run = runner(root, tmp)
     assert run("git", "init", "-q").returncode == 0
     assert run("git", "add", "-A").returncode == 0 and run("git", "commit", "-qm", "x").returncode == 0
@@ -151,8 +153,9 @@ class WholePipeline:
 @pytest.mark.timeout(900)
 def test_whole_pipeline_end_to_end():
     """`dvc repro` of every stage on the small world: report, outputs, MLflow runs and champions,
-    a clean `dvc status`; then a rerun runs nothing, and a knob of annotation reruns annotation
-    and what reads it (tracking), not prepare or drivelm."""
+    a clean `dvc status`; pushed to the default remote and pulled into another clone, whose status
+    is clean and whose repro runs nothing; then a knob of annotation reruns annotation and what
+    reads it (tracking), not prepare or drivelm."""
     pipeline = WholePipeline(Path(os.environ[PIPELINE_DIR]))
     root, run, params = pipeline.root, pipeline.run, pipeline.params
     returncode, output = pipeline.wait(timeout=850)
@@ -206,7 +209,19 @@ def test_whole_pipeline_end_to_end():
         champion = client.get_model_version_by_alias(f"tracklmm-{variant}", "champion")
         assert float(champion.tags["final_score"]) >= 0.0
 
-    again = run("dvc", "repro")
+    # Another clone gets every output from the DVC remote (the default: a folder beside the checkout)
+    # instead of rerunning: its status is clean, its metrics are the run's, and a repro runs nothing.
+    pushed = run("dvc", "push")
+    assert pushed.returncode == 0, pushed.stderr
+    assert run("git", "add", "-A").returncode == 0 and run("git", "commit", "-qm", "repro").returncode == 0
+    other = pipeline.tmp / "other"
+    assert run("git", "clone", "-q", str(root), str(other)).returncode == 0
+    run_other = runner(other, pipeline.tmp)
+    pulled = run_other("dvc", "pull")
+    assert pulled.returncode == 0, pulled.stderr
+    assert "up to date" in run_other("dvc", "status").stdout.lower()
+    assert json.loads(run_other("dvc", "metrics", "show", "--json").stdout) == json.loads(metrics.stdout)
+    again = run_other("dvc", "repro")
     assert again.returncode == 0 and _ran(again.stdout) == set(), again.stdout
     changed = yaml.safe_load((root / "params.yaml").read_text())
     changed["annotation"]["horizon_s"] = 1.0

@@ -6,12 +6,14 @@ all of each, but for the parts named below as not read, each with its reason."""
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
 import yaml
 from conftest import REPO
 from imports import import_statements
+from test_dvc import make_clone
 
 from tracklmm import pipeline
 
@@ -157,3 +159,43 @@ def test_every_stage_declares_the_params_sections_it_takes():
                     f"{name}: {section} is declared {'whole' if whole else 'in part'}; PARTIAL says otherwise"
                 )
     assert not problems, "\n".join(problems)
+
+
+def _nested(a: str, b: str) -> bool:
+    """One path is the other or lies inside it (a dep on a folder of outputs, or on one of them)."""
+    return a == b or a.startswith(b + "/") or b.startswith(a + "/")
+
+
+def changed_inputs(root: Path, run) -> dict[str, list[str]]:
+    """Per stage, the code and params deps whose hash differs from dvc.lock, as `dvc status` says
+    (it hashes, it runs nothing). What a stage reads of another stage's outputs is left out: a
+    fresh clone has none yet."""
+    done = run("dvc", "status", "--json")
+    assert done.returncode == 0, done.stderr
+    lock = yaml.safe_load((root / "dvc.lock").read_text())["stages"]
+    outputs = {out["path"] for stage in lock.values() for out in stage.get("outs", [])}
+    found: dict[str, list[str]] = {}
+    for stage, changes in json.loads(done.stdout or "{}").items():
+        for change in changes:
+            for path, state in (change.get("changed deps", {}) if isinstance(change, dict) else {}).items():
+                if isinstance(state, dict):  # params.yaml: {section: state}
+                    found.setdefault(stage, []).extend(f"{path}:{section}" for section in state)
+                elif not any(_nested(path, out) for out in outputs):
+                    found.setdefault(stage, []).append(path)
+    return found
+
+
+def test_dvc_lock_matches_the_code_and_params_it_was_run_with(tmp_path):
+    """Every stage's code and params deps hash as dvc.lock says: a fresh clone's `dvc status` shows
+    only the outputs it has not pulled, and `dvc repro` would rerun nothing for the code. A changed
+    module and a changed knob show up, at the stages that run or read them."""
+    root, run = make_clone(tmp_path, world=None)
+    assert changed_inputs(root, run) == {}, "rerun the changed stages (dvc repro) and commit dvc.lock"
+    tracker = root / "src" / "tracklmm" / "tracking" / "tracker.py"
+    tracker.write_text(tracker.read_text() + "\n# changed\n")
+    params = root / "params.yaml"
+    params.write_text(params.read_text().replace("horizon_s: 0.5", "horizon_s: 1.0", 1))
+    assert changed_inputs(root, run) == {
+        "tracking": ["src/tracklmm/tracking"],  # the one stage that runs that module
+        "annotation": ["params.yaml:annotation"],  # DVC tracks the section whole
+    }
