@@ -25,6 +25,8 @@ from ruamel.yaml import YAML
 from tracklmm.config import Params
 from tracklmm.env import repo_root
 from tracklmm.io import atomic_path
+from tracklmm.report import paper
+from tracklmm.report.table import render as render_report
 
 BLOCK = re.compile(r"(<!-- (?P<name>[a-z_]+):begin -->\n)(?P<body>.*?)(<!-- (?P=name):end -->)", re.S)
 
@@ -200,9 +202,7 @@ def params_reference(root: Path) -> str:
 
 
 def _results(root: Path) -> str:
-    from tracklmm.report.table import render
-
-    text = render(json.loads((root / "metrics" / "report.json").read_text()))
+    text = render_report(json.loads((root / "metrics" / "report.json").read_text()))
     return text.split("\n", 1)[1].lstrip("\n")  # the title line is the page's heading
 
 
@@ -221,9 +221,7 @@ def _bench(root: Path) -> str:
 
 
 def _paper(root: Path) -> str:
-    from tracklmm.report.paper import render
-
-    return render()
+    return paper.render()
 
 
 RENDERERS: dict[str, Callable[[Path], str]] = {
