@@ -86,6 +86,9 @@ def test_finetuning_and_registry(micro_trained, micro_params):
     assert run["tags.variant"] == "tracks" and run["tags.data_source"] == "synthetic"
     assert run["params.finetuning.mix_p"] == "0.25" and "metrics.final_loss" in run
     client = mlflow.tracking.MlflowClient()
+    inputs = client.get_run(run["run_id"]).inputs.dataset_inputs  # the UI's Dataset column
+    assert [(i.dataset.name, i.dataset.digest) for i in inputs] == [("prepared", run["tags.data_digest"])]
+    assert inputs[0].tags[0].value == "training"
     history = client.get_metric_history(run["run_id"], "loss")
     assert len(history) >= 2
     artifacts = {a.path for a in client.list_artifacts(run["run_id"], "model/artifacts/bundle")}

@@ -140,6 +140,19 @@ def data_digest(index_path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else "none"
 
 
+def log_data_input(index_path) -> None:
+    """The prepared data as the active run's dataset input: the UI's Dataset column names it, with
+    its digest (``data_digest``) and where it lies."""
+    # mlflow (~1.3 s to import) only where a run is logged or read
+    import mlflow
+    from mlflow.data.meta_dataset import MetaDataset
+    from mlflow.data.sources import LocalArtifactDatasetSource
+
+    folder = Path(index_path).resolve().parent
+    dataset = MetaDataset(LocalArtifactDatasetSource(str(folder)), name=folder.name, digest=data_digest(index_path))
+    mlflow.log_input(dataset, context="training")
+
+
 def params_hash(stage_params: dict) -> str:
     return hashlib.sha256(json.dumps(stage_params, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -193,4 +206,5 @@ def start_stage_run(mlflow_settings, seed: int, index: Path, stage: str, stage_p
             }
         )
         mlflow.log_params({k: str(v)[:500] for k, v in flatten(stage, stage_params).items()})
+        log_data_input(index)
         yield run
