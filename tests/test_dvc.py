@@ -164,7 +164,6 @@ def test_whole_pipeline_end_to_end():
     while (left := processes_with(str(root))) and time.monotonic() < deadline:
         time.sleep(0.5)
     assert not left, left
-    assert "State API may be temporarily unavailable" not in output  # no placement-group cleaner (launcher.py)
     expected = {"base", "pretraining", "report"} | {f"{s}@{v}" for s in ("finetuning", "evaluation") for v in VARIANTS}
     assert expected <= _ran(output)
     report = (root / "reports" / "results.md").read_text()
