@@ -8,7 +8,6 @@ import re
 from pathlib import Path
 
 import pytest
-import yaml
 from conftest import REPO
 
 from tracklmm import docs
@@ -60,7 +59,7 @@ def test_an_edited_block_is_stale(tmp_path):
 
 def test_the_params_reference_has_every_key_of_the_schema_with_a_meaning():
     text = _text(REPO / "docs" / "params.md")
-    keys = [key for key, _, _ in docs.schema_keys()]
+    keys = [key for key, _ in docs.schema_keys()]
     assert len(keys) > 100
     missing = [key for key in keys if f"| `{key}` |" not in text]
     assert missing == []
@@ -124,13 +123,6 @@ def _prose(text: str) -> str:
 def _metric(path: str, *keys: str | int):
     value = json.loads((REPO / path).read_text())
     for key in keys:
-        value = value[key]
-    return value
-
-
-def _param(dotted: str):
-    value = yaml.safe_load((REPO / "params.yaml").read_text())
-    for key in dotted.split("."):
         value = value[key]
     return value
 

@@ -126,18 +126,19 @@ def _value(value: object) -> str:
     return f"`{text}`" if len(text) <= 60 else f"`{text[:57]}...`"
 
 
-def schema_keys(schema: dict | None = None) -> Iterator[tuple[str, dict, str]]:
-    """Every leaf key of the params schema: (dotted key, its JSON schema, its section's docstring)."""
+def schema_keys(schema: dict | None = None) -> Iterator[tuple[str, dict]]:
+    """Every leaf key of the params schema (a map such as ``tracker.gates`` is one): (dotted key,
+    its JSON schema)."""
     schema = schema or Params.model_json_schema()
     defs = schema.get("$defs", {})
 
-    def walk(node: dict, prefix: str) -> Iterator[tuple[str, dict, str]]:
+    def walk(node: dict, prefix: str) -> Iterator[tuple[str, dict]]:
         for key, field in node.get("properties", {}).items():
             dotted = f"{prefix}{key}"
             if "$ref" in field:
                 yield from walk(defs[field["$ref"].rsplit("/", 1)[1]], dotted + ".")
             else:
-                yield dotted, field, node.get("description", "")
+                yield dotted, field
 
     yield from walk(schema, "")
 
@@ -162,7 +163,7 @@ def meanings(root: Path) -> dict[str, str]:
     """dotted key -> one line of meaning: the schema's description, else params.yaml's comment."""
     comments = _yaml_comments(root / "params.yaml")
     found = {}
-    for dotted, field, _ in schema_keys():
+    for dotted, field in schema_keys():
         text = field.get("description") or comments.get(dotted, "")
         found[dotted] = " ".join(text.split())
     return found
@@ -170,7 +171,7 @@ def meanings(root: Path) -> dict[str, str]:
 
 def missing_keys(page_text: str) -> list[str]:
     """The schema's keys a params reference page has no row for."""
-    return [key for key, _, _ in schema_keys() if f"| `{key}` |" not in page_text]
+    return [key for key, _ in schema_keys() if f"| `{key}` |" not in page_text]
 
 
 def params_reference(root: Path) -> str:
@@ -184,7 +185,7 @@ def params_reference(root: Path) -> str:
     meaning, sections = meanings(root), section_docs(schema)
     lines: list[str] = []
     current = None
-    for dotted, field, _ in schema_keys(schema):
+    for dotted, field in schema_keys(schema):
         top = dotted.split(".")[0] if "." in dotted else "(top level)"
         if top != current:
             current = top
@@ -192,8 +193,8 @@ def params_reference(root: Path) -> str:
             if sections.get(top):
                 lines += [sections[top], ""]
             lines += ["| key | type | allowed | default | real preset | meaning |", "|---|---|---|---|---|---|"]
-        paper = _value(preset[dotted]) if dotted in preset and not isinstance(preset[dotted], dict) else ""
-        row = [f"`{dotted}`", _type(field, defs), _bounds(field), _value(defaults.get(dotted)), paper]
+        preset_value = _value(preset[dotted]) if dotted in preset else ""
+        row = [f"`{dotted}`", _type(field, defs), _bounds(field), _value(defaults.get(dotted)), preset_value]
         lines.append("| " + " | ".join(row + [meaning[dotted].replace("|", "\\|")]) + " |")
     return "\n".join(lines).lstrip("\n") + "\n"
 
