@@ -126,37 +126,35 @@ def _value(value: object) -> str:
     return f"`{text}`" if len(text) <= 60 else f"`{text[:57]}...`"
 
 
-def schema_keys(schema: dict | None = None) -> Iterator[tuple[str, dict]]:
-    """Every leaf key of the params schema (a map such as ``tracker.gates`` is one): (dotted key,
-    its JSON schema)."""
-    schema = schema or Params.model_json_schema()
+def _fields(schema: dict) -> Iterator[tuple[str, dict, dict | None]]:
+    """Every key of the params schema, depth first: (dotted key, its JSON schema, the schema of
+    the section it opens, or None for a leaf)."""
     defs = schema.get("$defs", {})
 
-    def walk(node: dict, prefix: str) -> Iterator[tuple[str, dict]]:
+    def walk(node: dict, prefix: str) -> Iterator[tuple[str, dict, dict | None]]:
         for key, field in node.get("properties", {}).items():
             dotted = f"{prefix}{key}"
-            if "$ref" in field:
-                yield from walk(defs[field["$ref"].rsplit("/", 1)[1]], dotted + ".")
-            else:
-                yield dotted, field
+            section = defs[field["$ref"].rsplit("/", 1)[1]] if "$ref" in field else None
+            yield dotted, field, section
+            if section is not None:
+                yield from walk(section, dotted + ".")
 
     yield from walk(schema, "")
 
 
+def schema_keys(schema: dict | None = None) -> Iterator[tuple[str, dict]]:
+    """Every leaf key of the params schema (a map such as ``tracker.gates`` is one): (dotted key,
+    its JSON schema)."""
+    return ((key, field) for key, field, section in _fields(schema or Params.model_json_schema()) if section is None)
+
+
 def section_docs(schema: dict | None = None) -> dict[str, str]:
     """dotted section -> its schema class's docstring (what the section is for)."""
-    schema = schema or Params.model_json_schema()
-    defs, out = schema.get("$defs", {}), {}
-
-    def walk(node: dict, prefix: str) -> None:
-        for key, field in node.get("properties", {}).items():
-            if "$ref" in field:
-                child = defs[field["$ref"].rsplit("/", 1)[1]]
-                out[f"{prefix}{key}"] = " ".join(child.get("description", "").split())
-                walk(child, f"{prefix}{key}.")
-
-    walk(schema, "")
-    return out
+    return {
+        key: " ".join(section.get("description", "").split())
+        for key, _, section in _fields(schema or Params.model_json_schema())
+        if section is not None
+    }
 
 
 def meanings(root: Path) -> dict[str, str]:
