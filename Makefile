@@ -21,12 +21,22 @@ export PATH := $(BIN):$(PATH)
 
 .PHONY: install repro test test-fast rehearsal bench notebooks mlflow-ui mlflow-ui-stop clean-venv
 
-# --no-compile: Python compiles a module when it is first imported (a third of the install's time
-# went to byte-compiling thousands of modules nothing here imports).
-$(STAMP): requirements.lock pyproject.toml
+# uv installs the locked set (it unpacks wheels in parallel: seconds where pip took minutes), into a
+# venv made by Python itself (pip stays in it, for MLflow's model environments). uv reads no pip
+# configuration: tools/pip_sources.py hands it the sources pip is configured with (a machine's
+# mirrors, local wheels). The mirrors each hold some versions of a package, so uv may take a version
+# from any of them (unsafe-best-match); every version is pinned in the lock. Its cache lives beside
+# the venv, so the venv's files are hard links into it. No byte-compiling: Python compiles a module
+# when it is first imported.
+UV_VERSION := 0.13.8
+export UV_CACHE_DIR := $(CURDIR)/.cache/uv
+export UV_NO_PROGRESS := 1
+$(STAMP): requirements.lock pyproject.toml tools/pip_sources.py
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-compile -r requirements.lock
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-compile --no-deps -e .
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check uv==$(UV_VERSION)
+	$(BIN)/uv pip install --quiet --python $(BIN)/python --index-strategy unsafe-best-match \
+		$$($(BIN)/python tools/pip_sources.py) -r requirements.lock
+	$(BIN)/uv pip install --quiet --python $(BIN)/python --no-deps -e .
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -37,16 +47,18 @@ repro: install
 	$(BIN)/dvc push
 	@cat reports/results.md
 
+# --no-loadscope-reorder: xdist hands out the work in the order tests/conftest.py sets (the tests of
+# the background pipeline's trained models late, while it trains), not largest group first.
 test: install
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/python -m pytest -n 2 --dist loadgroup -rs --durations=15
+	$(BIN)/python -m pytest -n 2 --dist loadgroup --no-loadscope-reorder -rs --durations=15
 
-# The inner loop: every test but the `slow` ones (the trained micro models, whole pipelines, the
+# The inner loop: every test but the `slow` ones (the trained models, whole pipelines, the
 # Ray cluster); `make test` is the whole suite.
 test-fast: install
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -n 2 --dist loadgroup -rs -m "not slow"
+	$(BIN)/python -m pytest -n 2 --dist loadgroup --no-loadscope-reorder -rs -m "not slow"
 
 # The paper route end to end on stand-ins in the real formats (tiny widths): dvc repro of the
 # real preset in a fresh copy of this checkout under .cache/rehearsal, then its checks.

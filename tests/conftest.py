@@ -33,6 +33,7 @@ hypothesis.settings.load_profile("tracklmm")
 REPO = Path(__file__).resolve().parents[1]
 WHOLE_PIPELINE = pytest.StashKey[object]()  # test_dvc.WholePipeline, in the process that started it
 PIPELINE_DIR = "TRACKLMM_TEST_PIPELINE_DIR"  # the environment carries its place to xdist's workers
+PIPELINE_WANTED = "wanted"  # a worker's collection needs it: a file there, for the controller
 
 MICRO_WORLD = {
     # Six scenes, one of each ego scenario (seed 0 cycles them in order), short but with a full window.
@@ -102,6 +103,16 @@ def check_params(stage: str, path: Path) -> int:
     from tracklmm.layout import check_layout
 
     return guarded(stage, lambda: check_layout(load_params(path), source=str(path)))
+
+
+@pytest.fixture(autouse=True)
+def _each_test_on_the_suite_store():
+    """Every test ends on this process's MLflow store: MLflow keeps the tracking URI a stage sets
+    (use_experiment) process-wide, and tests point stages at broken or other stores."""
+    yield
+    mlflow = sys.modules.get("mlflow")  # imported by the tests that used it, if any
+    if mlflow is not None:
+        mlflow.set_tracking_uri(os.environ["MLFLOW_TRACKING_URI"])
 
 
 @pytest.fixture(scope="session")
@@ -211,22 +222,70 @@ def micro_nusc(micro_world, micro_index):
     return open_nuscenes(micro_world / micro_index["dataroot"], micro_index["version"])
 
 
-@pytest.fixture(scope="session")
-def micro_trained(micro_params, micro_pipeline):
-    """base (two workers, DDP, uninterrupted: test_cluster's killed and resumed run must
-    end as it does), then pretraining and the tracks fine-tuning on Ray Train with one worker (the
-    embedded default's layout; a worker start less each)."""
-    import ray
+# The path keys of the stages' outputs, caches and Ray storage: relative to the checkout they ran in.
+PATH_KEYS = (
+    "prepare.out_dir",
+    "annotation.out",
+    "annotation.stats",
+    "drivelm.out_dir",
+    "drivelm.stats",
+    "tracking.out_dir",
+    "tracking.metrics",
+    "training.feature_cache",
+    "training.runs_dir",
+    "training.metrics_dir",
+    "training.base.out_dir",
+    "training.pretraining.out_dir",
+    "training.finetuning.out_dir",
+    "evaluation.out_dir",
+    "evaluation.metrics_dir",
+    "evaluation.judge_cache",
+    "report.markdown",
+    "report.plot",
+    "report.summary",
+)
 
-    base = pipeline.call("base", micro_params)
-    train = micro_params.training
-    one_worker = micro_params.model_copy(
-        update={"training": train.model_copy(update={"ray": train.ray.model_copy(update={"num_workers": 1})})}
-    )
-    pretrained = pipeline.call("pretraining", one_worker)
-    tracks = pipeline.call("finetuning", one_worker, variant="tracks")
-    yield {"base": base, "pretraining": pretrained, "tracks": tracks}
-    ray.shutdown()
+
+def rooted(raw: dict, root: Path):
+    """Params whose relative paths (``PATH_KEYS``) are made absolute under ``root``."""
+    from tracklmm.config import parse_params
+
+    raw = copy.deepcopy(raw)
+    for key in PATH_KEYS:
+        *sections, leaf = key.split(".")
+        section = raw
+        for name in sections:
+            section = section[name]
+        if not Path(section[leaf]).is_absolute():
+            section[leaf] = str(root / section[leaf])
+    return parse_params(raw)
+
+
+@pytest.fixture(scope="session")
+def trained_params(tmp_path_factory):
+    """The params of the models the whole pipeline's `dvc repro` trains (tests/test_dvc.py: base,
+    pretraining and the tracks fine-tuning, each a stage process on Ray Train with two workers),
+    every path absolute, once its fine-tuning has run. The store this process logs to becomes a
+    copy of the pipeline's MLflow store: its registry holds those models, and what the tests log
+    and tag stays out of the pipeline's own store, which its test checks (new runs put their
+    artifacts beside the pipeline's, under the experiment's artifact root)."""
+    import sqlite3
+
+    import mlflow
+    from test_dvc import WholePipeline
+
+    pipeline = WholePipeline(Path(os.environ[PIPELINE_DIR]))
+    pipeline.wait_past("finetuning@tracks", timeout=900)
+    store = tmp_path_factory.mktemp("trained-mlflow") / "mlflow.db"
+    source, copied = sqlite3.connect(pipeline.root / "mlruns" / "mlflow.db"), sqlite3.connect(store)
+    try:
+        source.backup(copied)  # a consistent snapshot while the pipeline's evaluation writes on
+    finally:
+        source.close()
+        copied.close()
+    os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{store}"
+    mlflow.set_tracking_uri(os.environ["MLFLOW_TRACKING_URI"])
+    return rooted(pipeline.params, pipeline.root)
 
 
 def _xdist_worker(config) -> bool:
@@ -240,21 +299,15 @@ def pytest_configure(config):
         os.environ[PIPELINE_DIR] = tempfile.mkdtemp(prefix="tracklmm-pipeline-")
 
 
-# Tests that run last: the cluster test's two-worker fits can use both cores once the other xdist
-# worker is done (the tests of its group before it run one process each); the whole pipeline's test
-# waits for its `dvc repro`.
+# The whole pipeline's test runs last (it waits for its `dvc repro`); the cluster test, the longest
+# of those that read its trained models, runs first of them, beside the others.
 WHOLE_PIPELINE_TEST = "test_whole_pipeline_end_to_end"
-CLUSTER_TEST = "test_a_killed_stage_resumes_as_a_job_on_the_head"
-LAST = (CLUSTER_TEST, WHOLE_PIPELINE_TEST)
-# xdist hands a worker one more unit of work (a group, or a test) each time a test of its ends with
-# two or fewer of its tests left: tests of the cluster test's own group kept behind it, so that no
-# other unit waits on that worker behind the group's longest test while the other worker runs dry.
-KEPT_BEHIND = 2
+CLUSTER_TEST = "test_an_interrupted_stage_resumes_as_a_job_on_the_head"
 
 
-# A test that needs one of these is slow (`make test-fast` leaves it out): the trained micro models
-# (three fits), the rehearsal's route (conversion, two fits).
-SLOW_FIXTURES = {"micro_trained", "route"}
+# A test that needs one of these is slow (`make test-fast` leaves it out): the whole pipeline's
+# trained models (its repro, three fits), the rehearsal's route (conversion, two fits).
+SLOW_FIXTURES = {"trained_params", "route"}
 
 
 def pytest_itemcollected(item):
@@ -265,35 +318,31 @@ def pytest_itemcollected(item):
 
 @pytest.hookimpl(trylast=True)  # after -k / -m deselection
 def pytest_collection_modifyitems(session, config, items):
-    """The tests that read the session's trained micro models run in one xdist worker (they are
-    trained once, with their Ray session), and so do a module's tests that share a module-scoped
-    fixture; ``LAST`` moves last. The whole pipeline's `dvc repro` starts now, in the background
-    (by the xdist controller when there is one): the pipeline mostly waits on process starts, so
-    it overlaps the rest of the suite."""
+    """A module's tests that share a module-scoped fixture run in one xdist worker. The tests that
+    read the whole pipeline's trained models move towards the end (the cluster test first of
+    them), where its `dvc repro` (started now, in the background, by the xdist controller when
+    there is one: it mostly waits on process starts, so it overlaps the rest of the suite) is done
+    training; its own test moves last."""
     for item in items:
-        if "micro_trained" in item.fixturenames:
-            item.add_marker(pytest.mark.xdist_group("micro_trained"))
-        elif _uses_a_module_fixture(item):
+        if _uses_a_module_fixture(item):
             item.add_marker(pytest.mark.xdist_group(item.module.__name__))
-    last = [item for name in LAST for item in items if item.originalname == name]
-    items[:] = [item for item in items if item not in last] + last
-    _keep_group_tests_behind(items, CLUSTER_TEST)
-    if config.option.collectonly or not any(item.originalname == WHOLE_PIPELINE_TEST for item in items):
+    last = [item for item in items if item.originalname == WHOLE_PIPELINE_TEST]
+    # xdist runs a group where its first test stands: a group with such a test moves late whole
+    late_groups = {_group(item) for item in items if "trained_params" in item.fixturenames} - {None}
+    late = [item for item in items if "trained_params" in item.fixturenames or _group(item) in late_groups]
+    late.sort(key=lambda item: item.originalname != CLUSTER_TEST)  # stable: the rest keep their order
+    items[:] = [item for item in items if item not in last and item not in late] + late + last
+    if config.option.collectonly or not (late or last):
         return
-    if not _xdist_worker(config):
+    if _xdist_worker(config):
+        (Path(os.environ[PIPELINE_DIR]) / PIPELINE_WANTED).touch()  # the controller starts it
+    else:
         _start_pipeline(config)
 
 
-def _keep_group_tests_behind(items, name: str) -> None:
-    """The last ``KEPT_BEHIND`` tests of the named test's xdist group move right behind it."""
-    named = next((item for item in items if item.originalname == name), None)
-    group = named and named.get_closest_marker("xdist_group")
-    if group is None:
-        return
-    kept = [item for item in items[: items.index(named)] if item.get_closest_marker("xdist_group") == group]
-    for item in reversed(kept[-KEPT_BEHIND:]):
-        items.remove(item)
-        items.insert(items.index(named) + 1, item)
+def _group(item) -> str | None:
+    marker = item.get_closest_marker("xdist_group")
+    return marker.args[0] if marker else None
 
 
 def _uses_a_module_fixture(item) -> bool:
@@ -307,8 +356,8 @@ def _uses_a_module_fixture(item) -> bool:
 
 @pytest.hookimpl(optionalhook=True)
 def pytest_xdist_node_collection_finished(node, ids):
-    """The xdist controller: a worker's collection holds the whole-pipeline test."""
-    if not node.config.option.collectonly and any(n.endswith(f"::{WHOLE_PIPELINE_TEST}") for n in ids):
+    """The xdist controller: a worker's collection holds a test that needs the whole pipeline."""
+    if not node.config.option.collectonly and (Path(os.environ[PIPELINE_DIR]) / PIPELINE_WANTED).exists():
         _start_pipeline(node.config)
 
 

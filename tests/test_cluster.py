@@ -1,5 +1,5 @@
 """`ray job submit` of a training stage to a Ray head on 127.0.0.1 (the README's "Scaling out"),
-resuming a local run of it that was killed with kill -9."""
+resuming a local run of it that was interrupted."""
 
 from __future__ import annotations
 
@@ -14,13 +14,14 @@ import sys
 import tempfile
 import threading
 import time
+import uuid
 from pathlib import Path
 
 import psutil
 import pytest
 import torch
 import yaml
-from conftest import REPO, free_port
+from conftest import REPO, free_port, processes_with
 from fault_worker import attempts, registered_step
 from safetensors.torch import load_file
 
@@ -104,51 +105,67 @@ def _registered_step(runs: Path) -> int:
 
 @pytest.mark.slow
 @pytest.mark.timeout(400)
-def test_a_killed_stage_resumes_as_a_job_on_the_head(head, micro_trained, micro_params, tmp_path):
-    """A local base stage (two workers, DDP) killed with kill -9 as a whole (driver, its Ray, its
-    workers) once its workers have checkpointed step 2 (where they wait); then the same stage as a
-    Ray job on the head (the README's "Scaling out"): it joins the head (address auto), resumes
-    from step 2 with both ranks and says so, and ends with the tensors and the loss curve of the
-    fixture's uninterrupted base run, every step once; it logs its MLflow run where the params say,
-    and the killed run (MLflow off) logged none. A worker that dies inside a fit: test_faults."""
+def test_an_interrupted_stage_resumes_as_a_job_on_the_head(head, trained_params, tmp_path):
+    """A local base stage (two workers, DDP) gets SIGTERM once its workers have checkpointed step 2
+    (where they wait): it ends as any stage ends, its last line ``base: interrupted``, exit 143, no
+    traceback and none of Ray's signal dump, no output, and no process it started (Ray's daemons,
+    Train's controller and workers) outlives it. Then the same stage as a Ray job on the head (the
+    README's "Scaling out"): it joins the head (address auto), resumes from step 2 with both ranks
+    and says so, and ends with the tensors and the loss curve of the whole pipeline's
+    uninterrupted base stage (the same params but for paths), every step once; it logs its MLflow
+    run where the params say, and the interrupted run (MLflow off) logged none. (SIGINT takes the
+    same way out: test_outputs checks it on prepare. A worker that dies inside a fit: test_faults.)"""
     out = tmp_path / "base"
-    raw = micro_params.model_dump(mode="json")
+    raw = trained_params.model_dump(mode="json")
     raw["training"]["base"].update(out_dir=str(out))
-    raw["training"]["metrics_dir"] = str(tmp_path / "metrics")
-    raw["mlflow"].update(enabled=False)  # a killed run would stay RUNNING in the store
+    raw["training"].update(metrics_dir=str(tmp_path / "metrics"), runs_dir=str(tmp_path / "ray"))
+    raw["mlflow"].update(enabled=False)  # an interrupted run would stay RUNNING in the store
     local = tmp_path / "local.yaml"
     local.write_text(yaml.safe_dump(raw))
     raw["mlflow"].update(enabled=True, ablation="cluster-test")
     raw["training"]["ray"]["address"] = "auto"  # neither is part of the run's name: the job resumes it
     on_head = tmp_path / "params.yaml"
     on_head.write_text(yaml.safe_dump(raw))
-    held_at = micro_params.training.base.checkpoint_every
+    held_at = trained_params.training.base.checkpoint_every
 
     from mlflow.tracking import MlflowClient
 
     client = MlflowClient()
-    experiment = client.get_experiment_by_name(micro_params.mlflow.experiment)
+    experiment = client.get_experiment_by_name(trained_params.mlflow.experiment)
     logged = len(client.search_runs([experiment.experiment_id]))
-    local_log, mark = tmp_path / "local.log", tmp_path / "held"
+    local_log, mark, marker = tmp_path / "local.log", tmp_path / "held", uuid.uuid4().hex
     holding = [sys.executable, str(REPO / "tests" / "fault_worker.py"), "--params", str(local)]
     holding += ["--mark", str(mark), "--hold-at", str(held_at)]
     with open(local_log, "w") as log:
         first = subprocess.Popen(
             holding,
             cwd=tmp_path,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},  # its log survives the kill
+            env={**os.environ, "PYTHONUNBUFFERED": "1", "TRACKLMM_TEST_MARK": marker},  # what it starts carries it
             stdout=log,
             stderr=subprocess.STDOUT,
             start_new_session=True,
         )
-        deadline = time.monotonic() + 240
-        while time.monotonic() < deadline and _registered_step(Path(micro_params.training.runs_dir)) < held_at:
-            assert first.poll() is None, f"the local stage ended before step {held_at}: {local_log.read_text()[-3000:]}"
-            time.sleep(0.05)
-        os.killpg(first.pid, signal.SIGKILL)
-        first.wait(timeout=30)
-    assert first.returncode == -signal.SIGKILL and not out.exists()
-    assert attempts(mark, rank=0) == attempts(mark, rank=1) == [held_at]  # no restart: killed while held
+        try:
+            deadline = time.monotonic() + 240
+            while time.monotonic() < deadline and _registered_step(tmp_path / "ray") < held_at:
+                assert first.poll() is None, f"the stage ended before step {held_at}: {local_log.read_text()[-3000:]}"
+                time.sleep(0.05)
+            first.send_signal(signal.SIGTERM)  # the stage's own process, as `kill` or a scheduler ends it
+            first.wait(timeout=120)
+        finally:
+            if first.poll() is None:
+                os.killpg(first.pid, signal.SIGKILL)
+    deadline = time.monotonic() + 30
+    while (left := processes_with(marker)) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    text = local_log.read_text()
+    # the stage's own lines: not Ray's actors' log, which it forwards prefixed (a controller stopped
+    # mid-request logs its traceback there, Ray's business)
+    ours = "\n".join(line for line in text.strip().splitlines() if not line.startswith("\x1b[36m("))
+    assert first.returncode == 143 and ours.endswith("\nbase: interrupted"), text[-3000:]
+    assert "Traceback" not in ours and "SIGTERM received" not in ours and "Gracefully aborting" not in ours
+    assert not left and not out.exists()
+    assert attempts(mark, rank=0) == attempts(mark, rank=1) == [held_at]  # no restart: stopped while held
     assert len(client.search_runs([experiment.experiment_id])) == logged
     assert "Started training worker group" in local_log.read_text()
 
@@ -170,13 +187,14 @@ def test_a_killed_stage_resumes_as_a_job_on_the_head(head, micro_trained, micro_
     resumed_at = re.search(r"resuming from the checkpoint at optimiser step (\d+)", log)
     assert resumed_at and resumed_at.group(1) == str(held_at), log[-3000:]
     resumed = load_file(str(out / "checkpoint" / "model.safetensors"))
-    clean = load_file(str(Path(micro_params.training.base.out_dir) / "checkpoint" / "model.safetensors"))
+    clean = load_file(str(Path(trained_params.training.base.out_dir) / "checkpoint" / "model.safetensors"))
     assert resumed.keys() == clean.keys() and all(torch.equal(resumed[k], clean[k]) for k in clean)
     summary = json.loads((tmp_path / "metrics" / "base.json").read_text())
-    assert summary["steps"] == json.loads((Path(micro_params.training.metrics_dir) / "base.json").read_text())["steps"]
+    uninterrupted = json.loads((Path(trained_params.training.metrics_dir) / "base.json").read_text())
+    assert summary["steps"] == uninterrupted["steps"]
     # the same curve, step for step: the steps before the kill, once each
     curve = (tmp_path / "metrics" / "base_loss.csv").read_text()
-    assert curve == (Path(micro_params.training.metrics_dir) / "base_loss.csv").read_text() and curve.count("\n") > 2
+    assert curve == (Path(trained_params.training.metrics_dir) / "base_loss.csv").read_text() and curve.count("\n") > 2
 
     runs = client.search_runs([experiment.experiment_id], "tags.ablation = 'cluster-test'")
     assert [(r.data.tags["stage"], r.info.status) for r in runs] == [("base", "FINISHED")]

@@ -84,15 +84,22 @@ def runner(root: Path, home: Path):
     return run
 
 
+def _ran_in_order(output: str) -> list[str]:
+    return [line.split("'")[1] for line in output.splitlines() if line.startswith("Running stage")]
+
+
 def _ran(output: str) -> set[str]:
-    return {line.split("'")[1] for line in output.splitlines() if line.startswith("Running stage")}
+    return set(_ran_in_order(output))
 
 
 TINY_TRAINING = {"epochs": 1, "batch_size": 8, "checkpoint_every": 100, "max_length": 160}
 # The matrix comes from params. tracks (the paper's method) alone runs every stage of dvc.yaml; the
 # image variant is the same stages' code with another model (the rehearsal runs it end to end), and
-# each variant more is a fit, a Ray session and an evaluation (~45 CPU s).
+# each variant more is a fit, a Ray session and an evaluation (~60 CPU s).
 VARIANTS = ("tracks",)
+# The models it trains are the suite's (conftest's ``trained_params``): two workers (DDP, both ranks
+# resumed in test_cluster), six steps of 16 examples, base checkpointed every two steps.
+EXAMPLES, WORKERS, BASE_CHECKPOINT_EVERY = 96, 2, 2
 
 
 class WholePipeline:
@@ -113,9 +120,9 @@ class WholePipeline:
         root, run = make_clone(tmp)
         params = yaml.safe_load((root / "params.yaml").read_text())
         training = params["training"]
-        training.update(max_examples=24, runs_dir=str(root / "runs" / "ray"))
-        training["ray"]["num_workers"] = 1
-        training["base"].update(TINY_TRAINING, vocab_size=500)
+        training.update(max_examples=EXAMPLES, runs_dir=str(root / "runs" / "ray"))
+        training["ray"].update(num_workers=WORKERS, cpus_per_worker=1)
+        training["base"].update(TINY_TRAINING, checkpoint_every=BASE_CHECKPOINT_EVERY, vocab_size=500)
         training["pretraining"].update(TINY_TRAINING)
         training["finetuning"].update(TINY_TRAINING)
         params["evaluation"]["max_new_tokens"] = 8
@@ -140,6 +147,23 @@ class WholePipeline:
                 pytest.fail(f"dvc repro still running after {timeout:.0f} s:\n{self.log.read_text()[-3000:]}")
             time.sleep(0.5)
         return int(self.status.read_text()), self.log.read_text()
+
+    def wait_past(self, stage: str, timeout: float) -> None:
+        """Until ``stage`` has run: a later stage started, or the repro ended well (dvc runs the
+        stages one after another); a failed repro fails the caller with its log."""
+        deadline = time.monotonic() + timeout
+        while True:
+            ran = _ran_in_order(self.log.read_text()) if self.log.is_file() else []
+            if stage in ran[:-1]:
+                return
+            if self.status.is_file():
+                code, output = self.wait(0)
+                if code == 0 and stage in ran:
+                    return
+                pytest.fail(f"the whole pipeline's dvc repro failed before {stage} ran:\n{output[-3000:]}")
+            if time.monotonic() > deadline:
+                pytest.fail(f"{stage} not done after {timeout:.0f} s:\n{self.log.read_text()[-3000:]}")
+            time.sleep(0.5)
 
     def stop(self) -> None:
         """By the process that started it, at the end of the session."""

@@ -1,4 +1,4 @@
-"""The evaluation stage on the micro world: predictions, metrics, MLflow tags; the champion
+"""The evaluation stage on the whole pipeline's trained model: predictions, metrics, MLflow tags; the champion
 alias moved by ``python -m tracklmm.promote`` alone."""
 
 from __future__ import annotations
@@ -12,10 +12,10 @@ from tracklmm import pipeline
 from tracklmm.evaluation.breakdown import kind_of, options
 
 
-def test_evaluation_stage(micro_trained, micro_params, tmp_path):
-    params = micro_params.model_copy(
+def test_evaluation_stage(trained_params, tmp_path):
+    params = trained_params.model_copy(
         update={
-            "evaluation": micro_params.evaluation.model_copy(
+            "evaluation": trained_params.evaluation.model_copy(
                 update={
                     "out_dir": str(tmp_path / "eval"),
                     "metrics_dir": str(tmp_path / "metrics"),
@@ -28,7 +28,7 @@ def test_evaluation_stage(micro_trained, micro_params, tmp_path):
     )
     result = pipeline.call("evaluation", params, variant="tracks")
     predictions = json.loads((tmp_path / "eval" / "tracks" / "predictions.json").read_text())
-    llama = json.loads(open(f"{micro_params.drivelm.out_dir}/test_llama.json").read())
+    llama = json.loads(open(f"{trained_params.drivelm.out_dir}/test_llama.json").read())
     assert [p["id"] for p in predictions] == [r["id"] for r in llama]
     assert all(isinstance(p["answer"], str) for p in predictions)
     submission = json.loads((tmp_path / "eval" / "tracks" / "submission.json").read_text())
@@ -46,9 +46,8 @@ def test_evaluation_stage(micro_trained, micro_params, tmp_path):
     assert low <= moving["unfiltered"]["accuracy"] <= high
     assert on_disk["final"]["ci95"][0] <= on_disk["final"]["score"] <= on_disk["final"]["ci95"][1]
     client = mlflow.tracking.MlflowClient()
-    run_id = json.loads((Path(micro_params.training.finetuning.out_dir) / "tracks/checkpoint/config.json").read_text())[
-        "mlflow_run_id"
-    ]
+    checkpoint = Path(trained_params.training.finetuning.out_dir) / "tracks" / "checkpoint"
+    run_id = json.loads((checkpoint / "config.json").read_text())["mlflow_run_id"]
     (version,) = [v for v in client.search_model_versions("name='tracklmm-tracks'") if v.run_id == run_id]
     assert version.tags["eval_split"] == "test" and version.tags["final_partial"] == "false"
     assert float(version.tags["final_score"]) == result["final"]["score"]
@@ -140,11 +139,7 @@ def test_promote_points_champion_at_the_best_full_score_on_the_split(tmp_path, m
     params = write_params(
         tmp_path / "params.yaml", {"training": {"variants": ["image", "tracks"]}, "evaluation": {"split": "test"}}
     )
-    shared = mlflow.get_tracking_uri()
-    try:
-        assert main(["--params", str(params)]) == 0
-    finally:
-        mlflow.set_tracking_uri(shared)  # MLflow keeps the URI process-wide: later tests need the suite's store
+    assert main(["--params", str(params)]) == 0
     assert client.get_model_version_by_alias("tracklmm-tracks", "champion").version == 6
     assert client.get_model_version_by_alias("tracklmm-image", "champion").version == 1  # unchanged
     out = capsys.readouterr().out

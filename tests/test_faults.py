@@ -1,8 +1,8 @@
 """Faults survived and nothing let in (issue 10): full disk, an unreachable MLflow store, training
 out of restarts, a local Ray that does not come up in time, a rate-limited judge, a malicious
-pickle, servers on 127.0.0.1, API keys kept out of the run store. (A worker crash within
-max_failures, then kill -9 and resume: test_cluster.py; judge timeouts / 500s / garbage and its
-cache: test_evaluation.py.)"""
+pickle, servers on 127.0.0.1, API keys kept out of the run store. (A stage stopped mid-fit, then
+resumed as a job: test_cluster.py; judge timeouts / 500s / garbage and its cache:
+test_evaluation.py.)"""
 
 from __future__ import annotations
 
@@ -99,7 +99,7 @@ def test_a_dead_worker_is_restarted_then_out_of_restarts_the_stage_fails_clearly
     """``max_failures: 1``: the worker dies at its step-2 report, Ray Train restarts it and it
     resumes there (its first report is step 4, not 2 again); it dies at step 4 too, and the stage
     fails with one line that names the checkpoint kept, step 4's, and writes no output; no process
-    it started outlives it. Resuming with two ranks: test_cluster (a kill -9, then a job on a head)."""
+    it started outlives it. Interrupted, then resumed with two ranks as a job on a head: test_cluster."""
     runs, mark = tmp_path / "ray", tmp_path / "died"
     params = _params_file(
         tmp_path,
@@ -123,54 +123,21 @@ def test_a_dead_worker_is_restarted_then_out_of_restarts_the_stage_fails_clearly
     assert not left  # a failed stage ends its Ray session too
 
 
-def _run_marked(command: list[str], *, signal_when_training: int | None = None) -> tuple[int, str, list[str]]:
+def _run_marked(command: list[str]) -> tuple[int, str, list[str]]:
     """Run a stage command whose processes carry a fresh environment marker; (exit code, stderr,
-    the marked processes still alive 30 s after it ended). ``signal_when_training``: sent once a
-    Train worker runs."""
+    the marked processes still alive 30 s after it ended)."""
     import uuid
 
     marker = uuid.uuid4().hex
     ray_tmp = tempfile.mkdtemp(prefix="tlr-")  # Ray's unix socket paths must stay under 108 bytes
     env = {**os.environ, "TRACKLMM_TEST_MARK": marker, "RAY_TMPDIR": ray_tmp}
     process = subprocess.Popen(command, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    if signal_when_training is not None:
-        deadline = time.time() + 240
-        while not any("RayTrainWorker" in name for name in processes_with(marker)):  # the fit is under way
-            assert process.poll() is None and time.time() < deadline, process.communicate()
-            time.sleep(0.2)
-        process.send_signal(signal_when_training)
     _, err = process.communicate(timeout=600)
     deadline = time.time() + 30
     while (left := processes_with(marker)) and time.time() < deadline:
         time.sleep(0.5)
     shutil.rmtree(ray_tmp, ignore_errors=True)
     return process.returncode, err, left
-
-
-@pytest.mark.slow
-def test_a_training_stage_interrupted_is_one_line_and_leaves_no_process(micro_params, micro_pipeline, tmp_path):
-    """Mid-fit, SIGTERM ends the stage as any stage ends: its last line ``base: interrupted``, exit
-    143, no traceback and none of Ray's signal dump, no output; and no process it started (Ray's
-    daemons, Train's controller and workers) outlives it. (SIGINT takes the same way out: the main
-    thread's KeyboardInterrupt, as test_outputs checks on prepare. A normal end: the whole-pipeline
-    test; a failed one: the dead-worker test above.)"""
-    params = _params_file(
-        tmp_path,
-        micro_params,
-        mlflow={"enabled": False},
-        training={
-            "runs_dir": str(tmp_path / "ray"),
-            "ray": {"num_workers": 1},
-            "base": {"out_dir": str(tmp_path / "base")},
-        },
-    )
-    command = [sys.executable, str(REPO / "stages" / "base.py"), "--params", str(params)]
-    code, err, left = _run_marked(command, signal_when_training=signal.SIGTERM)
-    ours = [line for line in err.strip().splitlines() if not line.startswith("\x1b[36m(")]  # Ray's forwarded log
-    assert code == 143 and ours[-1] == "base: interrupted", err[-2000:]
-    assert "Traceback" not in err and "SIGTERM received" not in err and "Gracefully aborting" not in err
-    assert not (tmp_path / "base").exists()
-    assert not left
 
 
 def test_a_local_ray_that_does_not_come_up_in_time_is_one_line():
@@ -252,14 +219,14 @@ def test_servers_bind_localhost_only():
     assert "include_dashboard=False" in launcher  # the local Ray starts no dashboard at all
 
 
-def test_api_key_never_reaches_the_run_store(micro_trained, micro_params, fake_endpoint, tmp_path, monkeypatch):  # noqa: F811
+def test_api_key_never_reaches_the_run_store(trained_params, fake_endpoint, tmp_path, monkeypatch):  # noqa: F811
     import mlflow
 
     secret = "sk-fake-4f1c9e0d-never-store-me"
     monkeypatch.setenv("TRACKLMM_TEST_KEY", secret)
-    params = micro_params.model_copy(
+    params = trained_params.model_copy(
         update={
-            "evaluation": micro_params.evaluation.model_copy(
+            "evaluation": trained_params.evaluation.model_copy(
                 update={
                     "out_dir": str(tmp_path / "eval"),
                     "metrics_dir": str(tmp_path / "metrics"),

@@ -1,4 +1,4 @@
-"""The notebooks run headless (nbclient, a real kernel) on the micro pipeline's results."""
+"""The notebooks run headless (nbclient, a real kernel) on the whole pipeline's trained model, evaluated here."""
 
 from __future__ import annotations
 
@@ -14,10 +14,10 @@ from tracklmm import pipeline
 
 
 @pytest.fixture(scope="module")
-def evaluated(micro_trained, micro_params, tmp_path_factory):
+def evaluated(trained_params, tmp_path_factory):
     """The tracks variant evaluated into a temp folder (its scores logged to its MLflow run)."""
     root = tmp_path_factory.mktemp("nb")
-    evaluation = micro_params.evaluation.model_copy(
+    evaluation = trained_params.evaluation.model_copy(
         update={
             "out_dir": str(root / "evaluation"),
             "metrics_dir": str(root / "metrics"),
@@ -26,10 +26,12 @@ def evaluated(micro_trained, micro_params, tmp_path_factory):
             "judge": "none",
         }
     )
-    params = micro_params.model_copy(update={"evaluation": evaluation})
+    params = trained_params.model_copy(update={"evaluation": evaluation})
     result = pipeline.call("evaluation", params, variant="tracks")
+    shown = params.model_dump(mode="json")
+    shown["training"]["variants"] = ["tracks", "image"]  # the image variant: trained by none, shown as such
     path = root / "params.yaml"
-    path.write_text(yaml.safe_dump(params.model_dump(mode="json")))
+    path.write_text(yaml.safe_dump(shown))
     return path, result
 
 
@@ -61,9 +63,9 @@ def _outputs(notebook, kind: str) -> list:
 
 
 @pytest.mark.timeout(400)
-def test_compare_ablations_reads_mlflow(evaluated, micro_params):
+def test_compare_ablations_reads_mlflow(evaluated, trained_params):
     _, result = evaluated
-    notebook = _execute("compare_ablations.ipynb", {"TRACKLMM_EXPERIMENT": micro_params.mlflow.experiment})
+    notebook = _execute("compare_ablations.ipynb", {"TRACKLMM_EXPERIMENT": trained_params.mlflow.experiment})
     tables = [out["data"]["text/markdown"] for out in _outputs(notebook, "text/markdown")]
     assert tables, "no table shown"
     row = next(line for line in tables[0].splitlines() if "| tracks |" in line)

@@ -360,9 +360,9 @@ def _stage_params(micro_params, tmp_path: Path, stage: str, extra: dict | None =
 
 
 @pytest.mark.parametrize("stage, n", CASES, ids=[f"{s}-{n}" for s, n in CASES])
-def test_every_stage_refuses_a_foreign_directory_at_any_output(stage, n, micro_trained, micro_params, tmp_path, capsys):
+def test_every_stage_refuses_a_foreign_directory_at_any_output(stage, n, trained_params, tmp_path, capsys):
     options, variant, _ = STAGE_OUTPUTS[stage]
-    params_path = _stage_params(micro_params, tmp_path, stage)
+    params_path = _stage_params(trained_params, tmp_path, stage)
     outputs = list(stage_outputs(parse_params(yaml.safe_load(params_path.read_text())), stage, variant).values())
     target = foreign_directory(outputs[n].path)
     before = digest(tmp_path / "o")
@@ -667,13 +667,7 @@ def test_broken_mlflow_store_leaves_the_old_outputs(micro_params, micro_pipeline
     (tmp_path / "a_file").write_text("not a directory")
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/a_file/mlflow.db")
     params.write_text(yaml.safe_dump(deep_update(raw, {"tracking": {"tracker": {"max_age": 1}}})))
-    import mlflow
-
-    working = mlflow.get_tracking_uri()
-    try:
-        code = stage_main("tracking", options=lambda a: {"progress": False}, argv=["--params", str(params)])
-    finally:
-        mlflow.set_tracking_uri(working)  # MLflow keeps the broken URI process-wide: later tests need the store
+    code = stage_main("tracking", options=lambda a: {"progress": False}, argv=["--params", str(params)])
     assert "MLflow" in one_line(code, capsys.readouterr().err)
     assert (digest(tmp_path / "tracking"), digest(tmp_path / "tracking.json")) == before and leftovers(tmp_path) == []
 

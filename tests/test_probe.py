@@ -36,16 +36,16 @@ def test_the_prior_is_the_most_frequent_offered_answer():
     assert prior_accuracy(items) == 0.75
 
 
-def test_the_probe_command_on_the_micro_tracks_model(micro_trained, micro_params, tmp_path, capsys):
+def test_the_probe_command_on_the_trained_tracks_model(trained_params, tmp_path, capsys):
     params = tmp_path / "params.yaml"
-    params.write_text(yaml.safe_dump(micro_params.model_dump()))
-    tracks = f"{micro_params.training.finetuning.out_dir}/tracks/checkpoint"
+    params.write_text(yaml.safe_dump(trained_params.model_dump()))
+    tracks = f"{trained_params.training.finetuning.out_dir}/tracks/checkpoint"
     assert main(["--params", str(params), "--checkpoint", tracks]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["test_questions"] > 0 and report["train_questions"] > report["test_questions"]
     assert all(0.0 <= report[name] <= 1.0 for name in ("prior", "window", "encoder", "first_token"))
 
-    base = f"{micro_params.training.base.out_dir}/checkpoint"
+    base = f"{trained_params.training.base.out_dir}/checkpoint"
     assert main(["--params", str(params), "--checkpoint", base]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "has no object encoder" in err

@@ -38,11 +38,9 @@ USERS_FILES = {  # a file output -> what a user's file there may look like (once
 
 
 @pytest.mark.parametrize("stage, name", sorted(USERS_FILES), ids=["-".join(k) for k in sorted(USERS_FILES)])
-def test_a_users_file_at_an_output_is_refused_whatever_it_starts_with(
-    stage, name, micro_trained, micro_params, tmp_path, capsys
-):
+def test_a_users_file_at_an_output_is_refused_whatever_it_starts_with(stage, name, trained_params, tmp_path, capsys):
     options, variant, _ = STAGE_OUTPUTS[stage]
-    params_path = _stage_params(micro_params, tmp_path, stage)
+    params_path = _stage_params(trained_params, tmp_path, stage)
     output = stage_outputs(parse_params(yaml.safe_load(params_path.read_text())), stage, variant)[name]
     output.path.parent.mkdir(parents=True, exist_ok=True)
     output.path.write_bytes(USERS_FILES[stage, name])
@@ -123,21 +121,16 @@ def test_a_read_only_mlflow_store_stops_the_stage_before_its_outputs_are_touched
     store = tmp_path / "store" / "mlflow.db"
     store.parent.mkdir()
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{store}")
-    import mlflow
 
-    working = mlflow.get_tracking_uri()
+    assert stage_main("tracking", options=lambda a: {"progress": False}, argv=["--params", str(params)]) == 0
+    capsys.readouterr()
+    before = digest(tmp_path / "tracking"), digest(tmp_path / "tracking.json")
+    params.write_text(yaml.safe_dump(deep_update(raw, {"tracking": {"tracker": {"max_age": 1}}})))
+    subprocess.run(["chattr", "+i", str(store)], check=True)
     try:
-        assert stage_main("tracking", options=lambda a: {"progress": False}, argv=["--params", str(params)]) == 0
-        capsys.readouterr()
-        before = digest(tmp_path / "tracking"), digest(tmp_path / "tracking.json")
-        params.write_text(yaml.safe_dump(deep_update(raw, {"tracking": {"tracker": {"max_age": 1}}})))
-        subprocess.run(["chattr", "+i", str(store)], check=True)
-        try:
-            code = stage_main("tracking", options=lambda a: {"progress": False}, argv=["--params", str(params)])
-        finally:
-            subprocess.run(["chattr", "-i", str(store)], check=True)
+        code = stage_main("tracking", options=lambda a: {"progress": False}, argv=["--params", str(params)])
     finally:
-        mlflow.set_tracking_uri(working)
+        subprocess.run(["chattr", "-i", str(store)], check=True)
     line = one_line(code, capsys.readouterr().err)
     assert "MLFLOW_TRACKING_URI" in line and "read-only" in line, line
     assert (digest(tmp_path / "tracking"), digest(tmp_path / "tracking.json")) == before
@@ -151,16 +144,13 @@ def test_a_tracking_server_that_does_not_answer_is_one_line_within_its_bounded_r
     silent.bind(("127.0.0.1", 0))
     silent.listen(16)
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"http://127.0.0.1:{silent.getsockname()[1]}")
-    import mlflow
 
     from tracklmm.runs.mlflow_runs import use_experiment
 
-    working = mlflow.get_tracking_uri()
     try:
         with pytest.raises(InputError, match="cannot be opened for writing") as err:
             use_experiment("tracklmm")
     finally:
-        mlflow.set_tracking_uri(working)
         silent.close()
     assert err.value.field == "MLFLOW_TRACKING_URI" and "MLFLOW_HTTP_REQUEST_TIMEOUT" not in os.environ
 

@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 import pytest
+import ray
 import torch
 import yaml
 from conftest import REPO, deep_update
@@ -66,7 +67,8 @@ def route(tmp_path_factory):
         extra = {"variant": "image"} if stage in ("finetuning", "evaluation") else options.get(stage, {})
         code = stage_main(stage, options=lambda args, extra=extra: extra, argv=["--params", str(params_path)])
         assert code == 0, stage
-    return {"root": root, "out": out, "params": parse_params(raw), "params_path": params_path, "made": made}
+    yield {"root": root, "out": out, "params": parse_params(raw), "params_path": params_path, "made": made}
+    ray.shutdown()  # the route's Ray session (this process's) ends with its module, not idle to the last test
 
 
 def test_the_rehearsal_params_are_the_real_preset_but_for_paths_and_sizes():

@@ -15,9 +15,11 @@ import numpy as np
 import pytest
 import yaml
 from conftest import free_port
+from test_dvc import SMALL
 
 from tracklmm.ask import Asker, load_for_asking, main
 from tracklmm.data.ctag import format_ctag
+from tracklmm.data.nuscenes_db import open_nuscenes
 from tracklmm.layout import upstream
 from tracklmm.runs.registry import asker_settings
 from tracklmm.tracking.keyobjects import project_to_camera
@@ -28,34 +30,38 @@ def _settings(params) -> dict:
 
 
 @pytest.fixture(scope="module")
-def params_file(micro_params, tmp_path_factory) -> Path:
+def params_file(trained_params, tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("ask") / "params.yaml"
-    path.write_text(yaml.safe_dump(micro_params.model_dump(mode="json")))
+    path.write_text(yaml.safe_dump(trained_params.model_dump(mode="json")))
     return path
 
 
 @pytest.fixture(scope="module")
-def tagged_question(micro_nusc, micro_params):
+def tagged_question(trained_params):
     """A question whose c-tag names a real object: (scene name, frame number, question, instance token)."""
-    scene = micro_nusc.get("scene", micro_nusc.sample[0]["scene_token"])
+    prepared = Path(trained_params.prepare.out_dir)
+    index = json.loads((prepared / "index.json").read_text())
+    nusc = open_nuscenes(prepared / index["dataroot"], index["version"])
+    scene = nusc.get("scene", nusc.sample[0]["scene_token"])
     token, frame = scene["first_sample_token"], 0
     for _ in range(6):  # a frame with history
-        token, frame = micro_nusc.get("sample", token)["next"], frame + 1
-    sample = micro_nusc.get("sample", token)
+        token, frame = nusc.get("sample", token)["next"], frame + 1
+    sample = nusc.get("sample", token)
+    camera = nusc.get("sample_data", sample["data"]["CAM_FRONT"])
     for ann_token in sample["anns"]:
-        ann = micro_nusc.get("sample_annotation", ann_token)
+        ann = nusc.get("sample_annotation", ann_token)
         if not ann["category_name"].startswith("vehicle."):
             continue
-        uv, in_front = project_to_camera(micro_nusc, token, "CAM_FRONT", np.array([ann["translation"]]))
-        if in_front[0] and 0 < uv[0, 0] < 1600 and 0 < uv[0, 1] < 900:
+        uv, in_front = project_to_camera(nusc, token, "CAM_FRONT", np.array([ann["translation"]]))
+        if in_front[0] and 0 < uv[0, 0] < camera["width"] and 0 < uv[0, 1] < camera["height"]:
             tag = format_ctag(1, "CAM_FRONT", float(uv[0, 0]), float(uv[0, 1]))
             return scene["name"], frame, f"What is the moving status of object {tag}?", ann["instance_token"]
-    pytest.fail("the micro world has no vehicle in front of the ego at frame 6 of its first scene")
+    pytest.fail("the pipeline's world has no vehicle in front of the ego at frame 6 of its first scene")
 
 
-def test_ask_puts_the_named_object_first(micro_trained, micro_params, params_file, tagged_question, capsys):
+def test_ask_puts_the_named_object_first(trained_params, params_file, tagged_question, capsys):
     scene, frame, question, instance = tagged_question
-    checkpoint = Path(micro_params.training.finetuning.out_dir) / "tracks" / "checkpoint"
+    checkpoint = Path(trained_params.training.finetuning.out_dir) / "tracks" / "checkpoint"
     code = main(
         [
             "--checkpoint",
@@ -73,25 +79,25 @@ def test_ask_puts_the_named_object_first(micro_trained, micro_params, params_fil
         ]
     )
     out = capsys.readouterr().out.splitlines()
-    assert code == 0  # out[0] is the answer (the micro model's may be empty)
+    assert code == 0  # out[0] is the answer (the tiny model's may be empty)
     assert out[1].startswith("tracks used (gt")
     assert out[2].split()[1] == instance  # slot 0: the object the c-tag names
-    assert 2 <= len(out) - 2 <= micro_params.tracking.key_objects.max_objects
+    assert 2 <= len(out) - 2 <= trained_params.tracking.key_objects.max_objects
 
 
-def test_ask_from_the_registry_matches_the_folder(micro_trained, micro_params, tagged_question):
+def test_ask_from_the_registry_matches_the_folder(trained_params, tagged_question):
     scene, frame, question, _ = tagged_question
     folder = Asker(
-        *load_for_asking(str(Path(micro_params.training.finetuning.out_dir) / "tracks" / "checkpoint")),
-        _settings(micro_params),
+        *load_for_asking(str(Path(trained_params.training.finetuning.out_dir) / "tracks" / "checkpoint")),
+        _settings(trained_params),
     )
-    registry = Asker(*load_for_asking("models:/tracklmm-tracks@candidate"), _settings(micro_params))
+    registry = Asker(*load_for_asking("models:/tracklmm-tracks@candidate"), _settings(trained_params))
     sample = folder.sample_token(scene, str(frame))
     assert folder.answer(sample, question) == registry.answer(sample, question)
 
 
-def test_ask_bad_scene_is_one_line(micro_trained, micro_params, params_file, capsys):
-    checkpoint = Path(micro_params.training.finetuning.out_dir) / "tracks" / "checkpoint"
+def test_ask_bad_scene_is_one_line(trained_params, params_file, capsys):
+    checkpoint = Path(trained_params.training.finetuning.out_dir) / "tracks" / "checkpoint"
     code = main(
         [
             "--checkpoint",
@@ -112,13 +118,14 @@ def test_ask_bad_scene_is_one_line(micro_trained, micro_params, params_file, cap
 
 
 def test_ask_refuses_a_ctag_outside_its_image_and_a_question_that_is_no_text(
-    micro_trained, micro_params, params_file, tagged_question, capsys
+    trained_params, params_file, tagged_question, capsys
 ):
     scene, frame, _, _ = tagged_question
-    checkpoint = str(Path(micro_params.training.finetuning.out_dir) / "tracks" / "checkpoint")
+    checkpoint = str(Path(trained_params.training.finetuning.out_dir) / "tracks" / "checkpoint")
     argv = ["--checkpoint", checkpoint, "--scene", scene, "--frame", str(frame), "--params", str(params_file)]
+    size = f"{SMALL['image_width']}x{SMALL['image_height']}"  # the pipeline's world
     for question, words in (
-        ("What is <c1,CAM_FRONT,5000.0,5000.0> doing?", "lies outside the 1600x900 image"),
+        ("What is <c1,CAM_FRONT,5000.0,5000.0> doing?", f"lies outside the {size} image"),
         ("Is it moving?\udcff", "--question: not UTF-8 text"),  # bytes the shell passed undecoded
     ):
         code = main([*argv, "--question", question])
@@ -162,7 +169,7 @@ def _env_with_venv() -> dict:
 
 
 @pytest.mark.timeout(240)
-def test_mlflow_models_serve_answers_like_ask(micro_trained, micro_params, tagged_question):
+def test_mlflow_models_serve_answers_like_ask(trained_params, tagged_question):
     scene, frame, question, _ = tagged_question
     port = free_port()
     server = subprocess.Popen(
@@ -213,7 +220,7 @@ def test_mlflow_models_serve_answers_like_ask(micro_trained, micro_params, tagge
     finally:
         os.killpg(server.pid, 15)
         server.wait(timeout=30)
-    asker = Asker(*load_for_asking("models:/tracklmm-tracks@candidate"), _settings(micro_params))
+    asker = Asker(*load_for_asking("models:/tracklmm-tracks@candidate"), _settings(trained_params))
     expected = asker.answer(asker.sample_token(scene, str(frame)), question)
     assert served["answer"] == expected["answer"]
     assert json.loads(served["tracks"]) == expected["tracks"]

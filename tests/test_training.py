@@ -1,5 +1,7 @@
-"""Training on Ray Train (tiny preset, CPU, 2 workers): checkpoints, phases, MLflow, registry.
-(A worker crash, kill -9 and resume: test_cluster.py; a stage with MLflow off: test_rehearsal.py.)"""
+"""Training on Ray Train (tiny preset, CPU, 2 workers: the models the whole pipeline's `dvc repro`
+trained, conftest's ``trained_params``): checkpoints, phases, MLflow, registry. (A worker crash:
+test_faults.py; a stage stopped and resumed: test_cluster.py; a stage with MLflow off:
+test_rehearsal.py.)"""
 
 from __future__ import annotations
 
@@ -16,33 +18,27 @@ from tracklmm.inputs.collate import uses_tracker
 from tracklmm.model.checkpoint import lineage, load_model, read_checkpoint
 
 
-@pytest.fixture(scope="module")
-def base_run(micro_trained):
-    return micro_trained["base"]
-
-
-def test_base_trains_with_ddp_and_reports(base_run, micro_params):
-    out = micro_params.training.base.out_dir
-    metrics = json.loads(open(f"{micro_params.training.metrics_dir}/base.json").read())
-    assert metrics["steps"] == 96 // (8 * 2) and metrics["synthetic_world"] is True
+def test_base_trains_with_ddp_and_reports(trained_params):
+    training = trained_params.training
+    out = training.base.out_dir
+    metrics = json.loads(open(f"{training.metrics_dir}/base.json").read())
+    per_step = training.base.batch_size * training.ray.num_workers
+    assert training.ray.num_workers == 2 and metrics["steps"] == training.max_examples // per_step > 2
+    assert metrics["synthetic_world"] is True
     meta, tensors = read_checkpoint(f"{out}/checkpoint")
     assert meta["phase"] == "all" and not any(n.startswith("visual.") for n in tensors)
     # trained reading tracks (inputs: tracks), kept as an image model: its trajectory encoder is left out
-    assert micro_params.training.base.inputs == "tracks" and meta["model"]["variant"] == "image"
+    assert training.base.inputs == "tracks" and meta["model"]["variant"] == "image"
     assert not any(n.startswith(("object_encoder.", "ego_encoder.", "query_former.traj_proj")) for n in tensors)
-    rows = open(f"{micro_params.training.metrics_dir}/base_loss.csv").read().splitlines()
+    rows = open(f"{training.metrics_dir}/base_loss.csv").read().splitlines()
     assert rows[0] == "step,loss,lr" and [int(r.split(",")[0]) for r in rows[1:]] == list(
         range(1, metrics["steps"] + 1)
     )
 
 
-@pytest.fixture(scope="module")
-def pretrain_run(micro_trained):
-    return micro_trained["pretraining"]
-
-
-def test_pretraining_trains_only_its_set(pretrain_run, micro_params):
-    pretrained = f"{micro_params.training.pretraining.out_dir}/checkpoint"
+def test_pretraining_trains_only_its_set(trained_params):
+    training = trained_params.training
+    pretrained = f"{training.pretraining.out_dir}/checkpoint"
     meta, tensors = read_checkpoint(pretrained)
     assert meta["phase"] == "pretraining"
     assert tensors and all(
@@ -50,7 +46,7 @@ def test_pretraining_trains_only_its_set(pretrain_run, micro_params):
         for n in tensors
     )
     assert [p.name for p in lineage(pretrained)] == ["checkpoint", "checkpoint"]
-    base = load_file(f"{micro_params.training.base.out_dir}/checkpoint/model.safetensors")
+    base = load_file(f"{training.base.out_dir}/checkpoint/model.safetensors")
     model = load_model(pretrained)
     params = dict(model.named_parameters())
     for name, value in base.items():  # everything the base trained is there, bit for bit
@@ -58,13 +54,16 @@ def test_pretraining_trains_only_its_set(pretrain_run, micro_params):
             assert torch.equal(params[name], value), name
 
 
-def test_finetuning_and_registry(micro_trained, micro_params):
-    summary = micro_trained["tracks"]
-    assert summary["registered"]["name"] == "tracklmm-tracks"
+def test_finetuning_and_registry(trained_params):
     from tracklmm.runs.registry import load_registered
 
+    checkpoint = f"{trained_params.training.finetuning.out_dir}/tracks/checkpoint"
+    client = mlflow.tracking.MlflowClient()
+    run_id = json.loads(open(f"{checkpoint}/config.json").read())["mlflow_run_id"]
+    candidate = client.get_model_version_by_alias("tracklmm-tracks", "candidate")
+    assert candidate.run_id == run_id  # the fine-tuning registered what it wrote
     registered, tokenizer = load_registered("models:/tracklmm-tracks@candidate")
-    local = load_model(f"{micro_params.training.finetuning.out_dir}/tracks/checkpoint")
+    local = load_model(checkpoint)
     g = torch.Generator().manual_seed(0)
     batch = {
         "clip_tokens": torch.randn(1, 6, 17, 64, generator=g),
@@ -79,13 +78,12 @@ def test_finetuning_and_registry(micro_trained, micro_params):
         assert torch.equal(registered(batch)["logits"], local(batch)["logits"])
 
     runs = mlflow.search_runs(
-        experiment_names=["tracklmm"],  # other tests fine-tune other variants in this store
+        experiment_names=[trained_params.mlflow.experiment],
         filter_string="tags.stage = 'finetuning' and tags.variant = 'tracks'",
     )
     run = runs.iloc[0]
     assert run["tags.variant"] == "tracks" and run["tags.data_source"] == "synthetic"
     assert run["params.finetuning.mix_p"] == "0.25" and "metrics.final_loss" in run
-    client = mlflow.tracking.MlflowClient()
     inputs = client.get_run(run["run_id"]).inputs.dataset_inputs  # the UI's Dataset column
     assert [(i.dataset.name, i.dataset.digest) for i in inputs] == [("prepared", run["tags.data_digest"])]
     assert inputs[0].tags[0].value == "training"
@@ -106,7 +104,7 @@ def test_mixing_rate_matches_p():
     assert random.getstate() == state  # the draw leaves the global stream alone
 
 
-def test_bare_loop_without_ray(micro_trained, micro_params):
+def test_bare_loop_without_ray(trained_params):
     """The same loop runs outside Ray (benchmarks compare the two)."""
 
     from tracklmm.data.index import load_index
@@ -114,14 +112,13 @@ def test_bare_loop_without_ray(micro_trained, micro_params):
     from tracklmm.training.loop import PlainSession, train_worker
     from tracklmm.training.stages import Inputs, _base_checkpoint, model_config, train_config
 
-    inputs = Inputs.of(micro_params)
+    params = trained_params
+    inputs = Inputs.of(params)
     base, tokenizer, base_cfg = _base_checkpoint(inputs.upstream)
-    cfg = model_config(micro_params.training, "image", base_cfg)
+    cfg = model_config(params.training, "image", base_cfg)
     examples = ex.drivelm_examples(inputs.upstream.drivelm_dir / "train_llama.json")[:32]
     index = load_index(inputs.upstream.index)
-    config = train_config(
-        inputs, micro_params.training.finetuning, cfg, examples, [base], tokenizer, index.dataroot, new=()
-    )
+    config = train_config(inputs, params.training.finetuning, cfg, examples, [base], tokenizer, index.dataroot, new=())
     session = PlainSession()
     train_worker(config, session)
     assert session.reports and session.reports[-1]["step"] == 32 // 8
