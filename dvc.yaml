@@ -2,6 +2,33 @@
 # what its own record says it wrote (src/tracklmm/outputs.py) and refuses anything else; without
 # it DVC deletes whatever is there, a user's file included, before the stage can look.
 stages:
+  # One stage per user file (params inputs.files; none on the embedded default): DVC hashes the
+  # file, the stage records its content, and the stage that reads it depends on its records.
+  input:
+    foreach: ${inputs.files}
+    do:
+      cmd: python stages/input.py --params params.yaml --name ${key}
+      deps:
+        - ${item.path}
+        - stages/input.py
+        - src/tracklmm/__init__.py
+        - src/tracklmm/cli.py
+        - src/tracklmm/config.py
+        - src/tracklmm/env.py
+        - src/tracklmm/errors.py
+        - src/tracklmm/io.py
+        - src/tracklmm/layout.py
+        - src/tracklmm/outputs.py
+        - src/tracklmm/pipeline.py
+        - src/tracklmm/userfiles.py
+        - src/tracklmm/model/__init__.py
+        - src/tracklmm/model/config.py
+      params:
+        - inputs
+      outs:
+        - ${inputs.records_dir}/${item.reader}/${key}.json:
+            persist: true
+
   prepare:
     cmd: python stages/prepare.py --params params.yaml
     deps:
@@ -21,6 +48,7 @@ stages:
       - src/tracklmm/synthetic
       - src/tracklmm/model/__init__.py
       - src/tracklmm/model/config.py
+      - ${inputs.records_dir}/prepare
     params:
       - seed
       - prepare
@@ -109,6 +137,7 @@ stages:
       - ${prepare.out_dir}
       - ${drivelm.out_dir}
       - ${annotation.out}
+      - ${inputs.records_dir}/tracking
     params:
       - seed
       - mlflow.experiment
@@ -150,6 +179,7 @@ stages:
       - ${drivelm.out_dir}
       - ${annotation.out}
       - ${tracking.out_dir}
+      - ${inputs.records_dir}/base
     params:
       - seed
       - mlflow.experiment

@@ -190,3 +190,7 @@ report:                      # one table across variants (the paper's Table 1 on
   markdown: reports/results.md
   plot: reports/results.png
   summary: metrics/report.json
+
+inputs:                       # the user's files, as DVC sees them (real route; the embedded default reads none)
+  records_dir: data/inputs    # <stage>/<name>.json: one record per file, the reading stage depends on its folder
+  files: {}                   # name -> {path, reader}: python -m tracklmm.presets writes it from the paths above

@@ -11,6 +11,7 @@ from conftest import REPO, deep_update, default_params_dict, write_params
 
 from tracklmm.config import load_params, parse_params, read_yaml
 from tracklmm.errors import InputError
+from tracklmm.layout import user_files
 from tracklmm.presets import applied, main, preset_values
 from tracklmm.rehearsal.standins import SUBMISSION
 
@@ -49,13 +50,14 @@ def _at(node: dict, dotted: str):
 
 def test_the_applied_preset_differs_from_the_default_only_where_it_says(tmp_path, capsys):
     """The documented command on a copy of params.yaml: the result validates; what changed is what
-    the preset names, and every value it names changed (it holds only differences); params.yaml's
-    comments stay; a second run changes nothing."""
+    the preset names, and every value it names changed (it holds only differences), and
+    inputs.files, made from the paths; params.yaml's comments stay; a second run changes nothing."""
     target = tmp_path / "params.yaml"
     target.write_text((REPO / "params.yaml").read_text())
     assert main([str(REAL), "--params", str(target)]) == 0
     named = preset_values(read_yaml(REAL), source=str(REAL))
-    assert f"{len(named)} values set from" in capsys.readouterr().out
+    assert f"{len(named) + 1} values set from" in capsys.readouterr().out
+    named["inputs.files"] = user_files(parse_params(yaml.safe_load(target.read_text())))
     default, result = yaml.safe_load((REPO / "params.yaml").read_text()), yaml.safe_load(target.read_text())
     before, after = _leaves(default), _leaves(result)
     changed = {key for key in before.keys() | after.keys() if before.get(key) != after.get(key)}
@@ -181,5 +183,9 @@ def test_every_path_is_written_once(preset):
     owned |= {read.key for read in inputs(real)}
     paths = {key: value for key, value in _leaves(raw).items() if isinstance(value, str) and "/" in value}
     paths.pop("evaluation.judge_url")  # a URL, not a path
+    # inputs.files repeats the user's paths for DVC (dvc.yaml's foreach reads only a list of its own);
+    # it is derived from them, and every stage dvc repro runs checks that it still is
+    assert raw["inputs"]["files"] == user_files(params)
+    paths = {key: value for key, value in paths.items() if not key.startswith("inputs.files.")}
     assert set(paths) <= owned, sorted(set(paths) - owned)
     assert len(set(paths.values())) == len(paths), paths

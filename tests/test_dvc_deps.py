@@ -51,7 +51,9 @@ def closure(script: Path) -> set[Path]:
 
 
 def stages() -> dict[str, dict]:
-    return yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]
+    """dvc.yaml's stages by name, a foreach stage as the stage it makes for each entry (``do``)."""
+    declared = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]
+    return {name: stage.get("do", stage) for name, stage in declared.items()}
 
 
 def script_of(stage: dict) -> Path:

@@ -446,6 +446,33 @@ class Report(Section):
     summary: str = Field(..., description="the numbers behind both, each variant's own metrics (JSON)")
 
 
+InputName = Annotated[str, Field(pattern=r"^[a-z][a-z0-9_]{0,63}$")]
+
+
+class UserFile(Section):
+    path: str = Field(..., min_length=1, description="a file or folder of the user's that a stage reads; DVC hashes it")
+    reader: Literal["prepare", "tracking", "base"] = Field(
+        ..., description="the stage that reads it: its record goes in that stage's folder under records_dir"
+    )
+
+
+class UserInputs(Section):
+    """The user's files as DVC sees them (the real route): dvc.yaml's ``input@<name>`` stage, one
+    per file, records its content; the stage that reads it depends on its records."""
+
+    records_dir: str = Field(
+        ...,
+        description="a record per user file, in a folder per reading stage (<records_dir>/<stage>/<name>.json): "
+        "what that stage depends on, so an input edited in place reruns it",
+    )
+    files: dict[InputName, UserFile] = Field(
+        ...,
+        description="the user's files DVC hashes, by name (one input@<name> stage records each): the paths the "
+        "other sections name, as layout.user_files derives them (python -m tracklmm.presets writes the list; "
+        "every stage refuses one that differs); empty on the embedded default, which reads none",
+    )
+
+
 class MLflowSettings(Section):
     experiment: str = Field(..., min_length=1, description="the MLflow experiment every stage logs its runs in")
     enabled: bool
@@ -462,6 +489,7 @@ class Params(Section):
     training: Training
     evaluation: Evaluation
     report: Report
+    inputs: UserInputs
 
 
 def _key_path(loc: tuple) -> str:

@@ -193,12 +193,54 @@ def inputs(params: Params) -> list[Read]:
     return reads
 
 
+# What each path of ``inputs`` is to DVC: (its name in inputs.files, the stage that reads it). The
+# dataroot is hashed as its version's tables; no image folder is (image_base, the dataroot's
+# samples/ and sweeps/: tens to hundreds of GB), and the feature cache keys images by content, so
+# an image changed in place is read afresh whenever a stage that reads it reruns.
+USER_FILES = {
+    "prepare.nuscenes.dataroot": ("nuscenes_tables", "prepare"),
+    "prepare.nuscenes.drivelm_train": ("drivelm_train", "prepare"),
+    "prepare.nuscenes.drivelm_test": ("drivelm_test", "prepare"),
+    "tracking.detections": ("detections", "tracking"),
+    "tracking.external_tracks": ("external_tracks", "tracking"),
+    "training.base.llm_path": ("llm", "base"),
+    "training.base.adapter_checkpoint": ("adapter", "base"),
+    "training.base.tokenizer_path": ("tokenizer", "base"),
+    "training.base.clip_checkpoint": ("clip", "base"),
+}
+
+
+def user_files(params: Params) -> dict[str, dict[str, str]]:
+    """``inputs.files`` as these params' paths make it: {name: {"path", "reader"}}."""
+    files = {}
+    for read in inputs(params):
+        if read.key not in USER_FILES:
+            continue
+        name, reader = USER_FILES[read.key]
+        path = read.path / params.prepare.nuscenes.version if name == "nuscenes_tables" else read.path
+        files[name] = {"path": str(path), "reader": reader}
+    return files
+
+
+def _user_files_differ(listed: dict, expected: dict) -> str | None:
+    """The first difference between ``inputs.files`` and what the paths make it, or None."""
+    for name in sorted(set(listed) | set(expected)):
+        if name not in expected:
+            return f"lists {name!r}, which these params do not read"
+        if name not in listed:
+            return f"lacks {name!r} ({expected[name]['path']}, read by {expected[name]['reader']})"
+        if listed[name] != expected[name]:
+            return f"{name!r} is {listed[name]}, but these params make it {expected[name]}"
+    return None
+
+
 def caches(params: Params) -> list[tuple[str, Path]]:
     """Places stages add files to and never clear: they may not overlap an output or an input either."""
     return [
         ("training.feature_cache", Path(params.training.feature_cache)),
         ("training.runs_dir", Path(params.training.runs_dir)),
         ("evaluation.judge_cache", Path(params.evaluation.judge_cache)),
+        ("inputs.records_dir", Path(params.inputs.records_dir)),
     ]
 
 
@@ -230,6 +272,16 @@ def check_layout(params: Params, *, source: str = "params", cwd: Path | None = N
 
     def refuse(key: str, message: str) -> None:
         raise InputError(message + "; nothing was written", file=source, field=key)
+
+    if os.environ.get("DVC_STAGE"):  # run by `dvc repro`, which reruns it only for what the list names
+        listed = {name: entry.model_dump() for name, entry in params.inputs.files.items()}
+        difference = _user_files_differ(listed, user_files(params))
+        if difference:
+            refuse(
+                "inputs.files",
+                f"{difference}: under DVC it must list the files these params read, for DVC to hash "
+                "(`python -m tracklmm.presets --inputs` rewrites it from the paths)",
+            )
 
     for _stage, key, path in written:
         for what, place in protected + project:

@@ -16,6 +16,7 @@ from tracklmm.config import Params
 from tracklmm.layout import upstream
 
 STAGES = {
+    "input": "tracklmm.userfiles:run_input",
     "prepare": "tracklmm.prepare:run_prepare",
     "annotation": "tracklmm.annotation.run:run_annotation",
     "drivelm": "tracklmm.data.qa_sets:run_drivelm",

@@ -1,7 +1,8 @@
 """Params presets: a file of only the values that differ from the default, applied onto params.yaml.
 
 ``python -m tracklmm.presets params/real-nuscenes.yaml`` sets each of the preset's values in
-params.yaml (its comments and order kept), after checking that the result is valid params;
+params.yaml (its comments and order kept), after checking that the result is valid params, and
+``inputs.files`` from the paths it names (``--inputs`` alone rewrites only that list);
 ``git checkout params.yaml`` returns to the default. A preset's sections merge key by key; a value
 that is not a params section (a list, ``model_overrides``' free-form map) replaces the default's
 whole, so a preset can also empty one.
@@ -23,6 +24,7 @@ from tracklmm.cli import guarded
 from tracklmm.config import Params, Section, parse_params, read_yaml
 from tracklmm.errors import InputError
 from tracklmm.io import atomic_path
+from tracklmm.layout import user_files
 
 
 def _section_of(model: type[BaseModel], key: str) -> type[Section] | None:
@@ -61,8 +63,11 @@ def apply_preset(params: dict, preset: dict, *, source: str) -> dict:
 
 
 def applied(preset_path: str | Path, params_path: str | Path) -> dict:
-    """The params file with the preset applied, as a plain mapping (neither file is changed)."""
-    return apply_preset(read_yaml(params_path), read_yaml(preset_path), source=str(preset_path))
+    """The params file with the preset applied and ``inputs.files`` made from its paths, as a
+    plain mapping (neither file is changed)."""
+    merged = apply_preset(read_yaml(params_path), read_yaml(preset_path), source=str(preset_path))
+    merged["inputs"]["files"] = user_files(parse_params(merged, source=str(preset_path)))
+    return merged
 
 
 def _plain(value):
@@ -73,23 +78,29 @@ def _plain(value):
     return value
 
 
-def apply_to_file(params_path: Path, preset_path: Path) -> list[str]:
-    """Set the preset's values in the params file in place, keeping its comments; nothing is
-    written unless the result validates. Returns the keys whose value changed."""
-    preset = read_yaml(preset_path)
-    before = read_yaml(params_path)
-    values = preset_values(preset, source=str(preset_path))
-    merged = apply_preset(before, preset, source=str(preset_path))
-    parse_params(merged, source=f"{params_path} with {preset_path}")  # a preset for another schema fails here
+def apply_to_file(params_path: Path, preset_path: Path | None) -> list[str]:
+    """Set the preset's values (none without one) in the params file in place, and
+    ``inputs.files`` from the paths the result names, keeping its comments; nothing is written
+    unless the result validates. Returns the keys whose value changed."""
+    preset = {} if preset_path is None else read_yaml(preset_path)
+    source = str(preset_path or params_path)
+    values = preset_values(preset, source=source)
+    merged = apply_preset(read_yaml(params_path), preset, source=source)
+    # a preset for another schema fails here
+    params = parse_params(merged, source=f"{params_path} with {preset_path}" if preset_path else str(params_path))
+    values["inputs.files"] = user_files(params)
 
-    def flow(value):
+    def flow(value, *, block: bool = False):
+        """Lists and maps of values on one line; a map of maps (inputs.files) one key a line."""
         if isinstance(value, list):
             seq = CommentedSeq(flow(item) for item in value)
             seq.fa.set_flow_style()
             return seq
         if isinstance(value, dict):
-            mapping = CommentedMap((key, flow(item)) for key, item in value.items())
-            mapping.fa.set_flow_style()
+            block = block or any(isinstance(item, dict) for item in value.values())
+            mapping = CommentedMap((key, flow(item, block=block)) for key, item in value.items())
+            if not block:
+                mapping.fa.set_flow_style()
             return mapping
         return value
 
@@ -119,13 +130,19 @@ def apply_to_file(params_path: Path, preset_path: Path) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     env.configure()
     parser = argparse.ArgumentParser(prog="python -m tracklmm.presets", description=__doc__.splitlines()[0])
-    parser.add_argument("preset", help="a preset file, e.g. params/real-nuscenes.yaml")
+    parser.add_argument("preset", nargs="?", help="a preset file, e.g. params/real-nuscenes.yaml")
     parser.add_argument("--params", default="params.yaml", help="the params file to set them in (default params.yaml)")
+    parser.add_argument(
+        "--inputs", action="store_true", help="no preset: only rewrite inputs.files from the paths the params name"
+    )
     args = parser.parse_args(argv)
+    if (args.preset is None) != args.inputs:
+        parser.error("give a preset file, or --inputs alone")
 
     def body():
-        changed = apply_to_file(Path(args.params), Path(args.preset))
-        print(f"{args.params}: {len(changed)} values set from {args.preset} (git checkout {args.params} undoes it)")
+        changed = apply_to_file(Path(args.params), Path(args.preset) if args.preset else None)
+        origin = args.preset or "its paths"
+        print(f"{args.params}: {len(changed)} values set from {origin} (git checkout {args.params} undoes it)")
         for key in changed:
             print(f"  {key}")
 

@@ -23,9 +23,10 @@ from pathlib import Path
 
 import yaml
 
-from tracklmm.config import SimulatedDetector, SyntheticWorld
+from tracklmm.config import SimulatedDetector, SyntheticWorld, parse_params
 from tracklmm.data.drivelm_format import extract_test_format
 from tracklmm.data.nuscenes_db import open_nuscenes
+from tracklmm.layout import user_files
 from tracklmm.model.config import PRESET_DIR, flatten_overrides, load_preset
 from tracklmm.rehearsal import weights
 from tracklmm.synthetic.world import generate_world
@@ -81,6 +82,7 @@ ALLOWED_CHANGES = (
     "annotation.workers",
     "evaluation.batch_size",
     "evaluation.max_new_tokens",
+    "inputs.files",  # made from the paths above
     *(f"evaluation.submission.{key}" for key in SUBMISSION),
     *(
         f"training.{stage}.{knob}"
@@ -283,6 +285,7 @@ def rehearsal_params(real: dict, files: dict[str, Path], *, max_examples: int | 
         training[stage].update(epochs=1, warmup_epochs=0.2, batch_size=8, max_length=192, checkpoint_every=100)
     params["evaluation"].update(batch_size=16, max_new_tokens=16)
     params["evaluation"]["submission"].update(SUBMISSION)
+    params["inputs"]["files"] = user_files(parse_params(params, source="the rehearsal's params"))  # their paths
     return params
 
 
