@@ -15,13 +15,12 @@ import pytest
 import yaml
 from conftest import PIPELINE_DIR, REPO, processes_with, write_params
 
-SMALL = {
-    "scenes": {"train": 2, "val": 1, "test": 1, "base": 1},
-    "samples_per_scene": 7,
-    "image_width": 480,
-    "image_height": 270,
-    "objects_per_scene": {"min": 4, "max": 6},
-}
+sys.path.insert(0, str(REPO / "tools"))
+import data_manifest  # tools/ is no package
+
+# The world the whole pipeline runs on: the one whose data-stage bytes the manifest holds.
+MANIFEST = json.loads(data_manifest.MANIFEST.read_text())
+SMALL = MANIFEST["world"]
 
 
 def make_clone(tmp: Path, world: dict | None = SMALL):
@@ -177,9 +176,10 @@ class WholePipeline:
 @pytest.mark.timeout(900)
 def test_whole_pipeline_end_to_end():
     """`dvc repro` of every stage on the small world: report, outputs, MLflow runs and champions,
-    a clean `dvc status`; pushed to the default remote and pulled into another clone, whose status
-    is clean and whose repro runs nothing; then a knob of annotation reruns annotation and what
-    reads it (tracking), not prepare or drivelm."""
+    the data stages' files byte for byte as the committed manifest holds them, a clean `dvc status`;
+    pushed to the default remote and pulled into another clone, whose status is clean and whose
+    repro runs nothing; then a knob of annotation reruns annotation and what reads it (tracking),
+    not prepare or drivelm."""
     pipeline = WholePipeline(Path(os.environ[PIPELINE_DIR]))
     root, run, params = pipeline.root, pipeline.run, pipeline.params
     returncode, output = pipeline.wait(timeout=850)
@@ -199,6 +199,10 @@ def test_whole_pipeline_end_to_end():
         assert (root / "data" / "evaluation" / variant / "predictions.json").is_file()
         scores = json.loads((root / "metrics" / "evaluation" / f"{variant}.json").read_text())
         assert scores["synthetic_world"] and 0.0 <= scores["final"]["score"] <= 1.0
+    # The same bytes on every machine: each data-stage file as tools/data_manifest.py recorded it.
+    found = data_manifest.file_digests(root, data_manifest.data_outs(params))
+    differing = data_manifest.differences(MANIFEST["files"], found)
+    assert not differing, "data-stage outputs not as in tests/data/data_manifest.json:\n" + "\n".join(differing[:40])
     for path in (
         "models/base/checkpoint",
         "models/base/tokenizer",

@@ -53,6 +53,35 @@ LIDAR_TRANSLATION = (0.94, 0.0, 1.84)
 LIDAR_ROTATION = Quaternion(axis=[0, 0, 1], angle=-np.pi / 2)  # real LIDAR_TOP: -90 deg about z
 
 
+def matmul(points: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """``points @ matrix`` (points (..., k), matrix (k, m)) as elementwise products summed in index
+    order, so the same bits on every machine. numpy's ``@`` hands this to BLAS, whose kernel is
+    chosen per CPU (with FMA or without, another summation order): the last bit then differs, and
+    where a coordinate lies on a tie of the rounding that writes it (a height of 0.7845 m written
+    to 1e-3 m), that bit decides the file's bytes."""
+    points = np.asarray(points, dtype=float)
+    product = points[..., 0, None] * matrix[0]
+    for k in range(1, matrix.shape[0]):
+        product = product + points[..., k, None] * matrix[k]
+    return product
+
+
+def rotation_matrix(quaternion) -> np.ndarray:
+    """The 3x3 rotation of a [w, x, y, z] quaternion (a Quaternion or its elements), from the
+    elements by scalar arithmetic: pyquaternion's ``rotation_matrix`` multiplies two 4x4 matrices
+    with ``np.dot``, which is BLAS (see ``matmul``)."""
+    elements = quaternion.elements if isinstance(quaternion, Quaternion) else quaternion
+    w, x, y, z = (float(v) for v in elements)
+    s = 2.0 / (w * w + x * x + y * y + z * z)
+    return np.array(
+        [
+            [1.0 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w)],
+            [s * (x * y + z * w), 1.0 - s * (x * x + z * z), s * (y * z - x * w)],
+            [s * (x * z - y * w), s * (y * z + x * w), 1.0 - s * (x * x + y * y)],
+        ]
+    )
+
+
 def yaw_quaternion(yaw: float) -> Quaternion:
     return Quaternion(axis=[0.0, 0.0, 1.0], angle=float(yaw))
 
@@ -61,7 +90,7 @@ def camera_rotation(spec: CameraSpec) -> Quaternion:
     """Camera-to-ego rotation: the level camera turned by its yaw (about [0.5,-0.5,0.5,-0.5] at 0)."""
     yaw = np.deg2rad(spec.yaw_deg)
     rz = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
-    return Quaternion(matrix=rz @ _CAMERA_AXES_IN_EGO)
+    return Quaternion(matrix=matmul(rz, _CAMERA_AXES_IN_EGO))
 
 
 def intrinsic(spec: CameraSpec, width: int, height: int) -> np.ndarray:
@@ -98,13 +127,13 @@ class Pose:
 
     @classmethod
     def from_quaternion(cls, q: Quaternion, t) -> Pose:
-        return cls(q.rotation_matrix, np.asarray(t, dtype=float), q)
+        return cls(rotation_matrix(q), np.asarray(t, dtype=float), q)
 
     def apply(self, points: np.ndarray) -> np.ndarray:
-        return points @ self.rotation.T + self.translation
+        return matmul(points, self.rotation.T) + self.translation
 
     def inverse_apply(self, points: np.ndarray) -> np.ndarray:
-        return (points - self.translation) @ self.rotation
+        return matmul(points - self.translation, self.rotation)
 
 
 # Box edges as corner-index pairs, for clipping against the camera's near plane.
@@ -130,7 +159,7 @@ def project_box_silhouette(corners_cam: np.ndarray, K: np.ndarray, near: float =
         frac = (near - a[:, 2]) / (b[:, 2] - a[:, 2])
         points.append(a + frac[:, None] * (b - a))
     pts = np.concatenate(points)
-    uvw = pts @ K.T
+    uvw = matmul(pts, K.T)
     return uvw[:, :2] / uvw[:, 2:3]
 
 

@@ -140,9 +140,9 @@ def data_digest(index_path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else "none"
 
 
-def log_data_input(index_path) -> None:
+def log_data_input(index_path, context: str) -> None:
     """The prepared data as the active run's dataset input: the UI's Dataset column names it, with
-    its digest (``data_digest``) and where it lies."""
+    its digest (``data_digest``), where it lies and what the run used it for (``context``)."""
     # mlflow (~1.3 s to import) only where a run is logged or read
     import mlflow
     from mlflow.data.meta_dataset import MetaDataset
@@ -150,7 +150,7 @@ def log_data_input(index_path) -> None:
 
     folder = Path(index_path).resolve().parent
     dataset = MetaDataset(LocalArtifactDatasetSource(str(folder)), name=folder.name, digest=data_digest(index_path))
-    mlflow.log_input(dataset, context="training")
+    mlflow.log_input(dataset, context=context)
 
 
 def params_hash(stage_params: dict) -> str:
@@ -164,17 +164,28 @@ def log_stage_run(
     params: dict,
     metrics: dict[str, float],
     tags: dict[str, str],
+    index: Path,
     artifacts: list[Path] = (),
 ) -> str:
-    """Log a finished stage as one run; returns its run id."""
+    """Log a finished stage as one run, with the prepared data it read (``index``) as its dataset
+    input; returns its run id."""
     # mlflow (~1.3 s to import) only where a run is logged or read
     import mlflow
 
     use_experiment(experiment)
     with mlflow.start_run(run_name=stage) as run:
-        mlflow.set_tags({"stage": stage, "git_commit": git_commit(), "params_hash": params_hash(params), **tags})
+        mlflow.set_tags(
+            {
+                "stage": stage,
+                "git_commit": git_commit(),
+                "params_hash": params_hash(params),
+                "data_digest": data_digest(index),
+                **tags,
+            }
+        )
         mlflow.log_params({k: str(v)[:500] for k, v in flatten(stage, params).items()})
         mlflow.log_metrics({k: float(v) for k, v in metrics.items()})
+        log_data_input(index, context=stage)
         for path in artifacts:
             mlflow.log_artifact(str(path))
         return run.info.run_id
@@ -206,5 +217,5 @@ def start_stage_run(mlflow_settings, seed: int, index: Path, stage: str, stage_p
             }
         )
         mlflow.log_params({k: str(v)[:500] for k, v in flatten(stage, stage_params).items()})
-        log_data_input(index)
+        log_data_input(index, context="training")
         yield run

@@ -23,6 +23,7 @@ from tracklmm.data.geometry import (
     camera_rotation,
     image_polygon,
     intrinsic,
+    matmul,
     polygon_area,
     project_box_silhouette,
 )
@@ -116,7 +117,7 @@ class FrameRenderer:
                     continue
                 center = None
                 if centers_cam[i, 2] > 0.1:
-                    uvw = cam.K @ centers_cam[i]
+                    uvw = matmul(centers_cam[i], cam.K.T)
                     center = uvw[:2] / uvw[2]
                 seen[i] = Projection(polygon, center, float(np.linalg.norm(centers_cam[i])), 0.0, area)
             order = sorted(seen, key=lambda i: -seen[i].depth)
@@ -174,7 +175,7 @@ def lidar_points(
             continue
         local = rng.uniform(-0.48, 0.48, size=(n, 3)) * sizes[i][[1, 0, 2]]
         c, s = np.cos(yaws[i]), np.sin(yaws[i])
-        xy = local[:, :2] @ np.array([[c, s], [-s, c]])
+        xy = matmul(local[:, :2], np.array([[c, s], [-s, c]]))
         chunks.append(np.column_stack([xy + centers[i, :2], local[:, 2] + centers[i, 2]]))
         counts[i] = n
     radius = rng.uniform(3.0, 50.0, n_ground)

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image
+from pyquaternion import Quaternion
 from tqdm import tqdm
 
 from tracklmm.config import SyntheticWorld
@@ -32,6 +33,8 @@ from tracklmm.data.geometry import (
     Pose,
     camera_rotation,
     intrinsic,
+    matmul,
+    rotation_matrix,
     yaw_quaternion,
 )
 from tracklmm.synthetic import drivelm_qa
@@ -80,6 +83,12 @@ VISIBILITY = {
 def token(seed: int, table: str, *key) -> str:
     """A 32-hex token that depends only on (seed, table, key)."""
     return hashlib.md5("/".join([str(seed), table, *map(str, key)]).encode()).hexdigest()
+
+
+def quaternion_record(quaternion: Quaternion) -> list[float]:
+    """A rotation as a table writes it, rounded to 1e-8: its elements come from libm's sin / cos /
+    sqrt, whose last bit differs between the FMA and the plain variant glibc picks per CPU."""
+    return [round(float(v), 8) for v in quaternion.elements]
 
 
 @dataclass
@@ -257,7 +266,7 @@ class WorldWriter:
                     "token": tokens[spec.channel],
                     "sensor_token": self.token("sensor", spec.channel),
                     "translation": list(spec.translation),
-                    "rotation": list(camera_rotation(spec).elements),
+                    "rotation": quaternion_record(camera_rotation(spec)),
                     "camera_intrinsic": intrinsic(spec, self.cfg.image_width, self.cfg.image_height).tolist(),
                 }
             )
@@ -267,7 +276,7 @@ class WorldWriter:
                 "token": tokens[LIDAR],
                 "sensor_token": self.token("sensor", LIDAR),
                 "translation": list(LIDAR_TRANSLATION),
-                "rotation": list(LIDAR_ROTATION.elements),
+                "rotation": quaternion_record(LIDAR_ROTATION),
                 "camera_intrinsic": [],
             }
         )
@@ -397,7 +406,7 @@ class WorldWriter:
                     "attribute_tokens": [self.token("attribute", attribute)] if attribute else [],
                     "translation": [round(float(v), 4) for v in centers[slot]],
                     "size": list(plan.size),
-                    "rotation": list(yaw_quaternion(yaws[slot]).elements),
+                    "rotation": quaternion_record(yaw_quaternion(yaws[slot])),
                     "prev": self.token("sample_annotation", index, i, k - 1) if k > span[0] else "",
                     "next": self.token("sample_annotation", index, i, k + 1) if k < span[1] else "",
                     "num_lidar_pts": int(counts[slot]),
@@ -412,17 +421,17 @@ class WorldWriter:
                 "visible_fraction": round(visible / area, 4) if area > 0 else 0.0,
             }
             future = sim.trajectories[i].state(t + FUTURE_STEPS)
-            position = (np.array([st["x"][0], st["y"][0]]) - ego_xy) @ to_ego.T
+            position = matmul(np.array([st["x"][0], st["y"][0]]) - ego_xy, to_ego.T)
             objects.append(
                 ObjectState(
                     index=i,
                     plan=plan,
                     center_ego=np.array([position[0], position[1], plan.size[2] / 2]),
-                    velocity_ego=to_ego @ np.array([st["vx"][0], st["vy"][0]]),
+                    velocity_ego=matmul(np.array([st["vx"][0], st["vy"][0]]), to_ego.T),
                     speed=float(st["speed"][0]),
                     accel=float(st["accel"][0]),
                     yaw_rate=float(st["yaw_rate"][0]),
-                    future_ego=(np.stack([future["x"], future["y"]], 1) - ego_xy) @ to_ego.T,
+                    future_ego=matmul(np.stack([future["x"], future["y"]], 1) - ego_xy, to_ego.T),
                     future_yaw_change=float(future["yaw"][-1] - st["yaw"][0]),
                     future_speed=float(future["speed"][-1]),
                     projections={CAMERAS[c]: p[slot] for c, p in enumerate(projections) if slot in p},
@@ -438,7 +447,7 @@ class WorldWriter:
             ego_speed=float(ego_now["speed"][0]),
             ego_accel=float(ego_now["accel"][0]),
             ego_yaw_rate=float(ego_now["yaw_rate"][0]),
-            ego_future=(np.stack([ego_future["x"], ego_future["y"]], 1) - ego_xy) @ to_ego.T,
+            ego_future=matmul(np.stack([ego_future["x"], ego_future["y"]], 1) - ego_xy, to_ego.T),
             ego_future_speed=ego_future["speed"],
             ego_future_yaw=ego_future["yaw"] - ego_now["yaw"][0],
             image_files=image_files,
@@ -455,7 +464,7 @@ class WorldWriter:
             {
                 "token": pose_token,
                 "timestamp": ts,
-                "rotation": [round(float(v), 8) for v in pose.quaternion.elements],
+                "rotation": quaternion_record(pose.quaternion),
                 "translation": [round(float(v), 4) for v in pose.translation],
             }
         )
@@ -486,7 +495,9 @@ class WorldWriter:
         pose = scene.sim.ego_pose(t)
         self._sample_data(scene, k, LIDAR, sweep, ts, pose, filename, key_frame)
         centers, sizes, yaws = boxes if boxes is not None else scene.sim.boxes(scene.sim.present(k), t)[:3]
-        sensor = Pose(pose.rotation @ LIDAR_ROTATION.rotation_matrix, pose.apply(np.array(LIDAR_TRANSLATION)[None])[0])
+        sensor = Pose(
+            matmul(pose.rotation, rotation_matrix(LIDAR_ROTATION)), pose.apply(np.array(LIDAR_TRANSLATION)[None])[0]
+        )
         points, counts = lidar_points(sensor, centers, sizes, yaws, scene.rng)
         if self.cfg.write_lidar:
             path = self.root / filename

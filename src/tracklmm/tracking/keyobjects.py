@@ -17,10 +17,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from pyquaternion import Quaternion
 
 from tracklmm.config import KeyObjects
 from tracklmm.data.ctag import CTag
+from tracklmm.data.geometry import matmul, rotation_matrix
 from tracklmm.errors import InputError
 from tracklmm.io import read_json
 from tracklmm.tracking.boxes import FrameBoxes, nms_bev
@@ -118,11 +118,11 @@ def project_to_camera(nusc, sample_token: str, camera: str, centers: np.ndarray)
     sd = nusc.get("sample_data", nusc.get("sample", sample_token)["data"][camera])
     pose = nusc.get("ego_pose", sd["ego_pose_token"])
     calib = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-    ego = (centers - np.array(pose["translation"])) @ Quaternion(pose["rotation"]).rotation_matrix
-    cam = (ego - np.array(calib["translation"])) @ Quaternion(calib["rotation"]).rotation_matrix
+    ego = matmul(centers - np.array(pose["translation"]), rotation_matrix(pose["rotation"]))
+    cam = matmul(ego - np.array(calib["translation"]), rotation_matrix(calib["rotation"]))
     K = np.array(calib["camera_intrinsic"])
     depth = cam[:, 2]
-    uv = (cam @ K.T)[:, :2] / np.maximum(depth, 1e-6)[:, None]
+    uv = matmul(cam, K.T)[:, :2] / np.maximum(depth, 1e-6)[:, None]
     return uv, depth > 0.1
 
 

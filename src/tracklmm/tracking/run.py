@@ -86,8 +86,11 @@ def evaluate_tracks(index: DataIndex, tracks_path: Path, split_name: str, out_di
     summary = metrics.serialize()
     keys = ("amota", "amotp", "recall", "motar", "mota", "motp", "mt", "ml", "faf", "tp", "fp", "fn", "ids", "frag")
 
-    def finite(value):  # the devkit reports NaN for a class without ground truth in the split
-        return float(value) if np.isfinite(value) else None
+    def finite(value):
+        """Rounded to 1e-6: the devkit measures centre distances with sklearn's BLAS-based
+        euclidean_distances, whose CPU-chosen kernel moves AMOTP / MOTP in the 11th digit; None
+        where the devkit reports NaN (a class without ground truth in the split)."""
+        return round(float(value), 6) if np.isfinite(value) else None
 
     return {key: finite(summary[key]) for key in keys if key in summary} | {
         "per_class_amota": {name: finite(v) for name, v in summary["label_metrics"]["amota"].items()}
@@ -351,21 +354,24 @@ def run_tracking(
             **metrics,
             "key_objects": window_stats,
         }
-        if not cfg.external_tracks:
-            summary["tracker_ms_per_frame"] = 1000 * timing["tracker_s"] / max(timing["frames"], 1)
         write_json(outs["metrics"], summary, indent=1)
+    # A timing is no data-stage output (it would give every machine other bytes): MLflow has it.
+    timings = (
+        {} if cfg.external_tracks else {"tracker_ms_per_frame": 1000 * timing["tracker_s"] / max(timing["frames"], 1)}
+    )
     if mlflow.enabled:  # what was written, after the swap
         with logging_after_the_swap():
             log_stage_run(
                 "tracking",
                 experiment=mlflow.experiment,
                 params=cfg.model_dump(),
-                metrics={k: v for k, v in metrics.items() if isinstance(v, float)},
+                metrics={k: v for k, v in metrics.items() if isinstance(v, float)} | timings,
                 tags={
                     "data_source": "synthetic" if index.synthetic else "nuscenes",
                     "tracks": source,
                     "gt_only_splits": ",".join(sorted(cfg.gt_only_splits)) or "none",
                 },
+                index=Path(upstream.index),
                 artifacts=[Path(cfg.metrics)],
             )
     return summary

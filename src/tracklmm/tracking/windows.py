@@ -8,7 +8,8 @@ frame being the question's; frames without data are zero with mask False.
 from __future__ import annotations
 
 import numpy as np
-from pyquaternion import Quaternion
+
+from tracklmm.data.geometry import matmul, rotation_matrix
 
 FEATURES = 5  # x, y, z, vx, vy
 
@@ -19,16 +20,16 @@ class EgoFrame:
     def __init__(self, nusc, sample_token: str):
         sample = nusc.get("sample", sample_token)
         pose = nusc.get("ego_pose", nusc.get("sample_data", sample["data"]["LIDAR_TOP"])["ego_pose_token"])
-        self.rotation = Quaternion(pose["rotation"]).rotation_matrix
+        self.rotation = rotation_matrix(pose["rotation"])
         self.translation = np.asarray(pose["translation"], dtype=float)
 
     def points(self, xyz: np.ndarray) -> np.ndarray:
-        return (np.asarray(xyz, dtype=float) - self.translation) @ self.rotation
+        return matmul(np.asarray(xyz, dtype=float) - self.translation, self.rotation)
 
     def vectors(self, vxy: np.ndarray) -> np.ndarray:
         v = np.zeros((len(vxy), 3))
         v[:, :2] = vxy
-        return (v @ self.rotation)[:, :2]
+        return matmul(v, self.rotation)[:, :2]
 
 
 def sample_history(nusc, sample_token: str, length: int) -> list[str | None]:
