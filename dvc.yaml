@@ -173,7 +173,9 @@ stages:
       - src/tracklmm/serving
       - src/tracklmm/tracking/__init__.py
       - src/tracklmm/tracking/boxes.py
+      - src/tracklmm/tracking/detections.py
       - src/tracklmm/tracking/keyobjects.py
+      - src/tracklmm/tracking/tracker.py
       - src/tracklmm/tracking/windows.py
       - ${prepare.out_dir}
       - ${drivelm.out_dir}
@@ -227,7 +229,9 @@ stages:
       - src/tracklmm/serving
       - src/tracklmm/tracking/__init__.py
       - src/tracklmm/tracking/boxes.py
+      - src/tracklmm/tracking/detections.py
       - src/tracklmm/tracking/keyobjects.py
+      - src/tracklmm/tracking/tracker.py
       - src/tracklmm/tracking/windows.py
       - ${prepare.out_dir}
       - ${training.base.out_dir}
@@ -283,7 +287,9 @@ stages:
       - src/tracklmm/serving
       - src/tracklmm/tracking/__init__.py
       - src/tracklmm/tracking/boxes.py
+      - src/tracklmm/tracking/detections.py
       - src/tracklmm/tracking/keyobjects.py
+      - src/tracklmm/tracking/tracker.py
       - src/tracklmm/tracking/windows.py
       - ${prepare.out_dir}
       - ${training.base.out_dir}
@@ -340,7 +346,9 @@ stages:
       - src/tracklmm/evaluation
       - src/tracklmm/tracking/__init__.py
       - src/tracklmm/tracking/boxes.py
+      - src/tracklmm/tracking/detections.py
       - src/tracklmm/tracking/keyobjects.py
+      - src/tracklmm/tracking/tracker.py
       - src/tracklmm/tracking/windows.py
       - ${training.finetuning.out_dir}/${item.variant}
       - ${drivelm.out_dir}

@@ -195,7 +195,7 @@ def test_tracks_follow_the_model_convention(annotated, micro_nusc):
         assert ego.shape == (5, 5) and record["ego_mask"][-1]
         assert np.abs(ego[-1, :3]).max() < 1e-6  # the ego sits at the origin of its own current frame
         assert abs(ego[-1, 4]) < 0.3  # and moves along its own x axis
-        frame = EgoFrame(micro_nusc, record["sample_token"])
+        frame = EgoFrame.at_sample(micro_nusc, record["sample_token"])
         for obj, track, mask in zip(record["objects"], record["object_tracks"], record["object_mask"]):
             track = np.array(track)
             assert track.shape == (5, 5) and mask[-1]

@@ -214,19 +214,19 @@ def test_a_checkpoint_of_trainable_tensors_only_cannot_pass_for_a_whole_model(tm
         load_model(partial)
 
 
-def test_a_changed_user_file_is_noticed(standins, tmp_path):
+def _base_from_a_copy(standins, tmp_path):
+    """(the user's Llama folder, a base converted from it): a copy of the stand-in to change or move."""
     import shutil
 
     llama = tmp_path / "llama"
     shutil.copytree(standins["llama"], llama)
     converted = convert_base(PRESET, llm_path=llama, adapter_path=standins["adapter"], clip_path=standins["open_clip"])
-    base = save_checkpoint(
-        tmp_path / "base",
-        converted.cfg,
-        converted.tensors,
-        phase="converted",
-        extra={"parents": [], "sources": converted.sources},
-    )
+    extra = {"parents": [], "sources": converted.sources}
+    return llama, save_checkpoint(tmp_path / "base", converted.cfg, converted.tensors, phase="converted", extra=extra)
+
+
+def test_a_changed_user_file_is_noticed(standins, tmp_path):
+    llama, base = _base_from_a_copy(standins, tmp_path)
     load_model(base)
     tensors = load_file(str(llama / "model.safetensors"))
     tensors["lm_head.weight"] = tensors["lm_head.weight"] + 1
@@ -235,6 +235,23 @@ def test_a_changed_user_file_is_noticed(standins, tmp_path):
     save_file(tensors, str(llama / "model.safetensors"), metadata={"format": "pt"})
     with pytest.raises(InputError, match="changed since the model was converted"):
         load_model(base)
+
+
+def test_a_converted_model_finds_its_users_files_where_they_were_moved(standins, tmp_path, monkeypatch):
+    """A converted base names the user's files by path and hash: moved (another machine), it says
+    how to map their folder, and with TRACKLMM_USER_FILES set loads the same tensors from there."""
+    from tracklmm.model.sources import USER_FILES
+
+    llama, base = _base_from_a_copy(standins, tmp_path)
+    before = {name: p.detach().clone() for name, p in load_model(base).named_parameters()}
+    moved = tmp_path / "elsewhere" / "llama-7b"
+    moved.parent.mkdir()
+    llama.rename(moved)
+    with pytest.raises(InputError, match=f"gone .*{USER_FILES}=<recorded folder>=<folder here>"):
+        load_model(base)
+    monkeypatch.setenv(USER_FILES, f"{tmp_path / 'nowhere'}=/x:{llama}={moved}")
+    after = dict(load_model(base).named_parameters())
+    assert before.keys() == after.keys() and all(torch.equal(before[n], after[n]) for n in before)
 
 
 def _sharded(standins, tmp_path):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -14,14 +15,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from conftest import free_port
+from conftest import REPO, free_port
 from test_dvc import SMALL
 
-from tracklmm.ask import Asker, load_for_asking, main
+from tracklmm.ask import Asker, ObservationAsker, load_for_asking, main
 from tracklmm.data.ctag import format_ctag
 from tracklmm.data.nuscenes_db import open_nuscenes
+from tracklmm.inputs.observation import parse_observation
 from tracklmm.layout import upstream
-from tracklmm.runs.registry import asker_settings
+from tracklmm.observe import main as observe
+from tracklmm.runs.registry import asker_settings, serving_settings
 from tracklmm.tracking.keyobjects import project_to_camera
 
 
@@ -168,17 +171,15 @@ def _env_with_venv() -> dict:
     return {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ.get('PATH', '')}"}
 
 
-@pytest.mark.timeout(240)
-def test_mlflow_models_serve_answers_like_ask(trained_params, tagged_question):
-    scene, frame, question, _ = tagged_question
-    port = free_port()
+def _serve(model: str, port: int, *, env: dict | None = None, cwd: Path | None = None) -> subprocess.Popen:
+    """`mlflow models serve` of ``model`` on 127.0.0.1:``port``, once it answers /ping."""
     server = subprocess.Popen(
         [
             str(Path(sys.executable).parent / "mlflow"),
             "models",
             "serve",
             "-m",
-            "models:/tracklmm-tracks@candidate",
+            model,
             "--env-manager",
             "local",
             "-h",
@@ -186,22 +187,31 @@ def test_mlflow_models_serve_answers_like_ask(trained_params, tagged_question):
             "-p",
             str(port),
         ],
-        env=_env_with_venv(),
+        env=env or _env_with_venv(),
+        cwd=cwd,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         start_new_session=True,
     )
+    deadline = time.time() + 180
+    while True:
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/ping", timeout=2) as reply:
+                if reply.status == 200:
+                    return server
+        except OSError:
+            if server.poll() is not None or time.time() > deadline:
+                os.killpg(server.pid, 15)
+                pytest.fail(f"mlflow models serve did not come up: {server.stderr.read().decode()[-2000:]}")
+            time.sleep(1)
+
+
+@pytest.mark.timeout(240)
+def test_mlflow_models_serve_answers_like_ask(trained_params, tagged_question):
+    scene, frame, question, _ = tagged_question
+    port = free_port()
+    server = _serve("models:/tracklmm-tracks@candidate", port)
     try:
-        deadline = time.time() + 180
-        while True:
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{port}/ping", timeout=2) as reply:
-                    if reply.status == 200:
-                        break
-            except OSError:
-                if server.poll() is not None or time.time() > deadline:
-                    pytest.fail(f"mlflow models serve did not come up: {server.stderr.read().decode()[-2000:]}")
-                time.sleep(1)
         body = json.dumps({"dataframe_records": [{"scene": scene, "frame": str(frame), "question": question}]})
         request = urllib.request.Request(
             f"http://127.0.0.1:{port}/invocations", data=body.encode(), headers={"Content-Type": "application/json"}
@@ -224,3 +234,74 @@ def test_mlflow_models_serve_answers_like_ask(trained_params, tagged_question):
     expected = asker.answer(asker.sample_token(scene, str(frame)), question)
     assert served["answer"] == expected["answer"]
     assert json.loads(served["tracks"]) == expected["tracks"]
+
+
+@pytest.mark.timeout(300)
+def test_a_copy_of_the_registered_model_answers_an_observation_without_the_checkout(
+    trained_params, tagged_question, tmp_path
+):
+    """The registered version copied to another folder, the checkout it was logged from gone (its
+    paths point nowhere) and this checkout's code hidden from the server's processes (the model's
+    own copy of the code serves): the logged input example and a request made of one frame's
+    files (images, ego poses, detections) are answered, as ObservationAsker answers them here."""
+    import mlflow
+
+    scene, frame, question, _ = tagged_question
+    copy = tmp_path / "model"
+    shutil.copytree(mlflow.artifacts.download_artifacts("models:/tracklmm-tracks@candidate"), copy)
+    assert (copy / "code" / "tracklmm" / "serving" / "pyfunc_model.py").is_file()
+    assert (copy / "artifacts" / "bundle" / "checkpoint" / "model.safetensors").is_file()
+    mlmodel = yaml.safe_load((copy / "MLmodel").read_text())
+    config = mlmodel["flavors"]["python_function"]["config"]  # MLflow keeps model_config here
+    gone = tmp_path / "moved-away"
+    for key in ("index", "feature_cache", "tracks"):
+        config[key] = str(gone / Path(config[key]).name)
+    (copy / "MLmodel").write_text(yaml.safe_dump(mlmodel))
+    assert {c["name"] for c in json.loads(mlmodel["signature"]["inputs"])} >= {"question", "observation"}
+    hide = tmp_path / "site"  # imported by every Python the server starts, after the venv's paths
+    hide.mkdir()
+    (hide / "sitecustomize.py").write_text(
+        f"import sys\nsys.path[:] = [p for p in sys.path if p != {str(REPO / 'src')!r}]\n"
+    )
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+
+    params = tmp_path / "params.yaml"
+    params.write_text(yaml.safe_dump(trained_params.model_dump(mode="json")))
+    request = tmp_path / "frame.json"
+    assert observe(["--scene", scene, "--frame", str(frame), "--out", str(request), "--params", str(params)]) == 0
+    rows = [{"question": question, "observation": request.read_text()}]
+
+    port = free_port()
+    server = _serve(str(copy), port, env=_env_with_venv() | {"PYTHONPATH": str(hide)}, cwd=elsewhere)
+    try:
+        status, example = _post(port, json.loads((copy / "serving_input_example.json").read_text()))
+        assert status == 200 and isinstance(example["predictions"][0]["answer"], str), example
+        status, reply = _post(port, {"dataframe_records": rows})
+        assert status == 200, reply
+        served = reply["predictions"][0]
+        status, refused = _post(
+            port, {"dataframe_records": [{"scene": scene, "frame": str(frame), "question": question}]}
+        )
+        assert status == 400 and "send {question, observation} rows" in refused["message"], refused
+        broken = json.loads(request.read_text())
+        broken["frames"][-1]["images"]["CAM_FRONT"] = "not base64!"
+        status, refused = _post(
+            port, {"dataframe_records": [{"question": question, "observation": json.dumps(broken)}]}
+        )
+        assert status == 400 and "row 0: observation: frames[4].images.CAM_FRONT: not base64" in refused["message"]
+    finally:
+        os.killpg(server.pid, 15)
+        server.wait(timeout=30)
+    asker = ObservationAsker(
+        *load_for_asking("models:/tracklmm-tracks@candidate"),
+        serving_settings(upstream(trained_params), trained_params.training, trained_params.tracking),
+    )
+    expected = asker.answer(parse_observation(request.read_text(), asker.max_frames), question)
+    assert served["answer"] == expected["answer"] and json.loads(served["tracks"]) == expected["tracks"]
+    assert expected["tracks"] and len(expected["tracks"]) <= trained_params.tracking.key_objects.max_objects
+    # slot 0 is the object the c-tag names, tracked from the frame's detections inside the model
+    # as the tracking stage tracked the whole scene: the same place in the ego frame
+    pipeline = Asker(*load_for_asking("models:/tracklmm-tracks@candidate"), _settings(trained_params))
+    named = pipeline.answer(pipeline.sample_token(scene, str(frame)), question)["tracks"][0]
+    assert np.hypot(expected["tracks"][0]["x"] - named["x"], expected["tracks"][0]["y"] - named["y"]) < 1.0

@@ -14,7 +14,7 @@ from tracklmm.data.ctag import CTag
 from tracklmm.errors import InputError
 from tracklmm.tracking.boxes import FrameBoxes, bev_iou, nms_bev
 from tracklmm.tracking.detections import load_results
-from tracklmm.tracking.keyobjects import Pool, TrackWindows, match_ctags, project_to_camera, select
+from tracklmm.tracking.keyobjects import Pool, TrackWindows, match_ctags, project_to_camera, sample_views, select
 from tracklmm.tracking.tracker import NEIGHBOURS, Tracker, greedy_match
 
 GATES = {"car": 4.0, "truck": 4.0, "bus": 5.5, "trailer": 3.0, "pedestrian": 1.0, "motorcycle": 13.0, "bicycle": 3.0}
@@ -188,7 +188,7 @@ def test_ctag_matching_prefers_the_image_over_3d(micro_nusc):
         CTag(1, "CAM_FRONT", float(uv[1, 0]) + 2.0, float(uv[1, 1]) - 1.0),
         CTag(2, "CAM_FRONT", *map(float, uv[0])),
     ]
-    assert match_ctags(micro_nusc, sample, pool, tags, 64.0) == [1, 0]
+    assert match_ctags(sample_views(micro_nusc, sample), pool, tags, 64.0) == [1, 0]
 
 
 def test_a_ctag_far_from_every_object_or_off_its_camera_names_none(micro_nusc):
@@ -208,12 +208,11 @@ def test_a_ctag_far_from_every_object_or_off_its_camera_names_none(micro_nusc):
     assert front[0] and not 0 <= uv[1, 0] < 1600  # the second lies in front of the plane, outside the image
     near = CTag(1, "CAM_FRONT", float(uv[0, 0]) + 40.0, float(uv[0, 1]))
     light = CTag(2, "CAM_FRONT", float(uv[0, 0]) + 450.0, max(0.0, float(uv[0, 1]) - 300.0))
-    assert match_ctags(micro_nusc, sample, pool, [near, light], 64.0) == [0, None]
-    assert match_ctags(micro_nusc, sample, pool, [light], 4096.0) == [0]  # the limit is what refuses it
+    assert match_ctags(sample_views(micro_nusc, sample), pool, [near, light], 64.0) == [0, None]
+    assert match_ctags(sample_views(micro_nusc, sample), pool, [light], 4096.0) == [0]  # the limit is what refuses it
     off_image = CTag(3, "CAM_FRONT", 1599.0, float(uv[0, 1]))
-    assert match_ctags(
-        micro_nusc, sample, Pool(["aside"], pool.tracks[1:], pool.mask[1:], centers[1:]), [off_image], 4096.0
-    ) == [None]
+    aside = Pool(["aside"], pool.tracks[1:], pool.mask[1:], centers[1:])
+    assert match_ctags(sample_views(micro_nusc, sample), aside, [off_image], 4096.0) == [None]
 
 
 @pytest.fixture(scope="module")

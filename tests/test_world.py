@@ -10,7 +10,7 @@ from nuscenes.utils.geometry_utils import BoxVisibility, view_points
 from PIL import Image
 from pyquaternion import Quaternion
 
-from tracklmm.data.geometry import CAMERAS, image_polygon, polygon_area
+from tracklmm.data.geometry import CAMERAS, image_polygon, matmul, polygon_area, rotation_matrix
 from tracklmm.synthetic.scenarios import EGO_SCENARIOS
 
 
@@ -21,6 +21,22 @@ def test_image_polygon_is_the_hull_clipped_to_the_image():
     assert inside[:, 0].min() == 0.0 and len(inside) == 4
     assert image_polygon(np.array([[-50, -50], [-10, -50], [-10, -10]]), 1600, 900).shape == (0, 2)  # all outside
     assert polygon_area(image_polygon(np.array([[1, 1], [2, 2], [3, 3]]), 1600, 900)) == 0.0  # collinear
+
+
+def test_matmul_and_rotation_matrix_are_the_machine_independent_arithmetic():
+    """What decides the world's bytes: numpy's products within rounding, and exactly the
+    index-order sum of products (scalar IEEE arithmetic, the same bits on every CPU)."""
+    rng = np.random.default_rng(3)
+    points, matrix = rng.normal(size=(50, 3)), rng.normal(size=(3, 4))
+    product = matmul(points, matrix)
+    assert np.allclose(product, points @ matrix, rtol=0, atol=1e-12)
+    x = points[7]
+    assert product[7, 2] == (x[0] * matrix[0, 2] + x[1] * matrix[1, 2]) + x[2] * matrix[2, 2]
+    for _ in range(20):
+        q = Quaternion(rng.normal(size=4))  # not unit: normalised as pyquaternion does
+        assert np.allclose(rotation_matrix(q), q.rotation_matrix, rtol=0, atol=1e-14)
+        assert np.array_equal(rotation_matrix(q), rotation_matrix(list(q.elements)))
+    assert np.allclose(rotation_matrix(q) @ rotation_matrix(q).T, np.eye(3), atol=1e-14)
 
 
 def test_devkit_indexes_all_tables(micro_nusc, micro_index):

@@ -6,8 +6,9 @@
 A page marks a generated block with ``<!-- NAME:begin -->`` and ``<!-- NAME:end -->``; NAME says
 what fills it: ``results`` (the report, from metrics/report.json), ``seeds`` and ``ablations``
 (the tables the report tools wrote), ``paper`` (the paper's numbers, report/paper.py),
-``params`` (every key of the params schema, from config.py and params.yaml) and ``bench`` (the
-last ``make bench``, from bench/results.md). What lies between the markers is never edited by
+``params`` (every key of the params schema, from config.py and params.yaml), ``bench`` (the
+last ``make bench``, from bench/results.md) and ``cpu_paths`` (which results differ across CPU
+code paths, from bench/cpu_paths.md). What lies between the markers is never edited by
 hand: a test fails when it differs from this output.
 """
 
@@ -219,6 +220,13 @@ def _bench(root: Path) -> str:
     return f"Last `make bench`: {title.removeprefix('# Benchmarks ').strip('()')}.\n{rest}"
 
 
+def _cpu_paths(root: Path) -> str:
+    """bench/cpu_paths.md (bench/cpu_paths.py) with its title as a line."""
+    title, rest = (root / "bench" / "cpu_paths.md").read_text().split("\n", 1)
+    where = title.removeprefix("# Results across CPU code paths ").strip("()")
+    return f"Last `python bench/cpu_paths.py`: {where}.\n{rest}"
+
+
 def _paper(root: Path) -> str:
     return paper.render()
 
@@ -230,6 +238,7 @@ RENDERERS: dict[str, Callable[[Path], str]] = {
     "ablations": _written("ablations"),
     "params": params_reference,
     "bench": _bench,
+    "cpu_paths": _cpu_paths,
 }
 
 

@@ -148,7 +148,7 @@ def _object_colours(nusc, sample: dict, tokens: list[str], settings: Annotation)
 def annotate_sample(nusc, sample_token: str, settings: Annotation, stats: Counter) -> dict | None:
     sample = nusc.get("sample", sample_token)
     history = sample_history(nusc, sample_token, settings.window)
-    frame = EgoFrame(nusc, sample_token)
+    frame = EgoFrame.at_sample(nusc, sample_token)
     ego_track, ego_mask = ego_window(nusc, history, frame)
     if ego_mask.sum() < settings.min_track_frames:
         stats["samples_skipped_short_history"] += 1

@@ -47,6 +47,26 @@ class DataIndex:
     def open_nuscenes(self):
         return open_nuscenes(self.dataroot, self.version, checked=self.tables_checked)
 
+    def find_sample(self, nusc, scene: str, frame: str) -> str:
+        """A key frame's sample token from its scene (name or token) and its frame (0-based
+        key-frame number or sample token), as ``ask`` takes them."""
+        match = [s for s in nusc.scene if scene in (s["name"], s["token"])]
+        if not match:
+            scenes = self.dataroot / self.version / "scene.json"
+            raise InputError(f"no scene named {scene!r}", file=scenes, field="name")
+        tokens, token = [], match[0]["first_sample_token"]
+        while token:
+            tokens.append(token)
+            token = nusc.get("sample", token)["next"]
+        if frame in tokens:
+            return frame
+        if frame.isdigit() and int(frame) < len(tokens):
+            return tokens[int(frame)]
+        raise InputError(
+            f"frame {frame!r} is neither a sample token of the scene nor a key-frame number 0..{len(tokens) - 1}",
+            field="--frame",
+        )
+
 
 def load_index(path: str | Path) -> DataIndex:
     path = Path(path)

@@ -24,7 +24,7 @@ from safetensors.torch import save_file
 from tracklmm.errors import InputError
 from tracklmm.io import atomic_path, read_json
 from tracklmm.model.config import ModelConfig
-from tracklmm.model.sources import hf_llama_tensors, verify
+from tracklmm.model.sources import hf_llama_tensors, relocated, verify
 from tracklmm.model.tensorfiles import listed, load_safetensors, misfit, require_finite
 
 WEIGHTS = "model.safetensors"
@@ -141,7 +141,7 @@ def _load_user_files(model, sources: dict, step: Path, params: dict, provided: d
         verify(record["files"], where=str(step / CONFIG))
         if role != "llm":
             continue  # the adapter's tensors were converted into the base; CLIP: model.clip.checkpoint
-        mapped = hf_llama_tensors(Path(record["path"]))
+        mapped = hf_llama_tensors(relocated(record["path"]))
         mapped.refuse_unknown()
         shapes = {name: tuple(p.shape) for name, p in params.items()}
         if problem := misfit(shapes, {n: mapped.shapes[n] for n in mapped.tensors}, complete=False):

@@ -22,7 +22,7 @@ from torch import nn
 from tracklmm.errors import InputError
 from tracklmm.images import open_image
 from tracklmm.model.config import PRESET_DIR, ClipConfig
-from tracklmm.model.sources import clip_tensors, open_clip_sidecar
+from tracklmm.model.sources import clip_tensors, open_clip_sidecar, relocated
 from tracklmm.model.tensorfiles import load_safetensors, misfit
 
 # What a CLIP that does not fit its weights is fixed by.
@@ -110,7 +110,8 @@ def load_clip_weights(visual: nn.Module, cfg: ClipConfig) -> None:
     # open_clip (timm, torchvision: ~2.6 s) only where a CLIP tower is built
     import open_clip
 
-    where = {"file": cfg.checkpoint, "field": "model.clip.checkpoint"}
+    checkpoint = relocated(cfg.checkpoint)
+    where = {"file": checkpoint, "field": "model.clip.checkpoint"}
     if cfg.checkpoint_format == "llama_adapter" and not quick_gelu(cfg):
         raise InputError(
             f"the LLaMA-Adapter checkpoint's CLIP is OpenAI's ViT-L/14, trained with QuickGELU; "
@@ -118,7 +119,7 @@ def load_clip_weights(visual: nn.Module, cfg: ClipConfig) -> None:
             "(ViT-L-14-quickgelu)",
             **where,
         )
-    sidecar = open_clip_sidecar(cfg.checkpoint) if cfg.checkpoint_format == "open_clip" else None
+    sidecar = open_clip_sidecar(checkpoint) if cfg.checkpoint_format == "open_clip" else None
     if sidecar is not None:
         ours = open_clip.get_model_config(cfg.model_name) or {}
         for key in ("embed_dim", "quick_gelu"):
@@ -144,7 +145,7 @@ def load_clip_weights(visual: nn.Module, cfg: ClipConfig) -> None:
                 )
     state = visual.state_dict()
     mapped = clip_tensors(
-        cfg.checkpoint,
+        checkpoint,
         "clip." if cfg.checkpoint_format == "llama_adapter" else "",
         {name: tuple(t.shape) for name, t in state.items()},
     )

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
 import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -50,12 +51,31 @@ def fingerprint(paths: list[Path]) -> dict[str, dict]:
     return out
 
 
+USER_FILES = "TRACKLMM_USER_FILES"
+
+
+def relocated(path: str | Path) -> Path:
+    """Where a user's file a model records at ``path`` lies on this machine. A model converted
+    elsewhere names the folders it was converted from; ``TRACKLMM_USER_FILES=OLD=NEW`` (pairs
+    separated by ':') says where each is here. The file must still be the one recorded (``verify``)."""
+    path = Path(path)
+    for pair in filter(None, os.environ.get(USER_FILES, "").split(os.pathsep)):
+        old, mapped, new = pair.partition("=")
+        if mapped and path.is_relative_to(old):
+            return Path(new) / path.relative_to(old)
+    return path
+
+
 def verify(files: dict[str, dict], *, where: str) -> None:
     """The user's files are the ones converted: same size and time, or else the same hash."""
     for name, recorded in files.items():
-        path = Path(name)
+        path = relocated(name)
         if not path.is_file():
-            raise InputError(f"a weight file this model is built from is gone (recorded in {where})", file=path)
+            raise InputError(
+                f"a weight file this model is built from is gone (recorded in {where}); where the files lie "
+                f"elsewhere on this machine, map their folder: {USER_FILES}=<recorded folder>=<folder here>",
+                file=path,
+            )
         stat = path.stat()
         if (stat.st_size, stat.st_mtime_ns) == (recorded["size"], recorded["mtime_ns"]):
             continue

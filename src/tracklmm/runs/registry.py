@@ -16,7 +16,7 @@ import shutil
 from importlib.metadata import version
 from pathlib import Path
 
-from tracklmm.config import KeyObjects, Training
+from tracklmm.config import KeyObjects, Tracking, Training
 from tracklmm.errors import InputError
 from tracklmm.layout import Upstream
 from tracklmm.model.checkpoint import CONFIG, lineage, load_model, read_checkpoint
@@ -38,6 +38,12 @@ def asker_settings(upstream: Upstream, training: Training, key_objects: KeyObjec
         "key_objects": key_objects.model_dump(),
         "max_length": training.finetuning.max_length,
     }
+
+
+def serving_settings(upstream: Upstream, training: Training, tracking: Tracking) -> dict:
+    """The served model's ``model_config``: an observation row needs the key-object and tracker
+    settings, a scene / frame row the pipeline's paths besides (``asker_settings``)."""
+    return asker_settings(upstream, training, tracking.key_objects) | {"tracker": tracking.tracker.model_dump()}
 
 
 def export_bundle(checkpoint: str | Path, out: str | Path) -> Path:
@@ -63,24 +69,38 @@ def export_bundle(checkpoint: str | Path, out: str | Path) -> Path:
     return out
 
 
-PYFUNC_CODE = Path(__file__).resolve().parent.parent / "serving" / "pyfunc_model.py"
+PACKAGE = Path(__file__).resolve().parent.parent
+PYFUNC_CODE = PACKAGE / "serving" / "pyfunc_model.py"
 
 
-def log_bundle_model(bundle: Path, model_config: dict):
-    """Log the bundle as the active run's pyfunc model ``model``; returns MLflow's ModelInfo."""
+def log_bundle_model(bundle: Path, model_config: dict, input_example: dict):
+    """Log the bundle as the active run's pyfunc model ``model``, with this package's code (a copy
+    serves without the checkout), its signature and ``input_example`` (a request's rows, column by
+    column; MLflow serves it once to check it); returns MLflow's ModelInfo."""
 
     # mlflow (~1.3 s to import) only where a run is logged or read
     import mlflow
+    from mlflow.models import ModelSignature
+    from mlflow.types.schema import ColSpec, Schema
 
     requirements = [
         f"{name}=={version(name)}"
         for name in ("torch", "transformers", "safetensors", "open_clip_torch", "nuscenes-devkit", "mlflow")
     ]
+    # Every column optional to MLflow: the model's own check names the row and the field missing.
+    columns = ("question", "observation", "scene", "frame", "tracks")
+    signature = ModelSignature(
+        inputs=Schema([ColSpec("string", name, required=False) for name in columns]),
+        outputs=Schema([ColSpec("string", "answer"), ColSpec("string", "tracks")]),
+    )
     return mlflow.pyfunc.log_model(
         name="model",
         python_model=str(PYFUNC_CODE),
         artifacts={"bundle": str(bundle)},
         model_config=model_config,
+        code_paths=[str(PACKAGE)],
+        signature=signature,
+        input_example=input_example,
         pip_requirements=requirements,
     )
 

@@ -57,6 +57,10 @@ class FrameBoxes:
             None if self.track_id is None else self.track_id[keep],
         )
 
+    def of_tracking_classes(self) -> FrameBoxes:
+        """The boxes of the classes nuScenes tracks (a detector's barriers and cones go)."""
+        return self.subset(np.isin(self.name.astype(str), TRACKING_CLASSES))
+
     @classmethod
     def from_records(cls, records: list[dict], name_key: str, score_key: str, id_key: str | None = None) -> FrameBoxes:
         if not records:

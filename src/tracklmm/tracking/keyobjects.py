@@ -13,6 +13,7 @@ the tracker, so training can mix the two per sample without rerunning this stage
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -113,35 +114,64 @@ def tracker_pool(
     return Pool([str(t) for t in current.track_id], tracks, mask, current.translation.copy())
 
 
+@dataclass(frozen=True)
+class CameraView:
+    """One camera at one frame, as projecting into it needs: the ego pose at its capture, its
+    calibration (sensor -> ego: translation, rotation, camera_intrinsic) and its image size."""
+
+    ego_pose: dict
+    calibration: dict
+    width: int
+    height: int
+
+    def project(self, centers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel coordinates (N, 2) of global points, and whether each lies in front."""
+        pose, calib = self.ego_pose, self.calibration
+        ego = matmul(centers - np.array(pose["translation"]), rotation_matrix(pose["rotation"]))
+        cam = matmul(ego - np.array(calib["translation"]), rotation_matrix(calib["rotation"]))
+        K = np.array(calib["camera_intrinsic"])
+        depth = cam[:, 2]
+        uv = matmul(cam, K.T)[:, :2] / np.maximum(depth, 1e-6)[:, None]
+        return uv, depth > 0.1
+
+
+def camera_view(nusc, sample_token: str, camera: str) -> CameraView:
+    sd = nusc.get("sample_data", nusc.get("sample", sample_token)["data"][camera])
+    return CameraView(
+        nusc.get("ego_pose", sd["ego_pose_token"]),
+        nusc.get("calibrated_sensor", sd["calibrated_sensor_token"]),
+        sd["width"],
+        sd["height"],
+    )
+
+
 def project_to_camera(nusc, sample_token: str, camera: str, centers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pixel coordinates (N, 2) of global points in a camera of the sample, and whether each lies in front."""
-    sd = nusc.get("sample_data", nusc.get("sample", sample_token)["data"][camera])
-    pose = nusc.get("ego_pose", sd["ego_pose_token"])
-    calib = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-    ego = matmul(centers - np.array(pose["translation"]), rotation_matrix(pose["rotation"]))
-    cam = matmul(ego - np.array(calib["translation"]), rotation_matrix(calib["rotation"]))
-    K = np.array(calib["camera_intrinsic"])
-    depth = cam[:, 2]
-    uv = matmul(cam, K.T)[:, :2] / np.maximum(depth, 1e-6)[:, None]
-    return uv, depth > 0.1
+    return camera_view(nusc, sample_token, camera).project(centers)
 
 
-def match_ctags(nusc, sample_token: str, pool: Pool, tags: list[CTag], max_px: float) -> list[int | None]:
+def match_ctags(views: Callable[[str], CameraView], pool: Pool, tags: list[CTag], max_px: float) -> list[int | None]:
     """For each tag, the pool object whose centre projects nearest to the tag's pixel, if it lies in
-    front of that camera, inside its image, and within ``max_px`` of the tag; else None: a tag on
-    something no tracker tracks (a traffic light, a sign) names no object rather than a far one."""
+    front of that camera (``views(camera)``), inside its image, and within ``max_px`` of the tag;
+    else None: a tag on something no tracker tracks (a traffic light, a sign) names no object
+    rather than a far one."""
     matches: list[int | None] = []
     for tag in tags:
         if len(pool.ids) == 0:
             matches.append(None)
             continue
-        uv, in_front = project_to_camera(nusc, sample_token, tag.camera, pool.centers)
-        sd = nusc.get("sample_data", nusc.get("sample", sample_token)["data"][tag.camera])
-        inside = in_front & (uv[:, 0] >= 0) & (uv[:, 0] < sd["width"]) & (uv[:, 1] >= 0) & (uv[:, 1] < sd["height"])
+        view = views(tag.camera)
+        uv, in_front = view.project(pool.centers)
+        inside = in_front & (uv[:, 0] >= 0) & (uv[:, 0] < view.width) & (uv[:, 1] >= 0) & (uv[:, 1] < view.height)
         distance = np.where(inside, np.hypot(uv[:, 0] - tag.u, uv[:, 1] - tag.v), np.inf)
         best = int(distance.argmin())
         matches.append(best if distance[best] <= max_px else None)
     return matches
+
+
+def sample_views(nusc, sample_token: str) -> Callable[[str], CameraView]:
+    """``match_ctags``' views of a dataset sample."""
+    return lambda camera: camera_view(nusc, sample_token, camera)
 
 
 def select(pool: Pool, forced: list[int | None], max_objects: int) -> list[int]:
@@ -218,14 +248,36 @@ def build_frame(
     nusc, sample_token: str, tracks_by_sample: dict[str, FrameBoxes] | None, cfg: KeyObjects
 ) -> tuple[dict, dict[str, Pool]]:
     history = sample_history(nusc, sample_token, cfg.window)
-    frame = EgoFrame(nusc, sample_token)
+    frame = EgoFrame.at_sample(nusc, sample_token)
     ego, ego_mask = ego_window(nusc, history, frame)
     pools = {"gt": gt_pool(nusc, sample_token, history, frame, cfg)}
     if tracks_by_sample is not None:
         pools["tracker"] = tracker_pool(tracks_by_sample, sample_token, history, frame, cfg)
-    entry = {
+    return frame_entry(ego, ego_mask, pools), pools
+
+
+def frame_entry(ego: np.ndarray, ego_mask: np.ndarray, pools: dict[str, Pool]) -> dict:
+    """A frame as the windows file stores it: the ego's window and each source's pool."""
+    return {
         "ego": np.round(ego, 3).tolist(),
         "ego_mask": ego_mask.tolist(),
         **{source: pool.as_json() for source, pool in pools.items()},
     }
-    return entry, pools
+
+
+def question_inputs(
+    entry: dict, pool: Pool, source: str, forced: list[int | None], cfg: KeyObjects
+) -> tuple[dict[str, np.ndarray], list[str]]:
+    """One question's track inputs at a frame (``entry``, ``pool``: ``build_frame``'s) and the
+    ids of the objects they hold, slot by slot: as training and evaluation read them."""
+    chosen = select(pool, forced, cfg.max_objects)
+    question = "question"
+    windows = TrackWindows(
+        {
+            "window": cfg.window,
+            "max_objects": cfg.max_objects,
+            "frames": {question: entry},
+            "questions": {question: {"sample_token": question, source: chosen}},
+        }
+    )
+    return windows.example(question, source), [pool.ids[i] for i in chosen]

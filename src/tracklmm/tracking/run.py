@@ -24,9 +24,9 @@ from tracklmm.errors import InputError
 from tracklmm.io import read_json, write_json
 from tracklmm.layout import Upstream, open_outputs
 from tracklmm.runs.mlflow_runs import log_stage_run, logging_after_the_swap, use_experiment
-from tracklmm.tracking.boxes import TRACKING_CLASSES, FrameBoxes
+from tracklmm.tracking.boxes import FrameBoxes
 from tracklmm.tracking.detections import load_results, read_results, results_file, simulate_detections
-from tracklmm.tracking.keyobjects import build_frame, match_ctags, select
+from tracklmm.tracking.keyobjects import build_frame, match_ctags, sample_views, select
 from tracklmm.tracking.tracker import track_scene
 
 TARGET_MATCH_M = 2.0  # a tracker track this close to a GT target stands for it
@@ -51,9 +51,7 @@ def run_tracker(
         samples = scene_samples(nusc, scene)
         frames = []
         for token in samples:
-            boxes = detections[token]
-            boxes = boxes.subset(np.isin(boxes.name.astype(str), TRACKING_CLASSES))
-            frames.append((nusc.get("sample", token)["timestamp"] / 1e6, boxes))
+            frames.append((nusc.get("sample", token)["timestamp"] / 1e6, detections[token].of_tracking_classes()))
         start = time.perf_counter()
         results = track_scene(frames, config)
         spent += time.perf_counter() - start
@@ -64,6 +62,12 @@ def run_tracker(
     if timing is not None:
         timing.update(tracker_s=spent, frames=frames_done)
     return tracks
+
+
+def as_written(results: dict, name: str, *, tracking: bool) -> dict[str, FrameBoxes]:
+    """Boxes as their results file holds them (rounded): the tracker, the windows and every later
+    reader of the file (ask, the served model given these tracks) then see the same numbers."""
+    return load_results(name, list(results["results"]), tracking=tracking, raw=results)
 
 
 def evaluate_tracks(index: DataIndex, tracks_path: Path, split_name: str, out_dir: Path) -> dict:
@@ -164,7 +168,7 @@ def build_windows(
         tags = parse_ctags(record["conversations"][0]["value"], field=f"{record['id']}.question")
         entry = {"sample_token": sample}
         for source in ("gt", "tracker"):
-            forced = match_ctags(nusc, sample, pool[source], tags, cfg.ctag_max_px)
+            forced = match_ctags(sample_views(nusc, sample), pool[source], tags, cfg.ctag_max_px)
             stats[f"ctags_unmatched_{source}"] += sum(m is None for m in forced)
             for tag, match in zip(tags, forced):
                 if match is None:
@@ -310,8 +314,10 @@ def run_tracking(
         source = f"external:{Path(cfg.external_tracks).name}"
     else:
         if cfg.detections == "simulated":
-            detections = simulate_detections(nusc, samples, cfg.simulated_detector, seed)
-            outputs["detections.json"] = results_file(detections, tracking=False)
+            outputs["detections.json"] = results_file(
+                simulate_detections(nusc, samples, cfg.simulated_detector, seed), tracking=False
+            )
+            detections = as_written(outputs["detections.json"], "detections.json", tracking=False)
         else:
             raw = read_results(cfg.detections, tracking=False)
             _check_coverage(raw, cfg.detections, needed, split_name)
@@ -332,6 +338,7 @@ def run_tracking(
             )
             source = f"{cfg.detections} detections, {tracker.matching} {tracker.motion} tracker"
         outputs["tracks.json"] = results_file(tracks, tracking=True)
+        tracks = as_written(outputs["tracks.json"], "tracks.json", tracking=True)
         windows, window_stats = build_windows(nusc, tracks, drivelm, annotation, key_cfg, gt_only, ctag_kinds(index))
         windows["gt_only_splits"] = sorted(cfg.gt_only_splits)
         outputs["windows.json"] = windows
@@ -341,7 +348,8 @@ def run_tracking(
         with tempfile.TemporaryDirectory() as scratch:  # the devkit's own output carries timestamps: not an out
             # The devkit wants exactly its split's samples: the tracks of every split, filtered.
             evaluated = Path(scratch) / "tracks_eval.json"
-            write_json(evaluated, results_file({t: tracks[t] for t in needed[split_name]}, tracking=True))
+            written = outputs["tracks.json"]
+            write_json(evaluated, written | {"results": {t: written["results"][t] for t in needed[split_name]}})
             metrics = evaluate_tracks(index, evaluated, split_name, Path(scratch))
         summary = {
             "synthetic_world": index.synthetic,

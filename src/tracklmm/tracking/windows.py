@@ -14,14 +14,22 @@ from tracklmm.data.geometry import matmul, rotation_matrix
 FEATURES = 5  # x, y, z, vx, vy
 
 
-class EgoFrame:
-    """Global -> ego transform at one sample (the LIDAR_TOP key-frame ego pose, nuScenes' habit)."""
+def sample_ego_pose(nusc, sample_token: str) -> dict:
+    """A key frame's ego pose record: its LIDAR_TOP sample's, nuScenes' habit."""
+    sample = nusc.get("sample", sample_token)
+    return nusc.get("ego_pose", nusc.get("sample_data", sample["data"]["LIDAR_TOP"])["ego_pose_token"])
 
-    def __init__(self, nusc, sample_token: str):
-        sample = nusc.get("sample", sample_token)
-        pose = nusc.get("ego_pose", nusc.get("sample_data", sample["data"]["LIDAR_TOP"])["ego_pose_token"])
+
+class EgoFrame:
+    """Global -> ego transform of one ego pose record ({translation, rotation})."""
+
+    def __init__(self, pose: dict):
         self.rotation = rotation_matrix(pose["rotation"])
         self.translation = np.asarray(pose["translation"], dtype=float)
+
+    @classmethod
+    def at_sample(cls, nusc, sample_token: str) -> EgoFrame:
+        return cls(sample_ego_pose(nusc, sample_token))
 
     def points(self, xyz: np.ndarray) -> np.ndarray:
         return matmul(np.asarray(xyz, dtype=float) - self.translation, self.rotation)
@@ -42,21 +50,24 @@ def sample_history(nusc, sample_token: str, length: int) -> list[str | None]:
 
 
 def ego_window(nusc, history: list[str | None], frame: EgoFrame) -> tuple[np.ndarray, np.ndarray]:
-    """Ego positions over the window with velocities from finite differences of the poses."""
-    track = np.zeros((len(history), FEATURES))
-    mask = np.array([token is not None for token in history])
-    times, positions = [], []
-    for token in history:
-        if token is None:
-            continue
-        sample = nusc.get("sample", token)
-        pose = nusc.get("ego_pose", nusc.get("sample_data", sample["data"]["LIDAR_TOP"])["ego_pose_token"])
-        times.append(sample["timestamp"] / 1e6)
-        positions.append(pose["translation"])
-    local = frame.points(np.array(positions))
+    """The ego over the window of key frames ``history`` (see ``ego_track``)."""
+    poses = [
+        (nusc.get("sample", token)["timestamp"], sample_ego_pose(nusc, token)) if token else None for token in history
+    ]
+    return ego_track(poses, frame)
+
+
+def ego_track(poses: list[tuple[int, dict] | None], frame: EgoFrame) -> tuple[np.ndarray, np.ndarray]:
+    """Ego positions over a window of (timestamp in microseconds, ego pose record), oldest first
+    (None: no frame), with velocities from finite differences of the poses."""
+    track = np.zeros((len(poses), FEATURES))
+    mask = np.array([pose is not None for pose in poses])
+    present = [pose for pose in poses if pose is not None]
+    times = np.array([timestamp / 1e6 for timestamp, _ in present])
+    local = frame.points(np.array([pose["translation"] for _, pose in present]))
     track[mask, :3] = local
     if len(times) >= 2:
-        track[mask, 3:5] = np.gradient(local[:, :2], np.array(times), axis=0)
+        track[mask, 3:5] = np.gradient(local[:, :2], times, axis=0)
     return track, mask
 
 

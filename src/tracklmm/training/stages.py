@@ -21,10 +21,11 @@ from pathlib import Path
 
 import torch
 
-from tracklmm.config import KeyObjects, MLflowSettings, Params, Tracking, Training, TrainPhase
+from tracklmm.config import MLflowSettings, Params, Tracking, Training, TrainPhase
 from tracklmm.data.index import load_index
 from tracklmm.errors import InputError
 from tracklmm.inputs import examples as ex
+from tracklmm.inputs.observation import example_request
 from tracklmm.io import write_json
 from tracklmm.layout import Upstream, open_outputs, upstream
 from tracklmm.model.checkpoint import EVERYTHING, checkpoint_config, save_checkpoint
@@ -35,7 +36,7 @@ from tracklmm.model.tensorfiles import load_safetensors
 from tracklmm.model.tokenizer import load_tokenizer, train_bpe
 from tracklmm.outputs import StageOutputs
 from tracklmm.runs.mlflow_runs import logging_after_the_swap, start_stage_run, use_experiment
-from tracklmm.runs.registry import asker_settings, export_bundle, log_bundle_model, registered_name
+from tracklmm.runs.registry import export_bundle, log_bundle_model, registered_name, serving_settings
 from tracklmm.training.launcher import check_gpus, fit
 from tracklmm.training.loop import WorkerConfig, read_history
 
@@ -50,13 +51,13 @@ class Inputs:
     training: Training
     seed: int
     mlflow: MLflowSettings
-    key_objects: KeyObjects  # the registered model's question-to-track settings (ask, serving)
+    tracking: Tracking  # the registered model's key-object and tracker settings (ask, serving)
     upstream: Upstream
 
     @classmethod
     def of(cls, params: Params) -> Inputs:
         """The sections a training stage reads, taken from the whole params (benchmarks, tests)."""
-        return cls(params.training, params.seed, params.mlflow, params.tracking.key_objects, upstream(params))
+        return cls(params.training, params.seed, params.mlflow, params.tracking, upstream(params))
 
 
 def model_config(training: Training, variant: str, base: ModelConfig | None = None) -> ModelConfig:
@@ -265,7 +266,16 @@ def register_bundle(inputs: Inputs, checkpoint: Path, name: str) -> str:
 
     with tempfile.TemporaryDirectory() as tmp:
         bundle = export_bundle(checkpoint, Path(tmp) / "bundle")
-        info = log_bundle_model(bundle, asker_settings(inputs.upstream, inputs.training, inputs.key_objects))
+        info = log_bundle_model(
+            bundle,
+            serving_settings(inputs.upstream, inputs.training, inputs.tracking),
+            example_request(
+                load_index(inputs.upstream.index),
+                inputs.upstream.tracking_dir,
+                inputs.tracking.key_objects.window,
+                checkpoint_config(checkpoint),
+            ),
+        )
     run = mlflow.active_run()
     client = MlflowClient()
     try:
@@ -292,7 +302,7 @@ def run_base(
     """The base LMM: converted from the user's Llama + LLaMA-Adapter + CLIP (``source: convert``,
     the paper route), or the tiny one trained here on scenes fine-tuning never sees. ``worker``:
     see ``_run``."""
-    inputs = Inputs(training, seed, mlflow, tracking.key_objects, upstream)
+    inputs = Inputs(training, seed, mlflow, tracking, upstream)
     train = training
     settings = train.base
     index, source = _data(inputs)
@@ -418,7 +428,7 @@ def _base_checkpoint(upstream: Upstream) -> tuple[Path, Path, ModelConfig]:
 def run_pretraining(
     training: Training, seed: int, mlflow: MLflowSettings, tracking: Tracking, upstream: Upstream
 ) -> dict:
-    inputs = Inputs(training, seed, mlflow, tracking.key_objects, upstream)
+    inputs = Inputs(training, seed, mlflow, tracking, upstream)
     train = training
     index, source = _data(inputs)
     base, tokenizer, base_cfg = _base_checkpoint(upstream)
@@ -454,7 +464,7 @@ def rehearsal_examples(inputs: Inputs, index) -> list[ex.Example]:
 def run_finetuning(
     training: Training, seed: int, mlflow: MLflowSettings, tracking: Tracking, upstream: Upstream, *, variant: str
 ) -> dict:
-    inputs = Inputs(training, seed, mlflow, tracking.key_objects, upstream)
+    inputs = Inputs(training, seed, mlflow, tracking, upstream)
     train = training
     if variant not in train.variants:
         raise InputError(f"variant {variant!r} is not in training.variants", field="training.variants")
