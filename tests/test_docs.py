@@ -140,7 +140,13 @@ CLAIMS: list[tuple[str, str]] = [
             max(_summary(v, "match", "f1_mean") for v in ("image", "video", "tracks"))
         ),
     ),
-    ("README.md", "by at least 0.15"),  # the bar tests/test_readme.py holds the moving-status gap to
+    (
+        "README.md",
+        "the image model by {:.3f} of accuracy".format(
+            _summary("tracks", "by_kind", "moving status", "unfiltered", "accuracy")
+            - _summary("image", "by_kind", "moving status", "unfiltered", "accuracy")
+        ),
+    ),
 ]
 
 

@@ -193,8 +193,8 @@ def test_dvc_lock_matches_the_code_and_params_it_was_run_with(tmp_path):
     module and a changed knob show up, at the stages that run or read them."""
     root, run = make_clone(tmp_path, world=None)
     assert changed_inputs(root, run) == {}, "rerun the changed stages (dvc repro) and commit dvc.lock"
-    tracker = root / "src" / "tracklmm" / "tracking" / "tracker.py"
-    tracker.write_text(tracker.read_text() + "\n# changed\n")
+    stage_code = root / "src" / "tracklmm" / "tracking" / "run.py"
+    stage_code.write_text(stage_code.read_text() + "\n# changed\n")
     params = root / "params.yaml"
     params.write_text(params.read_text().replace("horizon_s: 0.5", "horizon_s: 1.0", 1))
     assert changed_inputs(root, run) == {

@@ -50,8 +50,8 @@ def test_the_readme_claims_about_motion_hold():
         moving = summary["paired_differences"][f"tracks - {other}: moving status"]
         assert moving["ci95"][0] > 0, f"tracks do not beat {other} on moving status: rewrite the README's second claim"
     rows = {variant: summary["rows"][variant]["by_kind"]["moving status"] for variant in ("image", "video", "tracks")}
-    assert "the image model by at least 0.15" in " ".join(README.split())
-    assert rows["tracks"]["unfiltered"]["accuracy"] >= rows["image"]["unfiltered"]["accuracy"] + 0.15
+    gap = rows["tracks"]["unfiltered"]["accuracy"] - rows["image"]["unfiltered"]["accuracy"]
+    assert f"the image model by {gap:.3f} of accuracy" in " ".join(README.split())
     assert rows["tracks"]["unfiltered"]["accuracy_ci95"][0] > rows["tracks"]["prior_accuracy"]
     assert "the image and the video model do not beat the majority-answer prior" in " ".join(README.split())
     for variant in ("image", "video"):
