@@ -206,30 +206,16 @@ def _serve(model: str, port: int, *, env: dict | None = None, cwd: Path | None =
             time.sleep(1)
 
 
-@pytest.mark.timeout(240)
-def test_mlflow_models_serve_answers_like_ask(trained_params, tagged_question):
+def test_the_registered_model_answers_scene_frame_rows_like_ask(trained_params, tagged_question):
+    """A row naming a scene and frame of the prepared data: the pyfunc model, as MLflow loads it to
+    serve, answers as `ask` does. Served over HTTP, with its bad requests: the next test."""
+    import mlflow
+    import pandas as pd
+
     scene, frame, question, _ = tagged_question
-    port = free_port()
-    server = _serve("models:/tracklmm-tracks@candidate", port)
-    try:
-        body = json.dumps({"dataframe_records": [{"scene": scene, "frame": str(frame), "question": question}]})
-        request = urllib.request.Request(
-            f"http://127.0.0.1:{port}/invocations", data=body.encode(), headers={"Content-Type": "application/json"}
-        )
-        with urllib.request.urlopen(request, timeout=60) as reply:
-            served = json.loads(reply.read())["predictions"][0]
-        for rows, words in (  # bad requests: 400, the row and the field named, no stack trace
-            ([{"scene": scene, "frame": str(frame)}], "row 0: question is missing"),
-            ([{"scene": scene, "frame": str(frame), "question": "x" * 7_600_000}], "row 0: question must be"),
-            ([{"scene": scene, "frame": str(frame), "question": question}] * 500, "500 rows: at most"),
-            ([{"scene": "no-such-scene", "frame": "0", "question": question}], "row 0: "),
-            ([{"scene": scene, "frame": str(frame), "question": question, "tracks": "lidar"}], "row 0: tracks"),
-        ):
-            status, reply = _post(port, {"dataframe_records": rows})
-            assert status == 400 and words in reply["message"] and "stack_trace" not in reply, (status, reply)
-    finally:
-        os.killpg(server.pid, 15)
-        server.wait(timeout=30)
+    served = mlflow.pyfunc.load_model("models:/tracklmm-tracks@candidate").predict(
+        pd.DataFrame([{"scene": scene, "frame": str(frame), "question": question}])
+    )[0]
     asker = Asker(*load_for_asking("models:/tracklmm-tracks@candidate"), _settings(trained_params))
     expected = asker.answer(asker.sample_token(scene, str(frame)), question)
     assert served["answer"] == expected["answer"]
@@ -280,16 +266,20 @@ def test_a_copy_of_the_registered_model_answers_an_observation_without_the_check
         status, reply = _post(port, {"dataframe_records": rows})
         assert status == 200, reply
         served = reply["predictions"][0]
-        status, refused = _post(
-            port, {"dataframe_records": [{"scene": scene, "frame": str(frame), "question": question}]}
-        )
-        assert status == 400 and "send {question, observation} rows" in refused["message"], refused
         broken = json.loads(request.read_text())
         broken["frames"][-1]["images"]["CAM_FRONT"] = "not base64!"
-        status, refused = _post(
-            port, {"dataframe_records": [{"question": question, "observation": json.dumps(broken)}]}
-        )
-        assert status == 400 and "row 0: observation: frames[4].images.CAM_FRONT: not base64" in refused["message"]
+        by_name = {"scene": scene, "frame": str(frame), "question": question}
+        for bad, words in (  # bad requests: 400, the row and the field named, no stack trace
+            ([by_name], "send {question, observation} rows"),  # the checkout it was logged from is gone
+            ([{**rows[0], "observation": json.dumps(broken)}], "row 0: observation: frames[4].images.CAM_FRONT"),
+            ([{"observation": rows[0]["observation"]}], "row 0: question is missing"),
+            ([{**rows[0], "question": "x" * 7_600_000}], "row 0: question must be"),
+            ([by_name] * 500, "500 rows: at most"),
+            ([{**by_name, "tracks": "lidar"}], "row 0: tracks"),
+            ([{**rows[0], "scene": scene}], "row 0: an observation row takes no scene"),
+        ):
+            status, refused = _post(port, {"dataframe_records": bad})
+            assert status == 400 and words in refused["message"] and "stack_trace" not in refused, (status, refused)
     finally:
         os.killpg(server.pid, 15)
         server.wait(timeout=30)
