@@ -201,24 +201,30 @@ class ObservationAsker(Answerer):
         self.tracker = TrackerSettings.model_validate(settings["tracker"])
         cfg = model.cfg
         self.max_frames = max(self.key_cfg.window, cfg.video_frames) if cfg.variant == "video" else self.key_cfg.window
-        self._images = tempfile.TemporaryDirectory(prefix="tracklmm-observed-")
-        self.cache = FeatureCache(Path(self._images.name) / "clip", cfg.clip, device=self.device)
-
-    def _image_file(self, data: bytes) -> Path:
-        path = Path(self._images.name) / f"{hashlib.sha256(data).hexdigest()}.img"
-        if not path.is_file():
-            path.write_bytes(data)
-        return path
+        self._visual = None  # the frozen CLIP tower, built at the first observation
+        self._last: tuple[str, torch.Tensor] | None = None  # the last frame's tokens: its other questions
 
     def clip_tokens(self, observation: Observation) -> torch.Tensor:
         """The last frame's six views; video: the last ``video_frames`` frames with images, the
-        oldest repeated where the history is shorter (as ``with_video_frames`` does)."""
+        oldest repeated where the history is shorter (as ``with_video_frames`` does). Computed
+        through a feature cache in a folder that lives for this call only: a server's disk does not
+        grow with the frames it is asked about."""
         chosen = observation.frames[-1:]
         if self.model.cfg.variant == "video":
             count = self.model.cfg.video_frames
             chosen = [frame for frame in observation.frames if sorted(frame.images) == sorted(CAMERAS)][-count:]
             chosen = [chosen[0]] * (count - len(chosen)) + chosen
-        return self.cache.tokens([self._image_file(frame.images[camera]) for frame in chosen for camera in CAMERAS])
+        images = [frame.images[camera] for frame in chosen for camera in CAMERAS]
+        key = hashlib.sha256(b"".join(hashlib.sha256(image).digest() for image in images)).hexdigest()
+        if self._last is None or self._last[0] != key:
+            with tempfile.TemporaryDirectory(prefix="tracklmm-observed-") as tmp:
+                paths = [Path(tmp) / f"{n}.img" for n in range(len(images))]
+                for path, image in zip(paths, images):
+                    path.write_bytes(image)
+                cache = FeatureCache(Path(tmp) / "clip", self.model.cfg.clip, self._visual, device=self.device)
+                self._last = key, cache.tokens(paths)
+                self._visual = cache.visual
+        return self._last[1]
 
     def key_objects(self, observation: Observation, question: str) -> tuple[dict, list[str]]:
         """The question's track inputs: c-tags matched in the images they name, then the nearest."""
