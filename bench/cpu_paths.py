@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -70,20 +69,8 @@ def bench_params(root: Path, examples: int) -> dict:
 
 def run_pipeline(env_changes: dict[str, str], examples: int, root: Path) -> float:
     """Every stage in ``root``; returns the wall seconds."""
-    params = bench_params(root, examples)
-    (root / "params.yaml").write_text(yaml.safe_dump(params))
-    env = {**os.environ, **env_changes}
     started = time.perf_counter()
-    for stage, *args in STAGES:
-        done = subprocess.run(
-            [sys.executable, str(ROOT / "stages" / f"{stage}.py"), "--params", "params.yaml", *args],
-            cwd=root,
-            env=env,
-            capture_output=True,
-            text=True,
-        )
-        if done.returncode != 0:
-            raise SystemExit(f"{stage} failed:\n{done.stderr[-3000:]}")
+    data_manifest.run_stages(root, bench_params(root, examples), STAGES, {**os.environ, **env_changes})
     return time.perf_counter() - started
 
 

@@ -58,24 +58,30 @@ def differences(expected: dict[str, str], found: dict[str, str]) -> list[str]:
     return lines
 
 
+def run_stages(root: Path, params: dict, stages: list[list[str]], env: dict[str, str] | None = None) -> None:
+    """Each stage script (name, then its arguments) with ``params`` as ``root``/params.yaml, in
+    ``root``, one after another; a failing one ends the run with its stderr."""
+    (root / "params.yaml").write_text(yaml.safe_dump(params))
+    for stage, *args in stages:
+        done = subprocess.run(
+            [sys.executable, str(REPO / "stages" / f"{stage}.py"), "--params", "params.yaml", *args],
+            cwd=root,
+            env=env,
+            capture_output=True,
+            text=True,
+        )
+        if done.returncode != 0:
+            raise SystemExit(f"{stage} failed:\n{done.stderr[-3000:]}")
+
+
 def run_data_stages(world: dict) -> dict[str, str]:
     """The data stages on ``world`` in a temporary folder (MLflow off: it writes no data output)."""
     params = yaml.safe_load((REPO / "params.yaml").read_text())
     params["prepare"]["synthetic"].update(world)
     params["mlflow"]["enabled"] = False
     with tempfile.TemporaryDirectory(prefix="tracklmm-manifest-") as tmp:
-        root = Path(tmp)
-        (root / "params.yaml").write_text(yaml.safe_dump(params))
-        for stage in DATA_STAGES:
-            done = subprocess.run(
-                [sys.executable, str(REPO / "stages" / f"{stage}.py"), "--params", "params.yaml"],
-                cwd=root,
-                capture_output=True,
-                text=True,
-            )
-            if done.returncode != 0:
-                raise SystemExit(f"{stage} failed:\n{done.stderr[-3000:]}")
-        return file_digests(root, data_outs(params))
+        run_stages(Path(tmp), params, [[stage] for stage in DATA_STAGES])
+        return file_digests(Path(tmp), data_outs(params))
 
 
 def main() -> int:

@@ -11,9 +11,8 @@ first, then the nearest), from the tracker's tracks by default, as at test time.
 from __future__ import annotations
 
 import argparse
-import hashlib
+import io
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +31,7 @@ from tracklmm.inputs.observation import Observation, observed_frame, parse_obser
 from tracklmm.io import read_json
 from tracklmm.layout import check_layout, upstream
 from tracklmm.model.checkpoint import inference_device, load_model
-from tracklmm.model.clip_encoder import FeatureCache
+from tracklmm.model.clip_encoder import FeatureCache, build_visual, encode_tokens, image_transform, load_image
 from tracklmm.model.prompt import encode_prompts
 from tracklmm.runs.registry import load_registered, serving_settings
 from tracklmm.tracking.detections import load_results, read_results
@@ -192,8 +191,8 @@ class Asker(Answerer):
 
 class ObservationAsker(Answerer):
     """Answers from an observation alone (inputs/observation.py; the served model): CLIP tokens
-    from its images, cached in a folder of this process's; key objects chosen as the tracking stage
-    chooses them, from its tracks or from our tracker's over its detections."""
+    from its images' bytes; key objects chosen as the tracking stage chooses them, from its tracks
+    or from our tracker's over its detections."""
 
     def __init__(self, model, tokenizer, settings: dict):
         super().__init__(model, tokenizer, settings["max_length"])
@@ -201,29 +200,29 @@ class ObservationAsker(Answerer):
         self.tracker = TrackerSettings.model_validate(settings["tracker"])
         cfg = model.cfg
         self.max_frames = max(self.key_cfg.window, cfg.video_frames) if cfg.variant == "video" else self.key_cfg.window
-        self._visual = None  # the frozen CLIP tower, built at the first observation
-        self._last: tuple[str, torch.Tensor] | None = None  # the last frame's tokens: its other questions
+        self._visual = None  # the frozen CLIP tower and its transform, built at the first observation
+        self._last: tuple[list[bytes], torch.Tensor] | None = None  # the last frame's tokens: its other questions
 
     def clip_tokens(self, observation: Observation) -> torch.Tensor:
         """The last frame's six views; video: the last ``video_frames`` frames with images, the
-        oldest repeated where the history is shorter (as ``with_video_frames`` does). Computed
-        through a feature cache in a folder that lives for this call only: a server's disk does not
-        grow with the frames it is asked about."""
+        oldest repeated where the history is shorter (as ``with_video_frames`` does). Encoded as
+        the feature cache encodes files, from the bytes given: nothing is written."""
+        cfg = self.model.cfg
         chosen = observation.frames[-1:]
-        if self.model.cfg.variant == "video":
-            count = self.model.cfg.video_frames
-            chosen = [frame for frame in observation.frames if sorted(frame.images) == sorted(CAMERAS)][-count:]
-            chosen = [chosen[0]] * (count - len(chosen)) + chosen
+        if cfg.variant == "video":
+            chosen = [frame for frame in observation.frames if sorted(frame.images) == sorted(CAMERAS)][
+                -cfg.video_frames :
+            ]
+            chosen = [chosen[0]] * (cfg.video_frames - len(chosen)) + chosen
         images = [frame.images[camera] for frame in chosen for camera in CAMERAS]
-        key = hashlib.sha256(b"".join(hashlib.sha256(image).digest() for image in images)).hexdigest()
-        if self._last is None or self._last[0] != key:
-            with tempfile.TemporaryDirectory(prefix="tracklmm-observed-") as tmp:
-                paths = [Path(tmp) / f"{n}.img" for n in range(len(images))]
-                for path, image in zip(paths, images):
-                    path.write_bytes(image)
-                cache = FeatureCache(Path(tmp) / "clip", self.model.cfg.clip, self._visual, device=self.device)
-                self._last = key, cache.tokens(paths)
-                self._visual = cache.visual
+        if self._last is None or self._last[0] != images:
+            if self._visual is None:
+                self._visual = build_visual(cfg.clip).to(self.device), image_transform(cfg.clip)
+            visual, transform = self._visual
+            dtype = next(visual.parameters()).dtype
+            batch = torch.stack([load_image(io.BytesIO(image), transform) for image in images]).to(self.device, dtype)
+            with torch.no_grad():
+                self._last = images, encode_tokens(visual, batch).float().cpu()
         return self._last[1]
 
     def key_objects(self, observation: Observation, question: str) -> tuple[dict, list[str]]:

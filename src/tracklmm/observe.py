@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
         if out.exists():
             raise InputError("exists: give another --out (nothing is overwritten)", file=out)
         params = load_params(args.params)
-        frames = args.frames or params.tracking.key_objects.window
+        frames = params.tracking.key_objects.window if args.frames is None else args.frames
         if frames < 1:
             raise InputError("must be at least 1", field="--frames")
         paths = upstream(params)
